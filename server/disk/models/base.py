@@ -1,0 +1,91 @@
+"""The interface between the world model and the orchestration layer.
+
+The rollout engine and the sampler only ever talk to a :class:`WorldModel`. Two kinds fill it:
+the neural Epona-style model (MST + TrajDiT + VisDiT + a frame codec) and the analytic backend
+(a velocity field with a closed-form solution). A later transport (Triton) fills the same three
+network calls with remote requests.
+
+Conventions (Epona's):
+- rectified flow, ``x_t = t * data + (1 - t) * noise``, the networks predict ``data - noise``;
+  ``t = 0`` is noise, ``t = 1`` is data; ``t`` is passed as a float32 tensor of shape ``[b]``.
+- poses are ``(x forward [m], y lateral [m], yaw [deg])``. The context carries, for every past
+  frame, the ego motion from the previous frame to that frame, expressed in the previous frame.
+  The trajectory branch predicts ``traj_len`` future poses relative to the current frame, in the
+  normalised space of :func:`disk.models.poses.normalize_poses`.
+- the vision latent of one frame is ``[tokens, channels]``; a batch is ``[b, tokens, channels]``.
+- the conditioning returned by :meth:`WorldModel.condition` is a dict of batch-first tensors, so
+  the sampler can gather the sub-batch of samples that compute (``cond[k][idx]``).
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Dict
+
+import torch
+
+Cond = Dict[str, torch.Tensor]
+
+
+class FrameCodec(ABC):
+    """Sits where Epona's DC-AE sits: frames <-> vision latents.
+
+    ``encode`` takes float frames in [0, 1] of shape ``[b, 3, H, W]`` and returns latents
+    ``[b, tokens, channels]``; ``decode`` is its inverse (clamped to [0, 1]). A real DC-AE can fill
+    this interface; ``grid`` is the latent token grid ``(rows, cols)``.
+    """
+
+    image_size: tuple[int, int]
+    grid: tuple[int, int]
+    channels: int
+
+    @property
+    def tokens(self) -> int:
+        return self.grid[0] * self.grid[1]
+
+    @abstractmethod
+    def encode(self, frames: torch.Tensor) -> torch.Tensor: ...
+
+    @abstractmethod
+    def decode(self, latents: torch.Tensor) -> torch.Tensor: ...
+
+
+def gather_cond(cond: Cond, idx: torch.Tensor | None) -> Cond:
+    """The conditioning of the samples ``idx`` (``None``: all of them)."""
+    if idx is None:
+        return cond
+    return {k: v.index_select(0, idx) for k, v in cond.items()}
+
+
+class WorldModel(ABC):
+    """One Epona-style world model: a context encoder (MST) and the two branch networks."""
+
+    name: str
+    codec: FrameCodec
+    context_frames: int
+    traj_len: int
+    device: torch.device
+
+    @property
+    def vision_shape(self) -> tuple[int, int]:
+        return (self.codec.tokens, self.codec.channels)
+
+    @property
+    def trajectory_shape(self) -> tuple[int, int]:
+        return (self.traj_len, 3)
+
+    @abstractmethod
+    def condition(self, latents: torch.Tensor, poses: torch.Tensor) -> Cond:
+        """MST: ``latents [b, T, tokens, C]`` and ``poses [b, T, 3]`` (physical units) of the
+        context window -> the conditioning of both branches for the next frame."""
+
+    @abstractmethod
+    def trajectory_velocity(self, x: torch.Tensor, t: torch.Tensor, cond: Cond) -> torch.Tensor:
+        """TrajDiT: one evaluation, ``x [b, traj_len, 3]`` (normalised poses) -> velocity."""
+
+    @abstractmethod
+    def vision_velocity(
+        self, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor
+    ) -> torch.Tensor:
+        """VisDiT: one evaluation, ``x [b, tokens, C]``, ``pose [b, 3]`` (the first predicted pose,
+        normalised) -> velocity."""

@@ -1,0 +1,21 @@
+"""Epona's pose normalisation: x -> 2x/50 - 1, y -> y/10, yaw -> yaw/12 (x, y in m, yaw in degrees)."""
+
+from __future__ import annotations
+
+import torch
+
+X_RANGE = 50.0
+Y_SCALE = 10.0
+YAW_SCALE = 12.0
+
+
+def normalize_poses(poses: torch.Tensor) -> torch.Tensor:
+    """``[..., 3]`` physical poses -> normalised poses."""
+    x, y, yaw = poses.unbind(-1)
+    return torch.stack((2.0 * x / X_RANGE - 1.0, y / Y_SCALE, yaw / YAW_SCALE), dim=-1)
+
+
+def denormalize_poses(poses: torch.Tensor) -> torch.Tensor:
+    """Inverse of :func:`normalize_poses`."""
+    x, y, yaw = poses.unbind(-1)
+    return torch.stack(((x + 1.0) * X_RANGE / 2.0, y * Y_SCALE, yaw * YAW_SCALE), dim=-1)

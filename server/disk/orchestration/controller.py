@@ -1,0 +1,251 @@
+"""The DISK controller: one per branch and rollout step, holding one state per sample of a batch.
+
+It follows ``disk-algorithm.md`` to the letter. For diffusion step i (sampling order, 0 = noise):
+
+1. ``sigma_i = (i < W_s) or (consecutive_skips == C_max) or (i >= 1 and d_{i-1} <= eps)``
+2. ``m_i = compute if sigma_i else pending``
+3. the gate (vision only): ``m_i = compute`` where the trajectory's ``sigma_i`` is true
+4. compute: evaluate and cache the velocity; skip: form it from the cache (``reuse``);
+   ``consecutive_skips`` is reset on compute and incremented on skip
+5. ``d_i = mean |x_{i+1} - x_i|`` per sample, float32
+6. ``i >= 2``: ``Delta_i = |(d_i + d_{i-2}) / 2 - d_{i-1}|``,
+   ``pending = skip iff Delta_i <= theta_s * d_{i-1} and consecutive_skips < C_max``
+
+Diffs are kept in float32 (as measured); the tests on them are made in float64 from those float32
+values, so that a reader of a trace (whose floats are written with ``repr``) replays every decision
+exactly with plain Python floats.
+
+Policies: ``disk`` (the above), ``none`` (every step computed), ``uniform`` (a fixed set of N evenly
+spaced computed steps). The local flags sigma, the diffs and the summaries are recorded for every
+policy; only ``disk`` lets them drive the decisions.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Optional, Sequence
+
+import torch
+
+from ..schemas import BranchSummary, DiskConfig, SeedState
+
+
+def uniform_compute_steps(k: int, n: int) -> list[int]:
+    """The N evenly spaced computed steps out of K: ``floor(j * K / N)`` for j = 0..N-1
+    (always including step 0)."""
+    if not 1 <= n <= k:
+        raise ValueError(f"uniform_steps must be in [1, {k}], got {n}")
+    return [(j * k) // n for j in range(n)]
+
+
+def seed_parameters(
+    config: DiskConfig, beta: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Seeding of a rollout step from the previous step's cross-modal difficulty ``beta`` [B]
+    (float64): ``W_s = max(W, floor(gamma * beta * K))``, ``theta_s = theta * (1 + lambda * beta)``.
+
+    ``beta = 0`` gives the configured base values (a fresh rollout)."""
+    beta = beta.to(torch.float64)
+    k = config.diffusion_steps
+    grown = torch.floor(config.gamma * beta * k).to(torch.int64)
+    warmup = torch.clamp(grown, min=config.warmup)
+    theta = config.theta * (1 + config.lambda_ * beta)
+    return warmup, theta
+
+
+def beta_from_seeds(seeds: Sequence[Optional[SeedState]]) -> torch.Tensor:
+    """``beta`` [B] from per-sample seed states (``None``: a fresh rollout, beta 0)."""
+    return torch.tensor([0.0 if s is None else s.beta for s in seeds], dtype=torch.float64)
+
+
+@dataclass
+class BranchRecord:
+    """What one branch did over one rollout step, for every sample (tensors on the CPU)."""
+
+    decisions: torch.Tensor  # [K, B] bool, True = compute
+    safety: torch.Tensor  # [K, B] bool, the local flags sigma_i
+    diffs: torch.Tensor  # [K, B] float32, d_i
+    forced: torch.Tensor  # [K, B] bool, computes forced by the gate that the branch would have skipped
+
+    @property
+    def compute(self) -> torch.Tensor:
+        return self.decisions.sum(0)
+
+    def summaries(self) -> list[BranchSummary]:
+        k = self.decisions.shape[0]
+        comp = self.decisions.sum(0).tolist()
+        safe = self.safety.sum(0).tolist()
+        return [
+            BranchSummary(compute=c, skip=k - c, compute_ratio=c / k, safety_ratio=r / k)
+            for c, r in zip(comp, safe)
+        ]
+
+    def safety_ratio(self) -> torch.Tensor:
+        k = self.decisions.shape[0]
+        return self.safety.sum(0).to(torch.float64) / k
+
+
+class BranchController:
+    """Per-branch, per-rollout-step controller state for a batch of B samples."""
+
+    def __init__(
+        self,
+        config: DiskConfig,
+        warmup: torch.Tensor,
+        theta: torch.Tensor,
+        batch: int,
+        device: torch.device | str = "cpu",
+    ) -> None:
+        self.config = config
+        self.policy = config.policy
+        self.reuse = config.reuse
+        self.k = config.diffusion_steps
+        self.max_skips = config.max_skips
+        self.eps = config.eps
+        self.batch = batch
+        self.device = torch.device(device)
+        # Controller bookkeeping lives on the CPU: it is a handful of scalars per sample.
+        self.warmup = warmup.to(torch.int64).reshape(batch)
+        self.theta = theta.to(torch.float64).reshape(batch)
+        self.consecutive_skips = torch.zeros(batch, dtype=torch.int64)
+        self.pending_skip = torch.zeros(batch, dtype=torch.bool)
+        self.decisions = torch.zeros(self.k, batch, dtype=torch.bool)
+        self.safety = torch.zeros(self.k, batch, dtype=torch.bool)
+        self.forced = torch.zeros(self.k, batch, dtype=torch.bool)
+        self.diffs = torch.zeros(self.k, batch, dtype=torch.float32)
+        self._uniform: Optional[torch.Tensor] = None
+        if self.policy == "uniform":
+            mask = torch.zeros(self.k, dtype=torch.bool)
+            mask[uniform_compute_steps(self.k, config.uniform_count)] = True
+            self._uniform = mask
+        # velocity cache: the last computed evaluation per sample (and, for reuse "linear", the one
+        # before, with their times)
+        self._cache: Optional[torch.Tensor] = None
+        self._prev: Optional[torch.Tensor] = None
+        self._t_last = torch.zeros(batch, dtype=torch.float64)
+        self._t_prev = torch.zeros(batch, dtype=torch.float64)
+        self._evals = torch.zeros(batch, dtype=torch.int64)
+        self.overhead_s = 0.0  # time spent in the controller itself
+
+    # -- steps 1-3: flags and decision ---------------------------------------------------------
+    def decide(self, i: int, force: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """The decision of diffusion step ``i`` for every sample: a [B] bool mask, True = compute.
+
+        ``force`` [B] bool: the gate (the trajectory's sigma_i); it forces compute but does not
+        change this branch's own sigma_i."""
+        t0 = time.perf_counter()
+        sigma = (i < self.warmup) | (self.consecutive_skips == self.max_skips)
+        if i >= 1:
+            sigma |= self.diffs[i - 1].to(torch.float64) <= self.eps
+        if self.policy == "disk":
+            own = sigma | ~self.pending_skip
+        elif self.policy == "none":
+            own = torch.ones(self.batch, dtype=torch.bool)
+        else:  # uniform
+            assert self._uniform is not None
+            own = self._uniform[i].expand(self.batch).clone()
+        m = own
+        if force is not None and self.policy == "disk":
+            force = force.to(torch.bool).reshape(self.batch)
+            m = own | force
+            self.forced[i] = force & ~own
+        self.safety[i] = sigma
+        self.decisions[i] = m
+        self.consecutive_skips = torch.where(m, 0, self.consecutive_skips + 1)
+        self.overhead_s += time.perf_counter() - t0
+        return m
+
+    # -- step 4: caching and reuse --------------------------------------------------------------
+    def velocity(
+        self,
+        t_i: float,
+        mask: torch.Tensor,
+        idx: torch.Tensor,
+        computed: Optional[torch.Tensor],
+    ) -> torch.Tensor:
+        """The velocity of every sample at step ``i`` (time ``t_i``): ``computed`` [n, ...] are the
+        fresh evaluations of the samples ``idx`` (the True entries of ``mask``); the others are
+        formed from their cache."""
+        t0 = time.perf_counter()
+        n = int(idx.numel())
+        linear = self.reuse == "linear"
+        if n == self.batch:
+            assert computed is not None
+            if linear:
+                self._prev = self._cache
+                self._t_prev = self._t_last.clone()
+            self._cache = computed
+            self._t_last.fill_(t_i)
+            self._evals += 1
+            self.overhead_s += time.perf_counter() - t0
+            return computed
+        if self._cache is None:
+            raise RuntimeError("a skip before any computed step: step 0 must compute")
+        u = self._cache.clone()
+        if linear and self._prev is not None:
+            skip = ~mask.cpu()
+            two = skip & (self._evals >= 2)
+            if bool(two.any()):
+                j = two.nonzero().squeeze(1)
+                coef = (t_i - self._t_last[j]) / (self._t_last[j] - self._t_prev[j])
+                coef = coef.to(device=u.device, dtype=u.dtype).reshape(-1, *([1] * (u.dim() - 1)))
+                jd = j.to(u.device)
+                ua, ub = self._cache.index_select(0, jd), self._prev.index_select(0, jd)
+                u.index_copy_(0, jd, ua + coef * (ua - ub))
+        if n:
+            assert computed is not None
+            idx_d = idx.to(u.device)
+            if linear:
+                if self._prev is None:
+                    self._prev = self._cache.clone()
+                else:
+                    self._prev = self._prev.clone()
+                self._prev.index_copy_(0, idx_d, self._cache.index_select(0, idx_d))
+                ic = idx.cpu()
+                self._t_prev[ic] = self._t_last[ic]
+            cache = self._cache.clone()
+            cache.index_copy_(0, idx_d, computed)
+            self._cache = cache
+            ic = idx.cpu()
+            self._t_last[ic] = t_i
+            self._evals[ic] += 1
+            u.index_copy_(0, idx_d, computed)
+        self.overhead_s += time.perf_counter() - t0
+        return u
+
+    # -- steps 5-6: diff and next pending decision ----------------------------------------------
+    def observe(self, i: int, x: torch.Tensor, x_next: torch.Tensor) -> torch.Tensor:
+        """Measure ``d_i = mean |x_{i+1} - x_i|`` per sample (float32) and set the pending decision."""
+        t0 = time.perf_counter()
+        d = (x_next - x).abs().reshape(self.batch, -1).to(torch.float32).mean(dim=1).cpu()
+        self.overhead_s += time.perf_counter() - t0
+        self.observe_diff(i, d)
+        return d
+
+    def observe_diff(self, i: int, d: torch.Tensor) -> None:
+        """Step 6 from a given diff ``d_i`` [B] (float32): what replaying a trace uses."""
+        t0 = time.perf_counter()
+        self.diffs[i] = d.to(torch.float32).reshape(self.batch)
+        if i >= 2:
+            d0 = self.diffs[i].to(torch.float64)
+            d1 = self.diffs[i - 1].to(torch.float64)
+            d2 = self.diffs[i - 2].to(torch.float64)
+            delta = ((d0 + d2) / 2 - d1).abs()
+            self.pending_skip = (delta <= self.theta * d1) & (self.consecutive_skips < self.max_skips)
+        else:
+            self.pending_skip = torch.zeros(self.batch, dtype=torch.bool)
+        self.overhead_s += time.perf_counter() - t0
+
+    def record(self) -> BranchRecord:
+        return BranchRecord(
+            decisions=self.decisions.clone(),
+            safety=self.safety.clone(),
+            diffs=self.diffs.clone(),
+            forced=self.forced.clone(),
+        )
+
+
+def cross_modal_beta(trajectory: BranchRecord, vision: BranchRecord) -> torch.Tensor:
+    """``beta_s = max(rho_vision, rho_trajectory)`` per sample (float64)."""
+    return torch.maximum(vision.safety_ratio(), trajectory.safety_ratio())

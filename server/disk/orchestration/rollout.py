@@ -1,0 +1,331 @@
+"""The rollout engine: Epona's chain-of-forward loop with DISK on both branches.
+
+Per rollout step: MST over the context window -> TrajDiT sampling (trajectory controller) -> the
+first predicted pose conditions VisDiT sampling (vision controller, gated by the trajectory's
+safety flags) -> decode the frame -> slide the window (the new latent and the new ego motion are
+appended, the oldest dropped) -> the step's summaries seed the next step.
+
+This module holds no transport code. The networks are reached through :class:`Networks`, whose
+calls are coroutines: the embedded engine uses :class:`LocalNetworks` (which never suspends, so
+:func:`run_sync` drives it without an event loop), and the Triton orchestrator fills the same
+calls with BLS requests.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Coroutine, Optional, Sequence, TypeVar
+
+import torch
+
+from ..models.base import Cond, WorldModel, gather_cond
+from ..models.poses import denormalize_poses
+from ..schemas import BRANCHES, DiskConfig, SeedState
+from .controller import BranchController, BranchRecord, beta_from_seeds, cross_modal_beta, seed_parameters
+from .sampler import sample_branch, time_grid
+
+T = TypeVar("T")
+BRANCH_ID = {"trajectory": 0, "vision": 1}
+
+
+def run_sync(coro: Coroutine[object, object, T]) -> T:
+    """Drive a coroutine that never suspends (the embedded networks) to its result."""
+    try:
+        coro.send(None)
+    except StopIteration as stop:
+        return stop.value
+    coro.close()
+    raise RuntimeError("the coroutine suspended: run it in an event loop instead of run_sync")
+
+
+def noise_seed(seed: int, step: int, branch: str) -> int:
+    """The seed of the initial noise of one sample, rollout step and branch."""
+    return (seed * 1_000_003 + step * 2 + BRANCH_ID[branch]) % (2**63 - 1)
+
+
+def initial_noise(seed: int, step: int, branch: str, shape: Sequence[int]) -> torch.Tensor:
+    g = torch.Generator().manual_seed(noise_seed(seed, step, branch))
+    return torch.randn(*shape, generator=g, dtype=torch.float32)
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+class Networks:
+    """The network calls of a rollout step. The embedded implementation calls the model in
+    process; a transport overrides the methods with remote calls."""
+
+    async def condition(self, latents: torch.Tensor, poses: torch.Tensor) -> Cond:
+        raise NotImplementedError
+
+    async def trajectory(self, x: torch.Tensor, t: torch.Tensor, cond: Cond) -> torch.Tensor:
+        raise NotImplementedError
+
+    async def vision(self, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    async def decode(self, latents: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+
+class LocalNetworks(Networks):
+    """The in-process networks of a :class:`WorldModel`."""
+
+    def __init__(self, model: WorldModel) -> None:
+        self.model = model
+
+    async def condition(self, latents: torch.Tensor, poses: torch.Tensor) -> Cond:
+        return self.model.condition(latents, poses)
+
+    async def trajectory(self, x: torch.Tensor, t: torch.Tensor, cond: Cond) -> torch.Tensor:
+        return self.model.trajectory_velocity(x, t, cond)
+
+    async def vision(self, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor) -> torch.Tensor:
+        return self.model.vision_velocity(x, t, cond, pose)
+
+    async def decode(self, latents: torch.Tensor) -> torch.Tensor:
+        return self.model.codec.decode(latents)
+
+
+@dataclass
+class RolloutState:
+    """The autoregressive state of a batch of rollouts between two rollout steps."""
+
+    latents: torch.Tensor  # [B, T, tokens, C] the context window's latents
+    poses: torch.Tensor  # [B, T, 3] the context window's ego motions (physical units)
+    beta: torch.Tensor  # [B] float64: the previous step's beta_s (0: a fresh rollout)
+    seeds: list[int]  # per-sample noise seeds
+    step: int = 0
+
+    @property
+    def batch(self) -> int:
+        return self.latents.shape[0]
+
+
+@dataclass
+class StepResult:
+    """Everything one rollout step produced, for every sample of the batch."""
+
+    step: int
+    frames: torch.Tensor  # [B, H, W, 3] uint8
+    latents: torch.Tensor  # [B, tokens, C] float32
+    trajectory: torch.Tensor  # [B, traj_len, 3] physical, relative to the current frame
+    warmup: torch.Tensor  # [B] W_s used
+    theta: torch.Tensor  # [B] theta_s used
+    beta: torch.Tensor  # [B] beta_s of this step (seeds the next one)
+    records: dict[str, BranchRecord]
+    gate: str
+    timings: dict[str, float] = field(default_factory=dict)
+    network_calls: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def batch(self) -> int:
+        return self.frames.shape[0]
+
+    def evaluations(self, branch: str) -> torch.Tensor:
+        """Network evaluations (computed steps) per sample of one branch."""
+        return self.records[branch].compute
+
+    def gate_triggers(self) -> torch.Tensor:
+        """Per sample: steps where the gate fired (the trajectory's sigma with the gate on)."""
+        if self.gate == "none":
+            return torch.zeros(self.batch, dtype=torch.int64)
+        return self.records["trajectory"].safety.sum(0)
+
+    def seed_states(self) -> list[SeedState]:
+        t = self.records["trajectory"].summaries()
+        v = self.records["vision"].summaries()
+        return [SeedState(trajectory=a, vision=b) for a, b in zip(t, v)]
+
+
+class RolloutEngine:
+    """Runs DISK rollouts of one world model. Transport-free; see the module docstring."""
+
+    def __init__(self, model: WorldModel, networks: Optional[Networks] = None) -> None:
+        self.model = model
+        self.networks = networks if networks is not None else LocalNetworks(model)
+        self.device = model.device
+        self._grids: dict[tuple[int, int], torch.Tensor] = {}
+
+    def grid(self, steps: int, tokens: int) -> torch.Tensor:
+        key = (steps, tokens)
+        if key not in self._grids:
+            self._grids[key] = time_grid(steps, tokens)
+        return self._grids[key]
+
+    # -- starting a rollout ---------------------------------------------------------------------
+    def start(
+        self,
+        frames: torch.Tensor,
+        poses: torch.Tensor,
+        seeds: Sequence[int],
+        seed_states: Optional[Sequence[Optional[SeedState]]] = None,
+        start_step: int = 0,
+    ) -> RolloutState:
+        """A rollout state from a context: ``frames`` uint8 [B, T, H, W, 3] and ``poses`` float
+        [B, T, 3] (the ego motion into each frame), one noise seed per sample and, to continue a
+        session, the last summaries per sample."""
+        b = self._check_context(frames, poses, seeds)
+        h, w = self.model.codec.image_size
+        t = self.model.context_frames
+        x = frames.to(self.device).reshape(b * t, h, w, 3).permute(0, 3, 1, 2).to(torch.float32) / 255.0
+        latents = self.model.codec.encode(x).reshape(b, t, *self.model.vision_shape)
+        return self.start_from_latents(latents, poses, seeds, seed_states, start_step)
+
+    def start_from_latents(
+        self,
+        latents: torch.Tensor,
+        poses: torch.Tensor,
+        seeds: Sequence[int],
+        seed_states: Optional[Sequence[Optional[SeedState]]] = None,
+        start_step: int = 0,
+    ) -> RolloutState:
+        b = latents.shape[0]
+        if seed_states is None:
+            seed_states = [None] * b
+        if len(seed_states) != b:
+            raise ValueError(f"seed_states: expected {b} entries (one per sample), got {len(seed_states)}")
+        return RolloutState(
+            latents=latents.to(self.device, torch.float32),
+            poses=poses.to(self.device, torch.float32),
+            beta=beta_from_seeds(seed_states),
+            seeds=[int(s) for s in seeds],
+            step=start_step,
+        )
+
+    def _check_context(self, frames: torch.Tensor, poses: torch.Tensor, seeds: Sequence[int]) -> int:
+        h, w = self.model.codec.image_size
+        t = self.model.context_frames
+        if frames.dim() != 5 or tuple(frames.shape[1:]) != (t, h, w, 3):
+            raise ValueError(f"frames: expected shape [B, {t}, {h}, {w}, 3], got {list(frames.shape)}")
+        if frames.dtype != torch.uint8:
+            raise ValueError(f"frames: expected dtype uint8, got {frames.dtype}")
+        b = frames.shape[0]
+        if b < 1:
+            raise ValueError("frames: the batch must hold at least 1 sample")
+        if tuple(poses.shape) != (b, t, 3):
+            raise ValueError(f"poses: expected shape [{b}, {t}, 3], got {list(poses.shape)}")
+        if not poses.is_floating_point():
+            raise ValueError(f"poses: expected a float dtype, got {poses.dtype}")
+        if not bool(torch.isfinite(poses).all()):
+            raise ValueError("poses: must be finite (found NaN or Inf)")
+        if len(seeds) != b:
+            raise ValueError(f"seeds: expected {b} entries (one per sample), got {len(seeds)}")
+        return b
+
+    # -- one rollout step -----------------------------------------------------------------------
+    async def astep(
+        self,
+        state: RolloutState,
+        config: DiskConfig,
+        cancelled: Optional[Callable[[], bool]] = None,
+    ) -> StepResult:
+        """Run one rollout step for the whole batch and advance ``state``."""
+        net = self.networks
+        dev = self.device
+        b = state.batch
+        k = config.diffusion_steps
+        warmup, theta = seed_parameters(config, state.beta)
+        timings: dict[str, float] = {}
+        calls = {"trajectory": 0, "vision": 0}
+        t_start = time.perf_counter()
+
+        _sync(dev)
+        t0 = time.perf_counter()
+        cond = await net.condition(state.latents, state.poses)
+        _sync(dev)
+        timings["mst_s"] = time.perf_counter() - t0
+
+        # -- trajectory branch
+        traj_ctrl = BranchController(config, warmup, theta, b, dev)
+        x_traj = torch.stack(
+            [initial_noise(s, state.step, "trajectory", self.model.trajectory_shape) for s in state.seeds]
+        ).to(dev)
+
+        async def eval_traj(x: torch.Tensor, t: torch.Tensor, idx: Optional[torch.Tensor]) -> torch.Tensor:
+            calls["trajectory"] += 1
+            return await net.trajectory(x, t, gather_cond(cond, None if idx is None else idx.to(dev)))
+
+        t0 = time.perf_counter()
+        traj = await sample_branch(
+            traj_ctrl, eval_traj, x_traj, self.grid(k, self.model.traj_len), cancelled=cancelled
+        )
+        _sync(dev)
+        timings["trajectory_s"] = time.perf_counter() - t0
+        traj_rec = traj_ctrl.record()
+
+        # -- vision branch, conditioned on the first predicted pose, gated by the trajectory
+        pose = traj[:, 0, :].contiguous()
+        vis_ctrl = BranchController(config, warmup, theta, b, dev)
+        x_vis = torch.stack(
+            [initial_noise(s, state.step, "vision", self.model.vision_shape) for s in state.seeds]
+        ).to(dev)
+
+        async def eval_vis(x: torch.Tensor, t: torch.Tensor, idx: Optional[torch.Tensor]) -> torch.Tensor:
+            calls["vision"] += 1
+            if idx is None:
+                return await net.vision(x, t, cond, pose)
+            i = idx.to(dev)
+            return await net.vision(x, t, gather_cond(cond, i), pose.index_select(0, i))
+
+        force = traj_rec.safety if (config.gate == "trajectory_to_vision" and config.policy == "disk") else None
+        t0 = time.perf_counter()
+        vis = await sample_branch(
+            vis_ctrl, eval_vis, x_vis, self.grid(k, self.model.codec.tokens), force=force, cancelled=cancelled
+        )
+        _sync(dev)
+        timings["vision_s"] = time.perf_counter() - t0
+        vis_rec = vis_ctrl.record()
+
+        # -- decode the frame
+        t0 = time.perf_counter()
+        img = await net.decode(vis)
+        frames = (img.clamp(0, 1) * 255.0).round().to(torch.uint8).permute(0, 2, 3, 1).contiguous().cpu()
+        timings["decode_s"] = time.perf_counter() - t0
+        timings["controller_s"] = traj_ctrl.overhead_s + vis_ctrl.overhead_s
+
+        # -- summaries, seeding and the sliding window
+        beta = cross_modal_beta(traj_rec, vis_rec)
+        physical = denormalize_poses(traj)
+        motion = physical[:, 0, :]
+        state.latents = torch.cat((state.latents[:, 1:], vis.unsqueeze(1)), dim=1)
+        state.poses = torch.cat((state.poses[:, 1:], motion.unsqueeze(1).to(state.poses.dtype)), dim=1)
+        state.beta = beta
+        result = StepResult(
+            step=state.step,
+            frames=frames,
+            latents=vis.detach().cpu(),
+            trajectory=physical.detach().cpu(),
+            warmup=warmup,
+            theta=theta,
+            beta=beta,
+            records={"trajectory": traj_rec, "vision": vis_rec},
+            gate=config.gate if config.policy == "disk" else "none",
+            network_calls=calls,
+        )
+        state.step += 1
+        timings["total_s"] = time.perf_counter() - t_start
+        result.timings = timings
+        return result
+
+    def step(self, state: RolloutState, config: DiskConfig) -> StepResult:
+        return run_sync(self.astep(state, config))
+
+    def run(self, state: RolloutState, config: DiskConfig, steps: int) -> list[StepResult]:
+        """``steps`` rollout steps of the embedded engine."""
+        return [self.step(state, config) for _ in range(steps)]
+
+
+__all__ = [
+    "BRANCHES",
+    "LocalNetworks",
+    "Networks",
+    "RolloutEngine",
+    "RolloutState",
+    "StepResult",
+    "initial_noise",
+    "run_sync",
+]

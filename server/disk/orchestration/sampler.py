@@ -1,0 +1,94 @@
+"""Epona's sampler: the shifted time grid and Euler updates, driven by a DISK controller.
+
+The sampler is separate from the networks (as diffusers keeps schedulers apart from models): it
+receives an ``evaluate(x, t, idx)`` coroutine that runs one network evaluation on the sub-batch
+``idx`` of samples (``None``: the whole batch). A step whose decision is skip for every sample
+issues no call; otherwise only the computing samples are gathered, evaluated and scattered back.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Awaitable, Callable, Optional
+
+import torch
+
+from .controller import BranchController
+
+# Flux's time shift: mu is linear in the token count, 0.5 at 256 tokens and 1.15 at 4096 tokens.
+_MU_LO, _MU_HI, _TOK_LO, _TOK_HI = 0.5, 1.15, 256, 4096
+
+Evaluate = Callable[[torch.Tensor, torch.Tensor, Optional[torch.Tensor]], Awaitable[torch.Tensor]]
+
+
+def shift_mu(tokens: int) -> float:
+    slope = (_MU_HI - _MU_LO) / (_TOK_HI - _TOK_LO)
+    return _MU_LO + slope * (tokens - _TOK_LO)
+
+
+def time_grid(steps: int, tokens: int) -> torch.Tensor:
+    """The K+1 times t_0 = 0 (noise) .. t_K = 1 (data), float64: ``linspace(1, 0, K+1)``, the Flux
+    shift ``e^mu / (e^mu + (1/s - 1))``, then ``1 - t``."""
+    if steps < 1:
+        raise ValueError(f"diffusion_steps must be >= 1, got {steps}")
+    s = torch.linspace(1.0, 0.0, steps + 1, dtype=torch.float64)
+    e = math.exp(shift_mu(tokens))
+    shifted = e / (e + (1.0 / s - 1.0))  # s = 0 gives 1/0 = inf, hence 0: exact endpoints
+    return 1.0 - shifted
+
+
+def euler_sample(
+    velocity: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    x: torch.Tensor,
+    grid: torch.Tensor,
+) -> torch.Tensor:
+    """The plain Euler sampler (every step evaluated): ``x <- x + (t_{i+1} - t_i) * v(x, t_i)``.
+
+    The reference that policy ``none`` must equal bit for bit."""
+    b = x.shape[0]
+    for i in range(grid.numel() - 1):
+        t = torch.full((b,), float(grid[i]), dtype=torch.float32, device=x.device)
+        x = x + float(grid[i + 1] - grid[i]) * velocity(x, t)
+    return x
+
+
+async def sample_branch(
+    controller: BranchController,
+    evaluate: Evaluate,
+    x: torch.Tensor,
+    grid: torch.Tensor,
+    force: Optional[torch.Tensor] = None,
+    cancelled: Optional[Callable[[], bool]] = None,
+) -> torch.Tensor:
+    """Run one branch over its K diffusion steps, under ``controller``.
+
+    ``force`` [K, B] bool: the gate (the trajectory's safety flags), or ``None``.
+    ``cancelled``: polled between diffusion steps; when it returns True, :class:`Cancelled` is raised.
+    """
+    b = x.shape[0]
+    device = x.device
+    for i in range(controller.k):
+        if cancelled is not None and cancelled():
+            raise Cancelled(f"cancelled at diffusion step {i}")
+        t_i = float(grid[i])
+        mask = controller.decide(i, None if force is None else force[i])
+        n = int(mask.sum())
+        if n == b:
+            idx = torch.arange(b)
+            computed = await evaluate(x, torch.full((b,), t_i, dtype=torch.float32, device=device), None)
+        elif n:
+            idx = mask.nonzero().squeeze(1)
+            sub = x.index_select(0, idx.to(device))
+            computed = await evaluate(sub, torch.full((n,), t_i, dtype=torch.float32, device=device), idx)
+        else:
+            idx = torch.zeros(0, dtype=torch.int64)
+            computed = None
+        u = controller.velocity(t_i, mask, idx, computed)
+        x_next = x + float(grid[i + 1] - grid[i]) * u
+        controller.observe(i, x, x_next)
+        x = x_next
+    return x
+
+
+class Cancelled(Exception):
+    """The rollout was cancelled between two diffusion steps."""

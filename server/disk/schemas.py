@@ -1,0 +1,102 @@
+"""Schemas in one place: the DISK settings, the per-step summaries and the trace.
+
+The defaults and the meaning of every field are those of the controller contract
+(``disk-algorithm.md``): theta = 0.01, W = 3, C_max = 4, eps = 1e-6, K = 100, gate
+``trajectory_to_vision``, gamma = 0.5, lambda = 1.0, reuse ``hold``, policy ``disk``.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, Optional
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+BRANCHES = ("trajectory", "vision")
+Policy = Literal["disk", "none", "uniform"]
+Reuse = Literal["hold", "linear"]
+Gate = Literal["trajectory_to_vision", "none"]
+
+MAX_DIFFUSION_STEPS = 1000
+
+
+class DiskConfig(BaseModel):
+    """The DISK settings of one rollout (the same for both branches)."""
+
+    model_config = ConfigDict(extra="forbid", populate_by_name=True, frozen=True)
+
+    policy: Policy = "disk"
+    reuse: Reuse = "hold"
+    diffusion_steps: int = Field(100, ge=1, le=MAX_DIFFUSION_STEPS, description="K")
+    theta: float = Field(0.01, ge=0.0, le=10.0, allow_inf_nan=False, description="relative tolerance")
+    warmup: int = Field(3, ge=0, le=MAX_DIFFUSION_STEPS, description="W, warm-up steps")
+    max_skips: int = Field(4, ge=0, le=MAX_DIFFUSION_STEPS, description="C_max")
+    eps: float = Field(1e-6, ge=0.0, le=1.0, allow_inf_nan=False, description="stall threshold")
+    gamma: float = Field(0.5, ge=0.0, le=10.0, allow_inf_nan=False)
+    lambda_: float = Field(1.0, ge=0.0, le=100.0, allow_inf_nan=False, alias="lambda")
+    gate: Gate = "trajectory_to_vision"
+    uniform_steps: Optional[int] = Field(
+        None, ge=1, le=MAX_DIFFUSION_STEPS,
+        description="policy uniform: computed steps per branch (default K // 2)",
+    )
+
+    @model_validator(mode="after")
+    def _check_against_k(self) -> "DiskConfig":
+        k = self.diffusion_steps
+        if self.warmup > k:
+            raise ValueError(f"warmup must be <= diffusion_steps ({k}), got {self.warmup}")
+        if self.uniform_steps is not None and self.uniform_steps > k:
+            raise ValueError(
+                f"uniform_steps must be <= diffusion_steps ({k}), got {self.uniform_steps}"
+            )
+        return self
+
+    @property
+    def uniform_count(self) -> int:
+        return self.uniform_steps if self.uniform_steps is not None else max(1, self.diffusion_steps // 2)
+
+    def trace_config(self) -> dict:
+        """The ``config`` object of a trace, exactly the contract's keys (plus ``uniform_steps``
+        for policy ``uniform``, which its decisions depend on)."""
+        out = {
+            "diffusion_steps": self.diffusion_steps,
+            "theta": self.theta,
+            "warmup": self.warmup,
+            "max_skips": self.max_skips,
+            "eps": self.eps,
+            "gamma": self.gamma,
+            "lambda": self.lambda_,
+            "gate": self.gate,
+            "reuse": self.reuse,
+            "policy": self.policy,
+        }
+        if self.policy == "uniform":
+            out["uniform_steps"] = self.uniform_count
+        return out
+
+    @classmethod
+    def from_trace_config(cls, cfg: dict) -> "DiskConfig":
+        return cls.model_validate(cfg)
+
+
+class BranchSummary(BaseModel):
+    """s_s^(b) of one sample: compute / skip counts, compute ratio and safety ratio rho."""
+
+    compute: int
+    skip: int
+    compute_ratio: float
+    safety_ratio: float
+
+
+class SeedState(BaseModel):
+    """What seeds a sample's next rollout step: the last step's summaries of both branches.
+
+    It travels with requests (a session's next request passes it back) so that seeding works
+    whichever server instance runs the next request.
+    """
+
+    trajectory: BranchSummary
+    vision: BranchSummary
+
+    @property
+    def beta(self) -> float:
+        return max(self.vision.safety_ratio, self.trajectory.safety_ratio)

@@ -1,0 +1,160 @@
+"""The sampler: Epona's grid, plain Euler equality, uniform = coarse Euler, sub-batches, and the
+error against the analytic backend's exact answer."""
+
+import math
+
+import pytest
+import torch
+
+from disk.models.base import gather_cond
+from disk.orchestration import BranchController, euler_sample, run_sync, sample_branch, time_grid
+from disk.orchestration.controller import uniform_compute_steps
+from disk.orchestration.rollout import initial_noise
+from disk.orchestration.sampler import Cancelled, shift_mu
+from disk.schemas import DiskConfig
+
+from conftest import synthetic_context
+
+
+def test_time_grid_endpoints_and_shift():
+    g = time_grid(100, 128)
+    assert g.dtype == torch.float64 and g.numel() == 101
+    assert float(g[0]) == 0.0 and float(g[-1]) == 1.0
+    assert bool((g[1:] > g[:-1]).all())
+    assert shift_mu(256) == pytest.approx(0.5) and shift_mu(4096) == pytest.approx(1.15)
+    # the flux shift: 1 - t_i = e^mu / (e^mu + 1/s - 1), s = 1 - i/K
+    e = math.exp(shift_mu(128))
+    s = 1 - 30 / 100
+    assert float(g[30]) == pytest.approx(1 - e / (e + 1 / s - 1), abs=1e-12)
+
+
+class _Branch:
+    """One branch's network over a batch; ``sub`` gathers the conditioning of a sub-batch (as the
+    engine does)."""
+
+    def __init__(self, model, cond, kind, pose=None):
+        self.model, self.cond, self.kind, self.pose = model, cond, kind, pose
+
+    def __call__(self, x, t):
+        return self.sub(x, t, None)
+
+    def sub(self, x, t, idx):
+        cond = gather_cond(self.cond, idx)
+        if self.kind == "trajectory":
+            return self.model.trajectory_velocity(x, t, cond)
+        pose = self.pose if idx is None else self.pose[idx]
+        return self.model.vision_velocity(x, t, cond, pose)
+
+
+def _branch(model, cond, kind, pose=None):
+    return _Branch(model, cond, kind, pose)
+
+
+def _controlled(config, fn, x, grid, batch):
+    w = torch.full((batch,), config.warmup)
+    th = torch.full((batch,), config.theta, dtype=torch.float64)
+    ctrl = BranchController(config, w, th, batch)
+    calls = []
+
+    async def evaluate(xs, t, idx):
+        calls.append(xs.shape[0])
+        return fn.sub(xs, t, idx)
+
+    out = run_sync(sample_branch(ctrl, evaluate, x, grid))
+    return out, ctrl, calls
+
+
+@pytest.fixture
+def setup(analytic):
+    frames, poses = synthetic_context(analytic, batch=3)
+    x = analytic.codec.encode(frames.reshape(-1, *frames.shape[2:]).permute(0, 3, 1, 2).float() / 255)
+    latents = x.reshape(3, analytic.context_frames, *analytic.vision_shape)
+    cond = analytic.condition(latents, poses)
+    return cond
+
+
+@pytest.mark.parametrize("kind", ["trajectory", "vision"])
+def test_policy_none_is_plain_euler_bit_for_bit(analytic, setup, kind):
+    cond = setup
+    pose = torch.tensor([[0.1, 0.0, 0.05]] * 3)
+    fn = _branch(analytic, cond, kind, pose)
+    shape = analytic.trajectory_shape if kind == "trajectory" else analytic.vision_shape
+    x0 = torch.stack([initial_noise(s, 0, kind, shape) for s in range(3)])
+    grid = time_grid(100, shape[0])
+    ref = euler_sample(fn, x0, grid)
+    out, ctrl, calls = _controlled(DiskConfig(policy="none"), fn, x0, grid, 3)
+    assert torch.equal(out, ref)
+    assert calls == [3] * 100
+
+
+def test_uniform_equals_euler_on_the_coarse_grid(analytic, setup):
+    cond = setup
+    fn = _branch(analytic, cond, "trajectory")
+    x0 = torch.stack([initial_noise(s, 0, "trajectory", analytic.trajectory_shape) for s in range(3)])
+    grid = time_grid(100, analytic.traj_len)
+    for n in (10, 25, 50):
+        out, ctrl, calls = _controlled(DiskConfig(policy="uniform", uniform_steps=n), fn, x0, grid, 3)
+        coarse = grid[uniform_compute_steps(100, n) + [100]]
+        ref = euler_sample(fn, x0, coarse)
+        assert len(calls) == n
+        assert torch.allclose(out, ref, atol=1e-5, rtol=0), (n, float((out - ref).abs().max()))
+        # and the coarse grid of K/N-aligned steps is Epona's own N-step grid
+        assert torch.allclose(coarse, time_grid(n, analytic.traj_len), atol=1e-12)
+
+
+def test_sub_batch_evaluation_equals_per_sample_runs(analytic, setup):
+    cond = setup
+    grid = time_grid(100, analytic.traj_len)
+    config = DiskConfig()
+    x0 = torch.stack([initial_noise(s, 0, "trajectory", analytic.trajectory_shape) for s in range(3)])
+    out, ctrl, calls = _controlled(config, _branch(analytic, cond, "trajectory"), x0, grid, 3)
+    assert len(calls) < 100 and min(calls) >= 1  # some steps skipped, no empty calls
+    for b in range(3):
+        one = {k: v[b : b + 1] for k, v in cond.items()}
+        o1, c1, _ = _controlled(config, _branch(analytic, one, "trajectory"), x0[b : b + 1], grid, 1)
+        assert torch.equal(c1.decisions[:, 0], ctrl.decisions[:, b])
+        assert torch.equal(c1.diffs[:, 0], ctrl.diffs[:, b])
+        assert torch.equal(o1[0], out[b])
+
+
+def _error(model, cond, config, k, pose):
+    x0 = torch.stack([initial_noise(s, 0, "vision", model.vision_shape) for s in range(3)])
+    grid = time_grid(k, model.codec.tokens)
+    fn = _branch(model, cond, "vision", pose)
+    out, ctrl, _ = _controlled(config, fn, x0, grid, 3)
+    exact = model.exact_vision(x0, cond, pose)
+    return float((out - exact).abs().mean()), ctrl
+
+
+def test_analytic_error_shrinks_with_k_and_disk_stays_within_bound(analytic, setup):
+    cond = setup
+    pose = torch.tensor([[0.1, 0.0, 0.05]] * 3)
+    errs = [_error(analytic, cond, DiskConfig(policy="none", diffusion_steps=k, warmup=min(3, k)), k, pose)[0]
+            for k in (10, 25, 50, 100, 200)]
+    assert all(a > b for a, b in zip(errs, errs[1:])), errs
+    # first-order method: halving the step size roughly halves the error
+    assert errs[3] / errs[4] > 1.5
+    disk_err, ctrl = _error(analytic, cond, DiskConfig(), 100, pose)
+    computed = int(ctrl.decisions.sum()) / 3
+    assert computed < 80  # DISK saves evaluations on this smooth field
+    # the stated bound: DISK at K=100 is at most 3x the error of full compute at K=100, and better
+    # than full compute at K=10
+    assert disk_err <= 3 * errs[3], (disk_err, errs[3])
+    assert disk_err < errs[0]
+
+
+def test_cancellation_between_diffusion_steps(analytic, setup):
+    cond = setup
+    grid = time_grid(100, analytic.traj_len)
+    config = DiskConfig(policy="none")
+    ctrl = BranchController(config, torch.full((3,), 3), torch.full((3,), 0.01, dtype=torch.float64), 3)
+    n = []
+
+    async def evaluate(x, t, idx):
+        n.append(1)
+        return analytic.trajectory_velocity(x, t, cond)
+
+    x0 = torch.zeros(3, *analytic.trajectory_shape)
+    with pytest.raises(Cancelled):
+        run_sync(sample_branch(ctrl, evaluate, x0, grid, cancelled=lambda: len(n) >= 7))
+    assert len(n) == 7
