@@ -1,0 +1,71 @@
+"""Checkpoints of a :class:`~disk.models.neural.NeuralWorldModel` as safetensors files.
+
+The file holds every weight (keys ``mst.*``, ``traj.*``, ``vis.*``, float32) and, in its metadata,
+the :class:`~disk.models.config.ModelConfig` as JSON (``"config"``) and a format tag, so a
+checkpoint alone rebuilds the model. Any problem on loading (missing file, not a safetensors file,
+no config, missing/unexpected keys, wrong shapes) raises :class:`ValueError`.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Union
+
+import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
+
+from .config import ModelConfig
+from .neural import NeuralWorldModel
+
+FORMAT = "disk-neural-v1"
+
+
+def save_checkpoint(model: NeuralWorldModel, path: Union[str, os.PathLike]) -> None:
+    """Writes the weights of ``model`` and its configuration to ``path``."""
+    tensors = {k: v.detach().to("cpu", torch.float32).contiguous() for k, v in model.state_dict().items()}
+    meta = {"format": FORMAT, "config": model.config.to_json(), "name": model.name}
+    save_file(tensors, os.fspath(path), metadata=meta)
+
+
+def load_checkpoint(path: Union[str, os.PathLike],
+                    device: Union[str, torch.device] = "cpu") -> NeuralWorldModel:
+    """Rebuilds the model stored at ``path`` on ``device``."""
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise ValueError(f"checkpoint {path!r} does not exist")
+    try:
+        with safe_open(path, framework="pt", device="cpu") as f:
+            meta = f.metadata() or {}
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+    except Exception as e:  # safetensors raises its own error types on corrupt files
+        raise ValueError(f"checkpoint {path!r} is not a readable safetensors file: {e}") from e
+    if meta.get("format") != FORMAT or "config" not in meta:
+        raise ValueError(
+            f"checkpoint {path!r} has no DISK model config in its metadata (format "
+            f"{meta.get('format')!r}, expected {FORMAT!r})"
+        )
+    try:
+        cfg = ModelConfig.from_json(meta["config"])
+    except Exception as e:
+        raise ValueError(f"checkpoint {path!r} has an invalid model config: {e}") from e
+
+    model = NeuralWorldModel(cfg, "meta")
+    expected = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    missing = sorted(set(expected) - set(tensors))
+    unexpected = sorted(set(tensors) - set(expected))
+    if missing or unexpected:
+        raise ValueError(
+            f"checkpoint {path!r} does not match config {cfg.name!r}: "
+            f"{len(missing)} missing keys {missing[:5]}, {len(unexpected)} unexpected keys {unexpected[:5]}"
+        )
+    wrong = [f"{k}: file {tuple(tensors[k].shape)} vs model {s}"
+             for k, s in expected.items() if tuple(tensors[k].shape) != s]
+    if wrong:
+        raise ValueError(f"checkpoint {path!r} has {len(wrong)} tensors of the wrong shape: {wrong[:5]}")
+
+    for prefix, net in model.networks().items():
+        sd = {k[len(prefix) + 1:]: v.float() for k, v in tensors.items() if k.startswith(prefix + ".")}
+        net.load_state_dict(sd, strict=True, assign=True)
+        net.requires_grad_(False)
+    return model.to(device)

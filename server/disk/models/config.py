@@ -1,0 +1,159 @@
+"""Configurations of the neural world model, by name (``"epona"``, ``"tiny"``).
+
+``epona`` has the full sizes of Epona's nuPlan model (see ``shared/notes/epona-facts.md``):
+512 x 1024 frames through the DC-AE slot (16 x 32 tokens x 32 channels), MST 12 blocks at width
+2048, VisDiT 6 double + 6 single blocks at width 2048, TrajDiT 1 double + 1 single block at width
+1024. It is meant for the meta device (shapes, parameter counts) and for GPUs.
+
+``tiny`` is the CPU default: 64 x 128 frames, pixel patches of 8 (8 x 16 = 128 tokens x 192
+channels), and small networks sized so that one rollout step (1 MST forward + 100 TrajDiT + 100
+VisDiT evaluations, batch 1, float32) takes about one second on a 2-core CPU.
+
+Pose quantisation (MST pose tokens): every context frame carries the ego motion from the previous
+frame, ``(x forward [m], y lateral [m], yaw [deg])``; each component is clamped to its range and
+quantised uniformly into ``bins`` indices (``round((v - lo) / (hi - lo) * (bins - 1))``). The
+default ranges cover a frame step at 5-10 Hz of a car: x in [-2, 14] m (up to ~70 m/s at 5 Hz,
+reversing to -2 m), 512 bins (~3 cm); y in [-4, 4] m, 256 bins (~3 cm); yaw in [-30, 30] deg,
+512 bins (~0.12 deg).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Dict, Tuple, Union
+
+
+@dataclass(frozen=True)
+class PoseQuant:
+    """Uniform quantisation of one pose component: ``bins`` indices over ``[lo, hi]`` (clamped)."""
+
+    lo: float
+    hi: float
+    bins: int
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Every size of the neural world model. ``codec`` is ``"patch"`` (pixel patches of
+    ``patch_size``, ``3 * p * p`` channels) or ``"dcae"`` (DC-AE slot, downsampling ``patch_size``,
+    ``latent_channels`` channels)."""
+
+    name: str
+    image_size: Tuple[int, int]
+    patch_size: int
+    codec: str = "patch"
+    latent_channels: int = 192
+    context_frames: int = 10
+    traj_len: int = 15
+    mlp_ratio: float = 4.0
+    rope_theta: float = 10000.0
+    # MST
+    mst_width: int = 128
+    mst_heads: int = 4
+    mst_depth: int = 2
+    # VisDiT
+    vis_width: int = 128
+    vis_heads: int = 4
+    vis_double: int = 2
+    vis_single: int = 2
+    # TrajDiT (cond_dim: width of its timestep conditioning vector, which drives the adaLN)
+    traj_width: int = 64
+    traj_heads: int = 2
+    traj_double: int = 1
+    traj_single: int = 1
+    traj_cond_dim: int = 64
+    # pose quantisation of the MST pose tokens (physical units of the frame-to-frame ego motion)
+    pose_x: PoseQuant = field(default_factory=lambda: PoseQuant(-2.0, 14.0, 512))
+    pose_y: PoseQuant = field(default_factory=lambda: PoseQuant(-4.0, 4.0, 256))
+    pose_yaw: PoseQuant = field(default_factory=lambda: PoseQuant(-30.0, 30.0, 512))
+
+    def __post_init__(self) -> None:
+        h, w = self.image_size
+        p = self.patch_size
+        if self.codec not in ("patch", "dcae"):
+            raise ValueError(f"unknown codec {self.codec!r} (expected 'patch' or 'dcae')")
+        if p <= 0 or h % p or w % p:
+            raise ValueError(f"image size {h}x{w} is not divisible by patch size {p}")
+        if self.codec == "patch" and self.latent_channels != 3 * p * p:
+            raise ValueError(
+                f"a patch codec of patch {p} has {3 * p * p} channels, config says {self.latent_channels}"
+            )
+        for prefix in ("mst", "vis", "traj"):
+            width, heads = getattr(self, f"{prefix}_width"), getattr(self, f"{prefix}_heads")
+            if width % heads or (width // heads) % 4:
+                raise ValueError(
+                    f"{prefix}: width {width} / heads {heads} must give a head dim divisible by 4"
+                )
+
+    @property
+    def grid(self) -> Tuple[int, int]:
+        """The latent token grid ``(rows, cols)``."""
+        return (self.image_size[0] // self.patch_size, self.image_size[1] // self.patch_size)
+
+    @property
+    def tokens(self) -> int:
+        return self.grid[0] * self.grid[1]
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown ModelConfig fields: {sorted(unknown)}")
+        d = dict(d)
+        d["image_size"] = tuple(d["image_size"])
+        for k in ("pose_x", "pose_y", "pose_yaw"):
+            if k in d and isinstance(d[k], dict):
+                d[k] = PoseQuant(**d[k])
+        return cls(**d)
+
+    @classmethod
+    def from_json(cls, s: str) -> "ModelConfig":
+        return cls.from_dict(json.loads(s))
+
+
+CONFIGS: Dict[str, ModelConfig] = {
+    # Full Epona (nuPlan) sizes. TrajDiT's conditioning vector is 512 wide (Flux uses the model
+    # width): its only condition is the timestep, and at width 1024 the Flux blocks alone hold
+    # 53.5M parameters, so full-width modulations would take the branch to ~59M against Epona's
+    # ~50M; at 512 it lands at ~49M. VisDiT keeps Flux's full-width conditioning.
+    "epona": ModelConfig(
+        name="epona",
+        image_size=(512, 1024),
+        patch_size=32,
+        codec="dcae",
+        latent_channels=32,
+        mst_width=2048, mst_heads=16, mst_depth=12,
+        vis_width=2048, vis_heads=16, vis_double=6, vis_single=6,
+        traj_width=1024, traj_heads=8, traj_double=1, traj_single=1, traj_cond_dim=512,
+    ),
+    # CPU default: ~1 s per rollout step (1 MST + 100 TrajDiT + 100 VisDiT, batch 1, float32).
+    "tiny": ModelConfig(
+        name="tiny",
+        image_size=(64, 128),
+        patch_size=8,
+        codec="patch",
+        latent_channels=192,
+        mst_width=128, mst_heads=4, mst_depth=2,
+        vis_width=128, vis_heads=4, vis_double=2, vis_single=2,
+        traj_width=64, traj_heads=2, traj_double=1, traj_single=1, traj_cond_dim=32,
+    ),
+}
+
+
+def get_config(name: Union[str, ModelConfig]) -> ModelConfig:
+    """The configuration called ``name`` (a :class:`ModelConfig` is returned as it is)."""
+    if isinstance(name, ModelConfig):
+        return name
+    try:
+        return CONFIGS[name]
+    except KeyError:
+        raise ValueError(f"unknown model config {name!r}; known: {sorted(CONFIGS)}") from None

@@ -1,0 +1,119 @@
+"""The neural Epona-style world model: frame codec + MST + TrajDiT + VisDiT.
+
+:class:`NeuralWorldModel` fills :class:`disk.models.base.WorldModel` with the networks of a
+:class:`~disk.models.config.ModelConfig`. Every call runs under ``torch.inference_mode()``, in bf16
+autocast on CUDA and in plain float32 elsewhere; outputs are float32.
+
+:func:`build_neural_model` builds one with a deterministic random initialisation (PyTorch's default
+fan-in uniform init everywhere, nothing zero-initialised, so an untrained model gives a non-trivial
+velocity that depends on ``x``, ``t`` and the pose). On ``torch.device("meta")`` it builds the
+shapes only (parameter counts of the full ``epona`` sizes without allocating them).
+"""
+
+from __future__ import annotations
+
+import contextlib
+from typing import Dict, Union
+
+import torch
+from torch import nn
+
+from .base import Cond, FrameCodec, WorldModel
+from .codec import DCAESlotCodec, PatchCodec
+from .config import ModelConfig, get_config
+from .mst import MST
+from .trajdit import TrajDiT
+from .visdit import VisDiT
+
+
+def make_codec(cfg: ModelConfig) -> FrameCodec:
+    """The frame codec of a configuration."""
+    if cfg.codec == "patch":
+        return PatchCodec(cfg.image_size, cfg.patch_size)
+    return DCAESlotCodec(cfg.image_size, cfg.patch_size, cfg.latent_channels)
+
+
+class NeuralWorldModel(WorldModel):
+    """Codec + MST + TrajDiT + VisDiT of ``config``; the networks are built on ``device``
+    (PyTorch's default init drawn from the global RNG: use :func:`build_neural_model` for a
+    seeded model)."""
+
+    def __init__(self, config: Union[str, ModelConfig], device: Union[str, torch.device] = "cpu"):
+        cfg = get_config(config)
+        self.config = cfg
+        self.name = f"neural-{cfg.name}"
+        self.codec = make_codec(cfg)
+        self.context_frames = cfg.context_frames
+        self.traj_len = cfg.traj_len
+        self.device = torch.device(device)
+        with torch.device(self.device):
+            self.mst = MST(cfg)
+            self.traj = TrajDiT(cfg)
+            self.vis = VisDiT(cfg)
+        for net in self.networks().values():
+            net.eval()
+            net.requires_grad_(False)
+
+    # -- plumbing ---------------------------------------------------------------------------------
+    def networks(self) -> Dict[str, nn.Module]:
+        """The three networks by checkpoint prefix."""
+        return {"mst": self.mst, "traj": self.traj, "vis": self.vis}
+
+    def parameter_counts(self) -> Dict[str, int]:
+        return {k: sum(p.numel() for p in m.parameters()) for k, m in self.networks().items()}
+
+    def state_dict(self) -> Dict[str, torch.Tensor]:
+        """All weights, keys prefixed ``mst.`` / ``traj.`` / ``vis.``."""
+        out: Dict[str, torch.Tensor] = {}
+        for prefix, net in self.networks().items():
+            for k, v in net.state_dict().items():
+                out[f"{prefix}.{k}"] = v
+        return out
+
+    def to(self, device: Union[str, torch.device]) -> "NeuralWorldModel":
+        self.device = torch.device(device)
+        for net in self.networks().values():
+            net.to(self.device)
+        return self
+
+    def _ctx(self):
+        if self.device.type == "cuda":
+            return torch.autocast("cuda", dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def _in(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.as_tensor(x).to(self.device, torch.float32)
+
+    # -- WorldModel -------------------------------------------------------------------------------
+    def condition(self, latents: torch.Tensor, poses: torch.Tensor) -> Cond:
+        with torch.inference_mode(), self._ctx():
+            ctx = self.mst(self._in(latents), self._in(poses))
+        return {"ctx": ctx.float()}
+
+    def trajectory_velocity(self, x: torch.Tensor, t: torch.Tensor, cond: Cond) -> torch.Tensor:
+        with torch.inference_mode(), self._ctx():
+            v = self.traj(self._in(x), self._in(t), self._in(cond["ctx"]))
+        return v.float()
+
+    def vision_velocity(self, x: torch.Tensor, t: torch.Tensor, cond: Cond,
+                        pose: torch.Tensor) -> torch.Tensor:
+        with torch.inference_mode(), self._ctx():
+            v = self.vis(self._in(x), self._in(t), self._in(cond["ctx"]), self._in(pose))
+        return v.float()
+
+
+def build_neural_model(config: Union[str, ModelConfig], device: Union[str, torch.device] = "cpu",
+                       seed: int = 0) -> NeuralWorldModel:
+    """A :class:`NeuralWorldModel` with weights drawn deterministically from ``seed``.
+
+    The weights are drawn on the CPU inside a forked RNG (the caller's global RNG state is left
+    as it was) and then moved to ``device``, so a seed gives the same weights on every device.
+    ``device="meta"`` builds the shapes only.
+    """
+    device = torch.device(device)
+    if device.type == "meta":
+        return NeuralWorldModel(config, device)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model = NeuralWorldModel(config, "cpu")
+    return model.to(device)

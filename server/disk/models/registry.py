@@ -1,0 +1,59 @@
+"""World models by name: ``tiny`` (the CPU default, neural), ``analytic`` (closed form) and
+``epona`` (the full sizes: its DC-AE weights are not available here, so it cannot roll out).
+
+A neural model loads, in this order: an explicit checkpoint, the weights packaged with ``disk``
+(``disk/weights/<name>.safetensors``), or else seeded random weights, which the caller is told
+about (:attr:`LoadedModel.random_weights`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional, Union
+
+import torch
+
+from .base import WorldModel
+
+MODEL_NAMES = ("tiny", "analytic", "epona")
+ROLLOUT_MODELS = ("tiny", "analytic")
+WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
+
+
+@dataclass
+class LoadedModel:
+    model: WorldModel
+    source: str  # "analytic", a checkpoint path, "packaged:<file>" or "random(seed=N)"
+    random_weights: bool
+
+
+def packaged_checkpoint(name: str) -> Optional[Path]:
+    path = WEIGHTS_DIR / f"{name}.safetensors"
+    return path if path.is_file() else None
+
+
+def load_world_model(
+    name: str = "tiny",
+    checkpoint: Optional[Union[str, Path]] = None,
+    device: Union[str, torch.device] = "cpu",
+    seed: int = 0,
+) -> LoadedModel:
+    """The world model ``name`` on ``device`` (see the module docstring for where weights come from)."""
+    if name not in MODEL_NAMES:
+        raise ValueError(f"model must be one of {', '.join(MODEL_NAMES)}, got {name!r}")
+    if name == "analytic":
+        if checkpoint is not None:
+            raise ValueError("checkpoint: the analytic model has no weights")
+        from .analytic import AnalyticWorldModel
+
+        return LoadedModel(AnalyticWorldModel(device=device), "analytic", False)
+    from .checkpoint import load_checkpoint
+    from .neural import build_neural_model
+
+    if checkpoint is not None:
+        return LoadedModel(load_checkpoint(checkpoint, device), str(checkpoint), False)
+    packaged = packaged_checkpoint(name)
+    if packaged is not None:
+        return LoadedModel(load_checkpoint(packaged, device), f"packaged:{packaged.name}", False)
+    return LoadedModel(build_neural_model(name, device, seed), f"random(seed={seed})", True)

@@ -1,0 +1,94 @@
+"""VisDiT: the vision branch, a Flux-style MM-DiT that predicts the next frame's latent velocity.
+
+- image tokens: ``Linear(latent channels -> w)`` of the noisy latent ``x [b, tokens, C]``;
+- context stream: the MST tokens of the last frame, ``Linear(w_mst -> w)``, joining the image
+  tokens in joint attention (sequence ``(3 + tokens) + tokens``); 2-D axial RoPE on the image tokens
+  of both streams (the same grid), identity on the 3 pose tokens;
+- conditioning vector (adaLN): ``TimestepEmbedder(t) + MLP(pose embedding)``, the pose embedding
+  being sinusoidal features of each of the 3 normalised pose components (the first predicted pose);
+- ``vis_double`` double-stream blocks, then ``vis_single`` single-stream blocks on the joint
+  sequence, then a final adaLN layer ``Linear(w -> C)`` on the image tokens.
+
+``forward(x, t, ctx, pose)`` returns the rectified-flow velocity ``[b, tokens, C]`` (data - noise).
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+from torch import nn
+
+from .config import ModelConfig
+from .layers import (DoubleStreamBlock, FinalLayer, MLPEmbedder, Rope, SingleStreamBlock,
+                     TimestepEmbedder, cached_rope, sinusoidal_embedding)
+from .mst import POSE_TOKENS
+
+POSE_FREQ_DIM = 64  # sinusoidal features per pose component
+POSE_FREQ_SCALE = 100.0  # normalised poses are O(1): frequencies 100 .. 0.01 rad per unit
+
+
+def check_t(t: torch.Tensor, b: int) -> torch.Tensor:
+    """``t`` as a float tensor ``[b]`` (a scalar is broadcast)."""
+    t = torch.as_tensor(t)
+    if t.dim() == 0:
+        t = t.expand(b)
+    if tuple(t.shape) != (b,):
+        raise ValueError(f"t must have shape [{b}], got {tuple(t.shape)}")
+    return t
+
+
+class VisDiT(nn.Module):
+    """The vision branch (see the module docstring)."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        w = cfg.vis_width
+        self.head_dim = w // cfg.vis_heads
+        self.img_in = nn.Linear(cfg.latent_channels, w)
+        self.ctx_in = nn.Linear(cfg.mst_width, w, bias=False)
+        self.time_in = TimestepEmbedder(w)
+        self.pose_in = MLPEmbedder(3 * POSE_FREQ_DIM, w)
+        self.double_blocks = nn.ModuleList(
+            DoubleStreamBlock(w, cfg.vis_heads, cfg.mlp_ratio) for _ in range(cfg.vis_double)
+        )
+        self.single_blocks = nn.ModuleList(
+            SingleStreamBlock(w, cfg.vis_heads, cfg.mlp_ratio) for _ in range(cfg.vis_single)
+        )
+        self.final = FinalLayer(w, cfg.latent_channels)
+        self._rope: Optional[tuple] = None
+
+    def rope(self, device: torch.device) -> Rope:
+        """RoPE of ``cat(ctx, img)``: 3 pose tokens (identity), the ctx grid, the image grid."""
+        if self._rope is None or self._rope[0].device != device:
+            g = self.cfg.grid
+            self._rope = cached_rope([POSE_TOKENS, g, g], self.head_dim, self.cfg.rope_theta, device)
+        return self._rope
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor,
+                pose: torch.Tensor) -> torch.Tensor:
+        cfg = self.cfg
+        b = x.shape[0]
+        if tuple(x.shape[1:]) != (cfg.tokens, cfg.latent_channels):
+            raise ValueError(f"x must be [b, {cfg.tokens}, {cfg.latent_channels}], got {tuple(x.shape)}")
+        if tuple(ctx.shape) != (b, POSE_TOKENS + cfg.tokens, cfg.mst_width):
+            raise ValueError(
+                f"ctx must be [{b}, {POSE_TOKENS + cfg.tokens}, {cfg.mst_width}], got {tuple(ctx.shape)}"
+            )
+        if tuple(pose.shape) != (b, 3):
+            raise ValueError(f"pose must be [{b}, 3], got {tuple(pose.shape)}")
+        t = check_t(t, b).to(x.device)
+        dtype = self.img_in.weight.dtype
+        pose_feat = sinusoidal_embedding(pose, POSE_FREQ_DIM, scale=POSE_FREQ_SCALE).reshape(b, -1)
+        vec = self.time_in(t) + self.pose_in(pose_feat.to(dtype))
+        img = self.img_in(x.to(dtype))
+        c = self.ctx_in(ctx.to(dtype))
+        rope = self.rope(x.device)
+        for blk in self.double_blocks:
+            img, c = blk(img, c, vec, rope)
+        lc = c.shape[1]
+        h = torch.cat((c, img), dim=1)
+        for blk in self.single_blocks:
+            h = blk(h, vec, rope)
+        return self.final(h[:, lc:], vec)
