@@ -112,8 +112,8 @@ def test_sub_batch_evaluation_equals_per_sample_runs(analytic, setup):
     for b in range(3):
         one = {k: v[b : b + 1] for k, v in cond.items()}
         o1, c1, _ = _controlled(config, _branch(analytic, one, "trajectory"), x0[b : b + 1], grid, 1)
-        assert torch.equal(c1.decisions[:, 0], ctrl.decisions[:, b])
-        assert torch.equal(c1.diffs[:, 0], ctrl.diffs[:, b])
+        assert torch.equal(c1.record().decisions[:, 0], ctrl.record().decisions[:, b])
+        assert torch.equal(c1.record().diffs[:, 0], ctrl.record().diffs[:, b])
         assert torch.equal(o1[0], out[b])
 
 
@@ -135,7 +135,7 @@ def test_analytic_error_shrinks_with_k_and_disk_stays_within_bound(analytic, set
     # first-order method: halving the step size roughly halves the error
     assert errs[3] / errs[4] > 1.5
     disk_err, ctrl = _error(analytic, cond, DiskConfig(), 100, pose)
-    computed = int(ctrl.decisions.sum()) / 3
+    computed = int(ctrl.record().decisions.sum()) / 3
     assert computed < 80  # DISK saves evaluations on this smooth field
     # the stated bound: DISK at K=100 is at most 3x the error of full compute at K=100, and better
     # than full compute at K=10
@@ -158,3 +158,44 @@ def test_cancellation_between_diffusion_steps(analytic, setup):
     with pytest.raises(Cancelled):
         run_sync(sample_branch(ctrl, evaluate, x0, grid, cancelled=lambda: len(n) >= 7))
     assert len(n) == 7
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    from disk.models import load_world_model
+
+    return load_world_model("tiny").model
+
+
+def _tiny_cond(tiny, batch):
+    frames, poses = synthetic_context(tiny, batch=batch)
+    x = tiny.codec.encode(frames.reshape(-1, *frames.shape[2:]).permute(0, 3, 1, 2).float() / 255)
+    return tiny.condition(x.reshape(batch, tiny.context_frames, *tiny.vision_shape), poses)
+
+
+@pytest.mark.parametrize("kind", ["trajectory", "vision"])
+def test_policy_none_is_plain_euler_bit_for_bit_on_the_tiny_model(tiny, kind):
+    cond = _tiny_cond(tiny, 2)
+    pose = torch.tensor([[0.1, 0.0, 0.05], [-0.2, 0.1, 0.0]])
+    fn = _branch(tiny, cond, kind, pose)
+    shape = tiny.trajectory_shape if kind == "trajectory" else tiny.vision_shape
+    x0 = torch.stack([initial_noise(s, 0, kind, shape) for s in range(2)])
+    grid = time_grid(30, shape[0])
+    ref = euler_sample(fn, x0, grid)
+    out, _, calls = _controlled(DiskConfig(policy="none", diffusion_steps=30), fn, x0, grid, 2)
+    assert torch.equal(out, ref)
+
+
+def test_sub_batch_equals_per_sample_runs_on_the_tiny_model(tiny):
+    cond = _tiny_cond(tiny, 3)
+    pose = torch.tensor([[0.1, 0.0, 0.05], [-0.2, 0.1, 0.0], [0.0, -0.1, 0.1]])
+    grid = time_grid(40, tiny.codec.tokens)
+    config = DiskConfig(diffusion_steps=40, theta=0.05)
+    x0 = torch.stack([initial_noise(s, 0, "vision", tiny.vision_shape) for s in range(3)])
+    out, ctrl, calls = _controlled(config, _branch(tiny, cond, "vision", pose), x0, grid, 3)
+    assert len(calls) < 40
+    for b in range(3):
+        one = gather_cond(cond, torch.tensor([b]))
+        o1, c1, _ = _controlled(config, _branch(tiny, one, "vision", pose[b : b + 1]), x0[b : b + 1], grid, 1)
+        assert torch.equal(c1.record().decisions[:, 0], ctrl.record().decisions[:, b])
+        assert torch.allclose(o1[0], out[b], atol=1e-5)

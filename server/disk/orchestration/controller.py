@@ -26,6 +26,7 @@ import time
 from dataclasses import dataclass
 from typing import Optional, Sequence
 
+import numpy as np
 import torch
 
 from ..schemas import BranchSummary, DiskConfig, SeedState
@@ -87,7 +88,13 @@ class BranchRecord:
 
 
 class BranchController:
-    """Per-branch, per-rollout-step controller state for a batch of B samples."""
+    """Per-branch, per-rollout-step controller state for a batch of B samples.
+
+    The bookkeeping (flags, counters, diffs, decisions) is a handful of numbers per sample: it
+    lives on the CPU in numpy arrays of shape [B] / [K, B], vectorised over the samples (a small
+    numpy operation costs a fraction of a small torch one, which keeps the controller's share of
+    a rollout step low). The cached velocities stay torch tensors on the model's device.
+    """
 
     def __init__(
         self,
@@ -105,54 +112,54 @@ class BranchController:
         self.eps = config.eps
         self.batch = batch
         self.device = torch.device(device)
-        # Controller bookkeeping lives on the CPU: it is a handful of scalars per sample.
-        self.warmup = warmup.to(torch.int64).reshape(batch)
-        self.theta = theta.to(torch.float64).reshape(batch)
-        self.consecutive_skips = torch.zeros(batch, dtype=torch.int64)
-        self.pending_skip = torch.zeros(batch, dtype=torch.bool)
-        self.decisions = torch.zeros(self.k, batch, dtype=torch.bool)
-        self.safety = torch.zeros(self.k, batch, dtype=torch.bool)
-        self.forced = torch.zeros(self.k, batch, dtype=torch.bool)
-        self.diffs = torch.zeros(self.k, batch, dtype=torch.float32)
-        self._uniform: Optional[torch.Tensor] = None
+        self.warmup = np.asarray(torch.as_tensor(warmup).reshape(batch), dtype=np.int64)
+        self.theta = np.asarray(torch.as_tensor(theta).reshape(batch), dtype=np.float64)
+        self.consecutive_skips = np.zeros(batch, dtype=np.int64)
+        self.pending_skip = np.zeros(batch, dtype=bool)
+        self._stall = np.zeros(batch, dtype=bool)  # d_{i-1} <= eps, for the next decision
+        self.decisions = np.zeros((self.k, batch), dtype=bool)
+        self.safety = np.zeros((self.k, batch), dtype=bool)
+        self.forced = np.zeros((self.k, batch), dtype=bool)
+        self.diffs = np.zeros((self.k, batch), dtype=np.float32)
+        self._all = np.ones(batch, dtype=bool)
+        self._uniform: Optional[np.ndarray] = None
         if self.policy == "uniform":
-            mask = torch.zeros(self.k, dtype=torch.bool)
-            mask[uniform_compute_steps(self.k, config.uniform_count)] = True
-            self._uniform = mask
+            self._uniform = np.zeros(self.k, dtype=bool)
+            self._uniform[uniform_compute_steps(self.k, config.uniform_count)] = True
         # velocity cache: the last computed evaluation per sample (and, for reuse "linear", the one
         # before, with their times)
         self._cache: Optional[torch.Tensor] = None
         self._prev: Optional[torch.Tensor] = None
-        self._t_last = torch.zeros(batch, dtype=torch.float64)
-        self._t_prev = torch.zeros(batch, dtype=torch.float64)
-        self._evals = torch.zeros(batch, dtype=torch.int64)
+        self._t_last = np.zeros(batch, dtype=np.float64)
+        self._t_prev = np.zeros(batch, dtype=np.float64)
+        self._evals = np.zeros(batch, dtype=np.int64)
         self.overhead_s = 0.0  # time spent in the controller itself
 
     # -- steps 1-3: flags and decision ---------------------------------------------------------
-    def decide(self, i: int, force: Optional[torch.Tensor] = None) -> torch.Tensor:
-        """The decision of diffusion step ``i`` for every sample: a [B] bool mask, True = compute.
+    def decide(self, i: int, force=None) -> np.ndarray:
+        """The decision of diffusion step ``i`` for every sample: a [B] bool array, True = compute.
 
         ``force`` [B] bool: the gate (the trajectory's sigma_i); it forces compute but does not
         change this branch's own sigma_i."""
         t0 = time.perf_counter()
         sigma = (i < self.warmup) | (self.consecutive_skips == self.max_skips)
         if i >= 1:
-            sigma |= self.diffs[i - 1].to(torch.float64) <= self.eps
+            sigma |= self._stall
         if self.policy == "disk":
             own = sigma | ~self.pending_skip
         elif self.policy == "none":
-            own = torch.ones(self.batch, dtype=torch.bool)
+            own = self._all
         else:  # uniform
             assert self._uniform is not None
-            own = self._uniform[i].expand(self.batch).clone()
+            own = np.full(self.batch, self._uniform[i])
         m = own
         if force is not None and self.policy == "disk":
-            force = force.to(torch.bool).reshape(self.batch)
+            force = np.asarray(force, dtype=bool).reshape(self.batch)
             m = own | force
             self.forced[i] = force & ~own
         self.safety[i] = sigma
         self.decisions[i] = m
-        self.consecutive_skips = torch.where(m, 0, self.consecutive_skips + 1)
+        self.consecutive_skips = np.where(m, 0, self.consecutive_skips + 1)
         self.overhead_s += time.perf_counter() - t0
         return m
 
@@ -160,7 +167,7 @@ class BranchController:
     def velocity(
         self,
         t_i: float,
-        mask: torch.Tensor,
+        mask: np.ndarray,
         idx: torch.Tensor,
         computed: Optional[torch.Tensor],
     ) -> torch.Tensor:
@@ -174,40 +181,49 @@ class BranchController:
             assert computed is not None
             if linear:
                 self._prev = self._cache
-                self._t_prev = self._t_last.clone()
+                self._t_prev = self._t_last.copy()
             self._cache = computed
-            self._t_last.fill_(t_i)
+            self._t_last[:] = t_i
             self._evals += 1
             self.overhead_s += time.perf_counter() - t0
             return computed
         if self._cache is None:
             raise RuntimeError("a skip before any computed step: step 0 must compute")
+        if n == 0 and not (linear and self._prev is not None):
+            # every sample holds its cached velocity (the sampler never writes into it)
+            self.overhead_s += time.perf_counter() - t0
+            return self._cache
+        if n == 0 and bool((self._evals >= 2).all()):
+            # every sample extrapolates from its last two evaluations
+            coef = (t_i - self._t_last) / (self._t_last - self._t_prev)
+            coef_t = torch.from_numpy(coef).to(device=self._cache.device, dtype=self._cache.dtype)
+            coef_t = coef_t.reshape(-1, *([1] * (self._cache.dim() - 1)))
+            u = self._cache + coef_t * (self._cache - self._prev)
+            self.overhead_s += time.perf_counter() - t0
+            return u
         u = self._cache.clone()
         if linear and self._prev is not None:
-            skip = ~mask.cpu()
-            two = skip & (self._evals >= 2)
-            if bool(two.any()):
-                j = two.nonzero().squeeze(1)
+            two = ~mask & (self._evals >= 2)
+            if two.any():
+                j = np.flatnonzero(two)
                 coef = (t_i - self._t_last[j]) / (self._t_last[j] - self._t_prev[j])
-                coef = coef.to(device=u.device, dtype=u.dtype).reshape(-1, *([1] * (u.dim() - 1)))
-                jd = j.to(u.device)
+                coef_t = torch.from_numpy(coef).to(device=u.device, dtype=u.dtype)
+                coef_t = coef_t.reshape(-1, *([1] * (u.dim() - 1)))
+                jd = torch.from_numpy(j).to(u.device)
                 ua, ub = self._cache.index_select(0, jd), self._prev.index_select(0, jd)
-                u.index_copy_(0, jd, ua + coef * (ua - ub))
+                u.index_copy_(0, jd, ua + coef_t * (ua - ub))
         if n:
             assert computed is not None
             idx_d = idx.to(u.device)
+            ic = idx.cpu().numpy()
             if linear:
-                if self._prev is None:
-                    self._prev = self._cache.clone()
-                else:
-                    self._prev = self._prev.clone()
-                self._prev.index_copy_(0, idx_d, self._cache.index_select(0, idx_d))
-                ic = idx.cpu()
+                prev = self._cache.clone() if self._prev is None else self._prev.clone()
+                prev.index_copy_(0, idx_d, self._cache.index_select(0, idx_d))
+                self._prev = prev
                 self._t_prev[ic] = self._t_last[ic]
             cache = self._cache.clone()
             cache.index_copy_(0, idx_d, computed)
             self._cache = cache
-            ic = idx.cpu()
             self._t_last[ic] = t_i
             self._evals[ic] += 1
             u.index_copy_(0, idx_d, computed)
@@ -215,34 +231,35 @@ class BranchController:
         return u
 
     # -- steps 5-6: diff and next pending decision ----------------------------------------------
-    def observe(self, i: int, x: torch.Tensor, x_next: torch.Tensor) -> torch.Tensor:
+    def observe(self, i: int, x: torch.Tensor, x_next: torch.Tensor) -> np.ndarray:
         """Measure ``d_i = mean |x_{i+1} - x_i|`` per sample (float32) and set the pending decision."""
         t0 = time.perf_counter()
-        d = (x_next - x).abs().reshape(self.batch, -1).to(torch.float32).mean(dim=1).cpu()
+        d = torch.sub(x_next, x).abs_().reshape(self.batch, -1).to(torch.float32).mean(dim=1).cpu().numpy()
         self.overhead_s += time.perf_counter() - t0
         self.observe_diff(i, d)
         return d
 
-    def observe_diff(self, i: int, d: torch.Tensor) -> None:
+    def observe_diff(self, i: int, d) -> None:
         """Step 6 from a given diff ``d_i`` [B] (float32): what replaying a trace uses."""
         t0 = time.perf_counter()
-        self.diffs[i] = d.to(torch.float32).reshape(self.batch)
+        self.diffs[i] = np.asarray(d, dtype=np.float32).reshape(self.batch)
+        d0 = self.diffs[i].astype(np.float64)
+        self._stall = d0 <= self.eps
         if i >= 2:
-            d0 = self.diffs[i].to(torch.float64)
-            d1 = self.diffs[i - 1].to(torch.float64)
-            d2 = self.diffs[i - 2].to(torch.float64)
-            delta = ((d0 + d2) / 2 - d1).abs()
+            d1 = self.diffs[i - 1].astype(np.float64)
+            d2 = self.diffs[i - 2].astype(np.float64)
+            delta = np.abs((d0 + d2) / 2 - d1)
             self.pending_skip = (delta <= self.theta * d1) & (self.consecutive_skips < self.max_skips)
         else:
-            self.pending_skip = torch.zeros(self.batch, dtype=torch.bool)
+            self.pending_skip = np.zeros(self.batch, dtype=bool)
         self.overhead_s += time.perf_counter() - t0
 
     def record(self) -> BranchRecord:
         return BranchRecord(
-            decisions=self.decisions.clone(),
-            safety=self.safety.clone(),
-            diffs=self.diffs.clone(),
-            forced=self.forced.clone(),
+            decisions=torch.from_numpy(self.decisions.copy()),
+            safety=torch.from_numpy(self.safety.copy()),
+            diffs=torch.from_numpy(self.diffs.copy()),
+            forced=torch.from_numpy(self.forced.copy()),
         )
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from typing import Awaitable, Callable, Optional
 
+import numpy as np
 import torch
 
 from .controller import BranchController
@@ -46,9 +47,10 @@ def euler_sample(
 
     The reference that policy ``none`` must equal bit for bit."""
     b = x.shape[0]
-    for i in range(grid.numel() - 1):
-        t = torch.full((b,), float(grid[i]), dtype=torch.float32, device=x.device)
-        x = x + float(grid[i + 1] - grid[i]) * velocity(x, t)
+    times = grid.tolist()
+    for i in range(len(times) - 1):
+        t = torch.full((b,), times[i], dtype=torch.float32, device=x.device)
+        x = x + (times[i + 1] - times[i]) * velocity(x, t)
     return x
 
 
@@ -67,24 +69,26 @@ async def sample_branch(
     """
     b = x.shape[0]
     device = x.device
+    times = grid.tolist()
+    everyone = torch.arange(b)
     for i in range(controller.k):
         if cancelled is not None and cancelled():
             raise Cancelled(f"cancelled at diffusion step {i}")
-        t_i = float(grid[i])
+        t_i = times[i]
         mask = controller.decide(i, None if force is None else force[i])
         n = int(mask.sum())
         if n == b:
-            idx = torch.arange(b)
+            idx = everyone
             computed = await evaluate(x, torch.full((b,), t_i, dtype=torch.float32, device=device), None)
         elif n:
-            idx = mask.nonzero().squeeze(1)
+            idx = torch.from_numpy(np.flatnonzero(mask))
             sub = x.index_select(0, idx.to(device))
             computed = await evaluate(sub, torch.full((n,), t_i, dtype=torch.float32, device=device), idx)
         else:
-            idx = torch.zeros(0, dtype=torch.int64)
+            idx = everyone[:0]
             computed = None
         u = controller.velocity(t_i, mask, idx, computed)
-        x_next = x + float(grid[i + 1] - grid[i]) * u
+        x_next = x + (times[i + 1] - times[i]) * u
         controller.observe(i, x, x_next)
         x = x_next
     return x
