@@ -1,0 +1,38 @@
+# DISK-Serve. `make demo` and `make test` set up the virtualenv themselves when it is missing.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+DISK := $(VENV)/bin/disk
+# the install is redone when pyproject.toml changes
+STAMP := $(VENV)/.installed-$(shell cksum pyproject.toml | cut -d' ' -f1)
+OUT ?= out
+DEMO_STEPS ?= 20
+
+.PHONY: help venv demo test bench clean
+
+help:
+	@echo "make demo   - a closed-loop DISK rollout on the embedded default model, into $(OUT)/demo"
+	@echo "make test   - the test suite"
+	@echo "make bench  - benchmarks into BENCHMARKS.md"
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --disable-pip-version-check torch==2.13.0
+	$(PY) -m pip install -q --disable-pip-version-check -e ".[dev]"
+	@rm -f $(VENV)/.installed-*
+	@touch $@
+
+demo: $(STAMP)
+	$(DISK) rollout --steps $(DEMO_STEPS) --seed 0 --out $(OUT)/demo --trace $(OUT)/demo/trace.json
+	$(DISK) replay $(OUT)/demo/trace.json
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+bench: $(STAMP)
+	$(PY) -m disk.bench --out BENCHMARKS.md
+
+clean:
+	rm -rf $(OUT) .pytest_cache

@@ -1,0 +1,321 @@
+"""The ``disk`` command line: ``disk rollout``, ``disk replay``, ``disk world``.
+
+``disk rollout`` runs a closed-loop rollout on the embedded engine and writes, into ``--out``:
+``frames/`` (PNG per rollout step), ``rollout.mp4`` (or ``.gif`` without PyAV) with the predicted
+trajectory drawn in, ``poses.json``, ``skip_patterns/step_NNN.png`` (the paper's Figure 4 per
+rollout step), ``trajectory.png`` (top-down path) and ``summary.json``; ``--trace FILE`` writes the
+trace of sample ``--sample`` in the schema of ``disk-algorithm.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+from pathlib import Path
+from typing import Optional, Sequence
+
+from pydantic import ValidationError
+
+from .schemas import DiskConfig
+from .settings import get_settings
+
+# DiskConfig field -> command-line flag
+FLAGS = {
+    "policy": "--policy",
+    "reuse": "--reuse",
+    "diffusion_steps": "--diffusion-steps",
+    "theta": "--theta",
+    "warmup": "--warmup",
+    "max_skips": "--max-skips",
+    "eps": "--eps",
+    "gamma": "--gamma",
+    "lambda": "--lambda",
+    "lambda_": "--lambda",
+    "gate": "--gate",
+    "uniform_steps": "--uniform-steps",
+}
+
+
+def _config_error(err: ValidationError) -> str:
+    msgs = []
+    for e in err.errors():
+        loc = e.get("loc") or ()
+        msg = e["msg"].removeprefix("Value error, ")
+        if loc:
+            flag = FLAGS.get(str(loc[0]), str(loc[0]))
+            msgs.append(f"{flag}: {msg} (got {e.get('input')!r})")
+        else:
+            for field, flag in FLAGS.items():
+                msg = msg.replace(f"{field} ", f"{flag} ").replace(f"({field}", f"({flag}")
+            msgs.append(msg)
+    return "; ".join(msgs)
+
+
+def disk_config_from_args(args: argparse.Namespace) -> DiskConfig:
+    values = {
+        "policy": args.policy,
+        "reuse": args.reuse,
+        "diffusion_steps": args.diffusion_steps,
+        "theta": args.theta,
+        "warmup": args.warmup,
+        "max_skips": args.max_skips,
+        "eps": args.eps,
+        "gamma": args.gamma,
+        "lambda": args.lambda_,
+        "gate": args.gate,
+        "uniform_steps": args.uniform_steps,
+    }
+    return DiskConfig.model_validate({k: v for k, v in values.items() if v is not None})
+
+
+def add_disk_arguments(p: argparse.ArgumentParser) -> None:
+    """The DISK settings as flags (defaults: those of ``disk-algorithm.md``, via DiskConfig)."""
+    d = DiskConfig()
+    g = p.add_argument_group("DISK settings")
+    g.add_argument("--policy", choices=["disk", "none", "uniform"], help=f"default {d.policy}")
+    g.add_argument("--reuse", choices=["hold", "linear"], help=f"how a skipped step forms its velocity (default {d.reuse})")
+    g.add_argument("--diffusion-steps", type=int, metavar="K", help=f"default {d.diffusion_steps}")
+    g.add_argument("--theta", type=float, help=f"relative tolerance of the smoothness test (default {d.theta})")
+    g.add_argument("--warmup", type=int, metavar="W", help=f"warm-up steps (default {d.warmup})")
+    g.add_argument("--max-skips", type=int, metavar="C_MAX", help=f"max consecutive skips (default {d.max_skips})")
+    g.add_argument("--eps", type=float, help=f"stall threshold (default {d.eps})")
+    g.add_argument("--gamma", type=float, help=f"warm-up seeding gain (default {d.gamma})")
+    g.add_argument("--lambda", dest="lambda_", type=float, help=f"threshold seeding gain (default {d.lambda_})")
+    g.add_argument("--gate", choices=["trajectory_to_vision", "none"], help=f"default {d.gate}")
+    g.add_argument("--uniform-steps", type=int, metavar="N", help="policy uniform: computed steps per branch (default K/2)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    settings = get_settings()
+    parser = argparse.ArgumentParser(prog="disk", description="DISK-Serve: dynamic inference skipping for driving world models")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("rollout", help="a closed-loop rollout on the embedded engine")
+    r.add_argument("--steps", type=int, required=True, metavar="S", help="rollout steps (frames to generate)")
+    r.add_argument("--seed", type=int, required=True, metavar="N", help="sample b uses world scene N+b and noise seed N+b")
+    r.add_argument("--scenario", default=None, help="a built-in scenario preset of the world (default: drawn from the seed)")
+    r.add_argument("--model", choices=["tiny", "analytic"], default=settings.model if settings.model != "epona" else "tiny")
+    r.add_argument("--checkpoint", default=settings.checkpoint, metavar="PATH", help="a safetensors checkpoint (default: packaged weights)")
+    r.add_argument("--batch", type=int, default=1, metavar="B", help="samples rolled out together")
+    r.add_argument("--sample", type=int, default=0, metavar="I", help="the sample whose frames, poses and trace are written")
+    r.add_argument("--device", default=settings.device)
+    r.add_argument("--threads", type=int, default=settings.threads, help="torch intra-op threads")
+    r.add_argument("--out", required=True, metavar="DIR")
+    r.add_argument("--trace", default=None, metavar="FILE", help="write the trace of sample I (disk-algorithm.md schema)")
+    r.add_argument("--no-video", action="store_true", help="skip the video and the per-step figures")
+    add_disk_arguments(r)
+
+    rp = sub.add_parser("replay", help="replay a trace: re-derive every decision from its diffs")
+    rp.add_argument("trace", metavar="FILE")
+
+    w = sub.add_parser("world", help="render a scene of the synthetic world")
+    w.add_argument("--seed", type=int, required=True)
+    w.add_argument("--out", required=True, metavar="DIR")
+    w.add_argument("--frames", type=int, default=30)
+    return parser
+
+
+# -- disk rollout ------------------------------------------------------------------------------
+def _check_rollout_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> DiskConfig:
+    settings = get_settings()
+    if not 1 <= args.steps <= settings.max_rollout_steps:
+        parser.error(f"--steps must be in [1, {settings.max_rollout_steps}], got {args.steps}")
+    if not 1 <= args.batch <= settings.max_batch:
+        parser.error(f"--batch must be in [1, {settings.max_batch}], got {args.batch}")
+    if not 0 <= args.sample < args.batch:
+        parser.error(f"--sample must be in [0, {args.batch - 1}] (--batch {args.batch}), got {args.sample}")
+    if args.seed < 0:
+        parser.error(f"--seed must be >= 0, got {args.seed}")
+    if args.threads is not None and not 1 <= args.threads <= 256:
+        parser.error(f"--threads must be in [1, 256], got {args.threads}")
+    if args.checkpoint is not None and not Path(args.checkpoint).is_file():
+        parser.error(f"--checkpoint: no such file: {args.checkpoint}")
+    try:
+        return disk_config_from_args(args)
+    except ValidationError as e:
+        parser.error(_config_error(e))
+    raise AssertionError("unreachable")
+
+
+def _median_ms(values: Sequence[float]) -> float:
+    return 1000.0 * statistics.median(values)
+
+
+def cmd_rollout(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    config = _check_rollout_args(parser, args)
+    import torch
+
+    from .models import load_world_model
+    from .orchestration import RolloutEngine, build_trace, write_trace
+    from .world import Scene
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    try:
+        loaded = load_world_model(args.model, args.checkpoint, args.device, get_settings().weight_seed)
+    except ValueError as e:
+        parser.error(f"--checkpoint: {e}" if args.checkpoint else str(e))
+    model = loaded.model
+    if loaded.random_weights:
+        print(
+            f"WARNING: no trained weights for model '{args.model}' (no --checkpoint, none packaged): "
+            f"using random weights ({loaded.source}); frames and poses are not meaningful",
+            file=sys.stderr,
+        )
+    seeds = [args.seed + b for b in range(args.batch)]
+    try:
+        scenes = [
+            Scene.from_scenario(args.scenario, s, image_size=model.codec.image_size)
+            if args.scenario else Scene(s, image_size=model.codec.image_size)
+            for s in seeds
+        ]
+    except ValueError as e:
+        parser.error(f"--scenario: {e}")
+    t = model.context_frames
+    ctx = [sc.context(index=t - 1, frames=t) for sc in scenes]
+    frames = torch.stack([torch.from_numpy(f) for f, _ in ctx])
+    poses = torch.stack([torch.from_numpy(p) for _, p in ctx])
+
+    engine = RolloutEngine(model)
+    state = engine.start(frames, poses, seeds)
+    results = []
+    for s in range(args.steps):
+        results.append(engine.step(state, config))
+        print(f"\rrollout step {s + 1}/{args.steps}", end="", file=sys.stderr, flush=True)
+    print(file=sys.stderr)
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = write_outputs(out, args, config, loaded, scenes, results, video=not args.no_video)
+    if args.trace:
+        write_trace(build_trace(config, results, args.sample), args.trace)
+    print(human_summary(summary))
+    print(f"wrote {out}/" + (f" and {args.trace}" if args.trace else ""))
+    return 0
+
+
+def write_outputs(out: Path, args, config: DiskConfig, loaded, scenes, results, video: bool = True) -> dict:
+    """The files of ``disk rollout`` for sample ``args.sample``; returns the summary."""
+    import numpy as np
+
+    from . import viz
+    from .world.geometry import integrate_deltas
+
+    i = args.sample
+    k = config.diffusion_steps
+    frames = np.stack([r.frames[i].numpy() for r in results])
+    viz.save_frames_png(frames, out / "frames")
+    motions = np.stack([r.trajectory[i, 0].numpy() for r in results])
+    path = integrate_deltas(motions)
+    # the world's own ego path over the same frames (the context ends at frame context_frames - 1)
+    truth = scenes[i].future_poses(loaded.model.context_frames - 1, horizon=len(results))
+    poses_doc = {
+        "sample": i,
+        "convention": "x forward [m], y lateral [m, left +], yaw [deg, left +]; trajectory relative to the frame it was predicted from; 5 Hz",
+        "steps": [
+            {"step": r.step, "motion": r.trajectory[i, 0].tolist(), "trajectory": r.trajectory[i].tolist()}
+            for r in results
+        ],
+        "path": path.tolist(),
+    }
+    (out / "poses.json").write_text(json.dumps(poses_doc, indent=1))
+    if video:
+        overlay = np.stack(
+            [viz.frame_with_trajectory(frames[j], results[j].trajectory[i].numpy()) for j in range(len(results))]
+        )
+        viz.save_video(overlay, out / "rollout.mp4", fps=5, scale=1)
+        figs = out / "skip_patterns"
+        figs.mkdir(exist_ok=True)
+        from .orchestration.trace import step_entry
+
+        for r in results:
+            entry = step_entry(r, i)
+            entry["gate"] = r.gate
+            viz.plot_skip_pattern(entry, figs / f"step_{r.step:03d}.png", title=f"rollout step {r.step}: sample {i}")
+        viz.plot_trajectory([m for m in motions], out / "trajectory.png", ground_truth=truth)
+
+    def per_step(branch):
+        return [r.evaluations(branch).tolist() for r in results]
+
+    comp = {b: [float(r.evaluations(b).float().mean()) for r in results] for b in ("trajectory", "vision")}
+    timings = {key: [r.timings[key] for r in results] for key in results[0].timings}
+    summary = {
+        "model": args.model,
+        "weights": loaded.source,
+        "random_weights": loaded.random_weights,
+        "config": config.trace_config(),
+        "rollout_steps": len(results),
+        "batch": results[0].batch,
+        "seeds": [args.seed + b for b in range(results[0].batch)],
+        "evaluations_per_step": {b: per_step(b) for b in ("trajectory", "vision")},
+        "mean_evaluations_per_step": {b: statistics.fmean(v) for b, v in comp.items()},
+        "reduction_vs_k": {b: k / statistics.fmean(v) for b, v in comp.items()},
+        "gate_triggers_per_step": [r.gate_triggers().tolist() for r in results],
+        "median_ms_per_step": {key.removesuffix("_s"): _median_ms(v) for key, v in timings.items()},
+        "timings_s": timings,
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def human_summary(s: dict) -> str:
+    cfg = s["config"]
+    k = cfg["diffusion_steps"]
+    ev = s["mean_evaluations_per_step"]
+    red = s["reduction_vs_k"]
+    ms = s["median_ms_per_step"]
+    weights = "random weights" if s["random_weights"] else s["weights"]
+    lines = [
+        f"model {s['model']} ({weights}), policy {cfg['policy']}, reuse {cfg['reuse']}, K={k}, "
+        f"{s['rollout_steps']} rollout steps x batch {s['batch']}",
+        "network evaluations per rollout step (mean over samples and steps): "
+        f"TrajDiT {ev['trajectory']:.1f}/{k} ({red['trajectory']:.2f}x fewer), "
+        f"VisDiT {ev['vision']:.1f}/{k} ({red['vision']:.2f}x fewer)",
+        "time per rollout step (median): "
+        f"MST {ms['mst']:.1f} ms, TrajDiT {ms['trajectory']:.1f} ms, VisDiT {ms['vision']:.1f} ms, "
+        f"decode {ms['decode']:.1f} ms, controller {ms['controller']:.1f} ms, total {ms['total']:.1f} ms",
+    ]
+    return "\n".join(lines)
+
+
+# -- disk replay / disk world ------------------------------------------------------------------
+def cmd_replay(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    from .orchestration import replay_trace
+
+    try:
+        trace = json.loads(Path(args.trace).read_text())
+        report = replay_trace(trace)
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        print(f"disk replay: cannot read trace {args.trace}: {e}", file=sys.stderr)
+        return 2
+    if report.ok:
+        print(f"trace {args.trace}: {report.steps} rollout steps, {report.decisions} decisions replayed exactly")
+        return 0
+    print(f"trace {args.trace}: {len(report.mismatches)} mismatches", file=sys.stderr)
+    for m in report.mismatches[:20]:
+        print(f"  {m}", file=sys.stderr)
+    return 1
+
+
+def cmd_world(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    from .world import render_scene
+
+    if not 1 <= args.frames <= 1000:
+        parser.error(f"--frames must be in [1, 1000], got {args.frames}")
+    render_scene(args.seed, args.out, frames=args.frames)
+    print(f"wrote {args.out}/")
+    return 0
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    sub = parser._subparsers._group_actions[0].choices[args.command]  # type: ignore[union-attr]
+    handler = {"rollout": cmd_rollout, "replay": cmd_replay, "world": cmd_world}[args.command]
+    return handler(sub, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

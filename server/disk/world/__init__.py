@@ -1,0 +1,61 @@
+"""The synthetic driving world that provides contexts: a procedural road scene, the ego motion on
+it and a pinhole front-camera renderer (:mod:`disk.world.scenes`), and SE(2) pose helpers in
+Epona's convention (:mod:`disk.world.geometry`)."""
+
+from .geometry import (
+    compose,
+    deltas_from_relative,
+    integrate_deltas,
+    inverse,
+    relative,
+    transform_points,
+    wrap_degrees,
+)
+from .scenes import (
+    SCENARIOS,
+    Camera,
+    CurvatureProfile,
+    CurveSegment,
+    LaneMarking,
+    Palette,
+    PropSet,
+    RenderedScene,
+    Renderer,
+    Road,
+    Scene,
+    SceneConfig,
+    SkyParams,
+    SpeedProfile,
+    SpeedTransition,
+    Trajectory,
+    render_scene,
+    scenario_config,
+)
+
+__all__ = [
+    "compose",
+    "deltas_from_relative",
+    "integrate_deltas",
+    "inverse",
+    "relative",
+    "transform_points",
+    "wrap_degrees",
+    "SCENARIOS",
+    "Camera",
+    "CurvatureProfile",
+    "CurveSegment",
+    "LaneMarking",
+    "Palette",
+    "PropSet",
+    "RenderedScene",
+    "Renderer",
+    "Road",
+    "Scene",
+    "SceneConfig",
+    "SkyParams",
+    "SpeedProfile",
+    "SpeedTransition",
+    "Trajectory",
+    "render_scene",
+    "scenario_config",
+]

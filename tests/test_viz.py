@@ -1,0 +1,144 @@
+"""Output writers: PNG frames, MP4/GIF video, skip-pattern figures, trajectory plots, overlays."""
+
+import sys
+
+import numpy as np
+import pytest
+
+from disk import viz
+from disk.world import Camera, Scene
+
+PNG = b"\x89PNG\r\n\x1a\n"
+GIF = (b"GIF89a", b"GIF87a")
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return Scene.from_scenario("left_curve", 1)
+
+
+@pytest.fixture(scope="module")
+def frames(scene):
+    return scene.frames(0, 6)
+
+
+def _record(k, gate="trajectory_to_vision", all_compute=False, warmup=3, seed=0):
+    rng = np.random.default_rng(seed)
+    traj_safe = [i < warmup or bool(rng.random() < 0.1) for i in range(k)]
+    vis_safe = [i < warmup for i in range(k)]
+    traj = ["compute" if all_compute or s or rng.random() < 0.4 else "skip" for s in traj_safe]
+    vis = [
+        "compute" if all_compute or vs or (ts and gate != "none") or rng.random() < 0.3 else "skip"
+        for ts, vs in zip(traj_safe, vis_safe)
+    ]
+    return {
+        "step": 2,
+        "gate": gate,
+        "branches": {
+            "trajectory": {"decisions": traj, "safety": traj_safe},
+            "vision": {"decisions": vis, "safety": vis_safe},
+        },
+    }
+
+
+def test_save_frames_png(tmp_path, frames):
+    from PIL import Image
+
+    paths = viz.save_frames_png(frames, tmp_path / "raw")
+    assert [p.name for p in paths] == [f"frame_{i:03d}.png" for i in range(len(frames))]
+    assert all(p.read_bytes()[:8] == PNG for p in paths)
+    with Image.open(paths[2]) as im:
+        assert np.array_equal(np.asarray(im), frames[2])  # raw, lossless
+    big = viz.save_frames_png(frames[:2], tmp_path / "big", prefix="view", scale=3)
+    assert big[0].name == "view_000.png"
+    with Image.open(big[0]) as im:
+        assert im.size == (128 * 3, 64 * 3)
+
+
+def test_save_video_mp4(tmp_path, frames):
+    pytest.importorskip("av")
+    p = viz.save_video(frames, tmp_path / "roll.mp4", fps=5, scale=4)
+    assert p.suffix == ".mp4" and p.stat().st_size > 0
+    assert p.read_bytes()[4:8] == b"ftyp"
+    import av
+
+    with av.open(str(p)) as c:
+        s = c.streams.video[0]
+        assert (s.width, s.height) == (512, 256)
+        assert sum(1 for _ in c.decode(video=0)) == len(frames)
+
+
+def test_save_video_odd_size_mp4(tmp_path):
+    pytest.importorskip("av")
+    odd = np.random.default_rng(0).integers(0, 255, (3, 15, 21, 3), dtype=np.uint8)
+    p = viz.save_video(odd, tmp_path / "odd", scale=1)
+    assert p.suffix == ".mp4" and p.read_bytes()[4:8] == b"ftyp"
+
+
+def test_save_video_gif_fallback(tmp_path, frames, monkeypatch):
+    forced = viz.save_video(frames, tmp_path / "a.mp4", fmt="gif")
+    assert forced.suffix == ".gif" and forced.read_bytes()[:6] in GIF
+    monkeypatch.setitem(sys.modules, "av", None)  # `import av` now raises ImportError
+    p = viz.save_video(frames, tmp_path / "b.mp4", scale=2)
+    assert p.suffix == ".gif" and p.read_bytes()[:6] in GIF
+    from PIL import Image
+
+    with Image.open(p) as im:
+        assert im.n_frames == len(frames) and im.size == (256, 128)
+
+
+@pytest.mark.parametrize(
+    "k,gate,all_compute",
+    [(10, "trajectory_to_vision", False), (100, "trajectory_to_vision", False), (100, "none", True), (10, "none", True)],
+)
+def test_plot_skip_pattern(tmp_path, k, gate, all_compute):
+    rec = _record(k, gate=gate, all_compute=all_compute)
+    p = viz.plot_skip_pattern(rec, tmp_path / f"skip_{k}_{gate}.png")
+    assert p.exists() and p.read_bytes()[:8] == PNG and p.stat().st_size > 1000
+
+
+def test_plot_skip_pattern_options(tmp_path):
+    rec = _record(20)
+    rec["warmup"] = 5
+    rec["branches"]["vision"]["decisions"] = [d == "compute" for d in rec["branches"]["vision"]["decisions"]]
+    assert viz.plot_skip_pattern(rec, tmp_path / "w.png", title="custom").read_bytes()[:8] == PNG
+    del rec["branches"]["vision"]["safety"]
+    assert viz.plot_skip_pattern(rec, tmp_path / "nosafety.png", warmup=0).exists()
+    bad = _record(10)
+    bad["branches"]["vision"]["decisions"] = bad["branches"]["vision"]["decisions"][:5]
+    with pytest.raises(ValueError):
+        viz.plot_skip_pattern(bad, tmp_path / "bad.png")
+
+
+def test_plot_trajectory(tmp_path, scene):
+    gt = scene.delta_poses(10, 40)
+    pred = gt + np.array([0.0, 0.02, 0.1], dtype=np.float32)
+    p = viz.plot_trajectory(pred, tmp_path / "traj.png", ground_truth=gt)
+    assert p.read_bytes()[:8] == PNG
+    plans = np.stack([scene.future_poses(i) for i in range(9, 49)])
+    p2 = viz.plot_trajectory(plans, tmp_path / "plans.png")
+    assert p2.read_bytes()[:8] == PNG
+
+
+def test_frame_with_trajectory(scene):
+    frame = scene.render(20)
+    out = viz.frame_with_trajectory(frame, scene.future_poses(20), scale=4)
+    assert out.shape == (256, 512, 3) and out.dtype == np.uint8
+    base = viz.upscale(frame, 4)
+    changed = np.any(out != base, axis=-1)
+    assert changed.sum() > 100
+    # the path starts at the bottom of the image (in front of the ego) and goes up
+    rows = np.nonzero(changed.any(axis=1))[0]
+    assert rows.max() > 200 and rows.min() < 150
+    # with an explicit camera and a ground-truth path too
+    out2 = viz.frame_with_trajectory(frame, scene.future_poses(20), camera=scene.camera, ground_truth=scene.future_poses(20) * 0.9)
+    assert not np.array_equal(out2, out)
+    with pytest.raises(ValueError):
+        viz.frame_with_trajectory(frame, scene.future_poses(20), camera=Camera(image_size=(32, 64)))
+
+
+def test_frame_with_trajectory_behind_camera_is_clipped(scene):
+    frame = scene.render(0)
+    poses = np.array([[-5.0, 0.0, 0.0], [-2.0, 0.0, 0.0]] + [[2.0 * i, 0.0, 0.0] for i in range(1, 14)], np.float32)
+    out = viz.frame_with_trajectory(frame, poses, scale=2)
+    assert out.shape == (128, 256, 3)

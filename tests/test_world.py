@@ -1,0 +1,221 @@
+"""The procedural driving world: determinism, shapes, pose consistency and visible motion."""
+
+import numpy as np
+import pytest
+
+from disk.world import (
+    SCENARIOS,
+    Camera,
+    Scene,
+    compose,
+    deltas_from_relative,
+    integrate_deltas,
+    inverse,
+    relative,
+    render_scene,
+)
+
+
+@pytest.fixture(scope="module")
+def straight():
+    return Scene.from_scenario("straight", 3)
+
+
+# -- geometry -------------------------------------------------------------------------------------
+def test_compose_relative_inverse_roundtrip():
+    rng = np.random.default_rng(0)
+    a = rng.uniform([-50, -50, -180], [50, 50, 180], (20, 3))
+    b = rng.uniform([-50, -50, -180], [50, 50, 180], (20, 3))
+    np.testing.assert_allclose(compose(a, relative(a, b))[:, :2], b[:, :2], atol=1e-9)
+    yaw_err = (compose(a, relative(a, b))[:, 2] - b[:, 2] + 180) % 360 - 180
+    np.testing.assert_allclose(yaw_err, 0, atol=1e-9)
+    np.testing.assert_allclose(compose(a, inverse(a)), 0, atol=1e-9)
+
+
+def test_compose_convention():
+    # 10 m forward after turning 90 deg left ends up 10 m to the left
+    p = compose(np.array([0.0, 0.0, 90.0]), np.array([10.0, 0.0, 0.0]))
+    np.testing.assert_allclose(p, [0.0, 10.0, 90.0], atol=1e-9)
+
+
+def test_integrate_and_deltas_are_inverse():
+    rng = np.random.default_rng(1)
+    deltas = np.stack((rng.uniform(0, 3, 15), rng.normal(0, 0.1, 15), rng.normal(0, 2, 15)), -1).astype(np.float32)
+    poses = integrate_deltas(deltas)
+    assert poses.dtype == np.float32 and poses.shape == (15, 3)
+    np.testing.assert_allclose(deltas_from_relative(poses), deltas, atol=1e-4)
+    np.testing.assert_allclose(poses[0], deltas[0], atol=1e-6)
+    # batched
+    batch = np.stack((deltas, deltas[::-1]))
+    np.testing.assert_allclose(integrate_deltas(batch)[1], integrate_deltas(deltas[::-1]), atol=1e-5)
+
+
+def test_geometry_accepts_torch():
+    torch = pytest.importorskip("torch")
+    d = torch.tensor([[1.0, 0.0, 10.0], [1.0, 0.0, 10.0]])
+    p = integrate_deltas(d)
+    assert isinstance(p, torch.Tensor) and p.dtype == torch.float32
+    assert torch.allclose(deltas_from_relative(p), d, atol=1e-5)
+
+
+# -- determinism and shapes -----------------------------------------------------------------------
+def test_same_seed_same_frames_different_seed_different():
+    a = Scene(7).frames(0, 4)
+    b = Scene(7).frames(0, 4)
+    c = Scene(8).frames(0, 4)
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a, c)
+    assert np.array_equal(Scene(7).delta_poses(0, 30), Scene(7).delta_poses(0, 30))
+    assert np.array_equal(Scene.from_scenario("s_curve", 2).frames(5, 2), Scene.from_scenario("s_curve", 2).frames(5, 2))
+
+
+def test_frame_shapes_and_dtypes(straight):
+    f = straight.frames(3, 4)
+    assert f.shape == (4, 64, 128, 3) and f.dtype == np.uint8
+    assert f.std() > 10  # not a blank image
+    frames, deltas = straight.context()
+    assert frames.shape == (10, 64, 128, 3) and frames.dtype == np.uint8
+    assert deltas.shape == (10, 3) and deltas.dtype == np.float32
+    assert np.array_equal(frames, straight.frames(0, 10))
+    assert np.array_equal(deltas, straight.delta_poses(0, 10))
+    fut = straight.future_poses(9)
+    assert fut.shape == (15, 3) and fut.dtype == np.float32
+    small = Scene(1, image_size=(32, 48))
+    assert small.frames(0, 2).shape == (2, 32, 48, 3)
+
+
+def test_index_errors(straight):
+    n = straight.num_frames
+    with pytest.raises(IndexError):
+        straight.frames(n - 1, 2)
+    with pytest.raises(IndexError):
+        straight.future_poses(n - 10)
+    with pytest.raises(IndexError):
+        straight.context(index=5)
+
+
+def test_scenarios():
+    assert {"straight", "left_curve", "right_curve", "s_curve", "braking"} <= set(SCENARIOS)
+    with pytest.raises(ValueError, match="straight"):
+        Scene.from_scenario("nope", 0)
+    with pytest.raises(ValueError):
+        Scene.from_scenario("straight", 0, not_a_parameter=1)
+    assert Scene.from_scenario("straight", 0, num_frames=50).num_frames == 50
+
+
+# -- poses ----------------------------------------------------------------------------------------
+@pytest.mark.parametrize("name", ["random", "left_curve", "s_curve", "braking"])
+def test_future_poses_match_integrated_deltas(name):
+    scene = Scene.from_scenario(name, 5)
+    for i in (0, 9, 37, 120):
+        fut = scene.future_poses(i)
+        np.testing.assert_allclose(integrate_deltas(scene.delta_poses(i + 1, 15)), fut, atol=1e-4)
+        np.testing.assert_allclose(deltas_from_relative(fut), scene.delta_poses(i + 1, 15), atol=1e-4)
+
+
+def test_forward_motion_is_positive_x(straight):
+    d = straight.delta_poses(0, 100)
+    assert np.all(d[:, 0] > 0.5)
+    assert np.all(np.abs(d[:, 1:]) < 1e-6)  # straight road: no lateral motion, no yaw
+    fut = straight.future_poses(20)
+    assert np.all(np.diff(fut[:, 0]) > 0)
+    assert np.allclose(d[:, 0], [straight.speed(i) / straight.fps for i in range(100)], rtol=0.1)
+
+
+def test_braking_slows_to_a_stop():
+    scene = Scene.from_scenario("braking", 1)
+    d = scene.delta_poses(0, 120)[:, 0]
+    assert np.all(d >= -1e-6) and d[0] > 2.0 and d[-1] < 1e-3
+    assert np.all(np.diff(d) <= 1e-5)
+    assert np.array_equal(scene.render(118), scene.render(119))  # standing still: the view holds
+
+
+def test_curves_turn_the_right_way():
+    left = Scene.from_scenario("left_curve", 4).delta_poses(15, 30)
+    right = Scene.from_scenario("right_curve", 4).delta_poses(15, 30)
+    assert np.all(left[:, 2] > 0.05) and np.all(left[:, 0] > 0)
+    assert np.all(right[:, 2] < -0.05)
+    s = Scene.from_scenario("s_curve", 4).delta_poses(0, 120)[:, 2]
+    assert s.max() > 0.2 and s.min() < -0.2
+    assert np.argmax(s) < np.argmin(s)  # left first, then right
+
+
+# -- the camera and the view ----------------------------------------------------------------------
+def test_camera_projection_roundtrip():
+    cam = Camera()
+    u = np.array([0.0, 30.0, 64.0, 127.0])
+    v = np.array([63.0, 40.0, 30.0, 27.0])
+    g = cam.ground(u, v)
+    uv, depth = cam.project(np.concatenate((g, np.zeros((4, 1))), axis=1))
+    np.testing.assert_allclose(uv, np.stack((u, v), -1), atol=1e-9)
+    assert np.all(depth > 0)
+    assert 20 < cam.horizon_row < 32  # the horizon sits a bit above the image centre
+    assert cam.intrinsics.shape == (3, 3) and cam.extrinsics.shape == (4, 4)
+
+
+def _luma(frame):
+    return frame.astype(np.float64) @ np.array([0.299, 0.587, 0.114])
+
+
+def _bilinear(img, u, v):
+    h, w = img.shape
+    u = np.clip(u, 0, w - 1.001)
+    v = np.clip(v, 0, h - 1.001)
+    u0, v0 = np.floor(u).astype(int), np.floor(v).astype(int)
+    fu, fv = u - u0, v - v0
+    top = img[v0, u0] * (1 - fu) + img[v0, u0 + 1] * fu
+    bot = img[v0 + 1, u0] * (1 - fu) + img[v0 + 1, u0 + 1] * fu
+    return top * (1 - fv) + bot * fv
+
+
+def _marking_profile(scene, frame, xs):
+    """Image brightness sampled along the dashed centre line, as a function of its forward
+    distance ``xs`` [m] from the ego (the line runs at the ego's lateral offset from it)."""
+    lat = -scene.road.lane_center(scene.config.ego_lane)
+    uv, _ = scene.camera.project(np.stack((xs, np.full_like(xs, lat), np.zeros_like(xs)), -1))
+    return _bilinear(_luma(frame), uv[:, 0], uv[:, 1])
+
+
+def test_road_moves_toward_the_ego(straight):
+    """The dashes of the centre line come closer by the distance the ego drove.
+
+    Along the dashed line, the brightness profile of frame t+1 over forward distance x matches
+    that of frame t at x + shift; the best-correlated shift (searched in [-4, 4] m, under half the
+    9 m dash period) is positive, i.e. the dashes moved toward the camera (down the image), and
+    equals the ego's forward motion of that step."""
+    xs = np.arange(5.0, 25.0, 0.05)
+    shifts = np.arange(-4.0, 4.0001, 0.05)
+    for t in (3, 10, 17, 25, 33):
+        f0, f1 = straight.frames(t, 2)
+        b1 = _marking_profile(straight, f1, xs)
+        b1 = b1 - b1.mean()
+        scores = []
+        for sh in shifts:
+            b0 = _marking_profile(straight, f0, xs + sh)
+            b0 = b0 - b0.mean()
+            scores.append(b0 @ b1 / (np.linalg.norm(b0) * np.linalg.norm(b1) + 1e-9))
+        best = shifts[int(np.argmax(scores))]
+        dx = float(straight.delta_poses(t + 1, 1)[0, 0])
+        assert max(scores) > 0.8
+        assert best > 0.5
+        assert abs(best - dx) < 0.5, (t, best, dx)
+
+
+def test_render_scene_writes_pngs_and_gif(tmp_path):
+    out = render_scene(2, tmp_path / "scene", frames=4, scenario="left_curve")
+    assert len(out.pngs) == 4 and all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in out.pngs)
+    assert out.pngs[0].name == "frame_000.png"
+    assert out.gif.read_bytes()[:6] in (b"GIF89a", b"GIF87a")
+
+
+def test_closed_loop_helpers():
+    scene = Scene.from_scenario("left_curve", 2)
+    pose = scene.trajectory.pose(30)
+    s, lateral, heading_err = scene.road_coordinates(pose)
+    assert abs(s - scene.trajectory.arc_length(30)) < 0.05
+    assert abs(lateral) < 1e-3 and abs(heading_err) < 1e-3
+    _, lateral2, err2 = scene.road_coordinates(pose + np.array([0.0, 0.0, 5.0]))
+    assert abs(err2 - 5.0) < 1e-3
+    view = scene.render_pose(pose)
+    assert view.shape == (64, 128, 3)
+    assert np.abs(view.astype(int) - scene.render(30)).max() <= 2
