@@ -11,9 +11,13 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
+ENTRY = Path(sys.executable).parent / "disk"  # the installed console script (make test installs it)
+
+
 def disk(*args, check=True):
     env = dict(os.environ, PYTHONPATH=str(ROOT / "server"))
-    p = subprocess.run([sys.executable, "-m", "disk.cli", *args], capture_output=True, text=True, env=env, timeout=300)
+    cmd = [str(ENTRY)] if ENTRY.exists() else [sys.executable, "-m", "disk.cli"]
+    p = subprocess.run([*cmd, *args], capture_output=True, text=True, env=env, timeout=300)
     if check and p.returncode != 0:
         raise AssertionError(f"disk {' '.join(args)} failed ({p.returncode}):\n{p.stdout}\n{p.stderr}")
     return p
@@ -64,7 +68,7 @@ def test_rollout_tiny_random_weights_warns_once(tmp_path):
         (["--theta", "-1"], "--theta"),
         (["--diffusion-steps", "0"], "--diffusion-steps"),
         (["--diffusion-steps", "5000"], "--diffusion-steps"),
-        (["--warmup", "200"], "--warmup"),
+        (["--warmup", "5000"], "--warmup"),
         (["--max-skips", "-2"], "--max-skips"),
         (["--eps", "nan"], "--eps"),
         (["--gamma", "-0.5"], "--gamma"),

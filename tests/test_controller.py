@@ -7,6 +7,7 @@ diffs given from outside); the batched tensor controller must agree with it ever
 import math
 import random
 
+import numpy as np
 import pytest
 import torch
 
@@ -43,7 +44,7 @@ def run_controller(diffs, W=3, theta=0.01, C=4, eps=1e-6, force=None, **cfg):
     """The tensor controller on one or several samples of given diff sequences [B][K]."""
     batch = len(diffs)
     k = len(diffs[0])
-    config = DiskConfig(diffusion_steps=k, warmup=min(W, k), theta=theta, max_skips=C, eps=eps, **cfg)
+    config = DiskConfig(diffusion_steps=k, warmup=W, theta=theta, max_skips=C, eps=eps, **cfg)
     ctrl = BranchController(
         config, torch.full((batch,), W), torch.full((batch,), theta, dtype=torch.float64), batch
     )
@@ -197,10 +198,41 @@ def test_cross_modal_beta_is_max_of_safety_ratios():
 def test_config_validation_names_field_and_limit():
     with pytest.raises(ValueError, match="theta"):
         DiskConfig(theta=-1)
-    with pytest.raises(ValueError, match="warmup must be <= diffusion_steps"):
-        DiskConfig(diffusion_steps=10, warmup=11)
+    with pytest.raises(ValueError, match="uniform_steps must be <= diffusion_steps"):
+        DiskConfig(diffusion_steps=10, uniform_steps=11)
+    with pytest.raises(ValueError, match="warmup"):
+        DiskConfig(warmup=1001)
+    # a warm-up longer than K is no error: every step computes
+    assert DiskConfig(diffusion_steps=2).warmup == 3
     with pytest.raises(ValueError, match="policy"):
         DiskConfig(policy="fast")
     with pytest.raises(ValueError, match="eps"):
         DiskConfig(eps=float("nan"))
     assert DiskConfig.model_validate({"lambda": 2.0}).lambda_ == 2.0
+
+
+@pytest.mark.parametrize("reuse", ["hold", "linear"])
+def test_reuse_forms_the_skipped_velocity(reuse):
+    """On a velocity linear in t (u = a + b t), ``linear`` reuse reproduces the skipped evaluation;
+    ``hold`` returns the last computed one; with fewer than two evaluations linear holds."""
+    config = DiskConfig(diffusion_steps=6, reuse=reuse)
+    batch = 2
+    ctrl = BranchController(config, torch.zeros(batch), torch.full((batch,), 0.01, dtype=torch.float64), batch)
+    a, b = torch.tensor([[1.0, -2.0], [0.5, 3.0]]), torch.tensor([[2.0, 1.0], [-1.0, 0.25]])
+    times = [0.0, 0.1, 0.25, 0.4, 0.6, 0.8]
+    # sample 0 computes at 0.0 and 0.1 then skips; sample 1 computes only at 0.0 then skips
+    plan = [[True, True], [True, False], [False, False], [False, True], [False, False], [False, False]]
+    last = {0: None, 1: None}
+    for i, (t, m) in enumerate(zip(times, plan)):
+        mask = np.array(m)
+        idx = torch.from_numpy(np.flatnonzero(mask))
+        exact = a + b * t
+        u = ctrl.velocity(t, mask, idx, exact[idx] if len(idx) else None)
+        for s in range(batch):
+            if m[s]:
+                assert torch.equal(u[s], exact[s])
+                last[s] = (last[s] or []) + [exact[s]]
+            elif reuse == "hold" or len(last[s]) < 2:
+                assert torch.equal(u[s], last[s][-1])
+            else:
+                assert torch.allclose(u[s], exact[s], atol=1e-6), (i, s)

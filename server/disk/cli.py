@@ -181,10 +181,13 @@ def cmd_rollout(parser: argparse.ArgumentParser, args: argparse.Namespace) -> in
     engine = RolloutEngine(model)
     state = engine.start(frames, poses, seeds)
     results = []
+    tty = sys.stderr.isatty()
     for s in range(args.steps):
         results.append(engine.step(state, config))
-        print(f"\rrollout step {s + 1}/{args.steps}", end="", file=sys.stderr, flush=True)
-    print(file=sys.stderr)
+        if tty:
+            print(f"\rrollout step {s + 1}/{args.steps}", end="", file=sys.stderr, flush=True)
+    if tty:
+        print(file=sys.stderr)
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

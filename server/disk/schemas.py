@@ -42,8 +42,6 @@ class DiskConfig(BaseModel):
     @model_validator(mode="after")
     def _check_against_k(self) -> "DiskConfig":
         k = self.diffusion_steps
-        if self.warmup > k:
-            raise ValueError(f"warmup must be <= diffusion_steps ({k}), got {self.warmup}")
         if self.uniform_steps is not None and self.uniform_steps > k:
             raise ValueError(
                 f"uniform_steps must be <= diffusion_steps ({k}), got {self.uniform_steps}"
