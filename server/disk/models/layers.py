@@ -310,3 +310,23 @@ class FinalLayer(nn.Module):
     def forward(self, x: torch.Tensor, vec: torch.Tensor) -> torch.Tensor:
         shift, scale = self.mod(vec)
         return self.linear(modulate(self.norm(x), shift, scale))
+
+
+def mmdit_trunk(
+    double_blocks: Sequence[DoubleStreamBlock],
+    single_blocks: Sequence[SingleStreamBlock],
+    final: FinalLayer,
+    x: torch.Tensor,
+    ctx: torch.Tensor,
+    vec: torch.Tensor,
+    rope: Rope,
+) -> torch.Tensor:
+    """The Flux-style trunk shared by VisDiT and TrajDiT: double-stream blocks over (x, ctx), then
+    single-stream blocks over ``[ctx, x]``, then the final adaLN layer on the ``x`` tokens."""
+    for blk in double_blocks:
+        x, ctx = blk(x, ctx, vec, rope)
+    lc = ctx.shape[1]
+    h = torch.cat((ctx, x), dim=1)
+    for blk in single_blocks:
+        h = blk(h, vec, rope)
+    return final(h[:, lc:], vec)

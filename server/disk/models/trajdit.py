@@ -21,7 +21,7 @@ from torch import nn
 
 from .config import ModelConfig
 from .layers import (DoubleStreamBlock, FinalLayer, Rope, SingleStreamBlock, TimestepEmbedder,
-                     cached_rope)
+                     cached_rope, mmdit_trunk)
 from .mst import POSE_TOKENS
 from .visdit import check_t
 
@@ -71,10 +71,4 @@ class TrajDiT(nn.Module):
         tr = self.traj_in(x.to(dtype)) + self.pos_embed.to(dtype)
         c = self.ctx_in(ctx.to(dtype))
         rope = self.rope(x.device)
-        for blk in self.double_blocks:
-            tr, c = blk(tr, c, vec, rope)
-        lc = c.shape[1]
-        h = torch.cat((c, tr), dim=1)
-        for blk in self.single_blocks:
-            h = blk(h, vec, rope)
-        return self.final(h[:, lc:], vec)
+        return mmdit_trunk(self.double_blocks, self.single_blocks, self.final, tr, c, vec, rope)

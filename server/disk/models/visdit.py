@@ -21,7 +21,7 @@ from torch import nn
 
 from .config import ModelConfig
 from .layers import (DoubleStreamBlock, FinalLayer, MLPEmbedder, Rope, SingleStreamBlock,
-                     TimestepEmbedder, cached_rope, sinusoidal_embedding)
+                     TimestepEmbedder, cached_rope, mmdit_trunk, sinusoidal_embedding)
 from .mst import POSE_TOKENS
 
 POSE_FREQ_DIM = 64  # sinusoidal features per pose component
@@ -85,10 +85,4 @@ class VisDiT(nn.Module):
         img = self.img_in(x.to(dtype))
         c = self.ctx_in(ctx.to(dtype))
         rope = self.rope(x.device)
-        for blk in self.double_blocks:
-            img, c = blk(img, c, vec, rope)
-        lc = c.shape[1]
-        h = torch.cat((c, img), dim=1)
-        for blk in self.single_blocks:
-            h = blk(h, vec, rope)
-        return self.final(h[:, lc:], vec)
+        return mmdit_trunk(self.double_blocks, self.single_blocks, self.final, img, c, vec, rope)
