@@ -106,14 +106,17 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--trace", default=None, metavar="FILE", help="write the trace of sample I (disk-algorithm.md schema)")
     r.add_argument("--no-video", action="store_true", help="skip the video and the per-step figures")
     add_disk_arguments(r)
+    r.set_defaults(handler=cmd_rollout, subparser=r)
 
     rp = sub.add_parser("replay", help="replay a trace: re-derive every decision from its diffs")
     rp.add_argument("trace", metavar="FILE")
+    rp.set_defaults(handler=cmd_replay, subparser=rp)
 
     w = sub.add_parser("world", help="render a scene of the synthetic world")
     w.add_argument("--seed", type=int, required=True)
     w.add_argument("--out", required=True, metavar="DIR")
     w.add_argument("--frames", type=int, default=30)
+    w.set_defaults(handler=cmd_world, subparser=w)
     return parser
 
 
@@ -315,9 +318,7 @@ def cmd_world(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    sub = parser._subparsers._group_actions[0].choices[args.command]  # type: ignore[union-attr]
-    handler = {"rollout": cmd_rollout, "replay": cmd_replay, "world": cmd_world}[args.command]
-    return handler(sub, args)
+    return args.handler(args.subparser, args)
 
 
 if __name__ == "__main__":
