@@ -8,12 +8,13 @@ STAMP := $(VENV)/.installed-$(shell cksum pyproject.toml | cut -d' ' -f1)
 OUT ?= out
 DEMO_STEPS ?= 20
 
-.PHONY: help venv demo test bench clean
+.PHONY: help venv demo test bench serve-triton clean
 
 help:
 	@echo "make demo   - a closed-loop DISK rollout on the embedded default model, into $(OUT)/demo"
 	@echo "make test   - the test suite"
 	@echo "make bench  - benchmarks into BENCHMARKS.md"
+	@echo "make serve-triton - the Triton server on model_repository/ (CPU; MODEL=analytic for the analytic backend)"
 
 venv: $(STAMP)
 
@@ -33,6 +34,9 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m disk.bench --out BENCHMARKS.md
+
+serve-triton: $(STAMP)
+	$(DISK) triton $(if $(MODEL),--model $(MODEL)) $(if $(CONFIG),--model-config-name $(CONFIG))
 
 clean:
 	rm -rf $(OUT) .pytest_cache

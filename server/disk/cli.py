@@ -117,6 +117,18 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--out", required=True, metavar="DIR")
     w.add_argument("--frames", type=int, default=30)
     w.set_defaults(handler=cmd_world, subparser=w)
+
+    t = sub.add_parser("triton", help="run the bundled Triton Inference Server on the model repository (CPU)")
+    t.add_argument("--model-repository", default=None, metavar="DIR", help="default: the repository's model_repository/")
+    t.add_argument("--host", default="127.0.0.1", help="address to listen on (0.0.0.0: every interface)")
+    t.add_argument("--http-port", type=int, default=8000)
+    t.add_argument("--grpc-port", type=int, default=8001)
+    t.add_argument("--metrics-port", type=int, default=8002)
+    t.add_argument("--model-config-name", default=None, metavar="NAME", help="configs/NAME.pbtxt of each model (cpu, gpu)")
+    t.add_argument("--model", choices=["tiny", "analytic"], default=None, help="sets DISK_MODEL for the models")
+    t.add_argument("--checkpoint", default=None, metavar="PATH", help="sets DISK_CHECKPOINT for the models")
+    t.add_argument("--log-verbose", type=int, default=0)
+    t.set_defaults(handler=cmd_triton, subparser=t)
     return parser
 
 
@@ -313,6 +325,31 @@ def cmd_world(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     render_scene(args.seed, args.out, frames=args.frames)
     print(f"wrote {args.out}/")
     return 0
+
+
+def cmd_triton(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    from .triton.launcher import DEFAULT_MODEL_REPOSITORY, TritonServer, serve_forever
+
+    for flag in ("http_port", "grpc_port", "metrics_port"):
+        v = getattr(args, flag)
+        if not 1 <= v <= 65535:
+            parser.error(f"--{flag.replace('_', '-')} must be in [1, 65535], got {v}")
+    repo = Path(args.model_repository) if args.model_repository else DEFAULT_MODEL_REPOSITORY
+    if not repo.is_dir():
+        parser.error(f"--model-repository: no such folder: {repo}")
+    if args.checkpoint is not None and not Path(args.checkpoint).is_file():
+        parser.error(f"--checkpoint: no such file: {args.checkpoint}")
+    env = {}
+    if args.model:
+        env["DISK_MODEL"] = args.model
+    if args.checkpoint:
+        env["DISK_CHECKPOINT"] = str(Path(args.checkpoint).resolve())
+    server = TritonServer(
+        model_repository=repo, host=args.host, http_port=args.http_port, grpc_port=args.grpc_port,
+        metrics_port=args.metrics_port, model_config_name=args.model_config_name,
+        log_verbose=args.log_verbose, env=env,
+    )
+    return serve_forever(server)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:

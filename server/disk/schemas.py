@@ -98,3 +98,53 @@ class SeedState(BaseModel):
     @property
     def beta(self) -> float:
         return max(self.vision.safety_ratio, self.trajectory.safety_ratio)
+
+
+class RolloutRequest(BaseModel):
+    """A rollout request of a transport (Triton's ``disk_rollout``, the gateway): where the context
+    comes from, how long to roll out, the noise seed, the DISK settings, the session and tracing.
+
+    Either a built-in scenario (``scenario_seed``, optionally a ``scenario`` preset) or the client's
+    own context (frames and poses passed as tensors beside the request) is used.
+    """
+
+    model_config = ConfigDict(extra="forbid", populate_by_name=True)
+
+    steps: int = Field(1, ge=1, description="rollout steps (bounded by the server's max_rollout_steps)")
+    seed: int = Field(0, ge=0, lt=2**62, description="noise seed of sample 0; sample b uses seed + b")
+    batch: int = Field(1, ge=1, description="samples of a built-in scenario (bounded by max_batch)")
+    scenario_seed: Optional[int] = Field(None, ge=0, lt=2**62, description="world scene of sample 0 (+b)")
+    scenario: Optional[str] = Field(None, max_length=64)
+    session_id: Optional[str] = Field(None, min_length=1, max_length=128)
+    seed_states: Optional[list[SeedState]] = Field(None, description="explicit seeding, one per sample")
+    start_step: int = Field(0, ge=0, lt=2**31, description="rollout step index of the first step (noise)")
+    trace: bool = False
+    trace_sample: int = Field(0, ge=0)
+    disk: DiskConfig = Field(default_factory=DiskConfig)
+
+    @classmethod
+    def from_flat(cls, params: dict) -> "RolloutRequest":
+        """From flat key/values (Triton request parameters): DISK settings sit beside the others;
+        ``seed_states`` may be a JSON string."""
+        import json
+
+        params = dict(params)
+        disk_keys = set(DiskConfig.model_fields) | {"lambda"}
+        disk = {k: params.pop(k) for k in list(params) if k in disk_keys}
+        if isinstance(params.get("seed_states"), str):
+            try:
+                params["seed_states"] = json.loads(params["seed_states"])
+            except json.JSONDecodeError as e:
+                raise ValueError(f"seed_states: not valid JSON ({e})") from e
+        return cls.model_validate({**params, "disk": disk})
+
+
+def describe_validation_error(err) -> str:
+    """A pydantic ValidationError as one line naming each field and its limit."""
+    parts = []
+    for e in err.errors():
+        loc = [str(x) for x in e.get("loc", ()) if str(x) != "disk"]
+        msg = e["msg"].removeprefix("Value error, ")
+        field = ".".join(loc)
+        parts.append(f"{field}: {msg} (got {e.get('input')!r})" if field else msg)
+    return "; ".join(parts)

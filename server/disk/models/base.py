@@ -89,3 +89,35 @@ class WorldModel(ABC):
     ) -> torch.Tensor:
         """VisDiT: one evaluation, ``x [b, tokens, C]``, ``pose [b, 3]`` (the first predicted pose,
         normalised) -> velocity."""
+
+
+def cond_spec(model: WorldModel) -> Dict[str, tuple]:
+    """The per-sample shapes of a model's conditioning, learned from one call on a zero context."""
+    t = model.context_frames
+    dev = model.device
+    latents = torch.zeros(1, t, *model.vision_shape, device=dev)
+    poses = torch.zeros(1, t, 3, device=dev)
+    return {k: tuple(v.shape[1:]) for k, v in sorted(model.condition(latents, poses).items())}
+
+
+def pack_cond(cond: Cond) -> torch.Tensor:
+    """The conditioning as one float32 tensor [b, D] (keys in sorted order), for transports that
+    pass a fixed set of tensors."""
+    b = next(iter(cond.values())).shape[0]
+    return torch.cat([cond[k].reshape(b, -1).to(torch.float32) for k in sorted(cond)], dim=1)
+
+
+def unpack_cond(packed: torch.Tensor, spec: Dict[str, tuple]) -> Cond:
+    """Inverse of :func:`pack_cond` given :func:`cond_spec`."""
+    b = packed.shape[0]
+    out: Cond = {}
+    offset = 0
+    for k, shape in spec.items():
+        n = 1
+        for s in shape:
+            n *= s
+        out[k] = packed[:, offset : offset + n].reshape(b, *shape)
+        offset += n
+    if offset != packed.shape[1]:
+        raise ValueError(f"COND: expected {offset} values per sample, got {packed.shape[1]}")
+    return out

@@ -1,0 +1,7 @@
+"""Triton adapter of TrajDiT (one evaluation per request, dynamic batching): see disk.triton.models."""
+
+from disk.triton.models import NetworkModel
+
+
+class TritonPythonModel(NetworkModel):
+    branch = "trajectory"

@@ -1,0 +1,204 @@
+"""Start the real NVIDIA Triton Inference Server bundled in the ``nvidia-pytriton`` wheel, on CPU.
+
+The wheel ships ``tritonserver`` (2.51) with its libraries and the python backend, but the backend
+folder lacks the stub of the running interpreter. :class:`TritonServer` builds a backend folder of its
+own (the backend's two files plus the stub), sets ``LD_LIBRARY_PATH`` (the interpreter's own lib
+folder first, so the stub does not pick the system libpython) and ``PATH`` (the virtualenv's bin first,
+so the stub finds this environment's packages), starts the server on chosen ports, waits until it is
+ready and stops it cleanly.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import sysconfig
+import tempfile
+import time
+import urllib.error
+import urllib.request
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+REPO_ROOT = Path(__file__).resolve().parents[3]
+DEFAULT_MODEL_REPOSITORY = REPO_ROOT / "model_repository"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def pytriton_root() -> Path:
+    try:
+        import pytriton  # noqa: F401
+    except ImportError as e:  # pragma: no cover - depends on the install
+        raise RuntimeError("the Triton server comes from the nvidia-pytriton wheel: pip install -e '.[triton]'") from e
+    return Path(pytriton.__file__).resolve().parent
+
+
+@dataclass
+class TritonServer:
+    """One ``tritonserver`` process over a model repository."""
+
+    model_repository: Path = DEFAULT_MODEL_REPOSITORY
+    http_port: int = 8000
+    grpc_port: int = 8001
+    metrics_port: int = 8002
+    host: str = "127.0.0.1"  # the address the three endpoints listen on (0.0.0.0: every interface)
+    model_config_name: Optional[str] = None  # e.g. "cpu" or "gpu": configs/<name>.pbtxt of each model
+    log_verbose: int = 0
+    log_file: Optional[Path] = None
+    env: dict = field(default_factory=dict)  # extra environment (e.g. DISK_MODEL=analytic)
+    process: Optional[subprocess.Popen] = None
+    _workdir: Optional[Path] = None
+
+    @classmethod
+    def on_free_ports(cls, **kw) -> "TritonServer":
+        return cls(http_port=free_port(), grpc_port=free_port(), metrics_port=free_port(), **kw)
+
+    @property
+    def grpc_url(self) -> str:
+        return f"127.0.0.1:{self.grpc_port}"
+
+    @property
+    def http_url(self) -> str:
+        return f"127.0.0.1:{self.http_port}"
+
+    @property
+    def metrics_url(self) -> str:
+        return f"http://127.0.0.1:{self.metrics_port}/metrics"
+
+    def _backend_dir(self, root: Path) -> Path:
+        src = pytriton_root() / "tritonserver"
+        ver = f"{sys.version_info.major}.{sys.version_info.minor}"
+        stub = src / "python_backend_stubs" / ver / "triton_python_backend_stub"
+        if not stub.exists():
+            raise RuntimeError(f"no python-backend stub for Python {ver} in the pytriton wheel")
+        dst = root / "backends" / "python"
+        dst.mkdir(parents=True)
+        for f in ("libtriton_python.so", "triton_python_backend_utils.py"):
+            shutil.copy2(src / "backends" / "python" / f, dst / f)
+        shutil.copy2(stub, dst / "triton_python_backend_stub")
+        return root / "backends"
+
+    def command(self, backend_dir: Path) -> list[str]:
+        root = pytriton_root()
+        cmd = [
+            str(root / "tritonserver" / "bin" / "tritonserver"),
+            f"--model-repository={self.model_repository}",
+            f"--backend-directory={backend_dir}",
+            f"--http-address={self.host}",
+            f"--grpc-address={self.host}",
+            f"--metrics-address={self.host}",
+            f"--http-port={self.http_port}",
+            f"--grpc-port={self.grpc_port}",
+            f"--metrics-port={self.metrics_port}",
+            "--allow-gpu-metrics=false",
+            "--exit-timeout-secs=5",
+            f"--backend-config=python,shm-region-prefix-name=disk{os.getpid()}_{self.grpc_port}",
+            f"--cache-directory={root / 'tritonserver' / 'caches'}",
+            f"--log-verbose={self.log_verbose}",
+        ]
+        if self.model_config_name:
+            cmd.append(f"--model-config-name={self.model_config_name}")
+        return cmd
+
+    def environment(self) -> dict:
+        env = dict(os.environ)
+        libs = [sysconfig.get_config_var("LIBDIR") or "", str(pytriton_root().parent / "nvidia_pytriton.libs")]
+        if env.get("LD_LIBRARY_PATH"):
+            libs.append(env["LD_LIBRARY_PATH"])
+        env["LD_LIBRARY_PATH"] = ":".join(p for p in libs if p)
+        env["PATH"] = str(Path(sys.executable).parent) + os.pathsep + env.get("PATH", "")
+        # the stub imports the disk package from this checkout (editable installs work too)
+        env["PYTHONPATH"] = str(REPO_ROOT / "server") + os.pathsep + env.get("PYTHONPATH", "")
+        env.update({k: str(v) for k, v in self.env.items()})
+        return env
+
+    def start(self, timeout: float = 120.0) -> "TritonServer":
+        self._workdir = Path(tempfile.mkdtemp(prefix="disk-triton-"))
+        backend_dir = self._backend_dir(self._workdir)
+        log = open(self.log_file, "ab") if self.log_file else subprocess.DEVNULL
+        self.process = subprocess.Popen(
+            self.command(backend_dir), env=self.environment(), stdout=log, stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
+        try:
+            self.wait_ready(timeout)
+        except Exception:
+            self.stop()
+            raise
+        return self
+
+    def ready(self) -> bool:
+        try:
+            with urllib.request.urlopen(f"http://{self.http_url}/v2/health/ready", timeout=2) as r:
+                return r.status == 200
+        except (urllib.error.URLError, OSError):
+            return False
+
+    def wait_ready(self, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.process is not None and self.process.poll() is not None:
+                raise RuntimeError(
+                    f"tritonserver exited with status {self.process.returncode} before it was ready"
+                    + (f" (log: {self.log_file})" if self.log_file else "")
+                )
+            if self.ready():
+                return
+            time.sleep(0.25)
+        raise TimeoutError(f"tritonserver not ready after {timeout:.0f} s")
+
+    def stop(self, timeout: float = 30.0) -> None:
+        p = self.process
+        if p is not None and p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(timeout)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait(10)
+        self.process = None
+        if self._workdir is not None:
+            shutil.rmtree(self._workdir, ignore_errors=True)
+            self._workdir = None
+
+    def __enter__(self) -> "TritonServer":
+        return self.start() if self.process is None else self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def serve_forever(server: TritonServer) -> int:
+    """Run until SIGINT / SIGTERM, then stop the server cleanly."""
+    stop = {"now": False}
+
+    def handle(signum, frame):
+        stop["now"] = True
+
+    signal.signal(signal.SIGINT, handle)
+    signal.signal(signal.SIGTERM, handle)
+    server.start()
+    print(
+        f"Triton ready: HTTP {server.http_url}, gRPC {server.grpc_url}, metrics {server.metrics_url}",
+        flush=True,
+    )
+    try:
+        while not stop["now"]:
+            if server.process is None or server.process.poll() is not None:
+                print("tritonserver exited", file=sys.stderr)
+                return 1
+            time.sleep(0.5)
+    finally:
+        server.stop()
+    print("Triton stopped", flush=True)
+    return 0

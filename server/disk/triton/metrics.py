@@ -1,0 +1,55 @@
+"""DISK metrics on Triton's ``:8002/metrics``, beside the ``nv_*`` series (Prometheus naming)."""
+
+from __future__ import annotations
+
+import triton_python_backend_utils as pb_utils  # only inside the Triton python backend
+
+from ..schemas import BRANCHES
+
+STEP_BUCKETS = [0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0]
+COMPONENTS = ("mst", "trajectory", "vision", "decode", "controller")
+
+
+class RolloutMetrics:
+    def __init__(self) -> None:
+        # the families must outlive their metrics: keep them referenced
+        self._families = []
+
+        def F(name, description, kind):
+            family = pb_utils.MetricFamily(name=name, description=description, kind=kind)
+            self._families.append(family)
+            return family
+
+        F.COUNTER, F.GAUGE, F.HISTOGRAM = (
+            pb_utils.MetricFamily.COUNTER, pb_utils.MetricFamily.GAUGE, pb_utils.MetricFamily.HISTOGRAM
+        )
+        evals = F("disk_network_evaluations_total", "Diffusion steps by branch and decision (computed: a network evaluation; skipped: reused)", F.COUNTER)
+        self.evals = {
+            (b, d): evals.Metric(labels={"branch": b, "decision": d}) for b in BRANCHES for d in ("computed", "skipped")
+        }
+        self.gate = F("disk_gate_triggers_total", "Diffusion steps where the trajectory's safety flag forced vision compute", F.COUNTER).Metric(labels={})
+        self.step_hist = F("disk_rollout_step_duration_seconds", "Duration of one rollout step", F.HISTOGRAM).Metric(labels={}, buckets=STEP_BUCKETS)
+        comp = F("disk_component_duration_seconds", "Duration of one component within a rollout step", F.HISTOGRAM)
+        self.components = {c: comp.Metric(labels={"component": c}, buckets=STEP_BUCKETS) for c in COMPONENTS}
+        self.active_gauge = F("disk_active_rollouts", "Rollout requests in progress", F.GAUGE).Metric(labels={})
+        req = F("disk_rollout_requests_total", "Rollout requests by outcome", F.COUNTER)
+        self.requests = {o: req.Metric(labels={"outcome": o}) for o in ("ok", "invalid", "cancelled", "error")}
+        self.steps = F("disk_rollout_steps_total", "Rollout steps completed", F.COUNTER).Metric(labels={})
+
+    def step(self, result, seconds: float) -> None:
+        k = result.records["trajectory"].decisions.shape[0]
+        for b in BRANCHES:
+            computed = int(result.evaluations(b).sum())
+            self.evals[(b, "computed")].increment(computed)
+            self.evals[(b, "skipped")].increment(k * result.batch - computed)
+        self.gate.increment(int(result.gate_triggers().sum()))
+        self.step_hist.observe(seconds)
+        for c in COMPONENTS:
+            self.components[c].observe(result.timings[f"{c}_s"])
+        self.steps.increment(1)
+
+    def active(self, delta: int) -> None:
+        self.active_gauge.increment(delta)
+
+    def request(self, outcome: str) -> None:
+        self.requests[outcome].increment(1)

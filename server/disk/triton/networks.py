@@ -1,0 +1,70 @@
+"""The rollout engine's networks reached by BLS requests, inside the ``disk_rollout`` model.
+
+:class:`TritonNetworks` implements :class:`disk.orchestration.Networks` with ``async_exec`` calls to
+the ``mst``, ``trajdit`` and ``visdit`` Triton models; tensors travel by DLPack. A skipped step never
+gets here (the sampler issues no call); a partly skipped step sends only its computing samples,
+which Triton's dynamic batcher may merge with other rollouts' requests. Decoding stays in process
+(the frame codec is a reshape for the tiny model).
+"""
+
+from __future__ import annotations
+
+import torch
+import triton_python_backend_utils as pb_utils  # only inside the Triton python backend
+from torch.utils.dlpack import from_dlpack, to_dlpack
+
+from ..models.base import Cond, WorldModel
+from ..orchestration.rollout import Networks
+from . import protocol as P
+
+
+def to_pb(name: str, t: torch.Tensor) -> "pb_utils.Tensor":
+    return pb_utils.Tensor.from_dlpack(name, to_dlpack(t.contiguous()))
+
+
+def from_pb(t: "pb_utils.Tensor") -> torch.Tensor:
+    return from_dlpack(t.to_dlpack())
+
+
+class BackendError(RuntimeError):
+    pass
+
+
+async def infer(model: str, inputs: list, outputs: list[str]) -> list[torch.Tensor]:
+    request = pb_utils.InferenceRequest(model_name=model, inputs=inputs, requested_output_names=outputs)
+    response = await request.async_exec()
+    if response.has_error():
+        raise BackendError(f"{model}: {response.error().message()}")
+    return [from_pb(pb_utils.get_output_tensor_by_name(response, name)) for name in outputs]
+
+
+class TritonNetworks(Networks):
+    """Networks of a rollout reached by BLS; ``model`` supplies the codec and the shapes only."""
+
+    def __init__(self, model: WorldModel) -> None:
+        self.model = model
+
+    async def condition(self, latents: torch.Tensor, poses: torch.Tensor) -> Cond:
+        (cond,) = await infer(
+            P.MST_MODEL, [to_pb(P.LATENTS, latents.float()), to_pb(P.POSES, poses.float())], [P.COND]
+        )
+        return {"packed": cond}
+
+    async def trajectory(self, x: torch.Tensor, t: torch.Tensor, cond: Cond) -> torch.Tensor:
+        (v,) = await infer(
+            P.TRAJDIT_MODEL,
+            [to_pb(P.X, x), to_pb(P.TIME, t.reshape(-1, 1)), to_pb(P.COND, cond["packed"])],
+            [P.VELOCITY],
+        )
+        return v
+
+    async def vision(self, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor) -> torch.Tensor:
+        (v,) = await infer(
+            P.VISDIT_MODEL,
+            [to_pb(P.X, x), to_pb(P.TIME, t.reshape(-1, 1)), to_pb(P.COND, cond["packed"]), to_pb(P.POSE, pose)],
+            [P.VELOCITY],
+        )
+        return v
+
+    async def decode(self, latents: torch.Tensor) -> torch.Tensor:
+        return self.model.codec.decode(latents)

@@ -1,0 +1,220 @@
+"""Against a real Triton Inference Server (started and stopped here, on free loopback ports)."""
+
+import re
+import time
+import urllib.request
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("pytriton", reason="the Triton server comes from the nvidia-pytriton wheel (.[triton])")
+pytest.importorskip("tritonclient.grpc")
+
+from disk.models import load_world_model  # noqa: E402
+from disk.orchestration import RolloutEngine, replay_trace  # noqa: E402
+from disk.schemas import DiskConfig  # noqa: E402
+from disk.triton.launcher import TritonServer  # noqa: E402
+from disk.world import Scene  # noqa: E402
+from disk_client.triton import RolloutError, assemble_trace, stream_rollout  # noqa: E402
+
+
+def start(model, tmp_path_factory):
+    log = tmp_path_factory.mktemp("triton") / f"{model}.log"
+    return TritonServer.on_free_ports(log_file=log, env={"DISK_MODEL": model}).start(timeout=180)
+
+
+@pytest.fixture(scope="module")
+def analytic_server(tmp_path_factory):
+    server = start("analytic", tmp_path_factory)
+    yield server
+    server.stop()
+
+
+@pytest.fixture(scope="module")
+def tiny_server(tmp_path_factory):
+    server = start("tiny", tmp_path_factory)
+    yield server
+    server.stop()
+
+
+def embedded(model_name, seed, batch, steps, config):
+    model = load_world_model(model_name).model
+    t = model.context_frames
+    ctx = [Scene(seed + b, image_size=model.codec.image_size).context(index=t - 1, frames=t) for b in range(batch)]
+    frames = torch.stack([torch.from_numpy(f) for f, _ in ctx])
+    poses = torch.stack([torch.from_numpy(p) for _, p in ctx])
+    engine = RolloutEngine(model)
+    state = engine.start(frames, poses, [seed + b for b in range(batch)])
+    return engine.run(state, config, steps)
+
+
+def assert_same(remote, local, atol):
+    assert len(remote) == len(local)
+    for r, e in zip(remote, local):
+        assert r.step == e.step
+        for b in ("trajectory", "vision"):
+            want = ["".join("C" if m else "S" for m in col) for col in e.records[b].decisions.T.tolist()]
+            assert r.info["decisions"][b] == want
+        assert np.abs(r.trajectory - e.trajectory.numpy()).max() <= atol
+        diff = np.abs(r.frames.astype(int) - e.frames.numpy().astype(int))
+        assert diff.max() <= (0 if atol == 0 else 1)
+
+
+def metrics(server) -> str:
+    with urllib.request.urlopen(server.metrics_url, timeout=10) as r:
+        return r.read().decode()
+
+
+def metric(text: str, name: str, **labels) -> float:
+    total = 0.0
+    for line in text.splitlines():
+        if not line.startswith(name + "{") and not line.startswith(name + " "):
+            continue
+        if all(f'{k}="{v}"' in line for k, v in labels.items()):
+            total += float(line.rsplit(" ", 1)[1])
+    return total
+
+
+def test_stream_equals_the_embedded_engine_and_its_trace_replays(analytic_server):
+    steps = list(stream_rollout(analytic_server.grpc_url, {"steps": 3, "seed": 5, "batch": 2, "trace": True, "trace_sample": 1}))
+    local = embedded("analytic", 5, 2, 3, DiskConfig())
+    assert_same(steps, local, atol=1e-5)
+    assert steps[0].frames.shape == (2, 64, 128, 3) and steps[0].frames.dtype == np.uint8
+    trace = assemble_trace(steps)
+    assert trace["config"]["policy"] == "disk"
+    report = replay_trace(trace)
+    assert report.ok, report.mismatches[:3]
+    assert report.decisions == 3 * 2 * 100
+
+
+@pytest.mark.parametrize("settings", [{"policy": "none", "diffusion_steps": 20}, {"reuse": "linear", "theta": 0.05},
+                                      {"policy": "uniform", "uniform_steps": 10, "gate": "none"}])
+def test_settings_reach_the_orchestrator(analytic_server, settings):
+    steps = list(stream_rollout(analytic_server.grpc_url, {"steps": 2, "seed": 1, **settings}))
+    local = embedded("analytic", 1, 1, 2, DiskConfig(**settings))
+    assert_same(steps, local, atol=1e-5)
+
+
+def test_tiny_model_through_triton_equals_embedded(tiny_server):
+    cfg = {"diffusion_steps": 30}
+    steps = list(stream_rollout(tiny_server.grpc_url, {"steps": 2, "seed": 2, **cfg}))
+    local = embedded("tiny", 2, 1, 2, DiskConfig(**cfg))
+    assert_same(steps, local, atol=1e-5)
+
+
+def test_client_context_instead_of_a_scenario(analytic_server):
+    scene = Scene(9)
+    frames, poses = scene.context(index=9, frames=10)
+    steps = list(stream_rollout(analytic_server.grpc_url, {"steps": 1, "seed": 9}, frames=frames[None], poses=poses[None]))
+    local = embedded("analytic", 9, 1, 1, DiskConfig())
+    assert_same(steps, local, atol=1e-5)
+
+
+def test_a_sessions_second_request_is_seeded_from_the_first(analytic_server):
+    url = analytic_server.grpc_url
+    first = list(stream_rollout(url, {"steps": 2, "seed": 3, "session_id": "s-1"}))
+    beta = first[-1].info["beta"][0]
+    second = list(stream_rollout(url, {"steps": 1, "seed": 3, "session_id": "s-1"}))
+    assert second[0].info["warmup"][0] == max(3, int(np.floor(0.5 * beta * 100)))
+    assert second[0].info["theta"][0] == 0.01 * (1 + beta)
+    assert beta > 0.03  # so the seeding is visible
+    # explicit summaries win over the server's session state
+    zero = {"compute": 100, "skip": 0, "compute_ratio": 1.0, "safety_ratio": 0.0}
+    third = list(stream_rollout(url, {"steps": 1, "seed": 3, "session_id": "s-1",
+                                      "seed_states": [{"trajectory": zero, "vision": zero}]}))
+    assert third[0].info["warmup"][0] == 3 and third[0].info["theta"][0] == 0.01
+    # a fresh session starts from the base values
+    fresh = list(stream_rollout(url, {"steps": 1, "seed": 3, "session_id": "s-2"}))
+    assert fresh[0].info["warmup"][0] == 3
+
+
+@pytest.mark.parametrize(
+    "settings, needle",
+    [
+        ({"theta": -1.0}, "theta"),
+        ({"policy": "fast"}, "policy"),
+        ({"reuse": "cubic"}, "reuse"),
+        ({"diffusion_steps": 0}, "diffusion_steps"),
+        ({"diffusion_steps": 5000}, "diffusion_steps"),
+        ({"max_skips": -1}, "max_skips"),
+        ({"eps": "nan"}, "eps"),
+        ({"gamma": -1.0}, "gamma"),
+        ({"lambda": -1.0}, "lambda"),
+        ({"gate": "both"}, "gate"),
+        ({"steps": 0}, "steps"),
+        ({"steps": 100000}, "steps: must be <= 200"),
+        ({"batch": 0}, "batch"),
+        ({"batch": 1000}, "batch: must be <= 16"),
+        ({"seed": -1}, "seed"),
+        ({"scenario": "moon"}, "scenario"),
+        ({"warp": 3}, "warp"),
+        ({"seed_states": "{not json"}, "seed_states"),
+        ({"seed_states": "[]"}, "seed_states: expected 1"),
+        ({"trace_sample": 3}, "trace_sample"),
+        ({"uniform_steps": 101, "policy": "uniform"}, "uniform_steps"),
+    ],
+)
+def test_bad_settings_get_invalid_arg_naming_the_field(analytic_server, settings, needle):
+    with pytest.raises(RolloutError, match=re.escape(needle)):
+        list(stream_rollout(analytic_server.grpc_url, {"steps": 1, **settings}, timeout=60))
+
+
+def test_bad_context_tensors_and_the_server_keeps_serving(analytic_server):
+    url = analytic_server.grpc_url
+    frames, poses = Scene(0).context(index=9, frames=10)
+    bad_poses = poses.copy()
+    bad_poses[2, 1] = np.nan
+    cases = [
+        (frames[None, :5], poses[None, :5], "frames: expected shape"),
+        (frames[None], bad_poses[None], "poses: must be finite"),
+        (frames[None, :, :32], poses[None], "frames: expected shape"),
+        (frames[None], poses[None].repeat(2, 0), "poses: expected shape"),
+    ]
+    for f, p, needle in cases:
+        with pytest.raises(RolloutError, match=re.escape(needle)):
+            list(stream_rollout(url, {"steps": 1}, frames=f, poses=p, timeout=60))
+    ok = list(stream_rollout(url, {"steps": 1, "seed": 0}))
+    assert len(ok) == 1
+
+
+def test_metrics_move_and_skipped_steps_issue_no_network_request(analytic_server):
+    before = metrics(analytic_server)
+    steps = list(stream_rollout(analytic_server.grpc_url, {"steps": 2, "seed": 11, "batch": 2}))
+    after = metrics(analytic_server)
+    computed = {b: sum(sum(s.info["evaluations"][b]) for s in steps) for b in ("trajectory", "vision")}
+    calls = {b: sum(s.info["network_calls"][b] for s in steps) for b in ("trajectory", "vision")}
+    for b in ("trajectory", "vision"):
+        got = metric(after, "disk_network_evaluations_total", branch=b, decision="computed") - metric(
+            before, "disk_network_evaluations_total", branch=b, decision="computed")
+        assert got == computed[b]
+        skipped = metric(after, "disk_network_evaluations_total", branch=b, decision="skipped") - metric(
+            before, "disk_network_evaluations_total", branch=b, decision="skipped")
+        assert skipped == 2 * 2 * 100 - computed[b]
+    # Triton's own counters: one request per call the orchestrator made, fewer than K per step
+    for model, b in (("trajdit", "trajectory"), ("visdit", "vision")):
+        n = metric(after, "nv_inference_request_success", model=model) - metric(before, "nv_inference_request_success", model=model)
+        assert n == calls[b] < 2 * 100
+    assert metric(after, "disk_rollout_steps_total") - metric(before, "disk_rollout_steps_total") == 2
+    assert metric(after, "disk_rollout_step_duration_seconds_count") - metric(before, "disk_rollout_step_duration_seconds_count") == 2
+    assert metric(after, "disk_component_duration_seconds_count", component="vision") >= 2
+    assert metric(after, "disk_active_rollouts") == 0
+    assert metric(after, "disk_gate_triggers_total") >= metric(before, "disk_gate_triggers_total")
+
+
+def test_cancelling_a_stream_stops_the_orchestrator(tiny_server):
+    before = metrics(tiny_server)
+    got = list(stream_rollout(tiny_server.grpc_url, {"steps": 40, "seed": 0}, cancel_after=1))
+    assert len(got) == 1
+    deadline = time.time() + 30
+    while time.time() < deadline:
+        now = metrics(tiny_server)
+        if metric(now, "disk_rollout_requests_total", outcome="cancelled") > metric(before, "disk_rollout_requests_total", outcome="cancelled"):
+            break
+        time.sleep(0.2)
+    done = metric(now, "disk_rollout_steps_total") - metric(before, "disk_rollout_steps_total")
+    assert metric(now, "disk_rollout_requests_total", outcome="cancelled") == metric(before, "disk_rollout_requests_total", outcome="cancelled") + 1
+    assert done <= 2, done  # stopped within a step of the cancellation, not after 40
+    assert metric(now, "disk_active_rollouts") == 0
+    # and the server keeps serving
+    assert len(list(stream_rollout(tiny_server.grpc_url, {"steps": 1, "seed": 0, "diffusion_steps": 5}))) == 1
