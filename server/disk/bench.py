@@ -168,9 +168,10 @@ def render(core: dict[str, dict], analytic: dict, meta: dict) -> str:
     return "\n".join(lines)
 
 
-def write_section(path: Path, text: str) -> None:
+def write_section(path: Path, text: str, section: str = SECTION) -> None:
+    """Replace (or append) the marked section ``section`` of the benchmarks file."""
     old = path.read_text() if path.exists() else "# Benchmarks\n\nEach section is written by the command named in it.\n\n"
-    pattern = re.compile(rf"<!-- bench:{SECTION}:start -->.*?<!-- bench:{SECTION}:end -->\n?", re.S)
+    pattern = re.compile(rf"<!-- bench:{section}:start -->.*?<!-- bench:{section}:end -->\n?", re.S)
     new = pattern.sub(lambda _: text, old) if pattern.search(old) else old.rstrip("\n") + "\n\n" + text
     path.write_text(new)
 
@@ -181,9 +182,23 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", type=int, default=3, help="world/noise seeds 0..N-1")
     p.add_argument("--steps", type=int, default=4, help="rollout steps per seed and policy")
     p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--skip-triton", action="store_true", help="only the embedded-engine section")
+    p.add_argument("--only-triton", action="store_true", help="only the Triton section")
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    if not args.only_triton:
+        bench_core(args)
+    if not args.skip_triton:
+        from .triton import bench as triton_bench
+
+        text = triton_bench.render(triton_bench.run())
+        write_section(Path(args.out), text, triton_bench.SECTION)
+        print(text)
+    return 0
+
+
+def bench_core(args) -> None:
     loaded = load_world_model("tiny")
     seeds = list(range(args.seeds))
     configs = {"none": DiskConfig(policy="none"), "disk": DiskConfig(), "disk, reuse linear": DiskConfig(reuse="linear")}
@@ -204,7 +219,6 @@ def main(argv=None) -> int:
     text = render(core, analytic, meta)
     write_section(Path(args.out), text)
     print(text)
-    return 0
 
 
 if __name__ == "__main__":
