@@ -167,9 +167,9 @@ def render(res: dict, k: int = 100) -> str:
         "Where the time goes: on the Triton path every computed diffusion step is one BLS request "
         "(request set-up, a shared-memory copy of the inputs and of the packed MST conditioning, the "
         "dynamic batcher, the stub's DLPack hand-over, the response), which is the per-evaluation overhead "
-        "above; the networks themselves cost what they cost embedded. Each TrajDiT and VisDiT request also carries
-the packed MST conditioning of its samples (67 KB per sample for the tiny model), which a cache of it
-inside the network processes would save. With 4 concurrent rollouts the "
+        "above; the networks themselves cost what they cost embedded. Each TrajDiT and VisDiT request also carries "
+        "the packed MST conditioning of its samples (67 KB per sample for the tiny model), which a cache of it "
+        "inside the network processes would save. With 4 concurrent rollouts the "
         "dynamic batcher merges their requests, and the four model processes share the 2 cores. "
         "(With torch's default 2 threads per process, OpenMP threads spinning on the oversubscribed "
         "cores made 4 concurrent rollouts about 10x slower than 1; hence one thread per model process.)",
