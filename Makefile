@@ -8,12 +8,14 @@ STAMP := $(VENV)/.installed-$(shell cksum pyproject.toml | cut -d' ' -f1)
 OUT ?= out
 DEMO_STEPS ?= 20
 
-.PHONY: help venv demo test bench serve-triton clean
+.PHONY: help venv demo test bench eval train serve-triton clean
 
 help:
 	@echo "make demo   - a closed-loop DISK rollout on the embedded default model, into $(OUT)/demo"
 	@echo "make test   - the test suite"
 	@echo "make bench  - benchmarks into BENCHMARKS.md"
+	@echo "make eval   - the evaluation on held-out scenes into BENCHMARKS.md (SCENES=4)"
+	@echo "make train  - train the tiny model on the synthetic world (MINUTES=45)"
 	@echo "make serve-triton - the Triton server on model_repository/ (CPU; MODEL=analytic for the analytic backend)"
 
 venv: $(STAMP)
@@ -34,6 +36,12 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m disk.bench --out BENCHMARKS.md
+
+eval: $(STAMP)
+	$(DISK) eval --scenes $(or $(SCENES),4) --json $(OUT)/eval.json --out BENCHMARKS.md
+
+train: $(STAMP)
+	$(DISK) train --minutes $(or $(MINUTES),45) --out server/disk/weights/tiny.safetensors
 
 serve-triton: $(STAMP)
 	$(DISK) triton $(if $(MODEL),--model $(MODEL)) $(if $(CONFIG),--model-config-name $(CONFIG))

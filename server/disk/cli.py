@@ -89,7 +89,10 @@ def add_disk_arguments(p: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     settings = get_settings()
-    parser = argparse.ArgumentParser(prog="disk", description="DISK-Serve: dynamic inference skipping for driving world models")
+    parser = argparse.ArgumentParser(
+        prog="disk", description="DISK-Serve: dynamic inference skipping for driving world models",
+        epilog="also: disk train ... (train the tiny model on the world), disk eval ... (the evaluation); see --help of each",
+    )
     sub = parser.add_subparsers(dest="command", required=True)
 
     r = sub.add_parser("rollout", help="a closed-loop rollout on the embedded engine")
@@ -352,7 +355,16 @@ def cmd_triton(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int
     return serve_forever(server)
 
 
+# subcommands with their own argument parsers
+DELEGATED = {"eval": "disk.evaluation.runner", "train": "disk.training.train"}
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in DELEGATED:
+        import importlib
+
+        return importlib.import_module(DELEGATED[argv[0]]).main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     return args.handler(args.subparser, args)

@@ -1,0 +1,1 @@
+"""Evaluation of DISK against full compute on the synthetic world (`disk eval`)."""
