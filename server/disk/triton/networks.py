@@ -30,12 +30,14 @@ class BackendError(RuntimeError):
     pass
 
 
-async def infer(model: str, inputs: list, outputs: list[str]) -> list[torch.Tensor]:
+async def infer(model: str, inputs: list, outputs: list[str], device: torch.device) -> list[torch.Tensor]:
+    """One BLS request; the outputs come back on ``device`` (the orchestrator's), wherever the
+    network model ran (a GPU instance answers with GPU tensors)."""
     request = pb_utils.InferenceRequest(model_name=model, inputs=inputs, requested_output_names=outputs)
     response = await request.async_exec()
     if response.has_error():
         raise BackendError(f"{model}: {response.error().message()}")
-    return [from_pb(pb_utils.get_output_tensor_by_name(response, name)) for name in outputs]
+    return [from_pb(pb_utils.get_output_tensor_by_name(response, name)).to(device) for name in outputs]
 
 
 class TritonNetworks(Networks):
@@ -46,7 +48,7 @@ class TritonNetworks(Networks):
 
     async def condition(self, latents: torch.Tensor, poses: torch.Tensor) -> Cond:
         (cond,) = await infer(
-            P.MST_MODEL, [to_pb(P.LATENTS, latents.float()), to_pb(P.POSES, poses.float())], [P.COND]
+            P.MST_MODEL, [to_pb(P.LATENTS, latents.float()), to_pb(P.POSES, poses.float())], [P.COND], self.model.device
         )
         return {"packed": cond}
 
@@ -55,6 +57,7 @@ class TritonNetworks(Networks):
             P.TRAJDIT_MODEL,
             [to_pb(P.X, x), to_pb(P.TIME, t.reshape(-1, 1)), to_pb(P.COND, cond["packed"])],
             [P.VELOCITY],
+            self.model.device,
         )
         return v
 
@@ -63,6 +66,7 @@ class TritonNetworks(Networks):
             P.VISDIT_MODEL,
             [to_pb(P.X, x), to_pb(P.TIME, t.reshape(-1, 1)), to_pb(P.COND, cond["packed"]), to_pb(P.POSE, pose)],
             [P.VELOCITY],
+            self.model.device,
         )
         return v
 
