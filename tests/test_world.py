@@ -13,12 +13,16 @@ from disk.world import (
     inverse,
     relative,
     render_scene,
+    PALETTES,
+    SPLITS,
+    split_of,
+    split_seeds,
 )
 
 
 @pytest.fixture(scope="module")
 def straight():
-    return Scene.from_scenario("straight", 3)
+    return Scene.from_scenario("straight", 3, lane_change_prob=0.0, vehicles=(0, 0))
 
 
 # -- geometry -------------------------------------------------------------------------------------
@@ -131,11 +135,11 @@ def test_braking_slows_to_a_stop():
 
 
 def test_curves_turn_the_right_way():
-    left = Scene.from_scenario("left_curve", 4).delta_poses(15, 30)
-    right = Scene.from_scenario("right_curve", 4).delta_poses(15, 30)
+    left = Scene.from_scenario("left_curve", 4, lane_change_prob=0.0).delta_poses(15, 30)
+    right = Scene.from_scenario("right_curve", 4, lane_change_prob=0.0).delta_poses(15, 30)
     assert np.all(left[:, 2] > 0.05) and np.all(left[:, 0] > 0)
     assert np.all(right[:, 2] < -0.05)
-    s = Scene.from_scenario("s_curve", 4).delta_poses(0, 120)[:, 2]
+    s = Scene.from_scenario("s_curve", 4, lane_change_prob=0.0).delta_poses(0, 120)[:, 2]
     assert s.max() > 0.2 and s.min() < -0.2
     assert np.argmax(s) < np.argmin(s)  # left first, then right
 
@@ -216,6 +220,72 @@ def test_closed_loop_helpers():
     assert abs(lateral) < 1e-3 and abs(heading_err) < 1e-3
     _, lateral2, err2 = scene.road_coordinates(pose + np.array([0.0, 0.0, 5.0]))
     assert abs(err2 - 5.0) < 1e-3
-    view = scene.render_pose(pose)
+    view = scene.render_pose(pose, index=30)
     assert view.shape == (64, 128, 3)
     assert np.abs(view.astype(int) - scene.render(30)).max() <= 2
+
+
+# -- traffic, lane changes, lighting, splits ------------------------------------------------------
+def test_vehicles_are_rendered_where_projected():
+    scene = Scene.from_scenario("traffic", 1)
+    assert len(scene.traffic) >= 1
+    found = 0
+    for i in (0, 40, 80):
+        veh = scene.vehicles(i)
+        assert veh.shape == (len(scene.traffic), 5)
+        world = scene.vehicle_states(i)
+        assert world.shape == (len(scene.traffic), 6)
+        full, empty = scene.render(i).astype(int), scene.render(i, traffic=False).astype(int)
+        for x, y, _, length, _ in veh:
+            if not 8.0 < x < 60.0:
+                continue
+            # the middle of the rear face, half way up
+            uv, depth = scene.camera.project(np.array([x - 0.5 * length, y, 0.7]))
+            u, v = int(round(uv[0])), int(round(uv[1]))
+            if 0 <= u < 128 and 0 <= v < 64 and depth > 0:
+                assert np.abs(full[v, u] - empty[v, u]).sum() > 15, (i, x, y)
+                found += 1
+    assert found >= 1
+
+
+def test_ground_truth_never_hits_vehicles():
+    from disk.world import boxes_overlap
+
+    for seed in range(6):
+        scene = Scene.from_scenario("traffic", seed, num_frames=200)
+        for i in range(0, 200, 5):
+            ego = np.array([[0.0, 0.0, 0.0, 4.5, 1.9]])
+            assert not np.any(boxes_overlap(ego, scene.vehicles(i)))
+
+
+def test_lane_change_follows_the_poses():
+    scene = Scene.from_scenario("lane_change", 2, layout="straight", vehicles=(0, 0))
+    lc = scene.lane_changes[0]
+    i0, i1 = int(lc.start * scene.fps) - 1, int((lc.start + lc.duration) * scene.fps) + 2
+    change = scene.lateral_offset(i1) - scene.lateral_offset(i0)
+    assert abs(abs(change) - scene.road.lane_width) < 0.05
+    fut = scene.future_poses(i0, i1 - i0)
+    np.testing.assert_allclose(integrate_deltas(scene.delta_poses(i0 + 1, i1 - i0)), fut, atol=1e-3)
+    assert abs(abs(fut[-1, 1]) - scene.road.lane_width) < 0.05  # straight road: y is the offset
+    d = scene.delta_poses(i0 + 1, i1 - i0)
+    # the yaw follows the path: each step moves along the previous heading's direction
+    assert np.all(np.abs(d[:, 1]) < 0.05) and np.abs(d[:, 2]).max() > 0.5
+
+
+def test_palettes_differ_across_seeds():
+    names = {Scene(seed).palette.name for seed in range(30)}
+    assert len(names) >= 3 and names <= set(PALETTES)
+    skies = {tuple(np.round(Scene(seed).palette.sky_zenith, 3)) for seed in range(6)}
+    assert len(skies) > 1
+    assert Scene(5, config=Scene(0).config.with_overrides(lighting="dusk")).palette.name == "dusk"
+
+
+def test_splits():
+    assert SPLITS == {"train": (0, 1_000_000), "val": (1_000_000, 2_000_000)}
+    assert split_seeds("train", 3) == [0, 1, 2]
+    assert split_seeds("val", 2, offset=5) == [1_000_005, 1_000_006]
+    assert split_of(7) == "train" and split_of(1_500_000) == "val"
+    with pytest.raises(ValueError):
+        split_of(2_000_000)
+    with pytest.raises(ValueError):
+        split_seeds("val", 10, offset=999_995)

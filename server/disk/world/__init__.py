@@ -3,6 +3,8 @@ it and a pinhole front-camera renderer (:mod:`disk.world.scenes`), and SE(2) pos
 Epona's convention (:mod:`disk.world.geometry`)."""
 
 from .geometry import (
+    box_corners,
+    boxes_overlap,
     compose,
     deltas_from_relative,
     integrate_deltas,
@@ -12,7 +14,18 @@ from .geometry import (
     wrap_degrees,
 )
 from .scenes import (
+    EGO_LENGTH,
+    EGO_WIDTH,
+    LIGHTING_WEIGHTS,
+    PALETTES,
     SCENARIOS,
+    SPLITS,
+    LaneChange,
+    Traffic,
+    Vehicle,
+    make_palette,
+    split_of,
+    split_seeds,
     Camera,
     CurvatureProfile,
     CurveSegment,
@@ -33,6 +46,19 @@ from .scenes import (
 )
 
 __all__ = [
+    "box_corners",
+    "boxes_overlap",
+    "EGO_LENGTH",
+    "EGO_WIDTH",
+    "LIGHTING_WEIGHTS",
+    "PALETTES",
+    "SPLITS",
+    "LaneChange",
+    "Traffic",
+    "Vehicle",
+    "make_palette",
+    "split_of",
+    "split_seeds",
     "compose",
     "deltas_from_relative",
     "integrate_deltas",

@@ -26,6 +26,8 @@ __all__ = [
     "transform_points",
     "integrate_deltas",
     "deltas_from_relative",
+    "box_corners",
+    "boxes_overlap",
 ]
 
 
@@ -159,3 +161,35 @@ def deltas_from_relative(poses: Any) -> Any:
         return back(p.copy())
     prev = np.concatenate((np.zeros_like(p[..., :1, :]), p[..., :-1, :]), axis=-2)
     return back(_relative64(prev, p))
+
+
+# -- oriented boxes -------------------------------------------------------------------------------
+def box_corners(boxes: Any) -> np.ndarray:
+    """Oriented boxes ``[..., 5]`` (x, y, yaw [deg], length, width; centred on (x, y)) -> their
+    corners ``[..., 4, 2]`` (front-left, front-right, rear-right, rear-left)."""
+    b = np.asarray(boxes, dtype=np.float64)
+    th = np.deg2rad(b[..., 2])
+    c, s = np.cos(th)[..., None], np.sin(th)[..., None]
+    hl, hw = 0.5 * b[..., 3:4], 0.5 * b[..., 4:5]
+    lx = np.array([1.0, 1.0, -1.0, -1.0]) * hl
+    ly = np.array([1.0, -1.0, -1.0, 1.0]) * hw
+    x = b[..., 0:1] + c * lx - s * ly
+    y = b[..., 1:2] + s * lx + c * ly
+    return np.stack((x, y), axis=-1)
+
+
+def boxes_overlap(a: Any, b: Any) -> np.ndarray:
+    """Whether oriented boxes ``a [..., 5]`` and ``b [..., 5]`` (broadcast) overlap: the
+    separating-axis test on the four edge normals (touching counts as no overlap)."""
+    ca, cb = box_corners(a), box_corners(b)
+    ca, cb = np.broadcast_arrays(ca, cb)
+    out = np.ones(ca.shape[:-2], dtype=bool)
+    for corners in (ca, cb):
+        for e in (0, 1):
+            edge = corners[..., e + 1, :] - corners[..., e, :]
+            axis = np.stack((-edge[..., 1], edge[..., 0]), axis=-1)[..., None, :]  # [..., 1, 2]
+            pa = (ca * axis).sum(-1)
+            pb = (cb * axis).sum(-1)
+            sep = (pa.max(-1) <= pb.min(-1)) | (pb.max(-1) <= pa.min(-1))
+            out &= ~sep
+    return out

@@ -52,6 +52,17 @@ __all__ = [
     "RenderedScene",
     "render_scene",
     "scenario_config",
+    "LaneChange",
+    "Vehicle",
+    "Traffic",
+    "PALETTES",
+    "LIGHTING_WEIGHTS",
+    "make_palette",
+    "SPLITS",
+    "split_seeds",
+    "split_of",
+    "EGO_LENGTH",
+    "EGO_WIDTH",
 ]
 
 Color = Tuple[float, float, float]
@@ -315,18 +326,48 @@ class SpeedProfile:
         return tr.duration * (u**3 - 0.5 * u**4) + np.maximum(t - tr.start - tr.duration, 0.0)
 
 
+@dataclass(frozen=True)
+class LaneChange:
+    """A lane change to lane ``target_lane`` starting at ``start`` [s] and lasting ``duration``
+    [s]: the lateral offset follows a quintic smoothstep (zero lateral velocity and acceleration at
+    both ends; peak lateral acceleration ``5.77 * lane_width / duration**2``)."""
+
+    start: float
+    duration: float
+    target_lane: int
+
+
+def _smootherstep(u: np.ndarray) -> np.ndarray:
+    u = np.clip(u, 0.0, 1.0)
+    return u * u * u * (u * (6.0 * u - 15.0) + 10.0)
+
+
+def _smootherstep_d(u: np.ndarray) -> np.ndarray:
+    inside = (u > 0.0) & (u < 1.0)
+    return np.where(inside, 30.0 * u * u * (1.0 - u) ** 2, 0.0)
+
+
 class Trajectory:
-    """The ego on the centre of lane ``lane`` of ``road``, driven by ``speed``, sampled at ``fps``.
+    """The ego on lane ``lane`` of ``road``, driven by ``speed``, sampled at ``fps``, optionally
+    changing lanes (``lane_changes``, non-overlapping :class:`LaneChange`).
 
     Time step ``i`` is at ``t = i / fps``; poses are tabulated for steps ``-1 .. num_frames - 1``
     (step ``-1`` gives the delta pose of frame 0). The ego starts at ``s = 0``.
-    Travelled distance is measured along the lane centre (not the reference line), so the speed is
-    the ego's own speed on curves too. (Lane changes: a later extension of ``offset``.)"""
+    Travelled distance is measured along the ego's lateral offset line (not the reference line), so
+    the speed is the ego's own speed on curves too. ``offset`` is the starting lane's offset,
+    ``offsets`` the lateral offset of every tabulated step; the yaw is the heading of the actual
+    path (road heading plus ``atan2(d offset / dt, speed)``)."""
 
     first_index = -1
 
     def __init__(
-        self, road: Road, speed: SpeedProfile, lane: int = 0, fps: float = 5.0, num_frames: int = 600
+        self,
+        road: Road,
+        speed: SpeedProfile,
+        lane: int = 0,
+        fps: float = 5.0,
+        num_frames: int = 600,
+        lane_changes: Sequence[LaneChange] = (),
     ) -> None:
         if fps <= 0:
             raise ValueError("fps must be positive")
@@ -334,6 +375,13 @@ class Trajectory:
         self.speed_profile = speed
         self.lane = lane
         self.offset = road.lane_center(lane)
+        self.lane_changes = tuple(sorted(lane_changes, key=lambda lc: lc.start))
+        end = -math.inf
+        for lc in self.lane_changes:
+            road.lane_center(lc.target_lane)
+            if lc.start < end - 1e-9 or lc.duration <= 0:
+                raise ValueError("lane changes must not overlap and need a positive duration")
+            end = lc.start + lc.duration
         self.fps = float(fps)
         self.num_frames = int(num_frames)
         steps = np.arange(self.first_index, self.num_frames, dtype=np.float64)
@@ -347,7 +395,51 @@ class Trajectory:
             raise ValueError("the road is too short for this trajectory")
         self.s = np.interp(dist, lane_len, road.s)
         self.speeds = speed.speed(self.times)
-        self.world_poses = road.poses(self.s, self.offset)  # [num_frames + 1, 3] float64
+        if not self.lane_changes:
+            self.offsets = np.full(self.times.shape, self.offset)
+            self.world_poses = road.poses(self.s, self.offset)  # [num_frames + 1, 3] float64
+            return
+        off, doff = self.lateral(self.times)
+        self.offsets = off
+        # along a varying offset line, d/dt [s - offset * H(s)] = v - offset' * H(s) with H the
+        # road heading ((1 - kappa offset) ds/dt = v): solve s - offset H(s) = dist - C(t), with
+        # C = integral of offset' H dt (trapezoid on a 4x finer time grid), by Newton steps
+        fine = 4
+        tf = np.linspace(self.times[0], self.times[-1], (len(self.times) - 1) * fine + 1)
+        off_f, doff_f = self.lateral(tf)
+        dist_f = speed.distance(tf)
+        s = np.interp(tf, self.times, self.s)
+        for _ in range(3):
+            f = doff_f * road.centerline(s)[..., 2]
+            corr = np.concatenate(([0.0], np.cumsum(0.5 * (f[1:] + f[:-1]) * np.diff(tf))))
+            corr -= np.interp(0.0, tf, corr)
+            for _ in range(3):
+                c = road.centerline(s)
+                k = np.interp(s, road.s, road.kappa)
+                s = s + (dist_f - corr - (s - off_f * c[..., 2])) / (1.0 - k * off_f)
+        s = s[::fine]
+        self.s = s
+        poses = road.poses(s, off)
+        poses[:, 2] += np.rad2deg(np.arctan2(doff, np.maximum(self.speeds, 0.5)))
+        self.world_poses = poses
+
+    def lateral(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The lateral offset [m] and its time derivative [m/s] at times ``t``."""
+        t = np.asarray(t, dtype=np.float64)
+        off = np.full(t.shape, self.offset)
+        doff = np.zeros(t.shape)
+        cur = self.offset
+        for lc in self.lane_changes:
+            target = self.road.lane_center(lc.target_lane)
+            u = (t - lc.start) / lc.duration
+            off = off + (target - cur) * _smootherstep(u)
+            doff = doff + (target - cur) * _smootherstep_d(u) / lc.duration
+            cur = target
+        return off, doff
+
+    def offset_at(self, index: np.ndarray | int) -> np.ndarray:
+        """The ego's lateral offset from the reference line at time step(s) ``index``."""
+        return self.offsets[self._row(index)]
 
     def _row(self, index: np.ndarray | int) -> np.ndarray:
         idx = np.asarray(index) - self.first_index
@@ -366,6 +458,162 @@ class Trajectory:
 
     def speed(self, index: np.ndarray | int) -> np.ndarray:
         return self.speeds[self._row(index)]
+
+
+# ================================================================================================
+# Traffic
+# ================================================================================================
+VEHICLE_COLORS: Tuple[Color, ...] = (
+    (0.70, 0.08, 0.07), (0.10, 0.22, 0.55), (0.86, 0.86, 0.84), (0.55, 0.57, 0.60),
+    (0.09, 0.09, 0.10), (0.12, 0.32, 0.18), (0.85, 0.65, 0.10), (0.35, 0.20, 0.12),
+)
+
+
+@dataclass(frozen=True)
+class Vehicle:
+    """Another vehicle, driving in the ego's direction at lateral ``offset`` from the reference
+    line. Its distance along its offset line at time ``t`` is ``D + gap + amp * sin(k D + phase)``
+    with ``D`` the ego's travelled distance at ``t + tau``: it follows (with a ``tau`` [s] lead)
+    the ego's speed profile, drifting back and forth relative to it (|amp * k| < 1 keeps it moving
+    forward; its speed is ``v_ego(t + tau) * (1 + amp k cos(k D + phase))``)."""
+
+    offset: float
+    gap: float
+    tau: float = 0.0
+    amp: float = 0.0
+    k: float = 0.0
+    phase: float = 0.0
+    length: float = 4.5
+    width: float = 1.85
+    height: float = 1.5
+    color: Color = (0.7, 0.1, 0.1)
+
+
+class Traffic:
+    """The vehicles of a scene, tabulated at the ego's time steps ``-1 .. num_frames - 1``.
+
+    ``states``: ``[steps, n, 6]`` world x, y, yaw [deg], length, width, speed [m/s];
+    ``s`` / ``offsets``: their road coordinates (reference arc length, lateral offset)."""
+
+    def __init__(self, road: Road, trajectory: Trajectory, vehicles: Sequence[Vehicle] = ()) -> None:
+        self.road = road
+        self.vehicles = tuple(vehicles)
+        self.first_index = trajectory.first_index
+        times = trajectory.times
+        n, steps = len(self.vehicles), len(times)
+        self.states = np.zeros((steps, n, 6))
+        self.s = np.zeros((steps, n))
+        self.offsets = np.array([v.offset for v in self.vehicles], dtype=np.float64)
+        heading = road._table[:, 2]
+        sp = trajectory.speed_profile
+        for j, veh in enumerate(self.vehicles):
+            t = times + veh.tau
+            d_ego = sp.distance(t)
+            d = d_ego + veh.gap + veh.amp * np.sin(veh.k * d_ego + veh.phase)
+            speed = sp.speed(t) * (1.0 + veh.amp * veh.k * np.cos(veh.k * d_ego + veh.phase))
+            lane_len = road.s - veh.offset * heading
+            sv = np.interp(d, lane_len, road.s)
+            pose = road.poses(sv, veh.offset)
+            self.s[:, j] = sv
+            self.states[:, j, :3] = pose
+            self.states[:, j, 3] = veh.length
+            self.states[:, j, 4] = veh.width
+            self.states[:, j, 5] = speed
+
+    def __len__(self) -> int:
+        return len(self.vehicles)
+
+    def world(self, index: int) -> np.ndarray:
+        """``[n, 6]`` world states at time step ``index``."""
+        i = int(index) - self.first_index
+        if not 0 <= i < len(self.states):
+            raise IndexError(f"time step {index} out of range")
+        return self.states[i]
+
+    def render_boxes(self, index: int) -> np.ndarray:
+        """``[n, 9]`` boxes for :meth:`Renderer.render`."""
+        st = self.world(index)
+        extra = np.array([[v.height, *v.color] for v in self.vehicles], dtype=np.float64).reshape(-1, 4)
+        return np.concatenate((st[:, :5], extra), axis=1)
+
+
+def _conflicts(s_a, lat_a, l_a, w_a, v_a, s_b, lat_b, l_b, w_b, v_b) -> bool:
+    """Whether two road users come too close at any tabulated step: overlapping lateral extents
+    (plus 0.4 m) and a bumper-to-bumper gap under ``3 m + 0.6 s * speed`` of the faster one."""
+    lat_hit = np.abs(lat_a - lat_b) < 0.5 * (w_a + w_b) + 0.4
+    gap = np.abs(s_a - s_b) - 0.5 * (l_a + l_b)
+    lon_hit = gap < 3.0 + 0.6 * np.maximum(v_a, v_b)
+    return bool(np.any(lat_hit & lon_hit))
+
+
+EGO_LENGTH, EGO_WIDTH = 4.5, 1.9
+
+
+def _make_traffic(cfg: "SceneConfig", rng: np.random.Generator, road: Road, traj: Trajectory) -> Traffic:
+    lo, hi = int(cfg.vehicles[0]), int(cfg.vehicles[1])
+    n = int(rng.integers(lo, hi + 1)) if hi > lo else lo
+    accepted: list[Vehicle] = []
+    tracks: list[tuple] = []
+    ego = (traj.s, traj.offsets, EGO_LENGTH, EGO_WIDTH, traj.speeds)
+    for _ in range(n):
+        for _try in range(4):
+            lane = int(rng.integers(road.num_lanes))
+            same = lane == traj.lane
+            tau = float(rng.uniform(0.5, 2.5)) if rng.random() < 0.5 else 0.0
+            wavelength = float(rng.uniform(150.0, 600.0))
+            k = 2 * math.pi / wavelength
+            gap = float(rng.uniform(22.0, 90.0)) if same else float(rng.uniform(-40.0, 100.0))
+            amp_max = min(0.3 / k, 30.0, gap - 20.0) if same else min(0.3 / k, 30.0)
+            amp = float(rng.uniform(0.0, max(amp_max, 0.0)))
+            big = rng.random() < 0.15
+            length = float(rng.uniform(6.0, 8.0) if big else rng.uniform(3.9, 5.0))
+            width = float(rng.uniform(2.1, 2.4) if big else rng.uniform(1.7, 1.95))
+            height = float(rng.uniform(2.3, 3.0) if big else rng.uniform(1.35, 1.7))
+            base = np.array(VEHICLE_COLORS[int(rng.integers(len(VEHICLE_COLORS)))])
+            color = tuple(float(c) for c in np.clip(base * rng.uniform(0.9, 1.1, 3), 0.0, 1.0))
+            veh = Vehicle(
+                offset=road.lane_center(lane) + float(rng.uniform(-0.15, 0.15)), gap=gap, tau=tau, amp=amp,
+                k=k, phase=float(rng.uniform(0, 2 * math.pi)), length=length, width=width, height=height,
+                color=color,  # type: ignore[arg-type]
+            )
+            tr = Traffic(road, traj, [veh])
+            track = (tr.s[:, 0], np.full(tr.s.shape[0], veh.offset), length, width, tr.states[:, 0, 5])
+            if _conflicts(*ego, *track) or any(_conflicts(*t, *track) for t in tracks):
+                continue
+            accepted.append(veh)
+            tracks.append(track)
+            break
+    return Traffic(road, traj, accepted)
+
+
+def _make_lane_changes(cfg: "SceneConfig", rng: np.random.Generator, road: Road, traj: Trajectory) -> list:
+    """Lane changes of one scene: with probability ``lane_change_prob`` a series of them (to the
+    neighbouring lane and back), spaced ``lane_change_gap`` seconds apart, each only where the
+    ego is fast enough (> 4 m/s) and the curve plus the lane change stay under 3.5 m/s^2 of lateral
+    acceleration."""
+    if road.num_lanes < 2 or rng.random() >= cfg.lane_change_prob:
+        return []
+    out = []
+    lane = traj.lane
+    horizon = traj.times[-1]
+    t = _u(rng, cfg.lane_change_first)
+    while t < horizon - 1.0:
+        dur = max(_u(rng, cfg.lane_change_duration), math.sqrt(5.77 * road.lane_width / 2.0))
+        steps = (np.arange(t, t + dur + 0.2, 0.2) * traj.fps).astype(int) - traj.first_index
+        steps = steps[steps < len(traj.times)]
+        v = traj.speeds[steps]
+        kap = np.abs(np.interp(traj.s[steps], road.s, road.kappa))
+        lat_acc = float(np.max(v * v * kap)) + 5.77 * road.lane_width / dur**2
+        if steps.size and v.min() > 4.0 and lat_acc <= 3.5:
+            target = lane + 1 if lane + 1 < road.num_lanes else lane - 1
+            if lane > 0 and rng.random() < 0.5:
+                target = lane - 1
+            out.append(LaneChange(float(t), float(dur), int(target)))
+            lane = target
+            t += dur + _u(rng, cfg.lane_change_gap)
+        else:
+            t += 2.0
+    return out
 
 
 # ================================================================================================
@@ -527,6 +775,69 @@ class Palette:
     trunk: Color = (0.35, 0.25, 0.15)
     foliage: Color = (0.15, 0.38, 0.14)
     fog: Color = (0.72, 0.81, 0.90)
+    shadow: Color = (0.06, 0.06, 0.07)
+    glass: Color = (0.10, 0.12, 0.15)
+    tail_light: Color = (0.78, 0.08, 0.06)
+    vehicle_light: float = 1.0  # brightness factor of vehicle bodies
+    fog_distance: float = 140.0  # [m] the renderer's fog distance under this lighting
+    name: str = "day"
+
+    def scaled(self, k: float, tint: Color = (1.0, 1.0, 1.0)) -> "Palette":
+        """All colours times ``k * tint`` (a per-scene exposure and white-balance jitter)."""
+        out = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, tuple):
+                out[f.name] = tuple(float(min(c * k * t, 1.0)) for c, t in zip(v, tint))
+        return replace(self, **out)
+
+
+# Lighting presets (the scene draws one per seed from its lighting stream, see ``LIGHTING_WEIGHTS``).
+PALETTES: Dict[str, Palette] = {
+    "day": Palette(),
+    "bright": Palette(
+        sky_zenith=(0.16, 0.40, 0.86), sky_horizon=(0.62, 0.78, 0.95), grass=(0.33, 0.55, 0.19),
+        grass_alt=(0.45, 0.60, 0.22), asphalt=(0.31, 0.31, 0.33), fog=(0.66, 0.79, 0.94),
+        vehicle_light=1.05, fog_distance=190.0, name="bright",
+    ),
+    "overcast": Palette(
+        sky_zenith=(0.54, 0.57, 0.62), sky_horizon=(0.77, 0.79, 0.81), cloud=(0.66, 0.68, 0.71),
+        grass=(0.27, 0.40, 0.21), grass_alt=(0.34, 0.44, 0.23), shoulder=(0.45, 0.43, 0.38),
+        asphalt=(0.29, 0.29, 0.30), marking=(0.82, 0.82, 0.80), post=(0.80, 0.80, 0.78),
+        foliage=(0.14, 0.30, 0.13), fog=(0.75, 0.77, 0.79), shadow=(0.16, 0.16, 0.17),
+        vehicle_light=0.85, fog_distance=100.0, name="overcast",
+    ),
+    "dusk": Palette(
+        sky_zenith=(0.18, 0.22, 0.44), sky_horizon=(0.93, 0.58, 0.34), cloud=(0.80, 0.50, 0.42),
+        grass=(0.19, 0.29, 0.13), grass_alt=(0.25, 0.32, 0.14), shoulder=(0.36, 0.31, 0.26),
+        asphalt=(0.19, 0.18, 0.20), marking=(0.78, 0.72, 0.62), post=(0.78, 0.72, 0.64),
+        post_band=(0.80, 0.28, 0.10), trunk=(0.24, 0.16, 0.10), foliage=(0.10, 0.22, 0.10),
+        fog=(0.70, 0.50, 0.38), shadow=(0.05, 0.04, 0.05), tail_light=(1.0, 0.18, 0.10),
+        vehicle_light=0.65, fog_distance=120.0, name="dusk",
+    ),
+    "haze": Palette(
+        sky_zenith=(0.52, 0.60, 0.72), sky_horizon=(0.84, 0.84, 0.81), cloud=(0.90, 0.90, 0.88),
+        grass=(0.33, 0.46, 0.25), grass_alt=(0.42, 0.50, 0.27), asphalt=(0.32, 0.32, 0.33),
+        fog=(0.84, 0.84, 0.81), shadow=(0.18, 0.18, 0.19), vehicle_light=0.95, fog_distance=70.0,
+        name="haze",
+    ),
+}
+LIGHTING_WEIGHTS: Dict[str, float] = {"day": 0.35, "bright": 0.15, "overcast": 0.25, "dusk": 0.12, "haze": 0.13}
+
+
+def make_palette(rng: np.random.Generator, lighting: str = "random") -> Palette:
+    """A palette for one scene: a preset (``lighting``, or drawn with ``LIGHTING_WEIGHTS`` when
+    ``"random"``) with a small exposure (x0.92..1.08) and white-balance jitter."""
+    names = list(LIGHTING_WEIGHTS)
+    w = np.array([LIGHTING_WEIGHTS[n] for n in names])
+    pick = names[int(rng.choice(len(names), p=w / w.sum()))]
+    if lighting != "random":
+        if lighting not in PALETTES:
+            raise ValueError(f"unknown lighting {lighting!r}; valid: 'random', {', '.join(sorted(PALETTES))}")
+        pick = lighting
+    k = float(rng.uniform(0.92, 1.08))
+    tint = tuple(float(t) for t in 1.0 + rng.uniform(-0.03, 0.03, 3))
+    return PALETTES[pick].scaled(k, tint)  # type: ignore[arg-type]
 
 
 @dataclass(frozen=True)
@@ -710,50 +1021,157 @@ class Renderer:
         col = col * (1 - self._fog) + np.array(pal.fog) * self._fog
         return col
 
-    def _props(self, img: np.ndarray, ego_pose: np.ndarray, props: PropSet, s_ego: float) -> None:
+    def _objects(
+        self,
+        img: np.ndarray,
+        ego_pose: np.ndarray,
+        props: Optional[PropSet],
+        s_ego: float,
+        vehicles: Optional[np.ndarray] = None,
+    ) -> None:
+        """Props and vehicles, drawn far to near (by the forward distance of their centres)."""
         cam = self.camera
-        idx = props.window(s_ego - 5.0, s_ego + self.prop_distance)
-        if idx.size == 0:
+        items: list[tuple[float, int, Any]] = []  # (depth key, 0 prop / 1 vehicle, data)
+        if props is not None and len(props):
+            idx = props.window(s_ego - 5.0, s_ego + self.prop_distance)
+            if idx.size:
+                world = np.stack((props.x[idx], props.y[idx], np.zeros(idx.size)), axis=-1)
+                local = relative(ego_pose, world)  # [n, 3] ego-frame x, y
+                keep = local[:, 0] > cam.forward + 1.5
+                for i, loc in zip(idx[keep], local[keep]):
+                    items.append((float(loc[0]), 0, (i, loc)))
+        if vehicles is not None and len(vehicles):
+            v = np.asarray(vehicles, dtype=np.float64)
+            local = relative(ego_pose, v[:, :3])
+            for row, loc in zip(v, local):
+                reach = 0.5 * math.hypot(row[3], row[4])
+                if loc[0] + reach < cam.forward + 0.2 or loc[0] - reach > self.prop_distance:
+                    continue  # fully behind the camera or beyond the draw distance
+                items.append((float(loc[0]), 1, (row, loc)))
+        if not items:
             return
-        world = np.stack((props.x[idx], props.y[idx], np.zeros(idx.size)), axis=-1)
-        local = relative(ego_pose, world)  # [n, 3] ego-frame x, y
-        keep = local[:, 0] > cam.forward + 1.5
-        idx, local = idx[keep], local[keep]
-        if idx.size == 0:
+        items.sort(key=lambda it: -it[0])
+        for _, kind, data in items:
+            if kind == 0:
+                self._draw_prop(img, props, data[0], data[1])  # type: ignore[arg-type]
+            else:
+                self._draw_vehicle(img, data[0], data[1])
+
+    def _props(self, img: np.ndarray, ego_pose: np.ndarray, props: PropSet, s_ego: float) -> None:
+        self._objects(img, ego_pose, props, s_ego)
+
+    def _draw_vehicle(self, img: np.ndarray, row: np.ndarray, loc: np.ndarray) -> None:
+        """A vehicle as a solid box: a soft ground shadow, back-face-culled faces (top lighter, sides
+        darker than the body colour), a dark rear window and red tail lights; faces are clipped
+        at a near plane in front of the camera and fogged by distance."""
+        cam = self.camera
+        pal = self.palette
+        x, y, yaw = float(loc[0]), float(loc[1]), math.radians(float(loc[2]))
+        length, width, height = float(row[3]), float(row[4]), float(row[5])
+        body = np.asarray(row[6:9], dtype=np.float64) * pal.vehicle_light
+        c, sn = math.cos(yaw), math.sin(yaw)
+        fwd, left = np.array([c, sn, 0.0]), np.array([-sn, c, 0.0])
+        centre = np.array([x, y, 0.0])
+        up = np.array([0.0, 0.0, 1.0])
+
+        def pt(a: float, b: float, z: float) -> np.ndarray:
+            return centre + a * fwd + b * left + z * up
+
+        dist = max(math.hypot(x - cam.forward, y), 0.1)
+        fog = 1.0 - math.exp(-dist / self.fog_distance)
+        fog_col = np.array(pal.fog)
+
+        def fogged(col: np.ndarray) -> np.ndarray:
+            return np.clip(col, 0.0, 1.0) * (1 - fog) + fog_col * fog
+
+        hl, hw, h = 0.5 * length, 0.5 * width, height
+        eye = cam.position
+        # shadow
+        sl, sw = hl + 0.25, hw + 0.2
+        self._poly3d(img, [pt(sl, sw, 0), pt(sl, -sw, 0), pt(-sl, -sw, 0), pt(-sl, sw, 0)], fogged(np.array(pal.shadow)), 0.6)
+        faces = [
+            # (outward normal, point on face, corners, colour factor, kind)
+            (-fwd, pt(-hl, 0, 0), [pt(-hl, hw, 0), pt(-hl, -hw, 0), pt(-hl, -hw, h), pt(-hl, hw, h)], 1.0, "rear"),
+            (fwd, pt(hl, 0, 0), [pt(hl, hw, 0), pt(hl, hw, h), pt(hl, -hw, h), pt(hl, -hw, 0)], 0.9, "front"),
+            (left, pt(0, hw, 0), [pt(-hl, hw, 0), pt(-hl, hw, h), pt(hl, hw, h), pt(hl, hw, 0)], 0.72, "side"),
+            (-left, pt(0, -hw, 0), [pt(-hl, -hw, 0), pt(hl, -hw, 0), pt(hl, -hw, h), pt(-hl, -hw, h)], 0.72, "side"),
+            (up, pt(0, 0, h), [pt(-hl, hw, h), pt(-hl, -hw, h), pt(hl, -hw, h), pt(hl, hw, h)], 1.18, "top"),
+        ]
+        glass = fogged(np.array(pal.glass))
+        for normal, on, corners, k, kind in faces:
+            if float(normal @ (eye - on)) <= 1e-6:
+                continue  # back face
+            self._poly3d(img, corners, fogged(body * k), 1.0)
+            if kind == "rear":
+                z0, z1, wi = 0.58 * h, 0.9 * h, 0.82 * hw
+                self._poly3d(img, [pt(-hl, wi, z0), pt(-hl, -wi, z0), pt(-hl, -wi, z1), pt(-hl, wi, z1)], glass, 1.0)
+                tl = fogged(np.array(pal.tail_light))
+                for side in (1.0, -1.0):
+                    a0, a1 = side * 0.92 * hw, side * 0.62 * hw
+                    self._poly3d(img, [pt(-hl, a0, 0.4 * h), pt(-hl, a1, 0.4 * h), pt(-hl, a1, 0.52 * h), pt(-hl, a0, 0.52 * h)], tl, 1.0)
+            elif kind == "side":
+                b = hw if float(normal @ left) > 0 else -hw
+                z0, z1 = 0.58 * h, 0.9 * h
+                self._poly3d(img, [pt(-0.75 * hl, b, z0), pt(0.55 * hl, b, z0), pt(0.55 * hl, b, z1), pt(-0.75 * hl, b, z1)], glass, 1.0)
+
+    def _poly3d(self, img: np.ndarray, corners: Sequence[np.ndarray], color: np.ndarray, alpha: float) -> None:
+        """Fill a planar convex polygon given by ego-frame corners: clipped against the plane 0.2 m
+        in front of the camera, projected and filled with anti-aliased edges."""
+        cam = self.camera
+        pc = (np.asarray(corners, dtype=np.float64) - cam.position) @ cam.rotation.T
+        near = 0.2
+        if np.all(pc[:, 2] < near):
             return
-        order = np.argsort(-local[:, 0], kind="stable")
+        if np.any(pc[:, 2] < near):
+            out = []
+            n = len(pc)
+            for j in range(n):
+                a, b = pc[j], pc[(j + 1) % n]
+                ina, inb = a[2] >= near, b[2] >= near
+                if ina:
+                    out.append(a)
+                if ina != inb:
+                    t = (near - a[2]) / (b[2] - a[2])
+                    out.append(a + t * (b - a))
+            if len(out) < 3:
+                return
+            pc = np.asarray(out)
+        u = cam.cx + cam.fx * pc[:, 0] / pc[:, 2]
+        v = cam.cy + cam.fy * pc[:, 1] / pc[:, 2]
+        _fill_polygon(img, u, v, color, alpha)
+
+    def _draw_prop(self, img: np.ndarray, props: PropSet, i: int, loc: np.ndarray) -> None:
+        cam = self.camera
         pal = self.palette
         fog_col = np.array(pal.fog)
         h, w = cam.image_size
-        for j in order:
-            i = idx[j]
-            x, y = local[j, 0], local[j, 1]
-            top = props.height[i]
-            pts = np.array([[x, y, 0.0], [x, y, top], [x, y, props.crown_z[i]]])
-            uv, depth = cam.project(pts)
-            if depth[0] <= 0.5:
-                continue
-            scale = cam.fx / depth[0]
-            half = 0.5 * props.width[i] * scale
-            uc = uv[0, 0]
-            reach = max(half, props.crown_r[i] * scale) + 1
-            if uc + reach < -0.5 or uc - reach > w - 0.5:
-                continue
-            fog = 1.0 - math.exp(-depth[0] / self.fog_distance)
-            tint = props.tint[i]
+        x, y = loc[0], loc[1]
+        top = props.height[i]
+        pts = np.array([[x, y, 0.0], [x, y, top], [x, y, props.crown_z[i]]])
+        uv, depth = cam.project(pts)
+        if depth[0] <= 0.5:
+            return
+        scale = cam.fx / depth[0]
+        half = 0.5 * props.width[i] * scale
+        uc = uv[0, 0]
+        reach = max(half, props.crown_r[i] * scale) + 1
+        if uc + reach < -0.5 or uc - reach > w - 0.5:
+            return
+        fog = 1.0 - math.exp(-depth[0] / self.fog_distance)
+        tint = props.tint[i]
 
-            def fogged(c: Sequence[float], k: float = 1.0) -> np.ndarray:
-                return (np.array(c) * k) * (1 - fog) + fog_col * fog
+        def fogged(c: Sequence[float], k: float = 1.0) -> np.ndarray:
+            return (np.array(c) * k) * (1 - fog) + fog_col * fog
 
-            if props.kind[i] == POST:
-                v_base, v_top = uv[0, 1], uv[1, 1]
-                band = v_top + 0.22 * (v_base - v_top)
-                _fill_rect(img, uc - half, uc + half, v_top, band, fogged(pal.post_band))
-                _fill_rect(img, uc - half, uc + half, band, v_base, fogged(pal.post))
-            else:
-                _fill_rect(img, uc - half, uc + half, uv[1, 1], uv[0, 1], fogged(pal.trunk, tint))
-                r = props.crown_r[i] * scale
-                _fill_ellipse(img, uv[2, 0], uv[2, 1], r, 1.25 * r, fogged(pal.foliage, tint))
+        if props.kind[i] == POST:
+            v_base, v_top = uv[0, 1], uv[1, 1]
+            band = v_top + 0.22 * (v_base - v_top)
+            _fill_rect(img, uc - half, uc + half, v_top, band, fogged(pal.post_band))
+            _fill_rect(img, uc - half, uc + half, band, v_base, fogged(pal.post))
+        else:
+            _fill_rect(img, uc - half, uc + half, uv[1, 1], uv[0, 1], fogged(pal.trunk, tint))
+            r = props.crown_r[i] * scale
+            _fill_ellipse(img, uv[2, 0], uv[2, 1], r, 1.25 * r, fogged(pal.foliage, tint))
 
     def render(
         self,
@@ -761,10 +1179,13 @@ class Renderer:
         road: Road,
         props: Optional[PropSet] = None,
         s_hint: Optional[float] = None,
+        vehicles: Optional[np.ndarray] = None,
     ) -> np.ndarray:
         """The front view from world pose ``ego_pose`` (x, y, yaw [deg]) on ``road``.
 
-        ``s_hint``: the ego's arc length on the road (found by search if not given)."""
+        ``s_hint``: the ego's arc length on the road (found by search if not given).
+        ``vehicles``: world-frame boxes ``[n, 9]`` (x, y, yaw [deg], length, width, height, r, g, b)
+        as given by :meth:`Traffic.render_boxes`."""
         ego_pose = np.asarray(ego_pose, dtype=np.float64)
         if s_hint is None:
             s_hint = float(road.project(ego_pose[0:1], ego_pose[1:2])[0][0])
@@ -776,8 +1197,8 @@ class Renderer:
             f = self.sky_frac[: self._n_sky, None, None]
             sky = self._sky(math.radians(float(ego_pose[2])))
             img[: self._n_sky] = sky * f + img[: self._n_sky] * (1.0 - f)
-        if props is not None and len(props):
-            self._props(img, ego_pose, props, float(s_hint))
+        if (props is not None and len(props)) or (vehicles is not None and len(vehicles)):
+            self._objects(img, ego_pose, props, float(s_hint), vehicles)
         return (np.clip(img, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
 
@@ -799,6 +1220,40 @@ def _fill_rect(img: np.ndarray, u0: float, u1: float, v0: float, v1: float, colo
     if c0 >= c1 or r0 >= r1:
         return
     a = _coverage_1d(v0, v1, r0, r1)[:, None] * _coverage_1d(u0, u1, c0, c1)[None, :]
+    a = a[..., None]
+    region = img[r0:r1, c0:c1]
+    region *= 1 - a
+    region += a * color
+
+
+def _fill_polygon(img: np.ndarray, u: np.ndarray, v: np.ndarray, color: np.ndarray, alpha: float = 1.0) -> None:
+    """Blend a convex polygon (vertices ``u, v`` in order) with anti-aliased edges: the coverage
+    of a pixel is its signed distance to the nearest edge plus one half, clipped to [0, 1]
+    (polygons smaller than a pixel fade with their area)."""
+    h, w = img.shape[:2]
+    c0, c1 = max(int(math.floor(u.min())), 0), min(int(math.ceil(u.max())) + 1, w)
+    r0, r1 = max(int(math.floor(v.min())), 0), min(int(math.ceil(v.max())) + 1, h)
+    if c0 >= c1 or r0 >= r1:
+        return
+    un, vn = np.roll(u, -1), np.roll(v, -1)
+    area = 0.5 * float(np.sum(u * vn - un * v))
+    if abs(area) < 1e-6:
+        return
+    sign = 1.0 if area > 0 else -1.0
+    cols = np.arange(c0, c1, dtype=np.float64)[None, :]
+    rows = np.arange(r0, r1, dtype=np.float64)[:, None]
+    d = np.full((r1 - r0, c1 - c0), np.inf)
+    for j in range(len(u)):
+        eu, ev = un[j] - u[j], vn[j] - v[j]
+        n = math.hypot(eu, ev)
+        if n < 1e-9:
+            continue
+        # signed distance, positive inside (for a counter-clockwise polygon in (u, v))
+        dist = sign * (eu * (rows - v[j]) - ev * (cols - u[j])) / n
+        d = np.minimum(d, dist)
+    a = np.clip(d + 0.5, 0.0, 1.0) * (alpha * min(1.0, abs(area)))
+    if not np.any(a > 0):
+        return
     a = a[..., None]
     region = img[r0:r1, c0:c1]
     region *= 1 - a
@@ -860,6 +1315,12 @@ class SceneConfig:
     post_spacing: Range = (24.0, 26.0)
     tree_spacing: Range = (8.0, 40.0)
     tree_offset: Range = (2.5, 12.0)
+    vehicles: Tuple[int, int] = (0, 4)  # number of other vehicles (inclusive range)
+    lane_change_prob: float = 0.5
+    lane_change_first: Range = (3.0, 15.0)
+    lane_change_duration: Range = (3.0, 4.5)
+    lane_change_gap: Range = (8.0, 25.0)
+    lighting: str = "random"  # "random" or a key of PALETTES
 
     def with_overrides(self, **overrides: Any) -> "SceneConfig":
         names = {f.name for f in fields(self)}
@@ -875,8 +1336,31 @@ SCENARIOS: Dict[str, Dict[str, Any]] = {
     "left_curve": {"layout": "left", "curve_length": (220.0, 320.0), "curve_radius": (90.0, 200.0)},
     "right_curve": {"layout": "right", "curve_length": (220.0, 320.0), "curve_radius": (90.0, 200.0)},
     "s_curve": {"layout": "s", "curve_length": (70.0, 120.0), "curve_radius": (90.0, 180.0)},
-    "braking": {"layout": "straight", "speed_mode": "brake", "speed": (11.0, 15.0)},
+    "braking": {"layout": "straight", "speed_mode": "brake", "speed": (11.0, 15.0), "lane_change_prob": 0.0},
+    "lane_change": {"lane_change_prob": 1.0, "lane_change_first": (2.0, 4.0), "lane_change_gap": (6.0, 12.0)},
+    "traffic": {"vehicles": (3, 4)},
 }
+
+# Train / validation split by seed range (half-open ``[lo, hi)``).
+SPLITS: Dict[str, Tuple[int, int]] = {"train": (0, 1_000_000), "val": (1_000_000, 2_000_000)}
+
+
+def split_seeds(split: str, n: int, offset: int = 0) -> list[int]:
+    """``n`` consecutive seeds of ``split`` starting ``offset`` seeds into its range."""
+    if split not in SPLITS:
+        raise ValueError(f"unknown split {split!r}; valid: {', '.join(SPLITS)}")
+    lo, hi = SPLITS[split]
+    if n < 0 or offset < 0 or lo + offset + n > hi:
+        raise ValueError(f"seeds [{lo + offset}, {lo + offset + n}) leave the {split} range [{lo}, {hi})")
+    return list(range(lo + offset, lo + offset + n))
+
+
+def split_of(seed: int) -> str:
+    """The split whose seed range holds ``seed``."""
+    for name, (lo, hi) in SPLITS.items():
+        if lo <= int(seed) < hi:
+            return name
+    raise ValueError(f"seed {seed} is in no split ({SPLITS})")
 
 
 def scenario_config(name: str) -> SceneConfig:
@@ -903,7 +1387,8 @@ def _make_speed(cfg: SceneConfig, rng: np.random.Generator, duration: float) -> 
     while t < duration:
         target = float(np.clip(v + _u(rng, cfg.speed_change), max(lo, 1.0), hi))
         accel = _u(rng, (0.4, cfg.max_accel))
-        dur = max(1.5 * abs(target - v) / accel, 0.5)
+        # peak jerk of a smoothstep transition is 6 |dv| / T^2: keep it under 2 m/s^3
+        dur = max(1.5 * abs(target - v) / accel, math.sqrt(3.0 * abs(target - v)), 0.5)
         transitions.append(SpeedTransition(t, dur, target))
         v = target
         t += dur + _u(rng, cfg.speed_hold)
@@ -1030,12 +1515,24 @@ class Scene:
         self.road = Road(
             curvature, length=needed, lane_width=lane_width, num_lanes=cfg.num_lanes, dash_phase=dash_phase
         )
-        self.trajectory = Trajectory(
+        base = Trajectory(
             self.road, self.speed_profile, lane=cfg.ego_lane, fps=self.fps, num_frames=cfg.num_frames
         )
+        self.lane_changes = _make_lane_changes(cfg, rng["events"], self.road, base)
+        if self.lane_changes:
+            self.trajectory = Trajectory(
+                self.road, self.speed_profile, lane=cfg.ego_lane, fps=self.fps, num_frames=cfg.num_frames,
+                lane_changes=self.lane_changes,
+            )
+        else:
+            self.trajectory = base
+        self.traffic = _make_traffic(cfg, rng["traffic"], self.road, self.trajectory)
         self.props = _make_props(cfg, rng["props"], self.road, s_max=needed)
         self.camera = Camera(image_size=self.image_size)
-        self.renderer = Renderer(self.camera, sky=SkyParams.random(rng["sky"]))
+        self.palette = make_palette(rng["lighting"], cfg.lighting)
+        self.renderer = Renderer(
+            self.camera, palette=self.palette, sky=SkyParams.random(rng["sky"]), fog_distance=self.palette.fog_distance
+        )
         self._cache: Dict[int, np.ndarray] = {}
         self._cache_size = int(cache_frames)
 
@@ -1061,14 +1558,17 @@ class Scene:
             raise IndexError(f"{what} [{start}, {start + count}) out of range [0, {self.num_frames})")
 
     # -- frames ----------------------------------------------------------------------------------
-    def render(self, index: int) -> np.ndarray:
-        """Frame ``index`` as ``uint8 [H, W, 3]``."""
+    def render(self, index: int, traffic: bool = True) -> np.ndarray:
+        """Frame ``index`` as ``uint8 [H, W, 3]`` (``traffic=False``: without the other vehicles,
+        not cached)."""
         self._check(index, 1)
+        pose, s = self.trajectory.pose(index), float(self.trajectory.arc_length(index))
+        if not traffic:
+            return self.renderer.render(pose, self.road, self.props, s_hint=s)
         hit = self._cache.get(index)
         if hit is not None:
             return hit.copy()
-        pose, s = self.trajectory.pose(index), float(self.trajectory.arc_length(index))
-        img = self.renderer.render(pose, self.road, self.props, s_hint=s)
+        img = self.renderer.render(pose, self.road, self.props, s_hint=s, vehicles=self._boxes(index))
         if self._cache_size > 0:
             if len(self._cache) >= self._cache_size:
                 self._cache.pop(next(iter(self._cache)))
@@ -1076,18 +1576,47 @@ class Scene:
             return img.copy()
         return img
 
-    def render_pose(self, world_pose: np.ndarray) -> np.ndarray:
+    def _boxes(self, index: int) -> Optional[np.ndarray]:
+        return self.traffic.render_boxes(index) if len(self.traffic) else None
+
+    def render_pose(self, world_pose: np.ndarray, index: Optional[int] = None) -> np.ndarray:
         """The view from an arbitrary world pose (x, y, yaw [deg]), e.g. where a closed-loop ego
-        driven by predicted poses ended up; not cached."""
-        return self.renderer.render(np.asarray(world_pose, dtype=np.float64), self.road, self.props)
+        driven by predicted poses ended up; with ``index``, the other vehicles are drawn where they
+        are at that time step (without it, none are drawn); not cached."""
+        vehicles = None
+        if index is not None:
+            self._check(int(index), 1)
+            vehicles = self._boxes(int(index))
+        return self.renderer.render(np.asarray(world_pose, dtype=np.float64), self.road, self.props, vehicles=vehicles)
 
     def road_coordinates(self, world_pose: np.ndarray) -> tuple[float, float, float]:
-        """``(s, lateral offset from the ego lane's centre [m, left +], heading error [deg])`` of a
-        world pose: what a lane-keeping score needs."""
+        """``(s, lateral offset from the centre of the nearest lane [m, left +], heading error
+        [deg])`` of a world pose: what a lane-keeping score needs."""
         p = np.asarray(world_pose, dtype=np.float64)
         s, lat, head = self.road.project(p[0:1], p[1:2])
         err = (p[2] - math.degrees(float(head[0])) + 180.0) % 360.0 - 180.0
-        return float(s[0]), float(lat[0]) - self.trajectory.offset, float(err)
+        centres = np.array([self.road.lane_center(j) for j in range(self.road.num_lanes)])
+        near = centres[int(np.argmin(np.abs(centres - float(lat[0]))))]
+        return float(s[0]), float(lat[0]) - float(near), float(err)
+
+    # -- traffic ---------------------------------------------------------------------------------
+    def vehicle_states(self, index: int) -> np.ndarray:
+        """World-frame states of the other vehicles at time step ``index``: ``float64 [n, 6]``
+        (x, y, yaw [deg], length, width, speed [m/s])."""
+        self._check(index, 1)
+        return self.traffic.world(index).copy()
+
+    def vehicles(self, index: int) -> np.ndarray:
+        """The other vehicles at time step ``index`` in the ego frame of frame ``index``:
+        ``float64 [n, 5]`` (x, y, yaw [deg], length, width), box centres."""
+        st = self.vehicle_states(index)
+        out = st[:, :5].copy()
+        out[:, :3] = relative(self.trajectory.pose(index), st[:, :3])
+        return out
+
+    def lateral_offset(self, index: int) -> float:
+        """The ego's lateral offset from the road's reference line at time step ``index``."""
+        return float(self.trajectory.offset_at(index))
 
     def frames(self, start: int, count: int) -> np.ndarray:
         """Frames ``start .. start + count - 1`` as ``uint8 [count, H, W, 3]``."""
