@@ -15,7 +15,7 @@ help:
 	@echo "make test   - the test suite"
 	@echo "make bench  - benchmarks into BENCHMARKS.md"
 	@echo "make eval   - the evaluation on held-out scenes into BENCHMARKS.md (SCENES=4)"
-	@echo "make train  - train the tiny model on the synthetic world (MINUTES=45)"
+	@echo "make train  - train the tiny model on the synthetic world (STEPS=3600, about 45 min)"
 	@echo "make serve-triton - the Triton server on model_repository/ (CPU; MODEL=analytic for the analytic backend)"
 
 venv: $(STAMP)
@@ -41,7 +41,7 @@ eval: $(STAMP)
 	$(DISK) eval --scenes $(or $(SCENES),4) --json $(OUT)/eval.json --out BENCHMARKS.md
 
 train: $(STAMP)
-	$(DISK) train --minutes $(or $(MINUTES),45) --out server/disk/weights/tiny.safetensors
+	OMP_WAIT_POLICY=PASSIVE $(DISK) train --steps $(or $(STEPS),3600) --minutes 58 --traj-weight 2 --out server/disk/weights/tiny.safetensors
 
 serve-triton: $(STAMP)
 	$(DISK) triton $(if $(MODEL),--model $(MODEL)) $(if $(CONFIG),--model-config-name $(CONFIG))

@@ -24,9 +24,10 @@ import torch
 from torch import nn
 
 from .config import ModelConfig, PoseQuant
-from .layers import MLP, QKNorm, Rope, attention, cached_rope, split_heads
+from .layers import MLP, QKNorm, Rope, attention, cached_rope, sinusoidal_embedding, split_heads
 
 POSE_TOKENS = 3  # yaw, x, y
+POSE_CONT_FEATURES = 32  # sin/cos features of each pose component (besides its quantised embedding)
 
 
 def quantize(v: torch.Tensor, q: PoseQuant) -> torch.Tensor:
@@ -89,6 +90,10 @@ class MST(nn.Module):
         self.yaw_embed = nn.Embedding(cfg.pose_yaw.bins, w)
         self.x_embed = nn.Embedding(cfg.pose_x.bins, w)
         self.y_embed = nn.Embedding(cfg.pose_y.bins, w)
+        # beside the quantised embedding, a continuous encoding of each pose component (its value
+        # scaled to [-1, 1] over the quantiser's range, and sin/cos features of it): neighbouring
+        # bins then share what they learn, which a small training budget needs
+        self.pose_cont = nn.ModuleList(nn.Linear(POSE_CONT_FEATURES + 1, w) for _ in range(3))
         self.img_in = nn.Linear(cfg.latent_channels, w)
         self.frame_embed = nn.Parameter(torch.randn(cfg.context_frames, w) * 0.02)
         self.blocks = nn.ModuleList(
@@ -108,12 +113,15 @@ class MST(nn.Module):
         """The input tokens ``[b, T, 3 + tokens, w]``."""
         cfg = self.cfg
         x, y, yaw = poses.unbind(-1)
-        pose_tok = torch.stack(
-            (self.yaw_embed(quantize(yaw, cfg.pose_yaw)),
-             self.x_embed(quantize(x, cfg.pose_x)),
-             self.y_embed(quantize(y, cfg.pose_y))),
-            dim=2,
-        )
+        quantised = (self.yaw_embed(quantize(yaw, cfg.pose_yaw)),
+                     self.x_embed(quantize(x, cfg.pose_x)),
+                     self.y_embed(quantize(y, cfg.pose_y)))
+        toks = []
+        for emb, v, q, lin in zip(quantised, (yaw, x, y), (cfg.pose_yaw, cfg.pose_x, cfg.pose_y), self.pose_cont):
+            vn = (2.0 * (v.float() - q.lo) / (q.hi - q.lo) - 1.0).clamp(-1.5, 1.5)
+            feats = torch.cat((vn.unsqueeze(-1), sinusoidal_embedding(vn, POSE_CONT_FEATURES, scale=10.0)), dim=-1)
+            toks.append(emb + lin(feats.to(lin.weight.dtype)))
+        pose_tok = torch.stack(toks, dim=2)
         img_tok = self.img_in(latents.to(self.img_in.weight.dtype))
         tok = torch.cat((pose_tok.to(img_tok.dtype), img_tok), dim=2)
         t = latents.shape[1]

@@ -1,0 +1,509 @@
+"""Joint training of the tiny Epona-style world model (MST + TrajDiT + VisDiT), on the CPU.
+
+Objective (rectified flow, Epona's convention ``x_t = t * data + (1 - t) * noise``, the networks
+predict ``data - noise``, ``t = 0`` noise, ``t = 1`` data)::
+
+    loss = MSE(VisDiT velocity) + traj_weight * MSE(TrajDiT velocity)
+
+- both branches read the MST output of the 10-frame context (latents + delta poses), and the MST
+  is trained end-to-end by both losses;
+- TrajDiT's data: the 15 future poses, normalised with :func:`disk.models.poses.normalize_poses`;
+- VisDiT's data: the next frame's latent; its pose condition is the normalised ground-truth first
+  future pose (teacher forcing);
+- training times: ``u ~ logit-normal(0, 1)`` pushed through the sampler's Flux shift,
+  ``t = 1 - shift_mu(u)`` with ``mu`` from the branch's token count (the same shift as
+  :func:`disk.orchestration.sampler.time_grid`, so training emphasises the noisy end where the
+  sampler spends its steps);
+- **chain of forward** (Epona): after ``cof_start`` of the run, each sample with probability
+  ``cof_prob`` has its last context frame replaced by the model's own one-step estimate of it,
+  made without gradient from the context one frame earlier (``x_hat = x_t + (1 - t) v`` at a random
+  ``t``), and that frame's delta pose by the model's own (one-step) first predicted pose;
+- AdamW, linear warm-up then cosine decay of the learning rate over the run's progress (the larger
+  of steps done / ``steps`` and time used / ``minutes``), gradient clipping, an EMA of the weights
+  (saved as the checkpoint), periodic checkpoints, a fixed held-out batch for a low-variance
+  validation loss, and a one-step sampled evaluation at the end.
+
+With ``minutes`` unset the run is bit-for-bit reproducible from ``seed`` (the time budget makes the
+schedule, and hence the result, depend on the machine's speed).
+
+Run: ``PYTHONPATH=server python -m disk.training.train --minutes 45 --out server/disk/weights/tiny.safetensors``
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..models.checkpoint import save_checkpoint
+from ..models.neural import NeuralWorldModel, build_neural_model
+from ..models.poses import denormalize_poses, normalize_poses
+from ..orchestration.sampler import shift_mu
+from .data import Batch, SceneBank, bank_summary, training_seeds
+
+VAL_FRAMES = 32  # frames per held-out scene of the fixed validation batch
+DEFAULT_OUT = Path(__file__).resolve().parent.parent / "weights" / "tiny.safetensors"
+
+
+@dataclass
+class TrainConfig:
+    model: str = "tiny"
+    out: str = str(DEFAULT_OUT)
+    seed: int = 0
+    init_seed: int = 0
+    # data
+    num_scenes: int = 160
+    frames_per_scene: int = 80
+    val_scenes: int = 8
+    workers: Optional[int] = None
+    # optimisation
+    steps: int = 100_000
+    minutes: Optional[float] = None
+    batch_size: int = 8
+    lr: float = 5e-4
+    min_lr_ratio: float = 0.05
+    warmup_steps: int = 150
+    weight_decay: float = 0.01
+    betas: tuple = (0.9, 0.99)
+    grad_clip: float = 1.0
+    traj_weight: float = 1.0
+    zero_init_out: bool = True
+    ema_decay: float = 0.999
+    # chain of forward
+    cof_prob: float = 0.4
+    cof_start: float = 0.2
+    # time sampling
+    t_logit_std: float = 1.0
+    # logging / checkpoints / evaluation
+    threads: int = 2
+    log_every: int = 25
+    val_every: int = 250
+    val_windows: int = 16
+    checkpoint_every: int = 1000
+    checkpoint_minutes: float = 5.0
+    eval_at_end: bool = True
+    eval_scenes: int = 6
+    eval_steps: int = 20
+    progress: bool = True
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["betas"] = list(self.betas)
+        return d
+
+
+# -- small pieces ---------------------------------------------------------------------------------
+def sample_t(n: int, tokens: int, gen: torch.Generator, std: float = 1.0) -> torch.Tensor:
+    """Training times ``t = 1 - shift(sigmoid(N(0, std)))`` (Flux shift, mu from ``tokens``)."""
+    u = torch.sigmoid(torch.randn(n, generator=gen) * std)
+    e = math.exp(shift_mu(tokens))
+    shifted = e / (e + (1.0 / u.clamp_min(1e-6) - 1.0))
+    return (1.0 - shifted).clamp(0.0, 1.0).float()
+
+
+def encode_frames(model: NeuralWorldModel, frames: torch.Tensor) -> torch.Tensor:
+    """uint8 ``[b, T, H, W, 3]`` (or ``[b, H, W, 3]``) -> latents ``[b, T, tokens, C]`` (``[b, tokens, C]``)."""
+    single = frames.dim() == 4
+    if single:
+        frames = frames[:, None]
+    b, t, h, w, _ = frames.shape
+    x = frames.reshape(b * t, h, w, 3).permute(0, 3, 1, 2).float() / 255.0
+    lat = model.codec.encode(x).reshape(b, t, *model.vision_shape)
+    return lat[:, 0] if single else lat
+
+
+def networks(model: NeuralWorldModel) -> List[nn.Module]:
+    return [model.mst, model.traj, model.vis]
+
+
+def trainable_parameters(model: NeuralWorldModel) -> List[nn.Parameter]:
+    return [p for net in networks(model) for p in net.parameters()]
+
+
+def set_train(model: NeuralWorldModel, on: bool) -> None:
+    for net in networks(model):
+        net.train(on)
+        net.requires_grad_(on)
+
+
+def zero_init_outputs(model: NeuralWorldModel) -> None:
+    """Zero the final projections of both branches (the DiT "adaLN-zero" habit): the initial
+    velocity is 0 and training starts from a stable point."""
+    with torch.no_grad():
+        for br in (model.vis, model.traj):
+            br.final.linear.weight.zero_()
+            br.final.linear.bias.zero_()
+
+
+def lr_at(cfg: TrainConfig, step: int, progress: float) -> float:
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    p = min(1.0, max(0.0, progress))
+    return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * p)))
+
+
+class EMA:
+    """An exponential moving average of the three networks' weights in a second model."""
+
+    def __init__(self, model: NeuralWorldModel, decay: float):
+        self.decay = float(decay)
+        self.model = build_neural_model(model.config, "cpu", 0)
+        self.copy_from(model)
+
+    def copy_from(self, model: NeuralWorldModel) -> None:
+        self.model.mst.load_state_dict(model.mst.state_dict())
+        self.model.traj.load_state_dict(model.traj.state_dict())
+        self.model.vis.load_state_dict(model.vis.state_dict())
+
+    @torch.no_grad()
+    def update(self, model: NeuralWorldModel, step: int) -> None:
+        d = min(self.decay, (1.0 + step) / (10.0 + step))
+        src = trainable_parameters(model)
+        dst = trainable_parameters(self.model)
+        torch._foreach_lerp_(dst, [p.detach() for p in src], 1.0 - d)
+
+
+# -- the loss -------------------------------------------------------------------------------------
+def flow_pair(data: torch.Tensor, t: torch.Tensor, gen: torch.Generator):
+    noise = torch.randn(data.shape, generator=gen)
+    tt = t.reshape(-1, *([1] * (data.dim() - 1)))
+    return tt * data + (1 - tt) * noise, data - noise
+
+
+@torch.no_grad()
+def chain_of_forward(model: NeuralWorldModel, batch: Batch, latents: torch.Tensor,
+                     poses: torch.Tensor, sel: torch.Tensor, gen: torch.Generator,
+                     t_std: float = 1.0):
+    """Replace, for the samples ``sel`` (bool ``[b]``), the last context latent and delta pose by
+    the model's own one-step estimates made from the context one frame earlier. Returns new
+    ``(latents, poses)`` (the inputs are not modified)."""
+    latents = latents.clone()
+    poses = poses.clone()
+    idx = torch.nonzero(sel).flatten()
+    if idx.numel() == 0:
+        return latents, poses
+    n = idx.numel()
+    prev_lat = encode_frames(model, batch.prev_frames[idx])
+    ctx = model.mst(prev_lat, batch.prev_poses[idx])
+    # trajectory: one-step estimate of the future poses of frame i-1, its first pose = motion into i
+    tr_data = normalize_poses(batch.prev_future[idx])
+    t_tr = sample_t(n, model.traj_len, gen, t_std)
+    x_tr, _ = flow_pair(tr_data, t_tr, gen)
+    v_tr = model.traj(x_tr, t_tr, ctx)
+    tr_hat = x_tr + (1 - t_tr)[:, None, None] * v_tr
+    pose_n = tr_hat[:, 0]
+    # vision: one-step estimate of frame i conditioned on the predicted pose
+    vis_data = latents[idx, -1]
+    t_v = sample_t(n, model.codec.tokens, gen, t_std)
+    x_v, _ = flow_pair(vis_data, t_v, gen)
+    v_v = model.vis(x_v, t_v, ctx, pose_n)
+    x_hat = (x_v + (1 - t_v)[:, None, None] * v_v).clamp(-1.0, 1.0)
+    latents[idx, -1] = x_hat
+    poses[idx, -1] = denormalize_poses(pose_n).to(poses.dtype)
+    return latents, poses
+
+
+def compute_loss(model: NeuralWorldModel, batch: Batch, gen: torch.Generator,
+                 traj_weight: float = 1.0, cof_mask: Optional[torch.Tensor] = None,
+                 t_std: float = 1.0) -> Dict[str, torch.Tensor]:
+    """The joint loss of one batch (see the module docstring)."""
+    latents = encode_frames(model, batch.frames)
+    poses = batch.poses.float()
+    if cof_mask is not None and bool(cof_mask.any()):
+        latents, poses = chain_of_forward(model, batch, latents, poses, cof_mask, gen, t_std)
+    ctx = model.mst(latents, poses)
+    b = latents.shape[0]
+    # trajectory branch
+    tr_data = normalize_poses(batch.future.float())
+    t_tr = sample_t(b, model.traj_len, gen, t_std)
+    x_tr, tgt_tr = flow_pair(tr_data, t_tr, gen)
+    loss_tr = torch.mean((model.traj(x_tr, t_tr, ctx) - tgt_tr) ** 2)
+    # vision branch (teacher-forced on the real first future pose)
+    vis_data = encode_frames(model, batch.target)
+    t_v = sample_t(b, model.codec.tokens, gen, t_std)
+    x_v, tgt_v = flow_pair(vis_data, t_v, gen)
+    loss_v = torch.mean((model.vis(x_v, t_v, ctx, tr_data[:, 0]) - tgt_v) ** 2)
+    return {"loss": loss_v + traj_weight * loss_tr, "vis": loss_v, "traj": loss_tr}
+
+
+@torch.no_grad()
+def fixed_batch_loss(model: NeuralWorldModel, batch: Batch, seed: int = 777,
+                     traj_weight: float = 1.0) -> Dict[str, float]:
+    """The loss on a fixed batch with fixed noise and times (no chain of forward)."""
+    gen = torch.Generator().manual_seed(seed)
+    was = model.mst.training
+    set_train(model, False)
+    out = compute_loss(model, batch, gen, traj_weight)
+    if was:
+        set_train(model, True)
+    return {k: float(v) for k, v in out.items()}
+
+
+# -- outputs --------------------------------------------------------------------------------------
+def side_paths(out: Path) -> Dict[str, Path]:
+    stem = out.with_suffix("")
+    return {"json": Path(f"{stem}.train.json"), "png": Path(f"{stem}.loss.png")}
+
+
+def write_outputs(out: Path, model: NeuralWorldModel, record: dict, plot: bool = True) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    save_checkpoint(model, tmp)
+    os.replace(tmp, out)
+    paths = side_paths(out)
+    tmpj = paths["json"].with_name(paths["json"].name + ".tmp")
+    tmpj.write_text(json.dumps(record, indent=1, default=float))
+    os.replace(tmpj, paths["json"])
+    if plot:
+        try:
+            plot_losses(record, paths["png"])
+        except Exception as e:  # a plot must never lose a checkpoint
+            print(f"loss plot failed: {e}", file=sys.stderr)
+
+
+def plot_losses(record: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    hist = record.get("history", [])
+    val = record.get("val_history", [])
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+    if hist:
+        s = [h["step"] for h in hist]
+        ax[0].plot(s, [h["vis"] for h in hist], label="vis (train)")
+        ax[0].plot(s, [h["traj"] for h in hist], label="traj (train)")
+    if val:
+        s = [h["step"] for h in val]
+        ax[0].plot(s, [h["vis"] for h in val], "o-", ms=3, label="vis (val, EMA)")
+        ax[0].plot(s, [h["traj"] for h in val], "o-", ms=3, label="traj (val, EMA)")
+    ax[0].set_yscale("log")
+    ax[0].set_xlabel("step")
+    ax[0].set_ylabel("velocity MSE")
+    ax[0].legend(fontsize=7)
+    ax[0].set_title("losses")
+    if hist:
+        ax[1].plot([h["step"] for h in hist], [h["lr"] for h in hist])
+    ax[1].set_xlabel("step")
+    ax[1].set_title("learning rate")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+# -- the loop -------------------------------------------------------------------------------------
+def train(config: TrainConfig, bank: Optional[SceneBank] = None,
+          val_bank: Optional[SceneBank] = None) -> Path:
+    """Train and save; returns the checkpoint path (EMA weights if ``ema_decay`` > 0)."""
+    cfg = config
+    t_start = time.perf_counter()
+    torch.set_num_threads(max(1, int(cfg.threads)))
+    out = Path(cfg.out)
+    log = (lambda *a: print(*a, flush=True)) if cfg.progress else (lambda *a: None)
+
+    if bank is None:
+        bank = SceneBank(training_seeds("train", cfg.num_scenes), cfg.frames_per_scene,
+                         workers=cfg.workers, offset_seed=cfg.seed, progress=cfg.progress)
+    if val_bank is None and cfg.val_scenes > 0:
+        val_bank = SceneBank(training_seeds("val", cfg.val_scenes), VAL_FRAMES,
+                             workers=cfg.workers, offset_seed=cfg.seed + 1)
+    render_s = time.perf_counter() - t_start
+    log(f"data: {bank.memory_report()} (rendered in {render_s:.1f} s)")
+    val_batch = (val_bank or bank).fixed_windows(cfg.val_windows, seed=cfg.seed + 99)
+
+    model = build_neural_model(cfg.model, "cpu", cfg.init_seed)
+    if cfg.zero_init_out:
+        zero_init_outputs(model)
+    set_train(model, True)
+    params = trainable_parameters(model)
+    decay = [p for p in params if p.dim() >= 2]
+    no_decay = [p for p in params if p.dim() < 2]
+    opt = torch.optim.AdamW(
+        [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+        lr=cfg.lr, betas=tuple(cfg.betas),
+    )
+    ema = EMA(model, cfg.ema_decay) if cfg.ema_decay > 0 else None
+    save_model = (lambda: ema.model) if ema is not None else (lambda: model)
+
+    torch.manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    history: List[dict] = []
+    val_history: List[dict] = []
+    budget_s = cfg.minutes * 60.0 if cfg.minutes else None
+    t_loop = time.perf_counter()
+    last_ckpt = t_loop
+    acc = {"loss": 0.0, "vis": 0.0, "traj": 0.0, "n": 0, "cof": 0}
+    running = None
+    step = 0
+    step_times: List[float] = []
+
+    def record(done: bool, evaluation: Optional[dict] = None) -> dict:
+        return {
+            "config": cfg.to_dict(),
+            "model_config": model.config.to_dict(),
+            "data": bank_summary(bank),
+            "steps_done": step,
+            "finished": done,
+            "render_s": round(render_s, 2),
+            "train_s": round(time.perf_counter() - t_loop, 2),
+            "total_s": round(time.perf_counter() - t_start, 2),
+            "mean_step_s": float(np.mean(step_times[-200:])) if step_times else None,
+            "saved_weights": "ema" if ema is not None else "raw",
+            "history": history,
+            "val_history": val_history,
+            "evaluation": evaluation,
+        }
+
+    def progress() -> float:
+        p = step / max(1, cfg.steps)
+        if budget_s:
+            p = max(p, (time.perf_counter() - t_loop) / budget_s)
+        return p
+
+    bar = None
+    if cfg.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.steps if budget_s is None else None, desc="train", unit="step", dynamic_ncols=True, mininterval=2.0)
+    v0 = fixed_batch_loss(save_model(), val_batch, traj_weight=cfg.traj_weight)
+    val_history.append({"step": 0, **v0})
+    try:
+        while step < cfg.steps and (budget_s is None or time.perf_counter() - t_loop < budget_s):
+            t0 = time.perf_counter()
+            p = progress()
+            lr = lr_at(cfg, step, p)
+            for g in opt.param_groups:
+                g["lr"] = lr
+            batch = bank.sample(rng, cfg.batch_size)
+            cof_mask = None
+            if cfg.cof_prob > 0 and p >= cfg.cof_start:
+                cof_mask = torch.from_numpy(rng.random(cfg.batch_size) < cfg.cof_prob)
+            losses = compute_loss(model, batch, gen, cfg.traj_weight, cof_mask, cfg.t_logit_std)
+            opt.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            if cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+            opt.step()
+            if ema is not None:
+                ema.update(model, step)
+            step += 1
+            step_times.append(time.perf_counter() - t0)
+
+            lv = {k: float(v.detach()) for k, v in losses.items()}
+            running = lv["loss"] if running is None else 0.98 * running + 0.02 * lv["loss"]
+            for k in ("loss", "vis", "traj"):
+                acc[k] += lv[k]
+            acc["n"] += 1
+            acc["cof"] += int(cof_mask.sum()) if cof_mask is not None else 0
+            if step % cfg.log_every == 0 or step == cfg.steps:
+                n = acc["n"]
+                history.append({"step": step, "loss": acc["loss"] / n, "vis": acc["vis"] / n,
+                                "traj": acc["traj"] / n, "lr": lr,
+                                "cof_frac": acc["cof"] / (n * cfg.batch_size),
+                                "time_s": round(time.perf_counter() - t_loop, 2)})
+                acc = {"loss": 0.0, "vis": 0.0, "traj": 0.0, "n": 0, "cof": 0}
+            if cfg.val_every and step % cfg.val_every == 0:
+                v = fixed_batch_loss(save_model(), val_batch, traj_weight=cfg.traj_weight)
+                val_history.append({"step": step, **v})
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(loss=f"{running:.4f}", vis=f"{lv['vis']:.4f}",
+                                traj=f"{lv['traj']:.4f}", lr=f"{lr:.1e}", refresh=False)
+            now = time.perf_counter()
+            if (cfg.checkpoint_every and step % cfg.checkpoint_every == 0) or \
+                    (cfg.checkpoint_minutes and now - last_ckpt > 60.0 * cfg.checkpoint_minutes):
+                write_outputs(out, save_model(), record(False))
+                last_ckpt = now
+    finally:
+        if bar is not None:
+            bar.close()
+
+    if not val_history or val_history[-1]["step"] != step:
+        v = fixed_batch_loss(save_model(), val_batch, traj_weight=cfg.traj_weight)
+        val_history.append({"step": step, **v})
+    evaluation = None
+    write_outputs(out, save_model(), record(True))
+    if cfg.eval_at_end and cfg.eval_scenes > 0:
+        from .evaluate import evaluate_one_step
+
+        t0 = time.perf_counter()
+        seeds = training_seeds("val", cfg.eval_scenes, offset=cfg.val_scenes)
+        evaluation = evaluate_one_step(save_model(), seeds, indices=(30, 60),
+                                       diffusion_steps=cfg.eval_steps, seed=cfg.seed)
+        evaluation["eval_s"] = round(time.perf_counter() - t0, 2)
+        log("evaluation: " + json.dumps({k: round(v, 4) if isinstance(v, float) else v
+                                         for k, v in evaluation.items()}))
+        write_outputs(out, save_model(), record(True, evaluation))
+    log(f"saved {out} after {step} steps ({time.perf_counter() - t_start:.0f} s)")
+    return out
+
+
+
+
+# -- command line ---------------------------------------------------------------------------------
+def _parser() -> argparse.ArgumentParser:
+    d = TrainConfig()
+    p = argparse.ArgumentParser(prog="python -m disk.training.train",
+                                description="Train the tiny neural world model on the CPU.")
+    p.add_argument("--out", default=d.out, help=f"checkpoint path (default {d.out})")
+    p.add_argument("--steps", type=int, default=d.steps)
+    p.add_argument("--minutes", type=float, default=d.minutes, help="wall-clock budget of the training loop")
+    p.add_argument("--batch-size", type=int, default=d.batch_size)
+    p.add_argument("--lr", type=float, default=d.lr)
+    p.add_argument("--warmup-steps", type=int, default=d.warmup_steps)
+    p.add_argument("--weight-decay", type=float, default=d.weight_decay)
+    p.add_argument("--grad-clip", type=float, default=d.grad_clip)
+    p.add_argument("--traj-weight", type=float, default=d.traj_weight)
+    p.add_argument("--ema-decay", type=float, default=d.ema_decay)
+    p.add_argument("--cof-prob", type=float, default=d.cof_prob)
+    p.add_argument("--cof-start", type=float, default=d.cof_start)
+    p.add_argument("--num-scenes", type=int, default=d.num_scenes)
+    p.add_argument("--frames-per-scene", type=int, default=d.frames_per_scene)
+    p.add_argument("--val-scenes", type=int, default=d.val_scenes)
+    p.add_argument("--workers", type=int, default=d.workers)
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--init-seed", type=int, default=d.init_seed)
+    p.add_argument("--threads", type=int, default=d.threads)
+    p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every)
+    p.add_argument("--checkpoint-minutes", type=float, default=d.checkpoint_minutes)
+    p.add_argument("--val-every", type=int, default=d.val_every)
+    p.add_argument("--eval-scenes", type=int, default=d.eval_scenes)
+    p.add_argument("--eval-steps", type=int, default=d.eval_steps)
+    p.add_argument("--no-eval", action="store_true")
+    p.add_argument("--no-zero-init", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    return p
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    a = _parser().parse_args(argv)
+    cfg = TrainConfig(
+        out=a.out, steps=a.steps, minutes=a.minutes, batch_size=a.batch_size, lr=a.lr,
+        warmup_steps=a.warmup_steps, weight_decay=a.weight_decay, grad_clip=a.grad_clip,
+        traj_weight=a.traj_weight, ema_decay=a.ema_decay, cof_prob=a.cof_prob,
+        cof_start=a.cof_start, num_scenes=a.num_scenes, frames_per_scene=a.frames_per_scene,
+        val_scenes=a.val_scenes, workers=a.workers, seed=a.seed, init_seed=a.init_seed,
+        threads=a.threads, checkpoint_every=a.checkpoint_every,
+        checkpoint_minutes=a.checkpoint_minutes, val_every=a.val_every,
+        eval_scenes=a.eval_scenes, eval_steps=a.eval_steps, eval_at_end=not a.no_eval,
+        zero_init_out=not a.no_zero_init, progress=not a.quiet,
+    )
+    train(cfg)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

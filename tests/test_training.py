@@ -1,0 +1,145 @@
+"""Training code: the scene bank, chain-of-forward, a short training run and the sanity evaluation."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from disk.models.checkpoint import load_checkpoint
+from disk.models.neural import build_neural_model
+from disk.training.data import SceneBank, training_seeds
+from disk.training.evaluate import constant_velocity, evaluate_one_step
+from disk.training.train import (TrainConfig, chain_of_forward, compute_loss, encode_frames,
+                                 lr_at, sample_t, side_paths, train, zero_init_outputs)
+from disk.world import Scene
+
+FRAMES = 24
+
+
+@pytest.fixture(scope="module")
+def bank():
+    return SceneBank(training_seeds("train", 2), frames_per_scene=FRAMES, workers=1, offset_seed=3)
+
+
+def test_seeds_are_split():
+    tr, va = training_seeds("train", 5), training_seeds("val", 5)
+    assert len(tr) == len(va) == 5 and not set(tr) & set(va)
+    assert training_seeds("val", 3, offset=2) == va[2:5]
+
+
+def test_windows_match_the_scene(bank):
+    rng = np.random.default_rng(0)
+    b = bank.sample(rng, 5)
+    assert tuple(b.frames.shape) == (5, 10, 64, 128, 3) and b.frames.dtype == torch.uint8
+    assert tuple(b.poses.shape) == (5, 10, 3) and tuple(b.future.shape) == (5, 15, 3)
+    assert tuple(b.target.shape) == (5, 64, 128, 3)
+    assert tuple(b.prev_frames.shape) == (5, 10, 64, 128, 3)
+    assert b.index.min() >= bank.first_index and b.index.max() <= bank.last_index
+    k, j = int(b.scene[0]), int(b.index[0])
+    scene = Scene(bank.seeds[k])
+    i = bank.scene_index(k, j)
+    frames, poses = scene.context(i)
+    np.testing.assert_array_equal(b.frames[0].numpy(), frames)
+    np.testing.assert_allclose(b.poses[0].numpy(), poses, atol=1e-6)
+    np.testing.assert_allclose(b.future[0].numpy(), scene.future_poses(i), atol=1e-6)
+    np.testing.assert_allclose(b.prev_future[0].numpy(), scene.future_poses(i - 1), atol=1e-6)
+    np.testing.assert_array_equal(b.target[0].numpy(), scene.frames(i + 1, 1)[0])
+    np.testing.assert_array_equal(b.prev_frames[0, 1:].numpy(), b.frames[0, :-1].numpy())
+    assert bank.nbytes >= bank.frames.nbytes > 0 and "MiB" in bank.memory_report()
+
+
+def test_bank_is_deterministic(bank):
+    again = SceneBank(bank.seeds, frames_per_scene=FRAMES, workers=1, offset_seed=3)
+    np.testing.assert_array_equal(again.starts, bank.starts)
+    np.testing.assert_array_equal(again.frames, bank.frames)
+    a = bank.sample(np.random.default_rng(7), 4)
+    c = again.sample(np.random.default_rng(7), 4)
+    np.testing.assert_array_equal(a.index, c.index)
+    assert torch.equal(a.frames, c.frames) and torch.equal(a.future, c.future)
+    d = bank.sample(np.random.default_rng(8), 4)
+    assert not (np.array_equal(a.index, d.index) and np.array_equal(a.scene, d.scene))
+
+
+def test_chain_of_forward_replaces_the_last_frame(bank):
+    model = build_neural_model("tiny")
+    b = bank.sample(np.random.default_rng(1), 3)
+    lat = encode_frames(model, b.frames)
+    poses = b.poses.float()
+    gen = torch.Generator().manual_seed(0)
+    sel = torch.tensor([True, False, True])
+    nl, npz = chain_of_forward(model, b, lat, poses, sel, gen)
+    assert torch.equal(nl[:, :-1], lat[:, :-1]) and torch.equal(npz[:, :-1], poses[:, :-1])
+    assert torch.equal(nl[1], lat[1]) and torch.equal(npz[1], poses[1])
+    assert not torch.allclose(nl[0, -1], lat[0, -1]) and not torch.allclose(npz[2, -1], poses[2, -1])
+    assert float(nl.abs().max()) <= 1.0
+    nl2, np2 = chain_of_forward(model, b, lat, poses, torch.zeros(3, dtype=torch.bool), gen)
+    assert torch.equal(nl2, lat) and torch.equal(np2, poses)
+
+
+def test_schedule_and_times():
+    cfg = TrainConfig(lr=1e-3, warmup_steps=10, min_lr_ratio=0.1)
+    assert lr_at(cfg, 0, 0.0) == pytest.approx(1e-4)
+    assert lr_at(cfg, 10, 0.0) == pytest.approx(1e-3)
+    assert lr_at(cfg, 10, 1.0) == pytest.approx(1e-4)
+    t = sample_t(4000, 128, torch.Generator().manual_seed(0))
+    assert float(t.min()) >= 0.0 and float(t.max()) <= 1.0
+    assert 0.3 < float(t.mean()) < 0.5  # shifted towards the noise end like the sampler's grid
+
+
+def test_short_training_run(bank, tmp_path):
+    torch.manual_seed(0)
+    out = tmp_path / "tiny.safetensors"
+    cfg = TrainConfig(out=str(out), steps=30, batch_size=4, lr=1e-3, warmup_steps=5,
+                      val_scenes=0, val_windows=4, val_every=30, log_every=10, ema_decay=0.99,
+                      cof_prob=0.5, cof_start=0.3, eval_at_end=False, progress=False,
+                      checkpoint_every=0, checkpoint_minutes=0)
+    path = train(cfg, bank=bank)
+    assert path == out and out.is_file()
+    rec = json.loads(side_paths(out)["json"].read_text())
+    assert rec["steps_done"] == 30 and rec["finished"] and len(rec["history"]) == 3
+    assert any(h["cof_frac"] > 0 for h in rec["history"])
+    assert side_paths(out)["png"].is_file()
+    val = rec["val_history"]
+    assert val[0]["step"] == 0 and val[-1]["step"] == 30
+    assert val[-1]["loss"] < val[0]["loss"]
+    assert all(math.isfinite(h["loss"]) for h in rec["history"])
+
+    trained = load_checkpoint(out)
+    init = build_neural_model("tiny")
+    lat = torch.rand(1, 10, 128, 192) * 2 - 1
+    poses = torch.tensor([[1.6, 0.0, 0.1]]).repeat(1, 10, 1)
+    x = torch.randn(1, 128, 192)
+    t = torch.tensor([0.5])
+    pose = torch.tensor([[0.0, 0.0, 0.0]])
+    v1 = trained.vision_velocity(x, t, trained.condition(lat, poses), pose)
+    v0 = init.vision_velocity(x, t, init.condition(lat, poses), pose)
+    assert torch.isfinite(v1).all() and not torch.allclose(v0, v1)
+
+    # reproducible: the same config gives the same weights
+    out2 = tmp_path / "again.safetensors"
+    short = dict(cfg.__dict__, out=str(out2), steps=4, val_every=0)
+    out3 = tmp_path / "again2.safetensors"
+    train(TrainConfig(**short), bank=bank)
+    train(TrainConfig(**dict(short, out=str(out3))), bank=bank)
+    a, b = load_checkpoint(out2).state_dict(), load_checkpoint(out3).state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_loss_is_finite_with_zero_init(bank):
+    model = build_neural_model("tiny")
+    zero_init_outputs(model)
+    b = bank.sample(np.random.default_rng(2), 2)
+    out = compute_loss(model, b, torch.Generator().manual_seed(0))
+    assert all(torch.isfinite(v) for v in out.values())
+
+
+def test_evaluate_one_step_reports_metrics():
+    model = build_neural_model("tiny")
+    res = evaluate_one_step(model, [Scene(training_seeds("val", 1)[0])], indices=(12,), diffusion_steps=2)
+    for k in ("frame_mse", "frame_psnr", "copy_last_mse", "other_scene_mse", "traj_l2_1s",
+              "traj_l2_3s", "cv_l2_3s"):
+        assert k in res and math.isfinite(res[k])
+    cv = constant_velocity(np.array([[2.0, 0.0, 0.0]]), 15)
+    np.testing.assert_allclose(cv[0, :, 0], 2.0 * np.arange(1, 16))
