@@ -1,7 +1,7 @@
 import pytest
 
 from disk.schemas import BranchSummary, SeedState
-from disk.triton.sessions import SessionStore
+from disk.sessions import SessionStore
 
 
 def state(rho):

@@ -132,3 +132,26 @@ def replay_trace(trace: dict) -> ReplayReport:
                 report.mismatches.append(f"step {s}: beta {entry['beta']!r} != replay {beta!r}")
             prev_beta = beta
     return report
+
+
+def step_info(result: StepResult, session_id: str | None = None) -> dict:
+    """What a transport reports of one rollout step, for every sample: the summaries to seed from
+    (``seed_states``), the seeding used, evaluations, decisions (one ``C``/``S`` string per sample and
+    branch), gate triggers, network calls and timings."""
+    return {
+        "step": result.step,
+        "batch": result.batch,
+        "session_id": session_id,
+        "warmup": result.warmup.tolist(),
+        "theta": result.theta.tolist(),
+        "beta": result.beta.tolist(),
+        "seed_states": [s.model_dump() for s in result.seed_states()],
+        "evaluations": {b: result.evaluations(b).tolist() for b in BRANCHES},
+        "decisions": {
+            b: ["".join("C" if m else "S" for m in col) for col in result.records[b].decisions.T.tolist()]
+            for b in BRANCHES
+        },
+        "gate_triggers": result.gate_triggers().tolist(),
+        "network_calls": result.network_calls,
+        "timings": result.timings,
+    }

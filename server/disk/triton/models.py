@@ -23,12 +23,13 @@ from pydantic import ValidationError
 
 from ..models import load_world_model
 from ..models.base import cond_spec, pack_cond, unpack_cond
-from ..orchestration import Cancelled, RolloutEngine
-from ..schemas import BRANCHES, RolloutRequest, describe_validation_error
+from ..orchestration import Cancelled
+from ..schemas import RolloutRequest, describe_validation_error
+from ..service import InvalidRequest, RolloutService
+from ..sessions import SessionStore
 from ..settings import get_settings
 from . import protocol as P
 from .networks import TritonNetworks, from_pb, to_pb
-from .sessions import SessionStore
 
 
 class InvalidArgument(ValueError):
@@ -138,11 +139,10 @@ class RolloutModel:
 
     def initialize(self, args: dict) -> None:
         self.model, params = _load(args)
-        self.engine = RolloutEngine(self.model, TritonNetworks(self.model))
-        self.settings = get_settings()
-        self.sessions = SessionStore(
+        sessions = SessionStore(
             ttl_s=float(params.get("session_ttl_s") or 600), max_sessions=int(params.get("max_sessions") or 1024)
         )
+        self.service = RolloutService(self.model, TritonNetworks(self.model), sessions=sessions)
         from .metrics import RolloutMetrics
 
         self.metrics = RolloutMetrics()
@@ -160,62 +160,14 @@ class RolloutModel:
             raise InvalidArgument(describe_validation_error(e)) from e
         except ValueError as e:
             raise InvalidArgument(str(e)) from e
-        s = self.settings
-        if req.steps > s.max_rollout_steps:
-            raise InvalidArgument(f"steps: must be <= {s.max_rollout_steps}, got {req.steps}")
         frames, poses = _input(request, P.IN_FRAMES), _input(request, P.IN_POSES)
-        if (frames is None) != (poses is None):
-            raise InvalidArgument("FRAMES and POSES: pass both (the client's own context) or neither (a scenario)")
-        if frames is None:
-            if req.batch > s.max_batch:
-                raise InvalidArgument(f"batch: must be <= {s.max_batch}, got {req.batch}")
-            frames, poses = self._scenario(req)
-        elif frames.dim() >= 1 and frames.shape[0] > s.max_batch:
-            raise InvalidArgument(f"FRAMES: batch must be <= {s.max_batch}, got {frames.shape[0]}")
-        batch = frames.shape[0] if frames.dim() else 0
-        if not 0 <= req.trace_sample < max(batch, 1):
-            raise InvalidArgument(f"trace_sample: must be in [0, {batch - 1}], got {req.trace_sample}")
-        if req.seed_states is not None and len(req.seed_states) != batch:
-            raise InvalidArgument(f"seed_states: expected {batch} entries (one per sample), got {len(req.seed_states)}")
-        return req, frames, poses
-
-    def _scenario(self, req: RolloutRequest):
-        from ..world import Scene
-
-        base = req.seed if req.scenario_seed is None else req.scenario_seed
-        size = self.model.codec.image_size
-        t = self.model.context_frames
-        try:
-            scenes = [
-                Scene.from_scenario(req.scenario, base + b, image_size=size) if req.scenario else Scene(base + b, image_size=size)
-                for b in range(req.batch)
-            ]
-        except ValueError as e:
-            raise InvalidArgument(f"scenario: {e}") from e
-        ctx = [sc.context(index=t - 1, frames=t) for sc in scenes]
-        return torch.stack([torch.from_numpy(f) for f, _ in ctx]), torch.stack([torch.from_numpy(p) for _, p in ctx])
+        return req, self.service.prepare(req, frames, poses)
 
     # -- one response per rollout step --------------------------------------------------------------
     def _response(self, req: RolloutRequest, result) -> "pb_utils.InferenceResponse":
-        from ..orchestration.trace import step_entry
+        from ..orchestration.trace import step_entry, step_info
 
-        doc = {
-            "step": result.step,
-            "batch": result.batch,
-            "session_id": req.session_id,
-            "warmup": result.warmup.tolist(),
-            "theta": result.theta.tolist(),
-            "beta": result.beta.tolist(),
-            "seed_states": [s.model_dump() for s in result.seed_states()],
-            "evaluations": {b: result.evaluations(b).tolist() for b in BRANCHES},
-            "decisions": {
-                b: ["".join("C" if m else "S" for m in col) for col in result.records[b].decisions.T.tolist()]
-                for b in BRANCHES
-            },
-            "gate_triggers": result.gate_triggers().tolist(),
-            "network_calls": result.network_calls,
-            "timings": result.timings,
-        }
+        doc = step_info(result, req.session_id)
         trace = None
         if req.trace:
             trace = {"config": req.disk.trace_config(), "step": step_entry(result, req.trace_sample)}
@@ -232,30 +184,23 @@ class RolloutModel:
         sender = request.get_response_sender()
         final = pb_utils.TRITONSERVER_RESPONSE_COMPLETE_FINAL
         try:
-            req, frames, poses = self._parse(request)
-            seeds = [req.seed + b for b in range(frames.shape[0])]
-            seed_states = req.seed_states
-            if seed_states is None and req.session_id is not None:
-                stored = self.sessions.get(req.session_id)
-                if stored is not None and len(stored) == len(seeds):
-                    seed_states = stored
-            state = self.engine.start(frames, poses, seeds, seed_states=seed_states, start_step=req.start_step)
-        except (InvalidArgument, ValueError) as e:
+            req, state = self._parse(request)
+        except (InvalidArgument, InvalidRequest, ValueError) as e:
             self.metrics.request("invalid")
             sender.send(_error(str(e)), flags=final)
+            return
+        except Exception as e:  # noqa: BLE001 - the stream must still be closed
+            self.metrics.request("error")
+            sender.send(_error(f"rollout could not start: {e}", pb_utils.TritonError.INTERNAL), flags=final)
             return
         self.metrics.active(+1)
         outcome = "ok"
         try:
-            for _ in range(req.steps):
-                if sender.is_cancelled():
-                    raise Cancelled("cancelled between rollout steps")
-                t0 = time.perf_counter()
-                result = await self.engine.astep(state, req.disk, cancelled=sender.is_cancelled)
+            t0 = time.perf_counter()
+            async for result in self.service.astream(req, state, cancelled=sender.is_cancelled):
                 self.metrics.step(result, time.perf_counter() - t0)
-                if req.session_id is not None:
-                    self.sessions.put(req.session_id, result.seed_states())
                 sender.send(self._response(req, result))
+                t0 = time.perf_counter()
             sender.send(flags=final)
         except Cancelled:
             outcome = "cancelled"

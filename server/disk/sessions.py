@@ -12,7 +12,7 @@ import time
 from collections import OrderedDict
 from typing import Callable, Optional
 
-from ..schemas import SeedState
+from .schemas import SeedState
 
 
 class SessionStore:

@@ -1,0 +1,96 @@
+"""The transport-neutral rollout service: validate a :class:`RolloutRequest`, build its context
+(a built-in scenario or the client's own frames and poses), seed it (explicit summaries, else the
+session's), and run its rollout steps with the engine, keeping the session's summaries.
+
+The Triton orchestrator (networks by BLS) and the gateway's embedded backend (networks in process)
+both serve requests through this one class.
+"""
+
+from __future__ import annotations
+
+from typing import AsyncIterator, Callable, Optional
+
+import torch
+
+from .models.base import WorldModel
+from .orchestration import Cancelled, Networks, RolloutEngine, RolloutState, StepResult
+from .schemas import RolloutRequest
+from .sessions import SessionStore
+from .settings import Settings, get_settings
+
+
+class InvalidRequest(ValueError):
+    """A request that breaks a limit; the message names the field and the limit."""
+
+
+class RolloutService:
+    def __init__(
+        self,
+        model: WorldModel,
+        networks: Optional[Networks] = None,
+        settings: Optional[Settings] = None,
+        sessions: Optional[SessionStore] = None,
+    ) -> None:
+        self.model = model
+        self.engine = RolloutEngine(model, networks)
+        self.settings = settings or get_settings()
+        self.sessions = sessions or SessionStore()
+
+    def _scenario(self, req: RolloutRequest) -> tuple[torch.Tensor, torch.Tensor]:
+        from .world import Scene
+
+        base = req.seed if req.scenario_seed is None else req.scenario_seed
+        size = self.model.codec.image_size
+        t = self.model.context_frames
+        try:
+            scenes = [
+                Scene.from_scenario(req.scenario, base + b, image_size=size) if req.scenario else Scene(base + b, image_size=size)
+                for b in range(req.batch)
+            ]
+        except ValueError as e:
+            raise InvalidRequest(f"scenario: {e}") from e
+        ctx = [sc.context(index=t - 1, frames=t) for sc in scenes]
+        return torch.stack([torch.from_numpy(f) for f, _ in ctx]), torch.stack([torch.from_numpy(p) for _, p in ctx])
+
+    def prepare(
+        self, req: RolloutRequest, frames: Optional[torch.Tensor] = None, poses: Optional[torch.Tensor] = None
+    ) -> RolloutState:
+        """Validate ``req`` against the service limits and build its rollout state."""
+        s = self.settings
+        if req.steps > s.max_rollout_steps:
+            raise InvalidRequest(f"steps: must be <= {s.max_rollout_steps}, got {req.steps}")
+        if (frames is None) != (poses is None):
+            raise InvalidRequest("frames and poses: pass both (the client's own context) or neither (a scenario)")
+        if frames is None:
+            if req.batch > s.max_batch:
+                raise InvalidRequest(f"batch: must be <= {s.max_batch}, got {req.batch}")
+            frames, poses = self._scenario(req)
+        elif frames.dim() >= 1 and frames.shape[0] > s.max_batch:
+            raise InvalidRequest(f"frames: batch must be <= {s.max_batch}, got {frames.shape[0]}")
+        batch = frames.shape[0] if frames.dim() else 0
+        if not 0 <= req.trace_sample < max(batch, 1):
+            raise InvalidRequest(f"trace_sample: must be in [0, {batch - 1}], got {req.trace_sample}")
+        if req.seed_states is not None and len(req.seed_states) != batch:
+            raise InvalidRequest(f"seed_states: expected {batch} entries (one per sample), got {len(req.seed_states)}")
+        seed_states = req.seed_states
+        if seed_states is None and req.session_id is not None:
+            stored = self.sessions.get(req.session_id)
+            if stored is not None and len(stored) == batch:
+                seed_states = stored
+        seeds = [req.seed + b for b in range(batch)]
+        try:
+            return self.engine.start(frames, poses, seeds, seed_states=seed_states, start_step=req.start_step)
+        except ValueError as e:
+            raise InvalidRequest(str(e)) from e
+
+    async def astream(
+        self, req: RolloutRequest, state: RolloutState, cancelled: Optional[Callable[[], bool]] = None
+    ) -> AsyncIterator[StepResult]:
+        """The rollout steps of ``req``; raises :class:`Cancelled` when ``cancelled()`` turns true."""
+        for _ in range(req.steps):
+            if cancelled is not None and cancelled():
+                raise Cancelled("cancelled between rollout steps")
+            result = await self.engine.astep(state, req.disk, cancelled=cancelled)
+            if req.session_id is not None:
+                self.sessions.put(req.session_id, result.seed_states())
+            yield result
