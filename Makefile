@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed-$(shell cksum pyproject.toml | cut -d' ' -f1)
 OUT ?= out
 DEMO_STEPS ?= 20
 
-.PHONY: help venv demo test bench eval train serve-triton clean
+.PHONY: help venv demo test bench eval train serve serve-triton clean
 
 help:
 	@echo "make demo   - a closed-loop DISK rollout on the embedded default model, into $(OUT)/demo"
@@ -16,6 +16,7 @@ help:
 	@echo "make bench  - benchmarks into BENCHMARKS.md"
 	@echo "make eval   - the evaluation on held-out scenes into BENCHMARKS.md (SCENES=4)"
 	@echo "make train  - train the tiny model on the synthetic world (STEPS=3600, about 45 min)"
+	@echo "make serve  - the HTTP gateway on :8080 (embedded engine; TRITON=host:port for the Triton backend)"
 	@echo "make serve-triton - the Triton server on model_repository/ (CPU; MODEL=analytic for the analytic backend)"
 
 venv: $(STAMP)
@@ -42,6 +43,9 @@ eval: $(STAMP)
 
 train: $(STAMP)
 	OMP_WAIT_POLICY=PASSIVE $(DISK) train --steps $(or $(STEPS),3600) --minutes 58 --traj-weight 2 --out server/disk/weights/tiny.safetensors
+
+serve: $(STAMP)
+	$(DISK) serve $(if $(MODEL),--model $(MODEL)) $(if $(TRITON),--triton-url $(TRITON))
 
 serve-triton: $(STAMP)
 	$(DISK) triton $(if $(MODEL),--model $(MODEL)) $(if $(CONFIG),--model-config-name $(CONFIG))

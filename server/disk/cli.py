@@ -132,6 +132,16 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--checkpoint", default=None, metavar="PATH", help="sets DISK_CHECKPOINT for the models")
     t.add_argument("--log-verbose", type=int, default=0)
     t.set_defaults(handler=cmd_triton, subparser=t)
+
+    g = sub.add_parser("serve", help="run the HTTP gateway (embedded engine, or Triton with --triton-url)")
+    g.add_argument("--backend", choices=["auto", "embedded", "triton"], default=None)
+    g.add_argument("--triton-url", action="append", default=None, metavar="HOST:PORT", help="a Triton gRPC address (repeatable)")
+    g.add_argument("--host", default=None)
+    g.add_argument("--port", type=int, default=None)
+    g.add_argument("--model", choices=["tiny", "analytic"], default=None)
+    g.add_argument("--api-key", action="append", default=None, help="require this API key (repeatable)")
+    g.add_argument("--max-concurrency", type=int, default=None)
+    g.set_defaults(handler=cmd_serve, subparser=g)
     return parser
 
 
@@ -357,6 +367,28 @@ def cmd_triton(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int
 
 # subcommands with their own argument parsers
 DELEGATED = {"eval": "disk.evaluation.runner", "train": "disk.training.train"}
+
+
+def cmd_serve(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    from .gateway.server import serve
+    from .settings import Settings
+
+    update = {}
+    for key in ("backend", "host", "port", "model", "max_concurrency"):
+        if getattr(args, key) is not None:
+            update[key] = getattr(args, key)
+    if args.triton_url:
+        update["triton_urls"] = ",".join(args.triton_url)
+    if args.api_key:
+        update["api_keys"] = ",".join(args.api_key)
+    try:
+        settings = Settings(**{**get_settings().model_dump(), **update})
+    except ValidationError as e:
+        parser.error("; ".join(f"--{str(x['loc'][0]).replace('_', '-')}: {x['msg']}" for x in e.errors()))
+    if settings.resolved_backend == "triton" and not settings.triton_url_list:
+        parser.error("--triton-url: the triton backend needs at least one address")
+    serve(settings)
+    return 0
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:

@@ -148,3 +148,19 @@ def describe_validation_error(err) -> str:
         field = ".".join(loc)
         parts.append(f"{field}: {msg} (got {e.get('input')!r})" if field else msg)
     return "; ".join(parts)
+
+
+class ClientContext(BaseModel):
+    """The client's own context: per sample, the past frames as base64 PNG and their ego motions."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    frames: list[list[str]] = Field(..., min_length=1, description="[B][T] base64 PNG frames")
+    poses: list[list[list[float]]] = Field(..., min_length=1, description="[B][T][3] ego motions (x, y, yaw deg)")
+
+
+class RolloutBody(RolloutRequest):
+    """``POST /v1/rollouts``: a rollout request, optionally with the client's own context."""
+
+    context: Optional[ClientContext] = None
+    stream: bool = Field(True, description="false: the whole rollout as one JSON document")

@@ -23,6 +23,31 @@ class Settings(BaseSettings):
     max_batch: int = Field(16, ge=1, le=1024, description="bound on samples per request")
     weight_seed: int = Field(0, description="seed of random weights when no checkpoint exists")
 
+    # -- the HTTP gateway
+    backend: Literal["auto", "embedded", "triton"] = Field(
+        "auto", description="auto: triton when triton_urls is set, else the embedded engine"
+    )
+    triton_urls: str = Field("", description="comma-separated Triton gRPC addresses (host:port)")
+    api_keys: str = Field("", description="comma-separated API keys; empty: no authentication")
+    max_concurrency: int = Field(4, ge=1, le=1024, description="rollouts in flight before 429")
+    max_body_bytes: int = Field(16 * 2**20, ge=1024, description="largest accepted request body")
+    host: str = Field("127.0.0.1", description="gateway listen address")
+    port: int = Field(8080, ge=1, le=65535, description="gateway port")
+
+    @property
+    def triton_url_list(self) -> list[str]:
+        return [u.strip() for u in self.triton_urls.split(",") if u.strip()]
+
+    @property
+    def api_key_set(self) -> set[str]:
+        return {k.strip() for k in self.api_keys.split(",") if k.strip()}
+
+    @property
+    def resolved_backend(self) -> str:
+        if self.backend == "auto":
+            return "triton" if self.triton_url_list else "embedded"
+        return self.backend
+
 
 @lru_cache(maxsize=1)
 def get_settings() -> Settings:

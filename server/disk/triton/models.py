@@ -197,11 +197,14 @@ class RolloutModel:
         outcome = "ok"
         try:
             t0 = time.perf_counter()
+            done = 0
             async for result in self.service.astream(req, state, cancelled=sender.is_cancelled):
                 self.metrics.step(result, time.perf_counter() - t0)
-                sender.send(self._response(req, result))
+                done += 1
+                # the last step's response closes the stream itself (clients that do not ask for an
+                # empty final response, such as tritonclient's asyncio client, still see the end)
+                sender.send(self._response(req, result), flags=final if done == req.steps else 0)
                 t0 = time.perf_counter()
-            sender.send(flags=final)
         except Cancelled:
             outcome = "cancelled"
             sender.send(flags=final)

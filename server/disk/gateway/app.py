@@ -1,0 +1,256 @@
+"""The FastAPI gateway: ``POST /v1/rollouts`` streams a rollout (SSE by default, NDJSON on
+``Accept: application/x-ndjson``, one JSON document with ``"stream": false``), plus ``/healthz``,
+``/readyz``, ``/metrics`` and the OpenAPI docs at ``/docs``.
+
+Security and limits: optional API keys (``Authorization: Bearer KEY`` or ``X-API-Key``), a bound on
+the body size (413), a concurrency limit answering 429 with ``Retry-After``, and the bounds of every
+setting (422 naming the field). A client that disconnects cancels its rollout in the backend.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import contextlib
+import io
+import json
+import threading
+import time
+from typing import Optional
+
+import numpy as np
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, PlainTextResponse, StreamingResponse
+from pydantic import ValidationError
+
+from ..schemas import RolloutBody, describe_validation_error
+from ..service import InvalidRequest
+from ..settings import Settings, get_settings
+from .backends import Backend, BackendUnavailable, StepEvent
+from .metrics import GatewayMetrics
+
+NDJSON = "application/x-ndjson"
+
+
+def png_b64(frame: np.ndarray) -> str:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(frame).save(buf, format="PNG")
+    return base64.b64encode(buf.getvalue()).decode()
+
+
+def decode_context(body: RolloutBody, image_size, context_frames):
+    """The client's base64 PNG frames and poses as arrays, with errors naming the field."""
+    from PIL import Image, UnidentifiedImageError
+
+    ctx = body.context
+    if ctx is None:
+        return None, None
+    if len(ctx.frames) != len(ctx.poses):
+        raise InvalidRequest(f"context.poses: expected {len(ctx.frames)} samples (as context.frames), got {len(ctx.poses)}")
+    h, w = image_size
+    frames = np.zeros((len(ctx.frames), context_frames, h, w, 3), np.uint8)
+    for b, sample in enumerate(ctx.frames):
+        if len(sample) != context_frames:
+            raise InvalidRequest(f"context.frames[{b}]: expected {context_frames} frames, got {len(sample)}")
+        for t, s in enumerate(sample):
+            try:
+                img = Image.open(io.BytesIO(base64.b64decode(s, validate=True)))
+                arr = np.asarray(img.convert("RGB"))
+            except (ValueError, UnidentifiedImageError, OSError) as e:
+                raise InvalidRequest(f"context.frames[{b}][{t}]: not a base64 PNG ({e.__class__.__name__})") from e
+            if arr.shape != (h, w, 3):
+                raise InvalidRequest(f"context.frames[{b}][{t}]: expected {w}x{h} pixels, got {arr.shape[1]}x{arr.shape[0]}")
+            frames[b, t] = arr
+    poses = np.asarray(ctx.poses, dtype=np.float64)
+    if poses.shape != (len(ctx.frames), context_frames, 3):
+        raise InvalidRequest(f"context.poses: expected shape [{len(ctx.frames)}, {context_frames}, 3], got {list(poses.shape)}")
+    if not np.isfinite(poses).all() or np.abs(poses).max() > 1e4:
+        raise InvalidRequest("context.poses: must be finite and within +-1e4")
+    return frames, poses.astype(np.float32)
+
+
+def event_doc(ev: StepEvent, with_frames: bool = True) -> dict:
+    doc = {
+        "step": ev.step,
+        "poses": ev.trajectory.tolist(),
+        "summaries": ev.info["seed_states"],
+        "evaluations": ev.info["evaluations"],
+        "decisions": ev.info["decisions"],
+        "gate_triggers": ev.info["gate_triggers"],
+        "warmup": ev.info["warmup"],
+        "theta": ev.info["theta"],
+        "beta": ev.info["beta"],
+        "timings": ev.info["timings"],
+    }
+    if with_frames:
+        doc["frames"] = [png_b64(f) for f in ev.frames]
+    if ev.trace is not None:
+        doc["trace"] = ev.trace
+    return doc
+
+
+def create_app(backend: Backend, settings: Optional[Settings] = None, image_size=(64, 128), context_frames=10) -> FastAPI:
+    settings = settings or get_settings()
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app):
+        yield
+        await backend.close()
+
+    app = FastAPI(title="DISK-Serve gateway", version="0.1.0", lifespan=lifespan,
+                  description="Streams DISK rollouts of a driving world model (frames and ego poses).")
+    metrics = GatewayMetrics()
+    keys = settings.api_key_set
+    active = {"n": 0}
+
+    def error(status: int, kind: str, message: str, headers=None) -> JSONResponse:
+        metrics.errors.labels(kind=kind).inc()
+        return JSONResponse({"error": {"kind": kind, "message": message}}, status_code=status, headers=headers)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, exc: RequestValidationError):
+        parts = []
+        for e in exc.errors():
+            loc = ".".join(str(x) for x in e.get("loc", ()) if x not in ("body", "disk"))
+            parts.append(f"{loc}: {e['msg']}")
+        return error(422, "invalid", "; ".join(parts))
+
+    def authorized(request: Request) -> bool:
+        if not keys:
+            return True
+        auth = request.headers.get("authorization", "")
+        key = auth[7:] if auth.lower().startswith("bearer ") else request.headers.get("x-api-key", "")
+        return key in keys
+
+    @app.get("/healthz")
+    async def healthz():
+        return {"status": "ok"}
+
+    @app.get("/readyz")
+    async def readyz():
+        ok = await backend.ready()
+        return JSONResponse({"ready": ok, "backend": backend.name}, status_code=200 if ok else 503)
+
+    @app.get("/metrics")
+    async def metrics_endpoint():
+        return PlainTextResponse(metrics.render(), media_type="text/plain; version=0.0.4")
+
+    @app.post("/v1/rollouts")
+    async def rollouts(request: Request):
+        t_start = time.perf_counter()
+        if not authorized(request):
+            return error(401, "unauthorized", "missing or wrong API key (Authorization: Bearer KEY or X-API-Key)")
+        length = request.headers.get("content-length")
+        if length is not None and int(length) > settings.max_body_bytes:
+            return error(413, "too_large", f"body: must be <= {settings.max_body_bytes} bytes, got {length}")
+        raw = await request.body()
+        if len(raw) > settings.max_body_bytes:
+            return error(413, "too_large", f"body: must be <= {settings.max_body_bytes} bytes, got {len(raw)}")
+        try:
+            body = RolloutBody.model_validate_json(raw or b"{}")
+        except ValidationError as e:
+            return error(422, "invalid", describe_validation_error(e))
+        try:
+            frames, poses = decode_context(body, image_size, context_frames)
+        except InvalidRequest as e:
+            return error(422, "invalid", str(e))
+        if active["n"] >= settings.max_concurrency:
+            return error(429, "busy", f"{active['n']} rollouts in flight (max_concurrency {settings.max_concurrency})",
+                         headers={"Retry-After": "1"})
+        req = body  # a RolloutBody is a RolloutRequest
+        cancelled = threading.Event()
+        active["n"] += 1
+        metrics.active.inc()
+        events = backend.stream(req, frames, poses, cancelled)
+        # the first step decides the status code: an invalid request or no backend is answered
+        # before any byte of the stream
+        try:
+            first = await events.__anext__()
+        except StopAsyncIteration:
+            first = None
+        except InvalidRequest as e:
+            active["n"] -= 1
+            metrics.active.dec()
+            return error(422, "invalid", str(e))
+        except BackendUnavailable as e:
+            active["n"] -= 1
+            metrics.active.dec()
+            return error(503, "unavailable", str(e))
+        except Exception as e:  # noqa: BLE001
+            active["n"] -= 1
+            metrics.active.dec()
+            return error(500, "internal", f"rollout failed: {e}")
+        if first is not None:
+            metrics.first_frame.observe(time.perf_counter() - t_start)
+
+        async def all_events():
+            if first is not None:
+                yield first
+            async for ev in events:
+                yield ev
+
+        def finish():
+            active["n"] -= 1
+            metrics.active.dec()
+            metrics.duration.observe(time.perf_counter() - t_start)
+
+        if not body.stream:
+            steps = []
+            try:
+                async for ev in all_events():
+                    metrics.observe_step(ev)
+                    steps.append(event_doc(ev))
+            except Exception as e:  # noqa: BLE001
+                return error(500, "internal", f"rollout failed midway: {e}")
+            finally:
+                finish()
+            return {"steps": steps, "summary": summary(steps)}
+
+        ndjson = NDJSON in request.headers.get("accept", "")
+
+        def frame(kind: str, doc: dict) -> str:
+            if ndjson:
+                return json.dumps({"event": kind, **doc}) + "\n"
+            return f"event: {kind}\ndata: {json.dumps(doc)}\n\n"
+
+        async def body_stream():
+            docs = []
+            try:
+                async for ev in all_events():
+                    metrics.observe_step(ev)
+                    doc = event_doc(ev)
+                    docs.append({k: v for k, v in doc.items() if k != "frames"})
+                    yield frame("frame", doc)
+                yield frame("summary", summary(docs))
+            except asyncio.CancelledError:
+                cancelled.set()
+                metrics.errors.labels(kind="disconnected").inc()
+                raise
+            except Exception as e:  # noqa: BLE001 - reported in the stream
+                cancelled.set()
+                metrics.errors.labels(kind="midway").inc()
+                yield frame("error", {"message": f"rollout failed midway: {e}"})
+            finally:
+                cancelled.set()
+                await events.aclose()
+                finish()
+
+        return StreamingResponse(body_stream(), media_type=NDJSON if ndjson else "text/event-stream")
+
+    app.state.metrics = metrics
+    app.state.active = active
+    return app
+
+
+def summary(docs: list[dict]) -> dict:
+    if not docs:
+        return {"steps": 0}
+    ev = {b: float(np.mean([np.mean(d["evaluations"][b]) for d in docs])) for b in ("trajectory", "vision")}
+    return {
+        "steps": len(docs),
+        "mean_evaluations_per_step": ev,
+        "seed_states": docs[-1]["summaries"],
+    }

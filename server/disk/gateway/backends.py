@@ -1,0 +1,220 @@
+"""The gateway's two backends behind one interface.
+
+- :class:`EmbeddedBackend`: the in-process rollout service; each rollout step runs in a worker
+  thread so the event loop keeps serving; cancellation is polled between diffusion steps.
+- :class:`TritonBackend`: gRPC streaming to ``disk_rollout`` with tritonclient's asyncio client,
+  over one or several Triton servers: fewest active rollouts first, a server that is down is
+  skipped, and a rollout that failed before its first frame is retried on another server. Sessions
+  work across servers because every step's summaries travel back to the client (and the gateway
+  passes a session's last summaries explicitly when it has them).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import threading
+from dataclasses import dataclass
+from typing import AsyncIterator, Optional
+
+import numpy as np
+
+from ..orchestration import Cancelled, run_sync
+from ..orchestration.trace import step_entry, step_info
+from ..schemas import RolloutRequest, SeedState
+from ..service import InvalidRequest, RolloutService
+from ..sessions import SessionStore
+
+
+@dataclass
+class StepEvent:
+    step: int
+    frames: np.ndarray  # uint8 [B, H, W, 3]
+    trajectory: np.ndarray  # float32 [B, T, 3]
+    info: dict
+    trace: Optional[dict] = None
+
+
+class BackendUnavailable(RuntimeError):
+    """No server could take the rollout (the gateway answers 503)."""
+
+
+class Backend:
+    name = "backend"
+
+    async def ready(self) -> bool:
+        raise NotImplementedError
+
+    def stream(self, req: RolloutRequest, frames, poses, cancelled: threading.Event) -> AsyncIterator[StepEvent]:
+        raise NotImplementedError
+
+    async def close(self) -> None:
+        pass
+
+
+class EmbeddedBackend(Backend):
+    name = "embedded"
+
+    def __init__(self, service: RolloutService) -> None:
+        self.service = service
+
+    async def ready(self) -> bool:
+        return True
+
+    async def stream(self, req, frames, poses, cancelled: threading.Event) -> AsyncIterator[StepEvent]:
+        import torch
+
+        f = None if frames is None else torch.from_numpy(frames)
+        p = None if poses is None else torch.from_numpy(poses)
+        state = self.service.prepare(req, f, p)  # raises InvalidRequest
+        agen = self.service.astream(req, state, cancelled=cancelled.is_set)
+
+        def next_step():
+            try:
+                return run_sync(agen.__anext__())
+            except StopAsyncIteration:
+                return None
+
+        while True:
+            result = await asyncio.to_thread(next_step)
+            if result is None:
+                return
+            yield StepEvent(
+                step=result.step,
+                frames=result.frames.numpy(),
+                trajectory=result.trajectory.numpy(),
+                info=step_info(result, req.session_id),
+                trace={"config": req.disk.trace_config(), "step": step_entry(result, req.trace_sample)} if req.trace else None,
+            )
+
+
+def _flat_parameters(req: RolloutRequest, seed_states: Optional[list[SeedState]]) -> dict:
+    fields = set(RolloutRequest.model_fields) - {"disk", "seed_states"}  # not a RolloutBody's extras
+    params = req.model_dump(include=fields, exclude_none=True)
+    for k, v in req.disk.model_dump(by_alias=True, exclude_none=True).items():
+        params[k] = repr(v) if isinstance(v, float) else v
+    if seed_states is not None:
+        params["seed_states"] = json.dumps([s.model_dump() for s in seed_states])
+    return params
+
+
+class TritonBackend(Backend):
+    name = "triton"
+
+    def __init__(self, urls: list[str], sessions: Optional[SessionStore] = None) -> None:
+        if not urls:
+            raise ValueError("triton_urls: at least one Triton address is needed")
+        import tritonclient.grpc.aio as grpcaio
+
+        self._aio = grpcaio
+        self.urls = list(urls)
+        self._clients: dict = {}
+        self._loop = None
+        self.active = {u: 0 for u in self.urls}
+        self.sessions = sessions or SessionStore()
+
+    def client(self, url: str):
+        """The asyncio gRPC client of ``url``, made in the running event loop (grpc.aio channels
+        belong to the loop they were made in)."""
+        loop = asyncio.get_running_loop()
+        if loop is not self._loop:
+            self._clients, self._loop = {}, loop
+        if url not in self._clients:
+            self._clients[url] = self._aio.InferenceServerClient(url)
+        return self._clients[url]
+
+    async def _up(self, url: str) -> bool:
+        try:
+            return bool(await asyncio.wait_for(self.client(url).is_server_ready(), timeout=2))
+        except Exception:  # noqa: BLE001 - any failure means not ready
+            # a fresh channel next time: a channel that saw the server go away waits out gRPC's
+            # reconnect back-off, so a restarted server would be found late
+            client = self._clients.pop(url, None)
+            if client is not None:
+                try:
+                    await client.close()
+                except Exception:  # noqa: BLE001
+                    pass
+            return False
+
+    async def ready(self) -> bool:
+        return any(await asyncio.gather(*(self._up(u) for u in self.urls)))
+
+    def _inputs(self, frames, poses):
+        if frames is None:
+            return []
+        grpcclient = self._aio
+        f = grpcclient.InferInput("FRAMES", list(frames.shape), "UINT8")
+        f.set_data_from_numpy(np.ascontiguousarray(frames, dtype=np.uint8))
+        p = grpcclient.InferInput("POSES", list(poses.shape), "FP32")
+        p.set_data_from_numpy(np.ascontiguousarray(poses, dtype=np.float32))
+        return [f, p]
+
+    async def stream(self, req, frames, poses, cancelled: threading.Event) -> AsyncIterator[StepEvent]:
+        seed_states = req.seed_states
+        if seed_states is None and req.session_id is not None:
+            seed_states = self.sessions.get(req.session_id)
+            if seed_states is not None and len(seed_states) != (req.batch if frames is None else frames.shape[0]):
+                seed_states = None
+        params = _flat_parameters(req, seed_states)
+        tried: list[str] = []
+        last_error: Optional[Exception] = None
+        for url in sorted(self.urls, key=lambda u: self.active[u]):
+            if not await self._up(url):
+                tried.append(f"{url} (down)")
+                continue
+            got_frame = False
+            self.active[url] += 1
+            try:
+                async for event in self._stream_one(url, params, frames, poses, cancelled):
+                    got_frame = True
+                    if req.session_id is not None:
+                        self.sessions.put(req.session_id, [SeedState(**s) for s in event.info["seed_states"]])
+                    yield event
+                return
+            except InvalidRequest:
+                raise
+            except Exception as e:  # noqa: BLE001 - failover only before the first frame
+                if got_frame:
+                    raise
+                last_error = e
+                tried.append(f"{url} ({e})")
+            finally:
+                self.active[url] -= 1
+        raise BackendUnavailable(f"no Triton server could run the rollout: {'; '.join(tried) or last_error}")
+
+    async def _stream_one(self, url, params, frames, poses, cancelled) -> AsyncIterator[StepEvent]:
+        client = self.client(url)
+        inputs = self._inputs(frames, poses)
+
+        async def requests():
+            yield {"model_name": "disk_rollout", "inputs": inputs, "parameters": params, "enable_empty_final_response": True}
+
+        responses = client.stream_infer(inputs_iterator=requests())
+        try:
+            async for result, error in responses:
+                if error is not None:
+                    msg = error.message() if hasattr(error, "message") else str(error)
+                    if "rollout failed" in msg or "could not start" in msg:
+                        raise RuntimeError(msg)
+                    raise InvalidRequest(msg)
+                step_raw = result.as_numpy("STEP")
+                if step_raw is not None:
+                    info = json.loads(step_raw[0])
+                    trace_raw = result.as_numpy("TRACE")[0]
+                    yield StepEvent(
+                        step=info["step"], frames=result.as_numpy("FRAMES"), trajectory=result.as_numpy("TRAJECTORY"),
+                        info=info, trace=json.loads(trace_raw) if trace_raw else None,
+                    )
+                final = result.get_response().parameters.get("triton_final_response")
+                if final is not None and final.bool_param:
+                    return
+                if cancelled.is_set():
+                    raise Cancelled("the client went away")
+        finally:
+            responses.cancel()
+
+    async def close(self) -> None:
+        for c in self._clients.values():
+            await c.close()
+        self._clients = {}

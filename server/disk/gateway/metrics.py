@@ -1,0 +1,35 @@
+"""Gateway metrics (prometheus-client, Prometheus naming), on the gateway's ``/metrics``."""
+
+from __future__ import annotations
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+
+from ..schemas import BRANCHES
+
+LATENCY = (0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120)
+RATIO = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
+
+
+class GatewayMetrics:
+    def __init__(self) -> None:
+        r = self.registry = CollectorRegistry()
+        self.duration = Histogram("disk_gateway_request_duration_seconds", "Whole rollout request duration", buckets=LATENCY, registry=r)
+        self.first_frame = Histogram("disk_gateway_time_to_first_frame_seconds", "Time from request to the first frame", buckets=LATENCY, registry=r)
+        self.frames = Counter("disk_gateway_frames_streamed_total", "Frames sent to clients (one per sample and step)", registry=r)
+        self.active = Gauge("disk_gateway_active_rollouts", "Rollouts in flight", registry=r)
+        self.skip_ratio = Histogram("disk_gateway_skip_ratio", "Skipped share of the diffusion steps per sample and rollout step", ["branch"], buckets=RATIO, registry=r)
+        self.evaluations = Counter("disk_gateway_network_evaluations_total", "Diffusion steps by branch and decision", ["branch", "decision"], registry=r)
+        self.errors = Counter("disk_gateway_errors_total", "Errors by kind", ["kind"], registry=r)
+
+    def observe_step(self, ev) -> None:
+        batch = len(ev.frames)
+        self.frames.inc(batch)
+        for b in BRANCHES:
+            for s, dec in zip(ev.info["evaluations"][b], ev.info["decisions"][b]):
+                k = len(dec)
+                self.evaluations.labels(branch=b, decision="computed").inc(s)
+                self.evaluations.labels(branch=b, decision="skipped").inc(k - s)
+                self.skip_ratio.labels(branch=b).observe((k - s) / k)
+
+    def render(self) -> bytes:
+        return generate_latest(self.registry)

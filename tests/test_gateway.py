@@ -1,0 +1,260 @@
+"""The HTTP gateway over real HTTP (uvicorn on a free loopback port), with each backend."""
+
+import base64
+import io
+import json
+import socket
+import threading
+import time
+
+import httpx
+import numpy as np
+import pytest
+import uvicorn
+from PIL import Image
+
+from disk.gateway.app import create_app
+from disk.gateway.backends import EmbeddedBackend, TritonBackend
+from disk.models import load_world_model
+from disk.orchestration import RolloutEngine
+from disk.schemas import DiskConfig
+from disk.service import RolloutService
+from disk.settings import Settings
+from disk.world import Scene
+
+
+def free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Gateway:
+    def __init__(self, app):
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning"))
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+
+    def __enter__(self):
+        self.thread.start()
+        deadline = time.time() + 30
+        while not self.server.started:
+            assert time.time() < deadline, "gateway did not start"
+            time.sleep(0.05)
+        return self
+
+    def __exit__(self, *exc):
+        self.server.should_exit = True
+        self.thread.join(10)
+
+
+def settings(**kw):
+    return Settings(model="analytic", **kw)
+
+
+def embedded_backend(s):
+    return EmbeddedBackend(RolloutService(load_world_model("analytic").model, settings=s))
+
+
+@pytest.fixture(scope="module")
+def gw():
+    s = settings(max_concurrency=8, max_body_bytes=2_000_000)
+    with Gateway(create_app(embedded_backend(s), s)) as g:
+        yield g
+
+
+def sse_events(text):
+    out = []
+    for block in text.strip().split("\n\n"):
+        lines = dict(line.split(": ", 1) for line in block.splitlines())
+        out.append((lines["event"], json.loads(lines["data"])))
+    return out
+
+
+def decisions_of(results):
+    return [{b: ["".join("C" if m else "S" for m in col) for col in r.records[b].decisions.T.tolist()]
+             for b in ("trajectory", "vision")} for r in results]
+
+
+def embedded_run(seed, batch, steps, config=DiskConfig()):
+    model = load_world_model("analytic").model
+    ctx = [Scene(seed + b).context(index=9, frames=10) for b in range(batch)]
+    import torch
+
+    state = RolloutEngine(model).start(torch.stack([torch.from_numpy(f) for f, _ in ctx]),
+                                       torch.stack([torch.from_numpy(p) for _, p in ctx]), [seed + b for b in range(batch)])
+    return RolloutEngine(model).run(state, config, steps)
+
+
+def test_sse_stream_frames_poses_summaries(gw):
+    r = httpx.post(gw.url + "/v1/rollouts", json={"steps": 3, "seed": 4, "batch": 2, "trace": True}, timeout=60)
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/event-stream")
+    events = sse_events(r.text)
+    assert [e for e, _ in events] == ["frame"] * 3 + ["summary"]
+    first = events[0][1]
+    img = Image.open(io.BytesIO(base64.b64decode(first["frames"][1])))
+    assert img.size == (128, 64)
+    assert np.asarray(first["poses"]).shape == (2, 15, 3)
+    assert set(first["summaries"][0]) == {"trajectory", "vision"}
+    want = decisions_of(embedded_run(4, 2, 3))
+    assert [d["decisions"] for _, d in events[:3]] == want
+    assert events[-1][1]["steps"] == 3 and len(events[-1][1]["seed_states"]) == 2
+
+
+def test_ndjson_and_single_json(gw):
+    with httpx.stream("POST", gw.url + "/v1/rollouts", json={"steps": 2}, headers={"Accept": "application/x-ndjson"}, timeout=60) as r:
+        lines = [json.loads(x) for x in r.iter_lines() if x]
+    assert [x["event"] for x in lines] == ["frame", "frame", "summary"]
+    r = httpx.post(gw.url + "/v1/rollouts", json={"steps": 2, "stream": False}, timeout=60)
+    doc = r.json()
+    assert r.status_code == 200 and len(doc["steps"]) == 2 and doc["summary"]["steps"] == 2
+
+
+def test_client_context(gw):
+    frames, poses = Scene(7).context(index=9, frames=10)
+
+    def b64(f):
+        buf = io.BytesIO()
+        Image.fromarray(f).save(buf, format="PNG")
+        return base64.b64encode(buf.getvalue()).decode()
+
+    body = {"steps": 1, "seed": 7, "context": {"frames": [[b64(f) for f in frames]], "poses": [poses.tolist()]}, "stream": False}
+    r = httpx.post(gw.url + "/v1/rollouts", json=body, timeout=60)
+    assert r.status_code == 200
+    assert r.json()["steps"][0]["decisions"] == decisions_of(embedded_run(7, 1, 1))[0]
+
+
+@pytest.mark.parametrize(
+    "body, status, needle",
+    [
+        ({"disk": {"theta": -1}}, 422, "theta"),
+        ({"disk": {"policy": "fast"}}, 422, "policy"),
+        ({"disk": {"diffusion_steps": 0}}, 422, "diffusion_steps"),
+        ({"disk": {"max_skips": 1e9}}, 422, "max_skips"),
+        ({"disk": {"eps": 2}}, 422, "eps"),
+        ({"disk": {"gamma": -1}}, 422, "gamma"),
+        ({"disk": {"lambda": -1}}, 422, "lambda"),
+        ({"disk": {"gate": "x"}}, 422, "gate"),
+        ({"disk": {"warp": 1}}, 422, "warp"),
+        ({"steps": 0}, 422, "steps"),
+        ({"steps": 10_000}, 422, "steps: must be <= 200"),
+        ({"steps": "many"}, 422, "steps"),
+        ({"batch": 100}, 422, "batch: must be <= 16"),
+        ({"seed": -3}, 422, "seed"),
+        ({"scenario": "moon"}, 422, "scenario"),
+        ({"session_id": ""}, 422, "session_id"),
+        ({"seed_states": [1]}, 422, "seed_states"),
+        ({"context": {"frames": [["!!notbase64"] * 10], "poses": [[[1, 0, 0]] * 10]}}, 422, "context.frames[0][0]: not a base64 PNG"),
+        ({"context": {"frames": [["aGVsbG8="] * 10], "poses": [[[1, 0, 0]] * 10]}}, 422, "not a base64 PNG"),
+        ({"context": {"frames": [["x"] * 3], "poses": [[[1, 0, 0]] * 3]}}, 422, "expected 10 frames"),
+        ({"extra": 1}, 422, "extra"),
+    ],
+)
+def test_bad_input_is_answered_4xx_naming_the_field(gw, body, status, needle):
+    r = httpx.post(gw.url + "/v1/rollouts", json={"steps": 1, **body} if "steps" not in body else body, timeout=30)
+    assert r.status_code == status, r.text
+    assert needle in r.json()["error"]["message"], r.text
+
+
+def test_wrong_frame_size_broken_json_and_oversized_body(gw):
+    buf = io.BytesIO()
+    Image.fromarray(np.zeros((32, 32, 3), np.uint8)).save(buf, format="PNG")
+    small = base64.b64encode(buf.getvalue()).decode()
+    r = httpx.post(gw.url + "/v1/rollouts", json={"steps": 1, "context": {"frames": [[small] * 10], "poses": [[[1, 0, 0]] * 10]}})
+    assert r.status_code == 422 and "expected 128x64 pixels, got 32x32" in r.text
+    r = httpx.post(gw.url + "/v1/rollouts", content=b"{not json", headers={"content-type": "application/json"})
+    assert r.status_code == 422
+    r = httpx.post(gw.url + "/v1/rollouts", content=b"x" * 2_100_000, headers={"content-type": "application/json"})
+    assert r.status_code == 413 and "body: must be <= 2000000 bytes" in r.text
+    assert httpx.get(gw.url + "/healthz").json() == {"status": "ok"}
+    assert httpx.post(gw.url + "/v1/rollouts", json={"steps": 1, "stream": False}, timeout=60).status_code == 200
+
+
+def test_health_ready_metrics_docs(gw):
+    assert httpx.get(gw.url + "/readyz").json()["ready"] is True
+    httpx.post(gw.url + "/v1/rollouts", json={"steps": 1, "stream": False}, timeout=60)
+    text = httpx.get(gw.url + "/metrics").text
+    for name in ("disk_gateway_request_duration_seconds_count", "disk_gateway_time_to_first_frame_seconds_count",
+                 "disk_gateway_frames_streamed_total", "disk_gateway_active_rollouts",
+                 'disk_gateway_skip_ratio_count{branch="vision"}', 'disk_gateway_network_evaluations_total{branch="trajectory",decision="computed"}',
+                 'disk_gateway_errors_total{kind="invalid"}'):
+        assert name in text, name
+    assert httpx.get(gw.url + "/openapi.json").json()["paths"]["/v1/rollouts"]
+
+
+def test_api_keys():
+    s = settings(api_keys="k1,k2")
+    with Gateway(create_app(embedded_backend(s), s)) as g:
+        assert httpx.post(g.url + "/v1/rollouts", json={"steps": 1}).status_code == 401
+        assert httpx.post(g.url + "/v1/rollouts", json={"steps": 1}, headers={"Authorization": "Bearer nope"}).status_code == 401
+        ok = httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "stream": False}, headers={"Authorization": "Bearer k2"}, timeout=60)
+        assert ok.status_code == 200
+        assert httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "stream": False}, headers={"X-API-Key": "k1"}, timeout=60).status_code == 200
+
+
+def test_concurrency_limit_answers_429_and_disconnect_cancels():
+    s = settings(max_concurrency=1)
+    backend = embedded_backend(s)
+    calls = {"n": 0}
+    net = backend.service.engine.networks
+    original = net.condition
+
+    async def counting(latents, poses):
+        calls["n"] += 1
+        time.sleep(0.05)  # slow enough to be cut off
+        return await original(latents, poses)
+
+    net.condition = counting
+    with Gateway(create_app(backend, s)) as g:
+        with httpx.stream("POST", g.url + "/v1/rollouts", json={"steps": 200}, timeout=60) as r:
+            it = r.iter_lines()
+            while not next(it).startswith("data:"):
+                pass
+            busy = httpx.post(g.url + "/v1/rollouts", json={"steps": 1})
+            assert busy.status_code == 429 and busy.headers["retry-after"] == "1"
+        # the client went away after the first frame: the rollout stops within a step or two
+        deadline = time.time() + 10
+        while time.time() < deadline and "disk_gateway_active_rollouts 1.0" in httpx.get(g.url + "/metrics").text:
+            time.sleep(0.1)
+        n = calls["n"]
+        time.sleep(1.0)
+        assert calls["n"] == n < 20, calls
+        assert "disk_gateway_active_rollouts 0.0" in httpx.get(g.url + "/metrics").text
+        assert httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "stream": False}, timeout=60).status_code == 200
+
+
+def test_triton_backend_over_two_servers_with_failover_and_recovery(tmp_path):
+    pytest.importorskip("pytriton")
+    from disk.triton.launcher import TritonServer
+
+    a = TritonServer.on_free_ports(env={"DISK_MODEL": "analytic"}, log_file=tmp_path / "a.log").start(timeout=180)
+    b = TritonServer.on_free_ports(env={"DISK_MODEL": "analytic"}, log_file=tmp_path / "b.log").start(timeout=180)
+    try:
+        s = settings(backend="triton", triton_urls=f"{a.grpc_url},{b.grpc_url}")
+        backend = TritonBackend(s.triton_url_list)
+        with Gateway(create_app(backend, s)) as g:
+            r = httpx.post(g.url + "/v1/rollouts", json={"steps": 2, "seed": 4, "batch": 2}, timeout=60)
+            events = sse_events(r.text)
+            assert [d["decisions"] for e, d in events if e == "frame"] == decisions_of(embedded_run(4, 2, 2))
+            # sessions work across servers: the gateway passes the summaries along
+            first = httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "seed": 1, "session_id": "x", "stream": False}, timeout=60).json()
+            beta = first["steps"][0]["beta"][0]
+            a.stop()
+            second = httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "seed": 1, "session_id": "x", "stream": False}, timeout=60)
+            assert second.status_code == 200  # served by b
+            assert second.json()["steps"][0]["theta"][0] == 0.01 * (1 + beta)
+            assert httpx.get(g.url + "/readyz").status_code == 200
+            b.stop()
+            assert httpx.get(g.url + "/readyz").status_code == 503
+            down = httpx.post(g.url + "/v1/rollouts", json={"steps": 1}, timeout=60)
+            assert down.status_code == 503 and "no Triton server" in down.text
+            b.start(timeout=180)  # same ports: the gateway recovers by itself
+            deadline = time.time() + 10
+            while httpx.get(g.url + "/readyz").status_code != 200:
+                assert time.time() < deadline, "the gateway did not find the restarted server"
+                time.sleep(0.2)
+            assert httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "stream": False}, timeout=60).status_code == 200
+    finally:
+        a.stop()
+        b.stop()
