@@ -258,3 +258,30 @@ def test_triton_backend_over_two_servers_with_failover_and_recovery(tmp_path):
     finally:
         a.stop()
         b.stop()
+
+
+def test_sync_and_async_clients(gw):
+    import asyncio
+
+    from disk_client.gateway import AsyncGatewayClient, GatewayClient, GatewayError
+
+    with GatewayClient(gw.url) as c:
+        steps = list(c.stream_rollout(steps=2, seed=3, batch=2))
+        assert [s.step for s in steps] == [0, 1] and steps[0].frames.shape == (2, 64, 128, 3)
+        assert steps[0].poses.shape == (2, 15, 3) and c.ready()
+        whole = c.rollout(steps=1, seed=3)
+        assert whole[0].decisions["vision"][0] == steps[0].decisions["vision"][0]
+        with pytest.raises(GatewayError, match="theta"):
+            list(c.stream_rollout(steps=1, disk={"theta": -1}))
+
+    async def go():
+        c = AsyncGatewayClient(gw.url)
+        try:
+            got = [s async for s in c.stream_rollout(steps=2, seed=3)]
+            assert [s.step for s in got] == [0, 1]
+            return got
+        finally:
+            await c.aclose()
+
+    got = asyncio.run(go())
+    assert got[0].decisions["vision"][0] == steps[0].decisions["vision"][0]

@@ -1,0 +1,132 @@
+"""Clients of the DISK-Serve HTTP gateway: :class:`GatewayClient` (sync) and
+:class:`AsyncGatewayClient` (asyncio), streaming rollouts over Server-Sent Events into typed steps."""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+from dataclasses import dataclass, field
+from typing import AsyncIterator, Iterator, Optional
+
+import httpx
+import numpy as np
+
+
+class GatewayError(RuntimeError):
+    def __init__(self, status: int, kind: str, message: str):
+        super().__init__(f"{status} {kind}: {message}")
+        self.status, self.kind, self.message = status, kind, message
+
+
+@dataclass
+class Step:
+    """One streamed rollout step for every sample."""
+
+    step: int
+    frames: np.ndarray  # uint8 [B, H, W, 3]
+    poses: np.ndarray  # float32 [B, 15, 3]
+    summaries: list  # per sample {"trajectory": {...}, "vision": {...}}: pass back as seed_states
+    evaluations: dict
+    decisions: dict
+    raw: dict = field(repr=False, default_factory=dict)
+
+    @classmethod
+    def from_doc(cls, doc: dict) -> "Step":
+        from PIL import Image
+
+        frames = np.stack([np.asarray(Image.open(io.BytesIO(base64.b64decode(f))).convert("RGB")) for f in doc["frames"]])
+        return cls(doc["step"], frames, np.asarray(doc["poses"], np.float32), doc["summaries"],
+                   doc["evaluations"], doc["decisions"], doc)
+
+
+def _sse(lines) -> Iterator[tuple[str, dict]]:
+    event, data = None, []
+    for line in lines:
+        if not line:
+            if event is not None:
+                yield event, json.loads("\n".join(data))
+            event, data = None, []
+        elif line.startswith("event: "):
+            event = line[7:]
+        elif line.startswith("data: "):
+            data.append(line[6:])
+    if event is not None:
+        yield event, json.loads("\n".join(data))
+
+
+def _raise_for(r: httpx.Response) -> None:
+    if r.status_code >= 400:
+        try:
+            err = r.json()["error"]
+            raise GatewayError(r.status_code, err["kind"], err["message"])
+        except (ValueError, KeyError):
+            raise GatewayError(r.status_code, "http", r.text) from None
+
+
+class GatewayClient:
+    def __init__(self, url: str, api_key: Optional[str] = None, timeout: float = 300.0):
+        headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+        self.http = httpx.Client(base_url=url, headers=headers, timeout=timeout)
+
+    def stream_rollout(self, **request) -> Iterator[Step]:
+        """POST /v1/rollouts and yield the steps as they arrive (the request's fields as keywords:
+        steps, seed, batch, scenario_seed, session_id, seed_states, trace, disk={...})."""
+        with self.http.stream("POST", "/v1/rollouts", json={**request, "stream": True}) as r:
+            if r.status_code >= 400:
+                r.read()
+                _raise_for(r)
+            for event, doc in _sse(r.iter_lines()):
+                if event == "frame":
+                    yield Step.from_doc(doc)
+                elif event == "error":
+                    raise GatewayError(200, "midway", doc["message"])
+
+    def rollout(self, **request) -> list[Step]:
+        r = self.http.post("/v1/rollouts", json={**request, "stream": False})
+        _raise_for(r)
+        return [Step.from_doc(d) for d in r.json()["steps"]]
+
+    def ready(self) -> bool:
+        return self.http.get("/readyz").status_code == 200
+
+    def close(self) -> None:
+        self.http.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class AsyncGatewayClient:
+    def __init__(self, url: str, api_key: Optional[str] = None, timeout: float = 300.0):
+        headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+        self.http = httpx.AsyncClient(base_url=url, headers=headers, timeout=timeout)
+
+    async def stream_rollout(self, **request) -> AsyncIterator[Step]:
+        async with self.http.stream("POST", "/v1/rollouts", json={**request, "stream": True}) as r:
+            if r.status_code >= 400:
+                await r.aread()
+                _raise_for(r)
+            event, data = None, []
+            async for line in r.aiter_lines():
+                if not line:
+                    if event == "frame":
+                        yield Step.from_doc(json.loads("\n".join(data)))
+                    elif event == "error":
+                        raise GatewayError(200, "midway", json.loads("\n".join(data))["message"])
+                    event, data = None, []
+                elif line.startswith("event: "):
+                    event = line[7:]
+                elif line.startswith("data: "):
+                    data.append(line[6:])
+
+    async def rollout(self, **request) -> list[Step]:
+        r = await self.http.post("/v1/rollouts", json={**request, "stream": False})
+        _raise_for(r)
+        return [Step.from_doc(d) for d in r.json()["steps"]]
+
+    async def aclose(self) -> None:
+        await self.http.aclose()
