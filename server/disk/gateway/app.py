@@ -16,12 +16,13 @@ import io
 import json
 import threading
 import time
+from pathlib import Path
 from typing import Optional
 
 import numpy as np
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, PlainTextResponse, StreamingResponse
+from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse, StreamingResponse
 from pydantic import ValidationError
 
 from ..schemas import RolloutBody, describe_validation_error
@@ -31,6 +32,7 @@ from .backends import Backend, BackendUnavailable, StepEvent
 from .metrics import GatewayMetrics
 
 NDJSON = "application/x-ndjson"
+STATIC = Path(__file__).resolve().parent / "static"
 
 
 def png_b64(frame: np.ndarray) -> str:
@@ -124,6 +126,19 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
         auth = request.headers.get("authorization", "")
         key = auth[7:] if auth.lower().startswith("bearer ") else request.headers.get("x-api-key", "")
         return key in keys
+
+    @app.get("/", include_in_schema=False)
+    async def viewer():
+        return HTMLResponse((STATIC / "index.html").read_text())
+
+    @app.get("/v1/camera")
+    async def camera():
+        """The front camera of the world (pinhole): what a viewer needs to draw poses on frames."""
+        from ..world.scenes import Camera
+
+        c = Camera(image_size=tuple(image_size))
+        return {"image_size": list(image_size), "intrinsics": c.intrinsics.tolist(),
+                "rotation": c.rotation.tolist(), "position": c.position.tolist()}
 
     @app.get("/healthz")
     async def healthz():

@@ -1,0 +1,39 @@
+# Triton (GPU), the gateway, Prometheus and Grafana.  docker compose -f docker/compose.yaml up
+services:
+  triton:
+    build: {context: .., dockerfile: docker/triton.Dockerfile}
+    image: disk-triton
+    shm_size: 1gb
+    ports: ["8000:8000", "8001:8001", "8002:8002"]
+    deploy:
+      resources:
+        reservations:
+          devices: [{driver: nvidia, count: 1, capabilities: [gpu]}]
+    healthcheck:
+      test: ["CMD", "curl", "-fsS", "http://127.0.0.1:8000/v2/health/ready"]
+      interval: 10s
+      timeout: 3s
+      retries: 30
+  gateway:
+    build: {context: .., dockerfile: docker/gateway.Dockerfile}
+    image: disk-gateway
+    environment:
+      DISK_TRITON_URLS: "triton:8001"
+      DISK_MAX_CONCURRENCY: "16"
+    ports: ["8080:8080"]
+    depends_on:
+      triton: {condition: service_healthy}
+  prometheus:
+    image: prom/prometheus:v2.53.0
+    volumes: ["./prometheus.yml:/etc/prometheus/prometheus.yml:ro"]
+    ports: ["9090:9090"]
+  grafana:
+    image: grafana/grafana:11.1.0
+    environment:
+      GF_AUTH_ANONYMOUS_ENABLED: "true"
+      GF_AUTH_ANONYMOUS_ORG_ROLE: "Viewer"
+    volumes:
+      - "./grafana/provisioning:/etc/grafana/provisioning:ro"
+      - "./grafana/dashboards:/var/lib/grafana/dashboards:ro"
+    ports: ["3000:3000"]
+    depends_on: [prometheus]

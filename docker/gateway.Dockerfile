@@ -1,0 +1,15 @@
+# The DISK-Serve HTTP gateway (embedded engine on CPU, or the Triton backend with DISK_TRITON_URLS).
+# Build from the repository root:  docker build -f docker/gateway.Dockerfile -t disk-gateway .
+FROM python:3.11-slim
+
+WORKDIR /opt/disk
+COPY pyproject.toml README.md ./
+COPY server ./server
+COPY client ./client
+RUN pip install --no-cache-dir --index-url https://download.pytorch.org/whl/cpu torch==2.13.0 \
+ && pip install --no-cache-dir -e ".[gateway,video]"
+
+ENV DISK_HOST=0.0.0.0 DISK_PORT=8080
+EXPOSE 8080
+HEALTHCHECK --interval=10s --timeout=3s CMD python -c "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8080/healthz')"
+CMD ["disk", "serve"]

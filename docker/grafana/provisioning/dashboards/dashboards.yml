@@ -1,0 +1,7 @@
+apiVersion: 1
+providers:
+  - name: disk
+    folder: DISK-Serve
+    type: file
+    options:
+      path: /var/lib/grafana/dashboards
