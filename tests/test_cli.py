@@ -44,7 +44,8 @@ def test_rollout_analytic_writes_everything_and_the_trace_replays(tmp_path):
     assert len(t["steps"]) == 3 and t["config"]["reuse"] == "hold"
     r = disk("replay", str(trace))
     assert "replayed exactly" in r.stdout
-    t["steps"][2]["branches"]["vision"]["diffs"][10] *= 10
+    # a stall (d = 0) after the warm-up: the replayed safety flag at the next step differs
+    t["steps"][2]["branches"]["vision"]["diffs"][60] = 0.0
     trace.write_text(json.dumps(t))
     bad = disk("replay", str(trace), check=False)
     assert bad.returncode == 1 and "mismatch" in bad.stderr

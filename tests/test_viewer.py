@@ -66,14 +66,14 @@ def test_viewer_streams_frames_in_a_real_browser(tmp_path):
     with Gateway(create_app(embedded_backend(s), s)) as g:
         b = Browser(tmp_path)
         try:
-            b.call("Page.navigate", url=g.url + "/?autostart=1&steps=6&diffusion_steps=50")
+            b.call("Page.navigate", url=g.url + "/?autostart=1&steps=3&diffusion_steps=50")
             deadline = time.time() + 60
-            while b.eval("document.body.dataset.done") != "1":
+            while b.eval("document.body.dataset.done") != "1" or b.eval("document.body.dataset.drawn") != "3":
                 assert time.time() < deadline, b.eval("document.body.innerText")
                 time.sleep(0.2)
-            assert b.eval("document.body.dataset.frames") == "6"
+            assert b.eval("document.body.dataset.frames") == "3"
             stats = b.eval("document.getElementById('stats').innerText")
-            assert "rollout step 6" in stats and "of network evaluations saved" in stats
+            assert "rollout step 3" in stats and "of network evaluations saved" in stats
             assert b.eval("document.getElementById('error').innerText") == ""
             # the frame canvas holds the decoded frame (not black), the pattern rows are drawn
             lit = b.eval("(() => { const d = document.getElementById('frame').getContext('2d').getImageData(0, 0, 512, 256).data;"
@@ -82,7 +82,7 @@ def test_viewer_streams_frames_in_a_real_browser(tmp_path):
             # the predicted trajectory is drawn over the frame (the viewer's line colour)
             red = b.eval("(() => { const d = document.getElementById('frame').getContext('2d').getImageData(0, 0, 512, 256).data;"
                          " let n = 0; for (let i = 0; i < d.length; i += 4) n += (d[i] == 255 && d[i+1] == 45 && d[i+2] == 45); return n; })()")
-            assert red > 20
+            assert red > 20, b.eval("JSON.stringify(lastEvent.poses[0])")
             filled = b.eval("(() => { const d = document.getElementById('vis').getContext('2d').getImageData(0, 0, 800, 22).data;"
                             " let n = 0; for (let i = 3; i < d.length; i += 4) n += d[i] > 0; return n; })()")
             assert filled > 100

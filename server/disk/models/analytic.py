@@ -9,7 +9,7 @@ and the exact ODE solution from noise z at t = 0 is ``x_1 = mu + s * z``. The "M
 backend maps the context to (mu, s) of both branches deterministically:
 
 - trajectory: constant-motion extrapolation of the last ego motion (k times the last delta pose
-  for the k-th future pose, normalised), s = 0.05 in normalised units;
+  for the k-th future pose, normalised), s = 0.01 in normalised units (0.25 m in x);
 - vision: the last context latent (a persistence forecast) plus a fixed linear function of the
   conditioning pose, with per-element scales s in [0.05, 0.5] (a fixed pattern, so that the
   diffusion steps differ in difficulty).
@@ -28,7 +28,7 @@ from .codec import PatchCodec
 from .poses import normalize_poses
 
 POSE_GAIN = 0.1
-TRAJ_SCALE = 0.05
+TRAJ_SCALE = 0.01
 
 
 def gaussian_velocity(x: torch.Tensor, t: torch.Tensor, mu: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
