@@ -285,3 +285,17 @@ def test_sync_and_async_clients(gw):
 
     got = asyncio.run(go())
     assert got[0].decisions["vision"][0] == steps[0].decisions["vision"][0]
+
+
+def test_disk_client_cli_writes_the_same_files_as_disk_rollout(gw, tmp_path):
+    from disk_client.cli import main
+
+    out = tmp_path / "c"
+    assert main(["rollout", "--url", gw.url, "--steps", "2", "--seed", "5", "--batch", "2", "--sample", "1",
+                 "--theta", "0.02", "--out", str(out)]) == 0
+    for name in ("poses.json", "summary.json", "trajectory.png", "skip_patterns/step_000.png", "frames/frame_001.png"):
+        assert (out / name).exists(), name
+    assert any((out / n).exists() for n in ("rollout.mp4", "rollout.gif"))
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["config"]["theta"] == 0.02 and summary["rollout_steps"] == 2
+    assert main(["rollout", "--url", gw.url, "--steps", "1", "--theta", "-1", "--out", str(tmp_path / "bad")]) == 1

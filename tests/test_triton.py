@@ -1,5 +1,6 @@
 """Against a real Triton Inference Server (started and stopped here, on free loopback ports)."""
 
+import json
 import re
 import time
 import urllib.request
@@ -218,3 +219,11 @@ def test_cancelling_a_stream_stops_the_orchestrator(tiny_server):
     assert metric(now, "disk_active_rollouts") == 0
     # and the server keeps serving
     assert len(list(stream_rollout(tiny_server.grpc_url, {"steps": 1, "seed": 0, "diffusion_steps": 5}))) == 1
+
+
+def test_disk_client_cli_straight_from_triton(analytic_server, tmp_path):
+    from disk_client.cli import main
+
+    out = tmp_path / "t"
+    assert main(["rollout", "--triton", "--url", analytic_server.grpc_url, "--steps", "2", "--out", str(out), "--no-video"]) == 0
+    assert json.loads((out / "poses.json").read_text())["steps"][1]["step"] == 1

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
 from pathlib import Path
 from typing import Optional, Sequence
@@ -167,10 +166,6 @@ def _check_rollout_args(parser: argparse.ArgumentParser, args: argparse.Namespac
     raise AssertionError("unreachable")
 
 
-def _median_ms(values: Sequence[float]) -> float:
-    return 1000.0 * statistics.median(values)
-
-
 def cmd_rollout(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     config = _check_rollout_args(parser, args)
     import torch
@@ -231,47 +226,15 @@ def write_outputs(out: Path, args, config: DiskConfig, loaded, scenes, results, 
     """The files of ``disk rollout`` for sample ``args.sample``; returns the summary."""
     import numpy as np
 
-    from . import viz
-    from .world.geometry import integrate_deltas
+    from .orchestration.trace import step_entry
+    from .outputs import evaluation_summary, write_rollout_files
 
     i = args.sample
-    k = config.diffusion_steps
-    frames = np.stack([r.frames[i].numpy() for r in results])
-    viz.save_frames_png(frames, out / "frames")
-    motions = np.stack([r.trajectory[i, 0].numpy() for r in results])
-    path = integrate_deltas(motions)
-    # the world's own ego path over the same frames (the context ends at frame context_frames - 1)
-    truth = scenes[i].future_poses(loaded.model.context_frames - 1, horizon=len(results))
-    poses_doc = {
-        "sample": i,
-        "convention": "x forward [m], y lateral [m, left +], yaw [deg, left +]; trajectory relative to the frame it was predicted from; 5 Hz",
-        "steps": [
-            {"step": r.step, "motion": r.trajectory[i, 0].tolist(), "trajectory": r.trajectory[i].tolist()}
-            for r in results
-        ],
-        "path": path.tolist(),
-    }
-    (out / "poses.json").write_text(json.dumps(poses_doc, indent=1))
-    if video:
-        overlay = np.stack(
-            [viz.frame_with_trajectory(frames[j], results[j].trajectory[i].numpy()) for j in range(len(results))]
-        )
-        viz.save_video(overlay, out / "rollout.mp4", fps=5, scale=1)
-        figs = out / "skip_patterns"
-        figs.mkdir(exist_ok=True)
-        from .orchestration.trace import step_entry
-
-        for r in results:
-            entry = step_entry(r, i)
-            entry["gate"] = r.gate
-            viz.plot_skip_pattern(entry, figs / f"step_{r.step:03d}.png", title=f"rollout step {r.step}: sample {i}")
-        viz.plot_trajectory([m for m in motions], out / "trajectory.png", ground_truth=truth)
-
-    def per_step(branch):
-        return [r.evaluations(branch).tolist() for r in results]
-
-    comp = {b: [float(r.evaluations(b).float().mean()) for r in results] for b in ("trajectory", "vision")}
-    timings = {key: [r.timings[key] for r in results] for key in results[0].timings}
+    entries = []
+    for r in results:
+        e = step_entry(r, i)
+        e["gate"] = r.gate
+        entries.append(e)
     summary = {
         "model": args.model,
         "weights": loaded.source,
@@ -280,15 +243,19 @@ def write_outputs(out: Path, args, config: DiskConfig, loaded, scenes, results, 
         "rollout_steps": len(results),
         "batch": results[0].batch,
         "seeds": [args.seed + b for b in range(results[0].batch)],
-        "evaluations_per_step": {b: per_step(b) for b in ("trajectory", "vision")},
-        "mean_evaluations_per_step": {b: statistics.fmean(v) for b, v in comp.items()},
-        "reduction_vs_k": {b: k / statistics.fmean(v) for b, v in comp.items()},
         "gate_triggers_per_step": [r.gate_triggers().tolist() for r in results],
-        "median_ms_per_step": {key.removesuffix("_s"): _median_ms(v) for key, v in timings.items()},
-        "timings_s": timings,
+        **evaluation_summary(
+            config.diffusion_steps,
+            {b: [r.evaluations(b).tolist() for r in results] for b in ("trajectory", "vision")},
+            {key: [r.timings[key] for r in results] for key in results[0].timings},
+        ),
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
-    return summary
+    # the world's own ego path over the same frames (the context ends at frame context_frames - 1)
+    truth = scenes[i].future_poses(loaded.model.context_frames - 1, horizon=len(results))
+    return write_rollout_files(
+        out, i, np.stack([r.frames[i].numpy() for r in results]), np.stack([r.trajectory[i].numpy() for r in results]),
+        entries, summary, truth=truth, video=video,
+    )
 
 
 def human_summary(s: dict) -> str:
