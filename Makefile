@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed-$(shell cksum pyproject.toml | cut -d' ' -f1)
 OUT ?= out
 DEMO_STEPS ?= 20
 
-.PHONY: help venv demo test bench eval train serve serve-triton clean
+.PHONY: help venv demo test bench eval train serve serve-triton loadtest clean
 
 help:
 	@echo "make demo   - a closed-loop DISK rollout on the embedded default model, into $(OUT)/demo"
@@ -17,6 +17,7 @@ help:
 	@echo "make eval   - the evaluation on held-out scenes into BENCHMARKS.md (SCENES=4)"
 	@echo "make train  - train the tiny model on the synthetic world (STEPS=3600, about 45 min)"
 	@echo "make serve  - the HTTP gateway on :8080 (embedded engine; TRITON=host:port for the Triton backend)"
+	@echo "make loadtest - locust against a local gateway, pass/fail on failure ratio and p95 (BACKEND=triton)"
 	@echo "make serve-triton - the Triton server on model_repository/ (CPU; MODEL=analytic for the analytic backend)"
 
 venv: $(STAMP)
@@ -49,6 +50,9 @@ serve: $(STAMP)
 
 serve-triton: $(STAMP)
 	$(DISK) triton $(if $(MODEL),--model $(MODEL)) $(if $(CONFIG),--model-config-name $(CONFIG))
+
+loadtest: $(STAMP)
+	$(PY) loadtest/run.py --backend $(or $(BACKEND),embedded) --users $(or $(USERS),2) --seconds $(or $(SECONDS),20)
 
 clean:
 	rm -rf $(OUT) .pytest_cache

@@ -1,0 +1,64 @@
+"""Locust users that stream DISK rollouts from the gateway.
+
+Each task POSTs ``/v1/rollouts`` and reads the Server-Sent Events; it records two entries of its own:
+``time to first frame`` and ``whole stream`` (request type ``SSE``). Settings come from environment
+variables: ``DISK_LT_STEPS`` (rollout steps, 3), ``DISK_LT_POLICY`` (disk), ``DISK_LT_K`` (100),
+``DISK_LT_API_KEY``.
+"""
+
+import json
+import os
+import random
+import time
+
+from locust import HttpUser, between, events, task
+
+STEPS = int(os.environ.get("DISK_LT_STEPS", "3"))
+POLICY = os.environ.get("DISK_LT_POLICY", "disk")
+K = int(os.environ.get("DISK_LT_K", "100"))
+KEY = os.environ.get("DISK_LT_API_KEY")
+
+
+class RolloutUser(HttpUser):
+    wait_time = between(0.0, 0.2)
+
+    @task
+    def rollout(self):
+        body = {"steps": STEPS, "seed": random.randrange(10_000), "scenario_seed": 1_000_000 + random.randrange(1000),
+                "disk": {"policy": POLICY, "diffusion_steps": K}}
+        headers = {"Authorization": f"Bearer {KEY}"} if KEY else {}
+        t0 = time.perf_counter()
+        first = None
+        frames = 0
+        error = None
+        try:
+            with self.client.post("/v1/rollouts", json=body, headers=headers, stream=True, catch_response=True,
+                                  name="/v1/rollouts") as r:
+                if r.status_code != 200:
+                    error = f"HTTP {r.status_code}: {r.text[:200]}"
+                    r.failure(error)
+                else:
+                    event = None
+                    for line in r.iter_lines(decode_unicode=True):
+                        if line.startswith("event: "):
+                            event = line[7:]
+                        elif line.startswith("data: ") and event == "frame":
+                            frames += 1
+                            if first is None:
+                                first = time.perf_counter() - t0
+                        elif line.startswith("data: ") and event == "error":
+                            error = json.loads(line[6:])["message"]
+                    if error is None and frames != STEPS:
+                        error = f"{frames} frames, expected {STEPS}"
+                    if error:
+                        r.failure(error)
+                    else:
+                        r.success()
+        except Exception as e:  # noqa: BLE001
+            error = str(e)
+        total = time.perf_counter() - t0
+        fire = events.request.fire
+        fire(request_type="SSE", name="time to first frame", response_time=1000 * (first if first is not None else total),
+             response_length=0, exception=None if first is not None else RuntimeError(error or "no frame"), context={})
+        fire(request_type="SSE", name="whole stream", response_time=1000 * total, response_length=frames,
+             exception=RuntimeError(error) if error else None, context={})
