@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed-$(shell cksum pyproject.toml | cut -d' ' -f1)
 OUT ?= out
 DEMO_STEPS ?= 20
 
-.PHONY: help venv demo test bench eval train serve serve-triton loadtest clean
+.PHONY: help venv system-deps demo test bench eval train serve serve-triton loadtest clean
 
 help:
 	@echo "make demo   - a closed-loop DISK rollout on the embedded default model, into $(OUT)/demo"
@@ -26,14 +26,26 @@ $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --disable-pip-version-check torch==2.13.0
 	$(PY) -m pip install -q --disable-pip-version-check -e ".[dev]"
+	@# the Compose schema for the deployment tests, from the docker-compose wheel on PyPI
+	@mkdir -p $(VENV)/share/disk
+	$(PY) -m pip download -q --disable-pip-version-check --no-deps -d $(VENV)/share/disk/wheels docker-compose==1.29.2
+	$(PY) -c "import glob, zipfile; z = zipfile.ZipFile(glob.glob('$(VENV)/share/disk/wheels/docker_compose-*.whl')[0]); open('$(VENV)/share/disk/compose_spec.json', 'wb').write(z.read('compose/config/compose_spec.json'))"
 	@rm -f $(VENV)/.installed-*
 	@touch $@
+
+# Debian packages the browser and Prometheus tests use (installed when missing and we may)
+system-deps:
+	@if ! command -v chromium >/dev/null || ! command -v prometheus >/dev/null; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium prometheus >/dev/null; \
+	  else echo "chromium / prometheus missing and not root: their tests will be skipped"; fi; \
+	fi
 
 demo: $(STAMP)
 	$(DISK) rollout --steps $(DEMO_STEPS) --seed 0 --out $(OUT)/demo --trace $(OUT)/demo/trace.json
 	$(DISK) replay $(OUT)/demo/trace.json
 
-test: $(STAMP)
+test: $(STAMP) system-deps
 	$(PY) -m pytest -q
 
 bench: $(STAMP)

@@ -1,0 +1,115 @@
+"""Deployment files: the compose file against the Compose schema, and every PromQL expression of the
+Grafana dashboard against a real Prometheus scraping a local gateway and Triton after a rollout."""
+
+import json
+import shutil
+import subprocess
+import time
+import urllib.parse
+from pathlib import Path
+
+import httpx
+import pytest
+import yaml
+
+from test_gateway import Gateway, free_port, settings
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCKER = ROOT / "docker"
+
+
+def compose_schema():
+    import sys
+
+    path = Path(sys.prefix) / "share" / "disk" / "compose_spec.json"
+    if not path.exists():
+        pytest.skip("the Compose schema is fetched by `make test` (from the docker-compose wheel)")
+    return json.loads(path.read_text())
+
+
+def test_compose_file_matches_the_compose_schema():
+    import jsonschema
+
+    doc = yaml.safe_load((DOCKER / "compose.yaml").read_text())
+    jsonschema.validate(doc, compose_schema())
+    assert set(doc["services"]) == {"triton", "gateway", "prometheus", "grafana"}
+    for svc in ("triton", "gateway"):
+        assert (ROOT / doc["services"][svc]["build"]["dockerfile"]).exists()
+    # the files the containers mount exist
+    for vol in doc["services"]["prometheus"]["volumes"] + doc["services"]["grafana"]["volumes"]:
+        assert (DOCKER / vol.split(":")[0]).exists(), vol
+
+
+def test_dockerfiles_and_provisioning_are_consistent():
+    for f in ("triton.Dockerfile", "gateway.Dockerfile"):
+        text = (DOCKER / f).read_text()
+        assert text.startswith("#") and "FROM " in text and "CMD" in text
+    assert "nvcr.io/nvidia/tritonserver" in (DOCKER / "triton.Dockerfile").read_text()
+    prom = yaml.safe_load((DOCKER / "prometheus.yml").read_text())
+    targets = {t for job in prom["scrape_configs"] for sc in job["static_configs"] for t in sc["targets"]}
+    assert targets == {"triton:8002", "gateway:8080"}
+    ds = yaml.safe_load((DOCKER / "grafana/provisioning/datasources/prometheus.yml").read_text())
+    uid = ds["datasources"][0]["uid"]
+    dash = json.loads((DOCKER / "grafana/dashboards/disk.json").read_text())
+    assert all(p["datasource"]["uid"] == uid for p in dash["panels"])
+    titles = " ".join(p["title"] for p in dash["panels"]).lower()
+    for needle in ("skip ratio", "computed / skipped", "gate", "p95", "first frame", "queue", "compute time"):
+        assert needle in titles, needle
+
+
+def dashboard_expressions():
+    dash = json.loads((DOCKER / "grafana/dashboards/disk.json").read_text())
+    return [(p["title"], t["expr"]) for p in dash["panels"] for t in p["targets"]]
+
+
+@pytest.mark.skipif(shutil.which("prometheus") is None, reason="Debian's prometheus is not installed (make test installs it)")
+def test_every_dashboard_query_returns_data_from_a_real_prometheus(tmp_path):
+    pytest.importorskip("pytriton")
+    from disk.gateway.app import create_app
+    from disk.gateway.backends import TritonBackend
+    from disk.triton.launcher import TritonServer
+
+    triton = TritonServer.on_free_ports(env={"DISK_MODEL": "analytic"}, log_file=tmp_path / "t.log").start(timeout=180)
+    try:
+        s = settings(backend="triton", triton_urls=triton.grpc_url)
+        with Gateway(create_app(TritonBackend(s.triton_url_list), s)) as g:
+            port = free_port()
+            cfg = tmp_path / "prometheus.yml"
+            cfg.write_text(yaml.safe_dump({
+                "global": {"scrape_interval": "1s", "evaluation_interval": "1s"},
+                "scrape_configs": [
+                    {"job_name": "triton", "static_configs": [{"targets": [f"127.0.0.1:{triton.metrics_port}"]}]},
+                    {"job_name": "gateway", "static_configs": [{"targets": [f"127.0.0.1:{g.port}"]}]},
+                ],
+            }))
+            prom = subprocess.Popen(["prometheus", f"--config.file={cfg}", f"--storage.tsdb.path={tmp_path / 'tsdb'}",
+                                     f"--web.listen-address=127.0.0.1:{port}"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            try:
+                base = f"http://127.0.0.1:{port}"
+                deadline = time.time() + 60
+                while True:
+                    try:
+                        if httpx.get(base + "/-/ready", timeout=2).status_code == 200:
+                            break
+                    except httpx.HTTPError:
+                        pass
+                    assert time.time() < deadline, "prometheus did not start"
+                    time.sleep(0.3)
+                time.sleep(2.5)  # a scrape before the rollouts
+                for seed in range(3):
+                    r = httpx.post(g.url + "/v1/rollouts", json={"steps": 2, "seed": seed, "stream": False}, timeout=60)
+                    assert r.status_code == 200
+                    time.sleep(1.0)
+                time.sleep(4.0)  # scrapes after them
+                missing = []
+                for title, expr in dashboard_expressions():
+                    q = httpx.get(base + "/api/v1/query?query=" + urllib.parse.quote(expr), timeout=10).json()
+                    assert q["status"] == "success", (title, q)
+                    if not q["data"]["result"]:
+                        missing.append(title)
+                assert not missing, missing
+            finally:
+                prom.terminate()
+                prom.wait(20)
+    finally:
+        triton.stop()
