@@ -186,17 +186,14 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
             first = await events.__anext__()
         except StopAsyncIteration:
             first = None
-        except InvalidRequest as e:
+        except (InvalidRequest, BackendUnavailable, Exception) as e:  # noqa: BLE001 - answered before the stream
             active["n"] -= 1
             metrics.active.dec()
-            return error(422, "invalid", str(e))
-        except BackendUnavailable as e:
-            active["n"] -= 1
-            metrics.active.dec()
-            return error(503, "unavailable", str(e))
-        except Exception as e:  # noqa: BLE001
-            active["n"] -= 1
-            metrics.active.dec()
+            await events.aclose()
+            if isinstance(e, InvalidRequest):
+                return error(422, "invalid", str(e))
+            if isinstance(e, BackendUnavailable):
+                return error(503, "unavailable", str(e))
             return error(500, "internal", f"rollout failed: {e}")
         if first is not None:
             metrics.first_frame.observe(time.perf_counter() - t_start)
