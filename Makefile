@@ -15,7 +15,7 @@ help:
 	@echo "make test   - the test suite"
 	@echo "make bench  - benchmarks into BENCHMARKS.md"
 	@echo "make eval   - the evaluation on held-out scenes into BENCHMARKS.md (SCENES=4)"
-	@echo "make train  - train the tiny model on the synthetic world (STEPS=3600, about 45 min)"
+	@echo "make train  - train the tiny model on the synthetic world (STEPS=2400, about 35 min)"
 	@echo "make serve  - the HTTP gateway on :8080 (embedded engine; TRITON=host:port for the Triton backend)"
 	@echo "make loadtest - locust against a local gateway, pass/fail on failure ratio and p95 (BACKEND=triton)"
 	@echo "make serve-triton - the Triton server on model_repository/ (CPU; MODEL=analytic for the analytic backend)"
@@ -55,7 +55,7 @@ eval: $(STAMP)
 	$(DISK) eval --scenes $(or $(SCENES),4) --json $(OUT)/eval.json --out BENCHMARKS.md
 
 train: $(STAMP)
-	OMP_WAIT_POLICY=PASSIVE $(DISK) train --steps $(or $(STEPS),3600) --minutes 58 --traj-weight 2 --out server/disk/weights/tiny.safetensors
+	OMP_WAIT_POLICY=PASSIVE $(DISK) train --steps $(or $(STEPS),2400) --minutes 36 --traj-weight 2 --out server/disk/weights/tiny.safetensors
 
 serve: $(STAMP)
 	$(DISK) serve $(if $(MODEL),--model $(MODEL)) $(if $(TRITON),--triton-url $(TRITON))

@@ -64,6 +64,11 @@ class ModelConfig:
     traj_double: int = 1
     traj_single: int = 1
     traj_cond_dim: int = 64
+    # what VisDiT's output head predicts: "velocity" (data - noise, as Epona) or "data" (the clean
+    # latent, turned into the velocity (data - x_t) / (1 - t) at the interface). With a pixel
+    # codec whose 192 channels exceed the network width, a velocity head cannot remove the noise of
+    # every channel; a data head only has to produce the (low-rank) frame.
+    vis_target: str = "velocity"
     # pose quantisation of the MST pose tokens (physical units of the frame-to-frame ego motion)
     pose_x: PoseQuant = field(default_factory=lambda: PoseQuant(-2.0, 14.0, 512))
     pose_y: PoseQuant = field(default_factory=lambda: PoseQuant(-4.0, 4.0, 256))
@@ -145,6 +150,7 @@ CONFIGS: Dict[str, ModelConfig] = {
         mst_width=128, mst_heads=4, mst_depth=2,
         vis_width=128, vis_heads=4, vis_double=2, vis_single=2,
         traj_width=64, traj_heads=2, traj_double=1, traj_single=1, traj_cond_dim=32,
+        vis_target="data",
     ),
 }
 

@@ -33,6 +33,16 @@ def make_codec(cfg: ModelConfig) -> FrameCodec:
     return DCAESlotCodec(cfg.image_size, cfg.patch_size, cfg.latent_channels)
 
 
+MIN_ONE_MINUS_T = 1e-3
+
+
+def data_to_velocity(data: torch.Tensor, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """The rectified-flow velocity ``(data - x_t) / (1 - t)`` of a data prediction (``t`` [b]); on
+    Euler's grid the last step then lands exactly on the predicted data."""
+    one_minus_t = (1.0 - t.float()).clamp_min(MIN_ONE_MINUS_T).reshape(-1, *([1] * (x.dim() - 1)))
+    return (data - x.float()) / one_minus_t
+
+
 class NeuralWorldModel(WorldModel):
     """Codec + MST + TrajDiT + VisDiT of ``config``; the networks are built on ``device``
     (PyTorch's default init drawn from the global RNG: use :func:`build_neural_model` for a
@@ -98,8 +108,10 @@ class NeuralWorldModel(WorldModel):
     def vision_velocity(self, x: torch.Tensor, t: torch.Tensor, cond: Cond,
                         pose: torch.Tensor) -> torch.Tensor:
         with torch.inference_mode(), self._ctx():
-            v = self.vis(self._in(x), self._in(t), self._in(cond["ctx"]), self._in(pose))
-        return v.float()
+            out = self.vis(self._in(x), self._in(t), self._in(cond["ctx"]), self._in(pose)).float()
+        if self.config.vis_target == "data":
+            return data_to_velocity(out, self._in(x), self._in(t))
+        return out
 
 
 def build_neural_model(config: Union[str, ModelConfig], device: Union[str, torch.device] = "cpu",

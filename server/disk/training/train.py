@@ -207,8 +207,11 @@ def chain_of_forward(model: NeuralWorldModel, batch: Batch, latents: torch.Tenso
     vis_data = latents[idx, -1]
     t_v = sample_t(n, model.codec.tokens, gen, t_std)
     x_v, _ = flow_pair(vis_data, t_v, gen)
-    v_v = model.vis(x_v, t_v, ctx, pose_n)
-    x_hat = (x_v + (1 - t_v)[:, None, None] * v_v).clamp(-1.0, 1.0)
+    out_v = model.vis(x_v, t_v, ctx, pose_n)
+    if model.config.vis_target == "data":
+        x_hat = out_v.clamp(-1.0, 1.0)
+    else:
+        x_hat = (x_v + (1 - t_v)[:, None, None] * out_v).clamp(-1.0, 1.0)
     latents[idx, -1] = x_hat
     poses[idx, -1] = denormalize_poses(pose_n).to(poses.dtype)
     return latents, poses
@@ -233,6 +236,8 @@ def compute_loss(model: NeuralWorldModel, batch: Batch, gen: torch.Generator,
     vis_data = encode_frames(model, batch.target)
     t_v = sample_t(b, model.codec.tokens, gen, t_std)
     x_v, tgt_v = flow_pair(vis_data, t_v, gen)
+    if model.config.vis_target == "data":
+        tgt_v = vis_data  # the data head regresses the clean latent
     loss_v = torch.mean((model.vis(x_v, t_v, ctx, tr_data[:, 0]) - tgt_v) ** 2)
     return {"loss": loss_v + traj_weight * loss_tr, "vis": loss_v, "traj": loss_tr}
 
