@@ -7,6 +7,8 @@ DISK := $(VENV)/bin/disk
 STAMP := $(VENV)/.installed-$(shell cksum pyproject.toml | cut -d' ' -f1)
 OUT ?= out
 DEMO_STEPS ?= 20
+# a validation scene of the world (seeds from 1 000 000 on were never trained on)
+DEMO_SEED ?= 1000001
 
 .PHONY: help venv system-deps demo test bench eval train serve serve-triton loadtest clean
 
@@ -42,7 +44,7 @@ system-deps:
 	fi
 
 demo: $(STAMP)
-	$(DISK) rollout --steps $(DEMO_STEPS) --seed 0 --out $(OUT)/demo --trace $(OUT)/demo/trace.json
+	$(DISK) rollout --steps $(DEMO_STEPS) --seed $(DEMO_SEED) --out $(OUT)/demo --trace $(OUT)/demo/trace.json
 	$(DISK) replay $(OUT)/demo/trace.json
 
 test: $(STAMP) system-deps
