@@ -25,7 +25,7 @@ from .models.poses import normalize_poses
 from .orchestration import RolloutEngine
 from .orchestration.rollout import initial_noise
 from .schemas import DiskConfig
-from .world import Scene
+from .world import Scene, stacked_context
 
 SECTION = "core"
 COMPONENTS = ("mst", "trajectory", "vision", "decode", "controller", "total")
@@ -48,10 +48,8 @@ def machine() -> str:
 
 def contexts(model, seeds):
     t = model.context_frames
-    ctx = [Scene(s, image_size=model.codec.image_size).context(index=t - 1, frames=t) for s in seeds]
-    frames = torch.stack([torch.from_numpy(f) for f, _ in ctx])
-    poses = torch.stack([torch.from_numpy(p) for _, p in ctx])
-    return frames, poses
+    frames, poses = stacked_context([Scene(s, image_size=model.codec.image_size) for s in seeds], t - 1, t)
+    return torch.from_numpy(frames), torch.from_numpy(poses)
 
 
 def run_policy(engine, model, config, seed, steps):

@@ -172,7 +172,7 @@ def cmd_rollout(parser: argparse.ArgumentParser, args: argparse.Namespace) -> in
 
     from .models import load_world_model
     from .orchestration import RolloutEngine, build_trace, write_trace
-    from .world import Scene
+    from .world import Scene, stacked_context
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -197,9 +197,8 @@ def cmd_rollout(parser: argparse.ArgumentParser, args: argparse.Namespace) -> in
     except ValueError as e:
         parser.error(f"--scenario: {e}")
     t = model.context_frames
-    ctx = [sc.context(index=t - 1, frames=t) for sc in scenes]
-    frames = torch.stack([torch.from_numpy(f) for f, _ in ctx])
-    poses = torch.stack([torch.from_numpy(p) for _, p in ctx])
+    frames_np, poses_np = stacked_context(scenes, t - 1, t)
+    frames, poses = torch.from_numpy(frames_np), torch.from_numpy(poses_np)
 
     engine = RolloutEngine(model)
     state = engine.start(frames, poses, seeds)

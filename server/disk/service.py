@@ -37,7 +37,7 @@ class RolloutService:
         self.sessions = sessions or SessionStore()
 
     def _scenario(self, req: RolloutRequest) -> tuple[torch.Tensor, torch.Tensor]:
-        from .world import Scene
+        from .world import Scene, stacked_context
 
         base = req.seed if req.scenario_seed is None else req.scenario_seed
         size = self.model.codec.image_size
@@ -49,8 +49,8 @@ class RolloutService:
             ]
         except ValueError as e:
             raise InvalidRequest(f"scenario: {e}") from e
-        ctx = [sc.context(index=t - 1, frames=t) for sc in scenes]
-        return torch.stack([torch.from_numpy(f) for f, _ in ctx]), torch.stack([torch.from_numpy(p) for _, p in ctx])
+        frames, poses = stacked_context(scenes, t - 1, t)
+        return torch.from_numpy(frames), torch.from_numpy(poses)
 
     def prepare(
         self, req: RolloutRequest, frames: Optional[torch.Tensor] = None, poses: Optional[torch.Tensor] = None

@@ -31,7 +31,7 @@ import torch
 from ..models import load_world_model
 from ..orchestration import RolloutEngine
 from ..schemas import BRANCHES, DiskConfig
-from ..world import Scene
+from ..world import Scene, stacked_context
 from ..world.geometry import integrate_deltas
 from .metrics import RandomConvFeatures, frechet_distance, l2_at_horizons, psnr, ssim
 
@@ -69,8 +69,8 @@ def _scenes(seeds, size):
 
 
 def _context(scenes, index, t):
-    ctx = [sc.context(index=index, frames=t) for sc in scenes]
-    return torch.stack([torch.from_numpy(f) for f, _ in ctx]), torch.stack([torch.from_numpy(p) for _, p in ctx])
+    frames, poses = stacked_context(scenes, index, t)
+    return torch.from_numpy(frames), torch.from_numpy(poses)
 
 
 @dataclass
@@ -151,11 +151,10 @@ def open_loop(engine, model, scenes, configs: dict, windows: int) -> dict:
     """Teacher-forced: one step from the true context at several start frames; L2 at 1/2/3 s."""
     t = model.context_frames
     idx = [t - 1 + 7 * w for w in range(windows)]
-    ctx = [sc.context(index=i, frames=t) for sc in scenes for i in idx]
+    windows_of = [sc for sc in scenes for _ in idx]
+    frames, poses = _context(windows_of, [i for _ in scenes for i in idx], t)
     truth = np.stack([sc.future_poses(i, horizon=model.traj_len) for sc in scenes for i in idx])
-    frames = torch.stack([torch.from_numpy(f) for f, _ in ctx])
-    poses = torch.stack([torch.from_numpy(p) for _, p in ctx])
-    seeds = [10_000 + j for j in range(len(ctx))]
+    seeds = [10_000 + j for j in range(len(windows_of))]
     out = {}
     for label, cfg in configs.items():
         state = engine.start(frames, poses, seeds)
@@ -164,7 +163,7 @@ def open_loop(engine, model, scenes, configs: dict, windows: int) -> dict:
         out[label] = {h: {"mean": float(v.mean()), "std": float(v.std())} for h, v in l2.items()}
         out[label]["evaluations"] = {b: float(r.evaluations(b).float().mean()) for b in BRANCHES}
     # the plain baseline every planner must beat: constant motion
-    const = np.stack([np.cumsum(np.repeat(p[-1:], model.traj_len, 0), 0) for _, p in ctx])
+    const = np.stack([np.cumsum(np.repeat(p[-1:], model.traj_len, 0), 0) for p in poses.numpy()])
     l2 = l2_at_horizons(const, truth)
     out["constant velocity"] = {h: {"mean": float(v.mean()), "std": float(v.std())} for h, v in l2.items()}
     return out

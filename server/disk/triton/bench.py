@@ -19,7 +19,7 @@ import torch
 from ..models import load_world_model
 from ..orchestration import RolloutEngine
 from ..schemas import DiskConfig
-from ..world import Scene
+from ..world import Scene, stacked_context
 
 SECTION = "triton"
 POLICIES = {"none": {"policy": "none"}, "disk": {}}
@@ -27,8 +27,8 @@ POLICIES = {"none": {"policy": "none"}, "disk": {}}
 
 def _context(model, seeds):
     t = model.context_frames
-    ctx = [Scene(s, image_size=model.codec.image_size).context(index=t - 1, frames=t) for s in seeds]
-    return torch.stack([torch.from_numpy(f) for f, _ in ctx]), torch.stack([torch.from_numpy(p) for _, p in ctx])
+    frames, poses = stacked_context([Scene(s, image_size=model.codec.image_size) for s in seeds], t - 1, t)
+    return torch.from_numpy(frames), torch.from_numpy(poses)
 
 
 def _embedded_steps(engine, model, cfg, seeds, steps):

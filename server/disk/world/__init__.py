@@ -14,6 +14,7 @@ from .geometry import (
     wrap_degrees,
 )
 from .scenes import (
+    stacked_context,
     EGO_LENGTH,
     EGO_WIDTH,
     LIGHTING_WEIGHTS,
@@ -46,6 +47,7 @@ from .scenes import (
 )
 
 __all__ = [
+    "stacked_context",
     "box_corners",
     "boxes_overlap",
     "EGO_LENGTH",

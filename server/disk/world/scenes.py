@@ -1702,3 +1702,11 @@ def render_scene(
     pngs = save_frames_png(imgs, out, prefix="frame")
     gif = save_gif(imgs, out / "scene.gif", fps=fps, scale=scale)
     return RenderedScene(pngs=pngs, gif=gif)
+
+
+def stacked_context(scenes: Sequence["Scene"], index: int | Sequence[int], frames: int = 10) -> tuple[np.ndarray, np.ndarray]:
+    """The contexts of several scenes as one batch: ``(uint8 [B, frames, H, W, 3], float32 [B, frames, 3])``
+    ending at frame ``index`` (one index for all, or one per scene)."""
+    idx = [index] * len(scenes) if isinstance(index, (int, np.integer)) else list(index)
+    ctx = [sc.context(index=int(i), frames=frames) for sc, i in zip(scenes, idx)]
+    return np.stack([f for f, _ in ctx]), np.stack([p for _, p in ctx])
