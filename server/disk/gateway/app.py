@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import base64
 import contextlib
+import hmac
 import io
 import json
 import threading
@@ -125,7 +126,8 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
             return True
         auth = request.headers.get("authorization", "")
         key = auth[7:] if auth.lower().startswith("bearer ") else request.headers.get("x-api-key", "")
-        return key in keys
+        # constant-time comparison with every configured key
+        return any(hmac.compare_digest(key.encode(), k.encode()) for k in keys)
 
     @app.get("/", include_in_schema=False)
     async def viewer():
