@@ -20,7 +20,7 @@ from typing import AsyncIterator, Optional
 import numpy as np
 
 from ..orchestration import Cancelled, run_sync
-from ..orchestration.trace import step_entry, step_info
+from ..orchestration.trace import step_info, step_trace
 from ..schemas import RolloutRequest, SeedState
 from ..service import InvalidRequest, RolloutService
 from ..sessions import SessionStore
@@ -84,7 +84,7 @@ class EmbeddedBackend(Backend):
                 frames=result.frames.numpy(),
                 trajectory=result.trajectory.numpy(),
                 info=step_info(result, req.session_id),
-                trace={"config": req.disk.trace_config(), "step": step_entry(result, req.trace_sample)} if req.trace else None,
+                trace=step_trace(req.disk, result, req.trace_sample) if req.trace else None,
             )
 
 

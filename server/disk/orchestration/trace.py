@@ -134,6 +134,12 @@ def replay_trace(trace: dict) -> ReplayReport:
     return report
 
 
+def step_trace(config: DiskConfig, result: StepResult, sample: int) -> dict:
+    """The trace of one streamed rollout step: the config and the step entry of ``sample``
+    (a client assembles a whole trace from these)."""
+    return {"config": config.trace_config(), "step": step_entry(result, sample)}
+
+
 def step_info(result: StepResult, session_id: str | None = None) -> dict:
     """What a transport reports of one rollout step, for every sample: the summaries to seed from
     (``seed_states``), the seeding used, evaluations, decisions (one ``C``/``S`` string per sample and

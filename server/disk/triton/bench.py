@@ -18,21 +18,15 @@ import torch
 
 from ..models import load_world_model
 from ..orchestration import RolloutEngine
+from ..bench import contexts
 from ..schemas import DiskConfig
-from ..world import Scene, stacked_context
 
 SECTION = "triton"
 POLICIES = {"none": {"policy": "none"}, "disk": {}}
 
 
-def _context(model, seeds):
-    t = model.context_frames
-    frames, poses = stacked_context([Scene(s, image_size=model.codec.image_size) for s in seeds], t - 1, t)
-    return torch.from_numpy(frames), torch.from_numpy(poses)
-
-
 def _embedded_steps(engine, model, cfg, seeds, steps):
-    frames, poses = _context(model, seeds)
+    frames, poses = contexts(model, seeds)
     state = engine.start(frames, poses, seeds)
     out = []
     for _ in range(steps):

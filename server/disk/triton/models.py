@@ -165,12 +165,10 @@ class RolloutModel:
 
     # -- one response per rollout step --------------------------------------------------------------
     def _response(self, req: RolloutRequest, result) -> "pb_utils.InferenceResponse":
-        from ..orchestration.trace import step_entry, step_info
+        from ..orchestration.trace import step_info, step_trace
 
         doc = step_info(result, req.session_id)
-        trace = None
-        if req.trace:
-            trace = {"config": req.disk.trace_config(), "step": step_entry(result, req.trace_sample)}
+        trace = step_trace(req.disk, result, req.trace_sample) if req.trace else None
         return pb_utils.InferenceResponse(
             output_tensors=[
                 pb_utils.Tensor(P.OUT_FRAMES, result.frames.numpy()),
