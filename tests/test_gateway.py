@@ -149,6 +149,18 @@ def test_client_context(gw):
         ({"context": {"frames": [["aGVsbG8="] * 10], "poses": [[[1, 0, 0]] * 10]}}, 422, "not a base64 PNG"),
         ({"context": {"frames": [["x"] * 3], "poses": [[[1, 0, 0]] * 3]}}, 422, "expected 10 frames"),
         ({"extra": 1}, 422, "extra"),
+        ({"disk": {"warmup": -1}}, 422, "warmup"),
+        ({"disk": {"reuse": "cubic"}}, 422, "reuse"),
+        ({"disk": {"uniform_steps": 101}}, 422, "uniform_steps must be <= diffusion_steps (100)"),
+        ({"disk": {"theta": "small"}}, 422, "theta"),
+        ({"start_step": -1}, 422, "start_step"),
+        ({"scenario_seed": -1}, 422, "scenario_seed"),
+        ({"trace_sample": 2, "batch": 2}, 422, "trace_sample: must be in [0, 1]"),
+        ({"seed_states": [], "batch": 2}, 422, "seed_states: expected 2 entries"),
+        ({"stream": "sometimes"}, 422, "stream"),
+        ({"context": {"frames": [["x"] * 10], "poses": [[[1, 0, 0]] * 10] * 2}}, 422, "context.poses: expected 1 samples"),
+        ({"context": {"frames": [["x"] * 10], "poses": [[[1, 0]] * 10]}}, 422, "context.poses"),
+        ({"context": {"frames": [], "poses": []}}, 422, "context.frames"),
     ],
 )
 def test_bad_input_is_answered_4xx_naming_the_field(gw, body, status, needle):
@@ -224,6 +236,25 @@ def test_concurrency_limit_answers_429_and_disconnect_cancels():
         assert httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "stream": False}, timeout=60).status_code == 200
 
 
+def triton_metric(server, name, **labels):
+    want = ",".join(f'{k}="{v}"' for k, v in labels.items())
+    total = 0.0
+    for line in httpx.get(server.metrics_url).text.splitlines():
+        if line.startswith(name + ("{" if labels else "")) and (not labels or want in line):
+            total += float(line.rsplit(" ", 1)[1])
+    return total
+
+
+def read_until_frames(lines, n):
+    """Read an SSE stream's lines until ``n`` frame events have arrived."""
+    seen = 0
+    for line in lines:
+        if line == "event: frame":
+            seen += 1
+        if seen >= n and line.startswith("data:"):
+            return
+
+
 def test_triton_backend_over_two_servers_with_failover_and_recovery(tmp_path):
     pytest.importorskip("pytriton")
     from disk.triton.launcher import TritonServer
@@ -237,6 +268,18 @@ def test_triton_backend_over_two_servers_with_failover_and_recovery(tmp_path):
             r = httpx.post(g.url + "/v1/rollouts", json={"steps": 2, "seed": 4, "batch": 2}, timeout=60)
             events = sse_events(r.text)
             assert [d["decisions"] for e, d in events if e == "frame"] == decisions_of(embedded_run(4, 2, 2))
+            # a client that goes away cancels the rollout in Triton: it stops computing
+            cancelled = sum(triton_metric(x, "disk_rollout_requests_total", outcome="cancelled") for x in (a, b))
+            with httpx.stream("POST", g.url + "/v1/rollouts", json={"steps": 200, "batch": 4}, timeout=60) as r:
+                read_until_frames(r.iter_lines(), 1)
+            deadline = time.time() + 20
+            while sum(triton_metric(x, "disk_rollout_requests_total", outcome="cancelled") for x in (a, b)) == cancelled:
+                assert time.time() < deadline, "Triton did not see the cancellation"
+                time.sleep(0.1)
+            steps = [triton_metric(x, "disk_rollout_steps_total") for x in (a, b)]
+            assert sum(triton_metric(x, "disk_active_rollouts") for x in (a, b)) == 0
+            time.sleep(0.5)
+            assert [triton_metric(x, "disk_rollout_steps_total") for x in (a, b)] == steps
             # sessions work across servers: the gateway passes the summaries along
             first = httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "seed": 1, "session_id": "x", "stream": False}, timeout=60).json()
             beta = first["steps"][0]["beta"][0]
@@ -245,16 +288,28 @@ def test_triton_backend_over_two_servers_with_failover_and_recovery(tmp_path):
             assert second.status_code == 200  # served by b
             assert second.json()["steps"][0]["theta"][0] == 0.01 * (1 + beta)
             assert httpx.get(g.url + "/readyz").status_code == 200
-            b.stop()
+            # the last server dies mid-rollout: an error event closes the stream, then 503
+            with httpx.stream("POST", g.url + "/v1/rollouts", json={"steps": 200, "batch": 4}, timeout=60) as r:
+                lines = r.iter_lines()
+                read_until_frames(lines, 2)
+                b.kill()
+                rest = sse_events("\n".join(lines))
+            assert [e for e, _ in rest][-1] == "error", rest
+            err = rest[-1][1]
+            assert err["kind"] == "backend" and b.grpc_url in err["message"] and err["steps_streamed"] >= 2, err
             assert httpx.get(g.url + "/readyz").status_code == 503
             down = httpx.post(g.url + "/v1/rollouts", json={"steps": 1}, timeout=60)
             assert down.status_code == 503 and "no Triton server" in down.text
+            assert 'disk_gateway_errors_total{kind="midway"} 1.0' in httpx.get(g.url + "/metrics").text
             b.start(timeout=180)  # same ports: the gateway recovers by itself
             deadline = time.time() + 10
             while httpx.get(g.url + "/readyz").status_code != 200:
                 assert time.time() < deadline, "the gateway did not find the restarted server"
                 time.sleep(0.2)
             assert httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "stream": False}, timeout=60).status_code == 200
+            # a request the server refuses is the client's fault (422), not a failover
+            bad = httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "trace_sample": 3}, timeout=60)
+            assert bad.status_code == 422 and bad.json()["error"]["message"].startswith("trace_sample"), bad.text
     finally:
         a.stop()
         b.stop()

@@ -10,6 +10,7 @@ from typing import Iterator, Optional
 import numpy as np
 
 ROLLOUT_MODEL = "disk_rollout"
+INVALID_PREFIX = "invalid request: "  # how the server marks a rollout refused for its input
 
 
 class RolloutError(RuntimeError):
@@ -77,8 +78,10 @@ def stream_rollout(
         while True:
             result, error = results.get(timeout=timeout)
             if error is not None:
-                raise RolloutError(str(error.message() if hasattr(error, "message") else error),
-                                   getattr(error, "status", lambda: "")() or "")
+                msg = str(error.message() if hasattr(error, "message") else error)
+                # a streamed error carries no status code: the server marks refused input
+                status = getattr(error, "status", lambda: "")() or ("INVALID_ARG" if msg.startswith(INVALID_PREFIX) else "")
+                raise RolloutError(msg, status)
             response = result.get_response()
             final = response.parameters.get("triton_final_response")
             if result.as_numpy("STEP") is not None:

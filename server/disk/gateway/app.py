@@ -29,7 +29,7 @@ from pydantic import ValidationError
 from ..schemas import RolloutBody, describe_validation_error
 from ..service import InvalidRequest
 from ..settings import Settings, get_settings
-from .backends import Backend, BackendUnavailable, StepEvent
+from .backends import Backend, BackendFailure, BackendUnavailable, StepEvent
 from .metrics import GatewayMetrics
 
 NDJSON = "application/x-ndjson"
@@ -45,33 +45,46 @@ def png_b64(frame: np.ndarray) -> str:
 
 
 def decode_context(body: RolloutBody, image_size, context_frames):
-    """The client's base64 PNG frames and poses as arrays, with errors naming the field."""
+    """The client's base64 PNG frames and poses as arrays, with errors naming the field.
+
+    The cheap checks (counts, the poses' shape and range) come before any image is decoded."""
+    import binascii
+
     from PIL import Image, UnidentifiedImageError
 
     ctx = body.context
     if ctx is None:
         return None, None
-    if len(ctx.frames) != len(ctx.poses):
-        raise InvalidRequest(f"context.poses: expected {len(ctx.frames)} samples (as context.frames), got {len(ctx.poses)}")
-    h, w = image_size
-    frames = np.zeros((len(ctx.frames), context_frames, h, w, 3), np.uint8)
+    batch = len(ctx.frames)
+    if len(ctx.poses) != batch:
+        raise InvalidRequest(f"context.poses: expected {batch} samples (as context.frames), got {len(ctx.poses)}")
     for b, sample in enumerate(ctx.frames):
         if len(sample) != context_frames:
             raise InvalidRequest(f"context.frames[{b}]: expected {context_frames} frames, got {len(sample)}")
-        for t, s in enumerate(sample):
-            try:
-                img = Image.open(io.BytesIO(base64.b64decode(s, validate=True)))
-                arr = np.asarray(img.convert("RGB"))
-            except (ValueError, UnidentifiedImageError, OSError) as e:
-                raise InvalidRequest(f"context.frames[{b}][{t}]: not a base64 PNG ({e.__class__.__name__})") from e
-            if arr.shape != (h, w, 3):
-                raise InvalidRequest(f"context.frames[{b}][{t}]: expected {w}x{h} pixels, got {arr.shape[1]}x{arr.shape[0]}")
-            frames[b, t] = arr
-    poses = np.asarray(ctx.poses, dtype=np.float64)
-    if poses.shape != (len(ctx.frames), context_frames, 3):
-        raise InvalidRequest(f"context.poses: expected shape [{len(ctx.frames)}, {context_frames}, 3], got {list(poses.shape)}")
+    try:
+        poses = np.asarray(ctx.poses, dtype=np.float64)
+    except ValueError:  # ragged
+        poses = np.zeros(0)
+    if poses.shape != (batch, context_frames, 3):
+        raise InvalidRequest(f"context.poses: expected shape [{batch}, {context_frames}, 3] (x, y, yaw per frame)")
     if not np.isfinite(poses).all() or np.abs(poses).max() > 1e4:
         raise InvalidRequest("context.poses: must be finite and within +-1e4")
+    h, w = image_size
+    frames = np.zeros((batch, context_frames, h, w, 3), np.uint8)
+    for b, sample in enumerate(ctx.frames):
+        for t, s in enumerate(sample):
+            where = f"context.frames[{b}][{t}]"
+            try:
+                data = base64.b64decode(s, validate=True)
+            except (binascii.Error, ValueError) as e:
+                raise InvalidRequest(f"{where}: not a base64 PNG (not valid base64)") from e
+            try:
+                arr = np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
+            except (UnidentifiedImageError, OSError, ValueError) as e:
+                raise InvalidRequest(f"{where}: not a base64 PNG (not an image)") from e
+            if arr.shape != (h, w, 3):
+                raise InvalidRequest(f"{where}: expected {w}x{h} pixels, got {arr.shape[1]}x{arr.shape[0]}")
+            frames[b, t] = arr
     return frames, poses.astype(np.float32)
 
 
@@ -161,7 +174,7 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
         if not authorized(request):
             return error(401, "unauthorized", "missing or wrong API key (Authorization: Bearer KEY or X-API-Key)")
         length = request.headers.get("content-length")
-        if length is not None and int(length) > settings.max_body_bytes:
+        if length is not None and length.isdigit() and int(length) > settings.max_body_bytes:
             return error(413, "too_large", f"body: must be <= {settings.max_body_bytes} bytes, got {length}")
         raw = await request.body()
         if len(raw) > settings.max_body_bytes:
@@ -246,7 +259,8 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
             except Exception as e:  # noqa: BLE001 - reported in the stream
                 cancelled.set()
                 metrics.errors.labels(kind="midway").inc()
-                yield frame("error", {"message": f"rollout failed midway: {e}"})
+                kind = "backend" if isinstance(e, BackendFailure) else "internal"
+                yield frame("error", {"kind": kind, "message": f"rollout failed midway: {e}", "steps_streamed": len(docs)})
             finally:
                 cancelled.set()
                 await events.aclose()

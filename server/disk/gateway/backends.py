@@ -24,6 +24,7 @@ from ..orchestration.trace import step_info, step_trace
 from ..schemas import RolloutRequest, SeedState
 from ..service import InvalidRequest, RolloutService
 from ..sessions import SessionStore
+from ..triton import protocol as P
 
 
 @dataclass
@@ -37,6 +38,22 @@ class StepEvent:
 
 class BackendUnavailable(RuntimeError):
     """No server could take the rollout (the gateway answers 503)."""
+
+
+class BackendFailure(RuntimeError):
+    """A server failed the rollout (it went away, or the rollout failed on it)."""
+
+
+async def _readable_rpc_errors(responses, url: str):
+    """``responses``, with a broken gRPC stream (the server went away) raised as a
+    :class:`BackendFailure` that says which server and why, in one line."""
+    import grpc
+
+    try:
+        async for item in responses:
+            yield item
+    except grpc.aio.AioRpcError as e:
+        raise BackendFailure(f"Triton at {url}: {e.code().name}: {e.details()}") from e
 
 
 class Backend:
@@ -192,12 +209,12 @@ class TritonBackend(Backend):
 
         responses = client.stream_infer(inputs_iterator=requests())
         try:
-            async for result, error in responses:
+            async for result, error in _readable_rpc_errors(responses, url):
                 if error is not None:
-                    msg = error.message() if hasattr(error, "message") else str(error)
-                    if "rollout failed" in msg or "could not start" in msg:
-                        raise RuntimeError(msg)
-                    raise InvalidRequest(msg)
+                    msg = str(error.message() if hasattr(error, "message") else error)
+                    if msg.startswith(P.INVALID_PREFIX):
+                        raise InvalidRequest(msg[len(P.INVALID_PREFIX):])
+                    raise BackendFailure(f"Triton at {url}: {msg}")
                 step_raw = result.as_numpy("STEP")
                 if step_raw is not None:
                     info = json.loads(step_raw[0])

@@ -10,6 +10,7 @@ ready and stops it cleanly.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import signal
@@ -102,7 +103,7 @@ class TritonServer:
             f"--metrics-port={self.metrics_port}",
             "--allow-gpu-metrics=false",
             "--exit-timeout-secs=5",
-            f"--backend-config=python,shm-region-prefix-name=disk{os.getpid()}_{self.grpc_port}",
+            f"--backend-config=python,shm-region-prefix-name={self._shm_prefix}",
             f"--cache-directory={root / 'tritonserver' / 'caches'}",
             f"--log-verbose={self.log_verbose}",
         ]
@@ -123,6 +124,8 @@ class TritonServer:
         return env
 
     def start(self, timeout: float = 120.0) -> "TritonServer":
+        if self._workdir is not None:  # left by a kill
+            shutil.rmtree(self._workdir, ignore_errors=True)
         self._workdir = Path(tempfile.mkdtemp(prefix="disk-triton-"))
         backend_dir = self._backend_dir(self._workdir)
         log = open(self.log_file, "ab") if self.log_file else subprocess.DEVNULL
@@ -166,10 +169,31 @@ class TritonServer:
             except subprocess.TimeoutExpired:
                 os.killpg(p.pid, signal.SIGKILL)
                 p.wait(10)
+        self._remove_shm()
         self.process = None
         if self._workdir is not None:
             shutil.rmtree(self._workdir, ignore_errors=True)
             self._workdir = None
+
+    @property
+    def _shm_prefix(self) -> str:
+        # the python backend's shared-memory regions: unique per launcher process and server
+        return f"disk{os.getpid()}_{self.grpc_port}_"
+
+    def _remove_shm(self) -> None:
+        """Shared-memory regions a killed server could not remove itself."""
+        for f in Path("/dev/shm").glob(self._shm_prefix + "*"):
+            with contextlib.suppress(OSError):
+                f.unlink()
+
+    def kill(self) -> None:
+        """Kill the server and its model processes at once (SIGKILL), as a crash would; the ports
+        and the work directory stay, so :meth:`start` brings the same server back."""
+        p = self.process
+        if p is not None and p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait(10)
+        self._remove_shm()
 
     def __enter__(self) -> "TritonServer":
         return self.start() if self.process is None else self

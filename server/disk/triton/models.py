@@ -185,7 +185,7 @@ class RolloutModel:
             req, state = self._parse(request)
         except (InvalidArgument, InvalidRequest, ValueError) as e:
             self.metrics.request("invalid")
-            sender.send(_error(str(e)), flags=final)
+            sender.send(_error(P.INVALID_PREFIX + str(e)), flags=final)
             return
         except Exception as e:  # noqa: BLE001 - the stream must still be closed
             self.metrics.request("error")

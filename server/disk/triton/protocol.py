@@ -21,3 +21,7 @@ OUT_FRAMES = "FRAMES"  # uint8 [B, H, W, 3]
 OUT_TRAJECTORY = "TRAJECTORY"  # fp32 [B, traj_len, 3] physical, relative to the current frame
 OUT_STEP = "STEP"  # BYTES [1]: JSON of the step (summaries, seeding, decisions, timings)
 OUT_TRACE = "TRACE"  # BYTES [1]: JSON step entry of the trace (empty unless asked)
+
+# a rollout refused for its input (INVALID_ARG) starts with this; a streamed error carries no status
+# code, so this is how a client tells "fix your request" from "the server failed"
+INVALID_PREFIX = "invalid request: "
