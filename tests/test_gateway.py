@@ -193,10 +193,19 @@ def test_health_ready_metrics_docs(gw):
                  'disk_gateway_errors_total{kind="invalid"}'):
         assert name in text, name
     assert httpx.get(gw.url + "/openapi.json").json()["paths"]["/v1/rollouts"]
+    listed = httpx.get(gw.url + "/v1/scenarios").json()
+    assert "left_curve" in listed["scenarios"] and listed["splits"]["val"] == [1_000_000, 2_000_000]
+    for name in listed["scenarios"]:  # every listed preset is accepted
+        assert httpx.post(gw.url + "/v1/rollouts", json={"steps": 1, "scenario": name, "stream": False,
+                                                         "disk": {"diffusion_steps": 4}}, timeout=60).status_code == 200
 
 
 def test_api_keys():
-    s = settings(api_keys="k1,k2")
+    from disk.settings import key_digest
+
+    s = settings(api_keys=f"k1,sha256:{key_digest('k2')}")  # a key may be configured by its digest only
+    with pytest.raises(ValueError, match="64 hex digits"):
+        settings(api_keys="sha256:abc")
     with Gateway(create_app(embedded_backend(s), s)) as g:
         assert httpx.post(g.url + "/v1/rollouts", json={"steps": 1}).status_code == 401
         assert httpx.post(g.url + "/v1/rollouts", json={"steps": 1}, headers={"Authorization": "Bearer nope"}).status_code == 401
@@ -234,6 +243,16 @@ def test_concurrency_limit_answers_429_and_disconnect_cancels():
         assert calls["n"] == n < 20, calls
         assert "disk_gateway_active_rollouts 0.0" in httpx.get(g.url + "/metrics").text
         assert httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "stream": False}, timeout=60).status_code == 200
+        # a client of a non-streamed rollout that gives up cancels it too
+        with pytest.raises(httpx.ReadTimeout):
+            httpx.post(g.url + "/v1/rollouts", json={"steps": 200, "stream": False}, timeout=1.0)
+        deadline = time.time() + 10
+        while time.time() < deadline and "disk_gateway_active_rollouts 1.0" in httpx.get(g.url + "/metrics").text:
+            time.sleep(0.1)
+        n = calls["n"]
+        time.sleep(1.0)
+        assert calls["n"] == n and "disk_gateway_active_rollouts 0.0" in httpx.get(g.url + "/metrics").text
+        assert 'disk_gateway_errors_total{kind="disconnected"} 2.0' in httpx.get(g.url + "/metrics").text
 
 
 def triton_metric(server, name, **labels):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -217,3 +219,19 @@ def test_mst_block_is_causal_in_time():
     assert (y2[:, -1] - y[:, -1]).abs().mean() > 1e-3
     # the last-frame-only shortcut of the last block gives the same last frame
     torch.testing.assert_close(blk(x, rope, last_only=True)[:, 0], y[:, -1], atol=1e-6, rtol=0)
+
+
+def test_frame_spec_reads_the_sizes_without_building_the_model(tmp_path):
+    from disk.models.config import get_config
+    from disk.models.registry import frame_spec
+
+    assert frame_spec("epona") == ((512, 1024), 10)
+    assert frame_spec("analytic") == ((64, 128), 10)
+    small = NeuralWorldModel(dataclasses.replace(get_config("tiny"), context_frames=4), "cpu")
+    save_checkpoint(small, tmp_path / "m.safetensors")
+    assert frame_spec("tiny", tmp_path / "m.safetensors") == ((64, 128), 4)
+    (tmp_path / "bad.safetensors").write_bytes(b"nope")
+    with pytest.raises(ValueError, match="no readable DISK model config"):
+        frame_spec("tiny", tmp_path / "bad.safetensors")
+    with pytest.raises(ValueError, match="model must be one of"):
+        frame_spec("huge")

@@ -41,7 +41,8 @@ class Browser:
             except Exception:  # noqa: BLE001 - not up yet
                 assert time.time() < deadline, "chromium did not start"
                 time.sleep(0.2)
-        self.ws = connect(ws, max_size=2**26)
+        self._ws = connect(ws, max_size=2**26)
+        self.ws = self._ws.__enter__()
         self.n = 0
 
     def call(self, method, **params):
@@ -56,7 +57,7 @@ class Browser:
         return self.call("Runtime.evaluate", expression=expr, returnByValue=True)["result"].get("value")
 
     def close(self):
-        self.ws.close()
+        self._ws.__exit__(None, None, None)
         self.proc.terminate()
         self.proc.wait(10)
 
@@ -66,7 +67,7 @@ def test_viewer_streams_frames_in_a_real_browser(tmp_path):
     with Gateway(create_app(embedded_backend(s), s)) as g:
         b = Browser(tmp_path)
         try:
-            b.call("Page.navigate", url=g.url + "/?autostart=1&steps=3&diffusion_steps=50")
+            b.call("Page.navigate", url=g.url + "/?autostart=1&steps=3&diffusion_steps=50&scenario=left_curve")
             deadline = time.time() + 60
             while b.eval("document.body.dataset.done") != "1" or b.eval("document.body.dataset.drawn") != "3":
                 assert time.time() < deadline, b.eval("document.body.innerText")
@@ -83,11 +84,53 @@ def test_viewer_streams_frames_in_a_real_browser(tmp_path):
             red = b.eval("(() => { const d = document.getElementById('frame').getContext('2d').getImageData(0, 0, 512, 256).data;"
                          " let n = 0; for (let i = 0; i < d.length; i += 4) n += (d[i] == 255 && d[i+1] == 45 && d[i+2] == 45); return n; })()")
             assert red > 20, b.eval("JSON.stringify(lastEvent.poses[0])")
-            filled = b.eval("(() => { const d = document.getElementById('vis').getContext('2d').getImageData(0, 0, 800, 22).data;"
-                            " let n = 0; for (let i = 3; i < d.length; i += 4) n += d[i] > 0; return n; })()")
-            assert filled > 100
+            assert b.eval("document.querySelector('[name=scenario]').value") == "left_curve"
+            # the skip patterns fill in row by row: one row per rollout step, each drawn
+            rows = b.eval("(() => { const cv = document.getElementById('vis'), g = cv.getContext('2d'), out = [];"
+                          " for (let r = 0; r < 3; r++) { const d = g.getImageData(0, r * rowHeight, cv.width, rowHeight).data;"
+                          " let n = 0; for (let i = 3; i < d.length; i += 4) n += d[i] > 0; out.push(n); } return out; })()")
+            assert all(n > 100 for n in rows), rows
+            # the computed cells match the streamed decisions of the last step
+            want = b.eval("lastEvent.decisions.vision[0]")
+            got = b.eval("(() => { const cv = document.getElementById('vis'), g = cv.getContext('2d'), k = lastEvent.decisions.vision[0].length;"
+                         " let s = ''; for (let i = 0; i < k; i++) { const x = Math.floor((i + 0.5) * cv.width / k);"
+                         " s += g.getImageData(x, 2 * rowHeight + Math.floor(rowHeight / 2), 1, 1).data[3] > 0 ? 'C' : 'S'; } return s; })()")
+            assert got == want
             png = base64.b64decode(b.call("Page.captureScreenshot", format="png")["data"])
             (tmp_path / "viewer.png").write_bytes(png)
             assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+        finally:
+            b.close()
+
+
+def test_viewer_stop_button_cancels_and_api_key_field(tmp_path):
+    s = settings(api_keys="secret")
+    backend = embedded_backend(s)
+    with Gateway(create_app(backend, s)) as g:
+        b = Browser(tmp_path)
+        try:
+            b.call("Page.navigate", url=g.url + "/?steps=200")
+            deadline = time.time() + 30
+            while b.eval("document.querySelectorAll('[name=scenario] option').length") in (None, 1):
+                assert time.time() < deadline, "the scenario list did not load"
+                time.sleep(0.1)
+            # without the key: the error is shown, nothing streams
+            b.eval("document.getElementById('start').click()")
+            deadline = time.time() + 30
+            while "401" not in (b.eval("document.getElementById('error').innerText") or ""):
+                assert time.time() < deadline, b.eval("document.getElementById('error').innerText")
+                time.sleep(0.1)
+            b.eval("document.querySelector('[name=api_key]').value = 'secret'; document.getElementById('start').click()")
+            deadline = time.time() + 60
+            while int(b.eval("document.body.dataset.frames || 0")) < 2:
+                assert time.time() < deadline, b.eval("document.body.innerText")
+                time.sleep(0.1)
+            b.eval("document.getElementById('stop').click()")
+            deadline = time.time() + 20
+            while b.eval("document.body.dataset.stopped") != "1" or "disk_gateway_active_rollouts 0.0" not in httpx.get(g.url + "/metrics").text:
+                assert time.time() < deadline, "the rollout was not stopped"
+                time.sleep(0.1)
+            assert int(b.eval("document.body.dataset.frames")) < 200
+            assert 'disk_gateway_errors_total{kind="disconnected"} 1.0' in httpx.get(g.url + "/metrics").text
         finally:
             b.close()

@@ -336,7 +336,7 @@ DELEGATED = {"eval": "disk.evaluation.runner", "train": "disk.training.train"}
 
 
 def cmd_serve(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
-    from .gateway.server import serve
+    from .gateway.server import build_app, run
     from .settings import Settings
 
     update = {}
@@ -353,7 +353,11 @@ def cmd_serve(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         parser.error("; ".join(f"--{str(x['loc'][0]).replace('_', '-')}: {x['msg']}" for x in e.errors()))
     if settings.resolved_backend == "triton" and not settings.triton_url_list:
         parser.error("--triton-url: the triton backend needs at least one address")
-    serve(settings)
+    try:
+        app = build_app(settings)
+    except ValueError as e:
+        parser.error(str(e))
+    run(app, settings)
     return 0
 
 

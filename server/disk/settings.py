@@ -5,10 +5,12 @@ Transports (the Triton adapters, the gateway) and the CLI take their defaults fr
 
 from __future__ import annotations
 
+import hashlib
+import re
 from functools import lru_cache
 from typing import Literal, Optional
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -28,7 +30,9 @@ class Settings(BaseSettings):
         "auto", description="auto: triton when triton_urls is set, else the embedded engine"
     )
     triton_urls: str = Field("", description="comma-separated Triton gRPC addresses (host:port)")
-    api_keys: str = Field("", description="comma-separated API keys; empty: no authentication")
+    api_keys: str = Field(
+        "", description="comma-separated API keys, each plain or as sha256:<hex digest>; empty: no authentication"
+    )
     max_concurrency: int = Field(4, ge=1, le=1024, description="rollouts in flight before 429")
     max_body_bytes: int = Field(16 * 2**20, ge=1024, description="largest accepted request body")
     host: str = Field("127.0.0.1", description="gateway listen address")
@@ -38,15 +42,33 @@ class Settings(BaseSettings):
     def triton_url_list(self) -> list[str]:
         return [u.strip() for u in self.triton_urls.split(",") if u.strip()]
 
+    @field_validator("api_keys")
+    @classmethod
+    def _check_digests(cls, v: str) -> str:
+        for k in (k.strip() for k in v.split(",")):
+            if k.startswith("sha256:") and not re.fullmatch(r"[0-9a-fA-F]{64}", k[7:]):
+                raise ValueError("api_keys: a sha256: entry needs 64 hex digits")
+        return v
+
     @property
-    def api_key_set(self) -> set[str]:
-        return {k.strip() for k in self.api_keys.split(",") if k.strip()}
+    def api_key_digests(self) -> set[str]:
+        """The SHA-256 hex digest of every accepted key (keys may be configured by digest only)."""
+        out = set()
+        for k in (k.strip() for k in self.api_keys.split(",")):
+            if k:
+                out.add(k[7:].lower() if k.startswith("sha256:") else key_digest(k))
+        return out
 
     @property
     def resolved_backend(self) -> str:
         if self.backend == "auto":
             return "triton" if self.triton_url_list else "embedded"
         return self.backend
+
+
+def key_digest(key: str) -> str:
+    """What ``DISK_API_KEYS`` may hold instead of the key itself: ``sha256:`` + this."""
+    return hashlib.sha256(key.encode()).hexdigest()
 
 
 @lru_cache(maxsize=1)

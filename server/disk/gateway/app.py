@@ -28,7 +28,7 @@ from pydantic import ValidationError
 
 from ..schemas import RolloutBody, describe_validation_error
 from ..service import InvalidRequest
-from ..settings import Settings, get_settings
+from ..settings import Settings, get_settings, key_digest
 from .backends import Backend, BackendFailure, BackendUnavailable, StepEvent
 from .metrics import GatewayMetrics
 
@@ -88,6 +88,15 @@ def decode_context(body: RolloutBody, image_size, context_frames):
     return frames, poses.astype(np.float32)
 
 
+async def watch_disconnect(request: Request, cancelled: threading.Event, every_s: float = 0.25) -> None:
+    """Set ``cancelled`` when the client of ``request`` goes away (its body is read already)."""
+    while not cancelled.is_set():
+        if await request.is_disconnected():
+            cancelled.set()
+            return
+        await asyncio.sleep(every_s)
+
+
 def event_doc(ev: StepEvent, with_frames: bool = True) -> dict:
     doc = {
         "step": ev.step,
@@ -119,7 +128,7 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
     app = FastAPI(title="DISK-Serve gateway", version="0.1.0", lifespan=lifespan,
                   description="Streams DISK rollouts of a driving world model (frames and ego poses).")
     metrics = GatewayMetrics()
-    keys = settings.api_key_set
+    digests = settings.api_key_digests
     active = {"n": 0}
 
     def error(status: int, kind: str, message: str, headers=None) -> JSONResponse:
@@ -135,12 +144,13 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
         return error(422, "invalid", "; ".join(parts))
 
     def authorized(request: Request) -> bool:
-        if not keys:
+        if not digests:
             return True
         auth = request.headers.get("authorization", "")
         key = auth[7:] if auth.lower().startswith("bearer ") else request.headers.get("x-api-key", "")
-        # constant-time comparison with every configured key
-        return any(hmac.compare_digest(key.encode(), k.encode()) for k in keys)
+        # digests compared in constant time with every configured one (keys may be stored as digests)
+        got = key_digest(key)
+        return any(hmac.compare_digest(got, d) for d in digests)
 
     @app.get("/", include_in_schema=False)
     async def viewer():
@@ -154,6 +164,14 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
         c = Camera(image_size=tuple(image_size))
         return {"image_size": list(image_size), "intrinsics": c.intrinsics.tolist(),
                 "rotation": c.rotation.tolist(), "position": c.position.tolist()}
+
+    @app.get("/v1/scenarios")
+    async def scenarios():
+        """The built-in scenario presets (``scenario``) and the seed ranges of the world's splits
+        (``scenario_seed``: the validation range holds scenes the packaged model never saw)."""
+        from ..world.scenes import SCENARIOS, SPLITS
+
+        return {"scenarios": sorted(SCENARIOS), "splits": {k: list(v) for k, v in SPLITS.items()}}
 
     @app.get("/healthz")
     async def healthz():
@@ -195,16 +213,22 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
         active["n"] += 1
         metrics.active.inc()
         events = backend.stream(req, frames, poses, cancelled)
+        # until the stream starts (and for the whole of a non-streamed rollout) nothing else reads
+        # the connection: a watcher notices a client that went away and cancels the rollout
+        watcher = asyncio.create_task(watch_disconnect(request, cancelled))
         # the first step decides the status code: an invalid request or no backend is answered
         # before any byte of the stream
         try:
             first = await events.__anext__()
         except StopAsyncIteration:
             first = None
-        except (InvalidRequest, BackendUnavailable, Exception) as e:  # noqa: BLE001 - answered before the stream
+        except Exception as e:  # noqa: BLE001 - answered before the stream
+            watcher.cancel()
             active["n"] -= 1
             metrics.active.dec()
             await events.aclose()
+            if cancelled.is_set():
+                return error(499, "disconnected", "the client went away before the first frame")
             if isinstance(e, InvalidRequest):
                 return error(422, "invalid", str(e))
             if isinstance(e, BackendUnavailable):
@@ -231,11 +255,19 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
                     metrics.observe_step(ev)
                     steps.append(event_doc(ev))
             except Exception as e:  # noqa: BLE001
+                if cancelled.is_set():
+                    return error(499, "disconnected", f"the client went away after {len(steps)} steps")
+                if isinstance(e, BackendFailure):
+                    return error(502, "backend", f"rollout failed midway: {e}")
                 return error(500, "internal", f"rollout failed midway: {e}")
             finally:
+                watcher.cancel()
+                cancelled.set()  # stops the backend if anything above broke off
+                await events.aclose()
                 finish()
             return {"steps": steps, "summary": summary(steps)}
 
+        watcher.cancel()  # from here the streaming response watches the connection itself
         ndjson = NDJSON in request.headers.get("accept", "")
 
         def frame(kind: str, doc: dict) -> str:

@@ -10,18 +10,22 @@ from .backends import Backend, EmbeddedBackend, TritonBackend
 
 
 def build_backend(settings: Settings) -> tuple[Backend, tuple[int, int], int]:
-    """The backend, and the frame size and context length its model expects."""
-    from ..models import load_world_model
+    """The backend, and the frame size and context length its model expects.
 
-    loaded = load_world_model(settings.model if settings.model != "epona" else "tiny", settings.checkpoint, settings.device)
-    model = loaded.model
+    The Triton backend builds no model: the sizes come from the configuration of ``DISK_MODEL`` /
+    ``DISK_CHECKPOINT``, which should name the model the Triton servers run."""
+    from ..models.registry import ROLLOUT_MODELS, frame_spec, load_world_model
+
     if settings.resolved_backend == "triton":
-        backend: Backend = TritonBackend(settings.triton_url_list)
-    else:
-        from ..service import RolloutService
+        size, t = frame_spec(settings.model, settings.checkpoint)
+        return TritonBackend(settings.triton_url_list), size, t
+    if settings.model not in ROLLOUT_MODELS:
+        raise ValueError(f"model: the embedded engine rolls out {' or '.join(ROLLOUT_MODELS)}, not {settings.model!r} "
+                         "(its autoencoder weights are not available here)")
+    from ..service import RolloutService
 
-        backend = EmbeddedBackend(RolloutService(model, settings=settings))
-    return backend, model.codec.image_size, model.context_frames
+    model = load_world_model(settings.model, settings.checkpoint, settings.device).model
+    return EmbeddedBackend(RolloutService(model, settings=settings)), model.codec.image_size, model.context_frames
 
 
 def build_app(settings: Optional[Settings] = None):
@@ -30,8 +34,12 @@ def build_app(settings: Optional[Settings] = None):
     return create_app(backend, settings, image_size=size, context_frames=t)
 
 
-def serve(settings: Optional[Settings] = None) -> None:
+def run(app, settings: Settings) -> None:
     import uvicorn
 
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level="info")
+
+
+def serve(settings: Optional[Settings] = None) -> None:
     settings = settings or get_settings()
-    uvicorn.run(build_app(settings), host=settings.host, port=settings.port, log_level="info")
+    run(build_app(settings), settings)

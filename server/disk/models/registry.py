@@ -57,3 +57,29 @@ def load_world_model(
     if packaged is not None:
         return LoadedModel(load_checkpoint(packaged, device), f"packaged:{packaged.name}", False)
     return LoadedModel(build_neural_model(name, device, seed), f"random(seed={seed})", True)
+
+
+def frame_spec(name: str = "tiny", checkpoint: Optional[Union[str, Path]] = None) -> tuple[tuple[int, int], int]:
+    """The frame size ``(H, W)`` and context length of model ``name`` (or of ``checkpoint``),
+    read from its configuration without building the networks: what a transport needs to check a
+    client's context when the model itself runs elsewhere (the gateway in front of Triton)."""
+    if name not in MODEL_NAMES:
+        raise ValueError(f"model must be one of {', '.join(MODEL_NAMES)}, got {name!r}")
+    if name == "analytic":
+        from .analytic import AnalyticWorldModel
+
+        m = AnalyticWorldModel()
+        return tuple(m.codec.image_size), m.context_frames
+    from .config import ModelConfig, get_config
+
+    if checkpoint is not None:
+        from safetensors import safe_open
+
+        try:
+            with safe_open(str(checkpoint), framework="pt", device="cpu") as f:
+                cfg = ModelConfig.from_json((f.metadata() or {})["config"])
+        except Exception as e:  # noqa: BLE001 - any unreadable checkpoint
+            raise ValueError(f"checkpoint {str(checkpoint)!r} has no readable DISK model config: {e}") from e
+    else:
+        cfg = get_config(name)
+    return tuple(cfg.image_size), cfg.context_frames
