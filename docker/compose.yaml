@@ -10,10 +10,11 @@ services:
         reservations:
           devices: [{driver: nvidia, count: 1, capabilities: [gpu]}]
     healthcheck:
-      test: ["CMD", "curl", "-fsS", "http://127.0.0.1:8000/v2/health/ready"]
+      test: ["CMD", "python3", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/v2/health/ready')"]
       interval: 10s
       timeout: 3s
       retries: 30
+      start_period: 120s
   gateway:
     build: {context: .., dockerfile: docker/gateway.Dockerfile}
     image: disk-gateway

@@ -6,10 +6,14 @@ WORKDIR /opt/disk
 COPY pyproject.toml README.md ./
 COPY server ./server
 COPY client ./client
+# the CPU build of torch first, so that the package's torch==2.13.0 pulls no CUDA build
 RUN pip install --no-cache-dir --index-url https://download.pytorch.org/whl/cpu torch==2.13.0 \
- && pip install --no-cache-dir -e ".[gateway,video]"
+ && pip install --no-cache-dir ".[gateway,video]" \
+ && useradd --create-home --uid 10001 disk
 
+USER disk
 ENV DISK_HOST=0.0.0.0 DISK_PORT=8080
 EXPOSE 8080
-HEALTHCHECK --interval=10s --timeout=3s CMD python -c "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8080/healthz')"
+HEALTHCHECK --interval=10s --timeout=3s \
+  CMD ["python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8080/healthz')"]
 CMD ["disk", "serve"]

@@ -31,7 +31,8 @@ def test_compose_file_matches_the_compose_schema():
     import jsonschema
 
     doc = yaml.safe_load((DOCKER / "compose.yaml").read_text())
-    jsonschema.validate(doc, compose_schema())
+    # the schema names draft 2019-09 in a form jsonschema does not look up: say it outright
+    jsonschema.Draft201909Validator(compose_schema()).validate(doc)
     assert set(doc["services"]) == {"triton", "gateway", "prometheus", "grafana"}
     for svc in ("triton", "gateway"):
         assert (ROOT / doc["services"][svc]["build"]["dockerfile"]).exists()
@@ -40,11 +41,46 @@ def test_compose_file_matches_the_compose_schema():
         assert (DOCKER / vol.split(":")[0]).exists(), vol
 
 
+INSTRUCTIONS = {"FROM", "RUN", "CMD", "LABEL", "EXPOSE", "ENV", "ADD", "COPY", "ENTRYPOINT", "VOLUME", "USER",
+                "WORKDIR", "ARG", "ONBUILD", "STOPSIGNAL", "HEALTHCHECK", "SHELL"}
+# NVIDIA's container releases and the Triton server version each holds
+TRITON_RELEASES = {"2.51.0": "24.10"}
+
+
+def dockerignored():
+    return [line for line in (ROOT / ".dockerignore").read_text().splitlines() if line and not line.startswith("#")]
+
+
+@pytest.mark.parametrize("name", ["triton.Dockerfile", "gateway.Dockerfile"])
+def test_dockerfiles_parse_and_copy_what_exists(name):
+    """Each Dockerfile through BuildKit's own parser (the `dockerfile` package wraps it): known
+    instructions, a pinned base image, exec-form CMD and HEALTHCHECK, and every COPY source present
+    in the build context (the repository root) and not excluded by .dockerignore."""
+    dockerfile = pytest.importorskip("dockerfile")
+    import fnmatch
+
+    cmds = dockerfile.parse_file(str(DOCKER / name))
+    assert all(c.cmd.upper() in INSTRUCTIONS for c in cmds), [c.cmd for c in cmds]
+    base = next(c for c in cmds if c.cmd.upper() != "ARG")
+    assert base.cmd.upper() == "FROM" and ":" in base.value[0] and not base.value[0].endswith(":latest")
+    assert [c for c in cmds if c.cmd.upper() == "CMD"][-1].json
+    health = [c for c in cmds if c.cmd.upper() == "HEALTHCHECK"]
+    assert health and "CMD" in health[0].value
+    ignored = dockerignored()
+    for c in cmds:
+        if c.cmd.upper() in ("COPY", "ADD"):
+            assert not any(f.startswith("--from") for f in c.flags)
+            for src in c.value[:-1]:
+                assert (ROOT / src).exists(), f"{name}: COPY {src} is not in the build context"
+                assert not any(fnmatch.fnmatch(src, pat) for pat in ignored), f"{name}: {src} is .dockerignored"
+    assert {".venv", ".git"} <= set(ignored)
+
+
 def test_dockerfiles_and_provisioning_are_consistent():
-    for f in ("triton.Dockerfile", "gateway.Dockerfile"):
-        text = (DOCKER / f).read_text()
-        assert text.startswith("#") and "FROM " in text and "CMD" in text
-    assert "nvcr.io/nvidia/tritonserver" in (DOCKER / "triton.Dockerfile").read_text()
+    triton = (DOCKER / "triton.Dockerfile").read_text()
+    assert "nvcr.io/nvidia/tritonserver:" in triton and "--model-config-name=gpu" in triton
+    # the Triton image's Python must be one the package supports (24.10: Python 3.10)
+    assert 'requires-python = ">=3.10"' in (ROOT / "pyproject.toml").read_text()
     prom = yaml.safe_load((DOCKER / "prometheus.yml").read_text())
     targets = {t for job in prom["scrape_configs"] for sc in job["static_configs"] for t in sc["targets"]}
     assert targets == {"triton:8002", "gateway:8080"}
@@ -71,6 +107,9 @@ def test_every_dashboard_query_returns_data_from_a_real_prometheus(tmp_path):
 
     triton = TritonServer.on_free_ports(env={"DISK_MODEL": "analytic"}, log_file=tmp_path / "t.log").start(timeout=180)
     try:
+        # the Triton image is the release of the server tested here
+        version = httpx.get(f"http://{triton.http_url}/v2").json()["version"]
+        assert f"tritonserver:{TRITON_RELEASES[version]}-py3" in (DOCKER / "triton.Dockerfile").read_text()
         s = settings(backend="triton", triton_urls=triton.grpc_url)
         with Gateway(create_app(TritonBackend(s.triton_url_list), s)) as g:
             port = free_port()
