@@ -192,7 +192,13 @@ def test_health_ready_metrics_docs(gw):
                  'disk_gateway_skip_ratio_count{branch="vision"}', 'disk_gateway_network_evaluations_total{branch="trajectory",decision="computed"}',
                  'disk_gateway_errors_total{kind="invalid"}'):
         assert name in text, name
-    assert httpx.get(gw.url + "/openapi.json").json()["paths"]["/v1/rollouts"]
+    api = httpx.get(gw.url + "/openapi.json").json()
+    body = api["paths"]["/v1/rollouts"]["post"]["requestBody"]["content"]["application/json"]["schema"]["$ref"]
+    schemas = api["components"]["schemas"]
+    assert body == "#/components/schemas/RolloutBody" and {"steps", "disk", "context", "stream"} <= set(schemas["RolloutBody"]["properties"])
+    assert schemas["DiskConfig"]["properties"]["theta"]["default"] == 0.01
+    assert {"401", "413", "422", "429", "503"} <= set(api["paths"]["/v1/rollouts"]["post"]["responses"])
+    assert httpx.get(gw.url + "/docs").status_code == 200
     listed = httpx.get(gw.url + "/v1/scenarios").json()
     assert "left_curve" in listed["scenarios"] and listed["splits"]["val"] == [1_000_000, 2_000_000]
     for name in listed["scenarios"]:  # every listed preset is accepted
@@ -349,13 +355,12 @@ def test_sync_and_async_clients(gw):
             list(c.stream_rollout(steps=1, disk={"theta": -1}))
 
     async def go():
-        c = AsyncGatewayClient(gw.url)
-        try:
+        async with AsyncGatewayClient(gw.url) as c:
             got = [s async for s in c.stream_rollout(steps=2, seed=3)]
-            assert [s.step for s in got] == [0, 1]
+            assert [s.step for s in got] == [0, 1] and await c.ready()
+            with pytest.raises(GatewayError, match="max_skips"):
+                [s async for s in c.stream_rollout(steps=1, disk={"max_skips": -1})]
             return got
-        finally:
-            await c.aclose()
 
     got = asyncio.run(go())
     assert got[0].decisions["vision"][0] == steps[0].decisions["vision"][0]

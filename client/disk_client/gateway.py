@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import base64
 import io
+import itertools
 import json
 from dataclasses import dataclass, field
 from typing import AsyncIterator, Iterator, Optional
@@ -40,19 +41,34 @@ class Step:
                    doc["evaluations"], doc["decisions"], doc)
 
 
-def _sse(lines) -> Iterator[tuple[str, dict]]:
-    event, data = None, []
-    for line in lines:
-        if not line:
-            if event is not None:
-                yield event, json.loads("\n".join(data))
-            event, data = None, []
-        elif line.startswith("event: "):
-            event = line[7:]
+class _SSE:
+    """An incremental Server-Sent Events reader: feed it lines, it returns each complete event."""
+
+    def __init__(self) -> None:
+        self.event, self.data = None, []
+
+    def feed(self, line: str) -> Optional[tuple[str, dict]]:
+        if line.startswith("event: "):
+            self.event = line[7:]
         elif line.startswith("data: "):
-            data.append(line[6:])
-    if event is not None:
-        yield event, json.loads("\n".join(data))
+            self.data.append(line[6:])
+        elif not line and self.event is not None:
+            out = (self.event, json.loads("\n".join(self.data)))
+            self.event, self.data = None, []
+            return out
+        return None
+
+    def close(self) -> Optional[tuple[str, dict]]:
+        return self.feed("")
+
+
+def _step_of(event: str, doc: dict) -> Optional[Step]:
+    """A ``frame`` event as a :class:`Step`; an ``error`` event raised; other events skipped."""
+    if event == "frame":
+        return Step.from_doc(doc)
+    if event == "error":
+        raise GatewayError(200, doc.get("kind", "midway"), doc["message"])
+    return None
 
 
 def _raise_for(r: httpx.Response) -> None:
@@ -76,11 +92,12 @@ class GatewayClient:
             if r.status_code >= 400:
                 r.read()
                 _raise_for(r)
-            for event, doc in _sse(r.iter_lines()):
-                if event == "frame":
-                    yield Step.from_doc(doc)
-                elif event == "error":
-                    raise GatewayError(200, "midway", doc["message"])
+            sse = _SSE()
+            for line in itertools.chain(r.iter_lines(), [""]):  # "" ends a last unterminated event
+                got = sse.feed(line)
+                step = got and _step_of(*got)
+                if step is not None:
+                    yield step
 
     def rollout(self, **request) -> list[Step]:
         r = self.http.post("/v1/rollouts", json={**request, "stream": False})
@@ -110,23 +127,30 @@ class AsyncGatewayClient:
             if r.status_code >= 400:
                 await r.aread()
                 _raise_for(r)
-            event, data = None, []
+            sse = _SSE()
             async for line in r.aiter_lines():
-                if not line:
-                    if event == "frame":
-                        yield Step.from_doc(json.loads("\n".join(data)))
-                    elif event == "error":
-                        raise GatewayError(200, "midway", json.loads("\n".join(data))["message"])
-                    event, data = None, []
-                elif line.startswith("event: "):
-                    event = line[7:]
-                elif line.startswith("data: "):
-                    data.append(line[6:])
+                got = sse.feed(line)
+                step = got and _step_of(*got)
+                if step is not None:
+                    yield step
+            got = sse.close()
+            step = got and _step_of(*got)
+            if step is not None:
+                yield step
 
     async def rollout(self, **request) -> list[Step]:
         r = await self.http.post("/v1/rollouts", json={**request, "stream": False})
         _raise_for(r)
         return [Step.from_doc(d) for d in r.json()["steps"]]
 
+    async def ready(self) -> bool:
+        return (await self.http.get("/readyz")).status_code == 200
+
     async def aclose(self) -> None:
         await self.http.aclose()
+
+    async def __aenter__(self):
+        return self
+
+    async def __aexit__(self, *exc):
+        await self.aclose()

@@ -139,11 +139,13 @@ class RolloutRequest(BaseModel):
         return cls.model_validate({**params, "disk": disk})
 
 
-def describe_validation_error(err) -> str:
-    """A pydantic ValidationError as one line naming each field and its limit."""
+def describe_validation_error(err, flat: bool = True) -> str:
+    """A pydantic ValidationError as one line naming each field and its limit. ``flat``: name the
+    DISK settings as the flat transports spell them (``theta``), else as in the JSON body
+    (``disk.theta``)."""
     parts = []
     for e in err.errors():
-        loc = [str(x) for x in e.get("loc", ()) if str(x) != "disk"]
+        loc = [str(x) for x in e.get("loc", ()) if not (flat and str(x) == "disk")]
         msg = e["msg"].removeprefix("Value error, ")
         field = ".".join(loc)
         parts.append(f"{field}: {msg} (got {e.get('input')!r})" if field else msg)

@@ -22,7 +22,6 @@ from typing import Optional
 
 import numpy as np
 from fastapi import FastAPI, Request
-from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse, StreamingResponse
 from pydantic import ValidationError
 
@@ -135,14 +134,6 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
         metrics.errors.labels(kind=kind).inc()
         return JSONResponse({"error": {"kind": kind, "message": message}}, status_code=status, headers=headers)
 
-    @app.exception_handler(RequestValidationError)
-    async def _validation(request: Request, exc: RequestValidationError):
-        parts = []
-        for e in exc.errors():
-            loc = ".".join(str(x) for x in e.get("loc", ()) if x not in ("body", "disk"))
-            parts.append(f"{loc}: {e['msg']}")
-        return error(422, "invalid", "; ".join(parts))
-
     def authorized(request: Request) -> bool:
         if not digests:
             return True
@@ -200,7 +191,7 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
         try:
             body = RolloutBody.model_validate_json(raw or b"{}")
         except ValidationError as e:
-            return error(422, "invalid", describe_validation_error(e))
+            return error(422, "invalid", describe_validation_error(e, flat=False))
         try:
             frames, poses = decode_context(body, image_size, context_frames)
         except InvalidRequest as e:
@@ -300,9 +291,45 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
 
         return StreamingResponse(body_stream(), media_type=NDJSON if ndjson else "text/event-stream")
 
+    install_openapi(app)
     app.state.metrics = metrics
     app.state.active = active
     return app
+
+
+def install_openapi(app: FastAPI) -> None:
+    """The OpenAPI document, with the request body of ``POST /v1/rollouts`` (the route reads the raw
+    body itself, for the size limit and the order of its checks) and its answers."""
+    from fastapi.openapi.utils import get_openapi
+
+    def openapi():
+        if app.openapi_schema:
+            return app.openapi_schema
+        doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+        schemas = doc.setdefault("components", {}).setdefault("schemas", {})
+        body = RolloutBody.model_json_schema(ref_template="#/components/schemas/{model}")
+        schemas.update(body.pop("$defs", {}))
+        schemas["RolloutBody"] = body
+        schemas["Error"] = {"type": "object", "properties": {"error": {"type": "object", "properties": {
+            "kind": {"type": "string"}, "message": {"type": "string", "description": "names the field and the limit"}}}}}
+        err = {"content": {"application/json": {"schema": {"$ref": "#/components/schemas/Error"}}}}
+        op = doc["paths"]["/v1/rollouts"]["post"]
+        op["requestBody"] = {"required": False, "content": {"application/json": {"schema": {"$ref": "#/components/schemas/RolloutBody"}}}}
+        op["responses"] = {
+            "200": {"description": "the rollout: SSE events frame / summary / error (NDJSON on Accept: "
+                                   "application/x-ndjson; one JSON document with stream false)",
+                    "content": {"text/event-stream": {}, NDJSON: {}, "application/json": {}}},
+            "401": {"description": "missing or wrong API key", **err},
+            "413": {"description": "body too large", **err},
+            "422": {"description": "a field out of range, of the wrong type, or a context that does not decode", **err},
+            "429": {"description": "too many rollouts in flight (Retry-After)", **err},
+            "502": {"description": "a non-streamed rollout failed midway on its server", **err},
+            "503": {"description": "no backend server can take the rollout", **err},
+        }
+        app.openapi_schema = doc
+        return doc
+
+    app.openapi = openapi
 
 
 def summary(docs: list[dict]) -> dict:

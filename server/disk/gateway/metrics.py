@@ -7,6 +7,10 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, gene
 from ..schemas import BRANCHES
 
 LATENCY = (0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120)
+# the kinds of disk_gateway_errors_total: answered before the stream (unauthorized 401, too_large
+# 413, invalid 422, busy 429, unavailable 503, internal 500), broken off midway (midway: in the
+# stream; backend: 502 for a non-streamed rollout) and disconnected (the client went away)
+ERROR_KINDS = ("unauthorized", "too_large", "invalid", "busy", "unavailable", "internal", "midway", "backend", "disconnected")
 RATIO = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
 
 
@@ -20,6 +24,14 @@ class GatewayMetrics:
         self.skip_ratio = Histogram("disk_gateway_skip_ratio", "Skipped share of the diffusion steps per sample and rollout step", ["branch"], buckets=RATIO, registry=r)
         self.evaluations = Counter("disk_gateway_network_evaluations_total", "Diffusion steps by branch and decision", ["branch", "decision"], registry=r)
         self.errors = Counter("disk_gateway_errors_total", "Errors by kind", ["kind"], registry=r)
+
+        # every label value exported from the start (at 0), so rates and alerts see them before the first event
+        for kind in ERROR_KINDS:
+            self.errors.labels(kind=kind)
+        for b in BRANCHES:
+            self.skip_ratio.labels(branch=b)
+            for d in ("computed", "skipped"):
+                self.evaluations.labels(branch=b, decision=d)
 
     def observe_step(self, ev) -> None:
         batch = len(ev.frames)
