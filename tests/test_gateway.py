@@ -378,3 +378,30 @@ def test_disk_client_cli_writes_the_same_files_as_disk_rollout(gw, tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["config"]["theta"] == 0.02 and summary["rollout_steps"] == 2
     assert main(["rollout", "--url", gw.url, "--steps", "1", "--theta", "-1", "--out", str(tmp_path / "bad")]) == 1
+
+
+def test_embedded_backend_runs_all_torch_work_on_one_engine_thread():
+    """Model building, request preparation and every step on one thread (see EmbeddedBackend)."""
+    s = settings()
+    seen = set()
+
+    def make():
+        seen.add(threading.current_thread().name)
+        return RolloutService(load_world_model("analytic").model, settings=s)
+
+    backend = EmbeddedBackend.build(make)
+    net = backend.service.engine.networks
+    original_condition, original_prepare = net.condition, backend.service.prepare
+
+    async def condition(latents, poses):
+        seen.add(threading.current_thread().name)
+        return await original_condition(latents, poses)
+
+    def prepare(*a, **kw):
+        seen.add(threading.current_thread().name)
+        return original_prepare(*a, **kw)
+
+    net.condition, backend.service.prepare = condition, prepare
+    with Gateway(create_app(backend, s)) as g:
+        assert httpx.post(g.url + "/v1/rollouts", json={"steps": 2, "stream": False}, timeout=60).status_code == 200
+    assert len(seen) == 1 and next(iter(seen)).startswith("disk-engine"), seen

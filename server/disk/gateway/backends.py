@@ -15,7 +15,8 @@ import asyncio
 import json
 import threading
 from dataclasses import dataclass
-from typing import AsyncIterator, Optional
+from concurrent.futures import ThreadPoolExecutor
+from typing import AsyncIterator, Callable, Optional
 
 import numpy as np
 
@@ -70,10 +71,22 @@ class Backend:
 
 
 class EmbeddedBackend(Backend):
+    """The in-process engine. Every torch call of the backend (building the service, preparing a
+    request, each rollout step) runs on one engine thread, and concurrent rollouts take turns on it
+    step by step: with a second thread calling torch, libgomp finds more OpenMP threads than cores
+    and throttles its spin-waits, which made every step about 2x slower on a 2-core machine."""
+
     name = "embedded"
 
-    def __init__(self, service: RolloutService) -> None:
+    def __init__(self, service: RolloutService, executor: Optional[ThreadPoolExecutor] = None) -> None:
         self.service = service
+        self._executor = executor or ThreadPoolExecutor(max_workers=1, thread_name_prefix="disk-engine")
+
+    @classmethod
+    def build(cls, make_service: Callable[[], RolloutService]) -> "EmbeddedBackend":
+        """The backend with its service made on the engine thread (loading a model runs torch too)."""
+        executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="disk-engine")
+        return cls(executor.submit(make_service).result(), executor)
 
     async def ready(self) -> bool:
         return True
@@ -81,9 +94,14 @@ class EmbeddedBackend(Backend):
     async def stream(self, req, frames, poses, cancelled: threading.Event) -> AsyncIterator[StepEvent]:
         import torch
 
+        loop = asyncio.get_running_loop()
+
+        def on_engine(fn, *args):
+            return loop.run_in_executor(self._executor, fn, *args)
+
         f = None if frames is None else torch.from_numpy(frames)
         p = None if poses is None else torch.from_numpy(poses)
-        state = self.service.prepare(req, f, p)  # raises InvalidRequest
+        state = await on_engine(self.service.prepare, req, f, p)  # raises InvalidRequest
         agen = self.service.astream(req, state, cancelled=cancelled.is_set)
 
         def next_step():
@@ -93,7 +111,7 @@ class EmbeddedBackend(Backend):
                 return None
 
         while True:
-            result = await asyncio.to_thread(next_step)
+            result = await on_engine(next_step)
             if result is None:
                 return
             yield StepEvent(
@@ -103,6 +121,9 @@ class EmbeddedBackend(Backend):
                 info=step_info(result, req.session_id),
                 trace=step_trace(req.disk, result, req.trace_sample) if req.trace else None,
             )
+
+    async def close(self) -> None:
+        self._executor.shutdown(wait=False, cancel_futures=True)
 
 
 def _flat_parameters(req: RolloutRequest, seed_states: Optional[list[SeedState]]) -> dict:

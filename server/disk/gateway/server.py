@@ -24,8 +24,16 @@ def build_backend(settings: Settings) -> tuple[Backend, tuple[int, int], int]:
                          "(its autoencoder weights are not available here)")
     from ..service import RolloutService
 
-    model = load_world_model(settings.model, settings.checkpoint, settings.device).model
-    return EmbeddedBackend(RolloutService(model, settings=settings)), model.codec.image_size, model.context_frames
+    def make_service() -> RolloutService:
+        if settings.threads:
+            import torch
+
+            torch.set_num_threads(settings.threads)
+        return RolloutService(load_world_model(settings.model, settings.checkpoint, settings.device).model, settings=settings)
+
+    backend = EmbeddedBackend.build(make_service)
+    model = backend.service.model
+    return backend, model.codec.image_size, model.context_frames
 
 
 def build_app(settings: Optional[Settings] = None):
