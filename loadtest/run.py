@@ -114,7 +114,18 @@ def bench(args) -> int:
     for r in results:
         lines.append(f"| {r['backend']} | {r['policy']} | {r['users']} | {r['rollouts_per_s']:.2f} | {r['steps_per_s']:.2f} | "
                      f"{r['p50_s']:.2f} | {r['p95_s']:.2f} | {r['ttff_p50_s']:.2f} | {r['ttff_p95_s']:.2f} | {r['failures']}/{r['streams']} |")
-    lines += ["", "<!-- bench:loadtest:end -->", ""]
+    lines += [
+        "",
+        "The embedded backend runs every torch call on one engine thread, and concurrent rollouts take turns "
+        "on it step by step: so 4 users share one engine (their streams take ~4x as long) and gain only what "
+        "the gaps between steps leave. With the steps on pool threads instead, each step ran ~2x slower than "
+        "in `make bench` (measured: 2.4 s against 1.05 s per `none` step; it fits libgomp throttling its spin-waits once two threads own OpenMP teams on 2 cores, as with OMP_WAIT_POLICY=PASSIVE every step is that slow). "
+        "The Triton models run one torch thread each (configs/cpu.pbtxt), so Triton's rollouts overlap in "
+        "its model processes. Cells with few streams (the failures column counts them) give coarse percentiles.",
+        "",
+        "<!-- bench:loadtest:end -->",
+        "",
+    ]
     from disk.bench import write_section
 
     write_section(ROOT / "BENCHMARKS.md", "\n".join(lines), "loadtest")

@@ -73,8 +73,9 @@ class Backend:
 class EmbeddedBackend(Backend):
     """The in-process engine. Every torch call of the backend (building the service, preparing a
     request, each rollout step) runs on one engine thread, and concurrent rollouts take turns on it
-    step by step: with a second thread calling torch, libgomp finds more OpenMP threads than cores
-    and throttles its spin-waits, which made every step about 2x slower on a 2-core machine."""
+    step by step. With a second thread calling torch every step was about 2x slower on a 2-core
+    machine (2.4 s against 1.05 s): it fits libgomp throttling its spin-waits once there are more
+    OpenMP threads than cores (with OMP_WAIT_POLICY=PASSIVE every step is that slow)."""
 
     name = "embedded"
 
