@@ -227,3 +227,32 @@ def test_disk_client_cli_straight_from_triton(analytic_server, tmp_path):
     out = tmp_path / "t"
     assert main(["rollout", "--triton", "--url", analytic_server.grpc_url, "--steps", "2", "--out", str(out), "--no-video"]) == 0
     assert json.loads((out / "poses.json").read_text())["steps"][1]["step"] == 1
+
+
+def test_async_client_streams_the_same_steps_and_closing_it_cancels(analytic_server):
+    import asyncio
+
+    from disk_client.triton import astream_rollout
+
+    want = list(stream_rollout(analytic_server.grpc_url, {"steps": 2, "seed": 3, "batch": 2}))
+
+    async def go():
+        got = [s async for s in astream_rollout(analytic_server.grpc_url, {"steps": 2, "seed": 3, "batch": 2})]
+        with pytest.raises(RolloutError) as bad:
+            [s async for s in astream_rollout(analytic_server.grpc_url, {"steps": 1, "theta": -1.0})]
+        before = metrics(analytic_server)
+        steps = astream_rollout(analytic_server.grpc_url, {"steps": 200, "batch": 4})
+        first = await steps.__anext__()
+        await steps.aclose()
+        return got, bad.value, before, first
+
+    got, bad, before, first = asyncio.run(go())
+    assert [s.info["decisions"] for s in got] == [s.info["decisions"] for s in want]
+    assert all(np.array_equal(a.frames, b.frames) for a, b in zip(got, want))
+    assert bad.invalid and "theta" in str(bad)
+    assert first.step == 0
+    deadline = time.time() + 20
+    while metric(metrics(analytic_server), "disk_rollout_requests_total", outcome="cancelled") == \
+            metric(before, "disk_rollout_requests_total", outcome="cancelled"):
+        assert time.time() < deadline, "closing the async stream did not cancel the rollout"
+        time.sleep(0.1)

@@ -12,7 +12,6 @@
 from __future__ import annotations
 
 import asyncio
-import json
 import threading
 from dataclasses import dataclass
 from concurrent.futures import ThreadPoolExecutor
@@ -43,18 +42,6 @@ class BackendUnavailable(RuntimeError):
 
 class BackendFailure(RuntimeError):
     """A server failed the rollout (it went away, or the rollout failed on it)."""
-
-
-async def _readable_rpc_errors(responses, url: str):
-    """``responses``, with a broken gRPC stream (the server went away) raised as a
-    :class:`BackendFailure` that says which server and why, in one line."""
-    import grpc
-
-    try:
-        async for item in responses:
-            yield item
-    except grpc.aio.AioRpcError as e:
-        raise BackendFailure(f"Triton at {url}: {e.code().name}: {e.details()}") from e
 
 
 class Backend:
@@ -127,14 +114,14 @@ class EmbeddedBackend(Backend):
         self._executor.shutdown(wait=False, cancel_futures=True)
 
 
-def _flat_parameters(req: RolloutRequest, seed_states: Optional[list[SeedState]]) -> dict:
+def _flat_settings(req: RolloutRequest, seed_states: Optional[list[SeedState]]) -> dict:
+    """The request as the flat settings of ``disk_rollout`` (the DISK settings beside the others)."""
     fields = set(RolloutRequest.model_fields) - {"disk", "seed_states"}  # not a RolloutBody's extras
-    params = req.model_dump(include=fields, exclude_none=True)
-    for k, v in req.disk.model_dump(by_alias=True, exclude_none=True).items():
-        params[k] = repr(v) if isinstance(v, float) else v
+    flat = req.model_dump(include=fields, exclude_none=True)
+    flat.update(req.disk.model_dump(by_alias=True, exclude_none=True))
     if seed_states is not None:
-        params["seed_states"] = json.dumps([s.model_dump() for s in seed_states])
-    return params
+        flat["seed_states"] = [s.model_dump() for s in seed_states]
+    return flat
 
 
 class TritonBackend(Backend):
@@ -179,23 +166,13 @@ class TritonBackend(Backend):
     async def ready(self) -> bool:
         return any(await asyncio.gather(*(self._up(u) for u in self.urls)))
 
-    def _inputs(self, frames, poses):
-        if frames is None:
-            return []
-        grpcclient = self._aio
-        f = grpcclient.InferInput("FRAMES", list(frames.shape), "UINT8")
-        f.set_data_from_numpy(np.ascontiguousarray(frames, dtype=np.uint8))
-        p = grpcclient.InferInput("POSES", list(poses.shape), "FP32")
-        p.set_data_from_numpy(np.ascontiguousarray(poses, dtype=np.float32))
-        return [f, p]
-
     async def stream(self, req, frames, poses, cancelled: threading.Event) -> AsyncIterator[StepEvent]:
         seed_states = req.seed_states
         if seed_states is None and req.session_id is not None:
             seed_states = self.sessions.get(req.session_id)
             if seed_states is not None and len(seed_states) != (req.batch if frames is None else frames.shape[0]):
                 seed_states = None
-        params = _flat_parameters(req, seed_states)
+        flat = _flat_settings(req, seed_states)
         tried: list[str] = []
         last_error: Optional[Exception] = None
         for url in sorted(self.urls, key=lambda u: self.active[u]):
@@ -205,7 +182,7 @@ class TritonBackend(Backend):
             got_frame = False
             self.active[url] += 1
             try:
-                async for event in self._stream_one(url, params, frames, poses, cancelled):
+                async for event in self._stream_one(url, flat, frames, poses, cancelled):
                     got_frame = True
                     if req.session_id is not None:
                         self.sessions.put(req.session_id, [SeedState(**s) for s in event.info["seed_states"]])
@@ -222,36 +199,21 @@ class TritonBackend(Backend):
                 self.active[url] -= 1
         raise BackendUnavailable(f"no Triton server could run the rollout: {'; '.join(tried) or last_error}")
 
-    async def _stream_one(self, url, params, frames, poses, cancelled) -> AsyncIterator[StepEvent]:
-        client = self.client(url)
-        inputs = self._inputs(frames, poses)
+    async def _stream_one(self, url, flat, frames, poses, cancelled) -> AsyncIterator[StepEvent]:
+        from disk_client.triton import RolloutError, astream_rollout
 
-        async def requests():
-            yield {"model_name": "disk_rollout", "inputs": inputs, "parameters": params, "enable_empty_final_response": True}
-
-        responses = client.stream_infer(inputs_iterator=requests())
+        steps = astream_rollout(self.client(url), flat, frames, poses)
         try:
-            async for result, error in _readable_rpc_errors(responses, url):
-                if error is not None:
-                    msg = str(error.message() if hasattr(error, "message") else error)
-                    if msg.startswith(P.INVALID_PREFIX):
-                        raise InvalidRequest(msg[len(P.INVALID_PREFIX):])
-                    raise BackendFailure(f"Triton at {url}: {msg}")
-                step_raw = result.as_numpy("STEP")
-                if step_raw is not None:
-                    info = json.loads(step_raw[0])
-                    trace_raw = result.as_numpy("TRACE")[0]
-                    yield StepEvent(
-                        step=info["step"], frames=result.as_numpy("FRAMES"), trajectory=result.as_numpy("TRAJECTORY"),
-                        info=info, trace=json.loads(trace_raw) if trace_raw else None,
-                    )
-                final = result.get_response().parameters.get("triton_final_response")
-                if final is not None and final.bool_param:
-                    return
+            async for step in steps:
+                yield StepEvent(step=step.step, frames=step.frames, trajectory=step.trajectory, info=step.info, trace=step.trace)
                 if cancelled.is_set():
                     raise Cancelled("the client went away")
+        except RolloutError as e:
+            if e.invalid:
+                raise InvalidRequest(str(e).removeprefix(P.INVALID_PREFIX)) from e
+            raise BackendFailure(f"Triton at {url}: {e}") from e
         finally:
-            responses.cancel()
+            await steps.aclose()  # cancels the rollout on the server if it is still running
 
     async def close(self) -> None:
         for c in self._clients.values():
