@@ -151,7 +151,10 @@ class TritonBackend(Backend):
 
     async def _up(self, url: str) -> bool:
         try:
-            return bool(await asyncio.wait_for(self.client(url).is_server_ready(), timeout=2))
+            client = self.client(url)
+            # the server up is not enough: its rollout model must be loaded too
+            return bool(await asyncio.wait_for(client.is_server_ready(), timeout=2)) and \
+                bool(await asyncio.wait_for(client.is_model_ready(P.ROLLOUT_MODEL), timeout=2))
         except Exception:  # noqa: BLE001 - any failure means not ready
             # a fresh channel next time: a channel that saw the server go away waits out gRPC's
             # reconnect back-off, so a restarted server would be found late
