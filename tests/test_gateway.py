@@ -179,6 +179,13 @@ def test_wrong_frame_size_broken_json_and_oversized_body(gw):
     assert r.status_code == 422
     r = httpx.post(gw.url + "/v1/rollouts", content=b"x" * 2_100_000, headers={"content-type": "application/json"})
     assert r.status_code == 413 and "body: must be <= 2000000 bytes" in r.text
+
+    def chunked():  # no Content-Length: the gateway stops reading at the limit
+        for _ in range(100):
+            yield b"x" * 100_000
+
+    r = httpx.post(gw.url + "/v1/rollouts", content=chunked(), headers={"content-type": "application/json"})
+    assert r.status_code == 413 and "body: must be <= 2000000 bytes" in r.text
     assert httpx.get(gw.url + "/healthz").json() == {"status": "ok"}
     assert httpx.post(gw.url + "/v1/rollouts", json={"steps": 1, "stream": False}, timeout=60).status_code == 200
 

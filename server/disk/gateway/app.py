@@ -185,9 +185,14 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
         length = request.headers.get("content-length")
         if length is not None and length.isdigit() and int(length) > settings.max_body_bytes:
             return error(413, "too_large", f"body: must be <= {settings.max_body_bytes} bytes, got {length}")
-        raw = await request.body()
-        if len(raw) > settings.max_body_bytes:
-            return error(413, "too_large", f"body: must be <= {settings.max_body_bytes} bytes, got {len(raw)}")
+        # read in chunks and stop at the limit: a chunked body names no length beforehand
+        chunks, size = [], 0
+        async for chunk in request.stream():
+            size += len(chunk)
+            if size > settings.max_body_bytes:
+                return error(413, "too_large", f"body: must be <= {settings.max_body_bytes} bytes, got more")
+            chunks.append(chunk)
+        raw = b"".join(chunks)
         try:
             body = RolloutBody.model_validate_json(raw or b"{}")
         except ValidationError as e:
