@@ -93,6 +93,12 @@ def test_dockerfiles_and_provisioning_are_consistent():
         assert needle in titles, needle
 
 
+@pytest.mark.skipif(shutil.which("promtool") is None, reason="Debian's prometheus is not installed (make test installs it)")
+def test_prometheus_config_passes_promtool():
+    r = subprocess.run(["promtool", "check", "config", str(DOCKER / "prometheus.yml")], capture_output=True, text=True)
+    assert r.returncode == 0 and "SUCCESS" in r.stdout, r.stdout + r.stderr
+
+
 def dashboard_expressions():
     dash = json.loads((DOCKER / "grafana/dashboards/disk.json").read_text())
     return [(p["title"], t["expr"]) for p in dash["panels"] for t in p["targets"]]
