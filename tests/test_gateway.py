@@ -412,3 +412,28 @@ def test_embedded_backend_runs_all_torch_work_on_one_engine_thread():
     with Gateway(create_app(backend, s)) as g:
         assert httpx.post(g.url + "/v1/rollouts", json={"steps": 2, "stream": False}, timeout=60).status_code == 200
     assert len(seen) == 1 and next(iter(seen)).startswith("disk-engine"), seen
+
+
+def test_a_rollout_failing_midway_ends_the_stream_with_an_error_event():
+    s = settings()
+    backend = embedded_backend(s)
+    net = backend.service.engine.networks
+    original = net.condition
+    calls = {"n": 0}
+
+    async def failing(latents, poses):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise RuntimeError("MST exploded")
+        return await original(latents, poses)
+
+    net.condition = failing
+    with Gateway(create_app(backend, s)) as g:
+        events = sse_events(httpx.post(g.url + "/v1/rollouts", json={"steps": 5}, timeout=60).text)
+        assert [e for e, _ in events] == ["frame", "frame", "error"]
+        assert events[-1][1]["kind"] == "internal" and "MST exploded" in events[-1][1]["message"]
+        assert events[-1][1]["steps_streamed"] == 2
+        calls["n"] = -100
+        whole = httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "stream": False}, timeout=60)
+        assert whole.status_code == 200  # still serving
+        assert "disk_gateway_active_rollouts 0.0" in httpx.get(g.url + "/metrics").text
