@@ -88,6 +88,15 @@ def test_dockerfiles_and_provisioning_are_consistent():
     uid = ds["datasources"][0]["uid"]
     dash = json.loads((DOCKER / "grafana/dashboards/disk.json").read_text())
     assert all(p["datasource"]["uid"] == uid for p in dash["panels"])
+    ids = [p["id"] for p in dash["panels"]]
+    assert len(set(ids)) == len(ids) and dash["uid"] and dash["title"]
+    cells = set()  # no two panels overlap on Grafana's 24-column grid
+    for p in dash["panels"]:
+        g = p["gridPos"]
+        assert 0 <= g["x"] and g["x"] + g["w"] <= 24, p["title"]
+        mine = {(x, y) for x in range(g["x"], g["x"] + g["w"]) for y in range(g["y"], g["y"] + g["h"])}
+        assert not cells & mine, p["title"]
+        cells |= mine
     titles = " ".join(p["title"] for p in dash["panels"]).lower()
     for needle in ("skip ratio", "computed / skipped", "gate", "p95", "first frame", "queue", "compute time"):
         assert needle in titles, needle

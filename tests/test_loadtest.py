@@ -24,3 +24,9 @@ def test_loadtest_passes_and_writes_reports(tmp_path):
 def test_loadtest_fails_above_its_p95_bound(tmp_path):
     p = run("--out", str(tmp_path / "bad"), "--max-p95-s", "0.0001")
     assert p.returncode == 1 and "FAIL: p95" in p.stderr
+
+
+def test_loadtest_fails_above_its_failure_ratio_bound(tmp_path):
+    # rollouts longer than the gateway allows are refused (422): every stream fails
+    p = run("--out", str(tmp_path / "refused"), "--steps", "500")
+    assert p.returncode == 1 and "FAIL: failure ratio" in p.stderr, p.stderr[-2000:]
