@@ -197,17 +197,28 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
             body = RolloutBody.model_validate_json(raw or b"{}")
         except ValidationError as e:
             return error(422, "invalid", describe_validation_error(e, flat=False))
-        try:
-            frames, poses = decode_context(body, image_size, context_frames)
-        except InvalidRequest as e:
-            return error(422, "invalid", str(e))
         if active["n"] >= settings.max_concurrency:
             return error(429, "busy", f"{active['n']} rollouts in flight (max_concurrency {settings.max_concurrency})",
                          headers={"Retry-After": "1"})
-        req = body  # a RolloutBody is a RolloutRequest
-        cancelled = threading.Event()
+        # the slot is taken before anything is awaited, so no more than max_concurrency get past here
         active["n"] += 1
         metrics.active.inc()
+
+        def release():
+            active["n"] -= 1
+            metrics.active.dec()
+
+        try:
+            # decoding a client's PNG frames is real work: off the event loop
+            frames, poses = await asyncio.to_thread(decode_context, body, image_size, context_frames)
+        except InvalidRequest as e:
+            release()
+            return error(422, "invalid", str(e))
+        except BaseException:
+            release()
+            raise
+        req = body  # a RolloutBody is a RolloutRequest
+        cancelled = threading.Event()
         events = backend.stream(req, frames, poses, cancelled)
         # until the stream starts (and for the whole of a non-streamed rollout) nothing else reads
         # the connection: a watcher notices a client that went away and cancels the rollout
@@ -220,8 +231,7 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
             first = None
         except Exception as e:  # noqa: BLE001 - answered before the stream
             watcher.cancel()
-            active["n"] -= 1
-            metrics.active.dec()
+            release()
             await events.aclose()
             if cancelled.is_set():
                 return error(499, "disconnected", "the client went away before the first frame")
@@ -230,6 +240,11 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
             if isinstance(e, BackendUnavailable):
                 return error(503, "unavailable", str(e))
             return error(500, "internal", f"rollout failed: {e}")
+        except BaseException:  # the request task itself cancelled (shutdown)
+            watcher.cancel()
+            cancelled.set()
+            release()
+            raise
         if first is not None:
             metrics.first_frame.observe(time.perf_counter() - t_start)
 
@@ -240,8 +255,7 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
                 yield ev
 
         def finish():
-            active["n"] -= 1
-            metrics.active.dec()
+            release()
             metrics.duration.observe(time.perf_counter() - t_start)
 
         if not body.stream:
