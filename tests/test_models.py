@@ -231,7 +231,7 @@ def test_frame_spec_reads_the_sizes_without_building_the_model(tmp_path):
     save_checkpoint(small, tmp_path / "m.safetensors")
     assert frame_spec("tiny", tmp_path / "m.safetensors") == ((64, 128), 4)
     (tmp_path / "bad.safetensors").write_bytes(b"nope")
-    with pytest.raises(ValueError, match="no readable DISK model config"):
+    with pytest.raises(ValueError, match="not a readable safetensors file"):
         frame_spec("tiny", tmp_path / "bad.safetensors")
     with pytest.raises(ValueError, match="model must be one of"):
         frame_spec("huge")

@@ -28,16 +28,14 @@ def save_checkpoint(model: NeuralWorldModel, path: Union[str, os.PathLike]) -> N
     save_file(tensors, os.fspath(path), metadata=meta)
 
 
-def load_checkpoint(path: Union[str, os.PathLike],
-                    device: Union[str, torch.device] = "cpu") -> NeuralWorldModel:
-    """Rebuilds the model stored at ``path`` on ``device``."""
-    path = os.fspath(path)
+def _read(path: str, tensors: bool) -> tuple[ModelConfig, dict]:
+    """The model config stored in ``path`` and, if asked, its tensors (else an empty dict)."""
     if not os.path.isfile(path):
         raise ValueError(f"checkpoint {path!r} does not exist")
     try:
         with safe_open(path, framework="pt", device="cpu") as f:
             meta = f.metadata() or {}
-            tensors = {k: f.get_tensor(k) for k in f.keys()}
+            out = {k: f.get_tensor(k) for k in f.keys()} if tensors else {}
     except Exception as e:  # safetensors raises its own error types on corrupt files
         raise ValueError(f"checkpoint {path!r} is not a readable safetensors file: {e}") from e
     if meta.get("format") != FORMAT or "config" not in meta:
@@ -46,9 +44,21 @@ def load_checkpoint(path: Union[str, os.PathLike],
             f"{meta.get('format')!r}, expected {FORMAT!r})"
         )
     try:
-        cfg = ModelConfig.from_json(meta["config"])
+        return ModelConfig.from_json(meta["config"]), out
     except Exception as e:
         raise ValueError(f"checkpoint {path!r} has an invalid model config: {e}") from e
+
+
+def checkpoint_config(path: Union[str, os.PathLike]) -> ModelConfig:
+    """The model configuration stored at ``path``, without reading its weights."""
+    return _read(os.fspath(path), tensors=False)[0]
+
+
+def load_checkpoint(path: Union[str, os.PathLike],
+                    device: Union[str, torch.device] = "cpu") -> NeuralWorldModel:
+    """Rebuilds the model stored at ``path`` on ``device``."""
+    path = os.fspath(path)
+    cfg, tensors = _read(path, tensors=True)
 
     model = NeuralWorldModel(cfg, "meta")
     expected = {k: tuple(v.shape) for k, v in model.state_dict().items()}

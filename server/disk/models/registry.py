@@ -70,16 +70,8 @@ def frame_spec(name: str = "tiny", checkpoint: Optional[Union[str, Path]] = None
 
         m = AnalyticWorldModel()
         return tuple(m.codec.image_size), m.context_frames
-    from .config import ModelConfig, get_config
+    from .checkpoint import checkpoint_config
+    from .config import get_config
 
-    if checkpoint is not None:
-        from safetensors import safe_open
-
-        try:
-            with safe_open(str(checkpoint), framework="pt", device="cpu") as f:
-                cfg = ModelConfig.from_json((f.metadata() or {})["config"])
-        except Exception as e:  # noqa: BLE001 - any unreadable checkpoint
-            raise ValueError(f"checkpoint {str(checkpoint)!r} has no readable DISK model config: {e}") from e
-    else:
-        cfg = get_config(name)
+    cfg = checkpoint_config(checkpoint) if checkpoint is not None else get_config(name)
     return tuple(cfg.image_size), cfg.context_frames
