@@ -3,6 +3,8 @@
 import base64
 import io
 import json
+import os
+import signal
 import socket
 import threading
 import time
@@ -339,6 +341,21 @@ def test_triton_backend_over_two_servers_with_failover_and_recovery(tmp_path):
                 assert time.time() < deadline, "the gateway did not find the restarted server"
                 time.sleep(0.2)
             assert httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "stream": False}, timeout=60).status_code == 200
+            # a server that hangs (frozen, its sockets open) fails the stream after the step timeout
+            backend.step_timeout_s = 3.0
+            with httpx.stream("POST", g.url + "/v1/rollouts", json={"steps": 200, "batch": 4}, timeout=60) as r:
+                lines = r.iter_lines()
+                read_until_frames(lines, 1)
+                os.killpg(b.process.pid, signal.SIGSTOP)
+                try:
+                    t0 = time.time()
+                    rest = sse_events("\n".join(lines))
+                    waited = time.time() - t0
+                finally:
+                    os.killpg(b.process.pid, signal.SIGCONT)
+            assert rest[-1][0] == "error" and "no rollout step within 3 s" in rest[-1][1]["message"], rest[-1]
+            assert waited < 30
+            backend.step_timeout_s = 300.0
             # a request the server refuses is the client's fault (422), not a failover
             bad = httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "trace_sample": 3}, timeout=60)
             assert bad.status_code == 422 and bad.json()["error"]["message"].startswith("trace_sample"), bad.text

@@ -35,6 +35,9 @@ class Settings(BaseSettings):
     )
     max_concurrency: int = Field(4, ge=1, le=1024, description="rollouts in flight before 429")
     max_body_bytes: int = Field(16 * 2**20, ge=1024, description="largest accepted request body")
+    step_timeout_s: float = Field(
+        300.0, gt=0, le=3600, description="triton backend: a server that streams no rollout step for this long has failed"
+    )
     host: str = Field("127.0.0.1", description="gateway listen address")
     port: int = Field(8080, ge=1, le=65535, description="gateway port")
 

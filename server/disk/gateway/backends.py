@@ -127,7 +127,7 @@ def _flat_settings(req: RolloutRequest, seed_states: Optional[list[SeedState]]) 
 class TritonBackend(Backend):
     name = "triton"
 
-    def __init__(self, urls: list[str], sessions: Optional[SessionStore] = None) -> None:
+    def __init__(self, urls: list[str], sessions: Optional[SessionStore] = None, step_timeout_s: float = 300.0) -> None:
         if not urls:
             raise ValueError("triton_urls: at least one Triton address is needed")
         import tritonclient.grpc.aio as grpcaio
@@ -138,6 +138,7 @@ class TritonBackend(Backend):
         self._loop = None
         self.active = {u: 0 for u in self.urls}
         self.sessions = sessions or SessionStore()
+        self.step_timeout_s = step_timeout_s  # a server that sends no step for this long has failed
 
     def client(self, url: str):
         """The asyncio gRPC client of ``url``, made in the running event loop (grpc.aio channels
@@ -207,7 +208,13 @@ class TritonBackend(Backend):
 
         steps = astream_rollout(self.client(url), flat, frames, poses)
         try:
-            async for step in steps:
+            while True:
+                try:
+                    step = await asyncio.wait_for(steps.__anext__(), self.step_timeout_s)
+                except StopAsyncIteration:
+                    return
+                except asyncio.TimeoutError:
+                    raise BackendFailure(f"Triton at {url}: no rollout step within {self.step_timeout_s:g} s") from None
                 yield StepEvent(step=step.step, frames=step.frames, trajectory=step.trajectory, info=step.info, trace=step.trace)
                 if cancelled.is_set():
                     raise Cancelled("the client went away")
