@@ -402,6 +402,9 @@ def test_disk_client_cli_writes_the_same_files_as_disk_rollout(gw, tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["config"]["theta"] == 0.02 and summary["rollout_steps"] == 2
     assert main(["rollout", "--url", gw.url, "--steps", "1", "--theta", "-1", "--out", str(tmp_path / "bad")]) == 1
+    assert main(["rollout", "--url", gw.url, "--steps", "1", "--scenario", "moon", "--out", str(tmp_path / "bad")]) == 1
+    assert main(["rollout", "--url", gw.url, "--steps", "1", "--scenario", "braking", "--diffusion-steps", "5",
+                 "--out", str(tmp_path / "braking"), "--no-video"]) == 0
 
 
 def test_embedded_backend_runs_all_torch_work_on_one_engine_thread():

@@ -20,6 +20,7 @@ def main(argv=None) -> int:
     r.add_argument("--steps", type=int, required=True)
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--scenario-seed", type=int, default=None)
+    r.add_argument("--scenario", default=None, help="a scenario preset (GET /v1/scenarios lists them)")
     r.add_argument("--batch", type=int, default=1)
     r.add_argument("--sample", type=int, default=0)
     r.add_argument("--session-id", default=None)
@@ -37,6 +38,8 @@ def main(argv=None) -> int:
     request = {"steps": a.steps, "seed": a.seed, "batch": a.batch, "trace": True, "trace_sample": a.sample}
     if a.scenario_seed is not None:
         request["scenario_seed"] = a.scenario_seed
+    if a.scenario:
+        request["scenario"] = a.scenario
     if a.session_id:
         request["session_id"] = a.session_id
     frames, trajs, entries, evals, timings = [], [], [], {"trajectory": [], "vision": []}, {}
