@@ -167,3 +167,19 @@ def test_every_dashboard_query_returns_data_from_a_real_prometheus(tmp_path):
                 prom.wait(20)
     finally:
         triton.stop()
+
+
+def test_the_wheel_the_images_install_holds_the_weights_and_the_viewer(tmp_path):
+    """The images install the package without -e: what `disk serve` reads at run time must be in the wheel."""
+    import sys
+    import zipfile
+
+    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(tmp_path), str(ROOT)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    wheel = next(tmp_path.glob("disk_serve-*.whl"))
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for needed in ("disk/weights/tiny.safetensors", "disk/gateway/static/index.html", "disk/triton/models.py",
+                   "disk_client/gateway.py", "disk_client/triton.py"):
+        assert needed in names, needed
+    assert not any(n.startswith(("tests/", "loadtest/")) for n in names)
