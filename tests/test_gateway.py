@@ -202,6 +202,9 @@ def test_health_ready_metrics_docs(gw):
                  'disk_gateway_errors_total{kind="invalid"}'):
         assert name in text, name
     api = httpx.get(gw.url + "/openapi.json").json()
+    from openapi_spec_validator import validate
+
+    validate(api)  # a valid OpenAPI document, the hand-added rollout body and answers included
     body = api["paths"]["/v1/rollouts"]["post"]["requestBody"]["content"]["application/json"]["schema"]["$ref"]
     schemas = api["components"]["schemas"]
     assert body == "#/components/schemas/RolloutBody" and {"steps", "disk", "context", "stream"} <= set(schemas["RolloutBody"]["properties"])
