@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import uvicorn
 from PIL import Image
+from prom import metric, metrics
 
 from disk.gateway.app import create_app
 from disk.gateway.backends import EmbeddedBackend, TritonBackend
@@ -274,12 +275,7 @@ def test_concurrency_limit_answers_429_and_disconnect_cancels():
 
 
 def triton_metric(server, name, **labels):
-    want = ",".join(f'{k}="{v}"' for k, v in labels.items())
-    total = 0.0
-    for line in httpx.get(server.metrics_url).text.splitlines():
-        if line.startswith(name + ("{" if labels else "")) and (not labels or want in line):
-            total += float(line.rsplit(" ", 1)[1])
-    return total
+    return metric(metrics(server), name, **labels)
 
 
 def read_until_frames(lines, n):

@@ -3,7 +3,6 @@
 import json
 import re
 import time
-import urllib.request
 
 import numpy as np
 import pytest
@@ -18,6 +17,7 @@ from disk.schemas import DiskConfig  # noqa: E402
 from disk.triton.launcher import TritonServer  # noqa: E402
 from disk.world import Scene  # noqa: E402
 from disk_client.triton import RolloutError, assemble_trace, stream_rollout  # noqa: E402
+from prom import metric, metrics  # noqa: E402
 
 
 def start(model, tmp_path_factory):
@@ -60,21 +60,6 @@ def assert_same(remote, local, atol):
         assert np.abs(r.trajectory - e.trajectory.numpy()).max() <= atol
         diff = np.abs(r.frames.astype(int) - e.frames.numpy().astype(int))
         assert diff.max() <= (0 if atol == 0 else 1)
-
-
-def metrics(server) -> str:
-    with urllib.request.urlopen(server.metrics_url, timeout=10) as r:
-        return r.read().decode()
-
-
-def metric(text: str, name: str, **labels) -> float:
-    total = 0.0
-    for line in text.splitlines():
-        if not line.startswith(name + "{") and not line.startswith(name + " "):
-            continue
-        if all(f'{k}="{v}"' in line for k, v in labels.items()):
-            total += float(line.rsplit(" ", 1)[1])
-    return total
 
 
 def test_stream_equals_the_embedded_engine_and_its_trace_replays(analytic_server):
