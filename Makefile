@@ -37,10 +37,10 @@ $(STAMP): pyproject.toml
 
 # Debian packages the browser and Prometheus tests use (installed when missing and we may)
 system-deps:
-	@if ! command -v chromium >/dev/null || ! command -v prometheus >/dev/null; then \
+	@if ! command -v chromium >/dev/null || ! command -v prometheus >/dev/null || ! command -v redis-server >/dev/null; then \
 	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
-	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium prometheus >/dev/null; \
-	  else echo "chromium / prometheus missing and not root: their tests will be skipped"; fi; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium prometheus redis-server >/dev/null; \
+	  else echo "chromium / prometheus / redis-server missing and not root: their tests will be skipped"; fi; \
 	fi
 
 demo: $(STAMP)
