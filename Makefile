@@ -10,12 +10,14 @@ DEMO_STEPS ?= 20
 # a validation scene of the world (seeds from 1 000 000 on were never trained on)
 DEMO_SEED ?= 1000001
 
-.PHONY: help venv system-deps demo test bench eval train serve serve-triton loadtest clean
+.PHONY: help venv system-deps demo test bench bench-gpu smoke-epona eval train serve serve-triton loadtest clean
 
 help:
 	@echo "make demo   - a closed-loop DISK rollout on the embedded default model, into $(OUT)/demo"
 	@echo "make test   - the test suite"
 	@echo "make bench  - benchmarks into BENCHMARKS.md"
+	@echo "make bench-gpu - Epona at full size (random weights) on one GPU, minutes, into BENCHMARKS.md"
+	@echo "make smoke-epona - one rollout step of Epona at full size on the CPU (K=2), with its peak memory"
 	@echo "make eval   - the evaluation on held-out scenes into BENCHMARKS.md (SCENES=4)"
 	@echo "make train  - train the tiny model on the synthetic world (STEPS=2400, about 35 min)"
 	@echo "make serve  - the HTTP gateway on :8080 (embedded engine; TRITON=host:port for the Triton backend)"
@@ -52,6 +54,14 @@ test: $(STAMP) system-deps
 
 bench: $(STAMP)
 	$(PY) -m disk.bench --out BENCHMARKS.md
+
+bench-gpu: $(STAMP)
+	$(PY) -m disk.bench_gpu --out BENCHMARKS.md $(if $(SMOKE),--smoke)
+
+# Epona at full size (random weights, float32 unless DTYPE=bfloat16) on this machine: about 12 GB
+smoke-epona: $(STAMP)
+	DISK_DTYPE=$(or $(DTYPE),float32) $(DISK) rollout --model epona --steps 1 --seed 1000001 --diffusion-steps 2 \
+	  --out $(OUT)/smoke-epona --no-video
 
 eval: $(STAMP)
 	$(DISK) eval --scenes $(or $(SCENES),4) --json $(OUT)/eval.json --out BENCHMARKS.md

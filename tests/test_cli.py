@@ -84,7 +84,6 @@ def test_rollout_tiny_random_weights_warns_once(tmp_path):
         (["--steps", "100000"], "--steps"),
         (["--checkpoint", "/nonexistent/x.safetensors"], "--checkpoint"),
         (["--scenario", "moon"], "--scenario"),
-        (["--model", "epona"], "--model"),
     ],
 )
 def test_bad_arguments_exit_nonzero_naming_the_argument(tmp_path, args, needle):

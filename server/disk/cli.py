@@ -17,6 +17,7 @@ from typing import Optional, Sequence
 
 from pydantic import ValidationError
 
+from .models.registry import ROLLOUT_MODELS
 from .schemas import DiskConfig
 from .settings import get_settings
 
@@ -90,7 +91,8 @@ def build_parser() -> argparse.ArgumentParser:
     settings = get_settings()
     parser = argparse.ArgumentParser(
         prog="disk", description="DISK-Serve: dynamic inference skipping for driving world models",
-        epilog="also: disk train ... (train the tiny model on the world), disk eval ... (the evaluation); see --help of each",
+        epilog="also: disk train ... (train the tiny model on the world), disk eval ... (the evaluation), "
+               "disk convert-epona ... (Epona's released weights into a checkpoint); see --help of each",
     )
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -98,8 +100,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--steps", type=int, required=True, metavar="S", help="rollout steps (frames to generate)")
     r.add_argument("--seed", type=int, required=True, metavar="N", help="sample b uses world scene N+b and noise seed N+b")
     r.add_argument("--scenario", default=None, help="a built-in scenario preset of the world (default: drawn from the seed)")
-    r.add_argument("--model", choices=["tiny", "analytic"], default=settings.model if settings.model != "epona" else "tiny")
-    r.add_argument("--checkpoint", default=settings.checkpoint, metavar="PATH", help="a safetensors checkpoint (default: packaged weights)")
+    r.add_argument("--model", choices=list(ROLLOUT_MODELS), default=settings.model)
+    r.add_argument("--checkpoint", default=settings.checkpoint, metavar="PATH",
+                   help="a safetensors checkpoint, or a folder from disk convert-epona (default: packaged weights)")
     r.add_argument("--batch", type=int, default=1, metavar="B", help="samples rolled out together")
     r.add_argument("--sample", type=int, default=0, metavar="I", help="the sample whose frames, poses and trace are written")
     r.add_argument("--device", default=settings.device)
@@ -127,7 +130,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--grpc-port", type=int, default=8001)
     t.add_argument("--metrics-port", type=int, default=8002)
     t.add_argument("--model-config-name", default=None, metavar="NAME", help="configs/NAME.pbtxt of each model (cpu, gpu)")
-    t.add_argument("--model", choices=["tiny", "analytic"], default=None, help="sets DISK_MODEL for the models")
+    t.add_argument("--model", choices=list(ROLLOUT_MODELS), default=None, help="sets DISK_MODEL for the models")
     t.add_argument("--checkpoint", default=None, metavar="PATH", help="sets DISK_CHECKPOINT for the models")
     t.add_argument("--log-verbose", type=int, default=0)
     t.set_defaults(handler=cmd_triton, subparser=t)
@@ -137,7 +140,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--triton-url", action="append", default=None, metavar="HOST:PORT", help="a Triton gRPC address (repeatable)")
     g.add_argument("--host", default=None)
     g.add_argument("--port", type=int, default=None)
-    g.add_argument("--model", choices=["tiny", "analytic"], default=None)
+    g.add_argument("--model", choices=list(ROLLOUT_MODELS), default=None)
+    g.add_argument("--checkpoint", default=None, metavar="PATH",
+                   help="a safetensors checkpoint, or a folder from disk convert-epona (embedded backend)")
     g.add_argument("--api-key", action="append", default=None, help="require this API key (repeatable)")
     g.add_argument("--max-concurrency", type=int, default=None)
     g.set_defaults(handler=cmd_serve, subparser=g)
@@ -157,8 +162,8 @@ def _check_rollout_args(parser: argparse.ArgumentParser, args: argparse.Namespac
         parser.error(f"--seed must be >= 0, got {args.seed}")
     if args.threads is not None and not 1 <= args.threads <= 256:
         parser.error(f"--threads must be in [1, 256], got {args.threads}")
-    if args.checkpoint is not None and not Path(args.checkpoint).is_file():
-        parser.error(f"--checkpoint: no such file: {args.checkpoint}")
+    if args.checkpoint is not None and not Path(args.checkpoint).exists():
+        parser.error(f"--checkpoint: no such file or folder: {args.checkpoint}")
     try:
         return disk_config_from_args(args)
     except ValidationError as e:
@@ -217,6 +222,7 @@ def cmd_rollout(parser: argparse.ArgumentParser, args: argparse.Namespace) -> in
     if args.trace:
         write_trace(build_trace(config, results, args.sample), args.trace)
     print(human_summary(summary))
+    print(peak_memory(torch.device(args.device)))
     print(f"wrote {out}/" + (f" and {args.trace}" if args.trace else ""))
     return 0
 
@@ -255,6 +261,19 @@ def write_outputs(out: Path, args, config: DiskConfig, loaded, scenes, results, 
         out, i, np.stack([r.frames[i].numpy() for r in results]), np.stack([r.trajectory[i].numpy() for r in results]),
         entries, summary, truth=truth, video=video,
     )
+
+
+def peak_memory(device) -> str:
+    """The process's peak resident memory (and the device's peak allocation on CUDA)."""
+    import resource
+
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
+    line = f"peak memory: {rss:.2f} GiB resident"
+    if device.type == "cuda":
+        import torch
+
+        line += f", {torch.cuda.max_memory_allocated(device) / 2**30:.2f} GiB allocated on {device}"
+    return line
 
 
 def human_summary(s: dict) -> str:
@@ -316,8 +335,8 @@ def cmd_triton(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int
     repo = Path(args.model_repository) if args.model_repository else DEFAULT_MODEL_REPOSITORY
     if not repo.is_dir():
         parser.error(f"--model-repository: no such folder: {repo}")
-    if args.checkpoint is not None and not Path(args.checkpoint).is_file():
-        parser.error(f"--checkpoint: no such file: {args.checkpoint}")
+    if args.checkpoint is not None and not Path(args.checkpoint).exists():
+        parser.error(f"--checkpoint: no such file or folder: {args.checkpoint}")
     env = {}
     if args.model:
         env["DISK_MODEL"] = args.model
@@ -332,7 +351,8 @@ def cmd_triton(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int
 
 
 # subcommands with their own argument parsers
-DELEGATED = {"eval": "disk.evaluation.runner", "train": "disk.training.train"}
+DELEGATED = {"eval": "disk.evaluation.runner", "train": "disk.training.train",
+             "convert-epona": "disk.models.epona.convert"}
 
 
 def cmd_serve(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
@@ -340,7 +360,9 @@ def cmd_serve(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     from .settings import Settings
 
     update = {}
-    for key in ("backend", "host", "port", "model", "max_concurrency"):
+    if args.checkpoint is not None and not Path(args.checkpoint).exists():
+        parser.error(f"--checkpoint: no such file or folder: {args.checkpoint}")
+    for key in ("backend", "host", "port", "model", "checkpoint", "max_concurrency"):
         if getattr(args, key) is not None:
             update[key] = getattr(args, key)
     if args.triton_url:

@@ -24,6 +24,9 @@ class Settings(BaseSettings):
     max_rollout_steps: int = Field(200, ge=1, le=10_000, description="bound on rollout steps per request")
     max_batch: int = Field(16, ge=1, le=1024, description="bound on samples per request")
     weight_seed: int = Field(0, description="seed of random weights when no checkpoint exists")
+    dtype: Literal["auto", "float32", "bfloat16"] = Field(
+        "auto", description="Epona weights' dtype (auto: bfloat16 on CUDA, float32 on the CPU)"
+    )
 
     # -- the HTTP gateway
     backend: Literal["auto", "embedded", "triton"] = Field(

@@ -74,6 +74,19 @@ class WorldModel(ABC):
     def trajectory_shape(self) -> tuple[int, int]:
         return (self.traj_len, 3)
 
+    def normalize_trajectory(self, poses: torch.Tensor) -> torch.Tensor:
+        """Physical poses ``[..., 3]`` -> the trajectory branch's normalised space (default: Epona's
+        bounds, :func:`disk.models.poses.normalize_poses`; a model with its own bounds overrides)."""
+        from .poses import normalize_poses
+
+        return normalize_poses(poses)
+
+    def denormalize_trajectory(self, poses: torch.Tensor) -> torch.Tensor:
+        """Inverse of :meth:`normalize_trajectory`."""
+        from .poses import denormalize_poses
+
+        return denormalize_poses(poses)
+
     @abstractmethod
     def condition(self, latents: torch.Tensor, poses: torch.Tensor) -> Cond:
         """MST: ``latents [b, T, tokens, C]`` and ``poses [b, T, 3]`` (physical units) of the

@@ -1,9 +1,12 @@
 """World models by name: ``tiny`` (the CPU default, neural), ``analytic`` (closed form) and
-``epona`` (the full sizes: its DC-AE weights are not available here, so it cannot roll out).
+``epona`` (Epona's networks: a checkpoint converted by ``disk convert-epona``, or random weights at
+the full size).
 
 A neural model loads, in this order: an explicit checkpoint, the weights packaged with ``disk``
 (``disk/weights/<name>.safetensors``), or else seeded random weights, which the caller is told
-about (:attr:`LoadedModel.random_weights`).
+about (:attr:`LoadedModel.random_weights`). A checkpoint says what it holds (its format tag): an
+Epona checkpoint (a folder or its ``model.safetensors``) builds the Epona model whatever ``name``
+says, except ``analytic``, which has no weights.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ import torch
 from .base import WorldModel
 
 MODEL_NAMES = ("tiny", "analytic", "epona")
-ROLLOUT_MODELS = ("tiny", "analytic")
+ROLLOUT_MODELS = ("tiny", "analytic", "epona")
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
 
 
@@ -38,8 +41,10 @@ def load_world_model(
     checkpoint: Optional[Union[str, Path]] = None,
     device: Union[str, torch.device] = "cpu",
     seed: int = 0,
+    dtype: Optional[str] = None,
 ) -> LoadedModel:
-    """The world model ``name`` on ``device`` (see the module docstring for where weights come from)."""
+    """The world model ``name`` on ``device`` (see the module docstring for where weights come from).
+    ``dtype`` (Epona: ``auto``, ``float32``, ``bfloat16``; default the ``dtype`` setting)."""
     if name not in MODEL_NAMES:
         raise ValueError(f"model must be one of {', '.join(MODEL_NAMES)}, got {name!r}")
     if name == "analytic":
@@ -49,14 +54,29 @@ def load_world_model(
 
         return LoadedModel(AnalyticWorldModel(device=device), "analytic", False)
     from .checkpoint import load_checkpoint
+    from .epona.checkpoint import load_epona_checkpoint, read_metadata
     from .neural import build_neural_model
 
+    if checkpoint is not None and read_metadata(checkpoint) is not None:
+        return LoadedModel(load_epona_checkpoint(checkpoint, device, _dtype(dtype)), str(checkpoint), False)
+    if name == "epona" and checkpoint is None:
+        from .epona.model import build_epona_model
+
+        return LoadedModel(build_epona_model(None, device, seed, _dtype(dtype)), f"random(seed={seed})", True)
     if checkpoint is not None:
         return LoadedModel(load_checkpoint(checkpoint, device), str(checkpoint), False)
     packaged = packaged_checkpoint(name)
     if packaged is not None:
         return LoadedModel(load_checkpoint(packaged, device), f"packaged:{packaged.name}", False)
     return LoadedModel(build_neural_model(name, device, seed), f"random(seed={seed})", True)
+
+
+def _dtype(dtype: Optional[str]) -> str:
+    if dtype is not None:
+        return dtype
+    from ..settings import get_settings
+
+    return get_settings().dtype
 
 
 def frame_spec(name: str = "tiny", checkpoint: Optional[Union[str, Path]] = None) -> tuple[tuple[int, int], int]:
@@ -72,6 +92,14 @@ def frame_spec(name: str = "tiny", checkpoint: Optional[Union[str, Path]] = None
         return tuple(m.codec.image_size), m.context_frames
     from .checkpoint import checkpoint_config
     from .config import get_config
+    from .epona.checkpoint import epona_checkpoint_config, read_metadata
+    from .epona.config import EponaConfig
 
+    if checkpoint is not None and read_metadata(checkpoint) is not None:
+        e = epona_checkpoint_config(checkpoint)
+        return tuple(e.image_size), e.condition_frames
+    if name == "epona" and checkpoint is None:
+        e = EponaConfig()
+        return tuple(e.image_size), e.condition_frames
     cfg = checkpoint_config(checkpoint) if checkpoint is not None else get_config(name)
     return tuple(cfg.image_size), cfg.context_frames

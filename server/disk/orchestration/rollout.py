@@ -20,7 +20,6 @@ from typing import Callable, Coroutine, Optional, Sequence, TypeVar
 import torch
 
 from ..models.base import Cond, WorldModel, gather_cond
-from ..models.poses import denormalize_poses
 from ..schemas import BRANCHES, DiskConfig, SeedState
 from .controller import BranchController, BranchRecord, beta_from_seeds, cross_modal_beta, seed_parameters
 from .sampler import sample_branch, time_grid
@@ -289,7 +288,7 @@ class RolloutEngine:
 
         # -- summaries, seeding and the sliding window
         beta = cross_modal_beta(traj_rec, vis_rec)
-        physical = denormalize_poses(traj)
+        physical = self.model.denormalize_trajectory(traj)
         motion = physical[:, 0, :]
         state.latents = torch.cat((state.latents[:, 1:], vis.unsqueeze(1)), dim=1)
         state.poses = torch.cat((state.poses[:, 1:], motion.unsqueeze(1).to(state.poses.dtype)), dim=1)

@@ -127,6 +127,17 @@ class EponaConfig:
         return cls.from_dict(json.loads(s))
 
 
+# A reduced width of the same architecture (64 x 128 frames, a 2 x 4 latent grid): builds in a
+# fraction of a second; for the equivalence tests and the CPU smoke run of ``make bench-gpu``.
+SMALL = EponaConfig(
+    image_size=(64, 128),
+    n_layer=(2, 1, 1), n_head=4, n_embd=64,
+    n_embd_dit=64, n_head_dit=4, axes_dim_dit=(4, 6, 6),
+    n_layer_traj=(1, 1), n_embd_dit_traj=32, n_head_dit_traj=2, axes_dim_dit_traj=(4, 6, 6),
+    num_sampling_steps=10,
+)
+
+
 def read_epona_config(path: Union[str, os.PathLike]) -> EponaConfig:
     """The :class:`EponaConfig` of an Epona config file (its fields that shape the model; the rest,
     such as data paths and training settings, are ignored). The file is parsed, not executed."""
