@@ -105,7 +105,11 @@ class WorldModel(ABC):
 
 
 def cond_spec(model: WorldModel) -> Dict[str, tuple]:
-    """The per-sample shapes of a model's conditioning, learned from one call on a zero context."""
+    """The per-sample shapes of a model's conditioning: the model's own ``cond_shapes()`` where it
+    has one (a model whose MST lives in another process), else learned from one call on a zero
+    context."""
+    if hasattr(model, "cond_shapes"):
+        return dict(sorted(model.cond_shapes().items()))
     t = model.context_frames
     dev = model.device
     latents = torch.zeros(1, t, *model.vision_shape, device=dev)

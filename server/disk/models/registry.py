@@ -42,9 +42,12 @@ def load_world_model(
     device: Union[str, torch.device] = "cpu",
     seed: int = 0,
     dtype: Optional[str] = None,
+    parts: Optional[tuple] = None,
 ) -> LoadedModel:
     """The world model ``name`` on ``device`` (see the module docstring for where weights come from).
-    ``dtype`` (Epona: ``auto``, ``float32``, ``bfloat16``; default the ``dtype`` setting)."""
+    ``dtype`` (Epona: ``auto``, ``float32``, ``bfloat16``; default the ``dtype`` setting);
+    ``parts``: the networks an Epona checkpoint loads (see ``load_epona_checkpoint``; the others are
+    shapes only), ignored by the other models."""
     if name not in MODEL_NAMES:
         raise ValueError(f"model must be one of {', '.join(MODEL_NAMES)}, got {name!r}")
     if name == "analytic":
@@ -58,7 +61,7 @@ def load_world_model(
     from .neural import build_neural_model
 
     if checkpoint is not None and read_metadata(checkpoint) is not None:
-        return LoadedModel(load_epona_checkpoint(checkpoint, device, _dtype(dtype)), str(checkpoint), False)
+        return LoadedModel(load_epona_checkpoint(checkpoint, device, _dtype(dtype), parts=parts), str(checkpoint), False)
     if name == "epona" and checkpoint is None:
         from .epona.model import build_epona_model
 

@@ -41,20 +41,27 @@ def _parameters(args: dict) -> dict:
     return {k: v.get("string_value", "") for k, v in config.get("parameters", {}).items()}
 
 
-def _device(args: dict) -> str:
+def _device(args: dict, params: dict) -> str:
     if args.get("model_instance_kind") == "GPU":
         return f"cuda:{args.get('model_instance_device_id', 0)}"
-    return "cpu"
+    # a CPU instance may still keep its tensors on a GPU (the orchestrator's frame codec)
+    return params.get("device") or "cpu"
 
 
-def _load(args: dict):
+# the networks of an Epona checkpoint each Triton model holds (the others stay shapes only);
+# VisDiT's process holds the MST too, whose pose embedding conditions it
+PARTS = {"mst": ("model",), "trajectory": ("traj_dit",), "vision": ("dit", "model"), "rollout": ("vae",)}
+
+
+def _load(args: dict, role: str):
     params = _parameters(args)
     settings = get_settings()
     if params.get("threads"):
         torch.set_num_threads(int(params["threads"]))
     name = params.get("model") or settings.model
     checkpoint = params.get("checkpoint") or settings.checkpoint
-    return load_world_model(name, checkpoint or None, _device(args), settings.weight_seed).model, params
+    loaded = load_world_model(name, checkpoint or None, _device(args, params), settings.weight_seed, parts=PARTS[role])
+    return loaded.model, params
 
 
 def _error(message: str, code=None) -> "pb_utils.InferenceResponse":
@@ -73,7 +80,7 @@ class NetworkModel:
     branch = "mst"
 
     def initialize(self, args: dict) -> None:
-        self.model, _ = _load(args)
+        self.model, _ = _load(args, self.branch)
         self.spec = cond_spec(self.model)
         self.device = self.model.device
         t, (n, c) = self.model.context_frames, self.model.vision_shape
@@ -138,7 +145,7 @@ class RolloutModel:
     """The ``disk_rollout`` BLS orchestrator (decoupled, ``async def execute``)."""
 
     def initialize(self, args: dict) -> None:
-        self.model, params = _load(args)
+        self.model, params = _load(args, "rollout")
         sessions = SessionStore(
             ttl_s=float(params.get("session_ttl_s") or 600), max_sessions=int(params.get("max_sessions") or 1024)
         )

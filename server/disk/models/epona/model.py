@@ -147,6 +147,10 @@ class EponaWorldModel(WorldModel):
     def _in(self, x: torch.Tensor) -> torch.Tensor:
         return torch.as_tensor(x).to(self.device, self.dtype)
 
+    def cond_shapes(self) -> Dict[str, tuple]:
+        """The per-sample shape of the conditioning: the MST tokens of the last frame."""
+        return {"ctx": (self.config.total_token_size, self.config.n_embd)}
+
     # -- Epona's pose conventions -----------------------------------------------------------------
     def normalize_trajectory(self, poses: torch.Tensor) -> torch.Tensor:
         return normalize_traj(poses, self.config)
