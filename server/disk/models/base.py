@@ -74,6 +74,12 @@ class WorldModel(ABC):
     def trajectory_shape(self) -> tuple[int, int]:
         return (self.traj_len, 3)
 
+    def time_grid(self, steps: int, tokens: int) -> torch.Tensor:
+        """The K+1 times of a branch's Euler grid (default: :func:`disk.orchestration.sampler.time_grid`)."""
+        from ..orchestration.sampler import time_grid
+
+        return time_grid(steps, tokens)
+
     def normalize_trajectory(self, poses: torch.Tensor) -> torch.Tensor:
         """Physical poses ``[..., 3]`` -> the trajectory branch's normalised space (default: Epona's
         bounds, :func:`disk.models.poses.normalize_poses`; a model with its own bounds overrides)."""

@@ -22,7 +22,7 @@ import torch
 from ..models.base import Cond, WorldModel, gather_cond
 from ..schemas import BRANCHES, DiskConfig, SeedState
 from .controller import BranchController, BranchRecord, beta_from_seeds, cross_modal_beta, seed_parameters
-from .sampler import sample_branch, time_grid
+from .sampler import sample_branch
 
 T = TypeVar("T")
 BRANCH_ID = {"trajectory": 0, "vision": 1}
@@ -152,7 +152,7 @@ class RolloutEngine:
     def grid(self, steps: int, tokens: int) -> torch.Tensor:
         key = (steps, tokens)
         if key not in self._grids:
-            self._grids[key] = time_grid(steps, tokens)
+            self._grids[key] = self.model.time_grid(steps, tokens)
         return self._grids[key]
 
     # -- starting a rollout ---------------------------------------------------------------------

@@ -16,7 +16,7 @@ How Epona's conventions map to ours (our engine, sampler, controller and trace a
   checkpoint's bounds. The first denormalised pose is the motion into the generated frame, which
   the engine appends to the pose window (Epona's chain of forward).
 - **Time.** Rectified flow with ``t = 0`` noise and ``t = 1`` data; the networks get ``t`` as it is
-  on the grid (Epona's ``get_schedule``; our sampler's ``time_grid`` is the same grid in float64)
+  on the grid (Epona's ``get_schedule``, value for value: :func:`~disk.models.epona.schedule.epona_schedule`)
   and return ``data - noise``; Euler ``x <- x + (t_{i+1} - t_i) v``. DISK's diffs and the trace are
   computed by our controller on these states, as for every model.
 - **Frames.** Latents are ``[tokens, channels]`` per frame (``16 x 32 = 512`` tokens of 32 channels
@@ -38,6 +38,7 @@ from ..base import Cond, FrameCodec, WorldModel
 from .config import EponaConfig
 from .dcae import EponaDCAECodec
 from .dit import EponaFluxDiT, EponaTrajDiT
+from .schedule import epona_schedule
 from .stt import EponaSTT
 from .tokens import denormalize_traj, normalize_traj, poses_to_indices, yaws_to_indices
 
@@ -145,7 +146,13 @@ class EponaWorldModel(WorldModel):
         return contextlib.nullcontext()
 
     def _in(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.as_tensor(x).to(self.device, self.dtype)
+        # float32 in: each network casts to its weights' dtype itself (the time stays float32 into
+        # its sinusoidal embedding, as in Epona)
+        return torch.as_tensor(x).to(self.device, torch.float32)
+
+    def time_grid(self, steps: int, tokens: int) -> torch.Tensor:
+        """Epona's own grid (float32 arithmetic, as its ``get_schedule``), as float64 values."""
+        return epona_schedule(steps, tokens).double()
 
     def cond_shapes(self) -> Dict[str, tuple]:
         """The per-sample shape of the conditioning: the MST tokens of the last frame."""
