@@ -38,6 +38,9 @@ def _stub_triton() -> None:
         return
     except ImportError:
         pass
+    # torch._dynamo inspects a ``triton`` package when first imported (torch imports it lazily,
+    # e.g. for random init on the meta device): import it before the stand-in exists
+    import torch._dynamo  # noqa: F401
     triton = types.ModuleType("triton")
     language = types.ModuleType("triton.language")
     triton.jit = lambda fn=None, **kw: fn if fn is not None else (lambda f: f)
