@@ -39,6 +39,20 @@ window's first ``k`` frames do not depend on the later ones: :meth:`evaluate` ac
 ``F - 1`` of a full window (Epona itself only takes ``F == condition_frames``). With
 ``sample_last=True`` the last block computes only what the last frame needs (its queries in the time
 attention, its spatial attention); the result is the same.
+
+Details of the reference reproduced here, or deliberately not:
+
+- the time mask: Epona adds a ``[condition_frames, condition_frames]`` lower-triangular 0 / -inf
+  float mask; SDPA's ``is_causal=True`` is the same attention and lets the fused kernels run, so no
+  mask tensor is built;
+- Epona also builds a spatial mask (``mask_space``: the pose tokens not attending to the image
+  tokens, plus a 0.2 / 0.1 bias towards the first two keys) but never passes it: the spatial
+  attention is unmasked, here too;
+- QK LayerNorm is over the whole width (``n_embd``, eps 1e-5, with bias), before the head split;
+  every LayerNorm is PyTorch's default (eps 1e-5), every GELU the exact (erf) one;
+- the RoPE positions of the image tokens are ``(t % h, t // h)``, not (row, column); see
+  :func:`epona_rope`; its theta is 1000;
+- the dropout rates are 0 as ``TrainTransformersDiT`` builds the STT (and there is no training path).
 """
 
 from __future__ import annotations
