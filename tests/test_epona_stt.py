@@ -44,9 +44,13 @@ def reference_stt(cfg: EponaConfig, seed: int = 0):
             pose_y_vocab_size=cfg.pose_y_vocab_size, yaw_vocab_size=cfg.yaw_vocab_size,
             latent_size=(h, w), local_rank=0, condition_frames=cfg.condition_frames,
             token_size_dict=sizes, vae_emb_dim=cfg.vae_emb_dim, temporal_block=cfg.block_size)
+    return randomize(ref, seed).eval()
+
+
+def randomize(module: torch.nn.Module, seed: int) -> torch.nn.Module:
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
-        for name, p in ref.named_parameters():
+        for name, p in module.named_parameters():
             if name == "time_emb":
                 p.copy_(0.5 * torch.randn(p.shape, generator=g))
             elif p.dim() == 2:
@@ -55,7 +59,7 @@ def reference_stt(cfg: EponaConfig, seed: int = 0):
                 p.copy_(1 + 0.2 * torch.randn(p.shape, generator=g))
             else:
                 p.copy_(0.2 * torch.randn(p.shape, generator=g))
-    return ref.eval()
+    return module
 
 
 def ours_from(ref, cfg: EponaConfig) -> EponaSTT:
@@ -76,6 +80,13 @@ def random_inputs(cfg: EponaConfig, b: int = 2, frames: int = None, seed: int = 
     pose = tokens.poses_to_indices(xy, cfg.pose_x_vocab_size, cfg.pose_y_vocab_size)
     yaw = tokens.yaws_to_indices(yaw, cfg.yaw_vocab_size)
     return latents, pose, yaw
+
+
+@pytest.fixture(scope="module")
+def model():
+    """Ours alone, seeded random weights (for the tests that need no reference)."""
+    cfg = small_config()
+    return cfg, randomize(EponaSTT(cfg), seed=2).eval()
 
 
 @pytest.fixture(scope="module")
@@ -187,10 +198,10 @@ def test_rope_layout_is_epona_s(pair):
     assert not torch.allclose(feat_rm, feat, rtol=1e-3, atol=1e-3)
 
 
-def test_every_input_matters(pair):
+def test_every_input_matters(model):
     """The last frame's features depend on the first frame's latents and on the last context
     pose; ``pose_emb`` depends on the target pose only."""
-    cfg, _, ours = pair
+    cfg, ours = model
     latents, pose, yaw = random_inputs(cfg, seed=8)
     feat, pose_emb = ours.evaluate(latents, pose, yaw)
     lat2 = latents.clone()
@@ -208,8 +219,8 @@ def test_every_input_matters(pair):
     assert not torch.allclose(e3, pose_emb, atol=1e-4)
 
 
-def test_runs_under_bf16_autocast(pair):
-    cfg, _, ours = pair
+def test_runs_under_bf16_autocast(model):
+    cfg, ours = model
     latents, pose, yaw = random_inputs(cfg, seed=9)
     feat32, emb32 = ours.evaluate(latents, pose, yaw)
     with torch.autocast("cpu", dtype=torch.bfloat16):
@@ -220,9 +231,10 @@ def test_runs_under_bf16_autocast(pair):
     torch.testing.assert_close(emb16.float(), emb32, rtol=0.1, atol=0.15)
 
 
-def test_strict_load_rejects_missing_misshaped_and_unexpected_keys(pair):
-    cfg, ref, _ = pair
-    sd = ref.state_dict()
+def test_strict_load_rejects_missing_misshaped_and_unexpected_keys(model):
+    cfg, ours = model
+    sd = ours.state_dict()
+    EponaSTT(cfg).load_state_dict(sd, strict=True)
     missing = dict(sd)
     del missing["causal_time_space_blocks.1.space_block.attn.q_norm.weight"]
     with pytest.raises(RuntimeError, match="Missing key"):
@@ -240,8 +252,8 @@ def test_strict_load_rejects_missing_misshaped_and_unexpected_keys(pair):
         EponaSTT(wider).load_state_dict(sd, strict=True)
 
 
-def test_bad_inputs_name_the_field(pair):
-    cfg, _, ours = pair
+def test_bad_inputs_name_the_field(model):
+    cfg, ours = model
     latents, pose, yaw = random_inputs(cfg)
     with pytest.raises(ValueError, match="condition_frames = 10"):
         ours.evaluate(torch.cat((latents, latents[:, :1]), 1), torch.cat((pose, pose[:, :1]), 1),
