@@ -36,7 +36,6 @@ from torch import nn
 
 from ..base import Cond, FrameCodec, WorldModel
 from .config import EponaConfig
-from .dcae import EponaDCAECodec
 from .dit import EponaFluxDiT, EponaTrajDiT
 from .schedule import epona_schedule
 from .stt import EponaSTT
@@ -67,6 +66,12 @@ class NoCodec(FrameCodec):
 
     def decode(self, latents: torch.Tensor) -> torch.Tensor:
         raise self._missing()
+
+
+def _dcae_codec(cfg: EponaConfig) -> FrameCodec:
+    from .dcae import EponaDCAECodec
+
+    return EponaDCAECodec(cfg)
 
 
 def resolve_dtype(dtype: Union[str, torch.dtype, None], device: torch.device) -> torch.dtype:
@@ -108,7 +113,7 @@ class EponaWorldModel(WorldModel):
             self.stt = EponaSTT(cfg)
             self.dit = EponaFluxDiT(cfg)
             self.traj_dit = EponaTrajDiT(cfg)
-            self.codec: FrameCodec = EponaDCAECodec(cfg) if with_vae else NoCodec(cfg)
+            self.codec: FrameCodec = _dcae_codec(cfg) if with_vae else NoCodec(cfg)
         for net in self.networks().values():
             net.to(dtype=self.dtype).eval().requires_grad_(False)
         self._dit_forward = self.dit.velocity
@@ -122,13 +127,13 @@ class EponaWorldModel(WorldModel):
         """The networks by checkpoint prefix (``model`` = MST, ``dit`` = VisDiT, ``traj_dit``, and
         ``vae`` = the DC-AE when there is one)."""
         nets: Dict[str, nn.Module] = {"model": self.stt, "dit": self.dit, "traj_dit": self.traj_dit}
-        if isinstance(self.codec, EponaDCAECodec):
+        if self.has_vae:
             nets[VAE_PREFIX] = self.codec.module
         return nets
 
     @property
     def has_vae(self) -> bool:
-        return isinstance(self.codec, EponaDCAECodec)
+        return not isinstance(self.codec, NoCodec)
 
     def parameter_counts(self) -> Dict[str, int]:
         return {k: sum(p.numel() for p in m.parameters()) for k, m in self.networks().items()}
