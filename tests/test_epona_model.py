@@ -144,3 +144,28 @@ def test_read_state_dict_accepts_files_saved_without_ddp(ref, tmp_path):
                 | {"traj_dit." + k: v for k, v in ref.traj_dit.state_dict().items()}}, tmp_path / "x.pkl")
     sd = read_epona_state_dict(tmp_path / "x.pkl")
     assert set(k.split(".", 1)[0] for k in sd) == {"model", "dit", "traj_dit"}
+
+
+def test_a_triton_process_loads_only_its_networks(epona_files, tmp_path):
+    from disk.models.epona.checkpoint import load_epona_checkpoint
+    from disk.triton.protocol import PARTS
+
+    convert_epona(epona_files / "epona.pkl", epona_files / "config.py", tmp_path / "c")
+    full = load_epona_checkpoint(tmp_path / "c")
+    g = torch.Generator().manual_seed(3)
+    ctx = {"ctx": torch.randn(2, SMALL.total_token_size, SMALL.n_embd, generator=g)}
+    x_t = torch.randn(2, SMALL.traj_len, 3, generator=g)
+    x_v = torch.randn(2, SMALL.img_token_size, SMALL.vae_emb_dim, generator=g)
+    t, pose = torch.tensor([0.2, 0.7]), torch.tensor([[0.1, 0.0, 0.05], [-0.2, 0.01, 0.0]])
+    vis = load_epona_checkpoint(tmp_path / "c", parts=PARTS["vision"])
+    torch.testing.assert_close(vis.vision_velocity(x_v, t, ctx, pose), full.vision_velocity(x_v, t, ctx, pose), rtol=0, atol=0)
+    assert vis.stt.img_projector[0].weight.is_meta and not vis.stt.yaw_projector[0].weight.is_meta
+    assert vis.traj_dit.traj_in.weight.is_meta
+    traj = load_epona_checkpoint(tmp_path / "c", parts=PARTS["trajectory"])
+    torch.testing.assert_close(traj.trajectory_velocity(x_t, t, ctx), full.trajectory_velocity(x_t, t, ctx), rtol=0, atol=0)
+    assert all(p.is_meta for p in traj.dit.parameters())
+    with pytest.raises(ValueError, match="parts: unknown"):
+        load_epona_checkpoint(tmp_path / "c", parts=("decoder",))
+    orchestrator = load_epona_checkpoint(tmp_path / "c", parts=PARTS["rollout"])  # converted without --vae
+    with pytest.raises(ValueError, match="no DC-AE"):
+        orchestrator.codec.decode(x_v)

@@ -48,9 +48,6 @@ def _device(args: dict, params: dict) -> str:
     return params.get("device") or "cpu"
 
 
-# the networks of an Epona checkpoint each Triton model holds (the others stay shapes only);
-# VisDiT's process holds the MST too, whose pose embedding conditions it
-PARTS = {"mst": ("model",), "trajectory": ("traj_dit",), "vision": ("dit", "model"), "rollout": ("vae",)}
 
 
 def _load(args: dict, role: str):
@@ -60,7 +57,7 @@ def _load(args: dict, role: str):
         torch.set_num_threads(int(params["threads"]))
     name = params.get("model") or settings.model
     checkpoint = params.get("checkpoint") or settings.checkpoint
-    loaded = load_world_model(name, checkpoint or None, _device(args, params), settings.weight_seed, parts=PARTS[role])
+    loaded = load_world_model(name, checkpoint or None, _device(args, params), settings.weight_seed, parts=P.PARTS[role])
     return loaded.model, params
 
 

@@ -25,3 +25,12 @@ OUT_TRACE = "TRACE"  # BYTES [1]: JSON step entry of the trace (empty unless ask
 # a rollout refused for its input (INVALID_ARG) starts with this; a streamed error carries no status
 # code, so this is how a client tells "fix your request" from "the server failed"
 INVALID_PREFIX = "invalid request: "
+
+# the weights of an Epona checkpoint each Triton model holds (the rest stays shapes only): VisDiT's
+# process also holds the MST's pose projectors, whose embedding of the first pose conditions it
+PARTS = {
+    "mst": ("model",),
+    "trajectory": ("traj_dit",),
+    "vision": ("dit", "model.yaw_projector", "model.pose_x_projector", "model.pose_y_projector"),
+    "rollout": ("vae",),
+}

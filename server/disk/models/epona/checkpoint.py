@@ -198,31 +198,43 @@ def load_epona_checkpoint(
 ) -> EponaWorldModel:
     """Rebuilds the model stored at ``path`` (folder or file) on ``device`` in ``dtype``.
 
-    ``parts``: the networks to load (prefixes ``model``, ``dit``, ``traj_dit``, ``vae``; default
-    all); the others stay shapes on the meta device, so a Triton process serving one network holds
-    only that network's weights. Every key of the file is checked all the same."""
+    ``parts``: what to load, as key prefixes (``model``, ``dit``, ``traj_dit``, ``vae``, or a
+    submodule such as ``model.yaw_projector``; default everything); the rest stays shapes on the
+    meta device, so a Triton process serving one network holds only that network's weights. Every
+    key of the file is checked all the same."""
     cfg = epona_checkpoint_config(path)
     meta = read_metadata(path)
     has_vae = json.loads(meta.get("has_vae", "false"))
     f = weights_file(path)
     device = torch.device(device)
-    wanted = set(PREFIXES + ((VAE_PREFIX,) if has_vae else ())) if parts is None else set(parts)
-    unknown = wanted - set(PREFIXES + (VAE_PREFIX,))
+    every = PREFIXES + ((VAE_PREFIX,) if has_vae else ())
+    wanted = tuple(every) if parts is None else tuple(parts)
+    unknown = [p for p in wanted if p.split(".", 1)[0] not in PREFIXES + (VAE_PREFIX,)]
     if unknown:
-        raise ValueError(f"parts: unknown networks {sorted(unknown)} (known: {', '.join(PREFIXES + (VAE_PREFIX,))})")
+        raise ValueError(f"parts: unknown networks {unknown} (known: {', '.join(PREFIXES + (VAE_PREFIX,))})")
+    # a checkpoint without a DC-AE: "vae" asks for nothing (its codec says why it cannot decode)
+
+    def _wanted(key: str) -> bool:
+        return any(key == p or key.startswith(p + ".") for p in wanted)
+
     with safe_open(f, framework="pt", device="cpu") as fh:
         shapes = {k: tuple(fh.get_slice(k).get_shape()) for k in fh.keys()}
         check_state_dict({k: torch.empty(s, device="meta") for k, s in shapes.items()},
                          expected_shapes(cfg, has_vae), f"checkpoint {f!r}")
-        tensors = {k: fh.get_tensor(k) for k in shapes if k.split(".", 1)[0] in wanted}
+        tensors = {k: fh.get_tensor(k) for k in shapes if _wanted(k)}
     model = EponaWorldModel(cfg, "meta", dtype=resolve_dtype(dtype, device), with_vae=has_vae, compile=compile)
     model.device = device
-    loaded = {p: net for p, net in model.networks().items() if p in wanted}
-    for prefix, net in loaded.items():
+    loaded = {}
+    for prefix, net in model.networks().items():
         sd = {k[len(prefix) + 1:]: v.to(device, model.dtype) if v.is_floating_point() else v.to(device)
               for k, v in tensors.items() if k.startswith(prefix + ".")}
-        net.load_state_dict(sd, strict=True, assign=True)
+        if not sd:
+            continue  # not wanted here: shapes only
+        whole = len(sd) == len(net.state_dict())
+        net.load_state_dict(sd, strict=whole, assign=True)
         net.requires_grad_(False)
+        if whole:
+            loaded[prefix] = net
     left = [f"{p}.{n}" for p, net in loaded.items() for n, b in net.named_buffers() if b.is_meta]
     if left:
         raise AssertionError(f"buffers not restored from the checkpoint: {left[:5]}")
