@@ -30,12 +30,14 @@ def reference_dir() -> Path:
     return Path(env) if env else CHECKOUT.parent / "shared" / "reference" / "epona"
 
 
-def _stub_triton() -> None:
+def _stub_triton() -> bool:
     """A ``triton`` package with ``jit`` and ``language.constexpr``, enough to import the DC-AE
-    module whose fused kernel only runs on CUDA."""
+    module whose fused kernel only runs on CUDA. True where the stub was installed: the caller
+    removes it after the import (torch itself probes for ``triton``, e.g. in ``torch._dynamo``, and
+    must not find the stub)."""
     try:
         import triton  # noqa: F401  (a real one: keep it)
-        return
+        return False
     except ImportError:
         pass
     triton = types.ModuleType("triton")
@@ -46,6 +48,7 @@ def _stub_triton() -> None:
     triton.language = language
     sys.modules["triton"] = triton
     sys.modules["triton.language"] = language
+    return True
 
 
 @contextlib.contextmanager
@@ -68,7 +71,7 @@ def reference(module: str) -> types.ModuleType:
         pytest.skip(f"Epona reference not found at {root} (set DISK_EPONA_REFERENCE)")
     for dep in ("einops", "scipy"):
         pytest.importorskip(dep, reason=f"the Epona reference needs {dep}")
-    _stub_triton()
+    stubbed = _stub_triton()
     # the reference's top-level package names are generic: make sure ours are its own
     for name in list(sys.modules):
         if name.split(".")[0] in ("models", "utils"):
@@ -83,3 +86,6 @@ def reference(module: str) -> types.ModuleType:
         pytest.skip(f"the Epona reference module {module} does not import here: {e}")
     finally:
         sys.path.remove(str(root))
+        if stubbed:  # the imported modules keep their reference; nothing else should see it
+            sys.modules.pop("triton", None)
+            sys.modules.pop("triton.language", None)

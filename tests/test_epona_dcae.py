@@ -133,6 +133,22 @@ def test_state_dict_keys_and_shapes_equal_the_reference(ref, pair):
     }
 
 
+def test_full_size_layout_equals_eponas(ref):
+    """The released checkpoints' layout: Epona's nuPlan DC-AE at full size (on the meta device, no
+    memory), 428 keys, 323.6 M parameters, read back by dcae_architecture."""
+    cfg = ref.dc_ae_f32c32("dc-ae-f32c32-mix-1.0", add_decoder_temporal=True, condition_frames=6,
+                           token_size=16 * 32)
+    with no_cuda(), torch.device("meta"):
+        theirs = ref.DCAE(cfg)
+        ours = EponaDCAE()
+    a = {k: tuple(v.shape) for k, v in theirs.state_dict().items()}
+    assert a == {k: tuple(v.shape) for k, v in ours.state_dict().items()}
+    assert sum(p.numel() for p in ours.parameters()) == 323_643_820
+    arch = dcae_architecture(theirs.state_dict())
+    assert arch == {"widths": (128, 256, 512, 512, 1024, 1024), "encoder_depths": (0, 4, 8, 2, 2, 2),
+                    "decoder_depths": (0, 5, 10, 2, 2, 2), "latent_channels": 32, "temporal": True}
+
+
 def test_encode_matches_reference(pair):
     theirs, ours = pair
     x = torch.rand(2, 3, *IMAGE, generator=torch.Generator().manual_seed(1)) * 2 - 1
