@@ -350,3 +350,39 @@ def test_codec_from_config(pair, caplog):
                                                temporal_patch_size=1), theirs.state_dict())
     with pytest.raises(ValueError, match="vae_embed_dim and downsample_size must be 32"):
         EponaDCAECodec.from_config(EponaConfig(vae_embed_dim=16))
+
+
+def test_body_matches_diffusers_autoencoder_dc():
+    """A second oracle for the encoder and decoder (and for the RMS norm, which the reference only
+    has as a CUDA kernel): diffusers' AutoencoderDC in the f32c32-mix-1.0 configuration, loaded by
+    diffusers' own conversion of the original DC-AE layout."""
+    diffusers = pytest.importorskip("diffusers", reason="the second DC-AE oracle needs diffusers")
+    try:
+        from diffusers.loaders.single_file_utils import convert_autoencoder_dc_checkpoint_to_diffusers
+    except ImportError as e:
+        pytest.skip(f"diffusers has no DC-AE checkpoint conversion here: {e}")
+    ours = build_ours(decoder_temporal=False)
+    _randomise(ours, 12)
+    original = {k: v.clone() for k, v in ours.state_dict().items()}
+    converted = convert_autoencoder_dc_checkpoint_to_diffusers(original)
+    blocks = ("ResBlock",) * 3 + ("EfficientViTBlock",) * 3
+    ae = diffusers.AutoencoderDC(
+        latent_channels=32, encoder_block_types=blocks, decoder_block_types=blocks,
+        encoder_block_out_channels=WIDTHS, decoder_block_out_channels=WIDTHS,
+        encoder_layers_per_block=ENC_DEPTHS, decoder_layers_per_block=DEC_DEPTHS,
+        encoder_qkv_multiscales=((),) * 6, decoder_qkv_multiscales=((),) * 6,
+        decoder_norm_types=("batch_norm",) * 3 + ("rms_norm",) * 3,
+        decoder_act_fns=("relu",) * 3 + ("silu",) * 3,
+    ).eval()
+    ae.load_state_dict(converted, strict=True)
+    x = torch.rand(2, 3, *IMAGE, generator=torch.Generator().manual_seed(13)) * 2 - 1
+    z = _latents(2, 14)
+    with torch.no_grad():
+        assert_rel(ours.encode(x), ae.encode(x).latent)
+        assert_rel(ours.decode(z), ae.decode(z).sample)
+
+
+def test_loader_rejects_the_sana_architecture():
+    with pytest.raises(ValueError, match="dc-ae-f32c32-sana"):
+        load_dcae_state_dict({"encoder.stages.3.op_list.0.context_module.main.aggreg.0.0.weight":
+                              torch.zeros(1)})

@@ -15,11 +15,12 @@ MIT Han Lab's original ones without renaming.
   normalisation (frames ``x * 2 - 1`` in, ``y / 2 + 0.5`` out, no latent scaling factor) and its
   patchify of the latent grid into tokens.
 
-Why not diffusers' ``AutoencoderDC``: it expresses the DC-AE body, but not Epona's temporal
-blocks, its parameter names differ (so both checkpoint layouts would need a key map), and its
-attention projections are split into ``to_q``/``to_k``/``to_v`` where the DC-AE interleaves them per
-head in one ``qkv`` convolution (the map would have to reorder tensors, not only rename them).
-Writing the body here keeps one set of names (Epona's) and no extra runtime dependency.
+Why not diffusers' ``AutoencoderDC``: it expresses the DC-AE body, and with diffusers' own key
+conversion (renames, the ``qkv`` convolution split into ``to_q`` / ``to_k`` / ``to_v``) it gives the
+same encoder and decoder outputs (``tests/test_epona_dcae.py`` checks it), but it has no temporal
+blocks, and loading through it would put diffusers' names, not the checkpoint's, in every load
+error and in our own checkpoints, and make diffusers a runtime dependency of the server. The body
+here keeps Epona's names end to end; diffusers serves as a second, independent oracle in the tests.
 
 Numerics, as Epona computes them: the DC-AE's RMS norm (``trms2d``, a fused Triton kernel in
 Epona that only runs on CUDA) normalises over channels in float32 with ``eps = 1e-5`` and casts
@@ -570,6 +571,13 @@ def _read_checkpoint(source: Union[str, os.PathLike, StateDict]) -> dict:
     bad = sorted(k for k, v in sd.items() if not isinstance(k, str) or not isinstance(v, torch.Tensor))
     if bad:
         raise ValueError(f"DC-AE checkpoint {where}: entries that are not tensors: {bad[:10]}")
+    if any(".aggreg." in k for k in sd):
+        raise ValueError(
+            f"DC-AE checkpoint {where} has multi-scale attention ('aggreg' keys): it is a "
+            "dc-ae-f32c32-sana-* autoencoder, a different architecture from the f32c32-mix-1.0 / "
+            "in-1.0 that Epona builds (its own code cannot load it either); use Epona's fine-tuned "
+            "DC-AE or mit-han-lab/dc-ae-f32c32-mix-1.0"
+        )
     if any(k.startswith("encoder.conv_in.") or k.startswith("decoder.conv_out.") for k in sd):
         raise ValueError(
             f"DC-AE checkpoint {where} is in diffusers' AutoencoderDC layout (the '-diffusers' model "
