@@ -712,10 +712,17 @@ class EponaDCAECodec(FrameCodec):
     ``patch_size`` p each token is a ``p x p`` patch of the latent grid (channels ordered
     ``(channel, row, column)``, Epona's ``patchify``); tokens are row-major over ``grid``.
 
-    ``decode`` decodes every frame alone (Epona's ``z_to_image(is_video=False)``);
-    :meth:`decode_window` decodes ``[b, f, tokens, channels]`` with temporal context as Epona
-    decodes a rollout, ``window`` frames at a time (``is_video=True``). Inputs may be any float
-    dtype; the network runs in its own dtype and device; outputs are float32 on that device.
+    ``decode`` decodes every frame alone (Epona's ``z_to_image(is_video=False)``: the temporal
+    blocks run on a window of one frame). :meth:`decode_window` decodes ``[b, f, tokens,
+    channels]`` with temporal context (``is_video=True``). Epona's nuPlan / nuScenes test scripts
+    decode the context frames one at a time and the predicted frames in consecutive windows of
+    ``temporal_patch_size`` from the first prediction (a last, incomplete window frame by frame;
+    its demo scripts decode every frame alone). The time attention is causal, so a stream can show
+    each predicted frame at once with Epona's window result: ``decode_window`` of the frames since
+    the current window began, keeping the last one.
+
+    Inputs may be any float dtype; the network runs in its own dtype and on its own device;
+    outputs are float32 on that device.
     """
 
     def __init__(self, dcae: EponaDCAE, image_size: tuple, patch_size: int = 1):
