@@ -26,6 +26,7 @@ from disk.models.epona.config import EponaConfig
 from disk.models.epona.dcae import (
     EponaDCAE,
     EponaDCAECodec,
+    RMSNorm2d,
     dcae_architecture,
     load_dcae_state_dict,
 )
@@ -219,8 +220,8 @@ def test_codec_matches_eponas_tokenizer(ref, pair, patch_size):
     assert_rel(got[0], vid)
 
 
-def test_codec_rejects_bad_shapes(pair):
-    _, ours = pair
+def test_codec_rejects_bad_shapes():
+    ours = build_ours()
     codec = EponaDCAECodec(ours, IMAGE)
     with pytest.raises(ValueError, match=r"frames must have shape \[b, 3, 64, 128\]"):
         codec.encode(torch.zeros(1, 3, 64, 64))
@@ -295,9 +296,10 @@ def test_loader_reads_mit_layout_without_temporal_blocks(ref, tmp_path):
         load_dcae_state_dict(path, build_ours(decoder_temporal=True))
 
 
-def test_loader_errors_list_the_keys_and_load_nothing(pair):
-    theirs, _ = pair
-    good = theirs.state_dict()
+def test_loader_errors_list_the_keys_and_load_nothing():
+    source = build_ours()
+    _randomise(source, 15)
+    good = source.state_dict()
     target = build_ours()
     before = {k: v.clone() for k, v in target.state_dict().items()}
 
@@ -386,3 +388,48 @@ def test_loader_rejects_the_sana_architecture():
     with pytest.raises(ValueError, match="dc-ae-f32c32-sana"):
         load_dcae_state_dict({"encoder.stages.3.op_list.0.context_module.main.aggreg.0.0.weight":
                               torch.zeros(1)})
+
+
+# -- on a GPU -------------------------------------------------------------------------------------
+
+needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+
+
+@needs_cuda
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_rms_norm_equals_eponas_triton_kernel(dtype):
+    """Where Triton is at hand, Epona's fused kernel itself against our RMS norm."""
+    pytest.importorskip("triton", reason="Epona's RMS-norm kernel needs triton")
+    norm = reference("models.modules.dcae_layers.norm")
+    kernel = reference("models.modules.dcae_layers.triton_rms_norm").TritonRMSNorm2dFunc
+    g = torch.Generator().manual_seed(16)
+    x = torch.randn(2, 64, 8, 300, generator=g).cuda().to(dtype)  # 2400 pixels: several kernel blocks
+    ours = RMSNorm2d(64)
+    with torch.no_grad():
+        ours.weight.copy_(1 + 0.2 * torch.randn(64, generator=g))
+        ours.bias.copy_(0.2 * torch.randn(64, generator=g))
+    ours = ours.cuda().to(dtype)
+    assert norm.TritonRMSNorm2d(64).eps == ours.eps
+    with torch.no_grad():
+        expected = kernel.apply(x, ours.weight, ours.bias, ours.eps)
+        got = ours(x)
+    assert got.dtype == expected.dtype == dtype
+    assert_rel(got.float(), expected.float(), rtol=RTOL if dtype == torch.float32 else 1e-2)
+
+
+@needs_cuda
+def test_codec_runs_in_bfloat16_on_cuda():
+    ours = build_ours()
+    _randomise(ours, 17)
+    cpu = EponaDCAECodec(ours, IMAGE)
+    gpu_net = build_ours()
+    gpu_net.load_state_dict(ours.state_dict())
+    gpu = EponaDCAECodec(gpu_net.cuda().to(torch.bfloat16), IMAGE)
+    frames = torch.rand(2, 3, *IMAGE, generator=torch.Generator().manual_seed(18))
+    lat = gpu.encode(frames.cuda())
+    assert lat.device.type == "cuda" and lat.dtype == torch.float32
+    assert_rel(lat.cpu(), cpu.encode(frames), rtol=5e-2)
+    window = lat[:, None].expand(2, FRAMES, *lat.shape[1:]).contiguous()
+    got = gpu.decode_window(window)
+    assert got.shape == (2, FRAMES, 3, *IMAGE) and torch.isfinite(got).all()
+    assert_rel(got.cpu(), cpu.decode_window(window.cpu()), rtol=5e-2)
