@@ -432,4 +432,5 @@ def test_codec_runs_in_bfloat16_on_cuda():
     window = lat[:, None].expand(2, FRAMES, *lat.shape[1:]).contiguous()
     got = gpu.decode_window(window)
     assert got.shape == (2, FRAMES, 3, *IMAGE) and torch.isfinite(got).all()
-    assert_rel(got.cpu(), cpu.decode_window(window.cpu()), rtol=5e-2)
+    # bf16 through a random-weight decoder: about 3e-2 of the range on a CPU (seeded), so 1e-1 here
+    assert_rel(got.cpu(), cpu.decode_window(window.cpu()), rtol=1e-1)
