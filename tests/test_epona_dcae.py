@@ -74,12 +74,12 @@ def _randomise(net: torch.nn.Module, seed: int) -> None:
                 b.copy_(0.5 + torch.rand(b.shape, generator=g))
 
 
-def build_reference(ref, *, decoder_temporal: bool = True, seed: int = 0):
+def build_reference(ref, *, decoder_temporal: bool = True, seed: int = 0, latent_hw=LATENT_HW):
     cfg = ref.dc_ae_f32c32(
         "dc-ae-f32c32-mix-1.0",
         add_decoder_temporal=decoder_temporal,
         condition_frames=FRAMES,
-        token_size=LATENT_HW[0] * LATENT_HW[1],
+        token_size=latent_hw[0] * latent_hw[1],
     )
     cfg.encoder.width_list, cfg.encoder.depth_list = list(WIDTHS), list(ENC_DEPTHS)
     cfg.decoder.width_list, cfg.decoder.depth_list = list(WIDTHS), list(DEC_DEPTHS)
@@ -189,6 +189,20 @@ def test_decode_window_matches_reference_and_is_causal(pair):
     assert (alone - expected[:, 3]).abs().max() > 1e-3 * expected.abs().max()
     with pytest.raises(ValueError, match="at most temporal_frames = 6"):
         ours.decode_window(torch.zeros(1, FRAMES + 1, 32, *LATENT_HW))
+
+
+def test_decode_window_on_a_larger_grid(ref):
+    """128 x 512 frames: a 4 x 16 latent grid, 64 positions for the space RoPE (Epona's nuPlan grid is
+    16 x 32)."""
+    hw = (4, 16)
+    theirs = build_reference(ref, seed=19, latent_hw=hw)
+    ours = build_ours()
+    load_dcae_state_dict(theirs.state_dict(), ours)
+    z = torch.randn(FRAMES, 32, *hw, generator=torch.Generator().manual_seed(20))
+    with torch.no_grad(), no_cuda():
+        expected = theirs.decode(z, is_video=True)
+    with torch.no_grad():
+        assert_rel(ours.decode_window(z[None])[0], expected)
 
 
 @pytest.mark.parametrize("patch_size", [1, 2])
