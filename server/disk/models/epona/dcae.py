@@ -5,7 +5,10 @@ The network is MIT Han Lab's DC-AE ``dc-ae-f32c32-mix-1.0`` (the configuration E
 (``causal_time_block``, ``space_block``, width 32 = the latent channels, 8 heads) that run on the
 latent grid between the encoder and the decoder. Parameter names and shapes equal Epona's
 ``DCAE``, so :func:`load_dcae_state_dict` loads Epona's fine-tuned temporal-aware checkpoint and
-MIT Han Lab's original ones without renaming.
+MIT Han Lab's original ``dc-ae-f32c32-mix-1.0`` / ``in-1.0`` ones (the same architecture) without
+renaming. MIT Han Lab's ``dc-ae-f32c32-sana-*`` autoencoders are another architecture
+(multi-scale attention, interpolating upsamplers), which Epona's code does not build either: the
+loader rejects them, saying so.
 
 - :class:`EponaDCAE`: the network; ``encode`` ``[n, 3, H, W]`` in [-1, 1] -> ``[n, 32, H/32, W/32]``,
   ``decode`` the inverse, ``decode_window`` a window of frames with temporal context.
@@ -26,7 +29,8 @@ Numerics, as Epona computes them: the DC-AE's RMS norm (``trms2d``, a fused Trit
 Epona that only runs on CUDA) normalises over channels in float32 with ``eps = 1e-5`` and casts
 back to the input dtype, on every device here. The convolutional attention (``LiteMLA``) is
 evaluated in float32 whatever the weights' dtype (Epona's float32 path exactly; under bf16 this is
-more accurate than Epona's bf16 matmuls).
+more accurate than Epona's bf16 matmuls). Epona itself runs its DC-AE in float32 (its test scripts
+decode outside the bf16 autocast); bf16 here is a serving choice.
 """
 
 from __future__ import annotations
