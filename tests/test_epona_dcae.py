@@ -74,9 +74,11 @@ def _randomise(net: torch.nn.Module, seed: int) -> None:
                 b.copy_(0.5 + torch.rand(b.shape, generator=g))
 
 
-def build_reference(ref, *, decoder_temporal: bool = True, seed: int = 0, latent_hw=LATENT_HW):
+def build_reference(ref, *, decoder_temporal: bool = True, seed: int = 0, latent_hw=LATENT_HW,
+                    encoder_temporal: bool = False):
     cfg = ref.dc_ae_f32c32(
         "dc-ae-f32c32-mix-1.0",
+        add_encoder_temporal=encoder_temporal,
         add_decoder_temporal=decoder_temporal,
         condition_frames=FRAMES,
         token_size=latent_hw[0] * latent_hw[1],
@@ -155,6 +157,22 @@ def test_encode_matches_reference(pair):
     x = torch.rand(2, 3, *IMAGE, generator=torch.Generator().manual_seed(1)) * 2 - 1
     with torch.no_grad():
         assert_rel(ours.encode(x), theirs.encode(x))
+
+
+def test_encoder_temporal_blocks_match_reference(ref):
+    """``add_encoder_temporal`` (off in Epona's released configurations): the same blocks after the
+    encoder, every frame alone."""
+    theirs = build_reference(ref, encoder_temporal=True, decoder_temporal=False, seed=21)
+    ours = EponaDCAE(widths=WIDTHS, encoder_depths=ENC_DEPTHS, decoder_depths=DEC_DEPTHS,
+                     encoder_temporal=True, decoder_temporal=False, temporal_frames=FRAMES).eval()
+    load_dcae_state_dict(theirs.state_dict(), ours)
+    x = torch.rand(2, 3, *IMAGE, generator=torch.Generator().manual_seed(22)) * 2 - 1
+    z = _latents(2, 23)
+    with torch.no_grad(), no_cuda():
+        enc, dec = theirs.encode(x), theirs.decode(z)
+    with torch.no_grad():
+        assert_rel(ours.encode(x), enc)
+        assert_rel(ours.decode(z), dec)
 
 
 def test_decode_single_frame_matches_reference(pair):
