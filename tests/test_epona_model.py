@@ -169,3 +169,50 @@ def test_a_triton_process_loads_only_its_networks(epona_files, tmp_path):
     orchestrator = load_epona_checkpoint(tmp_path / "c", parts=PARTS["rollout"])  # converted without --vae
     with pytest.raises(ValueError, match="no DC-AE"):
         orchestrator.codec.decode(x_v)
+
+
+@pytest.fixture(scope="module")
+def converted_with_vae(epona_files, tmp_path_factory):
+    """The reference world model plus a DC-AE at the reduced width (random weights, saved as Epona's
+    fine-tuned DC-AE file, ``{"model": state_dict}``), converted."""
+    from disk.models.epona.dcae import EponaDCAE
+
+    d = tmp_path_factory.mktemp("withvae")
+    torch.manual_seed(4)
+    dcae = EponaDCAE(widths=SMALL.dcae_widths, encoder_depths=SMALL.dcae_encoder_depths,
+                     decoder_depths=SMALL.dcae_decoder_depths, temporal_frames=SMALL.temporal_patch_size)
+    torch.save({"model": dcae.state_dict()}, d / "dcae.pth")
+    assert convert_main(["--checkpoint", str(epona_files / "epona.pkl"), "--config", str(epona_files / "config.py"),
+                         "--vae", str(d / "dcae.pth"), "--out", str(d / "ckpt")]) == 0
+    return d / "ckpt"
+
+
+def test_one_rollout_step_matches_the_reference_step_eval(ref, converted_with_vae, monkeypatch):
+    """Policy ``none`` on our engine against Epona's ``step_eval`` (self-predicted pose), same noise."""
+    model = load_world_model("epona", checkpoint=converted_with_vae).model
+    assert model.has_vae
+    g = torch.Generator().manual_seed(5)
+    b, t = 2, SMALL.condition_frames
+    latents = torch.randn(b, t, SMALL.img_token_size, SMALL.vae_emb_dim, generator=g)
+    poses = torch.stack([2 + torch.rand(b, t, generator=g), torch.randn(b, t, generator=g) * 0.1,
+                         torch.randn(b, t, generator=g)], dim=-1)
+    seeds = [11, 12]
+    engine = RolloutEngine(model)
+    state = engine.start_from_latents(latents, poses, seeds)
+    result = engine.step(state, DiskConfig(policy="none", diffusion_steps=K))
+
+    noise = [torch.stack([initial_noise(s, 0, "trajectory", model.trajectory_shape) for s in seeds]),
+             torch.stack([initial_noise(s, 0, "vision", model.vision_shape) for s in seeds])]
+    real_randn = torch.randn
+    monkeypatch.setattr(torch, "randn", lambda *shape, **kw: noise.pop(0) if noise else real_randn(*shape, **kw))
+    padded = torch.cat([poses, torch.zeros(b, 1, 3)], dim=1)
+    with no_cuda():
+        traj, lat = ref.step_eval(latents, padded[..., :2], padded[..., 2:], sample_last=True, self_pred_traj=True)
+    monkeypatch.setattr(torch, "randn", real_randn)
+    assert not noise  # both draws were ours
+    torch.testing.assert_close(result.trajectory, traj, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(result.latents, lat.reshape(result.latents.shape), rtol=1e-5, atol=1e-5)
+    # the frame is our DC-AE's decode of that latent; the next window holds the latent and the first pose
+    torch.testing.assert_close(state.latents[:, -1], result.latents)
+    torch.testing.assert_close(state.poses[:, -1], result.trajectory[:, 0])
+    assert result.frames.shape == (b, *SMALL.image_size, 3)

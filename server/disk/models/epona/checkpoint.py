@@ -14,6 +14,7 @@ loaded partially).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -123,9 +124,22 @@ def convert_epona(
     cfg = config if isinstance(config, EponaConfig) else read_epona_config(config)
     tensors = read_epona_state_dict(checkpoint, trust_pickle)
     if vae is not None:
-        from .dcae import load_dcae_state_dict
+        from .dcae import dcae_architecture, load_dcae_state_dict
 
-        for k, v in load_dcae_state_dict(vae, cfg).items():
+        dcae = load_dcae_state_dict(vae, temporal_frames=cfg.temporal_patch_size,
+                                    encoder_temporal=cfg.add_encoder_temporal,
+                                    decoder_temporal=cfg.add_decoder_temporal)
+        arch = dcae_architecture(dcae.state_dict())
+        if arch["latent_channels"] != cfg.vae_embed_dim:
+            raise ValueError(f"--vae: the DC-AE has {arch['latent_channels']} latent channels, the config's "
+                             f"vae_embed_dim is {cfg.vae_embed_dim}")
+        # ours records the DC-AE as it is (MIT Han Lab's has no temporal blocks)
+        cfg = dataclasses.replace(
+            cfg, dcae_widths=tuple(arch["widths"]), dcae_encoder_depths=tuple(arch["encoder_depths"]),
+            dcae_decoder_depths=tuple(arch["decoder_depths"]), add_encoder_temporal=dcae.encoder_temporal,
+            add_decoder_temporal=dcae.decoder_temporal,
+        )
+        for k, v in dcae.state_dict().items():
             tensors[f"{VAE_PREFIX}.{k}"] = v
     check_state_dict(tensors, expected_shapes(cfg, vae is not None), f"checkpoint {os.fspath(checkpoint)!r}")
     cast = None if dtype is None else resolve_dtype(dtype, torch.device("cpu"))

@@ -30,6 +30,11 @@ class EponaConfig:
     add_encoder_temporal: bool = False
     add_decoder_temporal: bool = True
     temporal_patch_size: int = 6
+    # the DC-AE body (Epona's file does not set these: its f32c32 is fixed; ours records the widths
+    # and depths a converted DC-AE has, so reduced-width DC-AEs convert too)
+    dcae_widths: Tuple[int, ...] = (128, 256, 512, 512, 1024, 1024)
+    dcae_encoder_depths: Tuple[int, ...] = (0, 4, 8, 2, 2, 2)
+    dcae_decoder_depths: Tuple[int, ...] = (0, 5, 10, 2, 2, 2)
     # MST (Epona's SpatialTemporalTransformer): [MST blocks, VisDiT double blocks, VisDiT single]
     condition_frames: int = 10
     n_layer: Tuple[int, int, int] = (12, 6, 6)
@@ -135,6 +140,8 @@ SMALL = EponaConfig(
     n_embd_dit=64, n_head_dit=4, axes_dim_dit=(4, 6, 6),
     n_layer_traj=(1, 1), n_embd_dit_traj=32, n_head_dit_traj=2, axes_dim_dit_traj=(4, 6, 6),
     num_sampling_steps=10,
+    dcae_widths=(8, 16, 32, 32, 64, 64), dcae_encoder_depths=(0, 1, 1, 1, 1, 1),
+    dcae_decoder_depths=(0, 1, 2, 1, 1, 1),
 )
 
 

@@ -69,9 +69,16 @@ class NoCodec(FrameCodec):
 
 
 def _dcae_codec(cfg: EponaConfig) -> FrameCodec:
-    from .dcae import EponaDCAECodec
+    from .dcae import EponaDCAE, EponaDCAECodec
 
-    return EponaDCAECodec(cfg)
+    if cfg.vae_embed_dim != 32 or cfg.downsample_size != 32:
+        raise ValueError(f"the Epona DC-AE is the f32c32: vae_embed_dim and downsample_size must be 32, "
+                         f"got {cfg.vae_embed_dim} and {cfg.downsample_size}")
+    dcae = EponaDCAE(widths=cfg.dcae_widths, encoder_depths=cfg.dcae_encoder_depths,
+                     decoder_depths=cfg.dcae_decoder_depths, latent_channels=cfg.vae_embed_dim,
+                     encoder_temporal=cfg.add_encoder_temporal, decoder_temporal=cfg.add_decoder_temporal,
+                     temporal_frames=cfg.temporal_patch_size)
+    return EponaDCAECodec(dcae, tuple(cfg.image_size), cfg.patch_size)
 
 
 def resolve_dtype(dtype: Union[str, torch.dtype, None], device: torch.device) -> torch.dtype:
@@ -128,7 +135,7 @@ class EponaWorldModel(WorldModel):
         ``vae`` = the DC-AE when there is one)."""
         nets: Dict[str, nn.Module] = {"model": self.stt, "dit": self.dit, "traj_dit": self.traj_dit}
         if self.has_vae:
-            nets[VAE_PREFIX] = self.codec.module
+            nets[VAE_PREFIX] = self.codec.dcae
         return nets
 
     @property
