@@ -20,8 +20,7 @@ def build_backend(settings: Settings) -> tuple[Backend, tuple[int, int], int]:
         size, t = frame_spec(settings.model, settings.checkpoint)
         return TritonBackend(settings.triton_url_list, step_timeout_s=settings.step_timeout_s), size, t
     if settings.model not in ROLLOUT_MODELS:
-        raise ValueError(f"model: the embedded engine rolls out {' or '.join(ROLLOUT_MODELS)}, not {settings.model!r} "
-                         "(its autoencoder weights are not available here)")
+        raise ValueError(f"model: the embedded engine rolls out {' or '.join(ROLLOUT_MODELS)}, not {settings.model!r}")
     from ..service import RolloutService
 
     def make_service() -> RolloutService:
