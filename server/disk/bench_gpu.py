@@ -9,7 +9,8 @@ Random weights at Epona's full size (nothing is downloaded), bf16 on CUDA:
 - one rollout step under policy ``none`` against ``disk`` on the embedded engine (K = 100);
 - the same rollout steps through Triton (the ``gpu`` model configuration), when Triton starts;
 - the activation memory of each evaluation computed on the meta device (the live tensors' bytes at
-  their peak), which gives the README's memory table for cards we do not have.
+  their peak, in float32: an upper bound of bf16's), which gives the README's memory table for
+  cards we do not have.
 
 ``--smoke`` runs the same code at a reduced size on the CPU in well under a minute (a test does).
 Results go to a marked section of BENCHMARKS.md (``--out``).
@@ -38,7 +39,7 @@ BATCHES = (1, 4, 8)
 # dense bf16 tensor-core peaks (TFLOP/s, no sparsity), from the vendors' data sheets
 PEAK_TFLOPS = {"H200": 989.0, "H100 SXM": 989.0, "H100 PCIe": 756.0, "H100": 989.0, "L40S": 362.0,
                "A100": 312.0, "L4": 121.0}
-CARDS_GB = {"L40S": 48, "H100 (80 GB)": 80}
+CARDS_GB = {"L40S": 48, "H100": 80}
 
 
 def card_peak(name: str) -> Optional[float]:
@@ -106,7 +107,9 @@ def count(cfg: EponaConfig, batches=BATCHES) -> dict:
     """Per network and batch: FLOPs and activation bytes of one evaluation (meta device), and the
     parameter counts."""
     meta = torch.device("meta")
-    model = EponaWorldModel(cfg, meta, torch.bfloat16)
+    # float32 on the meta device (autocast has no meta backend): the FLOPs are those of bf16, the
+    # activation bytes an upper bound of bf16's (at most twice them)
+    model = EponaWorldModel(cfg, meta, torch.float32)
     res: dict = {"params": model.parameter_counts(), "flops": {}, "act_bytes": {}}
     for b in batches:
         for name, fn in evaluations(model, meta_inputs(cfg, b, meta)).items():
@@ -225,7 +228,7 @@ def render(res: dict, section: str = SECTION) -> str:
         + (f"{peak:.0f} TFLOP/s (the card's dense bf16 peak)" if peak else "(no known peak for this device: no floor)"),
         f"- parameters: " + ", ".join(f"{k} {v / 1e6:.1f}M" for k, v in res["params"].items()),
         "",
-        "| network | batch | GFLOP / evaluation | floor ms | measured ms | measured / floor | peak memory (measured) | activations (meta) |",
+        "| network | batch | GFLOP / evaluation | floor ms | measured ms | measured / floor | peak memory (measured) | activations (meta, fp32) |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for (name, b), flops in res["flops"].items():
@@ -235,7 +238,7 @@ def render(res: dict, section: str = SECTION) -> str:
         mem = m["peak_bytes"] / 2**30 if m and m["peak_bytes"] is not None else None
         ratio = ms / floor if ms is not None and floor else None
         lines.append(
-            f"| {name} | {b} | {flops / 1e9:.1f} | {_fmt(floor, '.2f')} | {_fmt(ms, '.2f', 'not run')} | "
+            f"| {name} | {b} | {flops / 1e9:.4g} | {_fmt(floor, '.3g')} | {_fmt(ms, '.2f', 'not run')} | "
             f"{_fmt(ratio, '.1f')}{'x' if ratio is not None else ''} | {_fmt(mem, '.2f')}{' GiB' if mem is not None else ''} | "
             f"{res['act_bytes'][(name, b)] / 2**30:.3f} GiB |"
         )

@@ -22,8 +22,8 @@ How Epona's conventions map to ours (our engine, sampler, controller and trace a
 - **Frames.** Latents are ``[tokens, channels]`` per frame (``16 x 32 = 512`` tokens of 32 channels
   for 512 x 1024 frames); the DC-AE maps frames in [0, 1] to them and back.
 
-Weights live in float32 or bfloat16 (``dtype``); on CUDA every call runs under bf16 autocast, on the
-CPU in the weights' dtype. Outputs are float32.
+Weights live in float32 or bfloat16 (``dtype``); on CUDA, and with bf16 weights on the CPU, every call
+runs under bf16 autocast; float32 weights on the CPU run in float32. Outputs are float32.
 """
 
 from __future__ import annotations
@@ -153,8 +153,10 @@ class EponaWorldModel(WorldModel):
         return out
 
     def _ctx(self):
-        if self.device.type == "cuda":
-            return torch.autocast("cuda", dtype=torch.bfloat16)
+        # bf16 weights run under bf16 autocast (on the CPU too): the MST keeps its residual stream
+        # in float32, as Epona's does under autocast
+        if self.device.type == "cuda" or (self.dtype == torch.bfloat16 and self.device.type == "cpu"):
+            return torch.autocast(self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
     def _in(self, x: torch.Tensor) -> torch.Tensor:
