@@ -288,79 +288,267 @@ def read_until_frames(lines, n):
             return
 
 
-def test_triton_backend_over_two_servers_with_failover_and_recovery(tmp_path):
+def strict_json(text):
+    def refuse(constant):
+        raise ValueError(f"not strict JSON: {constant}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def strict_events(text):
+    """The SSE events of a finished stream: each strict JSON (no NaN / Infinity), the frames' steps
+    0, 1, ... in order, and one closing event (summary or error) with nothing after it."""
+    events = []
+    for block in text.strip().split("\n\n"):
+        lines = dict(line.split(": ", 1) for line in block.splitlines())
+        events.append((lines["event"], strict_json(lines["data"])))
+    kinds = [e for e, _ in events]
+    assert kinds[-1] in ("summary", "error") and set(kinds[:-1]) <= {"frame"}, kinds
+    assert [d["step"] for e, d in events if e == "frame"] == list(range(len(kinds) - 1)), kinds
+    return events
+
+
+class Stream(threading.Thread):
+    """A streamed rollout read in a thread of its own; ``started`` is set at its first frame."""
+
+    def __init__(self, url, body, barrier=None):
+        super().__init__(daemon=True)
+        self.url, self.body, self.barrier = url, body, barrier
+        self.started = threading.Event()
+        self.text, self.status, self.failure = None, None, None
+
+    def run(self):
+        try:
+            if self.barrier is not None:
+                self.barrier.wait(10)
+            with httpx.stream("POST", self.url + "/v1/rollouts", json=self.body, timeout=60) as r:
+                self.status, lines = r.status_code, []
+                for line in r.iter_lines():
+                    if line.startswith("data:") and lines and lines[-1] == "event: frame":
+                        self.started.set()
+                    lines.append(line)
+                self.text = "\n".join(lines)
+        except Exception as e:  # noqa: BLE001 - reported by events()
+            self.failure = e
+        finally:
+            self.started.set()
+
+    def events(self, timeout=60):
+        self.join(timeout)
+        assert not self.is_alive() and self.failure is None and self.status == 200, (self.status, self.failure)
+        return strict_events(self.text)
+
+
+def together(fn, n):
+    """``fn()`` called ``n`` times at once (threads released by one barrier); the results in order."""
+    barrier, out = threading.Barrier(n), [None] * n
+
+    def one(i):
+        barrier.wait(10)
+        try:
+            out[i] = fn()
+        except Exception as e:  # noqa: BLE001
+            out[i] = e
+
+    threads = [threading.Thread(target=one, args=(i,), daemon=True) for i in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    return out
+
+
+def wait_for(condition, timeout, what, every=0.05):
+    t0 = time.monotonic()
+    while not condition():
+        assert time.monotonic() - t0 < timeout, what
+        time.sleep(every)
+    return time.monotonic() - t0
+
+
+def gateway_metric(g, name, **labels):
+    return metric(httpx.get(g.url + "/metrics", timeout=10).text, name, **labels)
+
+
+def assert_idle(g, backend, servers):
+    """Nothing left in flight: the gateway, its backend and every live Triton server at 0."""
+    wait_for(lambda: gateway_metric(g, "disk_gateway_active_rollouts") == 0 and not any(backend.active.values())
+             and all(triton_metric(x, "disk_active_rollouts") == 0 for x in servers if x.process is not None
+                     and x.process.poll() is None), 10, "rollouts left in flight")
+
+
+def served(servers):
+    return [triton_metric(x, "disk_rollout_requests_total") for x in servers]
+
+
+def served_since(servers, before, want):
+    """Wait until each server has finished ``want`` more rollouts than ``before`` (its counter
+    moves as a rollout ends), and no more."""
+    wait_for(lambda: all(d - x >= w for d, x, w in zip(served(servers), before, want)), 10, "rollouts not counted", every=0.1)
+    assert [d - x for d, x in zip(served(servers), before)] == want
+
+
+@pytest.fixture(scope="module")
+def tritons(tmp_path_factory):
+    """Two analytic Triton servers, started together."""
     pytest.importorskip("pytriton")
     from disk.triton.launcher import TritonServer
 
-    a = TritonServer.on_free_ports(env={"DISK_MODEL": "analytic"}, log_file=tmp_path / "a.log").start(timeout=180)
-    b = TritonServer.on_free_ports(env={"DISK_MODEL": "analytic"}, log_file=tmp_path / "b.log").start(timeout=180)
+    logs = tmp_path_factory.mktemp("triton")
+    servers = [TritonServer.on_free_ports(env={"DISK_MODEL": "analytic"}, log_file=logs / f"{n}.log") for n in "ab"]
+    threads = [threading.Thread(target=x.start, kwargs={"timeout": 240}) for x in servers]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
     try:
-        s = settings(backend="triton", triton_urls=f"{a.grpc_url},{b.grpc_url}")
-        backend = TritonBackend(s.triton_url_list)
-        with Gateway(create_app(backend, s)) as g:
-            r = httpx.post(g.url + "/v1/rollouts", json={"steps": 2, "seed": 4, "batch": 2}, timeout=60)
-            events = sse_events(r.text)
-            assert [d["decisions"] for e, d in events if e == "frame"] == decisions_of(embedded_run(4, 2, 2))
-            # a client that goes away cancels the rollout in Triton: it stops computing
-            cancelled = sum(triton_metric(x, "disk_rollout_requests_total", outcome="cancelled") for x in (a, b))
-            with httpx.stream("POST", g.url + "/v1/rollouts", json={"steps": 200, "batch": 4}, timeout=60) as r:
-                read_until_frames(r.iter_lines(), 1)
-            deadline = time.time() + 20
-            while sum(triton_metric(x, "disk_rollout_requests_total", outcome="cancelled") for x in (a, b)) == cancelled:
-                assert time.time() < deadline, "Triton did not see the cancellation"
-                time.sleep(0.1)
-            steps = [triton_metric(x, "disk_rollout_steps_total") for x in (a, b)]
-            assert sum(triton_metric(x, "disk_active_rollouts") for x in (a, b)) == 0
-            time.sleep(0.5)
-            assert [triton_metric(x, "disk_rollout_steps_total") for x in (a, b)] == steps
-            # sessions work across servers: the gateway passes the summaries along
-            first = httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "seed": 1, "session_id": "x", "stream": False}, timeout=60).json()
-            beta = first["steps"][0]["beta"][0]
-            a.stop()
-            second = httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "seed": 1, "session_id": "x", "stream": False}, timeout=60)
-            assert second.status_code == 200  # served by b
-            assert second.json()["steps"][0]["theta"][0] == 0.01 * (1 + beta)
-            assert httpx.get(g.url + "/readyz").status_code == 200
-            # the last server dies mid-rollout: an error event closes the stream, then 503
-            with httpx.stream("POST", g.url + "/v1/rollouts", json={"steps": 200, "batch": 4}, timeout=60) as r:
-                lines = r.iter_lines()
-                read_until_frames(lines, 2)
-                b.kill()
-                rest = sse_events("\n".join(lines))
-            assert [e for e, _ in rest][-1] == "error", rest
-            err = rest[-1][1]
-            assert err["kind"] == "backend" and b.grpc_url in err["message"] and err["steps_streamed"] >= 2, err
-            assert httpx.get(g.url + "/readyz").status_code == 503
-            down = httpx.post(g.url + "/v1/rollouts", json={"steps": 1}, timeout=60)
-            assert down.status_code == 503 and "no Triton server" in down.text
-            assert 'disk_gateway_errors_total{kind="midway"} 1.0' in httpx.get(g.url + "/metrics").text
-            b.start(timeout=180)  # same ports: the gateway recovers by itself
-            deadline = time.time() + 10
-            while httpx.get(g.url + "/readyz").status_code != 200:
-                assert time.time() < deadline, "the gateway did not find the restarted server"
-                time.sleep(0.2)
-            assert httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "stream": False}, timeout=60).status_code == 200
-            # a server that hangs (frozen, its sockets open) fails the stream after the step timeout
-            backend.step_timeout_s = 3.0
-            with httpx.stream("POST", g.url + "/v1/rollouts", json={"steps": 200, "batch": 4}, timeout=60) as r:
-                lines = r.iter_lines()
-                read_until_frames(lines, 1)
-                os.killpg(b.process.pid, signal.SIGSTOP)
-                try:
-                    t0 = time.time()
-                    rest = sse_events("\n".join(lines))
-                    waited = time.time() - t0
-                finally:
-                    os.killpg(b.process.pid, signal.SIGCONT)
-            assert rest[-1][0] == "error" and "no rollout step within 3 s" in rest[-1][1]["message"], rest[-1]
-            assert waited < 30
-            backend.step_timeout_s = 300.0
-            # a request the server refuses is the client's fault (422), not a failover
-            bad = httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "trace_sample": 3}, timeout=60)
-            assert bad.status_code == 422 and bad.json()["error"]["message"].startswith("trace_sample"), bad.text
+        assert all(x.ready() for x in servers), "a Triton server did not start"
+        yield servers
     finally:
-        a.stop()
-        b.stop()
+        for x in servers:
+            x.stop()
+
+
+def triton_gateway(servers, **kw):
+    s = settings(backend="triton", triton_urls=",".join(x.grpc_url for x in servers), max_concurrency=16)
+    backend = TritonBackend(s.triton_url_list, **kw)
+    return Gateway(create_app(backend, s)), backend
+
+
+def test_triton_backend_spreads_from_the_first_request_and_serves_like_the_engine(tritons):
+    a, b = tritons
+    g, backend = triton_gateway(tritons)
+    with g:
+        # requests arriving together spread over both servers from the very first one
+        before = served(tritons)
+        barrier = threading.Barrier(4)
+        streams = [Stream(g.url, {"steps": 6, "seed": i}, barrier) for i in range(4)]
+        for st in streams:
+            st.start()
+        for st in streams:
+            assert st.started.wait(60)
+        assert sorted(backend.active.values()) == [2, 2], backend.active
+        assert [triton_metric(x, "disk_active_rollouts") for x in tritons] == [2, 2]
+        for st in streams:
+            assert [e for e, _ in st.events()] == ["frame"] * 6 + ["summary"]
+        served_since(tritons, before, [2, 2])
+        assert gateway_metric(g, "disk_gateway_backend_up", server=a.grpc_url) == 1
+        assert gateway_metric(g, "disk_gateway_backend_up", server=b.grpc_url) == 1
+        # the same decisions as the embedded engine
+        events = strict_events(httpx.post(g.url + "/v1/rollouts", json={"steps": 2, "seed": 4, "batch": 2}, timeout=60).text)
+        assert [d["decisions"] for e, d in events if e == "frame"] == decisions_of(embedded_run(4, 2, 2))
+        # a client that goes away cancels the rollout in Triton: it stops computing
+        cancelled = sum(triton_metric(x, "disk_rollout_requests_total", outcome="cancelled") for x in tritons)
+        with httpx.stream("POST", g.url + "/v1/rollouts", json={"steps": 200, "batch": 4}, timeout=60) as r:
+            read_until_frames(r.iter_lines(), 1)
+        wait_for(lambda: sum(triton_metric(x, "disk_rollout_requests_total", outcome="cancelled") for x in tritons) > cancelled,
+                 20, "Triton did not see the cancellation", every=0.1)
+        steps = [triton_metric(x, "disk_rollout_steps_total") for x in tritons]
+        assert_idle(g, backend, tritons)
+        time.sleep(0.5)
+        assert [triton_metric(x, "disk_rollout_steps_total") for x in tritons] == steps
+        # sessions work across servers (idle servers take rollouts in turn): the gateway passes
+        # the summaries along
+        before = served(tritons)
+        first = httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "seed": 1, "session_id": "x", "stream": False}, timeout=60).json()
+        second = httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "seed": 1, "session_id": "x", "stream": False}, timeout=60)
+        served_since(tritons, before, [1, 1])
+        assert second.status_code == 200
+        assert second.json()["steps"][0]["theta"][0] == 0.01 * (1 + first["steps"][0]["beta"][0])
+        # a request the server refuses is the client's fault (422), not a failover
+        bad = httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "trace_sample": 3}, timeout=60)
+        assert bad.status_code == 422 and bad.json()["error"]["message"].startswith("trace_sample"), bad.text
+        assert_idle(g, backend, tritons)
+
+
+def test_a_frozen_triton_server_fails_its_stream_and_the_other_serves(tritons):
+    g, backend = triton_gateway(tritons, step_timeout_s=3.0)
+    with g:
+        st = Stream(g.url, {"steps": 200, "batch": 2})
+        st.start()
+        assert st.started.wait(60)
+        (frozen,) = [x for x in tritons if backend.active[x.grpc_url] == 1]
+        (other,) = [x for x in tritons if x is not frozen]
+        # the tritonserver process itself, not its process group (the python backend's model
+        # processes keep running, as when the server process alone hangs)
+        os.kill(frozen.process.pid, signal.SIGSTOP)
+        try:
+            t0 = time.monotonic()
+            # probes and new requests during the freeze: /readyz answers at once, new rollouts
+            # are served by the other server (one that tried the frozen server first fails over)
+            for _ in range(3):
+                r = httpx.get(g.url + "/readyz", timeout=10)
+                assert r.status_code == 200, r.text
+            answers = together(lambda: httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "stream": False}, timeout=60), 3)
+            assert [r.status_code for r in answers] == [200] * 3, answers
+            wait_for(lambda: gateway_metric(g, "disk_gateway_backend_up", server=frozen.grpc_url) == 0, 5,
+                     "the frozen server was not marked down")
+            events = st.events()
+            waited = time.monotonic() - t0
+        finally:
+            os.kill(frozen.process.pid, signal.SIGCONT)
+        kind, err = events[-1]
+        assert kind == "error" and err["kind"] == "backend", events[-1]
+        assert f"Triton at {frozen.grpc_url}: no rollout step within 3 s" in err["message"], err
+        assert err["steps_streamed"] == len(events) - 1 >= 1 and waited < 20
+        assert gateway_metric(g, "disk_gateway_backend_up", server=other.grpc_url) == 1
+        # thawed, it is found again and serves (and did not crash)
+        wait_for(lambda: gateway_metric(g, "disk_gateway_backend_up", server=frozen.grpc_url) == 1, 5,
+                 "the thawed server was not found up again")
+        assert frozen.process.poll() is None
+        before = served(tritons)
+        answers = together(lambda: httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "stream": False}, timeout=60), 2)
+        assert [r.status_code for r in answers] == [200, 200]
+        served_since(tritons, before, [1, 1])
+        assert_idle(g, backend, tritons)
+
+
+def test_triton_servers_killed_mid_load_and_restarted(tritons):
+    """Runs last of the Triton tests: it leaves one server dead."""
+    a, b = tritons
+    g, backend = triton_gateway(tritons)
+    with g:
+        streams = [Stream(g.url, {"steps": 25, "seed": i}) for i in range(4)]
+        for st in streams:
+            st.start()
+        for st in streams:
+            assert st.started.wait(60)
+        assert sorted(backend.active.values()) == [2, 2], backend.active
+        a.kill()
+        # while a is dead: no 500, /readyz stays 200, new requests succeed on b
+        answers = together(lambda: httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "stream": False}, timeout=60), 8)
+        assert [r.status_code for r in answers] == [200] * 8, [getattr(r, "text", r) for r in answers]
+        ready = together(lambda: httpx.get(g.url + "/readyz", timeout=10).status_code, 6)
+        assert ready == [200] * 6
+        # the streams on a end with an error event naming it; the ones on b complete
+        ends = sorted((st.events() for st in streams), key=lambda ev: ev[-1][0])
+        assert [ev[-1][0] for ev in ends] == ["error", "error", "summary", "summary"]
+        for ev in ends[:2]:
+            assert ev[-1][1]["kind"] == "backend" and f"Triton at {a.grpc_url}" in ev[-1][1]["message"], ev[-1]
+            assert ev[-1][1]["steps_streamed"] == len(ev) - 1 >= 1
+        assert [len(ev) for ev in ends[2:]] == [26, 26]
+        assert gateway_metric(g, "disk_gateway_backend_up", server=a.grpc_url) == 0
+        assert gateway_metric(g, "disk_gateway_backend_up", server=b.grpc_url) == 1
+        assert gateway_metric(g, "disk_gateway_errors_total", kind="midway") == 2
+        assert gateway_metric(g, "disk_gateway_errors_total", kind="internal") == 0
+        # both dead: 503 within seconds
+        b.kill()
+        t0 = time.monotonic()
+        wait_for(lambda: httpx.get(g.url + "/readyz", timeout=10).status_code == 503, 5, "/readyz stayed 200")
+        down = httpx.post(g.url + "/v1/rollouts", json={"steps": 1}, timeout=60)
+        assert down.status_code == 503 and "no Triton server" in down.text and a.grpc_url in down.text and b.grpc_url in down.text
+        assert time.monotonic() - t0 < 5
+        assert_idle(g, backend, tritons)
+        # a restarted server is used again within the stated time (probe interval + probe timeout,
+        # 2 s by default; 5 s allowed): nothing but the monitor looks for it here
+        a.start(timeout=240)
+        recovered = wait_for(lambda: gateway_metric(g, "disk_gateway_backend_up", server=a.grpc_url) == 1, 5,
+                             "the restarted server was not found within 5 s")
+        print(f"restarted Triton server used again after {recovered:.2f} s")
+        events = strict_events(httpx.post(g.url + "/v1/rollouts", json={"steps": 2}, timeout=60).text)
+        assert [e for e, _ in events] == ["frame", "frame", "summary"]
+        assert gateway_metric(g, "disk_gateway_errors_total", kind="internal") == 0
+        assert_idle(g, backend, tritons)
 
 
 def test_sync_and_async_clients(gw):

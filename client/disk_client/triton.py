@@ -140,7 +140,8 @@ async def astream_rollout(
     """:func:`stream_rollout` for asyncio. ``client``: a Triton gRPC address, or a
     ``tritonclient.grpc.aio.InferenceServerClient`` to reuse (it is left open). Closing the
     generator early (``aclose``, ``break``) cancels the rollout on the server. A broken stream
-    raises :class:`RolloutError` with the gRPC status name."""
+    raises :class:`RolloutError` with the gRPC status name, as does a stream that ends without the
+    rollout's final response."""
     import grpc
     import tritonclient.grpc.aio as grpcaio
 
@@ -163,6 +164,8 @@ async def astream_rollout(
                 yield step
             if final:
                 return
+        # the server closed the stream without its final response: the rollout did not finish
+        raise RolloutError("the stream ended before the rollout's final response", "UNKNOWN")
     except grpc.aio.AioRpcError as e:
         raise RolloutError(f"{e.code().name}: {e.details()}", e.code().name) from e
     finally:

@@ -135,6 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
     g = sub.add_parser("serve", help="run the HTTP gateway (embedded engine, or Triton with --triton-url)")
     g.add_argument("--backend", choices=["auto", "embedded", "triton"], default=None)
     g.add_argument("--triton-url", action="append", default=None, metavar="HOST:PORT", help="a Triton gRPC address (repeatable)")
+    g.add_argument("--triton-dns", default=None, metavar="NAME:PORT", help="find the Triton servers by DNS (every address of NAME)")
     g.add_argument("--host", default=None)
     g.add_argument("--port", type=int, default=None)
     g.add_argument("--model", choices=["tiny", "analytic"], default=None)
@@ -340,7 +341,7 @@ def cmd_serve(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     from .settings import Settings
 
     update = {}
-    for key in ("backend", "host", "port", "model", "max_concurrency"):
+    for key in ("backend", "host", "port", "model", "max_concurrency", "triton_dns"):
         if getattr(args, key) is not None:
             update[key] = getattr(args, key)
     if args.triton_url:
@@ -351,8 +352,8 @@ def cmd_serve(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         settings = Settings(**{**get_settings().model_dump(), **update})
     except ValidationError as e:
         parser.error("; ".join(f"--{str(x['loc'][0]).replace('_', '-')}: {x['msg']}" for x in e.errors()))
-    if settings.resolved_backend == "triton" and not settings.triton_url_list:
-        parser.error("--triton-url: the triton backend needs at least one address")
+    if settings.resolved_backend == "triton" and not (settings.triton_url_list or settings.triton_dns):
+        parser.error("--triton-url: the triton backend needs at least one address (or --triton-dns)")
     try:
         app = build_app(settings)
     except ValueError as e:

@@ -27,9 +27,19 @@ class Settings(BaseSettings):
 
     # -- the HTTP gateway
     backend: Literal["auto", "embedded", "triton"] = Field(
-        "auto", description="auto: triton when triton_urls is set, else the embedded engine"
+        "auto", description="auto: triton when triton_urls or triton_dns is set, else the embedded engine"
     )
     triton_urls: str = Field("", description="comma-separated Triton gRPC addresses (host:port)")
+    triton_dns: str = Field(
+        "", description="a DNS name and gRPC port (name:port, e.g. a headless Service) resolved to every Triton server"
+    )
+    triton_dns_interval_s: float = Field(5.0, gt=0, le=3600, description="triton_dns: seconds between re-resolutions")
+    triton_probe_interval_s: float = Field(
+        1.0, gt=0, le=60, description="triton backend: seconds between health probes of each server"
+    )
+    triton_probe_timeout_s: float = Field(
+        1.0, gt=0, le=60, description="triton backend: a server that does not answer its probe within this is down"
+    )
     api_keys: str = Field(
         "", description="comma-separated API keys, each plain or as sha256:<hex digest>; empty: no authentication"
     )
@@ -44,6 +54,15 @@ class Settings(BaseSettings):
     @property
     def triton_url_list(self) -> list[str]:
         return [u.strip() for u in self.triton_urls.split(",") if u.strip()]
+
+    @field_validator("triton_dns")
+    @classmethod
+    def _check_dns(cls, v: str) -> str:
+        v = v.strip()
+        host, sep, port = v.rpartition(":")
+        if v and not (sep and host and port.isdigit() and 1 <= int(port) <= 65535):
+            raise ValueError(f"triton_dns: expected NAME:PORT with a port in [1, 65535], got {v!r}")
+        return v
 
     @field_validator("api_keys")
     @classmethod
@@ -65,7 +84,7 @@ class Settings(BaseSettings):
     @property
     def resolved_backend(self) -> str:
         if self.backend == "auto":
-            return "triton" if self.triton_url_list else "embedded"
+            return "triton" if self.triton_url_list or self.triton_dns else "embedded"
         return self.backend
 
 

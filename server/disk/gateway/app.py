@@ -121,12 +121,13 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
 
     @contextlib.asynccontextmanager
     async def lifespan(app):
+        await backend.start()
         yield
         await backend.close()
 
     app = FastAPI(title="DISK-Serve gateway", version="0.1.0", lifespan=lifespan,
                   description="Streams DISK rollouts of a driving world model (frames and ego poses).")
-    metrics = GatewayMetrics()
+    metrics = GatewayMetrics(backend.server_states)
     digests = settings.api_key_digests
     active = {"n": 0}
 
@@ -239,6 +240,8 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
                 return error(422, "invalid", str(e))
             if isinstance(e, BackendUnavailable):
                 return error(503, "unavailable", str(e))
+            if isinstance(e, BackendFailure):
+                return error(502, "backend", f"rollout failed: {e}")
             return error(500, "internal", f"rollout failed: {e}")
         except BaseException:  # the request task itself cancelled (shutdown)
             watcher.cancel()

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from typing import Callable, Optional
+
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from prometheus_client.core import GaugeMetricFamily
 
 from ..schemas import BRANCHES
 
@@ -14,9 +17,32 @@ ERROR_KINDS = ("unauthorized", "too_large", "invalid", "busy", "unavailable", "i
 RATIO = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
 
 
+class BackendUp:
+    """``disk_gateway_backend_up{server}``: 1 while a backend server passes its health probe, 0 while
+    it is down or not probed yet; read from the backend at every scrape (servers that leave the pool
+    leave the metric)."""
+
+    def __init__(self, states: Callable[[], dict]) -> None:
+        self.states = states
+
+    def _family(self) -> GaugeMetricFamily:
+        return GaugeMetricFamily("disk_gateway_backend_up", "Backend server up (passes its health probe)", labels=["server"])
+
+    def describe(self):
+        yield self._family()
+
+    def collect(self):
+        g = self._family()
+        for server, up in sorted(self.states().items()):
+            g.add_metric([server], 1.0 if up else 0.0)
+        yield g
+
+
 class GatewayMetrics:
-    def __init__(self) -> None:
+    def __init__(self, backend_states: Optional[Callable[[], dict]] = None) -> None:
         r = self.registry = CollectorRegistry()
+        if backend_states is not None:
+            r.register(BackendUp(backend_states))
         self.duration = Histogram("disk_gateway_request_duration_seconds", "Whole rollout request duration", buckets=LATENCY, registry=r)
         self.first_frame = Histogram("disk_gateway_time_to_first_frame_seconds", "Time from request to the first frame", buckets=LATENCY, registry=r)
         self.frames = Counter("disk_gateway_frames_streamed_total", "Frames sent to clients (one per sample and step)", registry=r)

@@ -6,7 +6,7 @@ from typing import Optional
 
 from ..settings import Settings, get_settings
 from .app import create_app
-from .backends import Backend, EmbeddedBackend, TritonBackend
+from .backends import Backend, EmbeddedBackend, TritonBackend, dns_resolver
 
 
 def build_backend(settings: Settings) -> tuple[Backend, tuple[int, int], int]:
@@ -18,7 +18,13 @@ def build_backend(settings: Settings) -> tuple[Backend, tuple[int, int], int]:
 
     if settings.resolved_backend == "triton":
         size, t = frame_spec(settings.model, settings.checkpoint)
-        return TritonBackend(settings.triton_url_list, step_timeout_s=settings.step_timeout_s), size, t
+        backend = TritonBackend(
+            settings.triton_url_list, step_timeout_s=settings.step_timeout_s,
+            probe_interval_s=settings.triton_probe_interval_s, probe_timeout_s=settings.triton_probe_timeout_s,
+            resolver=dns_resolver(settings.triton_dns) if settings.triton_dns else None,
+            resolve_interval_s=settings.triton_dns_interval_s,
+        )
+        return backend, size, t
     if settings.model not in ROLLOUT_MODELS:
         raise ValueError(f"model: the embedded engine rolls out {' or '.join(ROLLOUT_MODELS)}, not {settings.model!r} "
                          "(its autoencoder weights are not available here)")
