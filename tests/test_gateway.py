@@ -503,6 +503,77 @@ def test_a_frozen_triton_server_fails_its_stream_and_the_other_serves(tritons):
         assert_idle(g, backend, tritons)
 
 
+def test_triton_servers_found_by_a_resolver_join_and_leave_the_pool(tritons):
+    a, b = tritons
+    listed = {"now": [a.grpc_url], "broken": False}
+
+    def resolver():
+        if listed["broken"]:
+            raise OSError("DNS is down")
+        return list(listed["now"])
+
+    s = settings(backend="triton", max_concurrency=16)
+    backend = TritonBackend([], resolver=resolver, resolve_interval_s=0.2)
+    with Gateway(create_app(backend, s)) as g:
+        wait_for(lambda: gateway_metric(g, "disk_gateway_backend_up", server=a.grpc_url) == 1, 5, "a not found")
+        assert backend.urls == [a.grpc_url] and httpx.get(g.url + "/readyz").status_code == 200
+        before = served(tritons)
+        answers = together(lambda: httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "stream": False}, timeout=60), 2)
+        assert [r.status_code for r in answers] == [200, 200]
+        served_since(tritons, before, [2, 0])
+        # b appears: it joins the pool and takes rollouts
+        listed["now"] = [a.grpc_url, b.grpc_url]
+        wait_for(lambda: gateway_metric(g, "disk_gateway_backend_up", server=b.grpc_url) == 1, 5, "b not found")
+        before = served(tritons)
+        answers = together(lambda: httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "stream": False}, timeout=60), 2)
+        assert [r.status_code for r in answers] == [200, 200]
+        served_since(tritons, before, [1, 1])
+        # a resolver that fails keeps the pool as it is
+        listed["broken"] = True
+        time.sleep(0.6)
+        assert sorted(backend.urls) == sorted([a.grpc_url, b.grpc_url])
+        listed["broken"] = False
+        # a leaves while a rollout runs on it: no new rollouts go there, the running one finishes
+        st = Stream(g.url, {"steps": 8})
+        st.start()
+        assert st.started.wait(60)
+        (on,) = [u for u, n in backend.active.items() if n == 1]
+        (off,) = [u for u in backend.urls if u != on]
+        listed["now"] = [off]
+        wait_for(lambda: backend.urls == [off], 5, "the server did not leave the pool")
+        assert 'server="' + on + '"' not in httpx.get(g.url + "/metrics").text
+        before = served(tritons)
+        answers = together(lambda: httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "stream": False}, timeout=60), 2)
+        assert [r.status_code for r in answers] == [200, 200]
+        assert [e for e, _ in st.events()] == ["frame"] * 8 + ["summary"]
+        served_since(tritons, before, [1, 2] if on == a.grpc_url else [2, 1])  # the leaver's rollout, the new two
+        assert_idle(g, backend, tritons)
+        # nothing listed: no server, 503
+        listed["now"] = []
+        wait_for(lambda: backend.urls == [], 5, "the pool did not empty")
+        assert httpx.get(g.url + "/readyz").status_code == 503
+        assert httpx.post(g.url + "/v1/rollouts", json={"steps": 1}, timeout=60).status_code == 503
+
+
+def test_the_gateway_finds_triton_by_dns(tritons):
+    from disk.gateway.backends import dns_resolver
+    from disk.gateway.server import build_app
+
+    a, _ = tritons
+    with pytest.raises(ValueError, match="triton_dns: expected NAME:PORT"):
+        settings(triton_dns="triton")
+    with pytest.raises(ValueError, match="NAME:PORT"):
+        dns_resolver("triton:http")
+    import asyncio
+
+    assert a.grpc_url in asyncio.run(dns_resolver(f"localhost:{a.grpc_port}")())
+    s = settings(triton_dns=f"localhost:{a.grpc_port}", triton_dns_interval_s=0.5)
+    assert s.resolved_backend == "triton"
+    with Gateway(build_app(s)) as g:
+        wait_for(lambda: gateway_metric(g, "disk_gateway_backend_up", server=a.grpc_url) == 1, 5, "not found by DNS")
+        assert httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "stream": False}, timeout=60).status_code == 200
+
+
 def test_triton_servers_killed_mid_load_and_restarted(tritons):
     """Runs last of the Triton tests: it leaves one server dead."""
     a, b = tritons
