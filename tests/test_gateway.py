@@ -459,6 +459,32 @@ def test_triton_backend_spreads_from_the_first_request_and_serves_like_the_engin
         bad = httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "trace_sample": 3}, timeout=60)
         assert bad.status_code == 422 and bad.json()["error"]["message"].startswith("trace_sample"), bad.text
         assert_idle(g, backend, tritons)
+        # a channel closed under its calls (their await raises CancelledError): an error event
+        # naming the server for a stream, 502 for a non-streamed rollout, never a 500
+        import asyncio
+
+        def close_channel_under_the_rollout(frames):
+            wait_for(lambda: gateway_metric(g, "disk_gateway_frames_streamed_total") > frames, 30, "no frame streamed")
+            (url,) = [u for u, n in backend.active.items() if n]
+            asyncio.run_coroutine_threadsafe(backend.servers[url].channel.client.close(), backend._loop).result(10)
+            return url
+
+        st = Stream(g.url, {"steps": 200})
+        st.start()
+        url = close_channel_under_the_rollout(gateway_metric(g, "disk_gateway_frames_streamed_total"))
+        kind, err = st.events()[-1]
+        assert kind == "error" and err["kind"] == "backend" and f"Triton at {url}" in err["message"], err
+        whole, frames = {}, gateway_metric(g, "disk_gateway_frames_streamed_total")
+        t = threading.Thread(target=lambda: whole.update(r=httpx.post(g.url + "/v1/rollouts", json={"steps": 200, "stream": False}, timeout=60)))
+        t.start()
+        url = close_channel_under_the_rollout(frames)
+        t.join(60)
+        assert whole["r"].status_code == 502 and f"Triton at {url}" in whole["r"].json()["error"]["message"], whole["r"].text
+        assert gateway_metric(g, "disk_gateway_errors_total", kind="internal") == 0
+        # new rollouts get fresh channels on both servers
+        answers = together(lambda: httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "stream": False}, timeout=60), 2)
+        assert [r.status_code for r in answers] == [200, 200], [r.text for r in answers]
+        assert_idle(g, backend, tritons)
 
 
 def test_a_frozen_triton_server_fails_its_stream_and_the_other_serves(tritons):

@@ -370,7 +370,10 @@ class TritonBackend(Backend):
         if channel.retired and channel.streams == 0:
             self._close_later(channel)
 
-    def _retire_channel(self, server: TritonServerState) -> None:
+    def _retire_channel(self, server: TritonServerState, channel: Optional[_Channel] = None) -> None:
+        """New streams to ``server`` get a fresh channel (``channel``: only if it is still the one)."""
+        if channel is not None and server.channel is not channel:
+            return
         channel, server.channel = server.channel, None
         if channel is not None:
             channel.retired = True
@@ -430,7 +433,7 @@ class TritonBackend(Backend):
             channel = None
             try:
                 channel = self._open(server)
-                async for event in self._stream_one(server, channel.client, flat, frames, poses, cancelled):
+                async for event in self._stream_one(server, channel, flat, frames, poses, cancelled):
                     got_frame = True
                     if req.session_id is not None:
                         self.sessions.put(req.session_id, [SeedState(**s) for s in event.info["seed_states"]])
@@ -446,13 +449,14 @@ class TritonBackend(Backend):
                     self._release(channel)
         raise BackendUnavailable(f"no Triton server could run the rollout: {'; '.join(notes) or 'no server known'}")
 
-    async def _stream_one(self, server, client, flat, frames, poses, cancelled) -> AsyncIterator[StepEvent]:
+    async def _stream_one(self, server, channel, flat, frames, poses, cancelled) -> AsyncIterator[StepEvent]:
         """One rollout on one server. Every failure of the server comes out as
-        :class:`BackendFailure` naming it; refused input as :class:`InvalidRequest`."""
+        :class:`BackendFailure` naming it (and new streams to it get a fresh channel); refused input
+        as :class:`InvalidRequest`."""
         from disk_client.triton import RolloutError, astream_rollout
 
         url = server.url
-        steps = astream_rollout(client, flat, frames, poses)
+        steps = astream_rollout(channel.client, flat, frames, poses)
         try:
             while True:
                 try:
@@ -462,18 +466,23 @@ class TritonBackend(Backend):
                 except asyncio.TimeoutError:
                     reason = f"no rollout step within {self.step_timeout_s:g} s"
                     self._set_state(server, False, reason)
+                    self._retire_channel(server, channel)
                     raise BackendFailure(f"Triton at {url}: {reason}") from None
                 except asyncio.CancelledError:
                     if _cancelling():
                         raise
+                    self._retire_channel(server, channel)
                     raise BackendFailure(f"Triton at {url}: the stream was cut off (its channel closed)") from None
                 except RolloutError as e:
                     if e.invalid:
                         raise InvalidRequest(str(e).removeprefix(P.INVALID_PREFIX)) from e
+                    if e.status:  # the stream broke (a gRPC status), not the rollout on the server
+                        self._retire_channel(server, channel)
                     if e.status == "UNAVAILABLE":
                         self._set_state(server, False, _first_line(e))
                     raise BackendFailure(f"Triton at {url}: {e}") from e
                 except Exception as e:  # noqa: BLE001 - whatever broke, it broke on this server
+                    self._retire_channel(server, channel)
                     raise BackendFailure(f"Triton at {url}: {type(e).__name__}: {_first_line(e)}") from e
                 yield StepEvent(step=step.step, frames=step.frames, trajectory=step.trajectory, info=step.info, trace=step.trace)
                 if cancelled.is_set():
