@@ -195,6 +195,7 @@ class TritonServerState:
     static: bool = True  # named in triton_urls (kept), or found by discovery (dropped when it goes)
     up: Optional[bool] = None  # None: not probed yet (a candidate; a failure fails over)
     reason: str = "not probed yet"
+    failures: int = 0  # health probes failed in a row
     active: int = 0
     channel: Optional[_Channel] = None
 
@@ -206,9 +207,10 @@ class TritonBackend(Backend):
       is counted against it before anything is awaited, so simultaneous requests spread.
     - **Health**: a monitor probes every server every ``probe_interval_s`` (server and
       ``disk_rollout`` ready) on a short-lived channel of its own, never on the channel the streams
-      use; a probe unanswered within ``probe_timeout_s`` (a hung server) marks it down. States are
-      logged on change and exported as ``disk_gateway_backend_up{server}``. A stream that breaks
-      with UNAVAILABLE or sends no step within ``step_timeout_s`` marks its server down at once.
+      use; ``probe_failures`` probes in a row that fail or go unanswered within ``probe_timeout_s``
+      (a dead or hung server) mark it down. States are logged on change and exported as
+      ``disk_gateway_backend_up{server}``. A stream that breaks with UNAVAILABLE or sends no step
+      within ``step_timeout_s`` marks its server down at once.
     - **Recovery**: a server found up again gets a fresh channel for new streams (no gRPC reconnect
       back-off to wait out; the back-off is capped at 1 s anyway), so a restarted server is used again
       within ``probe_interval_s + probe_timeout_s`` (2 s by default). While every server is thought
@@ -231,6 +233,7 @@ class TritonBackend(Backend):
         step_timeout_s: float = 300.0,
         probe_interval_s: float = 1.0,
         probe_timeout_s: float = 1.0,
+        probe_failures: int = 2,
         resolver: Optional[Callable[[], Any]] = None,
         resolve_interval_s: float = 5.0,
     ) -> None:
@@ -245,6 +248,7 @@ class TritonBackend(Backend):
         self.step_timeout_s = step_timeout_s  # a server that sends no step for this long has failed
         self.probe_interval_s = probe_interval_s
         self.probe_timeout_s = probe_timeout_s
+        self.probe_failures = probe_failures  # failed probes in a row that mark an up server down
         self.resolver = resolver
         self.resolve_interval_s = resolve_interval_s
         self._loop: Optional[asyncio.AbstractEventLoop] = None
@@ -347,8 +351,18 @@ class TritonBackend(Backend):
         finally:
             with contextlib.suppress(Exception):
                 await client.close()
-        self._set_state(server, problem is None, problem or "health probe passed")
-        return problem is None
+        if problem is None:
+            server.failures = 0
+            self._set_state(server, True, "health probe passed")
+            return True
+        server.failures += 1
+        if server.up is True and server.failures < self.probe_failures:
+            # one slow answer on a loaded machine is not a dead server: it stays up for now
+            log.info("Triton server %s failed a health probe (%d of %d before it counts as down): %s",
+                     server.url, server.failures, self.probe_failures, problem)
+        else:
+            self._set_state(server, False, problem)
+        return False
 
     async def ready(self) -> bool:
         self._bind_loop()
