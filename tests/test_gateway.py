@@ -574,6 +574,14 @@ def test_triton_servers_found_by_a_resolver_join_and_leave_the_pool(tritons):
         assert [e for e, _ in st.events()] == ["frame"] * 8 + ["summary"]
         served_since(tritons, before, [1, 2] if on == a.grpc_url else [2, 1])  # the leaver's rollout, the new two
         assert_idle(g, backend, tritons)
+        # an address where nothing listens, listed from the start of a burst: no 500, /readyz 200
+        dead = f"127.0.0.1:{free_port()}"
+        listed["now"] = [a.grpc_url, b.grpc_url, dead]
+        wait_for(lambda: dead in backend.urls, 5, "the new address was not taken")
+        answers = together(lambda: httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "stream": False}, timeout=60), 8)
+        assert [r.status_code for r in answers] == [200] * 8, [getattr(r, "text", r) for r in answers]
+        assert together(lambda: httpx.get(g.url + "/readyz", timeout=10).status_code, 6) == [200] * 6
+        wait_for(lambda: backend.server_states()[dead] is False, 5, "the dead address was not marked down")
         # nothing listed: no server, 503
         listed["now"] = []
         wait_for(lambda: backend.urls == [], 5, "the pool did not empty")
