@@ -58,9 +58,9 @@ bench: $(STAMP)
 bench-gpu: $(STAMP)
 	$(PY) -m disk.bench_gpu --out BENCHMARKS.md $(if $(SMOKE),--smoke)
 
-# Epona at full size (random weights, float32 unless DTYPE=bfloat16) on this machine: about 12 GB
+# Epona at full size (random weights, bf16 unless DTYPE=float32) on this machine: about 7 GB (float32: 13 GB)
 smoke-epona: $(STAMP)
-	DISK_DTYPE=$(or $(DTYPE),float32) $(DISK) rollout --model epona --steps 1 --seed 1000001 --diffusion-steps 2 \
+	DISK_DTYPE=$(or $(DTYPE),bfloat16) $(DISK) rollout --model epona --steps 1 --seed 1000001 --diffusion-steps 2 \
 	  --out $(OUT)/smoke-epona --no-video
 
 eval: $(STAMP)

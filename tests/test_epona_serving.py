@@ -97,3 +97,31 @@ def test_meta_sizes_of_the_full_model():
     assert abs(counts["model"] - 1.3e9) < 0.15e9 and abs(counts["dit"] - 1.2e9) < 0.15e9
     assert abs(counts["traj_dit"] - 50e6) < 10e6 and abs(counts["vae"] - 323.6e6) < 1e6
     assert m.vision_shape == (512, 32) and m.codec.grid == (16, 32) and m.context_frames == 10
+
+
+def test_model_configs_parse_and_the_gpu_warmup_has_epona_shapes():
+    pytest.importorskip("tritonclient.grpc")
+    from pathlib import Path
+
+    from google.protobuf import text_format
+    from tritonclient.grpc import model_config_pb2
+
+    from disk.models.epona.config import EponaConfig
+
+    e = EponaConfig()
+    cond = e.total_token_size * e.n_embd
+    want = {
+        "mst": {"LATENTS": [e.condition_frames, e.img_token_size, e.vae_emb_dim], "POSES": [e.condition_frames, 3]},
+        "trajdit": {"X": [e.traj_len, 3], "T": [1], "COND": [cond]},
+        "visdit": {"X": [e.img_token_size, e.vae_emb_dim], "T": [1], "COND": [cond], "POSE": [3]},
+    }
+    repo = Path(__file__).resolve().parent.parent / "model_repository"
+    for path in sorted(repo.glob("*/config.pbtxt")) + sorted(repo.glob("*/configs/*.pbtxt")):
+        cfg = text_format.Parse(path.read_text(), model_config_pb2.ModelConfig())
+        assert cfg.name == path.parts[len(repo.parts)], path
+    for name, inputs in want.items():
+        cfg = text_format.Parse((repo / name / "configs" / "gpu.pbtxt").read_text(), model_config_pb2.ModelConfig())
+        (warmup,) = cfg.model_warmup
+        assert {k: list(v.dims) for k, v in warmup.inputs.items()} == inputs
+        declared = {i.name for i in cfg.input}
+        assert set(inputs) == declared

@@ -284,7 +284,10 @@ def main(argv=None) -> int:
     p.add_argument("--reps", type=int, default=None, help="evaluations timed per network and batch")
     p.add_argument("--steps", type=int, default=2, help="rollout steps timed per policy")
     p.add_argument("--no-triton", action="store_true", help="skip the Triton comparison")
-    p.add_argument("--budget-s", type=float, default=420.0, help="stop timing networks after this long")
+    p.add_argument("--budget-s", type=float, default=480.0,
+                   help="the whole run's time budget: network timings stop at half of it, Triton is skipped "
+                        "when less than 150 s are left")
+    p.add_argument("--compile", action="store_true", help="torch.compile the TrajDiT and VisDiT evaluations")
     p.add_argument("--memory-table", action="store_true", help="print the README's memory table and exit")
     args = p.parse_args(argv)
     if args.memory_table:
@@ -298,21 +301,25 @@ def main(argv=None) -> int:
     k = 10 if args.smoke else 100
     reps = args.reps or (3 if args.smoke else 10)
     name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else "CPU"
-    model = build_epona_model(cfg, dev, seed=0)
+    model = build_epona_model(cfg, dev, seed=0, compile=args.compile)
     counts = count(cfg)
     res = {
         "smoke": args.smoke, "device": name, "dtype": str(model.dtype).split(".")[-1], "batches": BATCHES,
         "reps": reps, "k": k, "steps": args.steps, "date": time.strftime("%Y-%m-%d"),
-        "command": "make bench-gpu" if not args.smoke else "python -m disk.bench_gpu --smoke",
+        "command": ("make bench-gpu" if not args.smoke else "python -m disk.bench_gpu --smoke")
+        + (" --compile" if args.compile else ""),
         "peak_tflops": card_peak(name) if dev.type == "cuda" else None, **counts,
     }
-    res["timed"] = time_networks(model, BATCHES, reps, t_start + args.budget_s)
+    res["timed"] = time_networks(model, BATCHES, reps, t_start + args.budget_s / 2)
     res["rollout"] = rollout_steps(model, k, args.steps)
+    left = args.budget_s - (time.perf_counter() - t_start)
     if args.no_triton:
         res["triton"] = "--no-triton"
+    elif left < 150:
+        res["triton"] = f"skipped: {left:.0f} s of the {args.budget_s:.0f} s budget left"
     else:
         try:
-            res["triton"] = triton_steps(model, k, args.steps, "gpu" if dev.type == "cuda" else "cpu", timeout=300)
+            res["triton"] = triton_steps(model, k, args.steps, "gpu" if dev.type == "cuda" else "cpu", timeout=left - 60)
         except Exception as e:  # a benchmark reports what it could not measure
             res["triton"] = f"{type(e).__name__}: {e}"
     res["wall_s"] = time.perf_counter() - t_start

@@ -27,6 +27,7 @@ class Settings(BaseSettings):
     dtype: Literal["auto", "float32", "bfloat16"] = Field(
         "auto", description="Epona weights' dtype (auto: bfloat16 on CUDA, float32 on the CPU)"
     )
+    compile: bool = Field(False, description="Epona: torch.compile the TrajDiT and VisDiT evaluations")
 
     # -- the HTTP gateway
     backend: Literal["auto", "embedded", "triton"] = Field(

@@ -61,11 +61,11 @@ def load_world_model(
     from .neural import build_neural_model
 
     if checkpoint is not None and read_metadata(checkpoint) is not None:
-        return LoadedModel(load_epona_checkpoint(checkpoint, device, _dtype(dtype), parts=parts), str(checkpoint), False)
+        return LoadedModel(load_epona_checkpoint(checkpoint, device, _dtype(dtype), compile=_compile(), parts=parts), str(checkpoint), False)
     if name == "epona" and checkpoint is None:
         from .epona.model import build_epona_model
 
-        return LoadedModel(build_epona_model(None, device, seed, _dtype(dtype)), f"random(seed={seed})", True)
+        return LoadedModel(build_epona_model(None, device, seed, _dtype(dtype), compile=_compile()), f"random(seed={seed})", True)
     if checkpoint is not None:
         return LoadedModel(load_checkpoint(checkpoint, device), str(checkpoint), False)
     packaged = packaged_checkpoint(name)
@@ -80,6 +80,12 @@ def _dtype(dtype: Optional[str]) -> str:
     from ..settings import get_settings
 
     return get_settings().dtype
+
+
+def _compile() -> bool:
+    from ..settings import get_settings
+
+    return get_settings().compile
 
 
 def frame_spec(name: str = "tiny", checkpoint: Optional[Union[str, Path]] = None) -> tuple[tuple[int, int], int]:

@@ -224,13 +224,14 @@ def build_epona_model(
     seed: int = 0,
     dtype: Union[str, torch.dtype, None] = None,
     with_vae: bool = True,
+    compile: bool = False,
 ) -> EponaWorldModel:
     """An :class:`EponaWorldModel` with random weights drawn deterministically from ``seed`` (on the
     device itself, in a forked RNG: the caller's RNG state is left as it was)."""
     device = torch.device(device)
     if device.type == "meta":
-        return EponaWorldModel(config, device, dtype, with_vae)
+        return EponaWorldModel(config, device, dtype, with_vae, compile)
     devices = [device.index or 0] if device.type == "cuda" else []
     with torch.random.fork_rng(devices=devices):
         torch.manual_seed(seed)
-        return EponaWorldModel(config, device, dtype, with_vae)
+        return EponaWorldModel(config, device, dtype, with_vae, compile)
