@@ -1,7 +1,15 @@
+"""Session stores: in memory and in a real Redis (started on a free port); two gateways sharing Redis."""
+
+import json
+import time
+
+import httpx
 import pytest
+from redis_server import RedisServer
 
 from disk.schemas import BranchSummary, SeedState
-from disk.sessions import SessionStore
+from disk.sessions import MemorySessionStore, RedisSessionStore, SessionsUnavailable, open_session_store
+from disk.settings import Settings
 
 
 def state(rho):
@@ -11,7 +19,7 @@ def state(rho):
 
 def test_ttl_and_bound():
     now = [0.0]
-    store = SessionStore(ttl_s=10, max_sessions=2, clock=lambda: now[0])
+    store = MemorySessionStore(ttl_s=10, max_sessions=2, clock=lambda: now[0])
     store.put("a", state(0.1))
     store.put("b", state(0.2))
     assert store.get("a")[0].beta == 0.1  # "a" is now the most recently used
@@ -20,4 +28,109 @@ def test_ttl_and_bound():
     now[0] = 10.5
     assert store.get("c") is None  # expired
     with pytest.raises(ValueError):
-        SessionStore(ttl_s=0)
+        MemorySessionStore(ttl_s=0)
+
+
+def test_session_url_setting():
+    assert isinstance(open_session_store(""), MemorySessionStore)
+    assert isinstance(open_session_store("redis://127.0.0.1:6379/0"), RedisSessionStore)  # opening does not connect
+    with pytest.raises(ValueError, match="session_url: expected empty"):
+        Settings(session_url="http://user:secret@example.org")
+    with pytest.raises(ValueError) as e:
+        Settings(session_url="mysql://user:secret@db")
+    msg = e.value.errors()[0]["msg"]  # what `disk serve` prints
+    assert "session_url" in msg and "secret" not in msg
+    assert Settings(session_url=" redis://h:1/2 ").session_url == "redis://h:1/2"
+
+
+@pytest.fixture(scope="module")
+def redis_server():
+    with RedisServer() as r:
+        yield r
+
+
+def test_redis_store_ttl_bound_and_wire_model(redis_server):
+    import redis
+
+    one = RedisSessionStore(redis_server.url, ttl_s=1.0, max_sessions=2, namespace="t1")
+    two = RedisSessionStore(redis_server.url, ttl_s=1.0, max_sessions=2, namespace="t1")  # another process
+    assert one.available() and one.get("a") is None
+    one.put("a", state(0.1))
+    two.put("b", state(0.2))
+    assert two.get("a")[0].beta == 0.1  # shared; "a" is now the most recently used
+    time.sleep(0.01)
+    one.put("c", state(0.3))  # the bound: evicts "b", the least recently used
+    assert one.get("b") is None and two.get("a") is not None and two.get("c")[0].beta == 0.3 and len(one) == 2
+    # the summaries are stored as the wire model (SeedState as JSON)
+    raw = redis.Redis.from_url(redis_server.url).get("t1:{sessions}:s:c")
+    assert [SeedState.model_validate(d) for d in json.loads(raw)] == state(0.3)
+    # the TTL, from the last write, on Redis' own clock
+    time.sleep(1.2)
+    assert one.get("a") is None and one.get("c") is None and len(one) == 0
+    # something that is not this store's summaries is ignored, not served
+    redis.Redis.from_url(redis_server.url).set("t1:{sessions}:s:junk", b"{not json")
+    assert one.get("junk") is None
+    one.close()
+    two.close()
+
+
+def test_redis_unavailable_is_a_clear_error():
+    gone = RedisServer()  # a free port with nothing on it
+    store = RedisSessionStore(gone.url)
+    assert not store.available()
+    for call in (lambda: store.get("a"), lambda: store.put("a", state(0.1))):
+        with pytest.raises(SessionsUnavailable, match=f"session store at {gone.url} cannot be reached"):
+            call()
+
+
+def run(gw, **body):
+    r = httpx.post(gw.url + "/v1/rollouts", json={"stream": False, **body}, timeout=60)
+    assert r.status_code == 200, r.text
+    # everything but the wall-clock timings: frames, poses, decisions, seeding, summaries
+    return [{k: v for k, v in step.items() if k != "timings"} for step in r.json()["steps"]]
+
+
+def test_two_gateways_share_sessions_in_redis_and_redis_down_is_503_for_sessions_only():
+    from test_gateway import Gateway, embedded_backend, settings
+
+    from disk.gateway.app import create_app
+    from disk.gateway.backends import EmbeddedBackend
+    from disk.models import load_world_model
+    from disk.service import RolloutService
+
+    def gateway(s, store):
+        svc = RolloutService(load_world_model("analytic").model, settings=s, sessions=store)
+        return Gateway(create_app(EmbeddedBackend(svc), s))
+
+    body = {"steps": 2, "seed": 3, "batch": 2, "scenario": "left_curve", "session_id": "drive-1"}
+    # the reference: one gateway, the session in its memory
+    s = settings()
+    with Gateway(create_app(embedded_backend(s), s)) as ref:
+        first_ref, second_ref = run(ref, **body), run(ref, **body)
+    with RedisServer() as r:
+        s = settings(session_url=r.url)
+        with gateway(s, open_session_store(r.url)) as a, gateway(s, open_session_store(r.url)) as b:
+            first = run(a, **body)
+            second = run(b, **body)  # the session continues on the other gateway
+            assert first == first_ref and second == second_ref
+            beta = first[-1]["beta"]
+            assert second[0]["theta"] == [0.01 * (1 + x) for x in beta]  # seeded from the session
+            assert run(b, **{**body, "session_id": "other"})[0] == first[0]  # a new session starts unseeded
+            ready = httpx.get(a.url + "/readyz").json()
+            assert ready["sessions"] == {"store": "redis", "available": True}
+            # Redis goes away: session requests get a clear 503, the others are served as before
+            r.stop()
+            down = httpx.post(a.url + "/v1/rollouts", json={**body, "stream": False}, timeout=60)
+            assert down.status_code == 503 and down.headers["retry-after"] == "5", down.text
+            err = down.json()["error"]
+            assert err["kind"] == "sessions" and "cannot be reached" in err["message"] and r.url in err["message"]
+            streamed = httpx.post(b.url + "/v1/rollouts", json=body, timeout=60)
+            assert streamed.status_code == 503 and streamed.json()["error"]["kind"] == "sessions"
+            assert run(a, steps=1, seed=3)  # no session: unaffected
+            assert httpx.get(a.url + "/readyz").status_code == 200
+            assert httpx.get(a.url + "/readyz").json()["sessions"]["available"] is False
+            assert 'disk_gateway_errors_total{kind="sessions"} 1.0' in httpx.get(a.url + "/metrics").text
+            # Redis is back (empty: nothing persisted): sessions work again without a restart
+            r.start()
+            assert run(a, **body) == first_ref
+            assert run(b, **body) == second_ref

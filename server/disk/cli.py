@@ -18,7 +18,7 @@ from typing import Optional, Sequence
 from pydantic import ValidationError
 
 from .schemas import DiskConfig
-from .settings import get_settings
+from .settings import Settings, get_settings
 
 # DiskConfig field -> command-line flag
 FLAGS = {
@@ -140,6 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--model", choices=["tiny", "analytic"], default=None)
     g.add_argument("--api-key", action="append", default=None, help="require this API key (repeatable)")
     g.add_argument("--max-concurrency", type=int, default=None)
+    g.add_argument("--session-url", default=None, metavar="URL", help=Settings.model_fields["session_url"].description)
     g.set_defaults(handler=cmd_serve, subparser=g)
     return parser
 
@@ -337,10 +338,9 @@ DELEGATED = {"eval": "disk.evaluation.runner", "train": "disk.training.train"}
 
 def cmd_serve(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     from .gateway.server import build_app, run
-    from .settings import Settings
 
     update = {}
-    for key in ("backend", "host", "port", "model", "max_concurrency"):
+    for key in ("backend", "host", "port", "model", "max_concurrency", "session_url"):
         if getattr(args, key) is not None:
             update[key] = getattr(args, key)
     if args.triton_url:

@@ -15,7 +15,7 @@ import torch
 from .models.base import WorldModel
 from .orchestration import Cancelled, Networks, RolloutEngine, RolloutState, StepResult
 from .schemas import RolloutRequest
-from .sessions import SessionStore
+from .sessions import MemorySessionStore, SessionStore
 from .settings import Settings, get_settings
 
 
@@ -34,7 +34,7 @@ class RolloutService:
         self.model = model
         self.engine = RolloutEngine(model, networks)
         self.settings = settings or get_settings()
-        self.sessions = sessions or SessionStore()
+        self.sessions = sessions if sessions is not None else MemorySessionStore(self.settings.session_ttl_s, self.settings.max_sessions)
 
     def _scenario(self, req: RolloutRequest) -> tuple[torch.Tensor, torch.Tensor]:
         from .world import Scene, stacked_context

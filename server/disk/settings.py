@@ -38,6 +38,13 @@ class Settings(BaseSettings):
     step_timeout_s: float = Field(
         300.0, gt=0, le=3600, description="triton backend: a server that streams no rollout step for this long has failed"
     )
+    # -- sessions (the gateway; the Triton orchestrator when its model parameters leave them empty)
+    session_url: str = Field(
+        "", description="where sessions live: empty in memory (per process), redis://host:port/db in Redis "
+        "(shared by gateway replicas)"
+    )
+    session_ttl_s: float = Field(600.0, gt=0, le=30 * 86400, description="a session expires this long after its last step")
+    max_sessions: int = Field(1024, ge=1, le=10_000_000, description="sessions kept (the least recently used go first)")
     host: str = Field("127.0.0.1", description="gateway listen address")
     port: int = Field(8080, ge=1, le=65535, description="gateway port")
 
@@ -52,6 +59,13 @@ class Settings(BaseSettings):
             if k.startswith("sha256:") and not re.fullmatch(r"[0-9a-fA-F]{64}", k[7:]):
                 raise ValueError("api_keys: a sha256: entry needs 64 hex digits")
         return v
+
+    @field_validator("session_url")
+    @classmethod
+    def _check_session_url(cls, v: str) -> str:
+        from .sessions import check_session_url
+
+        return check_session_url(v.strip())
 
     @property
     def api_key_digests(self) -> set[str]:

@@ -27,6 +27,7 @@ from pydantic import ValidationError
 
 from ..schemas import RolloutBody, describe_validation_error
 from ..service import InvalidRequest
+from ..sessions import SessionsUnavailable
 from ..settings import Settings, get_settings, key_digest
 from .backends import Backend, BackendFailure, BackendUnavailable, StepEvent
 from .metrics import GatewayMetrics
@@ -171,7 +172,13 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
     @app.get("/readyz")
     async def readyz():
         ok = await backend.ready()
-        return JSONResponse({"ready": ok, "backend": backend.name}, status_code=200 if ok else 503)
+        doc = {"ready": ok, "backend": backend.name}
+        if backend.sessions is not None:
+            # reported, not required: without the session store only session requests fail (503),
+            # so a gateway stays ready for the others
+            doc["sessions"] = {"store": backend.sessions.name,
+                               "available": await asyncio.to_thread(backend.sessions.available)}
+        return JSONResponse(doc, status_code=200 if ok else 503)
 
     @app.get("/metrics")
     async def metrics_endpoint():
@@ -239,6 +246,8 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
                 return error(422, "invalid", str(e))
             if isinstance(e, BackendUnavailable):
                 return error(503, "unavailable", str(e))
+            if isinstance(e, SessionsUnavailable):
+                return error(503, "sessions", str(e), headers={"Retry-After": "5"})
             return error(500, "internal", f"rollout failed: {e}")
         except BaseException:  # the request task itself cancelled (shutdown)
             watcher.cancel()
@@ -269,6 +278,8 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
                     return error(499, "disconnected", f"the client went away after {len(steps)} steps")
                 if isinstance(e, BackendFailure):
                     return error(502, "backend", f"rollout failed midway: {e}")
+                if isinstance(e, SessionsUnavailable):
+                    return error(503, "sessions", f"rollout failed midway: {e}", headers={"Retry-After": "5"})
                 return error(500, "internal", f"rollout failed midway: {e}")
             finally:
                 watcher.cancel()
@@ -301,7 +312,7 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
             except Exception as e:  # noqa: BLE001 - reported in the stream
                 cancelled.set()
                 metrics.errors.labels(kind="midway").inc()
-                kind = "backend" if isinstance(e, BackendFailure) else "internal"
+                kind = "backend" if isinstance(e, BackendFailure) else "sessions" if isinstance(e, SessionsUnavailable) else "internal"
                 yield frame("error", {"kind": kind, "message": f"rollout failed midway: {e}", "steps_streamed": len(docs)})
             finally:
                 cancelled.set()
@@ -343,7 +354,8 @@ def install_openapi(app: FastAPI) -> None:
             "422": {"description": "a field out of range, of the wrong type, or a context that does not decode", **err},
             "429": {"description": "too many rollouts in flight (Retry-After)", **err},
             "502": {"description": "a non-streamed rollout failed midway on its server", **err},
-            "503": {"description": "no backend server can take the rollout", **err},
+            "503": {"description": "no backend server can take the rollout, or (kind sessions) the session store "
+                                   "cannot be reached for a request with session_id", **err},
         }
         app.openapi_schema = doc
         return doc

@@ -23,7 +23,7 @@ from ..orchestration import Cancelled, run_sync
 from ..orchestration.trace import step_info, step_trace
 from ..schemas import RolloutRequest, SeedState
 from ..service import InvalidRequest, RolloutService
-from ..sessions import SessionStore
+from ..sessions import MemorySessionStore, SessionStore
 from ..triton import protocol as P
 
 
@@ -46,6 +46,7 @@ class BackendFailure(RuntimeError):
 
 class Backend:
     name = "backend"
+    sessions: Optional[SessionStore] = None  # where the backend keeps its sessions' summaries
 
     async def ready(self) -> bool:
         raise NotImplementedError
@@ -75,6 +76,10 @@ class EmbeddedBackend(Backend):
         """The backend with its service made on the engine thread (loading a model runs torch too)."""
         executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="disk-engine")
         return cls(executor.submit(make_service).result(), executor)
+
+    @property
+    def sessions(self) -> SessionStore:
+        return self.service.sessions
 
     async def ready(self) -> bool:
         return True
@@ -137,7 +142,7 @@ class TritonBackend(Backend):
         self._clients: dict = {}
         self._loop = None
         self.active = {u: 0 for u in self.urls}
-        self.sessions = sessions or SessionStore()
+        self.sessions = sessions if sessions is not None else MemorySessionStore()
         self.step_timeout_s = step_timeout_s  # a server that sends no step for this long has failed
 
     def client(self, url: str):
@@ -173,7 +178,7 @@ class TritonBackend(Backend):
     async def stream(self, req, frames, poses, cancelled: threading.Event) -> AsyncIterator[StepEvent]:
         seed_states = req.seed_states
         if seed_states is None and req.session_id is not None:
-            seed_states = self.sessions.get(req.session_id)
+            seed_states = await self.sessions.aget(req.session_id)  # SessionsUnavailable: 503
             if seed_states is not None and len(seed_states) != (req.batch if frames is None else frames.shape[0]):
                 seed_states = None
         flat = _flat_settings(req, seed_states)
@@ -189,7 +194,7 @@ class TritonBackend(Backend):
                 async for event in self._stream_one(url, flat, frames, poses, cancelled):
                     got_frame = True
                     if req.session_id is not None:
-                        self.sessions.put(req.session_id, [SeedState(**s) for s in event.info["seed_states"]])
+                        await self.sessions.aput(req.session_id, [SeedState(**s) for s in event.info["seed_states"]])
                     yield event
                 return
             except InvalidRequest:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Optional
 
+from ..sessions import open_session_store
 from ..settings import Settings, get_settings
 from .app import create_app
 from .backends import Backend, EmbeddedBackend, TritonBackend
@@ -16,9 +17,10 @@ def build_backend(settings: Settings) -> tuple[Backend, tuple[int, int], int]:
     ``DISK_CHECKPOINT``, which should name the model the Triton servers run."""
     from ..models.registry import ROLLOUT_MODELS, frame_spec, load_world_model
 
+    sessions = open_session_store(settings.session_url, settings.session_ttl_s, settings.max_sessions)
     if settings.resolved_backend == "triton":
         size, t = frame_spec(settings.model, settings.checkpoint)
-        return TritonBackend(settings.triton_url_list, step_timeout_s=settings.step_timeout_s), size, t
+        return TritonBackend(settings.triton_url_list, sessions=sessions, step_timeout_s=settings.step_timeout_s), size, t
     if settings.model not in ROLLOUT_MODELS:
         raise ValueError(f"model: the embedded engine rolls out {' or '.join(ROLLOUT_MODELS)}, not {settings.model!r} "
                          "(its autoencoder weights are not available here)")
@@ -29,7 +31,8 @@ def build_backend(settings: Settings) -> tuple[Backend, tuple[int, int], int]:
             import torch
 
             torch.set_num_threads(settings.threads)
-        return RolloutService(load_world_model(settings.model, settings.checkpoint, settings.device).model, settings=settings)
+        return RolloutService(load_world_model(settings.model, settings.checkpoint, settings.device).model,
+                              settings=settings, sessions=sessions)
 
     backend = EmbeddedBackend.build(make_service)
     model = backend.service.model

@@ -26,7 +26,7 @@ from ..models.base import cond_spec, pack_cond, unpack_cond
 from ..orchestration import Cancelled
 from ..schemas import RolloutRequest, describe_validation_error
 from ..service import InvalidRequest, RolloutService
-from ..sessions import SessionStore
+from ..sessions import open_session_store
 from ..settings import get_settings
 from . import protocol as P
 from .networks import TritonNetworks, from_pb, to_pb
@@ -139,8 +139,10 @@ class RolloutModel:
 
     def initialize(self, args: dict) -> None:
         self.model, params = _load(args)
-        sessions = SessionStore(
-            ttl_s=float(params.get("session_ttl_s") or 600), max_sessions=int(params.get("max_sessions") or 1024)
+        settings = get_settings()
+        sessions = open_session_store(  # DISK_SESSION_URL: Redis, shared with the gateways
+            settings.session_url, ttl_s=float(params.get("session_ttl_s") or settings.session_ttl_s),
+            max_sessions=int(params.get("max_sessions") or settings.max_sessions),
         )
         self.service = RolloutService(self.model, TritonNetworks(self.model), sessions=sessions)
         from .metrics import RolloutMetrics
