@@ -299,6 +299,8 @@ def test_only_the_gateway_reaches_triton_and_redis(rendered):
         (redis, triton, 8001, False), (triton, triton, 8001, False), (stranger, triton, 8001, False),
         (impostor, triton, 8001, False), (outside, triton, 8000, False),
         (gateway, redis, 6379, True), (triton, redis, 6379, False), (stranger, redis, 6379, False),
+        (outside, redis, 6379, False), (prometheus, redis, 6379, False), (impostor, redis, 6379, False),
+        (prometheus, triton, 8000, False), (impostor, triton, 8002, False),
         (outside, gateway, 8080, True), (outside, gateway, 9000, False), (prometheus, gateway, 8080, True),
         (gateway, dns, 53, True), (gateway, outside, 443, False), (triton, outside, 443, False),
         (stranger, gateway, 8080, False),  # the namespace's other pods reach out nowhere (default-deny)
