@@ -83,6 +83,23 @@ def test_redis_unavailable_is_a_clear_error():
             call()
 
 
+def installed_elsewhere():
+    """Where the installed disk package lives when it is an editable install of another checkout
+    (Triton's python stub imports that one, whatever PYTHONPATH says), else None."""
+    import importlib.metadata
+    from pathlib import Path
+    from urllib.parse import urlparse
+
+    try:
+        info = json.loads(importlib.metadata.distribution("disk-serve").read_text("direct_url.json") or "{}")
+    except importlib.metadata.PackageNotFoundError:
+        return None
+    if not info.get("dir_info", {}).get("editable"):
+        return None
+    where = Path(urlparse(info["url"]).path).resolve()
+    return None if where == Path(__file__).resolve().parents[1] else where
+
+
 def run(gw, **body):
     r = httpx.post(gw.url + "/v1/rollouts", json={"stream": False, **body}, timeout=60)
     assert r.status_code == 200, r.text
@@ -134,3 +151,39 @@ def test_two_gateways_share_sessions_in_redis_and_redis_down_is_503_for_sessions
             r.start()
             assert run(a, **body) == first_ref
             assert run(b, **body) == second_ref
+
+
+def test_the_triton_orchestrator_keeps_its_sessions_in_redis(tmp_path):
+    """``DISK_SESSION_URL`` reaches the ``disk_rollout`` model too: two Triton servers sharing Redis
+    continue each other's sessions (requests that name a session and pass no summaries)."""
+    pytest.importorskip("pytriton")
+    import redis
+
+    elsewhere = installed_elsewhere()
+    if elsewhere:
+        pytest.skip(f"Triton's python stub imports the installed disk package (editable at {elsewhere}), "
+                    "not this checkout's")
+    from disk.triton.launcher import TritonServer
+    from disk_client.triton import RolloutError, stream_rollout
+
+    with RedisServer() as r:
+        env = {"DISK_MODEL": "analytic", "DISK_SESSION_URL": r.url, "DISK_SESSION_TTL_S": "60"}
+        a = TritonServer.on_free_ports(env=env, log_file=tmp_path / "a.log")
+        b = TritonServer.on_free_ports(env=env, log_file=tmp_path / "b.log")
+        try:
+            a.start(timeout=240)
+            b.start(timeout=240)
+            first = list(stream_rollout(a.grpc_url, {"steps": 2, "seed": 3, "session_id": "t-1"}, timeout=60))
+            stored = redis.Redis.from_url(r.url).get("disk:{sessions}:s:t-1")
+            assert [SeedState.model_validate(d) for d in json.loads(stored)] == \
+                [SeedState.model_validate(d) for d in first[-1].info["seed_states"]]
+            assert 0 < redis.Redis.from_url(r.url).pttl("disk:{sessions}:s:t-1") <= 60_000
+            second = list(stream_rollout(b.grpc_url, {"steps": 1, "seed": 3, "session_id": "t-1"}, timeout=60))
+            assert second[0].info["theta"][0] == 0.01 * (1 + first[-1].info["beta"][0])
+            r.stop()
+            with pytest.raises(RolloutError, match="session store .* cannot be reached"):
+                list(stream_rollout(a.grpc_url, {"steps": 1, "session_id": "t-1"}, timeout=60))
+            assert len(list(stream_rollout(a.grpc_url, {"steps": 1}, timeout=60))) == 1  # no session: served
+        finally:
+            a.stop()
+            b.stop()
