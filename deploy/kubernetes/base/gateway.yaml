@@ -47,6 +47,7 @@ spec:
             - {name: DISK_PORT, value: "8080"}
             - {name: DISK_MAX_CONCURRENCY, value: "32"}
             - {name: MPLCONFIGDIR, value: /tmp/matplotlib}
+            - {name: HOME, value: /tmp}  # the root file system is read-only: caches go to the emptyDir
           envFrom:
             - secretRef: {name: disk-gateway-api-keys}  # DISK_API_KEYS, digests only
           ports:
