@@ -187,3 +187,17 @@ def test_the_triton_orchestrator_keeps_its_sessions_in_redis(tmp_path):
         finally:
             a.stop()
             b.stop()
+
+
+def test_disk_serve_refuses_a_session_url_it_cannot_use():
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, "-m", "disk.cli", "serve", "--session-url", "mysql://u:secret@db/1"],
+                         capture_output=True, text=True, timeout=120,
+                         env=dict(os.environ, PYTHONPATH=f"{root / 'server'}:{root / 'client'}"))
+    assert out.returncode == 2, out.stderr
+    assert "--session-url" in out.stderr and "redis://host:port/db" in out.stderr and "secret" not in out.stderr
