@@ -19,7 +19,7 @@ from pydantic import ValidationError
 
 from .models.registry import ROLLOUT_MODELS
 from .schemas import DiskConfig
-from .settings import get_settings
+from .settings import Settings, get_settings
 
 # DiskConfig field -> command-line flag
 FLAGS = {
@@ -146,6 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a safetensors checkpoint, or a folder from disk convert-epona (embedded backend)")
     g.add_argument("--api-key", action="append", default=None, help="require this API key (repeatable)")
     g.add_argument("--max-concurrency", type=int, default=None)
+    g.add_argument("--session-url", default=None, metavar="URL", help=Settings.model_fields["session_url"].description)
     g.set_defaults(handler=cmd_serve, subparser=g)
     return parser
 
@@ -358,12 +359,11 @@ DELEGATED = {"eval": "disk.evaluation.runner", "train": "disk.training.train",
 
 def cmd_serve(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     from .gateway.server import build_app, run
-    from .settings import Settings
 
     update = {}
     if args.checkpoint is not None and not Path(args.checkpoint).exists():
         parser.error(f"--checkpoint: no such file or folder: {args.checkpoint}")
-    for key in ("backend", "host", "port", "model", "checkpoint", "max_concurrency", "triton_dns"):
+    for key in ("backend", "host", "port", "model", "checkpoint", "max_concurrency", "triton_dns", "session_url"):
         if getattr(args, key) is not None:
             update[key] = getattr(args, key)
     if args.triton_url:

@@ -29,7 +29,7 @@ from ..orchestration import Cancelled, run_sync
 from ..orchestration.trace import step_info, step_trace
 from ..schemas import RolloutRequest, SeedState
 from ..service import InvalidRequest, RolloutService
-from ..sessions import SessionStore
+from ..sessions import MemorySessionStore, SessionStore
 from ..triton import protocol as P
 
 
@@ -52,6 +52,7 @@ class BackendFailure(RuntimeError):
 
 class Backend:
     name = "backend"
+    sessions: Optional[SessionStore] = None  # where the backend keeps its sessions' summaries
 
     async def ready(self) -> bool:
         raise NotImplementedError
@@ -88,6 +89,10 @@ class EmbeddedBackend(Backend):
         """The backend with its service made on the engine thread (loading a model runs torch too)."""
         executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="disk-engine")
         return cls(executor.submit(make_service).result(), executor)
+
+    @property
+    def sessions(self) -> SessionStore:
+        return self.service.sessions
 
     async def ready(self) -> bool:
         return True
@@ -244,7 +249,7 @@ class TritonBackend(Backend):
 
         self._aio = grpcaio
         self.servers: dict[str, TritonServerState] = {u: TritonServerState(u) for u in urls}
-        self.sessions = sessions or SessionStore()
+        self.sessions = sessions if sessions is not None else MemorySessionStore()
         self.step_timeout_s = step_timeout_s  # a server that sends no step for this long has failed
         self.probe_interval_s = probe_interval_s
         self.probe_timeout_s = probe_timeout_s
@@ -422,7 +427,7 @@ class TritonBackend(Backend):
         self._bind_loop()
         seed_states = req.seed_states
         if seed_states is None and req.session_id is not None:
-            seed_states = self.sessions.get(req.session_id)
+            seed_states = await self.sessions.aget(req.session_id)  # SessionsUnavailable: 503
             if seed_states is not None and len(seed_states) != (req.batch if frames is None else frames.shape[0]):
                 seed_states = None
         flat = _flat_settings(req, seed_states)
@@ -450,7 +455,7 @@ class TritonBackend(Backend):
                 async for event in self._stream_one(server, channel, flat, frames, poses, cancelled):
                     got_frame = True
                     if req.session_id is not None:
-                        self.sessions.put(req.session_id, [SeedState(**s) for s in event.info["seed_states"]])
+                        await self.sessions.aput(req.session_id, [SeedState(**s) for s in event.info["seed_states"]])
                     yield event
                 return
             except BackendFailure as e:  # failover only before the first frame
