@@ -7,11 +7,11 @@ in flight at the kill end with an error (kind ``backend``, counting the frames t
 rollout started after the kill completes; every session continues across gateways and across the
 kill with the seeding of its last streamed step; the restarted server takes rollouts again.
 
-The gateways use today's static ``--triton-url`` list (DNS discovery is another change)."""
+The gateways use a static ``--triton-url`` list (discovery by DNS is tested in test_gateway); no
+rollout may answer 500 while a server is up."""
 
 import importlib.util
 import json
-import re
 import os
 import signal
 import subprocess
@@ -129,8 +129,7 @@ def test_loopback_cluster_survives_a_triton_server_dying_under_load(tmp_path):
                 s.stop()
 
     records = [json.loads(line) for line in log.read_text().splitlines()]
-    gateway_logs = [(tmp_path / f"gw{i}.log").read_text() for i in range(2)]
-    check(records, killed_at, restarted_at, gateway_logs)
+    check(records, killed_at, restarted_at)
     assert sessions_in_redis == USERS
 
 
@@ -144,13 +143,11 @@ def streaming(server, wait_s=1.0) -> bool:
 # today's TritonBackend closes a server's shared channel when one request finds the server down, and
 # a concurrent request's health call on that channel raises asyncio.CancelledError (not caught as an
 # Exception): the gateway answers 500. The fix belongs to the backend's failover (another change).
-KNOWN_DEFECT = re.compile(r"in _up\n.*?asyncio\.exceptions\.CancelledError", re.S)
 
 
-def check(records, killed_at, restarted_at, gateway_logs):
+def check(records, killed_at, restarted_at):
     assert len(records) >= 10, records
-    defect = [r for r in records if r["status"] == 500]
-    records = [r for r in records if r["status"] != 500]
+    assert not [r for r in records if r["status"] == 500], "a rollout answered 500 while a server was up"
     for r in records:
         assert not r["garbled"], r
         assert r["end"] in ("summary", "error"), r  # never silently cut
@@ -175,9 +172,3 @@ def check(records, killed_at, restarted_at, gateway_logs):
             assert cur["first_theta"] == want, (session, prev, cur)
             crossed += prev["gateway"] != cur["gateway"]
     assert crossed >= USERS
-    if defect:
-        seen = sum(len(KNOWN_DEFECT.findall(text)) for text in gateway_logs)
-        assert seen >= len(defect), ("500s that are not the known defect", defect)
-        pytest.xfail(f"{len(defect)} of {len(records) + len(defect)} rollouts answered 500: the Triton backend's "
-                     "health check raised CancelledError on a channel another request closed (failover defect, "
-                     "fixed with the backend's failover work); everything else held")
