@@ -236,3 +236,31 @@ def test_reuse_forms_the_skipped_velocity(reuse):
                 assert torch.equal(u[s], last[s][-1])
             else:
                 assert torch.allclose(u[s], exact[s], atol=1e-6), (i, s)
+
+
+def test_sigma_parts_and_smooth_test_are_recorded():
+    # affine diffs: the test passes at every i >= 2, so skips run up to the cap, which ends them
+    diffs = [1.0 - 0.01 * i for i in range(20)]
+    rec = run_controller([diffs], W=3, C=4)
+    parts = rec.parts
+    assert torch.equal(parts["warmup"] | parts["cap"] | parts["stall"], rec.safety)
+    assert parts["warmup"][:3, 0].all() and not parts["warmup"][3:, 0].any()
+    assert not parts["stall"].any()
+    cap_steps = torch.nonzero(parts["cap"][:, 0]).flatten().tolist()
+    assert cap_steps and all(rec.decisions[i, 0] for i in cap_steps)
+    assert rec.smooth[2:, 0].all() and not rec.smooth[:2, 0].any()
+    # a stall part after a zero diff
+    stalled = run_controller([[1.0, 1.0, 0.0, 1.0, 1.0, 1.0]], W=0, C=4)
+    assert stalled.parts["stall"][:, 0].tolist() == [False, False, False, True, False, False]
+
+
+def test_gate_force_forwards_only_the_named_parts():
+    from disk.orchestration.controller import GATE_FLAGS, gate_force
+
+    diffs = [[1.0 - 0.01 * i for i in range(30)], [1.0, 1.0, 0.0] + [1.0 - 0.02 * i for i in range(27)]]
+    rec = run_controller(diffs, W=3, C=4)
+    assert gate_force("none", rec) is None
+    assert gate_force("trajectory_to_vision", rec) is rec.safety  # the paper's gate: sigma as it is
+    assert torch.equal(gate_force("trajectory_to_vision_cap", rec), rec.parts["cap"])
+    assert torch.equal(gate_force("trajectory_to_vision_warmup_stall", rec), rec.parts["warmup"] | rec.parts["stall"])
+    assert set(GATE_FLAGS) == set(__import__("typing").get_args(__import__("disk.schemas", fromlist=["Gate"]).Gate))

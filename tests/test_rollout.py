@@ -169,3 +169,22 @@ def test_bad_context_is_rejected_with_the_field_name(analytic):
         engine.start(frames, bad, [0])
     with pytest.raises(ValueError, match="seeds: expected 1"):
         engine.start(frames, poses, [0, 1])
+
+
+@pytest.mark.parametrize("gate", ["trajectory_to_vision_warmup_stall", "trajectory_to_vision_cap"])
+def test_gate_variants_force_their_flags_and_replay(analytic, gate):
+    from disk.orchestration.controller import gate_force
+
+    results = rollout(analytic, DiskConfig(gate=gate), steps=2, batch=2)
+    for r in results:
+        force = gate_force(gate, r.records["trajectory"])
+        assert bool(r.records["vision"].decisions[force].all())
+        assert torch.equal(r.gate_triggers(), force.sum(0))
+    trace = json.loads(json.dumps(build_trace(DiskConfig(gate=gate), results, 1)))
+    assert trace["config"]["gate"] == gate
+    report = replay_trace(trace)
+    assert report.ok, report.mismatches[:3]
+    # a trace replayed under another gate disagrees where the forwarded flags differ
+    if gate == "trajectory_to_vision_cap":
+        trace["config"]["gate"] = "none"
+        assert not replay_trace(trace).ok

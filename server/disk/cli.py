@@ -12,12 +12,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import typing
 from pathlib import Path
 from typing import Optional, Sequence
 
 from pydantic import ValidationError
 
-from .schemas import DiskConfig
+from .schemas import DiskConfig, Gate
 from .settings import get_settings
 
 # DiskConfig field -> command-line flag
@@ -82,7 +83,7 @@ def add_disk_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--eps", type=float, help=f"stall threshold (default {d.eps})")
     g.add_argument("--gamma", type=float, help=f"warm-up seeding gain (default {d.gamma})")
     g.add_argument("--lambda", dest="lambda_", type=float, help=f"threshold seeding gain (default {d.lambda_})")
-    g.add_argument("--gate", choices=["trajectory_to_vision", "none"], help=f"default {d.gate}")
+    g.add_argument("--gate", choices=list(typing.get_args(Gate)), help=f"default {d.gate} (the paper's)")
     g.add_argument("--uniform-steps", type=int, metavar="N", help="policy uniform: computed steps per branch (default K/2)")
 
 

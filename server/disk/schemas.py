@@ -14,7 +14,9 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 BRANCHES = ("trajectory", "vision")
 Policy = Literal["disk", "none", "uniform"]
 Reuse = Literal["hold", "linear"]
-Gate = Literal["trajectory_to_vision", "none"]
+# trajectory_to_vision: the paper's gate (the trajectory's sigma_i forces vision compute); the
+# others forward only some parts of that sigma (see disk.orchestration.controller.GATE_FLAGS)
+Gate = Literal["trajectory_to_vision", "none", "trajectory_to_vision_warmup_stall", "trajectory_to_vision_cap"]
 
 MAX_DIFFUSION_STEPS = 1000
 

@@ -18,6 +18,12 @@ exactly with plain Python floats.
 Policies: ``disk`` (the above), ``none`` (every step computed), ``uniform`` (a fixed set of N evenly
 spaced computed steps). The local flags sigma, the diffs and the summaries are recorded for every
 policy; only ``disk`` lets them drive the decisions.
+
+Beside sigma, the controller records its three parts (warm-up, cap, stall) and the outcome of the
+second-order test without the cap clause (``smooth``), so that an evaluation can say which rule made
+each decision, and so that a gate may forward only some of the trajectory's flags
+(:data:`GATE_FLAGS`, :func:`gate_force`). The paper's gate, ``trajectory_to_vision``, forwards
+sigma itself.
 """
 
 from __future__ import annotations
@@ -29,7 +35,17 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
-from ..schemas import BranchSummary, DiskConfig, SeedState
+from ..schemas import BranchSummary, DiskConfig, Gate, SeedState
+
+# The parts of the trajectory's sigma_i that each gate forwards to the vision branch. The paper's
+# gate (``trajectory_to_vision``, the default) forwards sigma_i itself, i.e. all three.
+SIGMA_PARTS = ("warmup", "cap", "stall")
+GATE_FLAGS: dict[str, tuple[str, ...]] = {
+    "trajectory_to_vision": SIGMA_PARTS,
+    "trajectory_to_vision_warmup_stall": ("warmup", "stall"),
+    "trajectory_to_vision_cap": ("cap",),
+    "none": (),
+}
 
 
 def uniform_compute_steps(k: int, n: int) -> list[int]:
@@ -68,6 +84,11 @@ class BranchRecord:
     safety: torch.Tensor  # [K, B] bool, the local flags sigma_i
     diffs: torch.Tensor  # [K, B] float32, d_i
     forced: torch.Tensor  # [K, B] bool, computes forced by the gate that the branch would have skipped
+    # the parts of sigma ("warmup", "cap", "stall": [K, B] bool each; their OR is ``safety``) and
+    # ``smooth`` [K, B]: at step i >= 2, whether the second-order test alone passed
+    # (``Delta_i <= theta_s d_{i-1}``, the cap clause left out); it sets the pending decision of i + 1
+    parts: Optional[dict[str, torch.Tensor]] = None
+    smooth: Optional[torch.Tensor] = None
 
     @property
     def compute(self) -> torch.Tensor:
@@ -120,6 +141,8 @@ class BranchController:
         self.decisions = np.zeros((self.k, batch), dtype=bool)
         self.safety = np.zeros((self.k, batch), dtype=bool)
         self.forced = np.zeros((self.k, batch), dtype=bool)
+        self.parts = {name: np.zeros((self.k, batch), dtype=bool) for name in SIGMA_PARTS}
+        self.smooth = np.zeros((self.k, batch), dtype=bool)
         self.diffs = np.zeros((self.k, batch), dtype=np.float32)
         self._all = np.ones(batch, dtype=bool)
         self._uniform: Optional[np.ndarray] = None
@@ -142,9 +165,11 @@ class BranchController:
         ``force`` [B] bool: the gate (the trajectory's sigma_i); it forces compute but does not
         change this branch's own sigma_i."""
         t0 = time.perf_counter()
-        sigma = (i < self.warmup) | (self.consecutive_skips == self.max_skips)
-        if i >= 1:
-            sigma |= self._stall
+        warm = i < self.warmup
+        cap = self.consecutive_skips == self.max_skips
+        stall = self._stall if i >= 1 else np.zeros(self.batch, dtype=bool)
+        sigma = warm | cap | stall
+        self.parts["warmup"][i], self.parts["cap"][i], self.parts["stall"][i] = warm, cap, stall
         if self.policy == "disk":
             own = sigma | ~self.pending_skip
         elif self.policy == "none":
@@ -249,7 +274,8 @@ class BranchController:
             d1 = self.diffs[i - 1].astype(np.float64)
             d2 = self.diffs[i - 2].astype(np.float64)
             delta = np.abs((d0 + d2) / 2 - d1)
-            self.pending_skip = (delta <= self.theta * d1) & (self.consecutive_skips < self.max_skips)
+            self.smooth[i] = delta <= self.theta * d1
+            self.pending_skip = self.smooth[i] & (self.consecutive_skips < self.max_skips)
         else:
             self.pending_skip = np.zeros(self.batch, dtype=bool)
         self.overhead_s += time.perf_counter() - t0
@@ -260,7 +286,26 @@ class BranchController:
             safety=torch.from_numpy(self.safety.copy()),
             diffs=torch.from_numpy(self.diffs.copy()),
             forced=torch.from_numpy(self.forced.copy()),
+            parts={name: torch.from_numpy(a.copy()) for name, a in self.parts.items()},
+            smooth=torch.from_numpy(self.smooth.copy()),
         )
+
+
+def gate_force(gate: Gate, trajectory: BranchRecord) -> Optional[torch.Tensor]:
+    """The vision computes ``[K, B]`` bool that ``gate`` forces from the trajectory's record, or
+    ``None`` for gate ``none``. ``trajectory_to_vision`` (the paper's) forwards the trajectory's
+    sigma_i as it is; the other gates forward the OR of the parts of sigma they name."""
+    flags = GATE_FLAGS[gate]
+    if not flags:
+        return None
+    if flags == SIGMA_PARTS:
+        return trajectory.safety
+    if trajectory.parts is None:
+        raise ValueError(f"gate {gate}: the trajectory record carries no parts of sigma")
+    out = torch.zeros_like(trajectory.safety)
+    for name in flags:
+        out |= trajectory.parts[name]
+    return out
 
 
 def cross_modal_beta(trajectory: BranchRecord, vision: BranchRecord) -> torch.Tensor:

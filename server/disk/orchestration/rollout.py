@@ -22,7 +22,7 @@ import torch
 from ..models.base import Cond, WorldModel, gather_cond
 from ..models.poses import denormalize_poses
 from ..schemas import BRANCHES, DiskConfig, SeedState
-from .controller import BranchController, BranchRecord, beta_from_seeds, cross_modal_beta, seed_parameters
+from .controller import BranchController, BranchRecord, beta_from_seeds, cross_modal_beta, gate_force, seed_parameters
 from .sampler import sample_branch, time_grid
 
 T = TypeVar("T")
@@ -130,10 +130,11 @@ class StepResult:
         return self.records[branch].compute
 
     def gate_triggers(self) -> torch.Tensor:
-        """Per sample: steps where the gate fired (the trajectory's sigma with the gate on)."""
-        if self.gate == "none":
+        """Per sample: steps where the gate fired (the trajectory's flags that the gate forwards)."""
+        force = gate_force(self.gate, self.records["trajectory"])
+        if force is None:
             return torch.zeros(self.batch, dtype=torch.int64)
-        return self.records["trajectory"].safety.sum(0)
+        return force.sum(0)
 
     def seed_states(self) -> list[SeedState]:
         t = self.records["trajectory"].summaries()
@@ -271,7 +272,7 @@ class RolloutEngine:
             i = idx.to(dev)
             return await net.vision(x, t, gather_cond(cond, i), pose.index_select(0, i))
 
-        force = traj_rec.safety if (config.gate == "trajectory_to_vision" and config.policy == "disk") else None
+        force = gate_force(config.gate, traj_rec) if config.policy == "disk" else None
         t0 = time.perf_counter()
         vis = await sample_branch(
             vis_ctrl, eval_vis, x_vis, self.grid(k, self.model.codec.tokens), force=force, cancelled=cancelled

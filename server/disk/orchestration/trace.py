@@ -17,7 +17,7 @@ from typing import Iterable, Sequence
 import torch
 
 from ..schemas import BRANCHES, DiskConfig
-from .controller import BranchController, BranchRecord
+from .controller import BranchController, BranchRecord, gate_force
 from .rollout import StepResult
 
 COMPUTE, SKIP = "compute", "skip"
@@ -113,8 +113,8 @@ def replay_trace(trace: dict) -> ReplayReport:
                 continue
             rec = _replay_branch(config, warmup, theta, br["diffs"], force if b == "vision" else None)
             records[b] = rec
-            if b == "trajectory" and config.gate == "trajectory_to_vision" and config.policy == "disk":
-                force = rec.safety.reshape(k, 1)
+            if b == "trajectory" and config.policy == "disk":
+                force = gate_force(config.gate, rec)
             got = [COMPUTE if m else SKIP for m in rec.decisions[:, 0].tolist()]
             for i, (a, w) in enumerate(zip(br["decisions"], got)):
                 report.decisions += 1
