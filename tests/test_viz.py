@@ -1,6 +1,7 @@
 """Output writers: PNG frames, MP4/GIF video, skip-pattern figures, trajectory plots, overlays."""
 
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -111,9 +112,9 @@ def test_plot_skip_pattern_options(tmp_path):
 
 
 def test_plot_trajectory(tmp_path, scene):
-    gt = scene.delta_poses(10, 40)
-    pred = gt + np.array([0.0, 0.02, 0.1], dtype=np.float32)
-    p = viz.plot_trajectory(pred, tmp_path / "traj.png", ground_truth=gt)
+    deltas = scene.delta_poses(10, 40)
+    pred = deltas + np.array([0.0, 0.02, 0.1], dtype=np.float32)
+    p = viz.plot_trajectory(pred, tmp_path / "traj.png", ground_truth=scene.future_poses(9, 40))
     assert p.read_bytes()[:8] == PNG
     plans = np.stack([scene.future_poses(i) for i in range(9, 49)])
     p2 = viz.plot_trajectory(plans, tmp_path / "plans.png")
@@ -142,3 +143,33 @@ def test_frame_with_trajectory_behind_camera_is_clipped(scene):
     poses = np.array([[-5.0, 0.0, 0.0], [-2.0, 0.0, 0.0]] + [[2.0 * i, 0.0, 0.0] for i in range(1, 14)], np.float32)
     out = viz.frame_with_trajectory(frame, poses, scale=2)
     assert out.shape == (128, 256, 3)
+
+
+def test_demo_trajectory_figure_draws_the_true_path_once(tmp_path, monkeypatch):
+    """``disk rollout`` (what ``make demo`` runs) draws the world's own path in trajectory.png: its
+    length is the distance the ego drives in those frames (speed x time), not an integral of it."""
+    from disk import cli
+
+    drawn = {}
+    save = viz._save_figure
+
+    def capture(fig, path, *a, **k):
+        if Path(path).name == "trajectory.png":
+            for line in fig.axes[0].get_lines():
+                drawn[line.get_label()] = np.asarray(line.get_xydata())  # (y, x) per point
+        return save(fig, path, *a, **k)
+
+    monkeypatch.setattr(viz, "_save_figure", capture)
+    steps, seed = 8, 1_000_001
+    assert cli.main(["rollout", "--steps", str(steps), "--seed", str(seed), "--model", "analytic",
+                     "--out", str(tmp_path / "demo")]) == 0
+    truth = drawn["ground truth"]
+    assert len(truth) == steps + 1 and np.allclose(truth[0], 0.0)
+    length = float(np.linalg.norm(np.diff(truth, axis=0), axis=1).sum())
+    scene = Scene(seed)
+    start = 9  # the context of the tiny and analytic models ends at frame 9
+    driven = float(scene.trajectory.arc_length(start + steps) - scene.trajectory.arc_length(start))
+    speed_time = sum(scene.speed(start + j) for j in range(1, steps + 1)) / scene.fps
+    assert driven > 5.0
+    assert length == pytest.approx(driven, rel=0.02)
+    assert length == pytest.approx(speed_time, rel=0.05)

@@ -322,8 +322,8 @@ def plot_trajectory(
     rollout step, in the previous frame), integrated with :func:`integrate_deltas` from the
     origin; or the per-step predicted futures ``[n, T, 3]`` (relative to each step's frame): the
     path then follows their first poses and each step's full prediction is drawn faintly.
-    ``ground_truth``: delta poses ``[m, 3]`` of the same convention (e.g.
-    ``scene.delta_poses(index + 1, m)``)."""
+    ``ground_truth``: the true path, poses ``[m, 3]`` relative to the start frame (as
+    :meth:`Scene.future_poses` gives them), drawn as they are from the origin (not integrated)."""
     pred = _numpy(poses_per_step).astype(np.float64)
     plans = None
     if pred.ndim == 3:
@@ -343,7 +343,7 @@ def plot_trajectory(
             allx.append(seg[:, 0])
             ally.append(seg[:, 1])
     if ground_truth is not None:
-        gt = _path_from_deltas(_numpy(ground_truth).astype(np.float64).reshape(-1, 3))
+        gt = np.concatenate((np.zeros((1, 3)), _numpy(ground_truth).astype(np.float64).reshape(-1, 3)), axis=0)
         ax.plot(gt[:, 1], gt[:, 0], "--", color="#333333", lw=1.5, label="ground truth", zorder=4)
         allx.append(gt[:, 0])
         ally.append(gt[:, 1])
