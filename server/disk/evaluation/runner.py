@@ -62,9 +62,9 @@ class EvalConfig:
     scenes: int = 16
     windows: int = 4  # open-loop windows per scene
     steps: int = 20  # closed-loop rollout steps under none (targets) and disk
-    pareto_steps: int = 6  # closed-loop rollout steps of every Pareto configuration
+    pareto_steps: int = 4  # closed-loop rollout steps of every Pareto configuration
     diffusion_steps: int = 100
-    uniform_fractions: tuple = (0.1, 0.2, 0.34, 0.5)  # uniform N = fraction x K
+    uniform_fractions: tuple = (0.1, 0.25, 0.5)  # uniform N = fraction x K
     thetas: tuple = (0.005, 0.01, 0.03)
     max_skips: tuple = (4, 8)
     ablations: bool = False  # W, eps and gamma / lambda ablations (theta and C_max are in the grid)
@@ -87,7 +87,8 @@ class EvalConfig:
         return sorted({min(k, max(1, round(f * k))) for f in self.uniform_fractions})
 
 
-QUICK = dict(scenes=2, windows=2, steps=3, pareto_steps=2, diffusion_steps=50, resamples=500)
+QUICK = dict(scenes=2, windows=2, steps=3, pareto_steps=2, diffusion_steps=30, resamples=500,
+             uniform_fractions=(0.2, 0.5), thetas=(0.01, 0.03), max_skips=(4, 8))
 
 
 def val_seeds(n: int, offset: int = 0) -> list[int]:
@@ -407,7 +408,7 @@ def evaluate(cfg: EvalConfig, progress: Optional[bool] = None, estimate_only: bo
         "machine": machine(),
         "costs": asdict(costs),
         "estimate_s": est,
-        "plan": [{"label": r[0], "samples": r[1], "steps": r[2]} for r in plan.runs],
+        "plan": [{"label": r[0], "samples": r[1], "steps": r[2], "estimate_s": r[2] * costs.step(r[1], r[3], r[4])} for r in plan.runs],
     }
     print(f"disk eval: {len(plan.runs)} runs, estimated {est / 60:.1f} min on this machine "
           f"(measured: VisDiT {1000 * costs.vision_s:.1f} ms, TrajDiT {1000 * costs.trajectory_s:.2f} ms, "
@@ -914,7 +915,8 @@ def cap_meaning(notes, cmax: int) -> list[str]:
                        f"branch computes about every {cmax + 1}th step; DISK's schedule is then set by C_max (nearly a uniform grid), not by the test.")
         else:
             out.append(f"- {reuse}, {b}: the cap ends {100 * cap_share:.0f}% of the skip runs (the test would have skipped on in "
-                       f"{100 * passes:.0f}% of those); the test ends the rest: it does decide part of the schedule.")
+                       f"{100 * passes:.0f}% of those); the test, the gate or a stall end the others (table above): "
+                       "the schedule is not the cap's alone.")
     return out
 
 
@@ -959,7 +961,10 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     report = evaluate(cfg, estimate_only=a.estimate)
     if a.estimate:
-        print(f"estimated running time: {report['estimate_s'] / 60:.1f} min ({len(report['plan'])} runs)")
+        for r in report["plan"]:
+            print(f"  {r['label']}: {r['samples']} samples x {r['steps']} rollout steps, ~{r['estimate_s']:.0f} s")
+        print(f"estimated running time: {report['estimate_s'] / 60:.1f} min ({len(report['plan'])} runs) at "
+              f"{report['machine']['torch_threads']} torch thread(s), as the machine is loaded now")
         return 0
     if cfg.figure:
         figure(report, Path(cfg.figure))
