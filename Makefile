@@ -16,7 +16,7 @@ help:
 	@echo "make demo   - a closed-loop DISK rollout on the embedded default model, into $(OUT)/demo"
 	@echo "make test   - the test suite"
 	@echo "make bench  - benchmarks into BENCHMARKS.md"
-	@echo "make eval   - the evaluation on held-out scenes into BENCHMARKS.md (SCENES=4)"
+	@echo "make eval   - the evaluation on 16 held-out scenes into BENCHMARKS.md (about 20 min; QUICK=1: about 1 min)"
 	@echo "make train  - train the tiny model on the synthetic world (STEPS=2400, about 35 min)"
 	@echo "make serve  - the HTTP gateway on :8080 (embedded engine; TRITON=host:port for the Triton backend)"
 	@echo "make loadtest - locust against a local gateway, pass/fail on failure ratio and p95 (BACKEND=triton)"
@@ -54,7 +54,7 @@ bench: $(STAMP)
 	$(PY) -m disk.bench --out BENCHMARKS.md
 
 eval: $(STAMP)
-	$(DISK) eval --scenes $(or $(SCENES),4) --json $(OUT)/eval.json --out BENCHMARKS.md
+	$(DISK) eval $(if $(QUICK),--quick) $(if $(SCENES),--scenes $(SCENES)) --json $(OUT)/eval.json --out BENCHMARKS.md
 
 train: $(STAMP)
 	OMP_WAIT_POLICY=PASSIVE $(DISK) train --steps $(or $(STEPS),2400) --minutes 36 --traj-weight 2 --out server/disk/weights/tiny.safetensors
