@@ -387,6 +387,18 @@ def decision_counts(records: Sequence[dict], branch: str) -> dict:
     return c
 
 
+def forced_by(records: Sequence[dict]) -> dict:
+    """Vision computes the gate forced (that vision alone would have skipped), by the part of the
+    trajectory's sigma that was set at that step (summed over samples and rollout steps)."""
+    out = {"forced": 0, "warmup": 0, "cap": 0, "stall": 0}
+    for rec in records:
+        forced = rec["vision"].forced
+        out["forced"] += int(forced.sum())
+        for part in ("warmup", "cap", "stall"):
+            out[part] += int((forced & rec["trajectory"].parts[part]).sum())
+    return out
+
+
 # -- the evaluation -------------------------------------------------------------------------------
 def evaluate(cfg: EvalConfig, progress: Optional[bool] = None, estimate_only: bool = False) -> dict:
     t_start = time.perf_counter()
@@ -612,6 +624,7 @@ def pareto(cfg: EvalConfig, run: Runner, model, scenes, specs: Sequence[Spec], r
         }
         if sp.config.policy == "disk":
             row["decisions"] = {b: decision_counts(r.records, b) for b in BRANCHES}
+            row["forced_by"] = forced_by(r.records)
         rows[sp.label] = row
         units[sp.label] = {"mse": dev["mse"].mean(1), "traj_l2": dev["traj_l2"].mean(1),
                            "evals_vision": r.evals["vision"].mean(1), "evals_trajectory": r.evals["trajectory"].mean(1),
@@ -648,7 +661,8 @@ def gate_analysis(cfg: EvalConfig, par: dict) -> dict:
                 "vision_evals_diff": stats.paired_diff_ci(u["evals_vision"], pu["evals_vision"], resamples=rs).as_dict(),
                 "traj_l2_diff_m": stats.paired_diff_ci(u["traj_l2"], pu["traj_l2"], resamples=rs).as_dict(),
             }
-        out["reuse"][reuse] = {"paper": paper, "variants": cmp, "decisions": rows[paper]["decisions"]}
+        out["reuse"][reuse] = {"paper": paper, "variants": cmp, "decisions": rows[paper]["decisions"],
+                               "forced_by": rows[paper]["forced_by"]}
     # equal cost: gate none's (theta) curve at the paper gate's VisDiT evaluations (hold)
     curve = []
     for th in cfg.thetas:
@@ -714,6 +728,7 @@ def figure(report: dict, path: Path) -> None:
             y = rows[lab]["psnr_db_per_step"]
             ax.plot(range(len(y)), y, "-o", ms=3, label=lab.replace("disk ", ""))
     ax.set_xlabel("rollout step")
+    ax.xaxis.get_major_locator().set_params(integer=True)
     ax.set_ylabel("frame PSNR against full compute [dB]", fontsize=8)
     ax.legend(fontsize=6)
     ax.grid(alpha=0.3)
@@ -833,7 +848,19 @@ def front_statements(par: dict) -> list[str]:
             continue
         better = sum(1 for x, lab in dsk if any(rows[u]["evals"]["vision"]["value"] <= x and rows[u]["psnr_db"]["value"] >= rows[lab]["psnr_db"]["value"] for _, u in uni))
         out.append(f"- reuse {reuse}: {better} of {len(dsk)} DISK settings are matched or beaten in frame PSNR by a `uniform` "
-                   f"setting that costs no more VisDiT evaluations.")
+                   f"setting that costs no more VisDiT evaluations"
+                   + (" (against the paper, which finds fixed-step schedules degrade fidelity)." if better else "."))
+        d = DiskConfig()
+        lab = disk_label(d.theta, d.max_skips, reuse)
+        if lab in rows:
+            x = rows[lab]["evals"]["vision"]["value"]
+            near = min(uni, key=lambda t: abs(t[0] - x))[1]
+            du, uu = par["units"][lab], par["units"][near]
+            dp = stats.psnr_diff_ci(du["mse"], uu["mse"])
+            de = stats.paired_diff_ci(du["evals_vision"], uu["evals_vision"])
+            out.append(f"  DISK's defaults ({lab}) against the nearest-cost `{near}`: frame PSNR {dp.fmt(2)} dB "
+                       f"({'closer to full compute' if dp.value > 0 else 'further from full compute'}"
+                       f"{'' if dp.excludes(0) else ', not significant'}) at {de.fmt(1)} VisDiT evaluations per step.")
     return ["", *out] if out else []
 
 
@@ -858,6 +885,11 @@ def gate_section(report: dict, cfg: EvalConfig) -> list[str]:
                          f"{_e(c['vision_evals_diff'], 1)} | {_e(c['traj_l2_diff_m'], 3)} |")
             verdicts.append(gate_verdict(reuse, name, c))
     lines += ["", *verdicts]
+    for reuse, g in gate["reuse"].items():
+        f = g["forced_by"]
+        lines.append(f"- {reuse}: the paper's gate forced {f['forced']} vision computes that vision would have skipped; the "
+                     f"trajectory flag behind them: warm-up {f['warmup']}, C_max cap {f['cap']}, stall {f['stall']} (both branches "
+                     "share the seeded warm-up W_s, so a forwarded warm-up flag never forces anything).")
     eq = gate.get("equal_cost")
     if eq:
         if eq["none_psnr_at_paper_cost_db"] is not None:
