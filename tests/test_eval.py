@@ -146,3 +146,20 @@ def test_disk_eval_quick_as_a_user_runs_it(tmp_path):
     rep = json.loads((tmp_path / "eval.json").read_text())
     assert rep["settings"]["quick"] and rep["seconds"] > 0 and rep["estimate_s"] > 0
     assert (tmp_path / "pareto.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--scenes", "0"], "--scenes"),
+    (["--windows", "99"], "--windows"),
+    (["--steps", "2", "--pareto-steps", "3"], "--pareto-steps"),
+    (["--diffusion-steps", "1"], "--diffusion-steps"),
+    (["--threads", "0"], "--threads"),
+    (["--checkpoint", "/nonexistent/x.safetensors"], "--checkpoint"),
+    (["--model", "epona"], "--model"),
+])
+def test_bad_eval_arguments_exit_2_naming_the_flag(capsys, args, needle):
+    from disk.evaluation.runner import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--model", "analytic", *args] if "--model" not in args else args)
+    assert e.value.code == 2 and needle in capsys.readouterr().err

@@ -262,7 +262,10 @@ class Runner:
     def tick(self, n: int, config: DiskConfig) -> None:
         if self.bar is not None and self.costs is not None:
             e = expected_evals(config)
-            self.bar.update(self.costs.step(n, e, e))
+            inc = self.costs.step(n, e, e)
+            if self.bar.n + inc > self.bar.total:  # the estimate was short: grow the bar, never overfill it
+                self.bar.total = self.bar.n + inc
+            self.bar.update(inc)
 
     def rollout(self, frames: np.ndarray, poses: np.ndarray, seeds: Sequence[int], config: DiskConfig, steps: int, label: str) -> Run:
         """``steps`` closed-loop rollout steps of every sample (engine batches of ``cfg.batch``)."""
