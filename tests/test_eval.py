@@ -163,3 +163,13 @@ def test_bad_eval_arguments_exit_2_naming_the_flag(capsys, args, needle):
     with pytest.raises(SystemExit) as e:
         main(["--model", "analytic", *args] if "--model" not in args else args)
     assert e.value.code == 2 and needle in capsys.readouterr().err
+
+
+def test_render_from_a_saved_report(report, tmp_path):
+    from disk.evaluation.runner import main
+
+    saved = tmp_path / "eval.json"
+    saved.write_text(json.dumps(report, default=float))
+    out = tmp_path / "B.md"
+    assert main(["--render", str(saved), "--out", str(out), "--figure", str(tmp_path / "f.png")]) == 0
+    assert "The gate, examined" in out.read_text() and (tmp_path / "f.png").exists()

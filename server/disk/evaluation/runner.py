@@ -889,7 +889,9 @@ def gate_section(report: dict, cfg: EvalConfig) -> list[str]:
             verdicts.append(gate_verdict(reuse, name, c))
     lines += ["", *verdicts]
     for reuse, g in gate["reuse"].items():
-        f = g["forced_by"]
+        f = g.get("forced_by")
+        if f is None:
+            continue
         lines.append(f"- {reuse}: the paper's gate forced {f['forced']} vision computes that vision would have skipped; the "
                      f"trajectory flag behind them: warm-up {f['warmup']}, C_max cap {f['cap']}, stall {f['stall']} (both branches "
                      "share the seeded warm-up W_s, so a forwarded warm-up flag never forces anything).")
@@ -975,7 +977,26 @@ def main(argv=None) -> int:
     p.add_argument("--json", default=None, metavar="FILE")
     p.add_argument("--out", default="BENCHMARKS.md", help="benchmarks file to write the section into ('' for none)")
     p.add_argument("--figure", default=d.figure)
+    p.add_argument("--render", default=None, metavar="FILE", help="only re-render the section and figure from a report saved with --json")
     a = p.parse_args(argv)
+    if a.render:
+        import json
+
+        try:
+            report = json.loads(Path(a.render).read_text())
+            cfg = EvalConfig(**{k_: (tuple(v) if isinstance(v, list) else v) for k_, v in report["settings"].items()})
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            p.error(f"--render: cannot read the report {a.render}: {e}")
+        cfg = replace(cfg, out=a.out or None, figure=a.figure or None)
+        if cfg.figure:
+            figure(report, Path(cfg.figure))
+        text = render(report, cfg)
+        if cfg.out:
+            from ..bench import write_section
+
+            write_section(Path(cfg.out), text, SECTION)
+        print(text)
+        return 0
     base = EvalConfig(**QUICK) if a.quick else EvalConfig()
     over = {n: getattr(a, n) for n in ("scenes", "windows", "steps", "pareto_steps", "diffusion_steps") if getattr(a, n) is not None}
     cfg = replace(base, **over)
