@@ -469,7 +469,7 @@ def open_loop(cfg: EvalConfig, run: Runner, model, scenes) -> dict:
     frames, poses = stacked_context([sc for sc, _ in win], [i for _, i in win], t)
     truth_next = np.stack([sc.frames(i + 1, 1)[0] for sc, i in win])
     truth_traj = np.stack([sc.future_poses(i, horizon=h) for sc, i in win]).astype(np.float64)
-    seeds = [sc.seed * 16 + j for j, (sc, _) in enumerate(win)]
+    seeds = [sc.seed * 16 + w for sc in scenes for w in range(len(idx))]  # one noise per window (windows <= 16)
     k = cfg.diffusion_steps
     out = {"windows": len(win), "indices": idx, "units": {}}
     units = out["units"]
