@@ -154,6 +154,14 @@ class Costs:
     vision_s: float  # one VisDiT evaluation, per sample
     step_overhead_s: float  # controller, decode, sliding window per rollout step and sample
     batch: int
+    cpu_share: float = 1.0  # CPU seconds this process got per wall second while timing (up to its threads)
+    threads: int = 1
+
+    @property
+    def idle_factor(self) -> float:
+        """Wall time on an idle machine per wall second measured now (the CPU time the work needs,
+        spread over the threads: a lower bound where the threads do not scale)."""
+        return min(1.0, self.cpu_share / max(1, self.threads))
 
     def step(self, n: int, evals_t: float, evals_v: float) -> float:
         return n * (self.mst_s + evals_t * self.trajectory_s + evals_v * self.vision_s + self.step_overhead_s)
@@ -174,14 +182,18 @@ def measure_costs(engine: RolloutEngine, model, batch: int, k: int) -> Costs:
         t = torch.full((b,), 0.5, device=engine.device)
         pose = torch.zeros(b, 3, device=engine.device)
 
+        clocks = {"wall": 0.0, "cpu": 0.0}
+
         def timed(fn, reps=3):
             out = []
             for _ in range(reps):
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 fn()
                 if engine.device.type == "cuda":
                     torch.cuda.synchronize(engine.device)
                 out.append(time.perf_counter() - t0)
+                clocks["wall"] += out[-1]
+                clocks["cpu"] += time.process_time() - c0
             return statistics.median(out) / b
 
         fn_v = lambda: model.vision_velocity(xv, t, cond, pose)  # noqa: E731
@@ -199,7 +211,8 @@ def measure_costs(engine: RolloutEngine, model, batch: int, k: int) -> Costs:
         ctrl.decide(i)
         ctrl.observe(i, x, x + 1.0 / (i + 1))
     overhead = 2 * (time.perf_counter() - t0) / b
-    return Costs(mst, traj, vis, overhead, b)
+    share = clocks["cpu"] / clocks["wall"] if clocks["wall"] > 0 and engine.device.type == "cpu" else 1.0
+    return Costs(mst, traj, vis, overhead, b, cpu_share=share, threads=torch.get_num_threads())
 
 
 def expected_evals(config: DiskConfig) -> float:
@@ -425,7 +438,10 @@ def evaluate(cfg: EvalConfig, progress: Optional[bool] = None, estimate_only: bo
         "estimate_s": est,
         "plan": [{"label": r[0], "samples": r[1], "steps": r[2], "estimate_s": r[2] * costs.step(r[1], r[3], r[4])} for r in plan.runs],
     }
-    print(f"disk eval: {len(plan.runs)} runs, estimated {est / 60:.1f} min on this machine "
+    report["estimate_idle_s"] = est * costs.idle_factor
+    print(f"disk eval: {len(plan.runs)} runs, estimated {est / 60:.1f} min at the machine's load now "
+          f"(this process got {100 * costs.cpu_share:.0f}% of a core while timing; on an idle machine about "
+          f"{report['estimate_idle_s'] / 60:.1f} min) "
           f"(measured: VisDiT {1000 * costs.vision_s:.1f} ms, TrajDiT {1000 * costs.trajectory_s:.2f} ms, "
           f"MST {1000 * costs.mst_s:.1f} ms per sample and call)", file=sys.stderr, flush=True)
     if estimate_only:
@@ -768,7 +784,8 @@ def render(report: dict, cfg: EvalConfig) -> str:
         f"- command: `{cfg.command}`; model {report['model']} ({weights}); K = {k}; validation scenes "
         f"{report['scenes'][0]} .. {report['scenes'][-1]} ({n_sc}); open loop {ol['windows']} windows; every policy with the same noise",
         f"- machine: {m['cpus']}-core CPU ({m['processor']}), {m['torch_threads']} torch thread(s), torch {m['torch']}, "
-        f"device {cfg.device}; running time {report['seconds'] / 60:.1f} min (estimated beforehand: {report['estimate_s'] / 60:.1f} min)",
+        f"device {cfg.device}; running time {report['seconds'] / 60:.1f} min (estimated beforehand: {report['estimate_s'] / 60:.1f} min "
+        f"at the load then, {report.get('estimate_idle_s', report['estimate_s']) / 60:.1f} min on an idle machine)",
         "- every figure: value [95% percentile bootstrap CI over scenes or windows, "
         f"{cfg.resamples} resamples]; differences between policies are paired (same scenes, same noise)",
         "",
@@ -1020,7 +1037,8 @@ def main(argv=None) -> int:
         for r in report["plan"]:
             print(f"  {r['label']}: {r['samples']} samples x {r['steps']} rollout steps, ~{r['estimate_s']:.0f} s")
         print(f"estimated running time: {report['estimate_s'] / 60:.1f} min ({len(report['plan'])} runs) at "
-              f"{report['machine']['torch_threads']} torch thread(s), as the machine is loaded now")
+              f"{report['machine']['torch_threads']} torch thread(s) and the machine's load now; "
+              f"about {report['estimate_idle_s'] / 60:.1f} min on an idle machine")
         return 0
     if cfg.figure:
         figure(report, Path(cfg.figure))
