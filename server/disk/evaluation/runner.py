@@ -694,11 +694,16 @@ def gate_analysis(cfg: EvalConfig, par: dict) -> dict:
         x = rows[paper]["evals"]["vision"]["value"]
         xs, ys = [c[0] for c in curve], [c[1] for c in curve]
         inside = xs[0] <= x <= xs[-1]
+        near = min(curve, key=lambda c: abs(c[0] - x))[2]
         out["equal_cost"] = {
             "paper_evals_vision": x,
             "paper_psnr_db": rows[paper]["psnr_db"]["value"],
             "none_curve": [{"label": c[2], "evals_vision": c[0], "psnr_db": c[1]} for c in curve],
             "none_psnr_at_paper_cost_db": float(np.interp(x, xs, ys)) if inside else None,
+            # the nearest-cost point of gate none's sweep, paired against the paper's gate
+            "nearest": near,
+            "nearest_psnr_diff_db": stats.psnr_diff_ci(units[paper]["mse"], units[near]["mse"], resamples=rs).as_dict(),
+            "nearest_evals_diff": stats.paired_diff_ci(units[paper]["evals_vision"], units[near]["evals_vision"], resamples=rs).as_dict(),
         }
     return out
 
@@ -880,7 +885,17 @@ def front_statements(par: dict) -> list[str]:
             de = stats.paired_diff_ci(du["evals_vision"], uu["evals_vision"])
             out.append(f"  DISK's defaults ({lab}) against the nearest-cost `{near}`: frame PSNR {dp.fmt(2)} dB "
                        f"({'closer to full compute' if dp.value > 0 else 'further from full compute'}"
-                       f"{'' if dp.excludes(0) else ', not significant'}) at {de.fmt(1)} VisDiT evaluations per step.")
+                       f"{'' if dp.excludes(0) else ', not significant'}) at {de.fmt(1)} VisDiT evaluations per step"
+                       + (" (against the paper)." if dp.value < 0 and dp.excludes(0) else "."))
+            anc = f"ancestor (gate none, no seeding), {reuse}"
+            if anc in rows:
+                au = par["units"][anc]
+                ap = stats.psnr_diff_ci(du["mse"], au["mse"])
+                ae = stats.paired_diff_ci(du["evals_vision"], au["evals_vision"])
+                worse = ap.hi < 0 and ae.value >= 0
+                out.append(f"  DISK's defaults against the single-branch ancestor (gate none, no seeding), {reuse}: frame PSNR "
+                           f"{ap.fmt(2)} dB at {ae.fmt(1)} VisDiT evaluations per step"
+                           + (": the ancestor is closer to full compute for no more cost (against the paper)." if worse else "."))
     return ["", *out] if out else []
 
 
@@ -922,7 +937,14 @@ def gate_section(report: dict, cfg: EvalConfig) -> list[str]:
                       f"{' (against the paper)' if diff <= 0 else ''}."]
         else:
             lines += ["", f"- Equal cost (hold): the paper's gate's cost ({eq['paper_evals_vision']:.1f} VisDiT evaluations) lies outside "
-                      "gate `none`'s theta sweep; no interpolated comparison."]
+                      "gate `none`'s theta sweep; no interpolation."]
+        if "nearest" in eq:
+            dp, de = eq["nearest_psnr_diff_db"], eq["nearest_evals_diff"]
+            against = dp["hi"] < 0 or (not (dp["lo"] > 0) and de["lo"] > 0)
+            lines.append(f"- Nearest cost (hold): the paper's gate against `{eq['nearest']}`, paired: frame PSNR {_e(dp)} dB at "
+                         f"{_e(de, 1)} VisDiT evaluations per step: the paper's gate is "
+                         + ("closer to full compute" if dp["lo"] > 0 else "further from full compute" if dp["hi"] < 0 else "not distinguishably closer")
+                         + (" (against the paper)." if against else "."))
     lines += ["", "#### Which rule ends the skip runs", "",
               "| reuse | branch | skips (all decided by the test) | runs of skips | ended by the cap | ended by the test | by the gate | by a stall | open at step K | test would have skipped again at the cap | test passes when consulted |",
               "|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -953,7 +975,7 @@ def gate_verdict(reuse: str, name: str, c: dict) -> str:
         verdict = f"worse than the paper's gate: {p['value']:+.2f} dB [{p['lo']:+.2f}, {p['hi']:+.2f}] at {e['value']:+.1f} VisDiT evaluations per step"
     elif not sig:
         verdict = (f"not distinguishable from the paper's gate in frame PSNR ({p['value']:+.2f} dB [{p['lo']:+.2f}, {p['hi']:+.2f}]) "
-                   f"at {e['value']:+.1f} VisDiT evaluations per step" + (" (cheaper, same fidelity: against the paper)" if cheaper and e["hi"] < 0 else ""))
+                   f"at {e['value']:+.1f} VisDiT evaluations per step" + (" (cheaper with no measurable loss: against the paper)" if cheaper and e["hi"] < 0 else ""))
     else:
         verdict = (f"a trade: {p['value']:+.2f} dB [{p['lo']:+.2f}, {p['hi']:+.2f}] for {e['value']:+.1f} VisDiT evaluations per step; "
                    "see the equal-cost line")
