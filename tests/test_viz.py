@@ -173,3 +173,20 @@ def test_demo_trajectory_figure_draws_the_true_path_once(tmp_path, monkeypatch):
     assert driven > 5.0
     assert length == pytest.approx(driven, rel=0.02)
     assert length == pytest.approx(speed_time, rel=0.05)
+
+
+def test_skip_pattern_draws_the_steps_a_gate_variant_forwarded(tmp_path, monkeypatch):
+    drawn = {}
+    save = viz._save_figure
+
+    def capture(fig, path, *a, **k):
+        lines = [c for c in fig.axes[0].collections if c.get_label() == "safety gate"]
+        drawn["x"] = sorted({float(seg[0][0]) for c in lines for seg in c.get_segments()})
+        return save(fig, path, *a, **k)
+
+    monkeypatch.setattr(viz, "_save_figure", capture)
+    rec = _record(30)
+    viz.plot_skip_pattern(rec, tmp_path / "paper.png")
+    assert drawn["x"] == [float(i) for i, s in enumerate(rec["branches"]["trajectory"]["safety"]) if s]
+    viz.plot_skip_pattern({**rec, "gate": "trajectory_to_vision_cap", "gate_steps": [7, 12]}, tmp_path / "cap.png")
+    assert drawn["x"] == [7.0, 12.0]

@@ -226,6 +226,7 @@ def write_outputs(out: Path, args, config: DiskConfig, loaded, scenes, results, 
     """The files of ``disk rollout`` for sample ``args.sample``; returns the summary."""
     import numpy as np
 
+    from .orchestration.controller import gate_force
     from .orchestration.trace import step_entry
     from .outputs import evaluation_summary, write_rollout_files
 
@@ -234,6 +235,8 @@ def write_outputs(out: Path, args, config: DiskConfig, loaded, scenes, results, 
     for r in results:
         e = step_entry(r, i)
         e["gate"] = r.gate
+        force = gate_force(r.gate, r.records["trajectory"])
+        e["gate_steps"] = [] if force is None else np.flatnonzero(force[:, i].numpy()).tolist()
         entries.append(e)
     summary = {
         "model": args.model,

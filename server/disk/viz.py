@@ -227,7 +227,8 @@ def plot_skip_pattern(
     "Compute: c, Skip: u" per row.
 
     ``step_record``: ``{"step", "gate", "branches": {"trajectory": {"decisions", "safety"},
-    "vision": {...}}}``; decisions are ``"compute"``/``"skip"`` (or booleans, True = compute).
+    "vision": {...}}}`` and optionally ``gate_steps`` (the steps the gate forced; default: the
+    trajectory's safety flags); decisions are ``"compute"``/``"skip"`` (or booleans, True = compute).
     Warm-up: ``warmup`` if given, else ``step_record["warmup"]`` if present, else the leading run
     of steps whose safety flags are true in both branches (warm-up steps always are)."""
     branches = step_record.get("branches")
@@ -248,6 +249,8 @@ def plot_skip_pattern(
         safety[b] = s
     gate = str(step_record.get("gate", "none"))
     gated = np.nonzero(safety["trajectory"])[0] if gate != "none" else np.zeros(0, dtype=int)
+    if "gate_steps" in step_record:  # the steps the gate forwarded (a gate variant forwards only some flags)
+        gated = np.asarray(step_record["gate_steps"], dtype=int).reshape(-1)
     if warmup is None:
         warmup = step_record.get("warmup")
     if warmup is None:
