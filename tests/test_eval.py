@@ -173,3 +173,9 @@ def test_render_from_a_saved_report(report, tmp_path):
     out = tmp_path / "B.md"
     assert main(["--render", str(saved), "--out", str(out), "--figure", str(tmp_path / "f.png")]) == 0
     assert "The gate, examined" in out.read_text() and (tmp_path / "f.png").exists()
+
+
+def test_the_section_names_the_command_without_output_paths():
+    from disk.evaluation.runner import result_command
+
+    assert result_command("disk eval --quick --json /x/e.json --out=B.md --figure f.png --threads 1") == "disk eval --quick --threads 1"

@@ -764,6 +764,20 @@ def figure(report: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def result_command(command: str) -> str:
+    """The command without the flags that only say where the outputs go."""
+    words, out, skip = command.split(), [], False
+    for w in words:
+        if skip:
+            skip = False
+            continue
+        if w.split("=")[0] in ("--json", "--out", "--figure", "--render"):
+            skip = "=" not in w
+            continue
+        out.append(w)
+    return " ".join(out)
+
+
 def _e(d: dict, nd: int = 2) -> str:
     return stats.Estimate(d["value"], d["lo"], d["hi"]).fmt(nd)
 
@@ -786,14 +800,16 @@ def render(report: dict, cfg: EvalConfig) -> str:
         f"<!-- bench:{SECTION}:start -->",
         "## Evaluation on held-out scenes (`make eval`)",
         "",
-        f"- command: `{cfg.command}`; model {report['model']} ({weights}); K = {k}; validation scenes "
+        f"- command: `{result_command(cfg.command)}`; model {report['model']} ({weights}); K = {k}; validation scenes "
         f"{report['scenes'][0]} .. {report['scenes'][-1]} ({n_sc}); open loop {ol['windows']} windows; every policy with the same noise",
         f"- machine: {m['cpus']}-core CPU ({m['processor']}), {m['torch_threads']} torch thread(s), torch {m['torch']}, "
         f"device {cfg.device}; running time {report['seconds'] / 60:.1f} min (estimated beforehand: {report['estimate_s'] / 60:.1f} min "
         f"at the load then, {report.get('estimate_idle_s', report['estimate_s']) / 60:.1f} min on an idle machine)",
         "- every figure: value [95% percentile bootstrap CI over scenes or windows, "
         f"{cfg.resamples} resamples]; differences between policies are paired (same scenes, same noise)",
-        "",
+        *([f"- a reduced run: {n_sc} scenes and {ol['windows']} open-loop windows, fewer than the full evaluation's 16 and 64 "
+           "(`make eval`): its intervals are wider, and what they do not separate is not resolved here", ""]
+          if n_sc < 16 or ol["windows"] < 64 else [""]),
         "### Targets (issue 10, item 2), each with its baseline",
         "",
         "| target | model | baseline | model - baseline (paired) | model / baseline | target | met | met at the CI's edge |",
@@ -958,7 +974,8 @@ def gate_section(report: dict, cfg: EvalConfig) -> list[str]:
                 f"{c['open_at_end']} | {100 * c['cap_while_test_passes'] / max(1, c['ended_by_cap']):.0f}% | "
                 f"{100 * c['test_passed'] / max(1, c['test_consulted']):.0f}% |"
             )
-            notes.append((reuse, b, c["ended_by_cap"] / ended, c["cap_while_test_passes"] / max(1, c["ended_by_cap"])))
+            others = {"test": c["ended_by_test"] / ended, "gate": c["ended_by_gate"] / ended, "stall": c["ended_by_stall"] / ended}
+            notes.append((reuse, b, c["ended_by_cap"] / ended, c["cap_while_test_passes"] / max(1, c["ended_by_cap"]), others))
     lines += ["", *cap_meaning(notes, d.max_skips)]
     return lines
 
@@ -984,15 +1001,15 @@ def gate_verdict(reuse: str, name: str, c: dict) -> str:
 
 def cap_meaning(notes, cmax: int) -> list[str]:
     out = []
-    for reuse, b, cap_share, passes in notes:
+    for reuse, b, cap_share, passes, others in notes:
         if cap_share >= 0.8 and passes >= 0.8:
             out.append(f"- {reuse}, {b}: the cap ends {100 * cap_share:.0f}% of the skip runs and the test would have skipped on in "
                        f"{100 * passes:.0f}% of them: the second-order test passes almost by construction, so after the warm-up the "
                        f"branch computes about every {cmax + 1}th step; DISK's schedule is then set by C_max (nearly a uniform grid), not by the test.")
         else:
+            rest = ", ".join(f"the {k} {100 * v:.0f}%" for k, v in others.items())
             out.append(f"- {reuse}, {b}: the cap ends {100 * cap_share:.0f}% of the skip runs (the test would have skipped on in "
-                       f"{100 * passes:.0f}% of those); the test, the gate or a stall end the others (table above): "
-                       "the schedule is not the cap's alone.")
+                       f"{100 * passes:.0f}% of those); {rest}.")
     return out
 
 
