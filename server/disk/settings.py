@@ -24,12 +24,26 @@ class Settings(BaseSettings):
     max_rollout_steps: int = Field(200, ge=1, le=10_000, description="bound on rollout steps per request")
     max_batch: int = Field(16, ge=1, le=1024, description="bound on samples per request")
     weight_seed: int = Field(0, description="seed of random weights when no checkpoint exists")
+    dtype: Literal["auto", "float32", "bfloat16"] = Field(
+        "auto", description="Epona weights' dtype (auto: bfloat16 on CUDA, float32 on the CPU)"
+    )
+    compile: bool = Field(False, description="Epona: torch.compile the TrajDiT and VisDiT evaluations")
 
     # -- the HTTP gateway
     backend: Literal["auto", "embedded", "triton"] = Field(
-        "auto", description="auto: triton when triton_urls is set, else the embedded engine"
+        "auto", description="auto: triton when triton_urls or triton_dns is set, else the embedded engine"
     )
     triton_urls: str = Field("", description="comma-separated Triton gRPC addresses (host:port)")
+    triton_dns: str = Field(
+        "", description="a DNS name and gRPC port (name:port, e.g. a headless Service) resolved to every Triton server"
+    )
+    triton_dns_interval_s: float = Field(5.0, gt=0, le=3600, description="triton_dns: seconds between re-resolutions")
+    triton_probe_interval_s: float = Field(
+        1.0, gt=0, le=60, description="triton backend: seconds between health probes of each server"
+    )
+    triton_probe_timeout_s: float = Field(
+        1.0, gt=0, le=60, description="triton backend: a server that does not answer its probe within this is down"
+    )
     api_keys: str = Field(
         "", description="comma-separated API keys, each plain or as sha256:<hex digest>; empty: no authentication"
     )
@@ -38,12 +52,28 @@ class Settings(BaseSettings):
     step_timeout_s: float = Field(
         300.0, gt=0, le=3600, description="triton backend: a server that streams no rollout step for this long has failed"
     )
+    # -- sessions (the gateway; the Triton orchestrator when its model parameters leave them empty)
+    session_url: str = Field(
+        "", description="where sessions live: empty in memory (per process), redis://host:port/db in Redis "
+        "(shared by gateway replicas)"
+    )
+    session_ttl_s: float = Field(600.0, gt=0, le=30 * 86400, description="a session expires this long after its last step")
+    max_sessions: int = Field(1024, ge=1, le=10_000_000, description="sessions kept (the least recently used go first)")
     host: str = Field("127.0.0.1", description="gateway listen address")
     port: int = Field(8080, ge=1, le=65535, description="gateway port")
 
     @property
     def triton_url_list(self) -> list[str]:
         return [u.strip() for u in self.triton_urls.split(",") if u.strip()]
+
+    @field_validator("triton_dns")
+    @classmethod
+    def _check_dns(cls, v: str) -> str:
+        v = v.strip()
+        host, sep, port = v.rpartition(":")
+        if v and not (sep and host and port.isdigit() and 1 <= int(port) <= 65535):
+            raise ValueError(f"triton_dns: expected NAME:PORT with a port in [1, 65535], got {v!r}")
+        return v
 
     @field_validator("api_keys")
     @classmethod
@@ -52,6 +82,13 @@ class Settings(BaseSettings):
             if k.startswith("sha256:") and not re.fullmatch(r"[0-9a-fA-F]{64}", k[7:]):
                 raise ValueError("api_keys: a sha256: entry needs 64 hex digits")
         return v
+
+    @field_validator("session_url")
+    @classmethod
+    def _check_session_url(cls, v: str) -> str:
+        from .sessions import check_session_url
+
+        return check_session_url(v.strip())
 
     @property
     def api_key_digests(self) -> set[str]:
@@ -65,7 +102,7 @@ class Settings(BaseSettings):
     @property
     def resolved_backend(self) -> str:
         if self.backend == "auto":
-            return "triton" if self.triton_url_list else "embedded"
+            return "triton" if self.triton_url_list or self.triton_dns else "embedded"
         return self.backend
 
 

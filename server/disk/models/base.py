@@ -74,6 +74,25 @@ class WorldModel(ABC):
     def trajectory_shape(self) -> tuple[int, int]:
         return (self.traj_len, 3)
 
+    def time_grid(self, steps: int, tokens: int) -> torch.Tensor:
+        """The K+1 times of a branch's Euler grid (default: :func:`disk.orchestration.sampler.time_grid`)."""
+        from ..orchestration.sampler import time_grid
+
+        return time_grid(steps, tokens)
+
+    def normalize_trajectory(self, poses: torch.Tensor) -> torch.Tensor:
+        """Physical poses ``[..., 3]`` -> the trajectory branch's normalised space (default: Epona's
+        bounds, :func:`disk.models.poses.normalize_poses`; a model with its own bounds overrides)."""
+        from .poses import normalize_poses
+
+        return normalize_poses(poses)
+
+    def denormalize_trajectory(self, poses: torch.Tensor) -> torch.Tensor:
+        """Inverse of :meth:`normalize_trajectory`."""
+        from .poses import denormalize_poses
+
+        return denormalize_poses(poses)
+
     @abstractmethod
     def condition(self, latents: torch.Tensor, poses: torch.Tensor) -> Cond:
         """MST: ``latents [b, T, tokens, C]`` and ``poses [b, T, 3]`` (physical units) of the
@@ -92,7 +111,11 @@ class WorldModel(ABC):
 
 
 def cond_spec(model: WorldModel) -> Dict[str, tuple]:
-    """The per-sample shapes of a model's conditioning, learned from one call on a zero context."""
+    """The per-sample shapes of a model's conditioning: the model's own ``cond_shapes()`` where it
+    has one (a model whose MST lives in another process), else learned from one call on a zero
+    context."""
+    if hasattr(model, "cond_shapes"):
+        return dict(sorted(model.cond_shapes().items()))
     t = model.context_frames
     dev = model.device
     latents = torch.zeros(1, t, *model.vision_shape, device=dev)

@@ -20,10 +20,9 @@ from typing import Callable, Coroutine, Optional, Sequence, TypeVar
 import torch
 
 from ..models.base import Cond, WorldModel, gather_cond
-from ..models.poses import denormalize_poses
 from ..schemas import BRANCHES, DiskConfig, SeedState
 from .controller import BranchController, BranchRecord, beta_from_seeds, cross_modal_beta, gate_force, seed_parameters
-from .sampler import sample_branch, time_grid
+from .sampler import sample_branch
 
 T = TypeVar("T")
 BRANCH_ID = {"trajectory": 0, "vision": 1}
@@ -154,7 +153,7 @@ class RolloutEngine:
     def grid(self, steps: int, tokens: int) -> torch.Tensor:
         key = (steps, tokens)
         if key not in self._grids:
-            self._grids[key] = time_grid(steps, tokens)
+            self._grids[key] = self.model.time_grid(steps, tokens)
         return self._grids[key]
 
     # -- starting a rollout ---------------------------------------------------------------------
@@ -290,7 +289,7 @@ class RolloutEngine:
 
         # -- summaries, seeding and the sliding window
         beta = cross_modal_beta(traj_rec, vis_rec)
-        physical = denormalize_poses(traj)
+        physical = self.model.denormalize_trajectory(traj)
         motion = physical[:, 0, :]
         state.latents = torch.cat((state.latents[:, 1:], vis.unsqueeze(1)), dim=1)
         state.poses = torch.cat((state.poses[:, 1:], motion.unsqueeze(1).to(state.poses.dtype)), dim=1)

@@ -26,7 +26,7 @@ from ..models.base import cond_spec, pack_cond, unpack_cond
 from ..orchestration import Cancelled
 from ..schemas import RolloutRequest, describe_validation_error
 from ..service import InvalidRequest, RolloutService
-from ..sessions import SessionStore
+from ..sessions import open_session_store
 from ..settings import get_settings
 from . import protocol as P
 from .networks import TritonNetworks, from_pb, to_pb
@@ -41,20 +41,24 @@ def _parameters(args: dict) -> dict:
     return {k: v.get("string_value", "") for k, v in config.get("parameters", {}).items()}
 
 
-def _device(args: dict) -> str:
+def _device(args: dict, params: dict) -> str:
     if args.get("model_instance_kind") == "GPU":
         return f"cuda:{args.get('model_instance_device_id', 0)}"
-    return "cpu"
+    # a CPU instance may still keep its tensors on a GPU (the orchestrator's frame codec)
+    return params.get("device") or "cpu"
 
 
-def _load(args: dict):
+
+
+def _load(args: dict, role: str):
     params = _parameters(args)
     settings = get_settings()
     if params.get("threads"):
         torch.set_num_threads(int(params["threads"]))
     name = params.get("model") or settings.model
     checkpoint = params.get("checkpoint") or settings.checkpoint
-    return load_world_model(name, checkpoint or None, _device(args), settings.weight_seed).model, params
+    loaded = load_world_model(name, checkpoint or None, _device(args, params), settings.weight_seed, parts=P.PARTS[role])
+    return loaded.model, params
 
 
 def _error(message: str, code=None) -> "pb_utils.InferenceResponse":
@@ -73,7 +77,7 @@ class NetworkModel:
     branch = "mst"
 
     def initialize(self, args: dict) -> None:
-        self.model, _ = _load(args)
+        self.model, _ = _load(args, self.branch)
         self.spec = cond_spec(self.model)
         self.device = self.model.device
         t, (n, c) = self.model.context_frames, self.model.vision_shape
@@ -138,9 +142,11 @@ class RolloutModel:
     """The ``disk_rollout`` BLS orchestrator (decoupled, ``async def execute``)."""
 
     def initialize(self, args: dict) -> None:
-        self.model, params = _load(args)
-        sessions = SessionStore(
-            ttl_s=float(params.get("session_ttl_s") or 600), max_sessions=int(params.get("max_sessions") or 1024)
+        self.model, params = _load(args, "rollout")
+        settings = get_settings()
+        sessions = open_session_store(  # DISK_SESSION_URL: Redis, shared with the gateways
+            settings.session_url, ttl_s=float(params.get("session_ttl_s") or settings.session_ttl_s),
+            max_sessions=int(params.get("max_sessions") or settings.max_sessions),
         )
         self.service = RolloutService(self.model, TritonNetworks(self.model), sessions=sessions)
         from .metrics import RolloutMetrics
