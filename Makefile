@@ -18,7 +18,7 @@ help:
 	@echo "make bench  - benchmarks into BENCHMARKS.md"
 	@echo "make bench-gpu - Epona at full size (random weights) on one GPU, minutes, into BENCHMARKS.md"
 	@echo "make smoke-epona - one rollout step of Epona at full size on the CPU (K=2), with its peak memory"
-	@echo "make eval   - the evaluation on held-out scenes into BENCHMARKS.md (SCENES=4)"
+	@echo "make eval   - the evaluation on 16 held-out scenes into BENCHMARKS.md (about 20 min; QUICK=1: about 1 min)"
 	@echo "make train  - train the tiny model on the synthetic world (STEPS=2400, about 35 min)"
 	@echo "make serve  - the HTTP gateway on :8080 (embedded engine; TRITON=host:port for the Triton backend)"
 	@echo "make loadtest - locust against a local gateway, pass/fail on failure ratio and p95 (BACKEND=triton)"
@@ -64,7 +64,7 @@ smoke-epona: $(STAMP)
 	  --out $(OUT)/smoke-epona --no-video
 
 eval: $(STAMP)
-	$(DISK) eval --scenes $(or $(SCENES),4) --json $(OUT)/eval.json --out BENCHMARKS.md
+	$(DISK) eval $(if $(QUICK),--quick) $(if $(SCENES),--scenes $(SCENES)) --json $(OUT)/eval.json --out BENCHMARKS.md
 
 train: $(STAMP)
 	OMP_WAIT_POLICY=PASSIVE $(DISK) train --steps $(or $(STEPS),2400) --minutes 36 --traj-weight 2 --out server/disk/weights/tiny.safetensors

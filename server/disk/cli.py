@@ -12,13 +12,14 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import typing
 from pathlib import Path
 from typing import Optional, Sequence
 
 from pydantic import ValidationError
 
 from .models.registry import ROLLOUT_MODELS
-from .schemas import DiskConfig
+from .schemas import DiskConfig, Gate
 from .settings import Settings, get_settings
 
 # DiskConfig field -> command-line flag
@@ -83,7 +84,7 @@ def add_disk_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--eps", type=float, help=f"stall threshold (default {d.eps})")
     g.add_argument("--gamma", type=float, help=f"warm-up seeding gain (default {d.gamma})")
     g.add_argument("--lambda", dest="lambda_", type=float, help=f"threshold seeding gain (default {d.lambda_})")
-    g.add_argument("--gate", choices=["trajectory_to_vision", "none"], help=f"default {d.gate}")
+    g.add_argument("--gate", choices=list(typing.get_args(Gate)), help=f"default {d.gate} (the paper's)")
     g.add_argument("--uniform-steps", type=int, metavar="N", help="policy uniform: computed steps per branch (default K/2)")
 
 
@@ -233,6 +234,7 @@ def write_outputs(out: Path, args, config: DiskConfig, loaded, scenes, results, 
     """The files of ``disk rollout`` for sample ``args.sample``; returns the summary."""
     import numpy as np
 
+    from .orchestration.controller import gate_force
     from .orchestration.trace import step_entry
     from .outputs import evaluation_summary, write_rollout_files
 
@@ -241,6 +243,8 @@ def write_outputs(out: Path, args, config: DiskConfig, loaded, scenes, results, 
     for r in results:
         e = step_entry(r, i)
         e["gate"] = r.gate
+        force = gate_force(r.gate, r.records["trajectory"])
+        e["gate_steps"] = [] if force is None else np.flatnonzero(force[:, i].numpy()).tolist()
         entries.append(e)
     summary = {
         "model": args.model,

@@ -227,7 +227,8 @@ def plot_skip_pattern(
     "Compute: c, Skip: u" per row.
 
     ``step_record``: ``{"step", "gate", "branches": {"trajectory": {"decisions", "safety"},
-    "vision": {...}}}``; decisions are ``"compute"``/``"skip"`` (or booleans, True = compute).
+    "vision": {...}}}`` and optionally ``gate_steps`` (the steps the gate forced; default: the
+    trajectory's safety flags); decisions are ``"compute"``/``"skip"`` (or booleans, True = compute).
     Warm-up: ``warmup`` if given, else ``step_record["warmup"]`` if present, else the leading run
     of steps whose safety flags are true in both branches (warm-up steps always are)."""
     branches = step_record.get("branches")
@@ -248,6 +249,8 @@ def plot_skip_pattern(
         safety[b] = s
     gate = str(step_record.get("gate", "none"))
     gated = np.nonzero(safety["trajectory"])[0] if gate != "none" else np.zeros(0, dtype=int)
+    if "gate_steps" in step_record:  # the steps the gate forwarded (a gate variant forwards only some flags)
+        gated = np.asarray(step_record["gate_steps"], dtype=int).reshape(-1)
     if warmup is None:
         warmup = step_record.get("warmup")
     if warmup is None:
@@ -322,8 +325,8 @@ def plot_trajectory(
     rollout step, in the previous frame), integrated with :func:`integrate_deltas` from the
     origin; or the per-step predicted futures ``[n, T, 3]`` (relative to each step's frame): the
     path then follows their first poses and each step's full prediction is drawn faintly.
-    ``ground_truth``: delta poses ``[m, 3]`` of the same convention (e.g.
-    ``scene.delta_poses(index + 1, m)``)."""
+    ``ground_truth``: the true path, poses ``[m, 3]`` relative to the start frame (as
+    :meth:`Scene.future_poses` gives them), drawn as they are from the origin (not integrated)."""
     pred = _numpy(poses_per_step).astype(np.float64)
     plans = None
     if pred.ndim == 3:
@@ -343,7 +346,7 @@ def plot_trajectory(
             allx.append(seg[:, 0])
             ally.append(seg[:, 1])
     if ground_truth is not None:
-        gt = _path_from_deltas(_numpy(ground_truth).astype(np.float64).reshape(-1, 3))
+        gt = np.concatenate((np.zeros((1, 3)), _numpy(ground_truth).astype(np.float64).reshape(-1, 3)), axis=0)
         ax.plot(gt[:, 1], gt[:, 0], "--", color="#333333", lw=1.5, label="ground truth", zorder=4)
         allx.append(gt[:, 0])
         ally.append(gt[:, 1])
