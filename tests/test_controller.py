@@ -198,12 +198,14 @@ def test_cross_modal_beta_is_max_of_safety_ratios():
 def test_config_validation_names_field_and_limit():
     with pytest.raises(ValueError, match="theta"):
         DiskConfig(theta=-1)
-    with pytest.raises(ValueError, match="uniform_steps must be <= diffusion_steps"):
+    with pytest.raises(ValueError, match="uniform_steps\n.*must be <= diffusion_steps"):
         DiskConfig(diffusion_steps=10, uniform_steps=11)
     with pytest.raises(ValueError, match="warmup"):
         DiskConfig(warmup=1001)
-    # a warm-up longer than K is no error: every step computes
-    assert DiskConfig(diffusion_steps=2).warmup == 3
+    # W is at most K; the default W = 3 stands for min(3, K) (every step a warm-up step either way)
+    with pytest.raises(ValueError, match="warmup\n.*must be <= diffusion_steps \\(10\\)"):
+        DiskConfig(diffusion_steps=10, warmup=11)
+    assert DiskConfig(diffusion_steps=2).warmup == 2 and DiskConfig(diffusion_steps=10, warmup=10).warmup == 10
     with pytest.raises(ValueError, match="policy"):
         DiskConfig(policy="fast")
     with pytest.raises(ValueError, match="eps"):

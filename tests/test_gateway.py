@@ -154,7 +154,7 @@ def test_client_context(gw):
         ({"extra": 1}, 422, "extra"),
         ({"disk": {"warmup": -1}}, 422, "warmup"),
         ({"disk": {"reuse": "cubic"}}, 422, "reuse"),
-        ({"disk": {"uniform_steps": 101}}, 422, "uniform_steps must be <= diffusion_steps (100)"),
+        ({"disk": {"uniform_steps": 101}}, 422, "disk.uniform_steps: must be <= diffusion_steps (100)"),
         ({"disk": {"theta": "small"}}, 422, "theta"),
         ({"start_step": -1}, 422, "start_step"),
         ({"scenario_seed": -1}, 422, "scenario_seed"),

@@ -1,34 +1,101 @@
-"""Schemas in one place: the DISK settings, the per-step summaries and the trace.
+"""Schemas in one place: the DISK settings, the per-step summaries, the wire format of a rollout
+request (both transports: the gateway's JSON body and Triton's flat request parameters) and the
+one way errors name a field.
 
-The defaults and the meaning of every field are those of the controller contract
+The defaults and the meaning of every DISK field are those of the controller contract
 (``disk-algorithm.md``): theta = 0.01, W = 3, C_max = 4, eps = 1e-6, K = 100, gate
 ``trajectory_to_vision``, gamma = 0.5, lambda = 1.0, reuse ``hold``, policy ``disk``.
+
+Every model is strict (no string or boolean is coerced to a number, no number to a string), refuses
+unknown keys, and bounds every number (floats finite). The service settings
+(:mod:`disk.settings`) may bound ``steps`` and ``batch`` tighter; the hard caps here bound the work
+any request can ask for before those are checked.
 """
 
 from __future__ import annotations
 
-from typing import Literal, Optional
+import math
+import re
+from typing import Annotated, Any, Literal, Optional
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
+from pydantic_core import PydanticCustomError
 
 BRANCHES = ("trajectory", "vision")
 Policy = Literal["disk", "none", "uniform"]
 Reuse = Literal["hold", "linear"]
 Gate = Literal["trajectory_to_vision", "none"]
 
+# hard caps of the wire format (the settings' own bounds stay within them)
 MAX_DIFFUSION_STEPS = 1000
+MAX_ROLLOUT_STEPS = 10_000
+MAX_BATCH = 1024
+MAX_CONTEXT_FRAMES = 64
+MAX_SEED = 2**62
+MAX_START_STEP = 2**31 - 1
+MAX_POSE_ABS = 1e4  # |x| m, |y| m, |yaw| deg of a context ego motion
+MAX_ID_CHARS = 128  # session_id
+MAX_NAME_CHARS = 64  # scenario
+# error messages: at most this many problems are listed (then a count), each input shown in at
+# most MAX_INPUT_CHARS characters, the whole message at most MAX_ERROR_CHARS characters
+MAX_PROBLEMS = 20
+MAX_INPUT_CHARS = 60
+MAX_ERROR_CHARS = 4000
+
+STRICT = ConfigDict(extra="forbid", strict=True, populate_by_name=True)
 
 
-class DiskConfig(BaseModel):
+def located(path: str, detail: str) -> PydanticCustomError:
+    """A problem found by a model-level check, at ``path`` below the model's own location."""
+    return PydanticCustomError("located", "{path}: {detail}", {"path": path, "detail": detail})
+
+
+class WireModel(BaseModel):
+    """Strict, closed: unknown keys are refused in one problem per object (however many there are:
+    a body of a million unknown keys costs one error, not a million)."""
+
+    model_config = STRICT
+
+    @model_validator(mode="before")
+    @classmethod
+    def _unknown_keys(cls, data: Any) -> Any:
+        if isinstance(data, dict):
+            known = cls._known_keys()
+            unknown = [k for k in data if k not in known]
+            if unknown:
+                names = ", ".join(_short(k) for k in unknown[:MAX_PROBLEMS])
+                more = f" and {len(unknown) - MAX_PROBLEMS} more" if len(unknown) > MAX_PROBLEMS else ""
+                raise PydanticCustomError(
+                    "unknown_field", "unknown field{s} {names}{more} (allowed: {allowed})",
+                    {"s": "s" if len(unknown) > 1 else "", "names": names, "more": more,
+                     "allowed": ", ".join(sorted(known))},
+                )
+        return data
+
+    @classmethod
+    def _known_keys(cls) -> set:
+        keys = set()
+        for name, f in cls.model_fields.items():
+            keys.add(f.alias or name)
+            if cls.model_config.get("populate_by_name"):
+                keys.add(name)
+        return keys
+
+Ratio = Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)]
+PoseValue = Annotated[float, Field(ge=-MAX_POSE_ABS, le=MAX_POSE_ABS, allow_inf_nan=False)]
+Count = Annotated[int, Field(ge=0, le=MAX_DIFFUSION_STEPS)]
+
+
+class DiskConfig(WireModel):
     """The DISK settings of one rollout (the same for both branches)."""
 
-    model_config = ConfigDict(extra="forbid", populate_by_name=True, frozen=True)
+    model_config = ConfigDict(**STRICT, frozen=True)
 
     policy: Policy = "disk"
     reuse: Reuse = "hold"
     diffusion_steps: int = Field(100, ge=1, le=MAX_DIFFUSION_STEPS, description="K")
     theta: float = Field(0.01, ge=0.0, le=10.0, allow_inf_nan=False, description="relative tolerance")
-    warmup: int = Field(3, ge=0, le=MAX_DIFFUSION_STEPS, description="W, warm-up steps")
+    warmup: int = Field(3, ge=0, le=MAX_DIFFUSION_STEPS, description="W, warm-up steps (<= K; default min(3, K))")
     max_skips: int = Field(4, ge=0, le=MAX_DIFFUSION_STEPS, description="C_max")
     eps: float = Field(1e-6, ge=0.0, le=1.0, allow_inf_nan=False, description="stall threshold")
     gamma: float = Field(0.5, ge=0.0, le=10.0, allow_inf_nan=False)
@@ -36,17 +103,26 @@ class DiskConfig(BaseModel):
     gate: Gate = "trajectory_to_vision"
     uniform_steps: Optional[int] = Field(
         None, ge=1, le=MAX_DIFFUSION_STEPS,
-        description="policy uniform: computed steps per branch (default K // 2)",
+        description="policy uniform: computed steps per branch (<= K; default K // 2)",
     )
 
-    @model_validator(mode="after")
-    def _check_against_k(self) -> "DiskConfig":
-        k = self.diffusion_steps
-        if self.uniform_steps is not None and self.uniform_steps > k:
-            raise ValueError(
-                f"uniform_steps must be <= diffusion_steps ({k}), got {self.uniform_steps}"
-            )
-        return self
+    @model_validator(mode="before")
+    @classmethod
+    def _default_warmup(cls, data: Any) -> Any:
+        # the default W = 3 stands for min(3, K): with K < 3 every step is a warm-up step either way
+        if isinstance(data, dict) and "warmup" not in data:
+            k = data.get("diffusion_steps")
+            if type(k) is int and 1 <= k < 3:
+                data = {**data, "warmup": k}
+        return data
+
+    @field_validator("warmup", "uniform_steps")
+    @classmethod
+    def _at_most_k(cls, v: Optional[int], info: ValidationInfo) -> Optional[int]:
+        k = info.data.get("diffusion_steps")
+        if v is not None and k is not None and v > k:
+            raise ValueError(f"must be <= diffusion_steps ({k})")
+        return v
 
     @property
     def uniform_count(self) -> int:
@@ -76,16 +152,16 @@ class DiskConfig(BaseModel):
         return cls.model_validate(cfg)
 
 
-class BranchSummary(BaseModel):
+class BranchSummary(WireModel):
     """s_s^(b) of one sample: compute / skip counts, compute ratio and safety ratio rho."""
 
-    compute: int
-    skip: int
-    compute_ratio: float
-    safety_ratio: float
+    compute: Count
+    skip: Count
+    compute_ratio: Ratio
+    safety_ratio: Ratio
 
 
-class SeedState(BaseModel):
+class SeedState(WireModel):
     """What seeds a sample's next rollout step: the last step's summaries of both branches.
 
     It travels with requests (a session's next request passes it back) so that seeding works
@@ -100,7 +176,13 @@ class SeedState(BaseModel):
         return max(self.vision.safety_ratio, self.trajectory.safety_ratio)
 
 
-class RolloutRequest(BaseModel):
+# a float on Triton's flat transport travels as a decimal string (request parameters hold only
+# integers, booleans and strings): this is the only spelling parsed, for float fields only
+_DECIMAL = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?|[+-]?(inf|infinity|nan)", re.IGNORECASE)
+_FLAT_FLOATS = {"theta", "eps", "gamma", "lambda", "lambda_"}
+
+
+class RolloutRequest(WireModel):
     """A rollout request of a transport (Triton's ``disk_rollout``, the gateway): where the context
     comes from, how long to roll out, the noise seed, the DISK settings, the session and tracing.
 
@@ -108,61 +190,207 @@ class RolloutRequest(BaseModel):
     own context (frames and poses passed as tensors beside the request) is used.
     """
 
-    model_config = ConfigDict(extra="forbid", populate_by_name=True)
-
-    steps: int = Field(1, ge=1, description="rollout steps (bounded by the server's max_rollout_steps)")
-    seed: int = Field(0, ge=0, lt=2**62, description="noise seed of sample 0; sample b uses seed + b")
-    batch: int = Field(1, ge=1, description="samples of a built-in scenario (bounded by max_batch)")
-    scenario_seed: Optional[int] = Field(None, ge=0, lt=2**62, description="world scene of sample 0 (+b)")
-    scenario: Optional[str] = Field(None, max_length=64)
-    session_id: Optional[str] = Field(None, min_length=1, max_length=128)
-    seed_states: Optional[list[SeedState]] = Field(None, description="explicit seeding, one per sample")
-    start_step: int = Field(0, ge=0, lt=2**31, description="rollout step index of the first step (noise)")
+    steps: int = Field(1, ge=1, le=MAX_ROLLOUT_STEPS, description="rollout steps (bounded by the server's max_rollout_steps)")
+    seed: int = Field(0, ge=0, lt=MAX_SEED, description="noise seed of sample 0; sample b uses seed + b")
+    batch: int = Field(1, ge=1, le=MAX_BATCH, description="samples of a built-in scenario (bounded by the server's max_batch)")
+    scenario_seed: Optional[int] = Field(None, ge=0, lt=MAX_SEED, description="world scene of sample 0 (+b)")
+    scenario: Optional[str] = Field(None, min_length=1, max_length=MAX_NAME_CHARS, description="a scenario preset (GET /v1/scenarios)")
+    session_id: Optional[str] = Field(None, min_length=1, max_length=MAX_ID_CHARS)
+    seed_states: Optional[list[SeedState]] = Field(
+        None, max_length=MAX_BATCH,
+        description="explicit seeding, one per sample (compute + skip = diffusion_steps)",
+    )
+    start_step: int = Field(0, ge=0, le=MAX_START_STEP, description="rollout step index of the first step (noise)")
     trace: bool = False
-    trace_sample: int = Field(0, ge=0)
+    trace_sample: int = Field(0, ge=0, lt=MAX_BATCH, description="the sample whose trace is returned (< batch)")
     disk: DiskConfig = Field(default_factory=DiskConfig)
+
+    @model_validator(mode="after")
+    def _seed_states_match_k(self) -> "RolloutRequest":
+        k = self.disk.diffusion_steps
+        for b, state in enumerate(self.seed_states or ()):
+            for branch in BRANCHES:
+                s = getattr(state, branch)
+                if s.compute + s.skip != k:
+                        raise located(f"seed_states[{b}].{branch}",
+                                  f"compute + skip must equal diffusion_steps ({k}), got {s.compute} + {s.skip}")
+        return self
 
     @classmethod
     def from_flat(cls, params: dict) -> "RolloutRequest":
         """From flat key/values (Triton request parameters): DISK settings sit beside the others;
-        ``seed_states`` may be a JSON string."""
+        ``seed_states`` is a JSON string; a float setting is a decimal string or an integer."""
         import json
 
         params = dict(params)
         disk_keys = set(DiskConfig.model_fields) | {"lambda"}
         disk = {k: params.pop(k) for k in list(params) if k in disk_keys}
+        for k, v in disk.items():
+            if k in _FLAT_FLOATS and isinstance(v, str) and len(v) <= 64 and _DECIMAL.fullmatch(v.strip()):
+                disk[k] = float(v)
         if isinstance(params.get("seed_states"), str):
             try:
                 params["seed_states"] = json.loads(params["seed_states"])
-            except json.JSONDecodeError as e:
-                raise ValueError(f"seed_states: not valid JSON ({e})") from e
+            except (json.JSONDecodeError, RecursionError) as e:
+                raise ValueError(f"seed_states: not valid JSON ({str(e)[:MAX_INPUT_CHARS]})") from e
         return cls.model_validate({**params, "disk": disk})
 
 
+def field_path(loc, flat: bool = False) -> str:
+    """A pydantic location as the body spells it, the one way paths are written:
+    ``context.frames[0][3]``, ``seed_states[1].vision.compute``, ``disk.theta``. ``flat``: the DISK
+    settings as the flat transports (Triton's request parameters, the CLI) spell them (``theta``)."""
+    out = ""
+    for i, part in enumerate(loc):
+        if isinstance(part, int):
+            out += f"[{part}]"
+        elif flat and i == 0 and part == "disk":
+            continue
+        else:
+            out += f".{part}" if out else str(part)
+    return out
+
+
+def field_path_flat(path: str, flat: bool) -> str:
+    return path.removeprefix("disk.") if flat else path
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= MAX_INPUT_CHARS else text[: MAX_INPUT_CHARS - 3] + "..."
+
+
+def bounded_message(problems: list[str], total: Optional[int] = None) -> str:
+    """Problems joined with ``; ``: at most :data:`MAX_PROBLEMS`, then how many more, and at most
+    :data:`MAX_ERROR_CHARS` characters in all."""
+    total = len(problems) if total is None else total
+    msg = "; ".join(problems[:MAX_PROBLEMS])
+    if total > MAX_PROBLEMS:
+        msg += f"; ... and {total - MAX_PROBLEMS} more problems ({total} in all)"
+    if len(msg) > MAX_ERROR_CHARS:
+        msg = msg[: MAX_ERROR_CHARS - 40] + f" ... (message cut at {MAX_ERROR_CHARS} characters)"
+    return msg
+
+
 def describe_validation_error(err, flat: bool = True) -> str:
-    """A pydantic ValidationError as one line naming each field and its limit. ``flat``: name the
-    DISK settings as the flat transports spell them (``theta``), else as in the JSON body
-    (``disk.theta``)."""
+    """A pydantic ValidationError as one bounded line naming each field (:func:`field_path`), the
+    limit and the value given. ``flat``: name the DISK settings as the flat transports spell them
+    (``theta``), else as in the JSON body (``disk.theta``)."""
+    total = err.error_count()
     parts = []
-    for e in err.errors():
-        loc = [str(x) for x in e.get("loc", ()) if not (flat and str(x) == "disk")]
+    for e in err.errors(include_url=False)[:MAX_PROBLEMS]:
+        field = field_path(e.get("loc", ()), flat)
         msg = e["msg"].removeprefix("Value error, ")
-        field = ".".join(loc)
-        parts.append(f"{field}: {msg} (got {e.get('input')!r})" if field else msg)
-    return "; ".join(parts)
+        if e["type"] == "located":
+            ctx = e["ctx"]
+            sub = ctx["path"]
+            if field and sub:
+                sub = field + ("" if sub.startswith("[") else ".") + sub
+            parts.append(f"{field_path_flat(sub, flat) if sub else field}: {ctx['detail']}")
+        elif e["type"] == "unknown_field":
+            parts.append(f"{field}: {msg}" if field else msg)
+        elif field and e["type"] == "extra_forbidden":
+            parts.append(f"{field}: unknown field")
+        elif field:
+            parts.append(f"{field}: {msg} (got {_short(e.get('input'))})")
+        else:
+            parts.append(msg)
+    return bounded_message(parts, total)
 
 
-class ClientContext(BaseModel):
-    """The client's own context: per sample, the past frames as base64 PNG and their ego motions."""
+class ClientContext(WireModel):
+    """The client's own context: per sample, the past frames as base64 PNG and their ego motions.
 
-    model_config = ConfigDict(extra="forbid")
+    Validated with ``context={"max_batch": B, "context_frames": T}`` (the gateway does), the counts
+    are checked against the server's limits before any entry is, so a body of wrong entries costs
+    at most B x T x 4 problems."""
 
-    frames: list[list[str]] = Field(..., min_length=1, description="[B][T] base64 PNG frames")
-    poses: list[list[list[float]]] = Field(..., min_length=1, description="[B][T][3] ego motions (x, y, yaw deg)")
+    frames: list[Annotated[list[str], Field(min_length=1, max_length=MAX_CONTEXT_FRAMES)]] = Field(
+        ..., min_length=1, max_length=MAX_BATCH, description="[B][T] base64 PNG frames of the model's frame size"
+    )
+    poses: list[Annotated[list[Annotated[list[PoseValue], Field(min_length=3, max_length=3)]],
+                          Field(min_length=1, max_length=MAX_CONTEXT_FRAMES)]] = Field(
+        ..., min_length=1, max_length=MAX_BATCH, description="[B][T][3] ego motions (x m, y m, yaw deg)"
+    )
+
+
+    @model_validator(mode="before")
+    @classmethod
+    def _counts_first(cls, data: Any, info: ValidationInfo) -> Any:
+        limits = info.context or {}
+        if not isinstance(data, dict) or "context_frames" not in limits:
+            return data
+        t, most = limits["context_frames"], limits.get("max_batch", MAX_BATCH)
+        for key in ("frames", "poses"):
+            rows = data.get(key)
+            if not isinstance(rows, list):
+                continue
+            if len(rows) > most:
+                raise located(key, f"at most {most} samples (max_batch), got {len(rows)}")
+            for b, row in enumerate(rows):
+                if isinstance(row, list) and len(row) != t:
+                    raise located(f"{key}[{b}]", f"expected {t} frames, got {len(row)}")
+        return data
+
+
+# the fields a client context replaces (a context is the alternative to a built-in scenario)
+SCENARIO_FIELDS = ("batch", "scenario", "scenario_seed")
 
 
 class RolloutBody(RolloutRequest):
     """``POST /v1/rollouts``: a rollout request, optionally with the client's own context."""
 
-    context: Optional[ClientContext] = None
+    context: Optional[ClientContext] = Field(None, description="the client's own context instead of a scenario")
     stream: bool = Field(True, description="false: the whole rollout as one JSON document")
+
+    @model_validator(mode="after")
+    def _context_or_scenario(self) -> "RolloutBody":
+        if self.context is not None:
+            clash = conflicting_scenario_fields(self)
+            if clash:
+                raise located("context", f"cannot be combined with {', '.join(clash)} (a context replaces the "
+                              "built-in scenario; its batch is the number of samples it holds)")
+        return self
+
+
+def conflicting_scenario_fields(req: RolloutRequest) -> list[str]:
+    """The scenario fields a request sets (refused together with a client context)."""
+    return [f for f in SCENARIO_FIELDS if f in req.model_fields_set]
+
+
+def json_value_bound(max_batch: int, context_frames: int) -> int:
+    """An upper bound on the commas of any JSON body within the limits (top-level and DISK keys, and
+    per sample its context frames, their poses and a seed state), checked before a body is parsed:
+    the parse of a body of a million tiny values costs seconds however small each problem is."""
+    return 512 + max_batch * (6 * context_frames + 32)
+
+
+# -- the gateway's answers (what its OpenAPI document promises) ---------------------------------
+class ErrorDetail(BaseModel):
+    kind: str = Field(..., description="unauthorized, unsupported_media_type, too_large, invalid, busy, backend, unavailable, ...")
+    message: str = Field(..., max_length=MAX_ERROR_CHARS, description="names the field and the limit")
+
+
+class ErrorBody(BaseModel):
+    error: ErrorDetail
+
+
+class Health(BaseModel):
+    status: Literal["ok"]
+
+
+class Readiness(BaseModel):
+    ready: bool
+    backend: str
+
+
+class CameraInfo(BaseModel):
+    image_size: list[int] = Field(..., min_length=2, max_length=2, description="[H, W]")
+    intrinsics: list[list[float]] = Field(..., description="3 x 3 pinhole matrix")
+    rotation: list[list[float]] = Field(..., description="3 x 3, world to camera")
+    position: list[float] = Field(..., description="camera position in the ego frame, m")
+
+
+class ScenarioInfo(BaseModel):
+    scenarios: list[str]
+    splits: dict[str, list[int]] = Field(..., description="[first, last] scene seed of each split")

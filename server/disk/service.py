@@ -14,7 +14,7 @@ import torch
 
 from .models.base import WorldModel
 from .orchestration import Cancelled, Networks, RolloutEngine, RolloutState, StepResult
-from .schemas import RolloutRequest
+from .schemas import RolloutRequest, conflicting_scenario_fields
 from .sessions import SessionStore
 from .settings import Settings, get_settings
 
@@ -61,6 +61,9 @@ class RolloutService:
             raise InvalidRequest(f"steps: must be <= {s.max_rollout_steps}, got {req.steps}")
         if (frames is None) != (poses is None):
             raise InvalidRequest("frames and poses: pass both (the client's own context) or neither (a scenario)")
+        if frames is not None and conflicting_scenario_fields(req):
+            raise InvalidRequest(f"{', '.join(conflicting_scenario_fields(req))}: cannot be combined with a client "
+                                 "context (the frames and poses replace the built-in scenario)")
         if frames is None:
             if req.batch > s.max_batch:
                 raise InvalidRequest(f"batch: must be <= {s.max_batch}, got {req.batch}")

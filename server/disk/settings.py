@@ -13,6 +13,8 @@ from typing import Literal, Optional
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from .schemas import MAX_BATCH, MAX_ROLLOUT_STEPS
+
 
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="DISK_", extra="ignore")
@@ -21,8 +23,8 @@ class Settings(BaseSettings):
     checkpoint: Optional[str] = Field(None, description="a safetensors checkpoint (default: packaged weights)")
     device: str = Field("cpu", description="torch device: cpu, cuda, cuda:1, ...")
     threads: Optional[int] = Field(None, ge=1, le=256, description="torch intra-op threads (default: torch's)")
-    max_rollout_steps: int = Field(200, ge=1, le=10_000, description="bound on rollout steps per request")
-    max_batch: int = Field(16, ge=1, le=1024, description="bound on samples per request")
+    max_rollout_steps: int = Field(200, ge=1, le=MAX_ROLLOUT_STEPS, description="bound on rollout steps per request")
+    max_batch: int = Field(16, ge=1, le=MAX_BATCH, description="bound on samples per request")
     weight_seed: int = Field(0, description="seed of random weights when no checkpoint exists")
 
     # -- the HTTP gateway
@@ -34,9 +36,12 @@ class Settings(BaseSettings):
         "", description="comma-separated API keys, each plain or as sha256:<hex digest>; empty: no authentication"
     )
     max_concurrency: int = Field(4, ge=1, le=1024, description="rollouts in flight before 429")
-    max_body_bytes: int = Field(16 * 2**20, ge=1024, description="largest accepted request body")
+    max_body_bytes: int = Field(16 * 2**20, ge=1024, le=2**30, description="largest accepted request body")
     step_timeout_s: float = Field(
         300.0, gt=0, le=3600, description="triton backend: a server that streams no rollout step for this long has failed"
+    )
+    cors_origins: str = Field(
+        "", description="comma-separated origins whose web pages may call the gateway (CORS); empty: none (no CORS headers); *: any"
     )
     host: str = Field("127.0.0.1", description="gateway listen address")
     port: int = Field(8080, ge=1, le=65535, description="gateway port")
@@ -44,6 +49,10 @@ class Settings(BaseSettings):
     @property
     def triton_url_list(self) -> list[str]:
         return [u.strip() for u in self.triton_urls.split(",") if u.strip()]
+
+    @property
+    def cors_origin_list(self) -> list[str]:
+        return [o.strip() for o in self.cors_origins.split(",") if o.strip()]
 
     @field_validator("api_keys")
     @classmethod

@@ -15,6 +15,7 @@ import contextlib
 import hmac
 import io
 import json
+import logging
 import threading
 import time
 from pathlib import Path
@@ -22,16 +23,24 @@ from typing import Optional
 
 import numpy as np
 from fastapi import FastAPI, Request
-from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse, StreamingResponse
+from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse, Response, StreamingResponse
 from pydantic import ValidationError
+from starlette.requests import ClientDisconnect
 
-from ..schemas import RolloutBody, describe_validation_error
+from ..schemas import (MAX_ERROR_CHARS, CameraInfo, ErrorBody, Health, Readiness, RolloutBody, ScenarioInfo,
+                       describe_validation_error, json_value_bound)
 from ..service import InvalidRequest
 from ..settings import Settings, get_settings, key_digest
 from .backends import Backend, BackendFailure, BackendUnavailable, StepEvent
 from .metrics import GatewayMetrics
 
 NDJSON = "application/x-ndjson"
+log = logging.getLogger("disk.gateway")
+
+
+def dumps(doc) -> str:
+    """JSON out: never NaN or Infinity (not JSON); a value that is not finite raises ValueError."""
+    return json.dumps(doc, allow_nan=False)
 STATIC = Path(__file__).resolve().parent / "static"
 
 
@@ -43,47 +52,69 @@ def png_b64(frame: np.ndarray) -> str:
     return base64.b64encode(buf.getvalue()).decode()
 
 
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def decode_frame(s: str, where: str, image_size) -> np.ndarray:
+    """One base64 PNG context frame as uint8 [H, W, 3]. Only PNG is accepted (its signature is
+    checked), and the size its header declares must be the model's frame size before anything is
+    decompressed: a small file claiming a huge image is refused unread, and no more than H x W
+    pixels are ever decoded."""
+    import binascii
+
+    from PIL import Image
+
+    h, w = image_size
+    try:
+        data = base64.b64decode(s, validate=True)
+    except (binascii.Error, ValueError) as e:
+        raise InvalidRequest(f"{where}: not a base64 PNG (not valid base64)") from e
+    if not data.startswith(PNG_SIGNATURE):
+        kind = next((k for sig, k in ((b"\xff\xd8\xff", "JPEG"), (b"GIF8", "GIF"), (b"BM", "BMP"),
+                                       (b"RIFF", "RIFF/WebP")) if data.startswith(sig)), "not an image")
+        raise InvalidRequest(f"{where}: not a base64 PNG ({kind}; only PNG is accepted)")
+    # the IHDR chunk comes first: length 13, type, width, height (big-endian)
+    if len(data) < 33 or data[12:16] != b"IHDR":
+        raise InvalidRequest(f"{where}: not a base64 PNG (no IHDR header)")
+    width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    if (width, height) != (w, h):
+        raise InvalidRequest(f"{where}: expected {w}x{h} pixels, got {width}x{height}")
+    try:
+        with Image.open(io.BytesIO(data), formats=["PNG"]) as img:
+            if img.size != (w, h) or getattr(img, "n_frames", 1) != 1:
+                raise InvalidRequest(f"{where}: expected one {w}x{h} frame, got {img.size[0]}x{img.size[1]} "
+                                     f"with {getattr(img, 'n_frames', 1)} frames")
+            arr = np.asarray(img.convert("RGB"))
+    except InvalidRequest:
+        raise
+    except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as e:
+        raise InvalidRequest(f"{where}: not a base64 PNG (does not decode: {str(e)[:80]})") from e
+    if arr.shape != (h, w, 3):
+        raise InvalidRequest(f"{where}: expected {w}x{h} pixels, got {arr.shape[1]}x{arr.shape[0]}")
+    return arr
+
+
 def decode_context(body: RolloutBody, image_size, context_frames):
     """The client's base64 PNG frames and poses as arrays, with errors naming the field.
 
-    The cheap checks (counts, the poses' shape and range) come before any image is decoded."""
-    import binascii
-
-    from PIL import Image, UnidentifiedImageError
-
+    The cheap checks (counts, the poses' shape; their range is the request model's) come before
+    any image is decoded."""
     ctx = body.context
     if ctx is None:
         return None, None
     batch = len(ctx.frames)
     if len(ctx.poses) != batch:
         raise InvalidRequest(f"context.poses: expected {batch} samples (as context.frames), got {len(ctx.poses)}")
-    for b, sample in enumerate(ctx.frames):
-        if len(sample) != context_frames:
-            raise InvalidRequest(f"context.frames[{b}]: expected {context_frames} frames, got {len(sample)}")
-    try:
-        poses = np.asarray(ctx.poses, dtype=np.float64)
-    except ValueError:  # ragged
-        poses = np.zeros(0)
-    if poses.shape != (batch, context_frames, 3):
-        raise InvalidRequest(f"context.poses: expected shape [{batch}, {context_frames}, 3] (x, y, yaw per frame)")
-    if not np.isfinite(poses).all() or np.abs(poses).max() > 1e4:
-        raise InvalidRequest("context.poses: must be finite and within +-1e4")
+    for name, rows in (("frames", ctx.frames), ("poses", ctx.poses)):
+        for b, sample in enumerate(rows):
+            if len(sample) != context_frames:
+                raise InvalidRequest(f"context.{name}[{b}]: expected {context_frames} frames, got {len(sample)}")
+    poses = np.asarray(ctx.poses, dtype=np.float64)  # [B, T, 3]: the model fixes 3 values per pose
     h, w = image_size
     frames = np.zeros((batch, context_frames, h, w, 3), np.uint8)
     for b, sample in enumerate(ctx.frames):
         for t, s in enumerate(sample):
-            where = f"context.frames[{b}][{t}]"
-            try:
-                data = base64.b64decode(s, validate=True)
-            except (binascii.Error, ValueError) as e:
-                raise InvalidRequest(f"{where}: not a base64 PNG (not valid base64)") from e
-            try:
-                arr = np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
-            except (UnidentifiedImageError, OSError, ValueError) as e:
-                raise InvalidRequest(f"{where}: not a base64 PNG (not an image)") from e
-            if arr.shape != (h, w, 3):
-                raise InvalidRequest(f"{where}: expected {w}x{h} pixels, got {arr.shape[1]}x{arr.shape[0]}")
-            frames[b, t] = arr
+            frames[b, t] = decode_frame(s, f"context.frames[{b}][{t}]", image_size)
     return frames, poses.astype(np.float32)
 
 
@@ -126,13 +157,19 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
 
     app = FastAPI(title="DISK-Serve gateway", version="0.1.0", lifespan=lifespan,
                   description="Streams DISK rollouts of a driving world model (frames and ego poses).")
+    origins = settings.cors_origin_list
+    if origins:  # off by default: no CORS headers, so a browser lets no other origin read an answer
+        from fastapi.middleware.cors import CORSMiddleware
+
+        app.add_middleware(CORSMiddleware, allow_origins=origins, allow_methods=["GET", "POST"],
+                           allow_headers=["Content-Type", "Authorization", "X-API-Key", "Accept"], max_age=600)
     metrics = GatewayMetrics()
     digests = settings.api_key_digests
     active = {"n": 0}
 
     def error(status: int, kind: str, message: str, headers=None) -> JSONResponse:
         metrics.errors.labels(kind=kind).inc()
-        return JSONResponse({"error": {"kind": kind, "message": message}}, status_code=status, headers=headers)
+        return JSONResponse({"error": {"kind": kind, "message": message[:MAX_ERROR_CHARS]}}, status_code=status, headers=headers)
 
     def authorized(request: Request) -> bool:
         if not digests:
@@ -147,7 +184,7 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
     async def viewer():
         return HTMLResponse((STATIC / "index.html").read_text())
 
-    @app.get("/v1/camera")
+    @app.get("/v1/camera", response_model=CameraInfo)
     async def camera():
         """The front camera of the world (pinhole): what a viewer needs to draw poses on frames."""
         from ..world.scenes import Camera
@@ -156,7 +193,7 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
         return {"image_size": list(image_size), "intrinsics": c.intrinsics.tolist(),
                 "rotation": c.rotation.tolist(), "position": c.position.tolist()}
 
-    @app.get("/v1/scenarios")
+    @app.get("/v1/scenarios", response_model=ScenarioInfo)
     async def scenarios():
         """The built-in scenario presets (``scenario``) and the seed ranges of the world's splits
         (``scenario_seed``: the validation range holds scenes the packaged model never saw)."""
@@ -164,39 +201,67 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
 
         return {"scenarios": sorted(SCENARIOS), "splits": {k: list(v) for k, v in SPLITS.items()}}
 
-    @app.get("/healthz")
+    @app.get("/healthz", response_model=Health)
     async def healthz():
         return {"status": "ok"}
 
-    @app.get("/readyz")
+    @app.get("/readyz", response_model=Readiness,
+             responses={503: {"model": Readiness, "description": "no backend server is reachable"}})
     async def readyz():
         ok = await backend.ready()
         return JSONResponse({"ready": ok, "backend": backend.name}, status_code=200 if ok else 503)
 
-    @app.get("/metrics")
+    @app.get("/metrics", response_class=PlainTextResponse,
+             responses={200: {"description": "Prometheus text format 0.0.4",
+                              "content": {"text/plain": {"schema": {"type": "string"}}}}})
     async def metrics_endpoint():
         return PlainTextResponse(metrics.render(), media_type="text/plain; version=0.0.4")
 
-    @app.post("/v1/rollouts")
+    value_bound = json_value_bound(settings.max_batch, context_frames)
+    limits = {"max_batch": settings.max_batch, "context_frames": context_frames}
+
+    def parse_body(raw: bytes) -> RolloutBody:
+        """The body as the request model, or InvalidRequest naming the fields (run in a thread)."""
+        try:
+            return RolloutBody.model_validate_json(raw, context=limits)
+        except ValidationError as e:
+            raise InvalidRequest(describe_validation_error(e, flat=False)) from None
+
+    @app.post("/v1/rollouts", response_class=JSONResponse)
     async def rollouts(request: Request):
         t_start = time.perf_counter()
         if not authorized(request):
             return error(401, "unauthorized", "missing or wrong API key (Authorization: Bearer KEY or X-API-Key)")
+        media = request.headers.get("content-type", "").split(";")[0].strip().lower()
+        if media != "application/json":
+            # a web page may send text/plain, a form or no type cross-site without a CORS preflight
+            return error(415, "unsupported_media_type",
+                         f"Content-Type: must be application/json, got {media[:60] or 'none'}")
         length = request.headers.get("content-length")
         if length is not None and length.isdigit() and int(length) > settings.max_body_bytes:
-            return error(413, "too_large", f"body: must be <= {settings.max_body_bytes} bytes, got {length}")
+            return error(413, "too_large", f"body: must be <= {settings.max_body_bytes} bytes, got {length[:20]}")
         # read in chunks and stop at the limit: a chunked body names no length beforehand
         chunks, size = [], 0
-        async for chunk in request.stream():
-            size += len(chunk)
-            if size > settings.max_body_bytes:
-                return error(413, "too_large", f"body: must be <= {settings.max_body_bytes} bytes, got more")
-            chunks.append(chunk)
-        raw = b"".join(chunks)
         try:
-            body = RolloutBody.model_validate_json(raw or b"{}")
-        except ValidationError as e:
-            return error(422, "invalid", describe_validation_error(e, flat=False))
+            async for chunk in request.stream():
+                size += len(chunk)
+                if size > settings.max_body_bytes:
+                    return error(413, "too_large", f"body: must be <= {settings.max_body_bytes} bytes, got more")
+                chunks.append(chunk)
+        except ClientDisconnect:
+            log.info("client disconnected mid-body after %d bytes (%s)", size, length and f"of {length}" or "chunked")
+            metrics.errors.labels(kind="disconnected").inc()
+            return Response(status_code=499)  # nobody reads it
+        raw = b"".join(chunks) or b"{}"
+        values = raw.count(b",")
+        if values > value_bound:
+            return error(413, "too_large", f"body: must hold <= {value_bound} JSON values "
+                                           f"(max_batch {settings.max_batch}), got {values}")
+        try:
+            # off the event loop: a large body takes a while to validate
+            body = await asyncio.to_thread(parse_body, raw)
+        except InvalidRequest as e:
+            return error(422, "invalid", str(e))
         if active["n"] >= settings.max_concurrency:
             return error(429, "busy", f"{active['n']} rollouts in flight (max_concurrency {settings.max_concurrency})",
                          headers={"Retry-After": "1"})
@@ -275,15 +340,19 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
                 cancelled.set()  # stops the backend if anything above broke off
                 await events.aclose()
                 finish()
-            return {"steps": steps, "summary": summary(steps)}
+            try:
+                text = dumps({"steps": steps, "summary": summary(steps)})
+            except ValueError as e:  # a value that is not finite came out of the model
+                return error(500, "internal", f"rollout output is not valid JSON: {e}")
+            return Response(text, media_type="application/json")
 
         watcher.cancel()  # from here the streaming response watches the connection itself
         ndjson = NDJSON in request.headers.get("accept", "")
 
         def frame(kind: str, doc: dict) -> str:
             if ndjson:
-                return json.dumps({"event": kind, **doc}) + "\n"
-            return f"event: {kind}\ndata: {json.dumps(doc)}\n\n"
+                return dumps({"event": kind, **doc}) + "\n"
+            return f"event: {kind}\ndata: {dumps(doc)}\n\n"
 
         async def body_stream():
             docs = []
@@ -302,7 +371,8 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
                 cancelled.set()
                 metrics.errors.labels(kind="midway").inc()
                 kind = "backend" if isinstance(e, BackendFailure) else "internal"
-                yield frame("error", {"kind": kind, "message": f"rollout failed midway: {e}", "steps_streamed": len(docs)})
+                yield frame("error", {"kind": kind, "message": f"rollout failed midway: {e}"[:MAX_ERROR_CHARS],
+                                      "steps_streamed": len(docs)})
             finally:
                 cancelled.set()
                 await events.aclose()
@@ -329,9 +399,10 @@ def install_openapi(app: FastAPI) -> None:
         body = RolloutBody.model_json_schema(ref_template="#/components/schemas/{model}")
         schemas.update(body.pop("$defs", {}))
         schemas["RolloutBody"] = body
-        schemas["Error"] = {"type": "object", "properties": {"error": {"type": "object", "properties": {
-            "kind": {"type": "string"}, "message": {"type": "string", "description": "names the field and the limit"}}}}}
-        err = {"content": {"application/json": {"schema": {"$ref": "#/components/schemas/Error"}}}}
+        error_schema = ErrorBody.model_json_schema(ref_template="#/components/schemas/{model}")
+        schemas.update(error_schema.pop("$defs", {}))
+        schemas["ErrorBody"] = error_schema
+        err = {"content": {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorBody"}}}}
         op = doc["paths"]["/v1/rollouts"]["post"]
         op["requestBody"] = {"required": False, "content": {"application/json": {"schema": {"$ref": "#/components/schemas/RolloutBody"}}}}
         op["responses"] = {
@@ -339,7 +410,8 @@ def install_openapi(app: FastAPI) -> None:
                                    "application/x-ndjson; one JSON document with stream false)",
                     "content": {"text/event-stream": {}, NDJSON: {}, "application/json": {}}},
             "401": {"description": "missing or wrong API key", **err},
-            "413": {"description": "body too large", **err},
+            "413": {"description": "body too large (bytes, or JSON values for the server's max_batch)", **err},
+            "415": {"description": "Content-Type is not application/json", **err},
             "422": {"description": "a field out of range, of the wrong type, or a context that does not decode", **err},
             "429": {"description": "too many rollouts in flight (Retry-After)", **err},
             "502": {"description": "a non-streamed rollout failed midway on its server", **err},

@@ -117,7 +117,9 @@ class EmbeddedBackend(Backend):
 def _flat_settings(req: RolloutRequest, seed_states: Optional[list[SeedState]]) -> dict:
     """The request as the flat settings of ``disk_rollout`` (the DISK settings beside the others)."""
     fields = set(RolloutRequest.model_fields) - {"disk", "seed_states"}  # not a RolloutBody's extras
-    flat = req.model_dump(include=fields, exclude_none=True)
+    # only what the client set: the server's defaults are the same, and a client context must not
+    # arrive with scenario fields (the orchestrator refuses that combination)
+    flat = req.model_dump(include=fields, exclude_none=True, exclude_unset=True)
     flat.update(req.disk.model_dump(by_alias=True, exclude_none=True))
     if seed_states is not None:
         flat["seed_states"] = [s.model_dump() for s in seed_states]

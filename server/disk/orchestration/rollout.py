@@ -21,7 +21,7 @@ import torch
 
 from ..models.base import Cond, WorldModel, gather_cond
 from ..models.poses import denormalize_poses
-from ..schemas import BRANCHES, DiskConfig, SeedState
+from ..schemas import BRANCHES, MAX_POSE_ABS, DiskConfig, SeedState
 from .controller import BranchController, BranchRecord, beta_from_seeds, cross_modal_beta, seed_parameters
 from .sampler import sample_branch, time_grid
 
@@ -212,6 +212,8 @@ class RolloutEngine:
             raise ValueError(f"poses: expected a float dtype, got {poses.dtype}")
         if not bool(torch.isfinite(poses).all()):
             raise ValueError("poses: must be finite (found NaN or Inf)")
+        if poses.numel() and float(poses.abs().max()) > MAX_POSE_ABS:
+            raise ValueError(f"poses: must be within +-{MAX_POSE_ABS:g} (m, m, deg), got {float(poses.abs().max()):g}")
         if len(seeds) != b:
             raise ValueError(f"seeds: expected {b} entries (one per sample), got {len(seeds)}")
         return b

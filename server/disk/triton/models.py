@@ -24,7 +24,7 @@ from pydantic import ValidationError
 from ..models import load_world_model
 from ..models.base import cond_spec, pack_cond, unpack_cond
 from ..orchestration import Cancelled
-from ..schemas import RolloutRequest, describe_validation_error
+from ..schemas import MAX_ERROR_CHARS, RolloutRequest, describe_validation_error
 from ..service import InvalidRequest, RolloutService
 from ..sessions import SessionStore
 from ..settings import get_settings
@@ -130,7 +130,7 @@ class NetworkModel:
 
 
 def _json_tensor(name: str, doc) -> "pb_utils.Tensor":
-    data = b"" if doc is None else json.dumps(doc).encode()
+    data = b"" if doc is None else json.dumps(doc, allow_nan=False).encode()  # JSON only: no NaN / Infinity
     return pb_utils.Tensor(name, np.array([data], dtype=np.object_))
 
 
@@ -152,8 +152,10 @@ class RolloutModel:
         raw = request.parameters()
         try:
             params = json.loads(raw) if raw else {}
-        except json.JSONDecodeError as e:
-            raise InvalidArgument(f"parameters: not valid JSON ({e})") from e
+        except (json.JSONDecodeError, RecursionError) as e:
+            raise InvalidArgument(f"parameters: not valid JSON ({str(e)[:80]})") from e
+        if not isinstance(params, dict):
+            raise InvalidArgument("parameters: expected key/value request parameters")
         try:
             req = RolloutRequest.from_flat(params)
         except ValidationError as e:
@@ -185,7 +187,7 @@ class RolloutModel:
             req, state = self._parse(request)
         except (InvalidArgument, InvalidRequest, ValueError) as e:
             self.metrics.request("invalid")
-            sender.send(_error(P.INVALID_PREFIX + str(e)), flags=final)
+            sender.send(_error(P.INVALID_PREFIX + str(e)[:MAX_ERROR_CHARS]), flags=final)
             return
         except Exception as e:  # noqa: BLE001 - the stream must still be closed
             self.metrics.request("error")
