@@ -70,6 +70,8 @@ def test_rollout_tiny_random_weights_warns_once(tmp_path):
         (["--diffusion-steps", "0"], "--diffusion-steps"),
         (["--diffusion-steps", "5000"], "--diffusion-steps"),
         (["--warmup", "5000"], "--warmup"),
+        (["--diffusion-steps", "10", "--warmup", "11"], "--warmup: must be <= diffusion_steps (10) (got 11)"),
+        (["--theta", "inf"], "--theta"),
         (["--max-skips", "-2"], "--max-skips"),
         (["--eps", "nan"], "--eps"),
         (["--gamma", "-0.5"], "--gamma"),

@@ -223,6 +223,9 @@ class RolloutRequest(WireModel):
         import json
 
         params = dict(params)
+        if "disk" in params:  # flat: the DISK settings are parameters of their own
+            raise ValueError("disk: unknown field (on this transport the DISK settings are request parameters "
+                             "of their own: theta, warmup, ...)")
         disk_keys = set(DiskConfig.model_fields) | {"lambda"}
         disk = {k: params.pop(k) for k in list(params) if k in disk_keys}
         for k, v in disk.items():
@@ -305,7 +308,9 @@ class ClientContext(WireModel):
     are checked against the server's limits before any entry is, so a body of wrong entries costs
     at most B x T x 4 problems."""
 
-    frames: list[Annotated[list[str], Field(min_length=1, max_length=MAX_CONTEXT_FRAMES)]] = Field(
+    frames: list[Annotated[list[Annotated[str, Field(json_schema_extra={"contentEncoding": "base64",
+                                                                        "contentMediaType": "image/png"})]],
+                           Field(min_length=1, max_length=MAX_CONTEXT_FRAMES)]] = Field(
         ..., min_length=1, max_length=MAX_BATCH, description="[B][T] base64 PNG frames of the model's frame size"
     )
     poses: list[Annotated[list[Annotated[list[PoseValue], Field(min_length=3, max_length=3)]],

@@ -380,15 +380,25 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
 
         return StreamingResponse(body_stream(), media_type=NDJSON if ndjson else "text/event-stream")
 
-    install_openapi(app)
+    install_openapi(app, settings, context_frames)
     app.state.metrics = metrics
     app.state.active = active
     return app
 
 
-def install_openapi(app: FastAPI) -> None:
+def _bound(prop: dict, **limits) -> None:
+    """Set JSON-schema limits on a property (on its non-null branch when it is optional)."""
+    target = next((p for p in prop.get("anyOf", ()) if p.get("type") != "null"), prop)
+    for k, v in limits.items():
+        target.pop("exclusiveMaximum", None) if k == "maximum" else None
+        target[k] = v
+
+
+def install_openapi(app: FastAPI, settings: Settings, context_frames: int) -> None:
     """The OpenAPI document, with the request body of ``POST /v1/rollouts`` (the route reads the raw
-    body itself, for the size limit and the order of its checks) and its answers."""
+    body itself, for the size limit and the order of its checks) and its answers. The body's schema
+    carries this server's own limits (``max_rollout_steps``, ``max_batch``, the context length)."""
+    from ..world.scenes import SCENARIOS
     from fastapi.openapi.utils import get_openapi
 
     def openapi():
@@ -399,6 +409,16 @@ def install_openapi(app: FastAPI) -> None:
         body = RolloutBody.model_json_schema(ref_template="#/components/schemas/{model}")
         schemas.update(body.pop("$defs", {}))
         schemas["RolloutBody"] = body
+        props, most = body["properties"], settings.max_batch
+        _bound(props["steps"], maximum=settings.max_rollout_steps)
+        _bound(props["batch"], maximum=most)
+        _bound(props["trace_sample"], maximum=most - 1)
+        _bound(props["seed_states"], maxItems=most)
+        _bound(props["scenario"], enum=sorted(SCENARIOS))
+        ctx = schemas["ClientContext"]["properties"]
+        for key in ("frames", "poses"):
+            _bound(ctx[key], maxItems=most)
+            _bound(ctx[key]["items"], minItems=context_frames, maxItems=context_frames)
         error_schema = ErrorBody.model_json_schema(ref_template="#/components/schemas/{model}")
         schemas.update(error_schema.pop("$defs", {}))
         schemas["ErrorBody"] = error_schema
