@@ -241,3 +241,103 @@ def test_async_client_streams_the_same_steps_and_closing_it_cancels(analytic_ser
             metric(before, "disk_rollout_requests_total", outcome="cancelled"):
         assert time.time() < deadline, "closing the async stream did not cancel the rollout"
         time.sleep(0.1)
+
+
+def raw_rollout(url, settings, inputs):
+    """A disk_rollout request with context tensors of any dtype and shape; the error it gets, or None."""
+    import queue
+
+    import tritonclient.grpc as grpcclient
+
+    from disk_client.triton import error_of, parameters
+
+    client = grpcclient.InferenceServerClient(url)
+    results = queue.Queue()
+    client.start_stream(callback=lambda result, error: results.put((result, error)))
+    try:
+        tensors = []
+        for name, arr, dtype in inputs:
+            t = grpcclient.InferInput(name, list(arr.shape), dtype)
+            t.set_data_from_numpy(arr)
+            tensors.append(t)
+        client.async_stream_infer("disk_rollout", tensors, parameters=parameters(settings), enable_empty_final_response=True)
+        while True:
+            result, error = results.get(timeout=60)
+            if error is not None:
+                return error_of(error)
+            if result.get_response().parameters.get("triton_final_response").bool_param:
+                return None
+    finally:
+        client.stop_stream()
+        client.close()
+
+
+def test_battery_of_bad_requests_over_grpc(analytic_server):
+    from hostile_cases import cases, flat
+
+    url = analytic_server.grpc_url
+    good = {"steps": 2, "seed": 3, "batch": 2, "diffusion_steps": 20, "theta": 0.05, "trace": True}
+    before = list(stream_rollout(url, good))
+    failures, n = [], 0
+    for case in cases():
+        if case.only == "http":
+            continue
+        n += 1
+        try:
+            list(stream_rollout(url, {"steps": 1, **flat(case.body)}, timeout=60))
+            failures.append(f"{case.needle}: accepted")
+            continue
+        except RolloutError as e:
+            msg = str(e)
+            if not e.invalid:
+                failures.append(f"{case.needle}: not INVALID_ARG: {msg[:200]}")
+            elif case.flat_needle not in msg or (case.limit and case.limit not in msg):
+                failures.append(f"{case.flat_needle!r} not in {msg[:300]!r}")
+            elif re.search(r"[a-z_]\.\d", msg) or len(msg) > 4100:
+                failures.append(f"{case.needle}: path or size: {msg[:200]}")
+    # the context tensors
+    frames, poses = Scene(0).context(index=9, frames=10)
+    f, p = frames[None], poses[None].astype(np.float32)
+    big = p.copy()
+    big[0, 2, 0] = 1e5
+    nan = p.copy()
+    nan[0, 2, 1] = np.nan
+    tensor_cases = [
+        ({}, [("FRAMES", f[:, :, :32, :32].copy(), "UINT8"), ("POSES", p, "FP32")], "frames: expected shape [B, 10, 64, 128, 3]"),
+        ({}, [("FRAMES", f[:, :5].copy(), "UINT8"), ("POSES", p[:, :5].copy(), "FP32")], "frames: expected shape"),
+        ({}, [("FRAMES", f, "UINT8")], "frames and poses: pass both"),
+        ({}, [("POSES", p, "FP32")], "frames and poses: pass both"),
+        ({}, [("FRAMES", f, "UINT8"), ("POSES", nan, "FP32")], "poses: must be finite"),
+        ({}, [("FRAMES", f, "UINT8"), ("POSES", big, "FP32")], "poses: must be within +-10000"),
+        ({}, [("FRAMES", f, "UINT8"), ("POSES", p.repeat(2, 0), "FP32")], "poses: expected shape [1, 10, 3]"),
+        ({}, [("FRAMES", f.repeat(17, 0), "UINT8"), ("POSES", p.repeat(17, 0), "FP32")], "frames: batch must be <= 16"),
+        ({}, [("FRAMES", f[:0].copy(), "UINT8"), ("POSES", p[:0].copy(), "FP32")], "frames: the batch must hold at least 1 sample"),
+        ({"batch": 1}, [("FRAMES", f, "UINT8"), ("POSES", p, "FP32")], "batch: cannot be combined with a client context"),
+        ({"scenario": "left_curve"}, [("FRAMES", f, "UINT8"), ("POSES", p, "FP32")], "scenario: cannot be combined"),
+        ({"scenario_seed": 4, "batch": 2}, [("FRAMES", f, "UINT8"), ("POSES", p, "FP32")], "batch, scenario_seed: cannot be combined"),
+        ({"seed_states": "[]"}, [("FRAMES", f, "UINT8"), ("POSES", p, "FP32")], "seed_states: expected 1 entries"),
+    ]
+    for settings, inputs, needle in tensor_cases:
+        n += 1
+        err = raw_rollout(url, {"steps": 1, **settings}, inputs)
+        if err is None or not err.invalid or needle not in str(err):
+            failures.append(f"{needle!r}: got {err!r}")
+    # what Triton itself refuses (data type, rank) never reaches the orchestrator: it names the input
+    for inputs, needle in [([("FRAMES", f.astype(np.float32), "FP32"), ("POSES", p, "FP32")], "FRAMES"),
+                           ([("FRAMES", f, "UINT8"), ("POSES", p.astype(np.float64), "FP64")], "POSES"),
+                           ([("FRAMES", f, "UINT8"), ("POSES", p[..., :2].copy(), "FP32")], "POSES")]:
+        n += 1
+        err = raw_rollout(url, {"steps": 1}, inputs)
+        if err is None or needle not in str(err):
+            failures.append(f"{needle!r}: got {err!r}")
+    assert n >= 100
+    assert not failures, f"{len(failures)} of {n} failed:\n" + "\n".join(failures[:40])
+    # the server is healthy after, and rolls out exactly as before
+    after = list(stream_rollout(url, good))
+    assert len(after) == len(before) == 2
+    for a, b in zip(after, before):
+        assert np.array_equal(a.frames, b.frames) and np.array_equal(a.trajectory, b.trajectory)
+        assert {k: v for k, v in a.info.items() if k != "timings"} == {k: v for k, v in b.info.items() if k != "timings"}
+        assert a.trace == b.trace
+    ok = list(stream_rollout(url, {"steps": 1}, frames=f, poses=p))
+    assert len(ok) == 1

@@ -118,9 +118,13 @@ class TritonServer:
             libs.append(env["LD_LIBRARY_PATH"])
         env["LD_LIBRARY_PATH"] = ":".join(p for p in libs if p)
         env["PATH"] = str(Path(sys.executable).parent) + os.pathsep + env.get("PATH", "")
-        # the stub imports the disk package from this checkout (editable installs work too)
+        # the python-backend stub ignores PYTHONPATH (its sys.path: '' first, then the interpreter's
+        # and the virtualenv's site-packages, where an editable install may name another checkout);
+        # start() therefore runs the server in this checkout's server/ folder, which '' names
         env["PYTHONPATH"] = str(REPO_ROOT / "server") + os.pathsep + env.get("PYTHONPATH", "")
         env.update({k: str(v) for k, v in self.env.items()})
+        if env.get("DISK_CHECKPOINT"):  # relative to the caller, not to the server's folder
+            env["DISK_CHECKPOINT"] = str(Path(env["DISK_CHECKPOINT"]).resolve())
         return env
 
     def start(self, timeout: float = 120.0) -> "TritonServer":
@@ -129,9 +133,11 @@ class TritonServer:
         self._workdir = Path(tempfile.mkdtemp(prefix="disk-triton-"))
         backend_dir = self._backend_dir(self._workdir)
         log = open(self.log_file, "ab") if self.log_file else subprocess.DEVNULL
+        self.model_repository = Path(self.model_repository).resolve()
+        here = REPO_ROOT / "server"
         self.process = subprocess.Popen(
             self.command(backend_dir), env=self.environment(), stdout=log, stderr=subprocess.STDOUT,
-            start_new_session=True,
+            start_new_session=True, cwd=here if (here / "disk").is_dir() else None,
         )
         try:
             self.wait_ready(timeout)
