@@ -79,12 +79,12 @@ def cases() -> list[Case]:
         ({"steps": 0}, "steps: Input should be greater than or equal to 1"),
         ({"steps": -1}, "steps: Input should be greater than or equal to 1"),
         ({"steps": 201}, "steps: must be <= 200", None),
-        ({"steps": 10_001}, "steps: Input should be less than or equal to 10000"),
+        ({"steps": 10_001}, "steps: must be <= 200 (max_rollout_steps)", "(got 10001)"),
         ({"seed": -1}, "seed: Input should be greater than or equal to 0"),
         ({"seed": 2**62}, "seed: Input should be less than 4611686018427387904"),
         ({"batch": 0}, "batch: Input should be greater than or equal to 1"),
         ({"batch": 17}, "batch: must be <= 16"),
-        ({"batch": 1025}, "batch: Input should be less than or equal to 1024"),
+        ({"batch": 1025}, "batch: must be <= 16 (max_batch)", "(got 1025)"),
         ({"scenario_seed": -1}, "scenario_seed: Input should be greater than or equal to 0"),
         ({"scenario_seed": 2**62}, "scenario_seed: Input should be less than"),
         ({"start_step": -1}, "start_step: Input should be greater than or equal to 0"),
@@ -106,6 +106,8 @@ def cases() -> list[Case]:
     ]
     for b, n, *rest in bounds:
         add(Case(b, n, *rest))
+    add(Case({"steps": 2**70}, "steps: must be <= 200", only="http"))  # no int64 carries it to Triton
+    add(Case({"seed": 2**64}, "seed: Input should be less than", only="http"))
     # -- strings and choices
     for b, n in [
         ({"session_id": ""}, "session_id: String should have at least 1 character"),

@@ -190,9 +190,11 @@ class RolloutRequest(WireModel):
     own context (frames and poses passed as tensors beside the request) is used.
     """
 
-    steps: int = Field(1, ge=1, le=MAX_ROLLOUT_STEPS, description="rollout steps (bounded by the server's max_rollout_steps)")
+    steps: int = Field(1, ge=1, json_schema_extra={"maximum": MAX_ROLLOUT_STEPS},
+                       description="rollout steps (at most the server's max_rollout_steps)")
     seed: int = Field(0, ge=0, lt=MAX_SEED, description="noise seed of sample 0; sample b uses seed + b")
-    batch: int = Field(1, ge=1, le=MAX_BATCH, description="samples of a built-in scenario (bounded by the server's max_batch)")
+    batch: int = Field(1, ge=1, json_schema_extra={"maximum": MAX_BATCH},
+                       description="samples of a built-in scenario (at most the server's max_batch)")
     scenario_seed: Optional[int] = Field(None, ge=0, lt=MAX_SEED, description="world scene of sample 0 (+b)")
     scenario: Optional[str] = Field(None, min_length=1, max_length=MAX_NAME_CHARS, description="a scenario preset (GET /v1/scenarios)")
     session_id: Optional[str] = Field(None, min_length=1, max_length=MAX_ID_CHARS)
@@ -204,6 +206,24 @@ class RolloutRequest(WireModel):
     trace: bool = False
     trace_sample: int = Field(0, ge=0, lt=MAX_BATCH, description="the sample whose trace is returned (< batch)")
     disk: DiskConfig = Field(default_factory=DiskConfig)
+
+    # the server's own limits come in the validation context (``Settings.request_limits``); without
+    # one, the hard caps of the wire format apply
+    @field_validator("steps")
+    @classmethod
+    def _steps_limit(cls, v: int, info: ValidationInfo) -> int:
+        most = (info.context or {}).get("max_rollout_steps", MAX_ROLLOUT_STEPS)
+        if v > most:
+            raise ValueError(f"must be <= {most} (max_rollout_steps)")
+        return v
+
+    @field_validator("batch")
+    @classmethod
+    def _batch_limit(cls, v: int, info: ValidationInfo) -> int:
+        most = (info.context or {}).get("max_batch", MAX_BATCH)
+        if v > most:
+            raise ValueError(f"must be <= {most} (max_batch)")
+        return v
 
     @model_validator(mode="after")
     def _seed_states_match_k(self) -> "RolloutRequest":
@@ -217,7 +237,7 @@ class RolloutRequest(WireModel):
         return self
 
     @classmethod
-    def from_flat(cls, params: dict) -> "RolloutRequest":
+    def from_flat(cls, params: dict, context: Optional[dict] = None) -> "RolloutRequest":
         """From flat key/values (Triton request parameters): DISK settings sit beside the others;
         ``seed_states`` is a JSON string; a float setting is a decimal string or an integer."""
         import json
@@ -236,7 +256,7 @@ class RolloutRequest(WireModel):
                 params["seed_states"] = json.loads(params["seed_states"])
             except (json.JSONDecodeError, RecursionError) as e:
                 raise ValueError(f"seed_states: not valid JSON ({str(e)[:MAX_INPUT_CHARS]})") from e
-        return cls.model_validate({**params, "disk": disk})
+        return cls.model_validate({**params, "disk": disk}, context=context)
 
 
 def field_path(loc, flat: bool = False) -> str:

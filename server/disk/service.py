@@ -58,7 +58,7 @@ class RolloutService:
         """Validate ``req`` against the service limits and build its rollout state."""
         s = self.settings
         if req.steps > s.max_rollout_steps:
-            raise InvalidRequest(f"steps: must be <= {s.max_rollout_steps}, got {req.steps}")
+            raise InvalidRequest(f"steps: must be <= {s.max_rollout_steps} (max_rollout_steps) (got {req.steps})")
         if (frames is None) != (poses is None):
             raise InvalidRequest("frames and poses: pass both (the client's own context) or neither (a scenario)")
         if frames is not None and conflicting_scenario_fields(req):
@@ -66,7 +66,7 @@ class RolloutService:
                                  "context (the frames and poses replace the built-in scenario)")
         if frames is None:
             if req.batch > s.max_batch:
-                raise InvalidRequest(f"batch: must be <= {s.max_batch}, got {req.batch}")
+                raise InvalidRequest(f"batch: must be <= {s.max_batch} (max_batch) (got {req.batch})")
             frames, poses = self._scenario(req)
         elif frames.dim() >= 1 and frames.shape[0] > s.max_batch:
             raise InvalidRequest(f"frames: batch must be <= {s.max_batch}, got {frames.shape[0]}")

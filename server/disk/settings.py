@@ -50,6 +50,13 @@ class Settings(BaseSettings):
     def triton_url_list(self) -> list[str]:
         return [u.strip() for u in self.triton_urls.split(",") if u.strip()]
 
+    def request_limits(self, context_frames: Optional[int] = None) -> dict:
+        """The validation context of a rollout request (``disk.schemas``): this server's limits."""
+        out = {"max_rollout_steps": self.max_rollout_steps, "max_batch": self.max_batch}
+        if context_frames is not None:
+            out["context_frames"] = context_frames
+        return out
+
     @property
     def cors_origin_list(self) -> list[str]:
         return [o.strip() for o in self.cors_origins.split(",") if o.strip()]

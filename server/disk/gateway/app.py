@@ -218,7 +218,7 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
         return PlainTextResponse(metrics.render(), media_type="text/plain; version=0.0.4")
 
     value_bound = json_value_bound(settings.max_batch, context_frames)
-    limits = {"max_batch": settings.max_batch, "context_frames": context_frames}
+    limits = settings.request_limits(context_frames)
 
     def parse_body(raw: bytes) -> RolloutBody:
         """The body as the request model, or InvalidRequest naming the fields (run in a thread)."""

@@ -157,7 +157,7 @@ class RolloutModel:
         if not isinstance(params, dict):
             raise InvalidArgument("parameters: expected key/value request parameters")
         try:
-            req = RolloutRequest.from_flat(params)
+            req = RolloutRequest.from_flat(params, context=self.service.settings.request_limits())
         except ValidationError as e:
             raise InvalidArgument(describe_validation_error(e)) from e
         except ValueError as e:
