@@ -222,7 +222,7 @@ def test_battery_of_bad_requests_over_http(gw):
     assert after.status_code == 200
     assert without_timings(strict_json(after.text)) == without_timings(strict_json(before.text))
     # and a client context (the same frames as PNG) still works
-    ok = post(gw.url, {**ctx(), "steps": 1, "stream": False})
+    ok = post(gw.url, {**ctx(), "steps": 1, "stream": False, "scenario": None})  # a null is no conflict
     assert ok.status_code == 200, ok.text
 
 

@@ -380,7 +380,7 @@ class RolloutBody(RolloutRequest):
 
 def conflicting_scenario_fields(req: RolloutRequest) -> list[str]:
     """The scenario fields a request sets (refused together with a client context)."""
-    return [f for f in SCENARIO_FIELDS if f in req.model_fields_set]
+    return [f for f in SCENARIO_FIELDS if f in req.model_fields_set and getattr(req, f) is not None]
 
 
 def json_value_bound(max_batch: int, context_frames: int) -> int:

@@ -25,7 +25,7 @@ class Settings(BaseSettings):
     threads: Optional[int] = Field(None, ge=1, le=256, description="torch intra-op threads (default: torch's)")
     max_rollout_steps: int = Field(200, ge=1, le=MAX_ROLLOUT_STEPS, description="bound on rollout steps per request")
     max_batch: int = Field(16, ge=1, le=MAX_BATCH, description="bound on samples per request")
-    weight_seed: int = Field(0, description="seed of random weights when no checkpoint exists")
+    weight_seed: int = Field(0, ge=0, lt=2**63, description="seed of random weights when no checkpoint exists")
 
     # -- the HTTP gateway
     backend: Literal["auto", "embedded", "triton"] = Field(
