@@ -2,9 +2,12 @@
 ``Accept: application/x-ndjson``, one JSON document with ``"stream": false``), plus ``/healthz``,
 ``/readyz``, ``/metrics`` and the OpenAPI docs at ``/docs``.
 
-Security and limits: optional API keys (``Authorization: Bearer KEY`` or ``X-API-Key``), a bound on
-the body size (413), a concurrency limit answering 429 with ``Retry-After``, and the bounds of every
-setting (422 naming the field). A client that disconnects cancels its rollout in the backend.
+Security and limits: optional API keys (``Authorization: Bearer KEY`` or ``X-API-Key``),
+``Content-Type: application/json`` required (415), bounds on the body's size and on its JSON values
+(413), a concurrency limit answering 429 with ``Retry-After``, the strict request model of
+:mod:`disk.schemas` (422 naming the field; validated off the event loop, errors bounded), PNG frames
+checked by their header before decoding, CORS only for the origins of ``DISK_CORS_ORIGINS``, and JSON
+out without NaN or Infinity. A client that disconnects cancels its rollout in the backend.
 """
 
 from __future__ import annotations
