@@ -120,7 +120,7 @@ def cases() -> list[Case]:
         ({"disk": {"policy": "fast"}}, "disk.policy: Input should be 'disk', 'none' or 'uniform'"),
         ({"disk": {"policy": 1}}, "disk.policy: Input should be 'disk', 'none' or 'uniform'"),
         ({"disk": {"reuse": "cubic"}}, "disk.reuse: Input should be 'hold' or 'linear'"),
-        ({"disk": {"gate": "both"}}, "disk.gate: Input should be 'trajectory_to_vision' or 'none'"),
+        ({"disk": {"gate": "both"}}, "disk.gate: Input should be 'trajectory_to_vision', 'none', "),
     ]:
         add(Case(b, n))
     add(Case({"disk": {"gate": None}}, "disk.gate: Input should be", only="http"))
