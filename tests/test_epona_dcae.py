@@ -324,7 +324,7 @@ def test_loader_reads_mit_layout_without_temporal_blocks(ref, tmp_path):
     torch.save({"state_dict": plain.state_dict()}, pt)
     assert not load_dcae_state_dict(pt).decoder_temporal
     # a network built with temporal blocks cannot take it: the blocks would be missing
-    with pytest.raises(ValueError, match=r"missing: causal_time_block\.0\.attention\.wk\.weight"):
+    with pytest.raises(ValueError, match=r"missing keys: causal_time_block\.0\.attention\.wk\.weight"):
         load_dcae_state_dict(path, build_ours(decoder_temporal=True))
 
 
@@ -342,14 +342,14 @@ def test_loader_errors_list_the_keys_and_load_nothing():
     with pytest.raises(ValueError) as e:
         load_dcae_state_dict(sd, target)
     msg = str(e.value)
-    assert "1 missing: decoder.project_in.main.conv.weight" in msg
-    assert "1 unexpected: decoder.extra.weight" in msg
-    assert "1 mis-shaped: encoder.project_in.conv.conv.weight (5, 3, 3, 3) (expected (4, 3, 3, 3))" in msg
+    assert "1 missing keys: decoder.project_in.main.conv.weight" in msg
+    assert "1 unexpected keys: decoder.extra.weight" in msg
+    assert "1 keys of the wrong shape: encoder.project_in.conv.conv.weight (file [5, 3, 3, 3], model [4, 3, 3, 3])" in msg
     for k, v in target.state_dict().items():
         assert torch.equal(v, before[k]), f"{k} changed by a failed load"
 
     # temporal blocks where the network has none are unexpected
-    with pytest.raises(ValueError, match=r"unexpected: causal_time_block\.0\."):
+    with pytest.raises(ValueError, match=r"unexpected keys: causal_time_block\.0\."):
         load_dcae_state_dict(good, build_ours(decoder_temporal=False))
     # batch-norm counters may be absent
     no_counters = {k: v for k, v in good.items() if not k.endswith("num_batches_tracked")}
@@ -379,7 +379,7 @@ def test_codec_from_config(pair, caplog):
         expected = theirs.decode(z[0].reshape(FRAMES, *LATENT_HW, 32).permute(0, 3, 1, 2), is_video=True)
     assert_rel(codec.decode_window(z)[0], (expected / 2 + 0.5).clamp(0, 1))
     # nuScenes' configuration decodes without temporal blocks: Epona's fine-tuned checkpoint has them
-    with pytest.raises(ValueError, match="unexpected: causal_time_block"):
+    with pytest.raises(ValueError, match="unexpected keys: causal_time_block"):
         EponaDCAECodec.from_config(EponaConfig(image_size=IMAGE, add_decoder_temporal=False,
                                                temporal_patch_size=1), theirs.state_dict())
     with pytest.raises(ValueError, match="vae_embed_dim and downsample_size must be 32"):

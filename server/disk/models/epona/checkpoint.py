@@ -24,40 +24,12 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
 
+from ..keys import check_state_dict, listing
 from .config import EponaConfig, read_epona_config
 from .model import PREFIXES, VAE_PREFIX, EponaWorldModel, resolve_dtype
 
 FORMAT = "disk-epona-v1"
 WEIGHTS_FILE = "model.safetensors"
-LIST_LIMIT = 8  # keys named per kind of problem in an error (then a count)
-
-
-def _listing(keys) -> str:
-    keys = sorted(keys)
-    shown = ", ".join(keys[:LIST_LIMIT])
-    return shown + (f", ... ({len(keys) - LIST_LIMIT} more)" if len(keys) > LIST_LIMIT else "")
-
-
-def check_state_dict(tensors: Dict[str, torch.Tensor], expected: Dict[str, tuple], what: str) -> None:
-    """Raises ``ValueError`` naming the missing, unexpected and mis-shaped keys of ``tensors``."""
-    missing = set(expected) - set(tensors)
-    unexpected = set(tensors) - set(expected)
-    wrong = sorted(
-        f"{k} (file {list(tensors[k].shape)}, model {list(expected[k])})"
-        for k in set(expected) & set(tensors)
-        if tuple(tensors[k].shape) != tuple(expected[k])
-    )
-    problems = []
-    if missing:
-        problems.append(f"{len(missing)} missing keys: {_listing(missing)}")
-    if unexpected:
-        problems.append(f"{len(unexpected)} unexpected keys: {_listing(unexpected)}")
-    if wrong:
-        problems.append(f"{len(wrong)} keys of the wrong shape: {_listing(wrong)}")
-    if problems:
-        raise ValueError(f"{what} does not match its configuration: " + "; ".join(problems))
-
-
 def expected_shapes(cfg: EponaConfig, with_vae: bool) -> Dict[str, tuple]:
     model = EponaWorldModel(cfg, "meta", torch.float32, with_vae=with_vae)
     return {k: tuple(v.shape) for k, v in model.state_dict().items()}
@@ -101,7 +73,7 @@ def read_epona_state_dict(path: Union[str, os.PathLike], trust_pickle: bool = Fa
     if foreign:
         raise ValueError(
             f"checkpoint {path!r} has {len(foreign)} keys outside Epona's networks "
-            f"(module.model., module.dit., module.traj_dit.): {_listing(foreign)}"
+            f"(module.model., module.dit., module.traj_dit.): {listing(foreign)}"
         )
     absent = [p for p in PREFIXES if not any(k.startswith(p + ".") for k in out)]
     if absent:

@@ -44,6 +44,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ..base import FrameCodec
+from ..keys import check_state_dict
 from .config import EponaConfig
 
 #: DC-AE f32c32-mix-1.0 at full size: six stages; stages 0-2 residual conv blocks, 3-5
@@ -645,12 +646,6 @@ def dcae_architecture(state_dict: StateDict) -> dict:
     }
 
 
-def _list(keys: Sequence[str], limit: int = 20) -> str:
-    keys = sorted(keys)
-    more = f" ... and {len(keys) - limit} more" if len(keys) > limit else ""
-    return ", ".join(keys[:limit]) + more
-
-
 def load_dcae_state_dict(
     source: Union[str, os.PathLike, StateDict],
     dcae: Optional[EponaDCAE] = None,
@@ -686,19 +681,9 @@ def load_dcae_state_dict(
                          decoder_temporal=has_temporal and decoder_temporal,
                          temporal_frames=temporal_frames)
     expected = dcae.state_dict()
-    missing = [k for k in expected if k not in sd and not k.endswith(".num_batches_tracked")]
-    unexpected = [k for k in sd if k not in expected]
-    misshaped = [f"{k} {tuple(sd[k].shape)} (expected {tuple(v.shape)})"
-                 for k, v in expected.items() if k in sd and tuple(sd[k].shape) != tuple(v.shape)]
-    if missing or unexpected or misshaped:
-        parts = []
-        if missing:
-            parts.append(f"{len(missing)} missing: {_list(missing)}")
-        if unexpected:
-            parts.append(f"{len(unexpected)} unexpected: {_list(unexpected)}")
-        if misshaped:
-            parts.append(f"{len(misshaped)} mis-shaped: {_list(misshaped)}")
-        raise ValueError("DC-AE checkpoint does not match the network: " + "; ".join(parts))
+    # BatchNorm's batch counters do not affect evaluation: a file may lack them
+    check_state_dict(sd, {k: v.shape for k, v in expected.items()}, "DC-AE checkpoint",
+                     may_lack=(".num_batches_tracked",))
     full = {k: sd.get(k, v) for k, v in expected.items()}
     dcae.load_state_dict(full, strict=True)
     return dcae.eval()
