@@ -17,7 +17,7 @@ help:
 	@echo "make test   - the test suite"
 	@echo "make bench  - benchmarks into BENCHMARKS.md"
 	@echo "make eval   - the evaluation on held-out scenes into BENCHMARKS.md (SCENES=4)"
-	@echo "make train  - train the tiny model on the synthetic world (STEPS=2400, about 35 min)"
+	@echo "make train  - train the frame codec, then the tiny model, on the synthetic world (about 1 h 40 min; RESUME=1 continues)"
 	@echo "make serve  - the HTTP gateway on :8080 (embedded engine; TRITON=host:port for the Triton backend)"
 	@echo "make loadtest - locust against a local gateway, pass/fail on failure ratio and p95 (BACKEND=triton)"
 	@echo "make serve-triton - the Triton server on model_repository/ (CPU; MODEL=analytic for the analytic backend)"
@@ -56,8 +56,18 @@ bench: $(STAMP)
 eval: $(STAMP)
 	$(DISK) eval --scenes $(or $(SCENES),4) --json $(OUT)/eval.json --out BENCHMARKS.md
 
+# the shipped tiny checkpoint: the codec (14 min), then the world model (70 min) in the codec's latent;
+# state, data cache and logs in $(TRAIN_DIR); RESUME=1 continues an interrupted run
+TRAIN_DIR ?= $(OUT)/train
 train: $(STAMP)
-	OMP_WAIT_POLICY=PASSIVE $(DISK) train --steps $(or $(STEPS),2400) --minutes 36 --traj-weight 2 --out server/disk/weights/tiny.safetensors
+	@mkdir -p $(TRAIN_DIR)
+	OMP_WAIT_POLICY=PASSIVE $(DISK) train-codec --minutes 14 --batch-size 32 --widths 32 64 128 128 --out $(TRAIN_DIR)/codec.safetensors $(if $(RESUME),--resume)
+	OMP_WAIT_POLICY=PASSIVE $(DISK) train --codec $(TRAIN_DIR)/codec.safetensors --state-dir $(TRAIN_DIR) --out $(TRAIN_DIR)/tiny.safetensors \
+	  --minutes 70 --steps 100000 --batch-size 8 --draws 4 --vis-draws 1 --lr 8e-4 --warmup-steps 40 --ema-decay 0.99 \
+	  --cof-prob 0.2 --cof-start 0.5 --num-scenes 120 --frames-per-scene 60 --val-scenes 8 --val-every 100 --val-windows 16 \
+	  --checkpoint-minutes 5 --log-every 10 --threads 1 --no-eval $(if $(RESUME),--resume)
+	cp $(TRAIN_DIR)/tiny.safetensors $(TRAIN_DIR)/tiny.train.json $(TRAIN_DIR)/tiny.loss.png server/disk/weights/
+	cp $(TRAIN_DIR)/codec.json server/disk/weights/tiny.codec.json
 
 serve: $(STAMP)
 	$(DISK) serve $(if $(MODEL),--model $(MODEL)) $(if $(TRITON),--triton-url $(TRITON))

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import pytest
 import torch
 
 from disk.models.base import gather_cond
 from disk.models.checkpoint import load_checkpoint, save_checkpoint
-from disk.models.codec import DCAESlotCodec, PatchCodec
+from disk.models.codec import ConvCodec, DCAESlotCodec, PatchCodec
 from disk.models.config import CONFIGS, ModelConfig, get_config
 from disk.models.mst import MST
 from disk.models.neural import NeuralWorldModel, build_neural_model
@@ -45,14 +46,16 @@ def _inputs(b: int, seed: int = 1):
 def test_tiny_shapes(model, b):
     latents, poses, x_traj, x_vis, t, pose = _inputs(b)
     cond = model.condition(latents, poses)
-    assert set(cond) == {"ctx"}
+    assert set(cond) == {"ctx", "last", "prior"}
     assert cond["ctx"].shape == (b, 3 + TINY.tokens, TINY.mst_width)
+    assert cond["last"].shape == (b, TINY.tokens, TINY.latent_channels)
+    assert cond["prior"].shape == (b, TINY.traj_len, 3)
     assert cond["ctx"].dtype == torch.float32
     vt = model.trajectory_velocity(x_traj, t, cond)
     assert vt.shape == (b, TINY.traj_len, 3) and vt.dtype == torch.float32
     vv = model.vision_velocity(x_vis, t, cond, pose)
     assert vv.shape == (b, TINY.tokens, TINY.latent_channels) and vv.dtype == torch.float32
-    assert model.vision_shape == (128, 192) and model.trajectory_shape == (15, 3)
+    assert model.vision_shape == (128, 16) and model.trajectory_shape == (15, 3)
     for v in (cond["ctx"], vt, vv):
         assert torch.isfinite(v).all() and v.abs().mean() > 1e-3
 
@@ -128,6 +131,52 @@ def test_codec_round_trip():
     assert codec.decode(torch.full((1, 128, 192), 5.0)).max() == 1.0
     with pytest.raises(ValueError):
         codec.encode(torch.rand(1, 3, 64, 64))
+
+
+def test_conv_codec_shapes_and_normalisation():
+    codec = ConvCodec((64, 128), 8, 16, (32, 64, 128, 128))
+    assert codec.grid == (8, 16) and codec.tokens == 128 and codec.channels == 16
+    frames = torch.rand(2, 3, 64, 128, generator=torch.Generator().manual_seed(0))
+    lat = codec.encode(frames)
+    assert lat.shape == (2, 128, 16) and lat.dtype == torch.float32
+    out = codec.decode(lat)
+    assert out.shape == frames.shape and out.min() >= 0.0 and out.max() <= 1.0
+    # token (r, c) is the latent map's cell (r, c); the per-channel normalisation is inverted
+    with torch.no_grad():
+        z = codec.net.encode_raw(frames)
+        codec.net.mean.fill_(0.5)
+        codec.net.std.fill_(2.0)
+    lat2 = codec.encode(frames)
+    torch.testing.assert_close(lat2[0, 3 * 16 + 5], (z[0, :, 3, 5] - 0.5) / 2.0, atol=1e-5, rtol=0)
+    torch.testing.assert_close(codec.from_tokens(lat2), z, atol=1e-5, rtol=0)
+    with pytest.raises(ValueError):
+        codec.encode(torch.rand(1, 3, 64, 64))
+    with pytest.raises(ValueError):
+        codec.decode(torch.zeros(1, 128, 192))
+    with pytest.raises(ValueError, match="downsampling"):
+        ConvCodec((64, 128), 8, 16, (32, 64, 128))
+
+
+def test_zero_correction_gives_the_baselines(model):
+    """With the heads' last layers zeroed, VisDiT's data is the last context latent and TrajDiT's
+    the constant-velocity extrapolation of the last motion: the two baselines the model starts from."""
+    from disk.models.poses import constant_velocity_poses, normalize_poses
+    from disk.training.evaluate import constant_velocity
+    from disk.training.train import zero_init_outputs
+
+    m = build_neural_model("tiny", seed=5)
+    zero_init_outputs(m)
+    latents, poses, x_traj, x_vis, t, pose = _inputs(2, seed=6)
+    cond = m.condition(latents, poses)
+    one_minus_t = (1 - t)[:, None, None]
+    torch.testing.assert_close(x_vis + one_minus_t * m.vision_velocity(x_vis, t, cond, pose),
+                               latents[:, -1], atol=1e-4, rtol=0)
+    prior = normalize_poses(constant_velocity_poses(poses[:, -1], TINY.traj_len))
+    torch.testing.assert_close(x_traj + one_minus_t * m.trajectory_velocity(x_traj, t, cond),
+                               prior, atol=1e-4, rtol=0)
+    cv = constant_velocity(poses[:, -1].numpy(), TINY.traj_len)
+    np.testing.assert_allclose(constant_velocity_poses(poses[:, -1], TINY.traj_len).numpy(), cv,
+                               atol=1e-3)
 
 
 def test_output_depends_on_x_t_and_pose(model):

@@ -73,7 +73,7 @@ def test_chain_of_forward_replaces_the_last_frame(bank):
     assert torch.equal(nl[:, :-1], lat[:, :-1]) and torch.equal(npz[:, :-1], poses[:, :-1])
     assert torch.equal(nl[1], lat[1]) and torch.equal(npz[1], poses[1])
     assert not torch.allclose(nl[0, -1], lat[0, -1]) and not torch.allclose(npz[2, -1], poses[2, -1])
-    assert float(nl.abs().max()) <= 1.0
+    assert torch.isfinite(nl).all()
     nl2, np2 = chain_of_forward(model, b, lat, poses, torch.zeros(3, dtype=torch.bool), gen)
     assert torch.equal(nl2, lat) and torch.equal(np2, poses)
 
@@ -108,9 +108,9 @@ def test_short_training_run(bank, tmp_path):
 
     trained = load_checkpoint(out)
     init = build_neural_model("tiny")
-    lat = torch.rand(1, 10, 128, 192) * 2 - 1
+    lat = torch.randn(1, 10, *init.vision_shape)
     poses = torch.tensor([[1.6, 0.0, 0.1]]).repeat(1, 10, 1)
-    x = torch.randn(1, 128, 192)
+    x = torch.randn(1, *init.vision_shape)
     t = torch.tensor([0.5])
     pose = torch.tensor([[0.0, 0.0, 0.0]])
     v1 = trained.vision_velocity(x, t, trained.condition(lat, poses), pose)
@@ -143,3 +143,66 @@ def test_evaluate_one_step_reports_metrics():
         assert k in res and math.isfinite(res[k])
     cv = constant_velocity(np.array([[2.0, 0.0, 0.0]]), 15)
     np.testing.assert_allclose(cv[0, :, 0], 2.0 * np.arange(1, 16))
+
+
+def test_codec_training_embeds_and_resumes(bank, tmp_path):
+    from disk.training.codec import CodecConfig, load_codec, psnr_of, train_codec
+    from disk.training.train import embed_codec
+
+    frames = bank.frames.reshape(-1, *bank.frames.shape[2:])
+    cfg = CodecConfig(out=str(tmp_path / "codec.safetensors"), steps=12, minutes=None, batch_size=4,
+                      lr=2e-3, warmup_steps=2, val_every=0, log_every=4, progress=False)
+    before = psnr_of(load_codec_or_new(cfg), frames[:8])
+    codec = train_codec(cfg, bank=bank, val_frames=frames[:8])
+    loaded = load_codec(cfg.out)
+    assert psnr_of(loaded, frames[:8]) > before + 1.0  # it learns
+    x = torch.from_numpy(frames[:3]).permute(0, 3, 1, 2).float() / 255.0
+    torch.testing.assert_close(loaded.encode(x), codec.encode(x))
+    # the latent is normalised over training frames
+    lat = loaded.encode(torch.from_numpy(frames[::4]).permute(0, 3, 1, 2).float() / 255.0)
+    assert 0.5 < float(lat.std()) < 1.5 and abs(float(lat.mean())) < 0.5
+    # resuming a finished run of 12 steps with 16 continues at step 12
+    train_codec(CodecConfig(**dict(cfg.__dict__, steps=16, resume=True)), bank=bank, val_frames=frames[:8])
+    rec = json.loads((tmp_path / "codec.json").read_text())
+    assert rec["steps_done"] == 16
+    # the world model takes it in, and its checkpoint carries the codec's weights
+    model = build_neural_model("tiny")
+    embed_codec(model, cfg.out)
+    torch.testing.assert_close(model.codec.encode(x), load_codec(cfg.out).encode(x))
+    from disk.models.checkpoint import save_checkpoint
+
+    save_checkpoint(model, tmp_path / "m.safetensors")
+    again = load_checkpoint(tmp_path / "m.safetensors")
+    assert any(k.startswith("codec.") for k in again.state_dict())
+    torch.testing.assert_close(again.codec.decode(again.codec.encode(x)), model.codec.decode(model.codec.encode(x)))
+    wrong = CodecConfig(**dict(cfg.__dict__, out=str(tmp_path / "c8.safetensors"), channels=8, steps=1))
+    train_codec(wrong, bank=bank, val_frames=frames[:2])
+    with pytest.raises(ValueError, match="sizes"):
+        embed_codec(build_neural_model("tiny"), wrong.out)
+
+
+def load_codec_or_new(cfg):
+    from disk.models.codec import ConvCodec
+
+    torch.manual_seed(cfg.seed)
+    return ConvCodec(tuple(cfg.image_size), cfg.downsample, cfg.channels, cfg.widths)
+
+
+def test_training_resumes_where_it_stopped(bank, tmp_path):
+    """6 steps in one go and 3 + 3 with --resume give the same weights (state: weights, EMA,
+    optimizer, RNGs)."""
+    base = dict(steps=6, batch_size=2, lr=1e-3, warmup_steps=2, val_scenes=0, val_windows=2,
+                val_every=0, log_every=3, ema_decay=0.9, cof_prob=0.5, cof_start=0.3, draws=2,
+                eval_at_end=False, progress=False, checkpoint_every=0, checkpoint_minutes=0)
+    one = TrainConfig(out=str(tmp_path / "a" / "m.safetensors"), state_dir=str(tmp_path / "a"), **base)
+    train(one, bank=bank)
+    two = TrainConfig(**dict(one.__dict__, out=str(tmp_path / "b" / "m.safetensors"),
+                             state_dir=str(tmp_path / "b"), segment_steps=3))
+    train(two, bank=bank)
+    assert json.loads(side_paths(tmp_path / "b" / "m.safetensors")["json"].read_text())["steps_done"] == 3
+    train(TrainConfig(**dict(two.__dict__, segment_steps=None, resume=True)), bank=bank)
+    a = load_checkpoint(tmp_path / "a" / "m.safetensors").state_dict()
+    b = load_checkpoint(tmp_path / "b" / "m.safetensors").state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    rec = json.loads(side_paths(tmp_path / "b" / "m.safetensors")["json"].read_text())
+    assert rec["steps_done"] == 6 and len(rec["segments"]) == 2

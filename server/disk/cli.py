@@ -90,7 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
     settings = get_settings()
     parser = argparse.ArgumentParser(
         prog="disk", description="DISK-Serve: dynamic inference skipping for driving world models",
-        epilog="also: disk train ... (train the tiny model on the world), disk eval ... (the evaluation); see --help of each",
+        epilog="also: disk train-codec ... (train the frame codec), disk train ... (train the tiny model on the world), disk eval ... (the evaluation); see --help of each",
     )
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -332,7 +332,8 @@ def cmd_triton(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int
 
 
 # subcommands with their own argument parsers
-DELEGATED = {"eval": "disk.evaluation.runner", "train": "disk.training.train"}
+DELEGATED = {"eval": "disk.evaluation.runner", "train": "disk.training.train",
+             "train-codec": "disk.training.codec"}
 
 
 def cmd_serve(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:

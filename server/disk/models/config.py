@@ -5,8 +5,8 @@
 2048, VisDiT 6 double + 6 single blocks at width 2048, TrajDiT 1 double + 1 single block at width
 1024. It is meant for the meta device (shapes, parameter counts) and for GPUs.
 
-``tiny`` is the CPU default: 64 x 128 frames, pixel patches of 8 (8 x 16 = 128 tokens x 192
-channels), and small networks sized so that one rollout step (1 MST forward + 100 TrajDiT + 100
+``tiny`` is the CPU default: 64 x 128 frames, a learnt convolutional codec of downsampling 8 (8 x 16 =
+128 tokens x 16 channels), and small networks sized so that one rollout step (1 MST forward + 100 TrajDiT + 100
 VisDiT evaluations, batch 1, float32) takes about one second on a 2-core CPU.
 
 Pose quantisation (MST pose tokens): every context frame carries the ego motion from the previous
@@ -37,14 +37,17 @@ class PoseQuant:
 @dataclass(frozen=True)
 class ModelConfig:
     """Every size of the neural world model. ``codec`` is ``"patch"`` (pixel patches of
-    ``patch_size``, ``3 * p * p`` channels) or ``"dcae"`` (DC-AE slot, downsampling ``patch_size``,
-    ``latent_channels`` channels)."""
+    ``patch_size``, ``3 * p * p`` channels), ``"dcae"`` (DC-AE slot, downsampling ``patch_size``,
+    ``latent_channels`` channels, no weights) or ``"conv"`` (the learnt convolutional autoencoder
+    of :class:`disk.models.codec.ConvCodec`, downsampling ``patch_size`` = 2 ** (stages - 1),
+    ``latent_channels`` channels, stage widths ``codec_widths``; its weights are in the checkpoint)."""
 
     name: str
     image_size: Tuple[int, int]
     patch_size: int
     codec: str = "patch"
     latent_channels: int = 192
+    codec_widths: Tuple[int, ...] = ()
     context_frames: int = 10
     traj_len: int = 15
     mlp_ratio: float = 4.0
@@ -53,6 +56,9 @@ class ModelConfig:
     mst_width: int = 128
     mst_heads: int = 4
     mst_depth: int = 2
+    # how many of the latest context frames the MST reads (0: all ``context_frames``); the window
+    # at the interface stays ``context_frames`` long
+    mst_frames: int = 0
     # VisDiT
     vis_width: int = 128
     vis_heads: int = 4
@@ -69,6 +75,16 @@ class ModelConfig:
     # codec whose 192 channels exceed the network width, a velocity head cannot remove the noise of
     # every channel; a data head only has to produce the (low-rank) frame.
     vis_target: str = "velocity"
+    # with a data head: predict the next latent as the last context latent plus a correction (the
+    # network starts from copying the last frame); VisDiT also reads the last latent token by token
+    vis_residual: bool = False
+    # what TrajDiT's head predicts: "velocity" (data - noise, as Epona) or "cv_residual": the
+    # future poses as the constant-velocity extrapolation of the context's last motion plus a
+    # correction, in units of ``traj_residual_scale`` (x [m], y [m], yaw [deg] at the last
+    # horizon, linear in the horizon), turned into a velocity at the interface; TrajDiT also reads
+    # the constant-velocity poses
+    traj_target: str = "velocity"
+    traj_residual_scale: Tuple[float, float, float] = (2.0, 1.0, 5.0)
     # pose quantisation of the MST pose tokens (physical units of the frame-to-frame ego motion)
     pose_x: PoseQuant = field(default_factory=lambda: PoseQuant(-2.0, 14.0, 512))
     pose_y: PoseQuant = field(default_factory=lambda: PoseQuant(-4.0, 4.0, 256))
@@ -77,14 +93,25 @@ class ModelConfig:
     def __post_init__(self) -> None:
         h, w = self.image_size
         p = self.patch_size
-        if self.codec not in ("patch", "dcae"):
-            raise ValueError(f"unknown codec {self.codec!r} (expected 'patch' or 'dcae')")
+        if self.codec not in ("patch", "dcae", "conv"):
+            raise ValueError(f"unknown codec {self.codec!r} (expected 'patch', 'dcae' or 'conv')")
+        if self.codec == "conv" and 2 ** (len(self.codec_widths) - 1) != p:
+            raise ValueError(f"a conv codec of downsampling {p} needs {p.bit_length()} stage widths, "
+                             f"config has {list(self.codec_widths)}")
         if p <= 0 or h % p or w % p:
             raise ValueError(f"image size {h}x{w} is not divisible by patch size {p}")
         if self.codec == "patch" and self.latent_channels != 3 * p * p:
             raise ValueError(
                 f"a patch codec of patch {p} has {3 * p * p} channels, config says {self.latent_channels}"
             )
+        if not 0 <= self.mst_frames <= self.context_frames:
+            raise ValueError(f"mst_frames must be in [0, {self.context_frames}], got {self.mst_frames}")
+        if self.vis_target not in ("velocity", "data"):
+            raise ValueError(f"unknown vis_target {self.vis_target!r} (expected 'velocity' or 'data')")
+        if self.vis_residual and self.vis_target != "data":
+            raise ValueError("vis_residual needs vis_target 'data'")
+        if self.traj_target not in ("velocity", "cv_residual"):
+            raise ValueError(f"unknown traj_target {self.traj_target!r} (expected 'velocity' or 'cv_residual')")
         for prefix in ("mst", "vis", "traj"):
             width, heads = getattr(self, f"{prefix}_width"), getattr(self, f"{prefix}_heads")
             if width % heads or (width // heads) % 4:
@@ -115,6 +142,9 @@ class ModelConfig:
             raise ValueError(f"unknown ModelConfig fields: {sorted(unknown)}")
         d = dict(d)
         d["image_size"] = tuple(d["image_size"])
+        for k in ("codec_widths", "traj_residual_scale"):
+            if k in d:
+                d[k] = tuple(d[k])
         for k in ("pose_x", "pose_y", "pose_yaw"):
             if k in d and isinstance(d[k], dict):
                 d[k] = PoseQuant(**d[k])
@@ -140,17 +170,21 @@ CONFIGS: Dict[str, ModelConfig] = {
         vis_width=2048, vis_heads=16, vis_double=6, vis_single=6,
         traj_width=1024, traj_heads=8, traj_double=1, traj_single=1, traj_cond_dim=512,
     ),
-    # CPU default: ~1 s per rollout step (1 MST + 100 TrajDiT + 100 VisDiT, batch 1, float32).
+    # CPU default: ~1 s per rollout step (1 MST + 100 TrajDiT + 100 VisDiT, batch 1, float32). The
+    # frame codec is the learnt convolutional autoencoder (downsampling 8, 16 channels: 8 x 16
+    # tokens); VisDiT predicts the next latent as a correction of the last one, TrajDiT the
+    # future poses as a correction of the constant-velocity extrapolation.
     "tiny": ModelConfig(
         name="tiny",
         image_size=(64, 128),
         patch_size=8,
-        codec="patch",
-        latent_channels=192,
-        mst_width=128, mst_heads=4, mst_depth=2,
+        codec="conv",
+        latent_channels=16,
+        codec_widths=(32, 64, 128, 128),
+        mst_width=128, mst_heads=4, mst_depth=2, mst_frames=4,
         vis_width=128, vis_heads=4, vis_double=2, vis_single=2,
         traj_width=64, traj_heads=2, traj_double=1, traj_single=1, traj_cond_dim=32,
-        vis_target="data",
+        vis_target="data", vis_residual=True, traj_target="cv_residual",
     ),
 }
 

@@ -11,6 +11,9 @@ position in itself and the earlier frames) followed by a spatial attention sub-b
 one frame attend to each other, 2-D axial RoPE on the image tokens); both are pre-norm attention
 (QK-LayerNorm) + GELU MLP (ratio 4), about ``12 w^2`` parameters each.
 
+With ``mst_frames`` set, only the latest ``mst_frames`` frames of the window are read (the tiny
+model: 4 of 10, 0.8 s of history at 5 Hz, enough for the ego's speed and its changes).
+
 The output is the final-normed tokens of the last frame, ``[b, 3 + tokens, width]``. Because only
 the last frame is read out, the spatial sub-block of the last block runs on the last frame alone
 (the result is the same).
@@ -138,6 +141,8 @@ class MST(nn.Module):
             raise ValueError(f"poses must be [{b}, {t}, 3], got {tuple(poses.shape)}")
         if not 1 <= t <= cfg.context_frames:
             raise ValueError(f"the context has {t} frames, the MST takes 1..{cfg.context_frames}")
+        if cfg.mst_frames and t > cfg.mst_frames:  # the MST reads the latest mst_frames frames
+            latents, poses = latents[:, -cfg.mst_frames:], poses[:, -cfg.mst_frames:]
         x = self.embed(latents, poses)
         rope = self.rope(x.device)
         for i, blk in enumerate(self.blocks):

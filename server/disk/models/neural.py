@@ -19,17 +19,20 @@ import torch
 from torch import nn
 
 from .base import Cond, FrameCodec, WorldModel
-from .codec import DCAESlotCodec, PatchCodec
+from .codec import ConvCodec, DCAESlotCodec, PatchCodec
 from .config import ModelConfig, get_config
 from .mst import MST
+from .poses import constant_velocity_poses, normalize_poses
 from .trajdit import TrajDiT
 from .visdit import VisDiT
 
 
-def make_codec(cfg: ModelConfig) -> FrameCodec:
-    """The frame codec of a configuration."""
+def make_codec(cfg: ModelConfig, device: Union[str, torch.device, None] = None) -> FrameCodec:
+    """The frame codec of a configuration (a ``conv`` codec's weights built on ``device``)."""
     if cfg.codec == "patch":
         return PatchCodec(cfg.image_size, cfg.patch_size)
+    if cfg.codec == "conv":
+        return ConvCodec(cfg.image_size, cfg.patch_size, cfg.latent_channels, cfg.codec_widths, device)
     return DCAESlotCodec(cfg.image_size, cfg.patch_size, cfg.latent_channels)
 
 
@@ -52,10 +55,10 @@ class NeuralWorldModel(WorldModel):
         cfg = get_config(config)
         self.config = cfg
         self.name = f"neural-{cfg.name}"
-        self.codec = make_codec(cfg)
         self.context_frames = cfg.context_frames
         self.traj_len = cfg.traj_len
         self.device = torch.device(device)
+        self.codec = make_codec(cfg, self.device)
         with torch.device(self.device):
             self.mst = MST(cfg)
             self.traj = TrajDiT(cfg)
@@ -66,14 +69,18 @@ class NeuralWorldModel(WorldModel):
 
     # -- plumbing ---------------------------------------------------------------------------------
     def networks(self) -> Dict[str, nn.Module]:
-        """The three networks by checkpoint prefix."""
-        return {"mst": self.mst, "traj": self.traj, "vis": self.vis}
+        """The networks by checkpoint prefix: MST, TrajDiT, VisDiT and, for a learnt codec, the
+        codec (``codec``)."""
+        nets: Dict[str, nn.Module] = {"mst": self.mst, "traj": self.traj, "vis": self.vis}
+        if isinstance(self.codec, ConvCodec):
+            nets["codec"] = self.codec.net
+        return nets
 
     def parameter_counts(self) -> Dict[str, int]:
         return {k: sum(p.numel() for p in m.parameters()) for k, m in self.networks().items()}
 
     def state_dict(self) -> Dict[str, torch.Tensor]:
-        """All weights, keys prefixed ``mst.`` / ``traj.`` / ``vis.``."""
+        """All weights, keys prefixed ``mst.`` / ``traj.`` / ``vis.`` (and ``codec.``)."""
         out: Dict[str, torch.Tensor] = {}
         for prefix, net in self.networks().items():
             for k, v in net.state_dict().items():
@@ -96,22 +103,42 @@ class NeuralWorldModel(WorldModel):
 
     # -- WorldModel -------------------------------------------------------------------------------
     def condition(self, latents: torch.Tensor, poses: torch.Tensor) -> Cond:
+        """``ctx``: the MST tokens; with ``vis_residual`` also ``last`` (the last context latent),
+        with ``traj_target = "cv_residual"`` also ``prior`` (the constant-velocity poses of the
+        last context motion, normalised)."""
         with torch.inference_mode(), self._ctx():
-            ctx = self.mst(self._in(latents), self._in(poses))
-        return {"ctx": ctx.float()}
+            latents, poses = self._in(latents), self._in(poses)
+            cond = {"ctx": self.mst(latents, poses).float()}
+        cond.update(extra_cond(self.config, latents, poses))
+        return cond
 
     def trajectory_velocity(self, x: torch.Tensor, t: torch.Tensor, cond: Cond) -> torch.Tensor:
         with torch.inference_mode(), self._ctx():
-            v = self.traj(self._in(x), self._in(t), self._in(cond["ctx"]))
-        return v.float()
+            out = self.traj(self._in(x), self._in(t), self._in(cond["ctx"]),
+                            self._in(cond["prior"]) if "prior" in cond else None).float()
+        if self.config.traj_target == "cv_residual":
+            return data_to_velocity(out, self._in(x), self._in(t))
+        return out
 
     def vision_velocity(self, x: torch.Tensor, t: torch.Tensor, cond: Cond,
                         pose: torch.Tensor) -> torch.Tensor:
         with torch.inference_mode(), self._ctx():
-            out = self.vis(self._in(x), self._in(t), self._in(cond["ctx"]), self._in(pose)).float()
+            out = self.vis(self._in(x), self._in(t), self._in(cond["ctx"]), self._in(pose),
+                           self._in(cond["last"]) if "last" in cond else None).float()
         if self.config.vis_target == "data":
             return data_to_velocity(out, self._in(x), self._in(t))
         return out
+
+
+def extra_cond(cfg: ModelConfig, latents: torch.Tensor, poses: torch.Tensor) -> Cond:
+    """The conditioning besides the MST tokens (see :meth:`NeuralWorldModel.condition`), from the
+    context ``latents [b, T, tokens, C]`` and delta ``poses [b, T, 3]``."""
+    out: Cond = {}
+    if cfg.vis_residual:
+        out["last"] = latents[:, -1].float()
+    if cfg.traj_target == "cv_residual":
+        out["prior"] = normalize_poses(constant_velocity_poses(poses[:, -1], cfg.traj_len)).float()
+    return out
 
 
 def build_neural_model(config: Union[str, ModelConfig], device: Union[str, torch.device] = "cpu",

@@ -9,7 +9,13 @@
 - ``traj_double`` double-stream blocks, ``traj_single`` single-stream blocks, a final adaLN layer
   ``Linear(w -> 3)`` on the trajectory tokens.
 
-``forward(x, t, ctx)`` returns the rectified-flow velocity ``[b, traj_len, 3]``.
+With ``traj_target = "cv_residual"`` the constant-velocity poses (``prior [b, traj_len, 3]``,
+normalised) are read too (``Linear(3 -> w)`` added to the trajectory tokens), and the head predicts
+the clean poses as ``prior + scale * output`` (``scale`` from ``traj_residual_scale``, linear in
+the horizon, in normalised units).
+
+``forward(x, t, ctx[, prior])`` returns the head's output ``[b, traj_len, 3]``: the rectified-flow
+velocity, or with ``cv_residual`` the predicted clean (normalised) poses.
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ from .config import ModelConfig
 from .layers import (DoubleStreamBlock, FinalLayer, Rope, SingleStreamBlock, TimestepEmbedder,
                      cached_rope, mmdit_trunk)
 from .mst import POSE_TOKENS
+from .poses import X_RANGE, Y_SCALE, YAW_SCALE
 from .visdit import check_t
 
 
@@ -47,6 +54,9 @@ class TrajDiT(nn.Module):
             for _ in range(cfg.traj_single)
         )
         self.final = FinalLayer(w, 3, cond_dim=cd)
+        if cfg.traj_target == "cv_residual":
+            self.prior_in = nn.Linear(3, w)
+        self._scale: Optional[torch.Tensor] = None
         self._rope: Optional[tuple] = None
 
     def rope(self, device: torch.device) -> Rope:
@@ -56,7 +66,8 @@ class TrajDiT(nn.Module):
                                      self.head_dim, self.cfg.rope_theta, device)
         return self._rope
 
-    def forward(self, x: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor,
+                prior: Optional[torch.Tensor] = None) -> torch.Tensor:
         cfg = self.cfg
         b = x.shape[0]
         if tuple(x.shape[1:]) != (cfg.traj_len, 3):
@@ -69,6 +80,26 @@ class TrajDiT(nn.Module):
         dtype = self.traj_in.weight.dtype
         vec = self.time_in(t)
         tr = self.traj_in(x.to(dtype)) + self.pos_embed.to(dtype)
+        residual = cfg.traj_target == "cv_residual"
+        if residual:
+            if prior is None or tuple(prior.shape) != tuple(x.shape):
+                raise ValueError(f"prior must be [{b}, {cfg.traj_len}, 3] with cv_residual, got "
+                                 f"{None if prior is None else tuple(prior.shape)}")
+            tr = tr + self.prior_in(prior.to(dtype))
         c = self.ctx_in(ctx.to(dtype))
         rope = self.rope(x.device)
-        return mmdit_trunk(self.double_blocks, self.single_blocks, self.final, tr, c, vec, rope)
+        out = mmdit_trunk(self.double_blocks, self.single_blocks, self.final, tr, c, vec, rope)
+        if residual:
+            if self._scale is None or self._scale.device != out.device:
+                self._scale = residual_scale(cfg).to(out.device)
+            return prior.to(out.dtype) + self._scale.to(out.dtype) * out
+        return out
+
+
+def residual_scale(cfg: ModelConfig) -> torch.Tensor:
+    """``[traj_len, 3]``: the unit of TrajDiT's correction to the constant-velocity poses, in
+    normalised pose units (``traj_residual_scale`` at the last horizon, linear in the horizon)."""
+    sx, sy, syaw = cfg.traj_residual_scale
+    unit = torch.tensor([2.0 * sx / X_RANGE, sy / Y_SCALE, syaw / YAW_SCALE])
+    ramp = torch.arange(1, cfg.traj_len + 1, dtype=torch.float32) / cfg.traj_len
+    return ramp[:, None] * unit[None, :]

@@ -9,7 +9,12 @@
 - ``vis_double`` double-stream blocks, then ``vis_single`` single-stream blocks on the joint
   sequence, then a final adaLN layer ``Linear(w -> C)`` on the image tokens.
 
-``forward(x, t, ctx, pose)`` returns the rectified-flow velocity ``[b, tokens, C]`` (data - noise).
+With ``vis_residual`` the last context latent (``last [b, tokens, C]``) is read too, token by token
+(``Linear(C -> w)`` added to the image tokens), and the head's output is a correction to it.
+
+``forward(x, t, ctx, pose[, last])`` returns the head's output ``[b, tokens, C]``: the rectified-flow
+velocity (data - noise) or, with ``vis_target = "data"``, the clean latent (``last`` + correction
+with ``vis_residual``).
 """
 
 from __future__ import annotations
@@ -57,6 +62,8 @@ class VisDiT(nn.Module):
             SingleStreamBlock(w, cfg.vis_heads, cfg.mlp_ratio) for _ in range(cfg.vis_single)
         )
         self.final = FinalLayer(w, cfg.latent_channels)
+        if cfg.vis_residual:
+            self.last_in = nn.Linear(cfg.latent_channels, w)
         self._rope: Optional[tuple] = None
 
     def rope(self, device: torch.device) -> Rope:
@@ -67,7 +74,7 @@ class VisDiT(nn.Module):
         return self._rope
 
     def forward(self, x: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor,
-                pose: torch.Tensor) -> torch.Tensor:
+                pose: torch.Tensor, last: Optional[torch.Tensor] = None) -> torch.Tensor:
         cfg = self.cfg
         b = x.shape[0]
         if tuple(x.shape[1:]) != (cfg.tokens, cfg.latent_channels):
@@ -83,6 +90,12 @@ class VisDiT(nn.Module):
         pose_feat = sinusoidal_embedding(pose, POSE_FREQ_DIM, scale=POSE_FREQ_SCALE).reshape(b, -1)
         vec = self.time_in(t) + self.pose_in(pose_feat.to(dtype))
         img = self.img_in(x.to(dtype))
+        if cfg.vis_residual:
+            if last is None or tuple(last.shape) != tuple(x.shape):
+                raise ValueError(f"last must be [{b}, {cfg.tokens}, {cfg.latent_channels}] with "
+                                 f"vis_residual, got {None if last is None else tuple(last.shape)}")
+            img = img + self.last_in(last.to(dtype))
         c = self.ctx_in(ctx.to(dtype))
         rope = self.rope(x.device)
-        return mmdit_trunk(self.double_blocks, self.single_blocks, self.final, img, c, vec, rope)
+        out = mmdit_trunk(self.double_blocks, self.single_blocks, self.final, img, c, vec, rope)
+        return last.to(out.dtype) + out if cfg.vis_residual else out

@@ -16,6 +16,11 @@ speed changes) are seen. Rendering is spread over worker processes (one per core
   (exactly ``Scene.future_poses(i)``);
 - for the chain-of-forward replacement, the context one frame earlier: ``prev_frames``
   (frames ``i-10 .. i-1``), ``prev_poses`` and ``prev_future`` (``Scene.future_poses(i-1)``).
+
+With a learnt (frozen) codec the bank encodes every frame once (:meth:`SceneBank.attach_latents`);
+windows then also carry ``latents``, ``target_latent`` and ``prev_latents``, and the training never
+touches pixels. :meth:`SceneBank.save` / :meth:`SceneBank.load` keep a bank (and its latents) on
+disk, so a resumed training run does not render again.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
 import numpy as np
@@ -96,6 +102,9 @@ class Batch:
     prev_future: torch.Tensor   # float32 [b, 15, 3]
     scene: np.ndarray           # int [b]: index into the bank
     index: np.ndarray           # int [b]: scene frame index i of the current frame
+    latents: Optional[torch.Tensor] = None        # float32 [b, 10, tokens, C] (a bank with latents)
+    target_latent: Optional[torch.Tensor] = None  # float32 [b, tokens, C]
+    prev_latents: Optional[torch.Tensor] = None   # float32 [b, 10, tokens, C]
 
     @property
     def size(self) -> int:
@@ -119,6 +128,9 @@ class SceneBank:
         self.deltas = np.empty((s, f, 3), dtype=np.float32)
         self.futures = np.empty((s, f, HORIZON, 3), dtype=np.float32)
         self.starts = np.empty(s, dtype=np.int64)
+        self.latents: Optional[torch.Tensor] = None
+        if s == 0:  # an empty shell, filled by load()
+            return
         jobs = [(seed, f, self.image_size, int(offset_seed)) for seed in self.seeds]
         if workers is None:
             workers = min(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 2, 2)
@@ -145,6 +157,39 @@ class SceneBank:
                 pool.close()
                 pool.join()
 
+    # -- latents and the on-disk copy -------------------------------------------------------------
+    @torch.no_grad()
+    def attach_latents(self, codec, batch: int = 64) -> None:
+        """Encodes every frame with ``codec`` into ``latents`` (float32 ``[S, F, tokens, C]``)."""
+        s, f, h, w, _ = self.frames.shape
+        flat = self.frames.reshape(s * f, h, w, 3)
+        parts = []
+        for a in range(0, len(flat), batch):
+            x = torch.from_numpy(flat[a:a + batch]).permute(0, 3, 1, 2).float() / 255.0
+            parts.append(codec.encode(x))
+        lat = torch.cat(parts)
+        self.latents = lat.reshape(s, f, *lat.shape[1:]).contiguous()
+
+    def save(self, path) -> None:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        torch.save({"seeds": self.seeds, "frames_per_scene": self.frames_per_scene,
+                    "image_size": self.image_size, "frames": torch.from_numpy(self.frames),
+                    "deltas": torch.from_numpy(self.deltas), "futures": torch.from_numpy(self.futures),
+                    "starts": torch.from_numpy(self.starts), "latents": self.latents}, tmp)
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path) -> "SceneBank":
+        d = torch.load(path, weights_only=False)
+        bank = cls([], d["frames_per_scene"], image_size=d["image_size"])
+        bank.seeds = list(d["seeds"])
+        bank.frames, bank.deltas = d["frames"].numpy(), d["deltas"].numpy()
+        bank.futures, bank.starts = d["futures"].numpy(), d["starts"].numpy()
+        bank.latents = d["latents"]
+        return bank
+
     # -- bookkeeping ---------------------------------------------------------------------------
     @property
     def num_scenes(self) -> int:
@@ -152,7 +197,8 @@ class SceneBank:
 
     @property
     def nbytes(self) -> int:
-        return int(self.frames.nbytes + self.deltas.nbytes + self.futures.nbytes)
+        lat = 0 if self.latents is None else self.latents.numel() * self.latents.element_size()
+        return int(self.frames.nbytes + self.deltas.nbytes + self.futures.nbytes + lat)
 
     def memory_report(self) -> str:
         return (f"{self.num_scenes} scenes x {self.frames_per_scene} frames "
@@ -187,6 +233,12 @@ class SceneBank:
         prev = ctx - 1                                              # i-10 .. i-1
         sc = scenes[:, None]
         t = torch.from_numpy
+        lat = {}
+        if self.latents is not None:
+            L = self.latents
+            sct, ctxt = torch.from_numpy(sc), torch.from_numpy(ctx)
+            lat = {"latents": L[sct, ctxt], "target_latent": L[torch.from_numpy(scenes), torch.from_numpy(idx + 1)],
+                   "prev_latents": L[sct, ctxt - 1]}
         return Batch(
             frames=t(self.frames[sc, ctx]),
             poses=t(self.deltas[sc, ctx]),
@@ -197,6 +249,7 @@ class SceneBank:
             prev_future=t(self.futures[scenes, idx - 1]),
             scene=scenes,
             index=idx,
+            **lat,
         )
 
     def sample(self, rng: np.random.Generator, batch_size: int) -> Batch:

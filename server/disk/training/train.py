@@ -47,8 +47,10 @@ import torch
 from torch import nn
 
 from ..models.checkpoint import save_checkpoint
-from ..models.neural import NeuralWorldModel, build_neural_model
+from ..models.codec import ConvCodec
+from ..models.neural import NeuralWorldModel, build_neural_model, extra_cond
 from ..models.poses import denormalize_poses, normalize_poses
+from ..models.trajdit import residual_scale
 from ..orchestration.sampler import shift_mu
 from .data import Batch, SceneBank, bank_summary, training_seeds
 
@@ -60,6 +62,18 @@ DEFAULT_OUT = Path(__file__).resolve().parent.parent / "weights" / "tiny.safeten
 class TrainConfig:
     model: str = "tiny"
     out: str = str(DEFAULT_OUT)
+    # the trained frame codec (disk.training.codec) embedded, frozen, in a model with a conv codec
+    codec: Optional[str] = None
+    # noise draws (times, noises) per context window for TrajDiT and VisDiT: the MST runs once per
+    # window, and TrajDiT is cheap
+    draws: int = 1
+    vis_draws: int = 1
+    # where the resumable state goes (weights, EMA, optimizer, RNGs, history) and the latent cache
+    state_dir: Optional[str] = None
+    resume: bool = False
+    # stop this run after so many steps (the schedule still spans ``steps`` / ``minutes``): a run
+    # in parts, continued with ``resume``
+    segment_steps: Optional[int] = None
     seed: int = 0
     init_seed: int = 0
     # data
@@ -123,6 +137,17 @@ def encode_frames(model: NeuralWorldModel, frames: torch.Tensor) -> torch.Tensor
     return lat[:, 0] if single else lat
 
 
+def batch_latents(model: NeuralWorldModel, batch: Batch):
+    """``(context latents, target latent, previous context latents)`` of a batch: the bank's cached
+    latents where it has them, else the frames encoded now."""
+    t = model.context_frames
+    if batch.latents is not None:
+        return (batch.latents[:, -t:].float(), batch.target_latent.float(),
+                batch.prev_latents[:, -t:].float())
+    return (encode_frames(model, batch.frames[:, -t:]), encode_frames(model, batch.target),
+            encode_frames(model, batch.prev_frames[:, -t:]))
+
+
 def networks(model: NeuralWorldModel) -> List[nn.Module]:
     return [model.mst, model.traj, model.vis]
 
@@ -160,6 +185,8 @@ class EMA:
         self.decay = float(decay)
         self.model = build_neural_model(model.config, "cpu", 0)
         self.copy_from(model)
+        if isinstance(model.codec, ConvCodec):
+            self.model.codec.net.load_state_dict(model.codec.net.state_dict())
 
     def copy_from(self, model: NeuralWorldModel) -> None:
         self.model.mst.load_state_dict(model.mst.state_dict())
@@ -181,10 +208,32 @@ def flow_pair(data: torch.Tensor, t: torch.Tensor, gen: torch.Generator):
     return tt * data + (1 - tt) * noise, data - noise
 
 
+def _repeat(x: torch.Tensor, n: int) -> torch.Tensor:
+    return x if n == 1 else x.repeat_interleave(n, dim=0)
+
+
+def traj_forward(model: NeuralWorldModel, x: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor,
+                 extra: Dict[str, torch.Tensor]) -> torch.Tensor:
+    """TrajDiT's head output (velocity, or the clean poses with ``cv_residual``)."""
+    return model.traj(x, t, ctx, extra.get("prior"))
+
+
+def vis_forward(model: NeuralWorldModel, x: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor,
+                pose: torch.Tensor, extra: Dict[str, torch.Tensor]) -> torch.Tensor:
+    """VisDiT's head output (velocity, or the clean latent with a data head)."""
+    return model.vis(x, t, ctx, pose, extra.get("last"))
+
+
+def _clean_estimate(out: torch.Tensor, x: torch.Tensor, t: torch.Tensor, is_data: bool) -> torch.Tensor:
+    if is_data:
+        return out
+    return x + (1 - t).reshape(-1, *([1] * (x.dim() - 1))) * out
+
+
 @torch.no_grad()
 def chain_of_forward(model: NeuralWorldModel, batch: Batch, latents: torch.Tensor,
                      poses: torch.Tensor, sel: torch.Tensor, gen: torch.Generator,
-                     t_std: float = 1.0):
+                     t_std: float = 1.0, prev_latents: Optional[torch.Tensor] = None):
     """Replace, for the samples ``sel`` (bool ``[b]``), the last context latent and delta pose by
     the model's own one-step estimates made from the context one frame earlier. Returns new
     ``(latents, poses)`` (the inputs are not modified)."""
@@ -194,24 +243,28 @@ def chain_of_forward(model: NeuralWorldModel, batch: Batch, latents: torch.Tenso
     if idx.numel() == 0:
         return latents, poses
     n = idx.numel()
-    prev_lat = encode_frames(model, batch.prev_frames[idx])
-    ctx = model.mst(prev_lat, batch.prev_poses[idx])
+    cfg = model.config
+    if prev_latents is None:
+        prev_latents = batch_latents(model, batch)[2]
+    prev_lat = prev_latents[idx]
+    prev_poses = batch.prev_poses[idx, -model.context_frames:].float()
+    ctx = model.mst(prev_lat, prev_poses)
+    extra = extra_cond(cfg, prev_lat, prev_poses)
     # trajectory: one-step estimate of the future poses of frame i-1, its first pose = motion into i
     tr_data = normalize_poses(batch.prev_future[idx])
     t_tr = sample_t(n, model.traj_len, gen, t_std)
     x_tr, _ = flow_pair(tr_data, t_tr, gen)
-    v_tr = model.traj(x_tr, t_tr, ctx)
-    tr_hat = x_tr + (1 - t_tr)[:, None, None] * v_tr
+    tr_hat = _clean_estimate(traj_forward(model, x_tr, t_tr, ctx, extra), x_tr, t_tr,
+                             cfg.traj_target == "cv_residual")
     pose_n = tr_hat[:, 0]
     # vision: one-step estimate of frame i conditioned on the predicted pose
     vis_data = latents[idx, -1]
     t_v = sample_t(n, model.codec.tokens, gen, t_std)
     x_v, _ = flow_pair(vis_data, t_v, gen)
-    out_v = model.vis(x_v, t_v, ctx, pose_n)
-    if model.config.vis_target == "data":
-        x_hat = out_v.clamp(-1.0, 1.0)
-    else:
-        x_hat = (x_v + (1 - t_v)[:, None, None] * out_v).clamp(-1.0, 1.0)
+    x_hat = _clean_estimate(vis_forward(model, x_v, t_v, ctx, pose_n, extra), x_v, t_v,
+                            cfg.vis_target == "data")
+    if cfg.codec == "patch":  # pixel latents live in [-1, 1]
+        x_hat = x_hat.clamp(-1.0, 1.0)
     latents[idx, -1] = x_hat
     poses[idx, -1] = denormalize_poses(pose_n).to(poses.dtype)
     return latents, poses
@@ -219,26 +272,41 @@ def chain_of_forward(model: NeuralWorldModel, batch: Batch, latents: torch.Tenso
 
 def compute_loss(model: NeuralWorldModel, batch: Batch, gen: torch.Generator,
                  traj_weight: float = 1.0, cof_mask: Optional[torch.Tensor] = None,
-                 t_std: float = 1.0) -> Dict[str, torch.Tensor]:
-    """The joint loss of one batch (see the module docstring)."""
-    latents = encode_frames(model, batch.frames)
-    poses = batch.poses.float()
+                 t_std: float = 1.0, draws: int = 1, vis_draws: int = 1) -> Dict[str, torch.Tensor]:
+    """The joint loss of one batch (see the module docstring); ``draws`` (TrajDiT) and
+    ``vis_draws`` (VisDiT) noise draws per window share one MST forward."""
+    cfg = model.config
+    latents, target_lat, prev_lat = batch_latents(model, batch)
+    poses = batch.poses[:, -model.context_frames:].float()
     if cof_mask is not None and bool(cof_mask.any()):
-        latents, poses = chain_of_forward(model, batch, latents, poses, cof_mask, gen, t_std)
-    ctx = model.mst(latents, poses)
-    b = latents.shape[0]
+        latents, poses = chain_of_forward(model, batch, latents, poses, cof_mask, gen, t_std, prev_lat)
+    ctx0 = model.mst(latents, poses)
+    extra0 = extra_cond(cfg, latents, poses)
     # trajectory branch
-    tr_data = normalize_poses(batch.future.float())
+    extra = {k: _repeat(v, draws) for k, v in extra0.items()}
+    ctx = _repeat(ctx0, draws)
+    b = latents.shape[0] * draws
+    tr_data = _repeat(normalize_poses(batch.future.float()), draws)
     t_tr = sample_t(b, model.traj_len, gen, t_std)
     x_tr, tgt_tr = flow_pair(tr_data, t_tr, gen)
-    loss_tr = torch.mean((model.traj(x_tr, t_tr, ctx) - tgt_tr) ** 2)
+    out_tr = traj_forward(model, x_tr, t_tr, ctx, extra)
+    if cfg.traj_target == "cv_residual":
+        # the clean poses, the error measured in units of the correction's scale
+        scale = residual_scale(cfg).to(out_tr.device)
+        loss_tr = torch.mean(((out_tr - tr_data) / scale) ** 2)
+    else:
+        loss_tr = torch.mean((out_tr - tgt_tr) ** 2)
     # vision branch (teacher-forced on the real first future pose)
-    vis_data = encode_frames(model, batch.target)
+    extra = {k: _repeat(v, vis_draws) for k, v in extra0.items()}
+    ctx = _repeat(ctx0, vis_draws)
+    b = latents.shape[0] * vis_draws
+    vis_data = _repeat(target_lat, vis_draws)
+    pose = _repeat(normalize_poses(batch.future[:, 0].float()), vis_draws)
     t_v = sample_t(b, model.codec.tokens, gen, t_std)
     x_v, tgt_v = flow_pair(vis_data, t_v, gen)
-    if model.config.vis_target == "data":
+    if cfg.vis_target == "data":
         tgt_v = vis_data  # the data head regresses the clean latent
-    loss_v = torch.mean((model.vis(x_v, t_v, ctx, tr_data[:, 0]) - tgt_v) ** 2)
+    loss_v = torch.mean((vis_forward(model, x_v, t_v, ctx, pose, extra) - tgt_v) ** 2)
     return {"loss": loss_v + traj_weight * loss_tr, "vis": loss_v, "traj": loss_tr}
 
 
@@ -309,6 +377,53 @@ def plot_losses(record: dict, path: Path) -> None:
 
 
 # -- the loop -------------------------------------------------------------------------------------
+def _state_path(cfg: TrainConfig, out: Path) -> Path:
+    d = Path(cfg.state_dir) if cfg.state_dir else out.parent
+    return d / f"{out.stem}.state.pt"
+
+
+def _bank_cache_path(cfg: TrainConfig, out: Path, split: str) -> Optional[Path]:
+    if not cfg.state_dir:
+        return None
+    return Path(cfg.state_dir) / (f"bank-{split}-{cfg.num_scenes if split == 'train' else cfg.val_scenes}"
+                                  f"x{cfg.frames_per_scene if split == 'train' else VAL_FRAMES}-s{cfg.seed}.pt")
+
+
+def embed_codec(model: NeuralWorldModel, path: str) -> None:
+    """Loads the trained codec at ``path`` into ``model`` (which must have a conv codec of the same
+    sizes)."""
+    from .codec import codec_meta, load_codec
+
+    if not isinstance(model.codec, ConvCodec):
+        raise ValueError(f"--codec given, but model {model.config.name!r} has a {model.config.codec!r} codec")
+    trained = load_codec(path)
+    if codec_meta(trained) != codec_meta(model.codec):
+        raise ValueError(f"codec {path!r} has sizes {codec_meta(trained)}, the model's config wants "
+                         f"{codec_meta(model.codec)}")
+    model.codec.net.load_state_dict(trained.net.state_dict())
+
+
+def _banks(cfg: TrainConfig, out: Path, bank, val_bank, log):
+    """The training and validation banks (rendered, or read from the state directory's cache)."""
+    def get(split, n, frames, offset_seed, given):
+        if given is not None or n <= 0:
+            return given
+        cache = _bank_cache_path(cfg, out, split)
+        if cache is not None and cache.exists():
+            b = SceneBank.load(cache)
+            log(f"data: {split} bank read from {cache}")
+            return b
+        b = SceneBank(training_seeds(split, n), frames, workers=cfg.workers, offset_seed=offset_seed,
+                      progress=cfg.progress and split == "train")
+        if cache is not None:
+            b.save(cache)
+        return b
+
+    bank = get("train", cfg.num_scenes, cfg.frames_per_scene, cfg.seed, bank)
+    val_bank = get("val", cfg.val_scenes, VAL_FRAMES, cfg.seed + 1, val_bank)
+    return bank, val_bank
+
+
 def train(config: TrainConfig, bank: Optional[SceneBank] = None,
           val_bank: Optional[SceneBank] = None) -> Path:
     """Train and save; returns the checkpoint path (EMA weights if ``ema_decay`` > 0)."""
@@ -317,18 +432,25 @@ def train(config: TrainConfig, bank: Optional[SceneBank] = None,
     torch.set_num_threads(max(1, int(cfg.threads)))
     out = Path(cfg.out)
     log = (lambda *a: print(*a, flush=True)) if cfg.progress else (lambda *a: None)
-
-    if bank is None:
-        bank = SceneBank(training_seeds("train", cfg.num_scenes), cfg.frames_per_scene,
-                         workers=cfg.workers, offset_seed=cfg.seed, progress=cfg.progress)
-    if val_bank is None and cfg.val_scenes > 0:
-        val_bank = SceneBank(training_seeds("val", cfg.val_scenes), VAL_FRAMES,
-                             workers=cfg.workers, offset_seed=cfg.seed + 1)
-    render_s = time.perf_counter() - t_start
-    log(f"data: {bank.memory_report()} (rendered in {render_s:.1f} s)")
-    val_batch = (val_bank or bank).fixed_windows(cfg.val_windows, seed=cfg.seed + 99)
+    state_path = _state_path(cfg, out)
 
     model = build_neural_model(cfg.model, "cpu", cfg.init_seed)
+    if cfg.codec:
+        embed_codec(model, cfg.codec)
+    bank, val_bank = _banks(cfg, out, bank, val_bank, log)
+    if isinstance(model.codec, ConvCodec):  # encode every frame once: the codec is frozen
+        for b in (bank, val_bank):
+            if b is not None and b.latents is None:
+                t0 = time.perf_counter()
+                b.attach_latents(model.codec)
+                log(f"data: {b.num_scenes} scenes encoded in {time.perf_counter() - t0:.1f} s")
+                cache = _bank_cache_path(cfg, out, "train" if b is bank else "val")
+                if cache is not None:
+                    b.save(cache)
+    render_s = time.perf_counter() - t_start
+    log(f"data: {bank.memory_report()} (ready in {render_s:.1f} s)")
+    val_batch = (val_bank or bank).fixed_windows(cfg.val_windows, seed=cfg.seed + 99)
+
     if cfg.zero_init_out:
         zero_init_outputs(model)
     set_train(model, True)
@@ -348,12 +470,33 @@ def train(config: TrainConfig, bank: Optional[SceneBank] = None,
     history: List[dict] = []
     val_history: List[dict] = []
     budget_s = cfg.minutes * 60.0 if cfg.minutes else None
-    t_loop = time.perf_counter()
-    last_ckpt = t_loop
     acc = {"loss": 0.0, "vis": 0.0, "traj": 0.0, "n": 0, "cof": 0}
     running = None
     step = 0
+    used_s = 0.0  # training-loop seconds of earlier segments (a resumed run)
+    segments: List[dict] = []
     step_times: List[float] = []
+    if cfg.resume and state_path.exists():
+        st = torch.load(state_path, weights_only=False)
+        for name, net in (("mst", model.mst), ("traj", model.traj), ("vis", model.vis)):
+            net.load_state_dict(st["model"][name])
+            if ema is not None:
+                getattr(ema.model, name).load_state_dict(st["ema"][name])
+        opt.load_state_dict(st["opt"])
+        rng.bit_generator.state = st["rng"]
+        gen.set_state(st["gen"])
+        torch.set_rng_state(st["torch_rng"])
+        step, used_s = int(st["step"]), float(st["used_s"])
+        history, val_history, segments = st["history"], st["val_history"], st.get("segments", [])
+        log(f"resumed from {state_path} at step {step} ({used_s / 60:.1f} min of training used)")
+    elif cfg.resume:
+        log(f"no state at {state_path}: starting afresh")
+    t_loop = time.perf_counter()
+    last_ckpt = t_loop
+    segments.append({"start_step": step, "threads": int(cfg.threads)})
+
+    def loop_s() -> float:
+        return used_s + time.perf_counter() - t_loop
 
     def record(done: bool, evaluation: Optional[dict] = None) -> dict:
         return {
@@ -363,8 +506,9 @@ def train(config: TrainConfig, bank: Optional[SceneBank] = None,
             "steps_done": step,
             "finished": done,
             "render_s": round(render_s, 2),
-            "train_s": round(time.perf_counter() - t_loop, 2),
-            "total_s": round(time.perf_counter() - t_start, 2),
+            "train_s": round(loop_s(), 2),
+            "total_s": round(time.perf_counter() - t_start + used_s, 2),
+            "segments": segments,
             "mean_step_s": float(np.mean(step_times[-200:])) if step_times else None,
             "saved_weights": "ema" if ema is not None else "raw",
             "history": history,
@@ -372,21 +516,40 @@ def train(config: TrainConfig, bank: Optional[SceneBank] = None,
             "evaluation": evaluation,
         }
 
+    def save_state() -> None:
+        if not cfg.state_dir:
+            return
+        state_path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = state_path.with_name(state_path.name + ".tmp")
+        nets = ("mst", "traj", "vis")
+        torch.save({
+            "model": {n: getattr(model, n).state_dict() for n in nets},
+            "ema": {n: getattr(ema.model, n).state_dict() for n in nets} if ema is not None else None,
+            "opt": opt.state_dict(), "rng": rng.bit_generator.state, "gen": gen.get_state(),
+            "torch_rng": torch.get_rng_state(), "step": step, "used_s": loop_s(),
+            "history": history, "val_history": val_history, "segments": segments,
+            "config": cfg.to_dict(),
+        }, tmp)
+        os.replace(tmp, state_path)
+
     def progress() -> float:
         p = step / max(1, cfg.steps)
         if budget_s:
-            p = max(p, (time.perf_counter() - t_loop) / budget_s)
+            p = max(p, loop_s() / budget_s)
         return p
 
     bar = None
     if cfg.progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=cfg.steps if budget_s is None else None, desc="train", unit="step", dynamic_ncols=True, mininterval=2.0)
-    v0 = fixed_batch_loss(save_model(), val_batch, traj_weight=cfg.traj_weight)
-    val_history.append({"step": 0, **v0})
+        bar = tqdm(total=cfg.steps if budget_s is None else None, initial=step, desc="train",
+                   unit="step", dynamic_ncols=True, mininterval=10.0)
+    if not val_history:
+        v0 = fixed_batch_loss(save_model(), val_batch, traj_weight=cfg.traj_weight)
+        val_history.append({"step": 0, **v0})
     try:
-        while step < cfg.steps and (budget_s is None or time.perf_counter() - t_loop < budget_s):
+        stop_at = cfg.steps if cfg.segment_steps is None else min(cfg.steps, step + cfg.segment_steps)
+        while step < stop_at and (budget_s is None or loop_s() < budget_s):
             t0 = time.perf_counter()
             p = progress()
             lr = lr_at(cfg, step, p)
@@ -396,7 +559,8 @@ def train(config: TrainConfig, bank: Optional[SceneBank] = None,
             cof_mask = None
             if cfg.cof_prob > 0 and p >= cfg.cof_start:
                 cof_mask = torch.from_numpy(rng.random(cfg.batch_size) < cfg.cof_prob)
-            losses = compute_loss(model, batch, gen, cfg.traj_weight, cof_mask, cfg.t_logit_std)
+            losses = compute_loss(model, batch, gen, cfg.traj_weight, cof_mask, cfg.t_logit_std,
+                                  cfg.draws, cfg.vis_draws)
             opt.zero_grad(set_to_none=True)
             losses["loss"].backward()
             if cfg.grad_clip > 0:
@@ -418,11 +582,13 @@ def train(config: TrainConfig, bank: Optional[SceneBank] = None,
                 history.append({"step": step, "loss": acc["loss"] / n, "vis": acc["vis"] / n,
                                 "traj": acc["traj"] / n, "lr": lr,
                                 "cof_frac": acc["cof"] / (n * cfg.batch_size),
-                                "time_s": round(time.perf_counter() - t_loop, 2)})
+                                "time_s": round(loop_s(), 2)})
                 acc = {"loss": 0.0, "vis": 0.0, "traj": 0.0, "n": 0, "cof": 0}
             if cfg.val_every and step % cfg.val_every == 0:
                 v = fixed_batch_loss(save_model(), val_batch, traj_weight=cfg.traj_weight)
                 val_history.append({"step": step, **v})
+                log(f"step {step}: validation {json.dumps({k: round(x, 5) for k, x in v.items()})} "
+                    f"({loop_s() / 60:.1f} min)")
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(loss=f"{running:.4f}", vis=f"{lv['vis']:.4f}",
@@ -431,17 +597,20 @@ def train(config: TrainConfig, bank: Optional[SceneBank] = None,
             if (cfg.checkpoint_every and step % cfg.checkpoint_every == 0) or \
                     (cfg.checkpoint_minutes and now - last_ckpt > 60.0 * cfg.checkpoint_minutes):
                 write_outputs(out, save_model(), record(False))
+                save_state()
                 last_ckpt = now
     finally:
         if bar is not None:
             bar.close()
 
+    save_state()
     if not val_history or val_history[-1]["step"] != step:
         v = fixed_batch_loss(save_model(), val_batch, traj_weight=cfg.traj_weight)
         val_history.append({"step": step, **v})
     evaluation = None
-    write_outputs(out, save_model(), record(True))
-    if cfg.eval_at_end and cfg.eval_scenes > 0:
+    finished = step >= cfg.steps or bool(budget_s and loop_s() >= budget_s)
+    write_outputs(out, save_model(), record(finished))
+    if finished and cfg.eval_at_end and cfg.eval_scenes > 0:
         from .evaluate import evaluate_one_step
 
         t0 = time.perf_counter()
@@ -464,6 +633,14 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m disk.training.train",
                                 description="Train the tiny neural world model on the CPU.")
     p.add_argument("--out", default=d.out, help=f"checkpoint path (default {d.out})")
+    p.add_argument("--codec", default=d.codec, help="trained frame codec (python -m disk.training.codec) to embed")
+    p.add_argument("--draws", type=int, default=d.draws, help="TrajDiT noise draws per context window")
+    p.add_argument("--vis-draws", type=int, default=d.vis_draws, help="VisDiT noise draws per context window")
+    p.add_argument("--state-dir", default=d.state_dir, help="directory of the resumable state and data cache")
+    p.add_argument("--resume", action="store_true", help="continue from the state in --state-dir")
+    p.add_argument("--segment-steps", type=int, default=None, help="stop this run after N steps (resume later)")
+    p.add_argument("--val-windows", type=int, default=d.val_windows)
+    p.add_argument("--log-every", type=int, default=d.log_every)
     p.add_argument("--steps", type=int, default=d.steps)
     p.add_argument("--minutes", type=float, default=d.minutes, help="wall-clock budget of the training loop")
     p.add_argument("--batch-size", type=int, default=d.batch_size)
@@ -496,6 +673,8 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     a = _parser().parse_args(argv)
     cfg = TrainConfig(
+        codec=a.codec, draws=a.draws, vis_draws=a.vis_draws, segment_steps=a.segment_steps, state_dir=a.state_dir, resume=a.resume,
+        val_windows=a.val_windows, log_every=a.log_every,
         out=a.out, steps=a.steps, minutes=a.minutes, batch_size=a.batch_size, lr=a.lr,
         warmup_steps=a.warmup_steps, weight_decay=a.weight_decay, grad_clip=a.grad_clip,
         traj_weight=a.traj_weight, ema_decay=a.ema_decay, cof_prob=a.cof_prob,

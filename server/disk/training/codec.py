@@ -1,0 +1,274 @@
+"""Training of the learnt frame codec (:class:`disk.models.codec.ConvCodec`) on world frames.
+
+The codec is trained first and alone (a plain autoencoder: MSE + 0.1 L1 on pixels in [0, 1]), on
+random crops of frames of training scenes (convolutions are translation-equivariant, and a crop of
+a quarter of the frame makes a step four times cheaper); its validation PSNR is measured on whole
+frames of validation scenes (seeds >= 1 000 000, never trained on). After the run the per-channel
+mean and standard deviation of the latent over training frames are stored in the codec, so the
+world model sees unit-scale latents.
+
+The result is a safetensors file with the ``codec.*`` weights and, in its metadata, the codec's
+sizes; :func:`disk.training.train.train` embeds it (frozen) into the world model's checkpoint.
+The run is resumable: every ``checkpoint_minutes`` the weights, the optimizer and the RNG states go
+to ``<out>.state.pt``, and ``--resume`` continues from there.
+
+Run: ``disk train-codec --minutes 14 --out out/train/codec.safetensors`` (``make train`` runs it
+before ``disk train``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from safetensors import safe_open
+from safetensors.torch import save_file
+
+from ..models.codec import ConvCodec
+from .data import SceneBank, training_seeds
+
+FORMAT = "disk-codec-v1"
+
+
+@dataclass
+class CodecConfig:
+    out: str = "out/train/codec.safetensors"
+    image_size: tuple = (64, 128)
+    downsample: int = 8
+    channels: int = 16
+    widths: tuple = (32, 64, 128, 128)
+    num_scenes: int = 120
+    frames_per_scene: int = 40
+    val_scenes: int = 8
+    val_frames: int = 8
+    seed: int = 0
+    steps: int = 100_000
+    minutes: Optional[float] = 15.0
+    batch_size: int = 16
+    crop: tuple = (32, 64)
+    lr: float = 2e-3
+    min_lr_ratio: float = 0.05
+    warmup_steps: int = 50
+    l1_weight: float = 0.1
+    threads: int = 2
+    log_every: int = 50
+    val_every: int = 200
+    checkpoint_minutes: float = 3.0
+    resume: bool = False
+    progress: bool = True
+    workers: Optional[int] = None
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        for k in ("image_size", "widths", "crop"):
+            d[k] = list(d[k])
+        return d
+
+
+def codec_meta(codec: ConvCodec) -> dict:
+    return {"image_size": list(codec.image_size), "downsample": codec.image_size[0] // codec.grid[0],
+            "channels": codec.channels, "widths": list(codec_widths(codec))}
+
+
+def codec_widths(codec: ConvCodec) -> list:
+    return [m.out_channels for m in codec.net.encoder if isinstance(m, torch.nn.Conv2d)][:-1]
+
+
+def save_codec(codec: ConvCodec, path, extra: Optional[dict] = None) -> None:
+    tensors = {f"codec.{k}": v.detach().to("cpu", torch.float32).contiguous()
+               for k, v in codec.net.state_dict().items()}
+    meta = {"format": FORMAT, "codec": json.dumps(codec_meta(codec))}
+    if extra:
+        meta["record"] = json.dumps(extra, default=float)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    save_file(tensors, os.fspath(tmp), metadata=meta)
+    os.replace(tmp, path)
+
+
+def load_codec(path) -> ConvCodec:
+    """The codec stored by :func:`save_codec` (``ValueError`` on a file that is not one)."""
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise ValueError(f"codec file {path!r} does not exist")
+    with safe_open(path, framework="pt", device="cpu") as f:
+        meta = f.metadata() or {}
+        tensors = {k[len("codec."):]: f.get_tensor(k) for k in f.keys() if k.startswith("codec.")}
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"{path!r} is not a codec file (format {meta.get('format')!r}, expected {FORMAT!r})")
+    m = json.loads(meta["codec"])
+    codec = ConvCodec(tuple(m["image_size"]), int(m["downsample"]), int(m["channels"]), m["widths"])
+    codec.net.load_state_dict(tensors, strict=True)
+    return codec
+
+
+def _to_float(frames_u8: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(frames_u8).permute(0, 3, 1, 2).float() / 255.0
+
+
+def psnr_of(codec: ConvCodec, frames_u8: np.ndarray, batch: int = 32) -> float:
+    """Reconstruction PSNR [dB] (pixels in [0, 1], MSE over all frames, clamped output)."""
+    was = codec.net.training
+    codec.net.eval()
+    se, n = 0.0, 0
+    with torch.no_grad():
+        for a in range(0, len(frames_u8), batch):
+            x = _to_float(frames_u8[a:a + batch])
+            y = codec.net.decode_raw(codec.net.encode_raw(x)).clamp(0, 1)
+            se += float(((y - x) ** 2).sum())
+            n += x.numel()
+    codec.net.train(was)
+    return 10.0 * math.log10(1.0 / max(se / n, 1e-12))
+
+
+@torch.no_grad()
+def set_latent_stats(codec: ConvCodec, frames_u8: np.ndarray, batch: int = 64) -> None:
+    zs = [codec.net.encode_raw(_to_float(frames_u8[a:a + batch])) for a in range(0, len(frames_u8), batch)]
+    z = torch.cat(zs).transpose(0, 1).reshape(codec.channels, -1)
+    codec.net.mean.copy_(z.mean(1))
+    codec.net.std.copy_(z.std(1).clamp_min(1e-3))
+
+
+def train_codec(cfg: CodecConfig, bank: Optional[SceneBank] = None,
+                val_frames: Optional[np.ndarray] = None) -> ConvCodec:
+    t_start = time.perf_counter()
+    torch.set_num_threads(max(1, int(cfg.threads)))
+    log = (lambda *a: print(*a, flush=True)) if cfg.progress else (lambda *a: None)
+    out = Path(cfg.out)
+    state_path = out.with_name(out.name + ".state.pt")
+    if bank is None:
+        bank = SceneBank(training_seeds("train", cfg.num_scenes), cfg.frames_per_scene,
+                         image_size=cfg.image_size, workers=cfg.workers, offset_seed=cfg.seed + 7,
+                         progress=cfg.progress)
+    if val_frames is None:
+        vb = SceneBank(training_seeds("val", cfg.val_scenes), max(cfg.val_frames, 12),
+                       image_size=cfg.image_size, workers=cfg.workers, offset_seed=cfg.seed + 8)
+        val_frames = vb.frames[:, :cfg.val_frames].reshape(-1, *vb.frames.shape[2:])
+    frames = bank.frames.reshape(-1, *bank.frames.shape[2:])
+    log(f"codec data: {len(frames)} training frames, {len(val_frames)} validation frames "
+        f"({time.perf_counter() - t_start:.0f} s)")
+
+    torch.manual_seed(cfg.seed)
+    codec = ConvCodec(tuple(cfg.image_size), cfg.downsample, cfg.channels, cfg.widths)
+    net = codec.net
+    net.train()
+    net.requires_grad_(True)
+    params = [p for p in net.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=cfg.lr, betas=(0.9, 0.99))
+    rng = np.random.default_rng(cfg.seed)
+    step, used_s, history, val_history = 0, 0.0, [], []
+    if cfg.resume and state_path.exists():
+        st = torch.load(state_path, weights_only=False)
+        net.load_state_dict(st["net"])
+        opt.load_state_dict(st["opt"])
+        rng.bit_generator.state = st["rng"]
+        torch.set_rng_state(st["torch_rng"])
+        step, used_s, history, val_history = st["step"], st["used_s"], st["history"], st["val_history"]
+        log(f"resumed codec training at step {step} ({used_s / 60:.1f} min used)")
+    budget = cfg.minutes * 60.0 if cfg.minutes else None
+
+    def save_state():
+        tmp = state_path.with_name(state_path.name + ".tmp")
+        torch.save({"net": net.state_dict(), "opt": opt.state_dict(), "rng": rng.bit_generator.state,
+                    "torch_rng": torch.get_rng_state(), "step": step, "used_s": used_s,
+                    "history": history, "val_history": val_history, "config": cfg.to_dict()}, tmp)
+        os.replace(tmp, state_path)
+
+    ch, cw = cfg.crop
+    h, w = cfg.image_size
+    t_seg = time.perf_counter()
+    last_ckpt = t_seg
+    acc, n_acc = 0.0, 0
+    while step < cfg.steps and (budget is None or used_s + time.perf_counter() - t_seg < budget):
+        prog = max(step / cfg.steps, (used_s + time.perf_counter() - t_seg) / budget if budget else 0.0)
+        lr = cfg.lr * min(1.0, (step + 1) / cfg.warmup_steps) * (
+            cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(1.0, prog))))
+        for g in opt.param_groups:
+            g["lr"] = lr
+        idx = rng.integers(0, len(frames), cfg.batch_size)
+        # crops aligned to the downsampling, so a crop's latent grid is a piece of the frame's
+        r0 = rng.integers(0, (h - ch) // cfg.downsample + 1, cfg.batch_size) * cfg.downsample
+        c0 = rng.integers(0, (w - cw) // cfg.downsample + 1, cfg.batch_size) * cfg.downsample
+        crops = np.stack([frames[i, r:r + ch, c:c + cw] for i, r, c in zip(idx, r0, c0)])
+        x = _to_float(crops)
+        if rng.random() < 0.5:
+            x = x.flip(-1)
+        y = net.decode_raw(net.encode_raw(x))
+        loss = F.mse_loss(y, x) + cfg.l1_weight * (y - x).abs().mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+        step += 1
+        acc += float(loss.detach())
+        n_acc += 1
+        if step % cfg.log_every == 0:
+            history.append({"step": step, "loss": acc / n_acc, "lr": lr,
+                            "time_s": round(used_s + time.perf_counter() - t_seg, 1)})
+            acc, n_acc = 0.0, 0
+            log(f"codec step {step} loss {history[-1]['loss']:.5f} lr {lr:.1e} "
+                f"({history[-1]['time_s']:.0f} s)")
+        if cfg.val_every and step % cfg.val_every == 0:
+            val_history.append({"step": step, "psnr": psnr_of(codec, val_frames)})
+            log(f"codec step {step} validation PSNR {val_history[-1]['psnr']:.2f} dB")
+        if time.perf_counter() - last_ckpt > 60.0 * cfg.checkpoint_minutes:
+            used_s += time.perf_counter() - t_seg
+            t_seg = time.perf_counter()
+            save_state()
+            last_ckpt = t_seg
+    used_s += time.perf_counter() - t_seg
+    save_state()
+    net.eval()
+    net.requires_grad_(False)
+    stat_idx = np.random.default_rng(cfg.seed + 1).choice(len(frames), min(1024, len(frames)), replace=False)
+    set_latent_stats(codec, frames[np.sort(stat_idx)])
+    val_psnr = psnr_of(codec, val_frames)
+    record = {"config": cfg.to_dict(), "steps_done": step, "train_s": round(used_s, 1),
+              "val_psnr_db": val_psnr, "val_frames": int(len(val_frames)),
+              "train_psnr_db": psnr_of(codec, frames[np.sort(stat_idx)][:256]),
+              "history": history, "val_history": val_history}
+    save_codec(codec, out, record)
+    out.with_suffix(".json").write_text(json.dumps(record, indent=1, default=float))
+    log(f"codec saved to {out}: validation PSNR {val_psnr:.2f} dB after {step} steps "
+        f"({used_s / 60:.1f} min)")
+    return codec
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    d = CodecConfig()
+    p = argparse.ArgumentParser(prog="disk train-codec",
+                                description="Train the convolutional frame codec on world frames.")
+    p.add_argument("--out", default=d.out)
+    p.add_argument("--minutes", type=float, default=d.minutes)
+    p.add_argument("--steps", type=int, default=d.steps)
+    p.add_argument("--batch-size", type=int, default=d.batch_size)
+    p.add_argument("--lr", type=float, default=d.lr)
+    p.add_argument("--channels", type=int, default=d.channels)
+    p.add_argument("--widths", type=int, nargs="+", default=list(d.widths))
+    p.add_argument("--num-scenes", type=int, default=d.num_scenes)
+    p.add_argument("--frames-per-scene", type=int, default=d.frames_per_scene)
+    p.add_argument("--threads", type=int, default=d.threads)
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    a = p.parse_args(argv)
+    cfg = CodecConfig(out=a.out, minutes=a.minutes, steps=a.steps, batch_size=a.batch_size, lr=a.lr,
+                      channels=a.channels, widths=tuple(a.widths), num_scenes=a.num_scenes,
+                      frames_per_scene=a.frames_per_scene, threads=a.threads, seed=a.seed,
+                      resume=a.resume, progress=not a.quiet)
+    train_codec(cfg)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
