@@ -63,7 +63,7 @@ train: $(STAMP)
 	@mkdir -p $(TRAIN_DIR)
 	OMP_WAIT_POLICY=PASSIVE $(DISK) train-codec --minutes 14 --batch-size 32 --widths 32 64 128 128 --out $(TRAIN_DIR)/codec.safetensors $(if $(RESUME),--resume)
 	OMP_WAIT_POLICY=PASSIVE $(DISK) train --codec $(TRAIN_DIR)/codec.safetensors --state-dir $(TRAIN_DIR) --out $(TRAIN_DIR)/tiny.safetensors \
-	  --minutes 70 --steps 100000 --batch-size 8 --draws 4 --vis-draws 1 --lr 8e-4 --warmup-steps 40 --ema-decay 0.99 \
+	  --minutes 50 --steps 100000 --batch-size 8 --draws 4 --vis-draws 1 --lr 8e-4 --warmup-steps 40 --ema-decay 0.99 \
 	  --cof-prob 0.2 --cof-start 0.5 --num-scenes 120 --frames-per-scene 60 --val-scenes 8 --val-every 100 --val-windows 16 \
 	  --checkpoint-minutes 5 --log-every 10 --threads 1 --no-eval $(if $(RESUME),--resume)
 	cp $(TRAIN_DIR)/tiny.safetensors $(TRAIN_DIR)/tiny.train.json $(TRAIN_DIR)/tiny.loss.png server/disk/weights/

@@ -493,7 +493,8 @@ def train(config: TrainConfig, bank: Optional[SceneBank] = None,
         log(f"no state at {state_path}: starting afresh")
     t_loop = time.perf_counter()
     last_ckpt = t_loop
-    segments.append({"start_step": step, "threads": int(cfg.threads)})
+    segments.append({"start_step": step, "threads": int(cfg.threads), "minutes": cfg.minutes,
+                     "start_loop_s": round(used_s, 1)})
 
     def loop_s() -> float:
         return used_s + time.perf_counter() - t_loop
