@@ -206,3 +206,33 @@ def test_training_resumes_where_it_stopped(bank, tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a)
     rec = json.loads(side_paths(tmp_path / "b" / "m.safetensors")["json"].read_text())
     assert rec["steps_done"] == 6 and len(rec["segments"]) == 2
+
+
+def test_decoder_fine_tune_keeps_the_latent_and_swaps_in(bank, tmp_path):
+    from disk.models.checkpoint import save_checkpoint
+    from disk.training.codec import CodecConfig, load_codec, swap_decoder, train_codec
+    from disk.training.train import embed_codec
+
+    frames = bank.frames.reshape(-1, *bank.frames.shape[2:])
+    base = CodecConfig(out=str(tmp_path / "c.safetensors"), steps=3, minutes=None, batch_size=2,
+                       val_every=0, progress=False)
+    train_codec(base, bank=bank, val_frames=frames[:2])
+    ft = CodecConfig(**dict(base.__dict__, out=str(tmp_path / "ft.safetensors"), init=base.out,
+                            decoder_only=True, steps=3, lr=1e-2))
+    train_codec(ft, bank=bank, val_frames=frames[:2])
+    a, b = load_codec(base.out).net.state_dict(), load_codec(ft.out).net.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a if not k.startswith("decoder."))
+    assert not all(torch.equal(a[k], b[k]) for k in a if k.startswith("decoder."))
+    model = build_neural_model("tiny")
+    embed_codec(model, base.out)
+    save_checkpoint(model, tmp_path / "m.safetensors")
+    swap_decoder(tmp_path / "m.safetensors", ft.out, tmp_path / "m2.safetensors")
+    m2 = load_checkpoint(tmp_path / "m2.safetensors")
+    x = torch.from_numpy(frames[:2]).permute(0, 3, 1, 2).float() / 255.0
+    torch.testing.assert_close(m2.codec.encode(x), model.codec.encode(x))
+    torch.testing.assert_close(m2.codec.decode(m2.codec.encode(x)), load_codec(ft.out).decode(model.codec.encode(x)))
+    # a codec with another encoder would change the latent: refused
+    other = CodecConfig(**dict(base.__dict__, out=str(tmp_path / "o.safetensors"), seed=1))
+    train_codec(other, bank=bank, val_frames=frames[:2])
+    with pytest.raises(ValueError, match="changes the latent"):
+        swap_decoder(tmp_path / "m.safetensors", other.out, tmp_path / "m3.safetensors")

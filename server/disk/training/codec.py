@@ -66,6 +66,10 @@ class CodecConfig:
     resume: bool = False
     progress: bool = True
     workers: Optional[int] = None
+    # fine-tune the decoder of the codec at ``init`` (encoder and latent statistics frozen: the
+    # latent, and so a world model trained in it, stays exactly the same)
+    init: Optional[str] = None
+    decoder_only: bool = False
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -159,10 +163,20 @@ def train_codec(cfg: CodecConfig, bank: Optional[SceneBank] = None,
         f"({time.perf_counter() - t_start:.0f} s)")
 
     torch.manual_seed(cfg.seed)
-    codec = ConvCodec(tuple(cfg.image_size), cfg.downsample, cfg.channels, cfg.widths)
+    if cfg.init:
+        codec = load_codec(cfg.init)
+        if codec_meta(codec) != codec_meta(ConvCodec(tuple(cfg.image_size), cfg.downsample, cfg.channels, cfg.widths)):
+            raise ValueError(f"codec {cfg.init!r} has sizes {codec_meta(codec)}, not the configured ones")
+    else:
+        codec = ConvCodec(tuple(cfg.image_size), cfg.downsample, cfg.channels, cfg.widths)
+    if cfg.decoder_only and not cfg.init:
+        raise ValueError("decoder_only needs init (the codec whose decoder is fine-tuned)")
     net = codec.net
     net.train()
     net.requires_grad_(True)
+    if cfg.decoder_only:
+        net.encoder.eval()
+        net.encoder.requires_grad_(False)
     params = [p for p in net.parameters() if p.requires_grad]
     opt = torch.optim.Adam(params, lr=cfg.lr, betas=(0.9, 0.99))
     rng = np.random.default_rng(cfg.seed)
@@ -203,7 +217,12 @@ def train_codec(cfg: CodecConfig, bank: Optional[SceneBank] = None,
         x = _to_float(crops)
         if rng.random() < 0.5:
             x = x.flip(-1)
-        y = net.decode_raw(net.encode_raw(x))
+        if cfg.decoder_only:
+            with torch.no_grad():
+                z = net.encode_raw(x)
+            y = net.decode_raw(z)
+        else:
+            y = net.decode_raw(net.encode_raw(x))
         loss = F.mse_loss(y, x) + cfg.l1_weight * (y - x).abs().mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -231,7 +250,8 @@ def train_codec(cfg: CodecConfig, bank: Optional[SceneBank] = None,
     net.eval()
     net.requires_grad_(False)
     stat_idx = np.random.default_rng(cfg.seed + 1).choice(len(frames), min(1024, len(frames)), replace=False)
-    set_latent_stats(codec, frames[np.sort(stat_idx)])
+    if not cfg.decoder_only:
+        set_latent_stats(codec, frames[np.sort(stat_idx)])
     val_psnr = psnr_of(codec, val_frames)
     record = {"config": cfg.to_dict(), "steps_done": step, "train_s": round(used_s, 1),
               "val_psnr_db": val_psnr, "val_frames": int(len(val_frames)),
@@ -242,6 +262,25 @@ def train_codec(cfg: CodecConfig, bank: Optional[SceneBank] = None,
     log(f"codec saved to {out}: validation PSNR {val_psnr:.2f} dB after {step} steps "
         f"({used_s / 60:.1f} min)")
     return codec
+
+
+def swap_decoder(checkpoint, codec_path, out) -> None:
+    """Writes ``checkpoint`` with the codec of ``codec_path`` to ``out``, provided the two codecs
+    share the encoder and the latent statistics exactly (a decoder fine-tune): the world model
+    then sees the very latents it was trained on."""
+    from ..models.checkpoint import load_checkpoint, save_checkpoint
+
+    model = load_checkpoint(checkpoint)
+    new = load_codec(codec_path)
+    if not isinstance(model.codec, ConvCodec) or codec_meta(model.codec) != codec_meta(new):
+        raise ValueError(f"checkpoint {checkpoint!r} has no conv codec of the sizes of {codec_path!r}")
+    old_sd, new_sd = model.codec.net.state_dict(), new.net.state_dict()
+    differ = [k for k in old_sd if not k.startswith("decoder.") and not torch.equal(old_sd[k], new_sd[k])]
+    if differ:
+        raise ValueError(f"codec {codec_path!r} changes the latent ({len(differ)} encoder/statistics "
+                         f"tensors differ, e.g. {differ[:3]}): only a decoder fine-tune may be swapped in")
+    model.codec.net.load_state_dict(new_sd)
+    save_checkpoint(model, out)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -260,13 +299,24 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--threads", type=int, default=d.threads)
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--resume", action="store_true")
+    p.add_argument("--init", default=None, help="start from this codec file")
+    p.add_argument("--bank", default=None, help="train on the frames of this saved SceneBank (disk train's cache)")
+    p.add_argument("--decoder-only", action="store_true",
+                   help="fine-tune only the decoder of --init (the latent stays the same)")
+    p.add_argument("--swap-into", nargs=2, metavar=("CHECKPOINT", "OUT"), default=None,
+                   help="no training: write CHECKPOINT with the decoder of --init to OUT")
     p.add_argument("--quiet", action="store_true")
     a = p.parse_args(argv)
+    if a.swap_into:
+        if not a.init:
+            p.error("--swap-into needs --init (the fine-tuned codec)")
+        swap_decoder(a.swap_into[0], a.init, a.swap_into[1])
+        return 0
     cfg = CodecConfig(out=a.out, minutes=a.minutes, steps=a.steps, batch_size=a.batch_size, lr=a.lr,
                       channels=a.channels, widths=tuple(a.widths), num_scenes=a.num_scenes,
                       frames_per_scene=a.frames_per_scene, threads=a.threads, seed=a.seed,
-                      resume=a.resume, progress=not a.quiet)
-    train_codec(cfg)
+                      resume=a.resume, progress=not a.quiet, init=a.init, decoder_only=a.decoder_only)
+    train_codec(cfg, bank=SceneBank.load(a.bank) if a.bank else None)
     return 0
 
 
