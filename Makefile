@@ -56,7 +56,8 @@ bench: $(STAMP)
 eval: $(STAMP)
 	$(DISK) eval --scenes $(or $(SCENES),4) --json $(OUT)/eval.json --out BENCHMARKS.md
 
-# the shipped tiny checkpoint: the codec (14 min), then the world model (70 min) in the codec's latent;
+# the shipped tiny checkpoint: the codec (14 min), then the world model (50 min) in the codec's latent,
+# then a decoder fine-tune (22 min; in the shipped run it ran beside the world model's last 20 min);
 # state, data cache and logs in $(TRAIN_DIR); RESUME=1 continues an interrupted run
 TRAIN_DIR ?= $(OUT)/train
 train: $(STAMP)
@@ -66,8 +67,12 @@ train: $(STAMP)
 	  --minutes 50 --steps 100000 --batch-size 8 --draws 4 --vis-draws 1 --lr 8e-4 --warmup-steps 40 --ema-decay 0.99 \
 	  --cof-prob 0.2 --cof-start 0.5 --num-scenes 120 --frames-per-scene 60 --val-scenes 8 --val-every 100 --val-windows 16 \
 	  --checkpoint-minutes 5 --log-every 10 --threads 1 --no-eval $(if $(RESUME),--resume)
-	cp $(TRAIN_DIR)/tiny.safetensors $(TRAIN_DIR)/tiny.train.json $(TRAIN_DIR)/tiny.loss.png server/disk/weights/
-	cp $(TRAIN_DIR)/codec.json server/disk/weights/tiny.codec.json
+	@# the decoder fine-tuned on the world model's frames (encoder frozen: the same latent), swapped in
+	OMP_WAIT_POLICY=PASSIVE $(DISK) train-codec --init $(TRAIN_DIR)/codec.safetensors --decoder-only --bank $(TRAIN_DIR)/bank-train-120x60-s0.pt \
+	  --minutes 22 --batch-size 32 --lr 5e-4 --threads 1 --out $(TRAIN_DIR)/codec_ft.safetensors $(if $(RESUME),--resume)
+	$(DISK) train-codec --init $(TRAIN_DIR)/codec_ft.safetensors --swap-into $(TRAIN_DIR)/tiny.safetensors server/disk/weights/tiny.safetensors
+	cp $(TRAIN_DIR)/tiny.train.json $(TRAIN_DIR)/tiny.loss.png server/disk/weights/
+	$(PY) -c "import json; json.dump({'codec': json.load(open('$(TRAIN_DIR)/codec.json')), 'decoder_fine_tune': json.load(open('$(TRAIN_DIR)/codec_ft.json'))}, open('server/disk/weights/tiny.codec.json', 'w'), indent=1)"
 
 serve: $(STAMP)
 	$(DISK) serve $(if $(MODEL),--model $(MODEL)) $(if $(TRITON),--triton-url $(TRITON))
