@@ -364,7 +364,7 @@ def plot_losses(record: dict, path: Path) -> None:
         ax[0].plot(s, [h["traj"] for h in val], "o-", ms=3, label="traj (val, EMA)")
     ax[0].set_yscale("log")
     ax[0].set_xlabel("step")
-    ax[0].set_ylabel("velocity MSE")
+    ax[0].set_ylabel("MSE (velocity, or data for data heads)")
     ax[0].legend(fontsize=7)
     ax[0].set_title("losses")
     if hist:
