@@ -91,10 +91,12 @@ def test_schedule_and_times():
 def test_short_training_run(bank, tmp_path):
     torch.manual_seed(0)
     out = tmp_path / "tiny.safetensors"
+    # heads not zeroed: the residual heads would start at the baselines' loss, which 30 steps need
+    # not beat; from a random head the loss must fall
     cfg = TrainConfig(out=str(out), steps=30, batch_size=4, lr=1e-3, warmup_steps=5,
                       val_scenes=0, val_windows=4, val_every=30, log_every=10, ema_decay=0.99,
                       cof_prob=0.5, cof_start=0.3, eval_at_end=False, progress=False,
-                      checkpoint_every=0, checkpoint_minutes=0)
+                      checkpoint_every=0, checkpoint_minutes=0, zero_init_out=False)
     path = train(cfg, bank=bank)
     assert path == out and out.is_file()
     rec = json.loads(side_paths(out)["json"].read_text())
