@@ -19,7 +19,7 @@ help:
 	@echo "make bench-gpu - Epona at full size (random weights) on one GPU, minutes, into BENCHMARKS.md"
 	@echo "make smoke-epona - one rollout step of Epona at full size on the CPU (K=2), with its peak memory"
 	@echo "make eval   - the evaluation on 16 held-out scenes into BENCHMARKS.md (about 20 min; QUICK=1: about 1 min)"
-	@echo "make train  - train the tiny model on the synthetic world (STEPS=2400, about 35 min)"
+	@echo "make train  - train the frame codec, then the tiny model, on the synthetic world (about 1 h 40 min; RESUME=1 continues)"
 	@echo "make serve  - the HTTP gateway on :8080 (embedded engine; TRITON=host:port for the Triton backend)"
 	@echo "make loadtest - locust against a local gateway, pass/fail on failure ratio and p95 (BACKEND=triton)"
 	@echo "make serve-triton - the Triton server on model_repository/ (CPU; MODEL=analytic for the analytic backend)"
@@ -66,8 +66,23 @@ smoke-epona: $(STAMP)
 eval: $(STAMP)
 	$(DISK) eval $(if $(QUICK),--quick) $(if $(SCENES),--scenes $(SCENES)) --json $(OUT)/eval.json --out BENCHMARKS.md
 
+# the shipped tiny checkpoint: the codec (14 min), then the world model (50 min) in the codec's latent,
+# then a decoder fine-tune (22 min; in the shipped run it ran beside the world model's last 20 min);
+# state, data cache and logs in $(TRAIN_DIR); RESUME=1 continues an interrupted run
+TRAIN_DIR ?= $(OUT)/train
 train: $(STAMP)
-	OMP_WAIT_POLICY=PASSIVE $(DISK) train --steps $(or $(STEPS),2400) --minutes 36 --traj-weight 2 --out server/disk/weights/tiny.safetensors
+	@mkdir -p $(TRAIN_DIR)
+	OMP_WAIT_POLICY=PASSIVE $(DISK) train-codec --minutes 14 --batch-size 32 --widths 32 64 128 128 --out $(TRAIN_DIR)/codec.safetensors $(if $(RESUME),--resume)
+	OMP_WAIT_POLICY=PASSIVE $(DISK) train --codec $(TRAIN_DIR)/codec.safetensors --state-dir $(TRAIN_DIR) --out $(TRAIN_DIR)/tiny.safetensors \
+	  --minutes 50 --steps 100000 --batch-size 8 --draws 4 --vis-draws 1 --lr 8e-4 --warmup-steps 40 --ema-decay 0.99 \
+	  --cof-prob 0.2 --cof-start 0.5 --num-scenes 120 --frames-per-scene 60 --val-scenes 8 --val-every 100 --val-windows 16 \
+	  --checkpoint-minutes 5 --log-every 10 --threads 1 --no-eval $(if $(RESUME),--resume)
+	@# the decoder fine-tuned on the world model's frames (encoder frozen: the same latent), swapped in
+	OMP_WAIT_POLICY=PASSIVE $(DISK) train-codec --init $(TRAIN_DIR)/codec.safetensors --decoder-only --bank $(TRAIN_DIR)/bank-train-120x60-s0.pt \
+	  --minutes 22 --batch-size 32 --lr 5e-4 --threads 1 --out $(TRAIN_DIR)/codec_ft.safetensors $(if $(RESUME),--resume)
+	$(DISK) train-codec --init $(TRAIN_DIR)/codec_ft.safetensors --swap-into $(TRAIN_DIR)/tiny.safetensors server/disk/weights/tiny.safetensors
+	cp $(TRAIN_DIR)/tiny.train.json $(TRAIN_DIR)/tiny.loss.png server/disk/weights/
+	$(PY) -c "import json; json.dump({'codec': json.load(open('$(TRAIN_DIR)/codec.json')), 'decoder_fine_tune': json.load(open('$(TRAIN_DIR)/codec_ft.json'))}, open('server/disk/weights/tiny.codec.json', 'w'), indent=1)"
 
 serve: $(STAMP)
 	$(DISK) serve $(if $(MODEL),--model $(MODEL)) $(if $(TRITON),--triton-url $(TRITON))

@@ -92,8 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
     settings = get_settings()
     parser = argparse.ArgumentParser(
         prog="disk", description="DISK-Serve: dynamic inference skipping for driving world models",
-        epilog="also: disk train ... (train the tiny model on the world), disk eval ... (the evaluation), "
-               "disk convert-epona ... (Epona's released weights into a checkpoint); see --help of each",
+        epilog="also: disk train-codec ... (train the frame codec), disk train ... (train the tiny model on the world), "
+               "disk eval ... (the evaluation), disk convert-epona ... (Epona's released weights into a checkpoint); "
+               "see --help of each",
     )
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -358,7 +359,7 @@ def cmd_triton(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int
 
 # subcommands with their own argument parsers
 DELEGATED = {"eval": "disk.evaluation.runner", "train": "disk.training.train",
-             "convert-epona": "disk.models.epona.convert"}
+             "convert-epona": "disk.models.epona.convert", "train-codec": "disk.training.codec"}
 
 
 def cmd_serve(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
