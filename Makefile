@@ -58,7 +58,7 @@ bench: $(STAMP)
 bench-gpu: $(STAMP)
 	$(PY) -m disk.bench_gpu --out BENCHMARKS.md $(if $(SMOKE),--smoke)
 
-# Epona at full size (random weights, bf16 unless DTYPE=float32) on this machine: about 7 GB (float32: 13 GB)
+# Epona at full size (random weights, bf16 unless DTYPE=float32) on this machine: 13.4 GiB peak, about 7 min
 smoke-epona: $(STAMP)
 	DISK_DTYPE=$(or $(DTYPE),bfloat16) $(DISK) rollout --model epona --steps 1 --seed 1000001 --diffusion-steps 2 \
 	  --out $(OUT)/smoke-epona --no-video
