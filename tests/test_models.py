@@ -10,7 +10,7 @@ import torch
 
 from disk.models.base import gather_cond
 from disk.models.checkpoint import load_checkpoint, save_checkpoint
-from disk.models.codec import ConvCodec, DCAESlotCodec, PatchCodec
+from disk.models.codec import ConvCodec, PatchCodec
 from disk.models.config import CONFIGS, ModelConfig, get_config
 from disk.models.mst import MST
 from disk.models.neural import NeuralWorldModel, build_neural_model
@@ -66,39 +66,6 @@ def test_shorter_context(model):
     assert cond["ctx"].shape == (2, 3 + TINY.tokens, TINY.mst_width)
     with pytest.raises(ValueError):
         model.condition(latents[:, :0], poses[:, :0])
-
-
-def test_epona_parameter_counts():
-    cfg = get_config("epona")
-    targets = {MST: 1.3e9, VisDiT: 1.2e9, TrajDiT: 50e6}
-    with torch.device("meta"):
-        for cls, target in targets.items():
-            n = sum(p.numel() for p in cls(cfg).parameters())
-            assert abs(n - target) <= 0.1 * target, (cls.__name__, n)
-    m = build_neural_model("epona", device="meta")
-    assert m.vision_shape == (512, 32) and m.codec.grid == (16, 32)
-    assert m.context_frames == 10 and m.trajectory_shape == (15, 3)
-
-
-def test_epona_meta_forward_shapes():
-    m = build_neural_model("epona", device="meta")
-    cfg = m.config
-    latents = torch.randn(1, 10, 512, 32, device="meta")
-    with torch.device("meta"):
-        ctx = m.mst(latents, torch.zeros(1, 10, 3))
-        assert ctx.shape == (1, 515, 2048)
-        assert m.traj(torch.zeros(1, 15, 3), torch.zeros(1), ctx).shape == (1, 15, 3)
-        assert m.vis(torch.zeros(1, 512, 32), torch.zeros(1), ctx, torch.zeros(1, 3)).shape == (1, 512, 32)
-    assert cfg.tokens == 512
-
-
-def test_dcae_slot_raises():
-    codec = DCAESlotCodec()
-    assert (codec.grid, codec.tokens, codec.channels) == ((16, 32), 512, 32)
-    with pytest.raises(NotImplementedError, match="DC-AE"):
-        codec.encode(torch.zeros(1, 3, 512, 1024))
-    with pytest.raises(NotImplementedError, match="DC-AE"):
-        codec.decode(torch.zeros(1, 512, 32))
 
 
 def test_sub_batch_consistency(model):

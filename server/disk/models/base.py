@@ -110,6 +110,21 @@ class WorldModel(ABC):
         normalised) -> velocity."""
 
 
+class TorchNetworks:
+    """A world model made of named torch networks: :meth:`networks` (checkpoint prefix -> module)
+    gives the parameter counts and the prefixed state dict a checkpoint holds."""
+
+    def networks(self) -> Dict[str, "torch.nn.Module"]:
+        raise NotImplementedError
+
+    def parameter_counts(self) -> Dict[str, int]:
+        return {k: sum(p.numel() for p in m.parameters()) for k, m in self.networks().items()}
+
+    def state_dict(self) -> Dict[str, torch.Tensor]:
+        """All weights, keys ``<prefix>.<the network's own key>``."""
+        return {f"{prefix}.{k}": v for prefix, net in self.networks().items() for k, v in net.state_dict().items()}
+
+
 def cond_spec(model: WorldModel) -> Dict[str, tuple]:
     """The per-sample shapes of a model's conditioning: the model's own ``cond_shapes()`` where it
     has one (a model whose MST lives in another process), else learned from one call on a zero

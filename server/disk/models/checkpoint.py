@@ -16,6 +16,7 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 
 from .config import ModelConfig
+from .keys import check_state_dict
 from .neural import NeuralWorldModel
 
 FORMAT = "disk-neural-v1"
@@ -62,17 +63,7 @@ def load_checkpoint(path: Union[str, os.PathLike],
 
     model = NeuralWorldModel(cfg, "meta")
     expected = {k: tuple(v.shape) for k, v in model.state_dict().items()}
-    missing = sorted(set(expected) - set(tensors))
-    unexpected = sorted(set(tensors) - set(expected))
-    if missing or unexpected:
-        raise ValueError(
-            f"checkpoint {path!r} does not match config {cfg.name!r}: "
-            f"{len(missing)} missing keys {missing[:5]}, {len(unexpected)} unexpected keys {unexpected[:5]}"
-        )
-    wrong = [f"{k}: file {tuple(tensors[k].shape)} vs model {s}"
-             for k, s in expected.items() if tuple(tensors[k].shape) != s]
-    if wrong:
-        raise ValueError(f"checkpoint {path!r} has {len(wrong)} tensors of the wrong shape: {wrong[:5]}")
+    check_state_dict(tensors, expected, f"checkpoint {path!r} (config {cfg.name!r})")
 
     for prefix, net in model.networks().items():
         sd = {k[len(prefix) + 1:]: v.float() for k, v in tensors.items() if k.startswith(prefix + ".")}

@@ -1,10 +1,7 @@
 """Frame codecs: frames ``[b, 3, H, W]`` in [0, 1] <-> vision latents ``[b, tokens, channels]``.
 
-- :class:`PatchCodec`: a lossless pixel patchify codec (the CPU default): each ``p x p`` patch of
+- :class:`PatchCodec`: a lossless pixel patchify codec: each ``p x p`` patch of
   the frame is one token of ``3 * p * p`` channels, mapped to [-1, 1] by ``x * 2 - 1``.
-- :class:`DCAESlotCodec`: the geometry of Epona's DC-AE f32c32 (a 16 x 32 grid of 32-channel tokens
-  for a 512 x 1024 frame) without its weights, which are not available here; ``encode``/``decode``
-  raise :class:`NotImplementedError`, the shape logic (``grid``, ``tokens``, ``channels``) works.
 - :class:`ConvCodec`: a learnt convolutional autoencoder in the DC-AE slot (the tiny model's codec:
   downsampling 8, 16 channels, so a 64 x 128 frame is an 8 x 16 grid of 16-channel tokens), trained
   on world frames by :mod:`disk.training.codec`; its weights travel in the model checkpoint
@@ -63,33 +60,6 @@ class PatchCodec(FrameCodec):
         (r, c), p = self.grid, self.patch
         x = ((latents.float() + 1.0) * 0.5).reshape(b, r, c, 3, p, p).permute(0, 3, 1, 4, 2, 5)
         return x.reshape(b, 3, r * p, c * p).clamp(0.0, 1.0)
-
-
-class DCAESlotCodec(FrameCodec):
-    """The DC-AE slot (Epona's f32c32 autoencoder): latent geometry only, no weights."""
-
-    def __init__(self, image_size: tuple[int, int] = (512, 1024), downsample: int = 32,
-                 channels: int = 32):
-        h, w = int(image_size[0]), int(image_size[1])
-        if h % downsample or w % downsample:
-            raise ValueError(f"image size {h}x{w} is not divisible by {downsample}")
-        self.image_size = (h, w)
-        self.grid = (h // downsample, w // downsample)
-        self.channels = int(channels)
-
-    def _unavailable(self) -> NotImplementedError:
-        return NotImplementedError(
-            "the DC-AE f32c32 codec weights are not available in this project; the 'epona' "
-            "configuration only provides the latent geometry "
-            f"({self.grid[0]}x{self.grid[1]} tokens x {self.channels} channels). Use the 'tiny' "
-            "configuration (PatchCodec) to encode or decode frames."
-        )
-
-    def encode(self, frames: torch.Tensor) -> torch.Tensor:
-        raise self._unavailable()
-
-    def decode(self, latents: torch.Tensor) -> torch.Tensor:
-        raise self._unavailable()
 
 
 # -- the learnt convolutional codec -----------------------------------------------------------------

@@ -1,9 +1,5 @@
-"""Configurations of the neural world model, by name (``"epona"``, ``"tiny"``).
-
-``epona`` has the full sizes of Epona's nuPlan model (see ``shared/notes/epona-facts.md``):
-512 x 1024 frames through the DC-AE slot (16 x 32 tokens x 32 channels), MST 12 blocks at width
-2048, VisDiT 6 double + 6 single blocks at width 2048, TrajDiT 1 double + 1 single block at width
-1024. It is meant for the meta device (shapes, parameter counts) and for GPUs.
+"""Configurations of our own Epona-shaped neural world model, by name (``"tiny"``); Epona's own
+networks have theirs in :mod:`disk.models.epona.config`.
 
 ``tiny`` is the CPU default: 64 x 128 frames, a learnt convolutional codec of downsampling 8 (8 x 16 =
 128 tokens x 16 channels), and small networks sized so that one rollout step (1 MST forward + 100 TrajDiT + 100
@@ -37,8 +33,7 @@ class PoseQuant:
 @dataclass(frozen=True)
 class ModelConfig:
     """Every size of the neural world model. ``codec`` is ``"patch"`` (pixel patches of
-    ``patch_size``, ``3 * p * p`` channels), ``"dcae"`` (DC-AE slot, downsampling ``patch_size``,
-    ``latent_channels`` channels, no weights) or ``"conv"`` (the learnt convolutional autoencoder
+    ``patch_size``, ``3 * p * p`` channels) or ``"conv"`` (the learnt convolutional autoencoder
     of :class:`disk.models.codec.ConvCodec`, downsampling ``patch_size`` = 2 ** (stages - 1),
     ``latent_channels`` channels, stage widths ``codec_widths``; its weights are in the checkpoint)."""
 
@@ -93,8 +88,8 @@ class ModelConfig:
     def __post_init__(self) -> None:
         h, w = self.image_size
         p = self.patch_size
-        if self.codec not in ("patch", "dcae", "conv"):
-            raise ValueError(f"unknown codec {self.codec!r} (expected 'patch', 'dcae' or 'conv')")
+        if self.codec not in ("patch", "conv"):
+            raise ValueError(f"unknown codec {self.codec!r} (expected 'patch' or 'conv')")
         if self.codec == "conv" and 2 ** (len(self.codec_widths) - 1) != p:
             raise ValueError(f"a conv codec of downsampling {p} needs {p.bit_length()} stage widths, "
                              f"config has {list(self.codec_widths)}")
@@ -156,20 +151,6 @@ class ModelConfig:
 
 
 CONFIGS: Dict[str, ModelConfig] = {
-    # Full Epona (nuPlan) sizes. TrajDiT's conditioning vector is 512 wide (Flux uses the model
-    # width): its only condition is the timestep, and at width 1024 the Flux blocks alone hold
-    # 53.5M parameters, so full-width modulations would take the branch to ~59M against Epona's
-    # ~50M; at 512 it lands at ~49M. VisDiT keeps Flux's full-width conditioning.
-    "epona": ModelConfig(
-        name="epona",
-        image_size=(512, 1024),
-        patch_size=32,
-        codec="dcae",
-        latent_channels=32,
-        mst_width=2048, mst_heads=16, mst_depth=12,
-        vis_width=2048, vis_heads=16, vis_double=6, vis_single=6,
-        traj_width=1024, traj_heads=8, traj_double=1, traj_single=1, traj_cond_dim=512,
-    ),
     # CPU default: ~1 s per rollout step (1 MST + 100 TrajDiT + 100 VisDiT, batch 1, float32). The
     # frame codec is the learnt convolutional autoencoder (downsampling 8, 16 channels: 8 x 16
     # tokens); VisDiT predicts the next latent as a correction of the last one, TrajDiT the

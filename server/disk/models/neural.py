@@ -18,8 +18,8 @@ from typing import Dict, Union
 import torch
 from torch import nn
 
-from .base import Cond, FrameCodec, WorldModel
-from .codec import ConvCodec, DCAESlotCodec, PatchCodec
+from .base import Cond, FrameCodec, TorchNetworks, WorldModel
+from .codec import ConvCodec, PatchCodec
 from .config import ModelConfig, get_config
 from .mst import MST
 from .poses import constant_velocity_poses, normalize_poses
@@ -31,9 +31,7 @@ def make_codec(cfg: ModelConfig, device: Union[str, torch.device, None] = None) 
     """The frame codec of a configuration (a ``conv`` codec's weights built on ``device``)."""
     if cfg.codec == "patch":
         return PatchCodec(cfg.image_size, cfg.patch_size)
-    if cfg.codec == "conv":
-        return ConvCodec(cfg.image_size, cfg.patch_size, cfg.latent_channels, cfg.codec_widths, device)
-    return DCAESlotCodec(cfg.image_size, cfg.patch_size, cfg.latent_channels)
+    return ConvCodec(cfg.image_size, cfg.patch_size, cfg.latent_channels, cfg.codec_widths, device)
 
 
 MIN_ONE_MINUS_T = 1e-3
@@ -46,7 +44,7 @@ def data_to_velocity(data: torch.Tensor, x: torch.Tensor, t: torch.Tensor) -> to
     return (data - x.float()) / one_minus_t
 
 
-class NeuralWorldModel(WorldModel):
+class NeuralWorldModel(TorchNetworks, WorldModel):
     """Codec + MST + TrajDiT + VisDiT of ``config``; the networks are built on ``device``
     (PyTorch's default init drawn from the global RNG: use :func:`build_neural_model` for a
     seeded model)."""
@@ -75,17 +73,6 @@ class NeuralWorldModel(WorldModel):
         if isinstance(self.codec, ConvCodec):
             nets["codec"] = self.codec.net
         return nets
-
-    def parameter_counts(self) -> Dict[str, int]:
-        return {k: sum(p.numel() for p in m.parameters()) for k, m in self.networks().items()}
-
-    def state_dict(self) -> Dict[str, torch.Tensor]:
-        """All weights, keys prefixed ``mst.`` / ``traj.`` / ``vis.`` (and ``codec.``)."""
-        out: Dict[str, torch.Tensor] = {}
-        for prefix, net in self.networks().items():
-            for k, v in net.state_dict().items():
-                out[f"{prefix}.{k}"] = v
-        return out
 
     def to(self, device: Union[str, torch.device]) -> "NeuralWorldModel":
         self.device = torch.device(device)

@@ -34,7 +34,7 @@ from typing import Dict, Optional, Union
 import torch
 from torch import nn
 
-from ..base import Cond, FrameCodec, WorldModel
+from ..base import Cond, FrameCodec, TorchNetworks, WorldModel
 from .config import EponaConfig
 from .dit import EponaFluxDiT, EponaTrajDiT
 from .schedule import epona_schedule
@@ -93,7 +93,7 @@ def resolve_dtype(dtype: Union[str, torch.dtype, None], device: torch.device) ->
     return names[dtype]
 
 
-class EponaWorldModel(WorldModel):
+class EponaWorldModel(TorchNetworks, WorldModel):
     """Epona's networks of ``config`` on ``device``.
 
     ``with_vae``: build the DC-AE too (else :class:`NoCodec`). The networks are built with
@@ -141,16 +141,6 @@ class EponaWorldModel(WorldModel):
     @property
     def has_vae(self) -> bool:
         return not isinstance(self.codec, NoCodec)
-
-    def parameter_counts(self) -> Dict[str, int]:
-        return {k: sum(p.numel() for p in m.parameters()) for k, m in self.networks().items()}
-
-    def state_dict(self) -> Dict[str, torch.Tensor]:
-        out: Dict[str, torch.Tensor] = {}
-        for prefix, net in self.networks().items():
-            for k, v in net.state_dict().items():
-                out[f"{prefix}.{k}"] = v
-        return out
 
     def _ctx(self):
         # bf16 weights run under bf16 autocast (on the CPU too): the MST keeps its residual stream
