@@ -102,3 +102,15 @@ def test_bad_arguments_exit_nonzero_naming_the_argument(tmp_path, args, needle):
     assert p.returncode != 0
     assert needle in p.stderr, p.stderr
     assert "Traceback" not in p.stderr
+
+
+@pytest.mark.parametrize("module, prog", [("disk", "disk"), ("disk_client", "disk-client")])
+def test_python_m_and_version(module, prog):
+    import subprocess
+    import sys
+
+    from disk import __version__
+
+    p = subprocess.run([sys.executable, "-m", module, "--version"], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip() == f"{prog} {__version__}"

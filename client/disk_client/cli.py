@@ -12,6 +12,9 @@ import numpy as np
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="disk-client")
+    from . import __version__
+
+    p.add_argument("--version", action="version", version=f"disk-client {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("rollout", help="stream a rollout and write its files")
     r.add_argument("--url", required=True, help="gateway URL (http://host:8080) or, with --triton, host:8001")

@@ -96,6 +96,9 @@ def build_parser() -> argparse.ArgumentParser:
                "disk eval ... (the evaluation), disk convert-epona ... (Epona's released weights into a checkpoint); "
                "see --help of each",
     )
+    from . import __version__
+
+    parser.add_argument("--version", action="version", version=f"disk {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     r = sub.add_parser("rollout", help="a closed-loop rollout on the embedded engine")
