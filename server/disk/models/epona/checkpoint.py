@@ -203,13 +203,14 @@ def load_epona_checkpoint(
     def _wanted(key: str) -> bool:
         return any(key == p or key.startswith(p + ".") for p in wanted)
 
+    # the networks' shapes on the meta device: what every key of the file is checked against
+    model = EponaWorldModel(cfg, "meta", dtype=resolve_dtype(dtype, device), with_vae=has_vae, compile=compile)
+    model.device = device
     with safe_open(f, framework="pt", device="cpu") as fh:
         shapes = {k: tuple(fh.get_slice(k).get_shape()) for k in fh.keys()}
         check_state_dict({k: torch.empty(s, device="meta") for k, s in shapes.items()},
-                         expected_shapes(cfg, has_vae), f"checkpoint {f!r}")
+                         {k: tuple(v.shape) for k, v in model.state_dict().items()}, f"checkpoint {f!r}")
         tensors = {k: fh.get_tensor(k) for k in shapes if _wanted(k)}
-    model = EponaWorldModel(cfg, "meta", dtype=resolve_dtype(dtype, device), with_vae=has_vae, compile=compile)
-    model.device = device
     loaded = {}
     for prefix, net in model.networks().items():
         sd = {k[len(prefix) + 1:]: v.to(device, model.dtype) if v.is_floating_point() else v.to(device)
