@@ -14,8 +14,6 @@ import os
 import socket
 import subprocess
 import sys
-import time
-import urllib.request
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -46,18 +44,13 @@ class Stack:
             self.triton = TritonServer.on_free_ports(env={"DISK_MODEL": self.model}).start(timeout=180)
             args += ["--triton-url", self.triton.grpc_url]
         self.gateway = subprocess.Popen(args, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        deadline = time.time() + 120
-        while True:
-            try:
-                with urllib.request.urlopen(self.url + "/readyz", timeout=2) as r:
-                    if r.status == 200:
-                        return self
-            except OSError:
-                pass
-            if time.time() > deadline or self.gateway.poll() is not None:
-                self.__exit__()
-                raise RuntimeError("the gateway did not become ready")
-            time.sleep(0.3)
+        from disk_client.gateway import GatewayClient
+
+        with GatewayClient(self.url, timeout=2) as client:
+            if client.wait_ready(120, alive=lambda: self.gateway.poll() is None):
+                return self
+        self.__exit__()
+        raise RuntimeError("the gateway did not become ready")
 
     def __exit__(self, *exc):
         self.gateway.terminate()

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import pytest
 from prom import metric, metrics
+
+from disk_client.gateway import GatewayClient
 from redis_server import RedisServer, free_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -41,17 +43,11 @@ class GatewayProcess:
 
     def __enter__(self):
         self.process = subprocess.Popen(self.args, env=self.env, stdout=open(self.log_file, "ab"), stderr=subprocess.STDOUT)
-        deadline = time.time() + 120
-        while True:
-            try:
-                with urllib.request.urlopen(self.url + "/readyz", timeout=2) as r:
-                    if r.status == 200:
-                        return self
-            except OSError:
-                pass
-            assert self.process.poll() is None, f"the gateway exited (log: {self.log_file})"
-            assert time.time() < deadline, "the gateway did not become ready"
-            time.sleep(0.3)
+        with GatewayClient(self.url, timeout=2) as client:
+            ready = client.wait_ready(120, alive=lambda: self.process.poll() is None)
+        assert self.process.poll() is None, f"the gateway exited (log: {self.log_file})"
+        assert ready, "the gateway did not become ready"
+        return self
 
     def __exit__(self, *exc):
         self.process.terminate()

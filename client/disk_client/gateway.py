@@ -7,8 +7,9 @@ import base64
 import io
 import itertools
 import json
+import time
 from dataclasses import dataclass, field
-from typing import AsyncIterator, Iterator, Optional
+from typing import AsyncIterator, Callable, Iterator, Optional
 
 import httpx
 import numpy as np
@@ -106,6 +107,20 @@ class GatewayClient:
 
     def ready(self) -> bool:
         return self.http.get("/readyz").status_code == 200
+
+    def wait_ready(self, timeout_s: float, alive: Optional[Callable[[], bool]] = None, poll_s: float = 0.3) -> bool:
+        """Polls ``/readyz`` until it answers 200 (True), ``timeout_s`` passes or ``alive()`` (e.g.
+        the gateway's process still running) turns False (False); unreachable counts as not ready."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                if self.ready():
+                    return True
+            except httpx.HTTPError:
+                pass
+            if (alive is not None and not alive()) or time.monotonic() > deadline:
+                return False
+            time.sleep(poll_s)
 
     def close(self) -> None:
         self.http.close()
