@@ -56,7 +56,7 @@ bench: $(STAMP)
 	$(PY) -m disk.bench --out BENCHMARKS.md
 
 bench-gpu: $(STAMP)
-	$(PY) -m disk.bench_gpu --out BENCHMARKS.md $(if $(SMOKE),--smoke)
+	$(PY) -m disk.bench.gpu --out BENCHMARKS.md $(if $(SMOKE),--smoke)
 
 # Epona at full size (random weights, bf16 unless DTYPE=float32) on this machine: 13.4 GiB peak, about 7 min
 smoke-epona: $(STAMP)

@@ -119,7 +119,7 @@ def bench(args) -> int:
         "<!-- bench:loadtest:end -->",
         "",
     ]
-    from disk.bench import write_section
+    from disk.bench.report import write_section
 
     write_section(ROOT / "BENCHMARKS.md", "\n".join(lines), "loadtest")
     return 0

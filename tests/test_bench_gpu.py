@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from disk.bench_gpu import LiveBytes, card_peak, count, main
+from disk.bench.gpu import LiveBytes, card_peak, count, main
 from disk.models.epona.config import SMALL
 
 

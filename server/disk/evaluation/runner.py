@@ -1048,7 +1048,7 @@ def main(argv=None) -> int:
             figure(report, Path(cfg.figure))
         text = render(report, cfg)
         if cfg.out:
-            from ..bench import write_section
+            from ..bench.report import write_section
 
             write_section(Path(cfg.out), text, SECTION)
         print(text)
@@ -1088,7 +1088,7 @@ def main(argv=None) -> int:
         Path(cfg.json).parent.mkdir(parents=True, exist_ok=True)
         Path(cfg.json).write_text(json.dumps(report, indent=1, default=_json_default))
     if cfg.out:
-        from ..bench import write_section
+        from ..bench.report import write_section
 
         write_section(Path(cfg.out), text, SECTION)
     print(text)

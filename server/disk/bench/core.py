@@ -20,12 +20,13 @@ from pathlib import Path
 
 import torch
 
-from .models import load_world_model
-from .models.poses import normalize_poses
-from .orchestration import RolloutEngine
-from .orchestration.rollout import initial_noise
-from .schemas import DiskConfig
-from .world import Scene, stacked_context
+from ..models import load_world_model
+from ..models.poses import normalize_poses
+from ..orchestration import RolloutEngine
+from ..orchestration.rollout import initial_noise
+from ..schemas import DiskConfig
+from ..world import Scene, stacked_context
+from .report import write_section
 
 SECTION = "core"
 COMPONENTS = ("mst", "trajectory", "vision", "decode", "controller", "total")
@@ -166,14 +167,6 @@ def render(core: dict[str, dict], analytic: dict, meta: dict) -> str:
     return "\n".join(lines)
 
 
-def write_section(path: Path, text: str, section: str = SECTION) -> None:
-    """Replace (or append) the marked section ``section`` of the benchmarks file."""
-    old = path.read_text() if path.exists() else "# Benchmarks\n\nEach section is written by the command named in it.\n\n"
-    pattern = re.compile(rf"<!-- bench:{section}:start -->.*?<!-- bench:{section}:end -->\n?", re.S)
-    new = pattern.sub(lambda _: text, old) if pattern.search(old) else old.rstrip("\n") + "\n\n" + text
-    path.write_text(new)
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m disk.bench", description=__doc__.splitlines()[0])
     p.add_argument("--out", default="BENCHMARKS.md")
@@ -188,7 +181,7 @@ def main(argv=None) -> int:
     if not args.only_triton:
         bench_core(args)
     if not args.skip_triton:
-        from .triton import bench as triton_bench
+        from . import triton as triton_bench
 
         text = triton_bench.render(triton_bench.run())
         write_section(Path(args.out), text, triton_bench.SECTION)
@@ -215,7 +208,7 @@ def bench_core(args) -> None:
         "date": time.strftime("%Y-%m-%d"),
     }
     text = render(core, analytic, meta)
-    write_section(Path(args.out), text)
+    write_section(Path(args.out), text, SECTION)
     print(text)
 
 

@@ -1,4 +1,4 @@
-"""``python -m disk.bench_gpu`` (``make bench-gpu``): Epona at full size on one GPU, in minutes.
+"""``python -m disk.bench.gpu`` (``make bench-gpu``): Epona at full size on one GPU, in minutes.
 
 Random weights at Epona's full size (nothing is downloaded), bf16 on CUDA:
 
@@ -31,8 +31,8 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import FlopCounterMode
 
-from .models.epona.config import SMALL, EponaConfig
-from .models.epona.model import EponaWorldModel, build_epona_model
+from ..models.epona.config import SMALL, EponaConfig
+from ..models.epona.model import EponaWorldModel, build_epona_model
 
 SECTION = "gpu"
 BATCHES = (1, 4, 8)
@@ -160,8 +160,8 @@ def time_networks(model: EponaWorldModel, batches, reps: int, deadline: float) -
 
 
 def rollout_steps(model: EponaWorldModel, k: int, steps: int) -> dict:
-    from .orchestration import RolloutEngine
-    from .schemas import DiskConfig
+    from ..orchestration import RolloutEngine
+    from ..schemas import DiskConfig
 
     engine = RolloutEngine(model)
     cfg = model.config
@@ -187,8 +187,8 @@ def triton_steps(model: EponaWorldModel, k: int, steps: int, config_name: str, t
     """The same rollout steps through Triton, on a checkpoint of ``model``'s random weights."""
     from disk_client.triton import stream_rollout
 
-    from .models.epona.checkpoint import save_epona_checkpoint
-    from .triton.launcher import TritonServer
+    from ..models.epona.checkpoint import save_epona_checkpoint
+    from ..triton.launcher import TritonServer
 
     with tempfile.TemporaryDirectory() as tmp:
         save_epona_checkpoint(model, tmp)
@@ -219,7 +219,7 @@ def render(res: dict, section: str = SECTION) -> str:
     lines = [
         f"<!-- bench:{section}:start -->",
         f"## Epona at full size on a GPU (`make bench-gpu`)" if not res["smoke"] else
-        "## Epona at a reduced size on the CPU (`python -m disk.bench_gpu --smoke`)",
+        "## Epona at a reduced size on the CPU (`python -m disk.bench.gpu --smoke`)",
         "",
         f"- device: {res['device']}; dtype {res['dtype']}; random weights (nothing downloaded); "
         f"batch sizes {', '.join(map(str, res['batches']))}; medians of {res['reps']} evaluations",
@@ -277,7 +277,7 @@ def memory_table(cfg: EponaConfig = EponaConfig(), batches=BATCHES) -> str:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m disk.bench_gpu", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m disk.bench.gpu", description=__doc__.splitlines()[0])
     p.add_argument("--smoke", action="store_true", help="a reduced size on the CPU (seconds)")
     p.add_argument("--device", default=None, help="default: cuda when available, else cpu")
     p.add_argument("--out", default="BENCHMARKS.md")
@@ -306,7 +306,7 @@ def main(argv=None) -> int:
     res = {
         "smoke": args.smoke, "device": name, "dtype": str(model.dtype).split(".")[-1], "batches": BATCHES,
         "reps": reps, "k": k, "steps": args.steps, "date": time.strftime("%Y-%m-%d"),
-        "command": ("make bench-gpu" if not args.smoke else "python -m disk.bench_gpu --smoke")
+        "command": ("make bench-gpu" if not args.smoke else "python -m disk.bench.gpu --smoke")
         + (" --compile" if args.compile else ""),
         "peak_tflops": card_peak(name) if dev.type == "cuda" else None, **counts,
     }
@@ -325,7 +325,7 @@ def main(argv=None) -> int:
     res["wall_s"] = time.perf_counter() - t_start
     section = SECTION if not args.smoke else SECTION + "-smoke"
     text = render(res, section)
-    from .bench import write_section
+    from .report import write_section
 
     write_section(Path(args.out), text, section)
     print(text)

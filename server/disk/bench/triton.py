@@ -18,7 +18,7 @@ import torch
 
 from ..models import load_world_model
 from ..orchestration import RolloutEngine
-from ..bench import contexts
+from .core import contexts
 from ..schemas import DiskConfig
 
 SECTION = "triton"
@@ -59,7 +59,7 @@ def _throughput(fn, concurrency: int, steps: int) -> float:
 
 
 def run(seeds=(0, 1, 2), steps=3, throughput_steps=3) -> dict:
-    from .launcher import TritonServer
+    from ..triton.launcher import TritonServer
 
     model = load_world_model("tiny").model
     engine = RolloutEngine(model)
