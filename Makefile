@@ -10,7 +10,7 @@ DEMO_STEPS ?= 20
 # a validation scene of the world (seeds from 1 000 000 on were never trained on)
 DEMO_SEED ?= 1000001
 
-.PHONY: help venv system-deps demo test bench bench-gpu smoke-epona eval train serve serve-triton loadtest clean
+.PHONY: help venv system-deps demo test bench bench-gpu smoke-epona eval train train-finetune serve serve-triton loadtest clean
 
 help:
 	@echo "make demo   - a closed-loop DISK rollout on the embedded default model, into $(OUT)/demo"
@@ -20,6 +20,7 @@ help:
 	@echo "make smoke-epona - one rollout step of Epona at full size on the CPU (K=2), with its peak memory"
 	@echo "make eval   - the evaluation on 16 held-out scenes into BENCHMARKS.md (about 20 min; QUICK=1: about 1 min)"
 	@echo "make train  - train the frame codec, then the tiny model, on the synthetic world (about 1 h 40 min; RESUME=1 continues)"
+	@echo "make train-finetune - the fine-tune that made the shipped checkpoint from make train's (about 1 h; RESUME=1 continues)"
 	@echo "make serve  - the HTTP gateway on :8080 (embedded engine; TRITON=host:port for the Triton backend)"
 	@echo "make loadtest - locust against a local gateway, pass/fail on failure ratio and p95 (BACKEND=triton)"
 	@echo "make serve-triton - the Triton server on model_repository/ (CPU; MODEL=analytic for the analytic backend)"
@@ -83,6 +84,24 @@ train: $(STAMP)
 	$(DISK) train-codec --init $(TRAIN_DIR)/codec_ft.safetensors --swap-into $(TRAIN_DIR)/tiny.safetensors server/disk/weights/tiny.safetensors
 	cp $(TRAIN_DIR)/tiny.train.json $(TRAIN_DIR)/tiny.loss.png server/disk/weights/
 	$(PY) -c "import json; json.dump({'codec': json.load(open('$(TRAIN_DIR)/codec.json')), 'decoder_fine_tune': json.load(open('$(TRAIN_DIR)/codec_ft.json'))}, open('server/disk/weights/tiny.codec.json', 'w'), indent=1)"
+
+# the shipped checkpoint is make train's, then fine-tuned by this (INIT: make train's checkpoint):
+# the world model 60 min more (chain of forward on the last latent only, the trajectory loss weighted 2)
+# and, beside it, the decoder 30 min more on the world's frames; then the decoder swapped in
+FT_DIR ?= $(OUT)/train-ft
+INIT ?= server/disk/weights/tiny.safetensors
+train-finetune: $(STAMP)
+	@mkdir -p $(FT_DIR)
+	OMP_WAIT_POLICY=PASSIVE $(DISK) train --init $(INIT) --state-dir $(FT_DIR) --out $(FT_DIR)/tiny.safetensors \
+	  --minutes 60 --steps 100000 --batch-size 8 --draws 4 --vis-draws 1 --lr 4e-4 --warmup-steps 20 --ema-decay 0.99 \
+	  --cof-prob 0.2 --cof-start 0.0 --no-cof-poses --traj-weight 2 --num-scenes 120 --frames-per-scene 60 --val-scenes 8 \
+	  --val-every 100 --val-windows 16 --checkpoint-minutes 5 --log-every 10 --threads 1 --no-eval $(if $(RESUME),--resume)
+	OMP_WAIT_POLICY=PASSIVE $(DISK) train-codec --init $(INIT) --decoder-only --bank $(FT_DIR)/bank-train-120x60-s0.pt \
+	  --minutes 30 --batch-size 32 --lr 3e-4 --threads 1 --out $(FT_DIR)/codec_ft.safetensors $(if $(RESUME),--resume)
+	$(DISK) train-codec --init $(FT_DIR)/codec_ft.safetensors --swap-into $(FT_DIR)/tiny.safetensors server/disk/weights/tiny.safetensors
+	cp $(FT_DIR)/tiny.train.json server/disk/weights/tiny.finetune.json
+	cp $(FT_DIR)/tiny.loss.png server/disk/weights/tiny.finetune.loss.png
+	$(PY) -c "import json; p='server/disk/weights/tiny.codec.json'; d=json.load(open(p)); d['decoder_fine_tune_2']=json.load(open('$(FT_DIR)/codec_ft.json')); json.dump(d, open(p, 'w'), indent=1)"
 
 serve: $(STAMP)
 	$(DISK) serve $(if $(MODEL),--model $(MODEL)) $(if $(TRITON),--triton-url $(TRITON))

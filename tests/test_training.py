@@ -76,6 +76,27 @@ def test_chain_of_forward_replaces_the_last_frame(bank):
     assert torch.isfinite(nl).all()
     nl2, np2 = chain_of_forward(model, b, lat, poses, torch.zeros(3, dtype=torch.bool), gen)
     assert torch.equal(nl2, lat) and torch.equal(np2, poses)
+    # on the latent only: the poses stay the true ones
+    nl3, np3 = chain_of_forward(model, b, lat, poses, sel, gen, replace_poses=False)
+    assert torch.equal(np3, poses) and not torch.allclose(nl3[0, -1], lat[0, -1])
+
+
+def test_fine_tune_starts_from_the_checkpoint(bank, tmp_path):
+    """``init``: the run starts from the checkpoint's weights (its validation loss at step 0 is the
+    checkpoint's), keeps its config and changes the weights."""
+    base = tmp_path / "base.safetensors"
+    common = dict(steps=3, batch_size=2, lr=1e-3, warmup_steps=1, val_scenes=0, val_windows=2, val_every=3,
+                  log_every=3, ema_decay=0.0, eval_at_end=False, progress=False, checkpoint_every=0,
+                  checkpoint_minutes=0)
+    train(TrainConfig(out=str(base), zero_init_out=False, **common), bank=bank)
+    ft = tmp_path / "ft.safetensors"
+    train(TrainConfig(out=str(ft), init=str(base), cof_prob=1.0, cof_start=0.0, cof_poses=False, **common), bank=bank)
+    rb = json.loads(side_paths(base)["json"].read_text())
+    rf = json.loads(side_paths(ft)["json"].read_text())
+    assert rf["val_history"][0]["loss"] == pytest.approx(rb["val_history"][-1]["loss"], rel=1e-5)
+    assert rf["model_config"] == rb["model_config"]
+    a, b = load_checkpoint(base).state_dict(), load_checkpoint(ft).state_dict()
+    assert any(not torch.equal(a[k], b[k]) for k in a if not k.startswith("codec."))
 
 
 def test_schedule_and_times():

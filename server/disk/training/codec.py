@@ -116,6 +116,23 @@ def load_codec(path) -> ConvCodec:
     return codec
 
 
+def init_codec(path) -> ConvCodec:
+    """The codec of ``path``: a codec file, or the conv codec embedded in a world-model checkpoint
+    (to fine-tune the decoder of a shipped model)."""
+    from ..models.checkpoint import FORMAT as MODEL_FORMAT, load_checkpoint
+
+    meta = {}
+    if os.path.isfile(path):
+        with safe_open(os.fspath(path), framework="pt", device="cpu") as f:
+            meta = f.metadata() or {}
+    if meta.get("format") == MODEL_FORMAT:
+        model = load_checkpoint(path)
+        if not isinstance(model.codec, ConvCodec):
+            raise ValueError(f"checkpoint {os.fspath(path)!r} has a {model.config.codec!r} codec, not a conv codec")
+        return model.codec
+    return load_codec(path)
+
+
 def _to_float(frames_u8: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(frames_u8).permute(0, 3, 1, 2).float() / 255.0
 
@@ -164,7 +181,7 @@ def train_codec(cfg: CodecConfig, bank: Optional[SceneBank] = None,
 
     torch.manual_seed(cfg.seed)
     if cfg.init:
-        codec = load_codec(cfg.init)
+        codec = init_codec(cfg.init)
         if codec_meta(codec) != codec_meta(ConvCodec(tuple(cfg.image_size), cfg.downsample, cfg.channels, cfg.widths)):
             raise ValueError(f"codec {cfg.init!r} has sizes {codec_meta(codec)}, not the configured ones")
     else:
@@ -299,7 +316,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--threads", type=int, default=d.threads)
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--resume", action="store_true")
-    p.add_argument("--init", default=None, help="start from this codec file")
+    p.add_argument("--init", default=None, help="start from this codec file (or the codec of this world-model checkpoint)")
     p.add_argument("--bank", default=None, help="train on the frames of this saved SceneBank (disk train's cache)")
     p.add_argument("--decoder-only", action="store_true",
                    help="fine-tune only the decoder of --init (the latent stays the same)")

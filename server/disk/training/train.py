@@ -64,6 +64,9 @@ class TrainConfig:
     out: str = str(DEFAULT_OUT)
     # the trained frame codec (disk.training.codec) embedded, frozen, in a model with a conv codec
     codec: Optional[str] = None
+    # start from the weights (codec included) and config of this checkpoint instead of a fresh
+    # model: a fine-tune (``model``, ``codec`` and ``init_seed`` are then not used)
+    init: Optional[str] = None
     # noise draws (times, noises) per context window for TrajDiT and VisDiT: the MST runs once per
     # window, and TrajDiT is cheap
     draws: int = 1
@@ -97,6 +100,9 @@ class TrainConfig:
     # chain of forward
     cof_prob: float = 0.4
     cof_start: float = 0.2
+    # chain of forward replaces the last delta pose too (Epona); off: only the last latent, the
+    # poses stay the true ones (the constant-velocity prior of TrajDiT reads them)
+    cof_poses: bool = True
     # time sampling
     t_logit_std: float = 1.0
     # logging / checkpoints / evaluation
@@ -233,10 +239,11 @@ def _clean_estimate(out: torch.Tensor, x: torch.Tensor, t: torch.Tensor, is_data
 @torch.no_grad()
 def chain_of_forward(model: NeuralWorldModel, batch: Batch, latents: torch.Tensor,
                      poses: torch.Tensor, sel: torch.Tensor, gen: torch.Generator,
-                     t_std: float = 1.0, prev_latents: Optional[torch.Tensor] = None):
-    """Replace, for the samples ``sel`` (bool ``[b]``), the last context latent and delta pose by
-    the model's own one-step estimates made from the context one frame earlier. Returns new
-    ``(latents, poses)`` (the inputs are not modified)."""
+                     t_std: float = 1.0, prev_latents: Optional[torch.Tensor] = None,
+                     replace_poses: bool = True):
+    """Replace, for the samples ``sel`` (bool ``[b]``), the last context latent (and, with
+    ``replace_poses``, delta pose) by the model's own one-step estimates made from the context one
+    frame earlier. Returns new ``(latents, poses)`` (the inputs are not modified)."""
     latents = latents.clone()
     poses = poses.clone()
     idx = torch.nonzero(sel).flatten()
@@ -266,20 +273,22 @@ def chain_of_forward(model: NeuralWorldModel, batch: Batch, latents: torch.Tenso
     if cfg.codec == "patch":  # pixel latents live in [-1, 1]
         x_hat = x_hat.clamp(-1.0, 1.0)
     latents[idx, -1] = x_hat
-    poses[idx, -1] = denormalize_poses(pose_n).to(poses.dtype)
+    if replace_poses:
+        poses[idx, -1] = denormalize_poses(pose_n).to(poses.dtype)
     return latents, poses
 
 
 def compute_loss(model: NeuralWorldModel, batch: Batch, gen: torch.Generator,
                  traj_weight: float = 1.0, cof_mask: Optional[torch.Tensor] = None,
-                 t_std: float = 1.0, draws: int = 1, vis_draws: int = 1) -> Dict[str, torch.Tensor]:
+                 t_std: float = 1.0, draws: int = 1, vis_draws: int = 1,
+                 cof_poses: bool = True) -> Dict[str, torch.Tensor]:
     """The joint loss of one batch (see the module docstring); ``draws`` (TrajDiT) and
     ``vis_draws`` (VisDiT) noise draws per window share one MST forward."""
     cfg = model.config
     latents, target_lat, prev_lat = batch_latents(model, batch)
     poses = batch.poses[:, -model.context_frames:].float()
     if cof_mask is not None and bool(cof_mask.any()):
-        latents, poses = chain_of_forward(model, batch, latents, poses, cof_mask, gen, t_std, prev_lat)
+        latents, poses = chain_of_forward(model, batch, latents, poses, cof_mask, gen, t_std, prev_lat, cof_poses)
     ctx0 = model.mst(latents, poses)
     extra0 = extra_cond(cfg, latents, poses)
     # trajectory branch
@@ -434,7 +443,13 @@ def train(config: TrainConfig, bank: Optional[SceneBank] = None,
     log = (lambda *a: print(*a, flush=True)) if cfg.progress else (lambda *a: None)
     state_path = _state_path(cfg, out)
 
-    model = build_neural_model(cfg.model, "cpu", cfg.init_seed)
+    if cfg.init:
+        from ..models.checkpoint import load_checkpoint
+
+        model = load_checkpoint(cfg.init)
+        log(f"init: weights and config of {cfg.init} ({model.config.name!r})")
+    else:
+        model = build_neural_model(cfg.model, "cpu", cfg.init_seed)
     if cfg.codec:
         embed_codec(model, cfg.codec)
     bank, val_bank = _banks(cfg, out, bank, val_bank, log)
@@ -451,7 +466,7 @@ def train(config: TrainConfig, bank: Optional[SceneBank] = None,
     log(f"data: {bank.memory_report()} (ready in {render_s:.1f} s)")
     val_batch = (val_bank or bank).fixed_windows(cfg.val_windows, seed=cfg.seed + 99)
 
-    if cfg.zero_init_out:
+    if cfg.zero_init_out and not cfg.init:
         zero_init_outputs(model)
     set_train(model, True)
     params = trainable_parameters(model)
@@ -561,7 +576,7 @@ def train(config: TrainConfig, bank: Optional[SceneBank] = None,
             if cfg.cof_prob > 0 and p >= cfg.cof_start:
                 cof_mask = torch.from_numpy(rng.random(cfg.batch_size) < cfg.cof_prob)
             losses = compute_loss(model, batch, gen, cfg.traj_weight, cof_mask, cfg.t_logit_std,
-                                  cfg.draws, cfg.vis_draws)
+                                  cfg.draws, cfg.vis_draws, cfg.cof_poses)
             opt.zero_grad(set_to_none=True)
             losses["loss"].backward()
             if cfg.grad_clip > 0:
@@ -653,6 +668,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--ema-decay", type=float, default=d.ema_decay)
     p.add_argument("--cof-prob", type=float, default=d.cof_prob)
     p.add_argument("--cof-start", type=float, default=d.cof_start)
+    p.add_argument("--no-cof-poses", action="store_true",
+                   help="chain of forward replaces only the last latent, not the last delta pose")
+    p.add_argument("--init", default=d.init, help="fine-tune: start from this checkpoint's weights and config")
     p.add_argument("--num-scenes", type=int, default=d.num_scenes)
     p.add_argument("--frames-per-scene", type=int, default=d.frames_per_scene)
     p.add_argument("--val-scenes", type=int, default=d.val_scenes)
@@ -674,7 +692,7 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     a = _parser().parse_args(argv)
     cfg = TrainConfig(
-        codec=a.codec, draws=a.draws, vis_draws=a.vis_draws, segment_steps=a.segment_steps, state_dir=a.state_dir, resume=a.resume,
+        codec=a.codec, init=a.init, cof_poses=not a.no_cof_poses, draws=a.draws, vis_draws=a.vis_draws, segment_steps=a.segment_steps, state_dir=a.state_dir, resume=a.resume,
         val_windows=a.val_windows, log_every=a.log_every,
         out=a.out, steps=a.steps, minutes=a.minutes, batch_size=a.batch_size, lr=a.lr,
         warmup_steps=a.warmup_steps, weight_decay=a.weight_decay, grad_clip=a.grad_clip,
