@@ -1,4 +1,5 @@
-# Triton (GPU), the gateway, Prometheus and Grafana.  docker compose -f docker/compose.yaml up
+# Triton (GPU), the gateway, Prometheus and Grafana.  docker compose -f docker/compose.yaml up --build
+# gateway :8080, Triton :8000 (HTTP) :8001 (gRPC) :8002 (metrics), Prometheus :9090, Grafana :3000
 services:
   triton:
     build: {context: .., dockerfile: docker/triton.Dockerfile}
@@ -26,7 +27,9 @@ services:
       triton: {condition: service_healthy}
   prometheus:
     image: prom/prometheus:v2.53.0
-    volumes: ["./prometheus.yml:/etc/prometheus/prometheus.yml:ro"]
+    volumes:
+      - "./prometheus.yml:/etc/prometheus/prometheus.yml:ro"
+      - "./prometheus-rules.yml:/etc/prometheus/prometheus-rules.yml:ro"
     ports: ["9090:9090"]
   grafana:
     image: grafana/grafana:11.1.0

@@ -6,8 +6,9 @@ WORKDIR /opt/disk
 COPY pyproject.toml README.md ./
 COPY server ./server
 COPY client ./client
-# the CPU build of torch first, so that the package's torch==2.13.0 pulls no CUDA build
-RUN pip install --no-cache-dir --index-url https://download.pytorch.org/whl/cpu torch==2.13.0 \
+# the CPU build of torch first (PyTorch's CPU index), so that the package's torch range pulls no CUDA build
+ARG TORCH_VERSION=2.13.0
+RUN pip install --no-cache-dir --index-url https://download.pytorch.org/whl/cpu "torch==${TORCH_VERSION}" \
  && pip install --no-cache-dir ".[gateway,video]" \
  && useradd --create-home --uid 10001 disk
 

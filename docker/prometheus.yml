@@ -1,5 +1,8 @@
 global:
   scrape_interval: 5s
+  evaluation_interval: 5s
+# the recording and alerting rules (mounted beside this file; README: Operations)
+rule_files: [prometheus-rules.yml]
 scrape_configs:
   - job_name: triton
     static_configs: [{targets: ["triton:8002"]}]

@@ -7,9 +7,14 @@ WORKDIR /opt/disk
 COPY pyproject.toml README.md ./
 COPY server ./server
 COPY client ./client
-# a CUDA build of torch for the GPU configuration (KIND_GPU, bf16 autocast), then the package
+# the CUDA build of torch for the GPU configuration (KIND_GPU, bf16 autocast): pip's default index
+# holds it for Linux x86_64 (TORCH_INDEX: one of PyTorch's CUDA indexes instead); the build is checked
+# to be a CUDA one. Then the package with its core dependencies only: Triton is the image's own
+ARG TORCH_VERSION=2.13.0
+ARG TORCH_INDEX=
 RUN python3 -m pip install --no-cache-dir --upgrade pip \
- && python3 -m pip install --no-cache-dir torch==2.13.0 \
+ && python3 -m pip install --no-cache-dir ${TORCH_INDEX:+--index-url "$TORCH_INDEX"} "torch==${TORCH_VERSION}" \
+ && python3 -c "import sys, torch; sys.exit(0 if torch.version.cuda else 'torch is not a CUDA build')" \
  && python3 -m pip install --no-cache-dir .
 COPY model_repository ./model_repository
 

@@ -1,18 +1,13 @@
-"""Deployment files: the compose file against the Compose schema, and every PromQL expression of the
-Grafana dashboard against a real Prometheus scraping a local gateway and Triton after a rollout."""
+"""Deployment files: the compose file against the Compose schema, the Dockerfiles, the provisioning
+(the dashboard's queries against a real Prometheus: test_dashboard.py)."""
 
 import json
 import shutil
 import subprocess
-import time
-import urllib.parse
 from pathlib import Path
 
-import httpx
 import pytest
 import yaml
-
-from test_gateway import Gateway, free_port, settings
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
@@ -43,8 +38,6 @@ def test_compose_file_matches_the_compose_schema():
 
 INSTRUCTIONS = {"FROM", "RUN", "CMD", "LABEL", "EXPOSE", "ENV", "ADD", "COPY", "ENTRYPOINT", "VOLUME", "USER",
                 "WORKDIR", "ARG", "ONBUILD", "STOPSIGNAL", "HEALTHCHECK", "SHELL"}
-# NVIDIA's container releases and the Triton server version each holds
-TRITON_RELEASES = {"2.51.0": "24.10"}
 
 
 def dockerignored():
@@ -87,7 +80,9 @@ def test_dockerfiles_and_provisioning_are_consistent():
     ds = yaml.safe_load((DOCKER / "grafana/provisioning/datasources/prometheus.yml").read_text())
     uid = ds["datasources"][0]["uid"]
     dash = json.loads((DOCKER / "grafana/dashboards/disk.json").read_text())
-    assert all(p["datasource"]["uid"] == uid for p in dash["panels"])
+    # the panels use the dashboard's datasource variable, provisioned Prometheus first (test_dashboard.py)
+    assert all(p["datasource"]["uid"] == "${datasource}" for p in dash["panels"])
+    assert next(v for v in dash["templating"]["list"] if v["name"] == "datasource")["current"]["value"] == uid
     ids = [p["id"] for p in dash["panels"]]
     assert len(set(ids)) == len(ids) and dash["uid"] and dash["title"]
     cells = set()  # no two panels overlap on Grafana's 24-column grid
@@ -106,67 +101,6 @@ def test_dockerfiles_and_provisioning_are_consistent():
 def test_prometheus_config_passes_promtool():
     r = subprocess.run(["promtool", "check", "config", str(DOCKER / "prometheus.yml")], capture_output=True, text=True)
     assert r.returncode == 0 and "SUCCESS" in r.stdout, r.stdout + r.stderr
-
-
-def dashboard_expressions():
-    dash = json.loads((DOCKER / "grafana/dashboards/disk.json").read_text())
-    return [(p["title"], t["expr"]) for p in dash["panels"] for t in p["targets"]]
-
-
-@pytest.mark.skipif(shutil.which("prometheus") is None, reason="Debian's prometheus is not installed (make test installs it)")
-def test_every_dashboard_query_returns_data_from_a_real_prometheus(tmp_path):
-    pytest.importorskip("pytriton")
-    from disk.gateway.app import create_app
-    from disk.gateway.backends import TritonBackend
-    from disk.triton.launcher import TritonServer
-
-    triton = TritonServer.on_free_ports(env={"DISK_MODEL": "analytic"}, log_file=tmp_path / "t.log").start(timeout=180)
-    try:
-        # the Triton image is the release of the server tested here
-        version = httpx.get(f"http://{triton.http_url}/v2").json()["version"]
-        assert f"tritonserver:{TRITON_RELEASES[version]}-py3" in (DOCKER / "triton.Dockerfile").read_text()
-        s = settings(backend="triton", triton_urls=triton.grpc_url)
-        with Gateway(create_app(TritonBackend(s.triton_url_list), s)) as g:
-            port = free_port()
-            cfg = tmp_path / "prometheus.yml"
-            cfg.write_text(yaml.safe_dump({
-                "global": {"scrape_interval": "1s", "evaluation_interval": "1s"},
-                "scrape_configs": [
-                    {"job_name": "triton", "static_configs": [{"targets": [f"127.0.0.1:{triton.metrics_port}"]}]},
-                    {"job_name": "gateway", "static_configs": [{"targets": [f"127.0.0.1:{g.port}"]}]},
-                ],
-            }))
-            prom = subprocess.Popen(["prometheus", f"--config.file={cfg}", f"--storage.tsdb.path={tmp_path / 'tsdb'}",
-                                     f"--web.listen-address=127.0.0.1:{port}"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            try:
-                base = f"http://127.0.0.1:{port}"
-                deadline = time.time() + 60
-                while True:
-                    try:
-                        if httpx.get(base + "/-/ready", timeout=2).status_code == 200:
-                            break
-                    except httpx.HTTPError:
-                        pass
-                    assert time.time() < deadline, "prometheus did not start"
-                    time.sleep(0.3)
-                time.sleep(2.5)  # a scrape before the rollouts
-                for seed in range(3):
-                    r = httpx.post(g.url + "/v1/rollouts", json={"steps": 2, "seed": seed, "stream": False}, timeout=60)
-                    assert r.status_code == 200
-                    time.sleep(1.0)
-                time.sleep(4.0)  # scrapes after them
-                missing = []
-                for title, expr in dashboard_expressions():
-                    q = httpx.get(base + "/api/v1/query?query=" + urllib.parse.quote(expr), timeout=10).json()
-                    assert q["status"] == "success", (title, q)
-                    if not q["data"]["result"]:
-                        missing.append(title)
-                assert not missing, missing
-            finally:
-                prom.terminate()
-                prom.wait(20)
-    finally:
-        triton.stop()
 
 
 def test_the_wheel_the_images_install_holds_the_weights_and_the_viewer(tmp_path):
