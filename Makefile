@@ -3,8 +3,19 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 DISK := $(VENV)/bin/disk
-# the install is redone when pyproject.toml changes
-STAMP := $(VENV)/.installed-$(shell cksum pyproject.toml | cut -d' ' -f1)
+# the install is redone when pyproject.toml changes: STAMP marks everything installed (.[dev]: the
+# tests, benchmarks, Triton), DEMO_STAMP what the demo needs (.[demo]: no Triton, no gateway)
+CKSUM := $(shell cksum pyproject.toml | cut -d' ' -f1)
+STAMP := $(VENV)/.installed-$(CKSUM)
+DEMO_STAMP := $(VENV)/.installed-demo-$(CKSUM)
+# torch is installed first, the CPU build: PyTorch's CPU wheel index as an extra index (its
+# 2.13.0+cpu outranks PyPI's CUDA build of 2.13.0; where pip is given a local wheel, e.g. a
+# find-links folder, that one is taken, and an unreachable index only costs pip's retries).
+# (torch alone, --no-deps: its own dependencies come with the package, from the usual indexes);
+# TORCH_INDEX= (empty) for PyPI alone, e.g. on macOS, whose PyPI wheels are CPU builds
+TORCH_VERSION ?= 2.13.0
+TORCH_INDEX ?= https://download.pytorch.org/whl/cpu
+PIP := $(PY) -m pip install -q --disable-pip-version-check
 OUT ?= out
 DEMO_STEPS ?= 20
 # a validation scene of the world (seeds from 1 000 000 on were never trained on)
@@ -13,7 +24,7 @@ DEMO_SEED ?= 1000001
 .PHONY: help venv system-deps demo test bench bench-gpu smoke-epona eval train serve serve-triton loadtest clean
 
 help:
-	@echo "make demo   - a closed-loop DISK rollout on the embedded default model, into $(OUT)/demo"
+	@echo "make demo   - a closed-loop DISK rollout on the embedded default model, into $(OUT)/demo (installs torch, CPU, and the package: no Triton)"
 	@echo "make test   - the test suite"
 	@echo "make bench  - benchmarks into BENCHMARKS.md"
 	@echo "make bench-gpu - Epona at full size (random weights) on one GPU, minutes, into BENCHMARKS.md"
@@ -22,19 +33,30 @@ help:
 	@echo "make train  - train the frame codec, then the tiny model, on the synthetic world (about 1 h 40 min; RESUME=1 continues)"
 	@echo "make serve  - the HTTP gateway on :8080 (embedded engine; TRITON=host:port for the Triton backend)"
 	@echo "make loadtest - locust against a local gateway, pass/fail on failure ratio and p95 (BACKEND=triton)"
-	@echo "make serve-triton - the Triton server on model_repository/ (CPU; MODEL=analytic for the analytic backend)"
+	@echo "make serve-triton - the Triton server on model_repository/ (CPU, configs/cpu.pbtxt; MODEL=analytic for the analytic backend)"
 
 venv: $(STAMP)
 
-$(STAMP): pyproject.toml
+define install_torch
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --disable-pip-version-check torch==2.13.0
-	$(PY) -m pip install -q --disable-pip-version-check -e ".[dev]"
+	$(PIP) --no-deps torch==$(TORCH_VERSION) $(if $(TORCH_INDEX),--extra-index-url $(TORCH_INDEX))
+endef
+
+$(STAMP): pyproject.toml
+	$(install_torch)
+	$(PIP) -e ".[dev]"
 	@# the Compose schema for the deployment tests, from the docker-compose wheel on PyPI
 	@mkdir -p $(VENV)/share/disk
 	$(PY) -m pip download -q --disable-pip-version-check --no-deps -d $(VENV)/share/disk/wheels docker-compose==1.29.2
 	$(PY) -c "import glob, zipfile; z = zipfile.ZipFile(glob.glob('$(VENV)/share/disk/wheels/docker_compose-*.whl')[0]); open('$(VENV)/share/disk/compose_spec.json', 'wb').write(z.read('compose/config/compose_spec.json'))"
 	@rm -f $(VENV)/.installed-*
+	@touch $@ $(DEMO_STAMP)
+
+# the demo's install: torch (CPU), the package and PyAV; a full install (STAMP) holds it too
+$(DEMO_STAMP): pyproject.toml
+	$(install_torch)
+	$(PIP) -e ".[demo]"
+	@rm -f $(VENV)/.installed-demo-*
 	@touch $@
 
 # Debian packages the browser and Prometheus tests use (installed when missing and we may)
@@ -45,7 +67,7 @@ system-deps:
 	  else echo "chromium / prometheus / redis-server missing and not root: their tests will be skipped"; fi; \
 	fi
 
-demo: $(STAMP)
+demo: $(DEMO_STAMP)
 	$(DISK) rollout --steps $(DEMO_STEPS) --seed $(DEMO_SEED) --out $(OUT)/demo --trace $(OUT)/demo/trace.json
 	$(DISK) replay $(OUT)/demo/trace.json
 
@@ -87,8 +109,10 @@ train: $(STAMP)
 serve: $(STAMP)
 	$(DISK) serve $(if $(MODEL),--model $(MODEL)) $(if $(TRITON),--triton-url $(TRITON))
 
+# the tiny model with its warm-up (configs/cpu.pbtxt); another MODEL: the default config.pbtxt (no warm-up)
+TRITON_CONFIG = $(or $(CONFIG),$(if $(filter-out tiny,$(MODEL)),,cpu))
 serve-triton: $(STAMP)
-	$(DISK) triton $(if $(MODEL),--model $(MODEL)) $(if $(CONFIG),--model-config-name $(CONFIG))
+	$(DISK) triton $(if $(MODEL),--model $(MODEL)) $(if $(TRITON_CONFIG),--model-config-name $(TRITON_CONFIG))
 
 loadtest: $(STAMP)
 	$(PY) loadtest/run.py --backend $(or $(BACKEND),embedded) --users $(or $(USERS),2) --seconds $(or $(SECONDS),20)
