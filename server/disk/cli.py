@@ -214,14 +214,11 @@ def cmd_rollout(parser: argparse.ArgumentParser, args: argparse.Namespace) -> in
 
     engine = RolloutEngine(model)
     state = engine.start(frames, poses, seeds)
-    results = []
-    tty = sys.stderr.isatty()
-    for s in range(args.steps):
+    from tqdm import tqdm
+
+    results = []  # progress on stderr, off when it is not a terminal (disable=None)
+    for _ in tqdm(range(args.steps), desc="rollout", unit="step", file=sys.stderr, disable=None, dynamic_ncols=True):
         results.append(engine.step(state, config))
-        if tty:
-            print(f"\rrollout step {s + 1}/{args.steps}", end="", file=sys.stderr, flush=True)
-    if tty:
-        print(file=sys.stderr)
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

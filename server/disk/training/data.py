@@ -148,7 +148,7 @@ class SceneBank:
         if progress:
             from tqdm import tqdm
 
-            results = tqdm(results, total=len(jobs), desc="rendering scenes", unit="scene")
+            results = tqdm(results, total=len(jobs), desc="rendering scenes", unit="scene", disable=None)  # stderr; off when not a terminal
         try:
             for k, (fr, de, fu, st) in enumerate(results):
                 self.frames[k], self.deltas[k], self.futures[k], self.starts[k] = fr, de, fu, st

@@ -543,8 +543,8 @@ def train(config: TrainConfig, bank: Optional[SceneBank] = None,
     if cfg.progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=cfg.steps if budget_s is None else None, initial=step, desc="train",
-                   unit="step", dynamic_ncols=True, mininterval=10.0)
+        bar = tqdm(total=cfg.steps if budget_s is None else None, initial=step, desc="train", file=sys.stderr,
+                   disable=None, unit="step", dynamic_ncols=True, mininterval=10.0)  # off when not a terminal
     if not val_history:
         v0 = fixed_batch_loss(save_model(), val_batch, traj_weight=cfg.traj_weight)
         val_history.append({"step": 0, **v0})
