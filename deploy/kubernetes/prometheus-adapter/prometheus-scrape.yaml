@@ -1,6 +1,7 @@
 # A Prometheus scrape job for the pods that ask for it (prometheus.io/scrape, /port, /path
 # annotations, as the Triton and gateway pods do), labelled with their namespace and pod: the labels
-# the prometheus-adapter rules map onto Kubernetes objects. Merge into your prometheus.yml.
+# the prometheus-adapter rules map onto Kubernetes objects. Merge into your prometheus.yml, with the
+# recording and alerting rules of docker/prometheus-rules.yml in its rule_files (they name no job).
 scrape_configs:
   - job_name: disk-serve-pods
     kubernetes_sd_configs:
