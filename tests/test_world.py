@@ -289,3 +289,30 @@ def test_splits():
         split_of(2_000_000)
     with pytest.raises(ValueError):
         split_seeds("val", 10, offset=999_995)
+
+
+# -- pinned output --------------------------------------------------------------------------------
+# sha256 of a few scenes' frames, poses and traffic, computed before the world was split into modules:
+# the scenes (and with them the training data and the evaluation) must stay bit-for-bit the same.
+# A change of numpy's build may move a last bit of the float math; then re-pin on purpose, not casually.
+PINNED = [
+    (None, 0, "fb9701ed1c290f1816d6e9bd93495c6c19a71e4e776a770fe6de54a7a557efff"),
+    (None, 1000001, "9c37ffc2127a1471a2c3f148554bd97641162aa4d844f6b5a4eed70a91c2dbc5"),
+    ("traffic", 3, "214f608965dbddb07a1ed3549a69350a7f0704d5aa43ddfbfe1183cd4db63518"),
+    ("lane_change", 2, "fa6e07fc78a8667416eee762ee2568232700ab68929b351bbd205533f76c6e19"),
+    ("braking", 1, "894002fdb459367a4e42d75ab56ed839137f52d1acbd81a8b59f76a8b9ceb787"),
+    ("s_curve", 4, "a5ddc430efc3064d8ec503cef2f6be209b4bd4f8c530ec8a51510ce35d9fb404"),
+]
+
+
+@pytest.mark.parametrize("scenario,seed,expected", PINNED)
+def test_scenes_are_pinned(scenario, seed, expected):
+    import hashlib
+
+    scene = Scene(seed) if scenario is None else Scene.from_scenario(scenario, seed, num_frames=120)
+    h = hashlib.sha256()
+    h.update(scene.frames(0, 6).tobytes())
+    h.update(scene.world_poses(0, scene.num_frames).tobytes())
+    h.update(scene.delta_poses(1, 40).tobytes())
+    h.update(scene.vehicle_states(6).tobytes())
+    assert h.hexdigest() == expected
