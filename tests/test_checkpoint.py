@@ -11,7 +11,7 @@ from disk.models import load_world_model
 from disk.models.registry import packaged_checkpoint
 from disk.orchestration import RolloutEngine
 from disk.schemas import DiskConfig
-from disk.world import Scene, split_seeds
+from disk.world import make_scenes, split_seeds, stacked_context
 
 CKPT = packaged_checkpoint("tiny")
 pytestmark = pytest.mark.skipif(CKPT is None, reason="no trained tiny checkpoint in disk/weights/")
@@ -29,10 +29,9 @@ def test_closed_loop_rollout_keeps_the_road_on_screen():
     model = load_world_model("tiny").model
     engine = RolloutEngine(model)
     seeds = split_seeds("val", 3, offset=50)
-    scenes = [Scene(s) for s in seeds]
-    ctx = [sc.context(index=9, frames=10) for sc in scenes]
-    frames = torch.stack([torch.from_numpy(f) for f, _ in ctx])
-    poses = torch.stack([torch.from_numpy(p) for _, p in ctx])
+    scenes = make_scenes(seeds)
+    frames_np, poses_np = stacked_context(scenes, 9, 10)
+    frames, poses = torch.from_numpy(frames_np), torch.from_numpy(poses_np)
     state = engine.start(frames, poses, seeds)
     steps = 6
     results = engine.run(state, DiskConfig(), steps)

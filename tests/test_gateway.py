@@ -23,7 +23,7 @@ from disk.orchestration import RolloutEngine
 from disk.schemas import DiskConfig
 from disk.service import RolloutService
 from disk.settings import Settings
-from disk.world import Scene
+from disk.world import Scene, scene_contexts
 
 
 def free_port():
@@ -82,11 +82,11 @@ def decisions_of(results):
 
 def embedded_run(seed, batch, steps, config=DiskConfig()):
     model = load_world_model("analytic").model
-    ctx = [Scene(seed + b).context(index=9, frames=10) for b in range(batch)]
     import torch
 
-    state = RolloutEngine(model).start(torch.stack([torch.from_numpy(f) for f, _ in ctx]),
-                                       torch.stack([torch.from_numpy(p) for _, p in ctx]), [seed + b for b in range(batch)])
+    seeds = [seed + b for b in range(batch)]
+    frames, poses = scene_contexts(seeds, model.codec.image_size, model.context_frames)
+    state = RolloutEngine(model).start(torch.from_numpy(frames), torch.from_numpy(poses), seeds)
     return RolloutEngine(model).run(state, config, steps)
 
 

@@ -15,7 +15,7 @@ from disk.models import load_world_model  # noqa: E402
 from disk.orchestration import RolloutEngine, replay_trace  # noqa: E402
 from disk.schemas import DiskConfig  # noqa: E402
 from disk.triton.launcher import TritonServer  # noqa: E402
-from disk.world import Scene  # noqa: E402
+from disk.world import Scene, scene_contexts  # noqa: E402
 from disk_client.triton import RolloutError, assemble_trace, stream_rollout  # noqa: E402
 from prom import metric, metrics  # noqa: E402
 
@@ -41,12 +41,10 @@ def tiny_server(tmp_path_factory):
 
 def embedded(model_name, seed, batch, steps, config):
     model = load_world_model(model_name).model
-    t = model.context_frames
-    ctx = [Scene(seed + b, image_size=model.codec.image_size).context(index=t - 1, frames=t) for b in range(batch)]
-    frames = torch.stack([torch.from_numpy(f) for f, _ in ctx])
-    poses = torch.stack([torch.from_numpy(p) for _, p in ctx])
+    seeds = [seed + b for b in range(batch)]
+    frames, poses = scene_contexts(seeds, model.codec.image_size, model.context_frames)
     engine = RolloutEngine(model)
-    state = engine.start(frames, poses, [seed + b for b in range(batch)])
+    state = engine.start(torch.from_numpy(frames), torch.from_numpy(poses), seeds)
     return engine.run(state, config, steps)
 
 

@@ -12,12 +12,12 @@ from disk.world import (
     integrate_deltas,
     inverse,
     relative,
-    render_scene,
     PALETTES,
     SPLITS,
     split_of,
     split_seeds,
 )
+from disk.viz import render_scene
 
 
 @pytest.fixture(scope="module")

@@ -184,7 +184,7 @@ def cmd_rollout(parser: argparse.ArgumentParser, args: argparse.Namespace) -> in
 
     from .models import load_world_model
     from .orchestration import RolloutEngine, build_trace, write_trace
-    from .world import Scene, stacked_context
+    from .world import make_scenes, stacked_context
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -201,15 +201,10 @@ def cmd_rollout(parser: argparse.ArgumentParser, args: argparse.Namespace) -> in
         )
     seeds = [args.seed + b for b in range(args.batch)]
     try:
-        scenes = [
-            Scene.from_scenario(args.scenario, s, image_size=model.codec.image_size)
-            if args.scenario else Scene(s, image_size=model.codec.image_size)
-            for s in seeds
-        ]
+        scenes = make_scenes(seeds, model.codec.image_size, args.scenario)
     except ValueError as e:
         parser.error(f"--scenario: {e}")
-    t = model.context_frames
-    frames_np, poses_np = stacked_context(scenes, t - 1, t)
+    frames_np, poses_np = stacked_context(scenes, model.context_frames - 1, model.context_frames)
     frames, poses = torch.from_numpy(frames_np), torch.from_numpy(poses_np)
 
     engine = RolloutEngine(model)
@@ -326,7 +321,7 @@ def cmd_replay(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int
 
 
 def cmd_world(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
-    from .world import render_scene
+    from .viz import render_scene
 
     if not 1 <= args.frames <= 1000:
         parser.error(f"--frames must be in [1, 1000], got {args.frames}")

@@ -37,19 +37,14 @@ class RolloutService:
         self.sessions = sessions if sessions is not None else MemorySessionStore(self.settings.session_ttl_s, self.settings.max_sessions)
 
     def _scenario(self, req: RolloutRequest) -> tuple[torch.Tensor, torch.Tensor]:
-        from .world import Scene, stacked_context
+        from .world import scene_contexts
 
         base = req.seed if req.scenario_seed is None else req.scenario_seed
-        size = self.model.codec.image_size
-        t = self.model.context_frames
+        seeds = [base + b for b in range(req.batch)]
         try:
-            scenes = [
-                Scene.from_scenario(req.scenario, base + b, image_size=size) if req.scenario else Scene(base + b, image_size=size)
-                for b in range(req.batch)
-            ]
+            frames, poses = scene_contexts(seeds, self.model.codec.image_size, self.model.context_frames, req.scenario)
         except ValueError as e:
             raise InvalidRequest(f"scenario: {e}") from e
-        frames, poses = stacked_context(scenes, t - 1, t)
         return torch.from_numpy(frames), torch.from_numpy(poses)
 
     def prepare(

@@ -10,14 +10,15 @@ tensors are accepted and converted.
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from fractions import Fraction
 from pathlib import Path
 from typing import Any, Mapping, Optional, Sequence
 
 import numpy as np
 
+from .world import Camera, Scene
 from .world.geometry import compose, integrate_deltas
-from .world.scenes import Camera
 
 __all__ = [
     "to_uint8",
@@ -28,6 +29,8 @@ __all__ = [
     "plot_skip_pattern",
     "plot_trajectory",
     "frame_with_trajectory",
+    "RenderedScene",
+    "render_scene",
 ]
 
 
@@ -440,3 +443,36 @@ def frame_with_trajectory(
         polyline(ground_truth, gt_color)
     polyline(future_poses, color)
     return np.asarray(big, dtype=np.uint8).copy()
+
+
+# -- a world scene to files -----------------------------------------------------------------------
+@dataclass
+class RenderedScene:
+    """What :func:`render_scene` wrote."""
+
+    pngs: list = field(default_factory=list)
+    gif: Optional[Path] = None
+
+
+def render_scene(
+    seed: int,
+    out_dir: str | Path,
+    frames: int = 30,
+    scenario: Optional[str] = None,
+    start: int = 0,
+    image_size: tuple[int, int] = (64, 128),
+    scale: int = 4,
+    fps: float = 5,
+) -> RenderedScene:
+    """Render ``frames`` frames of a world scene into ``out_dir``: the raw PNGs (``frame_000.png`` ...,
+    at the render size) and an animated GIF ``scene.gif`` upscaled ``scale`` times."""
+    if scenario is None:
+        scene = Scene(seed, image_size=image_size, fps=fps)
+    else:
+        scene = Scene.from_scenario(scenario, seed, image_size=image_size, fps=fps)
+    imgs = scene.frames(start, frames)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    pngs = save_frames_png(imgs, out, prefix="frame")
+    gif = save_gif(imgs, out / "scene.gif", fps=fps, scale=scale)
+    return RenderedScene(pngs=pngs, gif=gif)

@@ -25,7 +25,7 @@ from ..models.poses import normalize_poses
 from ..orchestration import RolloutEngine
 from ..orchestration.rollout import initial_noise
 from ..schemas import DiskConfig
-from ..world import Scene, stacked_context
+from ..world import scene_contexts
 from .report import write_section
 
 SECTION = "core"
@@ -48,8 +48,7 @@ def machine() -> str:
 
 
 def contexts(model, seeds):
-    t = model.context_frames
-    frames, poses = stacked_context([Scene(s, image_size=model.codec.image_size) for s in seeds], t - 1, t)
+    frames, poses = scene_contexts(seeds, model.codec.image_size, model.context_frames)
     return torch.from_numpy(frames), torch.from_numpy(poses)
 
 
@@ -77,11 +76,6 @@ def stats(results) -> dict:
     evals = {b: statistics.fmean(float(r.evaluations(b)[0]) for r in results) for b in ("trajectory", "vision")}
     share = statistics.median(r.timings["controller_s"] / r.timings["total_s"] for r in results)
     return {"k": k, "ms": ms, "evals": evals, "controller_share": share, "n": len(results)}
-
-
-def psnr(a: torch.Tensor, b: torch.Tensor) -> float:
-    mse = float(((a.float() - b.float()) ** 2).mean())
-    return float("inf") if mse == 0 else 10 * torch.log10(torch.tensor(255.0**2 / mse)).item()
 
 
 def analytic_errors(seeds, steps) -> dict:

@@ -41,7 +41,7 @@ import torch
 from ..models import load_world_model
 from ..orchestration import RolloutEngine
 from ..schemas import BRANCHES, DiskConfig
-from ..world import Scene, stacked_context
+from ..world import make_scenes, stacked_context
 from ..world.geometry import compose, integrate_deltas
 from . import stats
 from .metrics import l2_at_horizons
@@ -454,7 +454,7 @@ def evaluate(cfg: EvalConfig, progress: Optional[bool] = None, estimate_only: bo
                disable=not progress, dynamic_ncols=True, bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} est. s [{elapsed}<{remaining}{postfix}]")
     run = Runner(cfg, engine, model, costs, bar)
     seeds = val_seeds(cfg.scenes, cfg.seed_offset)
-    scenes = [Scene(s, image_size=model.codec.image_size) for s in seeds]
+    scenes = make_scenes(seeds, image_size=model.codec.image_size)
     report["scenes"] = seeds
     report["open_loop"] = open_loop(cfg, run, model, scenes)
     report["closed_loop"], ref = closed_loop(cfg, run, model, scenes)

@@ -192,7 +192,7 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
     @app.get("/v1/camera", response_model=CameraInfo)
     async def camera():
         """The front camera of the world (pinhole): what a viewer needs to draw poses on frames."""
-        from ..world.scenes import Camera
+        from ..world import Camera
 
         c = Camera(image_size=tuple(image_size))
         return {"image_size": list(image_size), "intrinsics": c.intrinsics.tolist(),
@@ -202,7 +202,7 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
     async def scenarios():
         """The built-in scenario presets (``scenario``) and the seed ranges of the world's splits
         (``scenario_seed``: the validation range holds scenes the packaged model never saw)."""
-        from ..world.scenes import SCENARIOS, SPLITS
+        from ..world import SCENARIOS, SPLITS
 
         return {"scenarios": sorted(SCENARIOS), "splits": {k: list(v) for k, v in SPLITS.items()}}
 
@@ -415,7 +415,7 @@ def install_openapi(app: FastAPI, settings: Settings, context_frames: int) -> No
     """The OpenAPI document, with the request body of ``POST /v1/rollouts`` (the route reads the raw
     body itself, for the size limit and the order of its checks) and its answers. The body's schema
     carries this server's own limits (``max_rollout_steps``, ``max_batch``, the context length)."""
-    from ..world.scenes import SCENARIOS
+    from ..world import SCENARIOS
     from fastapi.openapi.utils import get_openapi
 
     def openapi():

@@ -1,4 +1,4 @@
-"""Closed-loop driving scores of a driven ego path in a :class:`~disk.world.scenes.Scene`, in the
+"""Closed-loop driving scores of a driven ego path in a :class:`~disk.world.Scene`, in the
 spirit of NAVSIM's PDM score (PDMS).
 
 The path: poses ``[T, 3]`` (x, y, yaw [deg]) relative to the start frame ``start_index``, one per
