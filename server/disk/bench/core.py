@@ -26,6 +26,7 @@ from ..orchestration import RolloutEngine
 from ..orchestration.rollout import initial_noise
 from ..schemas import DiskConfig
 from ..world import scene_contexts
+from . import triton as triton_bench
 from .report import write_section
 
 SECTION = "core"
@@ -175,8 +176,6 @@ def main(argv=None) -> int:
     if not args.only_triton:
         bench_core(args)
     if not args.skip_triton:
-        from . import triton as triton_bench
-
         text = triton_bench.render(triton_bench.run())
         write_section(Path(args.out), text, triton_bench.SECTION)
         print(text)

@@ -18,16 +18,16 @@ import torch
 
 from ..models import load_world_model
 from ..orchestration import RolloutEngine
-from .core import contexts
 from ..schemas import DiskConfig
+from ..world import scene_contexts
 
 SECTION = "triton"
 POLICIES = {"none": {"policy": "none"}, "disk": {}}
 
 
 def _embedded_steps(engine, model, cfg, seeds, steps):
-    frames, poses = contexts(model, seeds)
-    state = engine.start(frames, poses, seeds)
+    frames, poses = scene_contexts(seeds, model.codec.image_size, model.context_frames)
+    state = engine.start(torch.from_numpy(frames), torch.from_numpy(poses), seeds)
     out = []
     for _ in range(steps):
         t0 = time.perf_counter()
@@ -61,11 +61,14 @@ def _throughput(fn, concurrency: int, steps: int) -> float:
 def run(seeds=(0, 1, 2), steps=3, throughput_steps=3) -> dict:
     from ..triton.launcher import TritonServer
 
-    model = load_world_model("tiny").model
+    loaded = load_world_model("tiny")
+    model = loaded.model
     engine = RolloutEngine(model)
     default_threads = torch.get_num_threads()
     server = TritonServer.on_free_ports(env={"DISK_MODEL": "tiny"}).start(timeout=180)
-    res: dict = {"latency": {}, "throughput": {}, "threads": default_threads}
+    # the Triton models load the tiny model the same way (the packaged checkpoint, or random weights without it)
+    weights = "random weights" if loaded.random_weights else loaded.source
+    res: dict = {"latency": {}, "throughput": {}, "threads": default_threads, "weights": weights}
     try:
         url = server.grpc_url
         for settings in POLICIES.values():  # warm-up of both paths
@@ -115,7 +118,7 @@ def render(res: dict, k: int = 100) -> str:
         f"<!-- bench:{SECTION}:start -->",
         "## Triton path against the embedded path (`make bench`)",
         "",
-        "Tiny model (random weights), batch 1, K = 100, CPU, same seeds and settings; Triton 2.51 from the "
+        f"Tiny model ({res.get('weights', 'random weights')}, the same in both paths), batch 1, K = 100, CPU, same seeds and settings; Triton 2.51 from the "
         "nvidia-pytriton wheel, gRPC streaming to `disk_rollout`, networks reached by BLS `async_exec`, one "
         "torch thread per model process (the CPU configuration). Median seconds per rollout step.",
         "",
