@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 import torch
 
-from disk.evaluation.runner import (
-    EvalConfig, GATE_VARIANTS, decision_counts, evaluate, figure, pareto_specs, render, seam_ratio,
-)
+from disk.evaluation.plan import GATE_VARIANTS, EvalConfig, pareto_specs
+from disk.evaluation.report import figure, render, result_command
+from disk.evaluation.runner import evaluate, main
+from disk.evaluation.running import decision_counts, seam_ratio
 from disk.orchestration.controller import BranchController
 from disk.schemas import DiskConfig
 
@@ -158,16 +159,12 @@ def test_disk_eval_quick_as_a_user_runs_it(tmp_path):
     (["--model", "epona"], "--model"),
 ])
 def test_bad_eval_arguments_exit_2_naming_the_flag(capsys, args, needle):
-    from disk.evaluation.runner import main
-
     with pytest.raises(SystemExit) as e:
         main(["--model", "analytic", *args] if "--model" not in args else args)
     assert e.value.code == 2 and needle in capsys.readouterr().err
 
 
 def test_render_from_a_saved_report(report, tmp_path):
-    from disk.evaluation.runner import main
-
     saved = tmp_path / "eval.json"
     saved.write_text(json.dumps(report, default=float))
     out = tmp_path / "B.md"
@@ -176,6 +173,4 @@ def test_render_from_a_saved_report(report, tmp_path):
 
 
 def test_the_section_names_the_command_without_output_paths():
-    from disk.evaluation.runner import result_command
-
     assert result_command("disk eval --quick --json /x/e.json --out=B.md --figure f.png --threads 1") == "disk eval --quick --threads 1"
