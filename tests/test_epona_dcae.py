@@ -26,10 +26,10 @@ from disk.models.epona.config import EponaConfig
 from disk.models.epona.dcae import (
     EponaDCAE,
     EponaDCAECodec,
-    RMSNorm2d,
     dcae_architecture,
     load_dcae_state_dict,
 )
+from disk.models.epona.dcae_blocks import RMSNorm2d
 
 WIDTHS = (8, 16, 32, 32, 64, 64)
 ENC_DEPTHS = (0, 1, 1, 1, 1, 1)
