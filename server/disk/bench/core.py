@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import re
 import statistics
 import time
 from pathlib import Path
@@ -85,7 +84,11 @@ def analytic_errors(seeds, steps) -> dict:
     model = load_world_model("analytic").model
     engine = RolloutEngine(model)
     rows = {}
-    for name, cfg in {"none": DiskConfig(policy="none"), "disk": DiskConfig(), "disk, reuse linear": DiskConfig(reuse="linear")}.items():
+    for name, cfg in {
+        "none": DiskConfig(policy="none"),
+        "disk": DiskConfig(),
+        "disk, reuse linear": DiskConfig(reuse="linear"),
+    }.items():
         errs, evals, times = [], [], []
         for seed in seeds:
             frames, poses = contexts(model, [seed])
@@ -101,7 +104,11 @@ def analytic_errors(seeds, steps) -> dict:
             for _ in range(steps):
                 engine.step(state, cfg)
             times.append((time.perf_counter() - t0) / steps)
-        rows[name] = {"error": statistics.fmean(errs), "evals": statistics.fmean(evals), "ms": 1000 * statistics.median(times)}
+        rows[name] = {
+            "error": statistics.fmean(errs),
+            "evals": statistics.fmean(evals),
+            "ms": 1000 * statistics.median(times),
+        }
     return rows
 
 
@@ -148,7 +155,8 @@ def render(core: dict[str, dict], analytic: dict, meta: dict) -> str:
         + (
             "With random weights the skip pattern is that of an untrained network and says nothing "
             "about quality; the trained checkpoint changes the evaluation counts, not the cost per evaluation."
-            if meta["random_weights"] else ""
+            if meta["random_weights"]
+            else ""
         ),
         "",
         "### Analytic backend: error against the exact answer (vision latent of rollout step 0)",
@@ -185,7 +193,11 @@ def main(argv=None) -> int:
 def bench_core(args) -> None:
     loaded = load_world_model("tiny")
     seeds = list(range(args.seeds))
-    configs = {"none": DiskConfig(policy="none"), "disk": DiskConfig(), "disk, reuse linear": DiskConfig(reuse="linear")}
+    configs = {
+        "none": DiskConfig(policy="none"),
+        "disk": DiskConfig(),
+        "disk, reuse linear": DiskConfig(reuse="linear"),
+    }
     results = measure(loaded.model, configs, seeds, args.steps)
     core = {name: stats(r) for name, r in results.items()}
     analytic = analytic_errors(seeds, args.steps)
@@ -193,7 +205,8 @@ def bench_core(args) -> None:
         "machine": machine(),
         "command": "make bench  (python -m disk.bench --out BENCHMARKS.md"
         + (f" --seeds {args.seeds}" if args.seeds != 3 else "")
-        + (f" --steps {args.steps}" if args.steps != 4 else "") + ")",
+        + (f" --steps {args.steps}" if args.steps != 4 else "")
+        + ")",
         "weights": "random weights" if loaded.random_weights else loaded.source,
         "random_weights": loaded.random_weights,
         "seeds": seeds,

@@ -24,8 +24,8 @@ import sys
 import tempfile
 import time
 import weakref
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable, Dict, Optional
 
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
@@ -37,12 +37,19 @@ from ..models.epona.model import EponaWorldModel, build_epona_model
 SECTION = "gpu"
 BATCHES = (1, 4, 8)
 # dense bf16 tensor-core peaks (TFLOP/s, no sparsity), from the vendors' data sheets
-PEAK_TFLOPS = {"H200": 989.0, "H100 SXM": 989.0, "H100 PCIe": 756.0, "H100": 989.0, "L40S": 362.0,
-               "A100": 312.0, "L4": 121.0}
+PEAK_TFLOPS = {
+    "H200": 989.0,
+    "H100 SXM": 989.0,
+    "H100 PCIe": 756.0,
+    "H100": 989.0,
+    "L40S": 362.0,
+    "A100": 312.0,
+    "L4": 121.0,
+}
 CARDS_GB = {"L40S": 48, "H100": 80}
 
 
-def card_peak(name: str) -> Optional[float]:
+def card_peak(name: str) -> float | None:
     for key, v in PEAK_TFLOPS.items():
         if all(part in name for part in key.split()):
             return v
@@ -56,7 +63,7 @@ class LiveBytes(TorchDispatchMode):
 
     def __init__(self):
         super().__init__()
-        self.live: Dict[int, int] = {}
+        self.live: dict[int, int] = {}
         self.now = 0
         self.peak = 0
 
@@ -90,7 +97,7 @@ def meta_inputs(cfg: EponaConfig, batch: int, device: torch.device) -> dict:
     }
 
 
-def evaluations(model: EponaWorldModel, x: dict) -> Dict[str, Callable[[], object]]:
+def evaluations(model: EponaWorldModel, x: dict) -> dict[str, Callable[[], object]]:
     """One evaluation of each network on inputs ``x`` (as built by :func:`meta_inputs`)."""
     cond = {"ctx": x["ctx"]}
     out = {
@@ -170,15 +177,22 @@ def rollout_steps(model: EponaWorldModel, k: int, steps: int) -> dict:
     poses = torch.zeros(1, cfg.condition_frames, 3)
     poses[..., 0] = 2.0
     out = {}
-    for name, config in (("none", DiskConfig(policy="none", diffusion_steps=k)), ("disk", DiskConfig(diffusion_steps=k))):
+    for name, config in (
+        ("none", DiskConfig(policy="none", diffusion_steps=k)),
+        ("disk", DiskConfig(diffusion_steps=k)),
+    ):
         state = engine.start_from_latents(latents, poses, [0])
         engine.step(state, config)  # warm-up
         results = [engine.step(state, config) for _ in range(steps)]
         out[name] = {
             "s": statistics.median(r.timings["total_s"] for r in results),
-            "evals": {b: statistics.fmean(float(r.evaluations(b)[0]) for r in results) for b in ("trajectory", "vision")},
-            "components_ms": {c: 1000 * statistics.median(r.timings[f"{c}_s"] for r in results)
-                              for c in ("mst", "trajectory", "vision", "decode")},
+            "evals": {
+                b: statistics.fmean(float(r.evaluations(b)[0]) for r in results) for b in ("trajectory", "vision")
+            },
+            "components_ms": {
+                c: 1000 * statistics.median(r.timings[f"{c}_s"] for r in results)
+                for c in ("mst", "trajectory", "vision", "decode")
+            },
         }
     return out
 
@@ -199,7 +213,9 @@ def triton_steps(model: EponaWorldModel, k: int, steps: int, config_name: str, t
             for name, settings in (("none", {"policy": "none"}), ("disk", {})):
                 times = []
                 t0 = time.perf_counter()
-                for s in stream_rollout(server.grpc_url, {"steps": steps + 1, "seed": 0, "diffusion_steps": k, **settings}):
+                for _ in stream_rollout(
+                    server.grpc_url, {"steps": steps + 1, "seed": 0, "diffusion_steps": k, **settings}
+                ):
                     t1 = time.perf_counter()
                     times.append(t1 - t0)
                     t0 = t1
@@ -218,15 +234,16 @@ def render(res: dict, section: str = SECTION) -> str:
     peak = res["peak_tflops"]
     lines = [
         f"<!-- bench:{section}:start -->",
-        f"## Epona at full size on a GPU (`make bench-gpu`)" if not res["smoke"] else
-        "## Epona at a reduced size on the CPU (`python -m disk.bench.gpu --smoke`)",
+        "## Epona at full size on a GPU (`make bench-gpu`)"
+        if not res["smoke"]
+        else "## Epona at a reduced size on the CPU (`python -m disk.bench.gpu --smoke`)",
         "",
         f"- device: {res['device']}; dtype {res['dtype']}; random weights (nothing downloaded); "
         f"batch sizes {', '.join(map(str, res['batches']))}; medians of {res['reps']} evaluations",
         f"- command: `{res['command']}`; taken {res['date']}; {res['wall_s']:.0f} s in all",
-        f"- FLOPs counted by torch's FlopCounterMode on the meta device; floor = FLOPs / "
+        "- FLOPs counted by torch's FlopCounterMode on the meta device; floor = FLOPs / "
         + (f"{peak:.0f} TFLOP/s (the card's dense bf16 peak)" if peak else "(no known peak for this device: no floor)"),
-        f"- parameters: " + ", ".join(f"{k} {v / 1e6:.1f}M" for k, v in res["params"].items()),
+        "- parameters: " + ", ".join(f"{k} {v / 1e6:.1f}M" for k, v in res["params"].items()),
         "",
         "| network | batch | GFLOP / evaluation | floor ms | measured ms | measured / floor | peak memory (measured) | activations (meta, fp32) |",
         "|---|---|---|---|---|---|---|---|",
@@ -242,18 +259,28 @@ def render(res: dict, section: str = SECTION) -> str:
             f"{_fmt(ratio, '.1f')}{'x' if ratio is not None else ''} | {_fmt(mem, '.2f')}{' GiB' if mem is not None else ''} | "
             f"{res['act_bytes'][(name, b)] / 2**30:.3f} GiB |"
         )
-    lines += ["", f"One rollout step, batch 1, K = {res['k']} for both branches (median of {res['steps']} steps after one warm-up):", "",
-              "| path | policy | TrajDiT evals | VisDiT evals | s / rollout step | speedup |", "|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        f"One rollout step, batch 1, K = {res['k']} for both branches (median of {res['steps']} steps after one warm-up):",
+        "",
+        "| path | policy | TrajDiT evals | VisDiT evals | s / rollout step | speedup |",
+        "|---|---|---|---|---|---|",
+    ]
     base = res["rollout"]["none"]["s"]
     for name, r in res["rollout"].items():
-        lines.append(f"| embedded | {name} | {r['evals']['trajectory']:.1f} | {r['evals']['vision']:.1f} | "
-                     f"{r['s']:.3f} | {base / r['s']:.2f}x |")
+        lines.append(
+            f"| embedded | {name} | {r['evals']['trajectory']:.1f} | {r['evals']['vision']:.1f} | "
+            f"{r['s']:.3f} | {base / r['s']:.2f}x |"
+        )
     tri = res.get("triton")
     if isinstance(tri, dict):
         for name, r in tri.items():
             lines.append(f"| triton | {name} | | | {r['s']:.3f} | {tri['none']['s'] / r['s']:.2f}x |")
-        lines += ["", "Triton against embedded per rollout step: " + ", ".join(
-            f"{name} {tri[name]['s'] / res['rollout'][name]['s']:.2f}x" for name in tri)]
+        lines += [
+            "",
+            "Triton against embedded per rollout step: "
+            + ", ".join(f"{name} {tri[name]['s'] / res['rollout'][name]['s']:.2f}x" for name in tri),
+        ]
     else:
         lines += ["", f"Triton: not measured ({tri})."]
     lines += ["", f"<!-- bench:{section}:end -->", ""]
@@ -267,12 +294,21 @@ def memory_table(cfg: EponaConfig = EponaConfig(), batches=BATCHES) -> str:
     weights = sum(c["params"].values()) * 2
     lines = ["| | " + " | ".join(f"batch {b}" for b in batches) + " |", "|---|" + "---|" * len(batches)]
     for name in ("MST", "TrajDiT", "VisDiT", "DC-AE decode"):
-        lines.append(f"| {name} activations | " + " | ".join(f"{c['act_bytes'][(name, b)] / 2**30:.2f} GiB" for b in batches) + " |")
+        lines.append(
+            f"| {name} activations | "
+            + " | ".join(f"{c['act_bytes'][(name, b)] / 2**30:.2f} GiB" for b in batches)
+            + " |"
+        )
     worst = {b: max(c["act_bytes"][(n, b)] for n in ("MST", "TrajDiT", "VisDiT", "DC-AE decode")) for b in batches}
-    lines.append("| weights (bf16) + largest | " + " | ".join(f"{(weights + worst[b]) / 2**30:.1f} GiB" for b in batches) + " |")
+    lines.append(
+        "| weights (bf16) + largest | " + " | ".join(f"{(weights + worst[b]) / 2**30:.1f} GiB" for b in batches) + " |"
+    )
     for card, gb in CARDS_GB.items():
-        lines.append(f"| fits {card} ({gb} GB) | " + " | ".join(
-            "yes" if (weights + worst[b]) < gb * 1e9 * 0.9 else "no" for b in batches) + " |")
+        lines.append(
+            f"| fits {card} ({gb} GB) | "
+            + " | ".join("yes" if (weights + worst[b]) < gb * 1e9 * 0.9 else "no" for b in batches)
+            + " |"
+        )
     return "\n".join(lines)
 
 
@@ -284,9 +320,13 @@ def main(argv=None) -> int:
     p.add_argument("--reps", type=int, default=None, help="evaluations timed per network and batch")
     p.add_argument("--steps", type=int, default=2, help="rollout steps timed per policy")
     p.add_argument("--no-triton", action="store_true", help="skip the Triton comparison")
-    p.add_argument("--budget-s", type=float, default=480.0,
-                   help="the whole run's time budget: network timings stop at half of it, Triton is skipped "
-                        "when less than 150 s are left")
+    p.add_argument(
+        "--budget-s",
+        type=float,
+        default=480.0,
+        help="the whole run's time budget: network timings stop at half of it, Triton is skipped "
+        "when less than 150 s are left",
+    )
     p.add_argument("--compile", action="store_true", help="torch.compile the TrajDiT and VisDiT evaluations")
     p.add_argument("--memory-table", action="store_true", help="print the README's memory table and exit")
     args = p.parse_args(argv)
@@ -304,11 +344,18 @@ def main(argv=None) -> int:
     model = build_epona_model(cfg, dev, seed=0, compile=args.compile)
     counts = count(cfg)
     res = {
-        "smoke": args.smoke, "device": name, "dtype": str(model.dtype).split(".")[-1], "batches": BATCHES,
-        "reps": reps, "k": k, "steps": args.steps, "date": time.strftime("%Y-%m-%d"),
+        "smoke": args.smoke,
+        "device": name,
+        "dtype": str(model.dtype).split(".")[-1],
+        "batches": BATCHES,
+        "reps": reps,
+        "k": k,
+        "steps": args.steps,
+        "date": time.strftime("%Y-%m-%d"),
         "command": ("make bench-gpu" if not args.smoke else "python -m disk.bench.gpu --smoke")
         + (" --compile" if args.compile else ""),
-        "peak_tflops": card_peak(name) if dev.type == "cuda" else None, **counts,
+        "peak_tflops": card_peak(name) if dev.type == "cuda" else None,
+        **counts,
     }
     res["timed"] = time_networks(model, BATCHES, reps, t_start + args.budget_s / 2)
     res["rollout"] = rollout_steps(model, k, args.steps)
@@ -319,7 +366,9 @@ def main(argv=None) -> int:
         res["triton"] = f"skipped: {left:.0f} s of the {args.budget_s:.0f} s budget left"
     else:
         try:
-            res["triton"] = triton_steps(model, k, args.steps, "gpu" if dev.type == "cuda" else "cpu", timeout=left - 60)
+            res["triton"] = triton_steps(
+                model, k, args.steps, "gpu" if dev.type == "cuda" else "cpu", timeout=left - 60
+            )
         except Exception as e:  # a benchmark reports what it could not measure
             res["triton"] = f"{type(e).__name__}: {e}"
     res["wall_s"] = time.perf_counter() - t_start

@@ -135,7 +135,10 @@ def render(res: dict, k: int = 100) -> str:
                 tim = [x[1].info["timings"] for x in items]
             else:
                 tim = [x[1].timings for x in items]
-            comp = " / ".join(f"{1000 * statistics.median(t[c] for t in tim):.0f}" for c in ("mst_s", "trajectory_s", "vision_s", "controller_s"))
+            comp = " / ".join(
+                f"{1000 * statistics.median(t[c] for t in tim):.0f}"
+                for c in ("mst_s", "trajectory_s", "vision_s", "controller_s")
+            )
             lines.append(f"| {policy} | {path} | {m:.3f} | {ev:.1f} | {comp} |")
     tn, en = med[("none", "triton")][0], med[("none", "embedded (1 thread)")][0]
     per_eval = (tn - en) / (2 * k)

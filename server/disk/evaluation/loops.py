@@ -69,12 +69,19 @@ def open_loop(cfg: EvalConfig, run: Runner, model, scenes) -> dict:
     out["targets"] = targets
     out["disk_vs_none"] = {
         "frame_psnr_diff_db": stats.psnr_diff_ci(units["disk"]["mse"], n["mse"], resamples=rs).as_dict(),
-        **{f"{key}_diff_m": stats.paired_diff_ci(units["disk"][key], n[key], resamples=rs).as_dict() for key in n if key.startswith("l2_")},
+        **{
+            f"{key}_diff_m": stats.paired_diff_ci(units["disk"][key], n[key], resamples=rs).as_dict()
+            for key in n
+            if key.startswith("l2_")
+        },
         "evals": {b: float(units["disk"][f"evals_{b}"].mean()) for b in BRANCHES},
     }
     out["summary"] = {
-        label: {key: (stats.psnr_ci(v, resamples=rs) if key == "mse" else stats.mean_ci(v, resamples=rs)).as_dict()
-                for key, v in u.items() if not key.startswith("evals")}
+        label: {
+            key: (stats.psnr_ci(v, resamples=rs) if key == "mse" else stats.mean_ci(v, resamples=rs)).as_dict()
+            for key, v in u.items()
+            if not key.startswith("evals")
+        }
         for label, u in units.items()
     }
     out["units"] = {label: {key: np.asarray(v).tolist() for key, v in u.items()} for label, u in units.items()}
@@ -91,29 +98,40 @@ def closed_loop(cfg: EvalConfig, run: Runner, model, scenes):
     k, rs = cfg.diffusion_steps, cfg.resamples
     truth_frames = np.stack([sc.frames(start + 1, cfg.steps) for sc in scenes])
     truth_paths = np.stack([sc.future_poses(start, horizon=cfg.steps) for sc in scenes]).astype(np.float64)
-    ref = run.rollout(frames, poses, seeds, DiskConfig(policy="none", diffusion_steps=k), cfg.steps, "closed loop: none")
+    ref = run.rollout(
+        frames, poses, seeds, DiskConfig(policy="none", diffusion_steps=k), cfg.steps, "closed loop: none"
+    )
     disk = run.rollout(frames, poses, seeds, DiskConfig(diffusion_steps=k), cfg.steps, "closed loop: disk")
     cv_paths = integrate_deltas(np.repeat(poses[:, -1:].astype(np.float64), cfg.steps, axis=1))
     patch = model.codec.image_size[0] // model.codec.grid[0]
     out: dict = {"steps": cfg.steps, "start": start, "patch": patch}
-    scores = {"none": driving_scores(scenes, start, ref.paths), "disk": driving_scores(scenes, start, disk.paths),
-              "constant velocity": driving_scores(scenes, start, cv_paths)}
+    scores = {
+        "none": driving_scores(scenes, start, ref.paths),
+        "disk": driving_scores(scenes, start, disk.paths),
+        "constant velocity": driving_scores(scenes, start, cv_paths),
+    }
     targets = {}
     for name, limit in TARGET_SCORES.items():
         v = stats.mean_ci(scores["none"][name], resamples=rs)
         targets[name] = {
-            "value": v.as_dict(), "baseline": stats.mean_ci(scores["constant velocity"][name], resamples=rs).as_dict(),
-            "baseline_name": "constant velocity driver", "target": f">= {limit}",
-            "met": v.value >= limit, "met_with_ci": v.lo >= limit,
+            "value": v.as_dict(),
+            "baseline": stats.mean_ci(scores["constant velocity"][name], resamples=rs).as_dict(),
+            "baseline_name": "constant velocity driver",
+            "target": f">= {limit}",
+            "met": v.value >= limit,
+            "met_with_ci": v.lo >= limit,
         }
     seams = seam_ratio(ref.frames, patch)
     seams_true = seam_ratio(truth_frames, patch)
     sr = stats.ratio_ci(seams, seams_true, resamples=rs)
     targets["patch seams"] = {
-        "value": stats.mean_ci(seams, resamples=rs).as_dict(), "baseline": stats.mean_ci(seams_true, resamples=rs).as_dict(),
-        "baseline_name": "the world's frames", "ratio": sr.as_dict(),
+        "value": stats.mean_ci(seams, resamples=rs).as_dict(),
+        "baseline": stats.mean_ci(seams_true, resamples=rs).as_dict(),
+        "baseline_name": "the world's frames",
+        "ratio": sr.as_dict(),
         "target": f"seam ratio / the world's <= {SEAM_MARGIN:g}",
-        "met": sr.value <= SEAM_MARGIN, "met_with_ci": sr.hi <= SEAM_MARGIN,
+        "met": sr.value <= SEAM_MARGIN,
+        "met_with_ci": sr.hi <= SEAM_MARGIN,
     }
     out["targets"] = targets
     rows = {}
@@ -128,7 +146,9 @@ def closed_loop(cfg: EvalConfig, run: Runner, model, scenes):
         }
         rows[label] = row
     rows["constant velocity"] = {
-        "path_l2_m": stats.mean_ci(np.linalg.norm(cv_paths[..., :2] - truth_paths[..., :2], axis=-1).mean(1), resamples=rs).as_dict(),
+        "path_l2_m": stats.mean_ci(
+            np.linalg.norm(cv_paths[..., :2] - truth_paths[..., :2], axis=-1).mean(1), resamples=rs
+        ).as_dict(),
         "scores": {key: stats.mean_ci(v, resamples=rs).as_dict() for key, v in scores["constant velocity"].items()},
     }
     dev = deviation(disk, ref, cfg.steps)

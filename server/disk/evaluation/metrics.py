@@ -75,7 +75,10 @@ class RandomConvFeatures:
 
     @torch.no_grad()
     def __call__(self, frames: np.ndarray) -> np.ndarray:
-        x = torch.as_tensor(np.asarray(frames)).float().reshape(-1, *np.shape(frames)[-3:]).permute(0, 3, 1, 2) / 127.5 - 1
+        x = (
+            torch.as_tensor(np.asarray(frames)).float().reshape(-1, *np.shape(frames)[-3:]).permute(0, 3, 1, 2) / 127.5
+            - 1
+        )
         for w in self.weights:
             x = F.relu(F.conv2d(x, w, stride=2, padding=1))
         return torch.cat((x.mean((2, 3)), x.amax((2, 3))), dim=1).numpy().astype(np.float64)

@@ -3,7 +3,7 @@ compute under the same noise) and the gate study (paired variants, what ends the
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -43,17 +43,29 @@ def pareto(cfg: EvalConfig, run: Runner, model, scenes, specs: Sequence[Spec], r
             row["decisions"] = {b: decision_counts(r.records, b) for b in BRANCHES}
             row["forced_by"] = forced_by(r.records)
         rows[sp.label] = row
-        units[sp.label] = {"mse": dev["mse"].mean(1), "traj_l2": dev["traj_l2"].mean(1),
-                           "evals_vision": r.evals["vision"].mean(1), "evals_trajectory": r.evals["trajectory"].mean(1),
-                           "mse_first": dev["mse"][:, 0]}
+        units[sp.label] = {
+            "mse": dev["mse"].mean(1),
+            "traj_l2": dev["traj_l2"].mean(1),
+            "evals_vision": r.evals["vision"].mean(1),
+            "evals_trajectory": r.evals["trajectory"].mean(1),
+            "mse_first": dev["mse"][:, 0],
+        }
     labels = [lab for lab in rows if rows[lab]["family"] != "ablation"]
-    front_v = stats.pareto_front([rows[lab]["evals"]["vision"]["value"] for lab in labels],
-                                 [rows[lab]["psnr_db"]["value"] for lab in labels])
-    front_t = stats.pareto_front([rows[lab]["evals"]["trajectory"]["value"] for lab in labels],
-                                 [rows[lab]["traj_l2_m"]["value"] for lab in labels], higher_is_better=False)
+    front_v = stats.pareto_front(
+        [rows[lab]["evals"]["vision"]["value"] for lab in labels], [rows[lab]["psnr_db"]["value"] for lab in labels]
+    )
+    front_t = stats.pareto_front(
+        [rows[lab]["evals"]["trajectory"]["value"] for lab in labels],
+        [rows[lab]["traj_l2_m"]["value"] for lab in labels],
+        higher_is_better=False,
+    )
     for lab, fv, ft in zip(labels, front_v, front_t):
         rows[lab]["front_vision"], rows[lab]["front_trajectory"] = fv, ft
-    return {"steps": p, "rows": rows, "units": {lab: {key: v.tolist() for key, v in u.items()} for lab, u in units.items()}}
+    return {
+        "steps": p,
+        "rows": rows,
+        "units": {lab: {key: v.tolist() for key, v in u.items()} for lab, u in units.items()},
+    }
 
 
 def gate_analysis(cfg: EvalConfig, par: dict) -> dict:
@@ -75,11 +87,17 @@ def gate_analysis(cfg: EvalConfig, par: dict) -> dict:
                 "label": lab,
                 "psnr_diff_db": stats.psnr_diff_ci(u["mse"], pu["mse"], resamples=rs).as_dict(),
                 "first_step_psnr_diff_db": stats.psnr_diff_ci(u["mse_first"], pu["mse_first"], resamples=rs).as_dict(),
-                "vision_evals_diff": stats.paired_diff_ci(u["evals_vision"], pu["evals_vision"], resamples=rs).as_dict(),
+                "vision_evals_diff": stats.paired_diff_ci(
+                    u["evals_vision"], pu["evals_vision"], resamples=rs
+                ).as_dict(),
                 "traj_l2_diff_m": stats.paired_diff_ci(u["traj_l2"], pu["traj_l2"], resamples=rs).as_dict(),
             }
-        out["reuse"][reuse] = {"paper": paper, "variants": cmp, "decisions": rows[paper]["decisions"],
-                               "forced_by": rows[paper]["forced_by"]}
+        out["reuse"][reuse] = {
+            "paper": paper,
+            "variants": cmp,
+            "decisions": rows[paper]["decisions"],
+            "forced_by": rows[paper]["forced_by"],
+        }
     # equal cost: gate none's (theta) curve at the paper gate's VisDiT evaluations (hold)
     curve = []
     for th in cfg.thetas:
@@ -101,6 +119,8 @@ def gate_analysis(cfg: EvalConfig, par: dict) -> dict:
             # the nearest-cost point of gate none's sweep, paired against the paper's gate
             "nearest": near,
             "nearest_psnr_diff_db": stats.psnr_diff_ci(units[paper]["mse"], units[near]["mse"], resamples=rs).as_dict(),
-            "nearest_evals_diff": stats.paired_diff_ci(units[paper]["evals_vision"], units[near]["evals_vision"], resamples=rs).as_dict(),
+            "nearest_evals_diff": stats.paired_diff_ci(
+                units[paper]["evals_vision"], units[near]["evals_vision"], resamples=rs
+            ).as_dict(),
         }
     return out

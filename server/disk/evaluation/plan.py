@@ -4,8 +4,8 @@ cost model that estimates the running time before anything runs."""
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Optional, Sequence
 
 import torch
 
@@ -39,14 +39,14 @@ class EvalConfig:
     ablations: bool = False  # W, eps and gamma / lambda ablations (theta and C_max are in the grid)
     batch: int = 16  # samples per engine batch
     model: str = "tiny"
-    checkpoint: Optional[str] = None
+    checkpoint: str | None = None
     device: str = "cpu"
-    threads: Optional[int] = None
+    threads: int | None = None
     seed_offset: int = 0
     resamples: int = stats.RESAMPLES
-    json: Optional[str] = None
-    out: Optional[str] = "BENCHMARKS.md"
-    figure: Optional[str] = "docs/figures/pareto.png"
+    json: str | None = None
+    out: str | None = "BENCHMARKS.md"
+    figure: str | None = "docs/figures/pareto.png"
     command: str = "disk eval"
     quick: bool = False
 
@@ -56,8 +56,17 @@ class EvalConfig:
         return sorted({min(k, max(1, round(f * k))) for f in self.uniform_fractions})
 
 
-QUICK = dict(scenes=2, windows=2, steps=3, pareto_steps=2, diffusion_steps=30, resamples=500,
-             uniform_fractions=(0.2, 0.5), thetas=(0.01, 0.03), max_skips=(4, 8))
+QUICK = dict(
+    scenes=2,
+    windows=2,
+    steps=3,
+    pareto_steps=2,
+    diffusion_steps=30,
+    resamples=500,
+    uniform_fractions=(0.2, 0.5),
+    thetas=(0.01, 0.03),
+    max_skips=(4, 8),
+)
 
 
 def val_seeds(n: int, offset: int = 0) -> list[int]:
@@ -80,21 +89,43 @@ def pareto_specs(cfg: EvalConfig) -> list[Spec]:
     specs = []
     for reuse in ("hold", "linear"):
         for n in cfg.uniform_ns:
-            specs.append(Spec(f"uniform N={n}, {reuse}", "uniform", DiskConfig(policy="uniform", uniform_steps=n, reuse=reuse, **base)))
+            specs.append(
+                Spec(
+                    f"uniform N={n}, {reuse}",
+                    "uniform",
+                    DiskConfig(policy="uniform", uniform_steps=n, reuse=reuse, **base),
+                )
+            )
     for reuse in ("hold", "linear"):
         for c in cfg.max_skips:
             for th in cfg.thetas:
-                specs.append(Spec(f"disk theta={th:g} C_max={c}, {reuse}", "disk", DiskConfig(theta=th, max_skips=c, reuse=reuse, **base)))
+                specs.append(
+                    Spec(
+                        f"disk theta={th:g} C_max={c}, {reuse}",
+                        "disk",
+                        DiskConfig(theta=th, max_skips=c, reuse=reuse, **base),
+                    )
+                )
     for reuse in ("hold", "linear"):
-        specs.append(Spec(f"ancestor (gate none, no seeding), {reuse}", "ancestor", DiskConfig(gate="none", gamma=0.0, lambda_=0.0, reuse=reuse, **base)))
+        specs.append(
+            Spec(
+                f"ancestor (gate none, no seeding), {reuse}",
+                "ancestor",
+                DiskConfig(gate="none", gamma=0.0, lambda_=0.0, reuse=reuse, **base),
+            )
+        )
     # the gate variants at the default theta and C_max, and gate none across theta (equal-cost curve)
     d = DiskConfig()
     for reuse in ("hold", "linear"):
         for gate in GATE_VARIANTS:
-            specs.append(Spec(gate_label(gate, d.theta, d.max_skips, reuse), "gate", DiskConfig(gate=gate, reuse=reuse, **base)))
+            specs.append(
+                Spec(gate_label(gate, d.theta, d.max_skips, reuse), "gate", DiskConfig(gate=gate, reuse=reuse, **base))
+            )
     for th in cfg.thetas:
         if th != d.theta:
-            specs.append(Spec(gate_label("none", th, d.max_skips, "hold"), "gate", DiskConfig(gate="none", theta=th, **base)))
+            specs.append(
+                Spec(gate_label("none", th, d.max_skips, "hold"), "gate", DiskConfig(gate="none", theta=th, **base))
+            )
     if cfg.ablations:
         for w in (0, 5):
             specs.append(Spec(f"W={w}", "ablation", DiskConfig(warmup=w, **base)))
@@ -169,7 +200,9 @@ def measure_costs(engine: RolloutEngine, model, batch: int, k: int) -> Costs:
         traj = timed(lambda: model.trajectory_velocity(xt, t, cond))
         vis = timed(fn_v)
     # the controller's own share: about 2 K decisions per rollout step, measured on the real loop
-    ctrl = BranchController(DiskConfig(diffusion_steps=k), torch.full((b,), 3), torch.full((b,), 0.01, dtype=torch.float64), b)
+    ctrl = BranchController(
+        DiskConfig(diffusion_steps=k), torch.full((b,), 3), torch.full((b,), 0.01, dtype=torch.float64), b
+    )
     t0 = time.perf_counter()
     x = torch.zeros(b, 4)
     for i in range(k):

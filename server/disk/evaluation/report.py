@@ -23,22 +23,44 @@ def figure(report: dict, path: Path) -> None:
     fig, axes = plt.subplots(1, 3, figsize=(17, 5.2), dpi=110)
     for ax, branch, key, front, ylabel in (
         (axes[0], "vision", "psnr_db", "front_vision", "frame PSNR against full compute [dB] (higher is closer)"),
-        (axes[1], "trajectory", "traj_l2_m", "front_trajectory", "trajectory L2 against full compute [m] (lower is closer)"),
+        (
+            axes[1],
+            "trajectory",
+            "traj_l2_m",
+            "front_trajectory",
+            "trajectory L2 against full compute [m] (lower is closer)",
+        ),
     ):
         for lab, r in rows.items():
             if r["family"] == "ablation":
                 continue
             x, y = r["evals"][branch]["value"], r[key]["value"]
             linear = r["config"]["reuse"] == "linear"
-            ax.errorbar([x], [y], yerr=[[max(0, y - r[key]["lo"])], [max(0, r[key]["hi"] - y)]],
-                        fmt="s" if linear else "o", mfc="none" if linear else colours[r["family"]],
-                        color=colours[r["family"]], ms=5, lw=0.8, capsize=2)
+            ax.errorbar(
+                [x],
+                [y],
+                yerr=[[max(0, y - r[key]["lo"])], [max(0, r[key]["hi"] - y)]],
+                fmt="s" if linear else "o",
+                mfc="none" if linear else colours[r["family"]],
+                color=colours[r["family"]],
+                ms=5,
+                lw=0.8,
+                capsize=2,
+            )
             if r.get(front):
-                ax.annotate(lab.replace("disk ", "").replace(", ", "\n"), (x, y), fontsize=5, xytext=(3, 3), textcoords="offset points")
+                ax.annotate(
+                    lab.replace("disk ", "").replace(", ", "\n"),
+                    (x, y),
+                    fontsize=5,
+                    xytext=(3, 3),
+                    textcoords="offset points",
+                )
         pts = sorted((r["evals"][branch]["value"], r[key]["value"]) for r in rows.values() if r.get(front))
         if pts:
             ax.plot(*zip(*pts), "k--", lw=0.8, alpha=0.6)
-        ax.set_xlabel(f"{'VisDiT' if branch == 'vision' else 'TrajDiT'} evaluations per rollout step (K = {report['settings']['diffusion_steps']})")
+        ax.set_xlabel(
+            f"{'VisDiT' if branch == 'vision' else 'TrajDiT'} evaluations per rollout step (K = {report['settings']['diffusion_steps']})"
+        )
         ax.set_ylabel(ylabel, fontsize=8)
         ax.grid(alpha=0.3)
     for fam, c in colours.items():
@@ -47,8 +69,12 @@ def figure(report: dict, path: Path) -> None:
     axes[0].legend(fontsize=7)
     ax = axes[2]
     d = DiskConfig()
-    picks = [disk_label(d.theta, d.max_skips, "hold"), gate_label("none", d.theta, d.max_skips, "hold"),
-             disk_label(d.theta, d.max_skips, "linear"), gate_label("none", d.theta, d.max_skips, "linear")]
+    picks = [
+        disk_label(d.theta, d.max_skips, "hold"),
+        gate_label("none", d.theta, d.max_skips, "hold"),
+        disk_label(d.theta, d.max_skips, "linear"),
+        gate_label("none", d.theta, d.max_skips, "linear"),
+    ]
     picks += [lab for lab in rows if rows[lab]["family"] == "uniform" and lab.endswith("hold")][:2]
     for lab in picks:
         if lab in rows:
@@ -59,8 +85,11 @@ def figure(report: dict, path: Path) -> None:
     ax.set_ylabel("frame PSNR against full compute [dB]", fontsize=8)
     ax.legend(fontsize=6)
     ax.grid(alpha=0.3)
-    fig.suptitle(f"Deviation from full compute, same noise: {len(report['scenes'])} validation scenes x "
-                 f"{report['pareto']['steps']} closed-loop rollout steps (bars: 95% bootstrap CI); dashed: the front", fontsize=9)
+    fig.suptitle(
+        f"Deviation from full compute, same noise: {len(report['scenes'])} validation scenes x "
+        f"{report['pareto']['steps']} closed-loop rollout steps (bars: 95% bootstrap CI); dashed: the front",
+        fontsize=9,
+    )
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
     fig.savefig(path)
@@ -110,9 +139,15 @@ def render(report: dict, cfg: EvalConfig) -> str:
         f"at the load then, {report.get('estimate_idle_s', report['estimate_s']) / 60:.1f} min on an idle machine)",
         "- every figure: value [95% percentile bootstrap CI over scenes or windows, "
         f"{cfg.resamples} resamples]; differences between policies are paired (same scenes, same noise)",
-        *([f"- a reduced run: {n_sc} scenes and {ol['windows']} open-loop windows, fewer than the full evaluation's 16 and 64 "
-           "(`make eval`): its intervals are wider, and what they do not separate is not resolved here", ""]
-          if n_sc < 16 or ol["windows"] < 64 else [""]),
+        *(
+            [
+                f"- a reduced run: {n_sc} scenes and {ol['windows']} open-loop windows, fewer than the full evaluation's 16 and 64 "
+                "(`make eval`): its intervals are wider, and what they do not separate is not resolved here",
+                "",
+            ]
+            if n_sc < 16 or ol["windows"] < 64
+            else [""]
+        ),
         "### Targets (issue 10, item 2), each with its baseline",
         "",
         "| target | model | baseline | model - baseline (paired) | model / baseline | target | met | met at the CI's edge |",
@@ -122,8 +157,10 @@ def render(report: dict, cfg: EvalConfig) -> str:
         nd = 3 if name in TARGET_SCORES or name == "patch seams" else 2
         diff = _e(t["diff"], nd) if "diff" in t else "-"
         ratio = _e(t["ratio"], 2) if "ratio" in t else "-"
-        lines.append(f"| {name} | {_e(t['value'], nd)} | {_e(t['baseline'], nd)} ({t['baseline_name']}) | {diff} | {ratio} | "
-                     f"{t['target']} | {_yes(t['met'])} | {_yes(t['met_with_ci'])} |")
+        lines.append(
+            f"| {name} | {_e(t['value'], nd)} | {_e(t['baseline'], nd)} ({t['baseline_name']}) | {diff} | {ratio} | "
+            f"{t['target']} | {_yes(t['met'])} | {_yes(t['met_with_ci'])} |"
+        )
     met = sum(t["met"] for t in list(ol["targets"].values()) + list(cl["targets"].values()))
     total = len(ol["targets"]) + len(cl["targets"])
     lines += [
@@ -171,7 +208,12 @@ def render(report: dict, cfg: EvalConfig) -> str:
         )
     fv = [lab for lab, r in par["rows"].items() if r.get("front_vision")]
     ft = [lab for lab, r in par["rows"].items() if r.get("front_trajectory")]
-    lines += ["", f"On the vision front: {', '.join(fv) or 'none'}.", "", f"On the trajectory front: {', '.join(ft) or 'none'}."]
+    lines += [
+        "",
+        f"On the vision front: {', '.join(fv) or 'none'}.",
+        "",
+        f"On the trajectory front: {', '.join(ft) or 'none'}.",
+    ]
     lines += front_statements(par)
     if cfg.figure:
         lines += ["", f"![Pareto comparison]({cfg.figure})"]
@@ -186,14 +228,32 @@ def front_statements(par: dict) -> list[str]:
     rows = par["rows"]
     out = []
     for reuse in ("hold", "linear"):
-        uni = [(r["evals"]["vision"]["value"], lab) for lab, r in rows.items() if r["family"] == "uniform" and r["config"]["reuse"] == reuse]
-        dsk = [(r["evals"]["vision"]["value"], lab) for lab, r in rows.items() if r["family"] == "disk" and r["config"]["reuse"] == reuse]
+        uni = [
+            (r["evals"]["vision"]["value"], lab)
+            for lab, r in rows.items()
+            if r["family"] == "uniform" and r["config"]["reuse"] == reuse
+        ]
+        dsk = [
+            (r["evals"]["vision"]["value"], lab)
+            for lab, r in rows.items()
+            if r["family"] == "disk" and r["config"]["reuse"] == reuse
+        ]
         if not uni or not dsk:
             continue
-        better = sum(1 for x, lab in dsk if any(rows[u]["evals"]["vision"]["value"] <= x and rows[u]["psnr_db"]["value"] >= rows[lab]["psnr_db"]["value"] for _, u in uni))
-        out.append(f"- reuse {reuse}: {better} of {len(dsk)} DISK settings are matched or beaten in frame PSNR by a `uniform` "
-                   f"setting that costs no more VisDiT evaluations"
-                   + (" (against the paper, which finds fixed-step schedules degrade fidelity)." if better else "."))
+        better = sum(
+            1
+            for x, lab in dsk
+            if any(
+                rows[u]["evals"]["vision"]["value"] <= x
+                and rows[u]["psnr_db"]["value"] >= rows[lab]["psnr_db"]["value"]
+                for _, u in uni
+            )
+        )
+        out.append(
+            f"- reuse {reuse}: {better} of {len(dsk)} DISK settings are matched or beaten in frame PSNR by a `uniform` "
+            f"setting that costs no more VisDiT evaluations"
+            + (" (against the paper, which finds fixed-step schedules degrade fidelity)." if better else ".")
+        )
         d = DiskConfig()
         lab = disk_label(d.theta, d.max_skips, reuse)
         if lab in rows:
@@ -202,19 +262,27 @@ def front_statements(par: dict) -> list[str]:
             du, uu = par["units"][lab], par["units"][near]
             dp = stats.psnr_diff_ci(du["mse"], uu["mse"])
             de = stats.paired_diff_ci(du["evals_vision"], uu["evals_vision"])
-            out.append(f"  DISK's defaults ({lab}) against the nearest-cost `{near}`: frame PSNR {dp.fmt(2)} dB "
-                       f"({'closer to full compute' if dp.value > 0 else 'further from full compute'}"
-                       f"{'' if dp.excludes(0) else ', not significant'}) at {de.fmt(1)} VisDiT evaluations per step"
-                       + (" (against the paper)." if dp.value < 0 and dp.excludes(0) else "."))
+            out.append(
+                f"  DISK's defaults ({lab}) against the nearest-cost `{near}`: frame PSNR {dp.fmt(2)} dB "
+                f"({'closer to full compute' if dp.value > 0 else 'further from full compute'}"
+                f"{'' if dp.excludes(0) else ', not significant'}) at {de.fmt(1)} VisDiT evaluations per step"
+                + (" (against the paper)." if dp.value < 0 and dp.excludes(0) else ".")
+            )
             anc = f"ancestor (gate none, no seeding), {reuse}"
             if anc in rows:
                 au = par["units"][anc]
                 ap = stats.psnr_diff_ci(du["mse"], au["mse"])
                 ae = stats.paired_diff_ci(du["evals_vision"], au["evals_vision"])
                 worse = ap.hi < 0 and ae.value >= 0
-                out.append(f"  DISK's defaults against the single-branch ancestor (gate none, no seeding), {reuse}: frame PSNR "
-                           f"{ap.fmt(2)} dB at {ae.fmt(1)} VisDiT evaluations per step"
-                           + (": the ancestor is closer to full compute for no more cost (against the paper)." if worse else "."))
+                out.append(
+                    f"  DISK's defaults against the single-branch ancestor (gate none, no seeding), {reuse}: frame PSNR "
+                    f"{ap.fmt(2)} dB at {ae.fmt(1)} VisDiT evaluations per step"
+                    + (
+                        ": the ancestor is closer to full compute for no more cost (against the paper)."
+                        if worse
+                        else "."
+                    )
+                )
     return ["", *out] if out else []
 
 
@@ -235,38 +303,60 @@ def gate_section(report: dict, cfg: EvalConfig) -> list[str]:
     verdicts = []
     for reuse, g in gate["reuse"].items():
         for name, c in g["variants"].items():
-            lines.append(f"| {reuse} | {name} | {_e(c['psnr_diff_db'])} | {_e(c['first_step_psnr_diff_db'])} | "
-                         f"{_e(c['vision_evals_diff'], 1)} | {_e(c['traj_l2_diff_m'], 3)} |")
+            lines.append(
+                f"| {reuse} | {name} | {_e(c['psnr_diff_db'])} | {_e(c['first_step_psnr_diff_db'])} | "
+                f"{_e(c['vision_evals_diff'], 1)} | {_e(c['traj_l2_diff_m'], 3)} |"
+            )
             verdicts.append(gate_verdict(reuse, name, c))
     lines += ["", *verdicts]
     for reuse, g in gate["reuse"].items():
         f = g.get("forced_by")
         if f is None:
             continue
-        lines.append(f"- {reuse}: the paper's gate forced {f['forced']} vision computes that vision would have skipped; the "
-                     f"trajectory flag behind them: warm-up {f['warmup']}, C_max cap {f['cap']}, stall {f['stall']} (both branches "
-                     "share the seeded warm-up W_s, so a forwarded warm-up flag never forces anything).")
+        lines.append(
+            f"- {reuse}: the paper's gate forced {f['forced']} vision computes that vision would have skipped; the "
+            f"trajectory flag behind them: warm-up {f['warmup']}, C_max cap {f['cap']}, stall {f['stall']} (both branches "
+            "share the seeded warm-up W_s, so a forwarded warm-up flag never forces anything)."
+        )
     eq = gate.get("equal_cost")
     if eq:
         if eq["none_psnr_at_paper_cost_db"] is not None:
             diff = eq["paper_psnr_db"] - eq["none_psnr_at_paper_cost_db"]
-            lines += ["", f"- Equal cost (hold): the paper's gate reaches {eq['paper_psnr_db']:.2f} dB at {eq['paper_evals_vision']:.1f} VisDiT "
-                      f"evaluations; gate `none`, its theta swept, reaches {eq['none_psnr_at_paper_cost_db']:.2f} dB at that cost "
-                      f"(interpolated): the gate {'gains' if diff > 0 else 'loses'} {abs(diff):.2f} dB at equal cost"
-                      f"{' (against the paper)' if diff <= 0 else ''}."]
+            lines += [
+                "",
+                f"- Equal cost (hold): the paper's gate reaches {eq['paper_psnr_db']:.2f} dB at {eq['paper_evals_vision']:.1f} VisDiT "
+                f"evaluations; gate `none`, its theta swept, reaches {eq['none_psnr_at_paper_cost_db']:.2f} dB at that cost "
+                f"(interpolated): the gate {'gains' if diff > 0 else 'loses'} {abs(diff):.2f} dB at equal cost"
+                f"{' (against the paper)' if diff <= 0 else ''}.",
+            ]
         else:
-            lines += ["", f"- Equal cost (hold): the paper's gate's cost ({eq['paper_evals_vision']:.1f} VisDiT evaluations) lies outside "
-                      "gate `none`'s theta sweep; no interpolation."]
+            lines += [
+                "",
+                f"- Equal cost (hold): the paper's gate's cost ({eq['paper_evals_vision']:.1f} VisDiT evaluations) lies outside "
+                "gate `none`'s theta sweep; no interpolation.",
+            ]
         if "nearest" in eq:
             dp, de = eq["nearest_psnr_diff_db"], eq["nearest_evals_diff"]
             against = dp["hi"] < 0 or (not (dp["lo"] > 0) and de["lo"] > 0)
-            lines.append(f"- Nearest cost (hold): the paper's gate against `{eq['nearest']}`, paired: frame PSNR {_e(dp)} dB at "
-                         f"{_e(de, 1)} VisDiT evaluations per step: the paper's gate is "
-                         + ("closer to full compute" if dp["lo"] > 0 else "further from full compute" if dp["hi"] < 0 else "not distinguishably closer")
-                         + (" (against the paper)." if against else "."))
-    lines += ["", "#### Which rule ends the skip runs", "",
-              "| reuse | branch | skips (all decided by the test) | runs of skips | ended by the cap | ended by the test | by the gate | by a stall | open at step K | test would have skipped again at the cap | test passes when consulted |",
-              "|---|---|---|---|---|---|---|---|---|---|---|"]
+            lines.append(
+                f"- Nearest cost (hold): the paper's gate against `{eq['nearest']}`, paired: frame PSNR {_e(dp)} dB at "
+                f"{_e(de, 1)} VisDiT evaluations per step: the paper's gate is "
+                + (
+                    "closer to full compute"
+                    if dp["lo"] > 0
+                    else "further from full compute"
+                    if dp["hi"] < 0
+                    else "not distinguishably closer"
+                )
+                + (" (against the paper)." if against else ".")
+            )
+    lines += [
+        "",
+        "#### Which rule ends the skip runs",
+        "",
+        "| reuse | branch | skips (all decided by the test) | runs of skips | ended by the cap | ended by the test | by the gate | by a stall | open at step K | test would have skipped again at the cap | test passes when consulted |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     notes = []
     for reuse, g in gate["reuse"].items():
         for b, c in g["decisions"].items():
@@ -277,8 +367,14 @@ def gate_section(report: dict, cfg: EvalConfig) -> list[str]:
                 f"{c['open_at_end']} | {100 * c['cap_while_test_passes'] / max(1, c['ended_by_cap']):.0f}% | "
                 f"{100 * c['test_passed'] / max(1, c['test_consulted']):.0f}% |"
             )
-            others = {"test": c["ended_by_test"] / ended, "gate": c["ended_by_gate"] / ended, "stall": c["ended_by_stall"] / ended}
-            notes.append((reuse, b, c["ended_by_cap"] / ended, c["cap_while_test_passes"] / max(1, c["ended_by_cap"]), others))
+            others = {
+                "test": c["ended_by_test"] / ended,
+                "gate": c["ended_by_gate"] / ended,
+                "stall": c["ended_by_stall"] / ended,
+            }
+            notes.append(
+                (reuse, b, c["ended_by_cap"] / ended, c["cap_while_test_passes"] / max(1, c["ended_by_cap"]), others)
+            )
     lines += ["", *cap_meaning(notes, d.max_skips)]
     return lines
 
@@ -289,16 +385,23 @@ def gate_verdict(reuse: str, name: str, c: dict) -> str:
     closer = p["value"] > 0
     cheaper = e["value"] < 0
     if sig and closer and e["value"] <= 0:
-        verdict = (f"better than the paper's gate: {p['value']:+.2f} dB [{p['lo']:+.2f}, {p['hi']:+.2f}] closer to full compute "
-                   f"with {-e['value']:.1f} fewer VisDiT evaluations per step (against the paper)")
+        verdict = (
+            f"better than the paper's gate: {p['value']:+.2f} dB [{p['lo']:+.2f}, {p['hi']:+.2f}] closer to full compute "
+            f"with {-e['value']:.1f} fewer VisDiT evaluations per step (against the paper)"
+        )
     elif sig and not closer and e["value"] >= 0:
         verdict = f"worse than the paper's gate: {p['value']:+.2f} dB [{p['lo']:+.2f}, {p['hi']:+.2f}] at {e['value']:+.1f} VisDiT evaluations per step"
     elif not sig:
-        verdict = (f"not distinguishable from the paper's gate in frame PSNR ({p['value']:+.2f} dB [{p['lo']:+.2f}, {p['hi']:+.2f}]) "
-                   f"at {e['value']:+.1f} VisDiT evaluations per step" + (" (cheaper with no measurable loss: against the paper)" if cheaper and e["hi"] < 0 else ""))
+        verdict = (
+            f"not distinguishable from the paper's gate in frame PSNR ({p['value']:+.2f} dB [{p['lo']:+.2f}, {p['hi']:+.2f}]) "
+            f"at {e['value']:+.1f} VisDiT evaluations per step"
+            + (" (cheaper with no measurable loss: against the paper)" if cheaper and e["hi"] < 0 else "")
+        )
     else:
-        verdict = (f"a trade: {p['value']:+.2f} dB [{p['lo']:+.2f}, {p['hi']:+.2f}] for {e['value']:+.1f} VisDiT evaluations per step; "
-                   "see the equal-cost line")
+        verdict = (
+            f"a trade: {p['value']:+.2f} dB [{p['lo']:+.2f}, {p['hi']:+.2f}] for {e['value']:+.1f} VisDiT evaluations per step; "
+            "see the equal-cost line"
+        )
     return f"- {reuse}, gate `{name}`: {verdict}."
 
 
@@ -306,11 +409,15 @@ def cap_meaning(notes, cmax: int) -> list[str]:
     out = []
     for reuse, b, cap_share, passes, others in notes:
         if cap_share >= 0.8 and passes >= 0.8:
-            out.append(f"- {reuse}, {b}: the cap ends {100 * cap_share:.0f}% of the skip runs and the test would have skipped on in "
-                       f"{100 * passes:.0f}% of them: the second-order test passes almost by construction, so after the warm-up the "
-                       f"branch computes about every {cmax + 1}th step; DISK's schedule is then set by C_max (nearly a uniform grid), not by the test.")
+            out.append(
+                f"- {reuse}, {b}: the cap ends {100 * cap_share:.0f}% of the skip runs and the test would have skipped on in "
+                f"{100 * passes:.0f}% of them: the second-order test passes almost by construction, so after the warm-up the "
+                f"branch computes about every {cmax + 1}th step; DISK's schedule is then set by C_max (nearly a uniform grid), not by the test."
+            )
         else:
             rest = ", ".join(f"the {k} {100 * v:.0f}%" for k, v in others.items())
-            out.append(f"- {reuse}, {b}: the cap ends {100 * cap_share:.0f}% of the skip runs (the test would have skipped on in "
-                       f"{100 * passes:.0f}% of those); {rest}.")
+            out.append(
+                f"- {reuse}, {b}: the cap ends {100 * cap_share:.0f}% of the skip runs (the test would have skipped on in "
+                f"{100 * passes:.0f}% of those); {rest}."
+            )
     return out

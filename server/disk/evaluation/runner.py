@@ -23,7 +23,6 @@ policies share the noise their difference is bootstrapped paired.
 ``disk eval --estimate`` prints the plan and its estimated running time without running it.
 """
 
-
 from __future__ import annotations
 
 import argparse
@@ -34,7 +33,6 @@ import sys
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 import torch
@@ -50,7 +48,7 @@ from .report import figure, render
 from .running import Runner
 
 
-def evaluate(cfg: EvalConfig, progress: Optional[bool] = None, estimate_only: bool = False) -> dict:
+def evaluate(cfg: EvalConfig, progress: bool | None = None, estimate_only: bool = False) -> dict:
     t_start = time.perf_counter()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -70,22 +68,36 @@ def evaluate(cfg: EvalConfig, progress: Optional[bool] = None, estimate_only: bo
         "machine": machine(),
         "costs": asdict(costs),
         "estimate_s": est,
-        "plan": [{"label": r[0], "samples": r[1], "steps": r[2], "estimate_s": r[2] * costs.step(r[1], r[3], r[4])} for r in plan.runs],
+        "plan": [
+            {"label": r[0], "samples": r[1], "steps": r[2], "estimate_s": r[2] * costs.step(r[1], r[3], r[4])}
+            for r in plan.runs
+        ],
     }
     report["estimate_idle_s"] = est * costs.idle_factor
-    print(f"disk eval: {len(plan.runs)} runs, estimated {est / 60:.1f} min at the machine's load now "
-          f"(this process got {100 * costs.cpu_share:.0f}% of a core while timing; on an idle machine about "
-          f"{report['estimate_idle_s'] / 60:.1f} min) "
-          f"(measured: VisDiT {1000 * costs.vision_s:.1f} ms, TrajDiT {1000 * costs.trajectory_s:.2f} ms, "
-          f"MST {1000 * costs.mst_s:.1f} ms per sample and call)", file=sys.stderr, flush=True)
+    print(
+        f"disk eval: {len(plan.runs)} runs, estimated {est / 60:.1f} min at the machine's load now "
+        f"(this process got {100 * costs.cpu_share:.0f}% of a core while timing; on an idle machine about "
+        f"{report['estimate_idle_s'] / 60:.1f} min) "
+        f"(measured: VisDiT {1000 * costs.vision_s:.1f} ms, TrajDiT {1000 * costs.trajectory_s:.2f} ms, "
+        f"MST {1000 * costs.mst_s:.1f} ms per sample and call)",
+        file=sys.stderr,
+        flush=True,
+    )
     if estimate_only:
         return report
     if progress is None:
         progress = sys.stderr.isatty()
     from tqdm import tqdm
 
-    bar = tqdm(total=round(est, 1), unit="s", desc="disk eval (estimated seconds)", file=sys.stderr,
-               disable=not progress, dynamic_ncols=True, bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} est. s [{elapsed}<{remaining}{postfix}]")
+    bar = tqdm(
+        total=round(est, 1),
+        unit="s",
+        desc="disk eval (estimated seconds)",
+        file=sys.stderr,
+        disable=not progress,
+        dynamic_ncols=True,
+        bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} est. s [{elapsed}<{remaining}{postfix}]",
+    )
     run = Runner(cfg, engine, model, costs, bar)
     seeds = val_seeds(cfg.scenes, cfg.seed_offset)
     scenes = make_scenes(seeds, image_size=model.codec.image_size)
@@ -111,14 +123,27 @@ def machine() -> dict:
 
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    p = argparse.ArgumentParser(prog="disk eval", description="policies against full compute on held-out scenes, with confidence intervals")
+    p = argparse.ArgumentParser(
+        prog="disk eval", description="policies against full compute on held-out scenes, with confidence intervals"
+    )
     d = EvalConfig()
-    p.add_argument("--quick", action="store_true", help=f"a small run of the same plan ({', '.join(f'{k}={v}' for k, v in QUICK.items())})")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help=f"a small run of the same plan ({', '.join(f'{k}={v}' for k, v in QUICK.items())})",
+    )
     p.add_argument("--estimate", action="store_true", help="print the plan's estimated running time and stop")
     p.add_argument("--scenes", type=int, default=None, help=f"validation scenes (default {d.scenes})")
     p.add_argument("--windows", type=int, default=None, help=f"open-loop windows per scene (default {d.windows})")
-    p.add_argument("--steps", type=int, default=None, help=f"closed-loop rollout steps under none and disk (default {d.steps})")
-    p.add_argument("--pareto-steps", type=int, default=None, help=f"closed-loop rollout steps of each Pareto setting (default {d.pareto_steps})")
+    p.add_argument(
+        "--steps", type=int, default=None, help=f"closed-loop rollout steps under none and disk (default {d.steps})"
+    )
+    p.add_argument(
+        "--pareto-steps",
+        type=int,
+        default=None,
+        help=f"closed-loop rollout steps of each Pareto setting (default {d.pareto_steps})",
+    )
     p.add_argument("--diffusion-steps", type=int, default=None, help=f"K (default {d.diffusion_steps})")
     p.add_argument("--ablations", action="store_true", help="also W, eps and gamma / lambda ablations")
     p.add_argument("--batch", type=int, default=d.batch, help="samples per engine batch")
@@ -129,7 +154,12 @@ def main(argv=None) -> int:
     p.add_argument("--json", default=None, metavar="FILE")
     p.add_argument("--out", default="BENCHMARKS.md", help="benchmarks file to write the section into ('' for none)")
     p.add_argument("--figure", default=d.figure)
-    p.add_argument("--render", default=None, metavar="FILE", help="only re-render the section and figure from a report saved with --json")
+    p.add_argument(
+        "--render",
+        default=None,
+        metavar="FILE",
+        help="only re-render the section and figure from a report saved with --json",
+    )
     a = p.parse_args(argv)
     if a.render:
         try:
@@ -146,30 +176,55 @@ def main(argv=None) -> int:
         print(text)
         return 0
     base = EvalConfig(**QUICK) if a.quick else EvalConfig()
-    over = {n: getattr(a, n) for n in ("scenes", "windows", "steps", "pareto_steps", "diffusion_steps") if getattr(a, n) is not None}
+    over = {
+        n: getattr(a, n)
+        for n in ("scenes", "windows", "steps", "pareto_steps", "diffusion_steps")
+        if getattr(a, n) is not None
+    }
     cfg = replace(base, **over)
-    for name, lo, hi in (("scenes", 1, 1000), ("windows", 1, 16), ("steps", 1, 200), ("pareto_steps", 1, 200),
-                         ("diffusion_steps", 2, 1000), ("batch", 1, 1024)):
+    for name, lo, hi in (
+        ("scenes", 1, 1000),
+        ("windows", 1, 16),
+        ("steps", 1, 200),
+        ("pareto_steps", 1, 200),
+        ("diffusion_steps", 2, 1000),
+        ("batch", 1, 1024),
+    ):
         v = getattr(cfg, name) if name != "batch" else a.batch
         if not lo <= v <= hi:
             p.error(f"--{name.replace('_', '-')} must be in [{lo}, {hi}], got {v}")
     if cfg.pareto_steps > cfg.steps:
-        p.error(f"--pareto-steps must be <= --steps ({cfg.steps}): the reference is the first steps of the none run, got {cfg.pareto_steps}")
+        p.error(
+            f"--pareto-steps must be <= --steps ({cfg.steps}): the reference is the first steps of the none run, got {cfg.pareto_steps}"
+        )
     if a.threads is not None and not 1 <= a.threads <= 256:
         p.error(f"--threads must be in [1, 256], got {a.threads}")
     if a.checkpoint is not None and not Path(a.checkpoint).is_file():
         p.error(f"--checkpoint: no such file: {a.checkpoint}")
-    cfg = replace(cfg, ablations=a.ablations, batch=a.batch, model=a.model, checkpoint=a.checkpoint, device=a.device,
-                  threads=a.threads, json=a.json, out=a.out or None, figure=a.figure or None,
-                  quick=a.quick, command=" ".join(["disk eval", *argv]))
+    cfg = replace(
+        cfg,
+        ablations=a.ablations,
+        batch=a.batch,
+        model=a.model,
+        checkpoint=a.checkpoint,
+        device=a.device,
+        threads=a.threads,
+        json=a.json,
+        out=a.out or None,
+        figure=a.figure or None,
+        quick=a.quick,
+        command=" ".join(["disk eval", *argv]),
+    )
     t0 = time.perf_counter()
     report = evaluate(cfg, estimate_only=a.estimate)
     if a.estimate:
         for r in report["plan"]:
             print(f"  {r['label']}: {r['samples']} samples x {r['steps']} rollout steps, ~{r['estimate_s']:.0f} s")
-        print(f"estimated running time: {report['estimate_s'] / 60:.1f} min ({len(report['plan'])} runs) at "
-              f"{report['machine']['torch_threads']} torch thread(s) and the machine's load now; "
-              f"about {report['estimate_idle_s'] / 60:.1f} min on an idle machine")
+        print(
+            f"estimated running time: {report['estimate_s'] / 60:.1f} min ({len(report['plan'])} runs) at "
+            f"{report['machine']['torch_threads']} torch thread(s) and the machine's load now; "
+            f"about {report['estimate_idle_s'] / 60:.1f} min on an idle machine"
+        )
         return 0
     if cfg.figure:
         figure(report, Path(cfg.figure))
@@ -180,7 +235,10 @@ def main(argv=None) -> int:
     if cfg.out:
         write_section(Path(cfg.out), text, SECTION)
     print(text)
-    print(f"disk eval: done in {(time.perf_counter() - t0) / 60:.1f} min (estimated {report['estimate_s'] / 60:.1f} min)", file=sys.stderr)
+    print(
+        f"disk eval: done in {(time.perf_counter() - t0) / 60:.1f} min (estimated {report['estimate_s'] / 60:.1f} min)",
+        file=sys.stderr,
+    )
     return 0
 
 

@@ -4,8 +4,8 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Optional, Sequence
 
 import numpy as np
 import torch
@@ -36,7 +36,7 @@ class Run:
 
 
 class Runner:
-    def __init__(self, cfg: EvalConfig, engine: RolloutEngine, model, costs: Optional[Costs], bar) -> None:
+    def __init__(self, cfg: EvalConfig, engine: RolloutEngine, model, costs: Costs | None, bar) -> None:
         self.cfg, self.engine, self.model, self.costs, self.bar = cfg, engine, model, costs, bar
 
     def tick(self, n: int, config: DiskConfig) -> None:
@@ -47,7 +47,9 @@ class Runner:
                 self.bar.total = self.bar.n + inc
             self.bar.update(inc)
 
-    def rollout(self, frames: np.ndarray, poses: np.ndarray, seeds: Sequence[int], config: DiskConfig, steps: int, label: str) -> Run:
+    def rollout(
+        self, frames: np.ndarray, poses: np.ndarray, seeds: Sequence[int], config: DiskConfig, steps: int, label: str
+    ) -> Run:
         """``steps`` closed-loop rollout steps of every sample (engine batches of ``cfg.batch``)."""
         if self.bar is not None:
             self.bar.set_postfix_str(label[:48])
@@ -60,7 +62,9 @@ class Runner:
         per_chunk_records = []
         for ch in chunks:
             idx = list(ch)
-            state = self.engine.start(torch.from_numpy(frames[idx]), torch.from_numpy(poses[idx]), [seeds[i] for i in idx])
+            state = self.engine.start(
+                torch.from_numpy(frames[idx]), torch.from_numpy(poses[idx]), [seeds[i] for i in idx]
+            )
             res = []
             for _ in range(steps):
                 res.append(self.engine.step(state, config))
@@ -77,9 +81,12 @@ class Runner:
             for b in BRANCHES:
                 recs[s][b] = _cat_records([pc[s][b] for pc in per_chunk_records])
         return Run(
-            frames=np.concatenate(out_f), trajectories=np.concatenate(out_t),
-            evals={b: np.concatenate(v) for b, v in evals.items()}, records=recs,
-            timings={k: v.tolist() for k, v in timings.items()}, seconds=time.perf_counter() - t0,
+            frames=np.concatenate(out_f),
+            trajectories=np.concatenate(out_t),
+            evals={b: np.concatenate(v) for b, v in evals.items()},
+            records=recs,
+            timings={k: v.tolist() for k, v in timings.items()},
+            seconds=time.perf_counter() - t0,
         )
 
 
@@ -88,7 +95,10 @@ def _cat_records(recs):
         return recs[0]
     cat = lambda name: torch.cat([getattr(r, name) for r in recs], dim=1)  # noqa: E731
     return BranchRecord(
-        decisions=cat("decisions"), safety=cat("safety"), diffs=cat("diffs"), forced=cat("forced"),
+        decisions=cat("decisions"),
+        safety=cat("safety"),
+        diffs=cat("diffs"),
+        forced=cat("forced"),
         parts={p: torch.cat([r.parts[p] for r in recs], dim=1) for p in recs[0].parts},
         smooth=cat("smooth"),
     )
@@ -140,8 +150,18 @@ def decision_counts(records: Sequence[dict], branch: str) -> dict:
     skips (each one the second-order test's), and how each run of skips ended: the cap, the test,
     the gate, a stall, or the end of the K steps; and, where the cap ended a run, how often the test
     would have allowed one more skip."""
-    c = dict(skips=0, runs=0, ended_by_cap=0, ended_by_test=0, ended_by_gate=0, ended_by_stall=0,
-             open_at_end=0, cap_while_test_passes=0, test_consulted=0, test_passed=0)
+    c = dict(
+        skips=0,
+        runs=0,
+        ended_by_cap=0,
+        ended_by_test=0,
+        ended_by_gate=0,
+        ended_by_stall=0,
+        open_at_end=0,
+        cap_while_test_passes=0,
+        test_consulted=0,
+        test_passed=0,
+    )
     for rec in records:
         r = rec[branch]
         d = r.decisions.numpy()

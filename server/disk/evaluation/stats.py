@@ -10,8 +10,8 @@ bootstrapped *paired*: the same resampled units for both, so the shared noise ca
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Sequence
 
 import numpy as np
 

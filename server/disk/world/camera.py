@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields, replace
-from typing import Dict, Optional, Tuple
 
 import numpy as np
 
@@ -20,7 +19,7 @@ class Camera:
 
     Ego frame: x forward, y left, z up. Camera frame (OpenCV): X right, Y down, Z forward."""
 
-    image_size: Tuple[int, int] = (64, 128)
+    image_size: tuple[int, int] = (64, 128)
     hfov_deg: float = 70.0
     height: float = 1.5
     pitch_deg: float = 4.0
@@ -126,7 +125,7 @@ class Palette:
     fog_distance: float = 140.0  # [m] the renderer's fog distance under this lighting
     name: str = "day"
 
-    def scaled(self, k: float, tint: Color = (1.0, 1.0, 1.0)) -> "Palette":
+    def scaled(self, k: float, tint: Color = (1.0, 1.0, 1.0)) -> Palette:
         """All colours times ``k * tint`` (a per-scene exposure and white-balance jitter)."""
         out = {}
         for f in fields(self):
@@ -137,36 +136,71 @@ class Palette:
 
 
 # Lighting presets (the scene draws one per seed from its lighting stream, see ``LIGHTING_WEIGHTS``).
-PALETTES: Dict[str, Palette] = {
+PALETTES: dict[str, Palette] = {
     "day": Palette(),
     "bright": Palette(
-        sky_zenith=(0.16, 0.40, 0.86), sky_horizon=(0.62, 0.78, 0.95), grass=(0.33, 0.55, 0.19),
-        grass_alt=(0.45, 0.60, 0.22), asphalt=(0.31, 0.31, 0.33), fog=(0.66, 0.79, 0.94),
-        vehicle_light=1.05, fog_distance=190.0, name="bright",
+        sky_zenith=(0.16, 0.40, 0.86),
+        sky_horizon=(0.62, 0.78, 0.95),
+        grass=(0.33, 0.55, 0.19),
+        grass_alt=(0.45, 0.60, 0.22),
+        asphalt=(0.31, 0.31, 0.33),
+        fog=(0.66, 0.79, 0.94),
+        vehicle_light=1.05,
+        fog_distance=190.0,
+        name="bright",
     ),
     "overcast": Palette(
-        sky_zenith=(0.54, 0.57, 0.62), sky_horizon=(0.77, 0.79, 0.81), cloud=(0.66, 0.68, 0.71),
-        grass=(0.27, 0.40, 0.21), grass_alt=(0.34, 0.44, 0.23), shoulder=(0.45, 0.43, 0.38),
-        asphalt=(0.29, 0.29, 0.30), marking=(0.82, 0.82, 0.80), post=(0.80, 0.80, 0.78),
-        foliage=(0.14, 0.30, 0.13), fog=(0.75, 0.77, 0.79), shadow=(0.16, 0.16, 0.17),
-        vehicle_light=0.85, fog_distance=100.0, name="overcast",
+        sky_zenith=(0.54, 0.57, 0.62),
+        sky_horizon=(0.77, 0.79, 0.81),
+        cloud=(0.66, 0.68, 0.71),
+        grass=(0.27, 0.40, 0.21),
+        grass_alt=(0.34, 0.44, 0.23),
+        shoulder=(0.45, 0.43, 0.38),
+        asphalt=(0.29, 0.29, 0.30),
+        marking=(0.82, 0.82, 0.80),
+        post=(0.80, 0.80, 0.78),
+        foliage=(0.14, 0.30, 0.13),
+        fog=(0.75, 0.77, 0.79),
+        shadow=(0.16, 0.16, 0.17),
+        vehicle_light=0.85,
+        fog_distance=100.0,
+        name="overcast",
     ),
     "dusk": Palette(
-        sky_zenith=(0.18, 0.22, 0.44), sky_horizon=(0.93, 0.58, 0.34), cloud=(0.80, 0.50, 0.42),
-        grass=(0.19, 0.29, 0.13), grass_alt=(0.25, 0.32, 0.14), shoulder=(0.36, 0.31, 0.26),
-        asphalt=(0.19, 0.18, 0.20), marking=(0.78, 0.72, 0.62), post=(0.78, 0.72, 0.64),
-        post_band=(0.80, 0.28, 0.10), trunk=(0.24, 0.16, 0.10), foliage=(0.10, 0.22, 0.10),
-        fog=(0.70, 0.50, 0.38), shadow=(0.05, 0.04, 0.05), tail_light=(1.0, 0.18, 0.10),
-        vehicle_light=0.65, fog_distance=120.0, name="dusk",
+        sky_zenith=(0.18, 0.22, 0.44),
+        sky_horizon=(0.93, 0.58, 0.34),
+        cloud=(0.80, 0.50, 0.42),
+        grass=(0.19, 0.29, 0.13),
+        grass_alt=(0.25, 0.32, 0.14),
+        shoulder=(0.36, 0.31, 0.26),
+        asphalt=(0.19, 0.18, 0.20),
+        marking=(0.78, 0.72, 0.62),
+        post=(0.78, 0.72, 0.64),
+        post_band=(0.80, 0.28, 0.10),
+        trunk=(0.24, 0.16, 0.10),
+        foliage=(0.10, 0.22, 0.10),
+        fog=(0.70, 0.50, 0.38),
+        shadow=(0.05, 0.04, 0.05),
+        tail_light=(1.0, 0.18, 0.10),
+        vehicle_light=0.65,
+        fog_distance=120.0,
+        name="dusk",
     ),
     "haze": Palette(
-        sky_zenith=(0.52, 0.60, 0.72), sky_horizon=(0.84, 0.84, 0.81), cloud=(0.90, 0.90, 0.88),
-        grass=(0.33, 0.46, 0.25), grass_alt=(0.42, 0.50, 0.27), asphalt=(0.32, 0.32, 0.33),
-        fog=(0.84, 0.84, 0.81), shadow=(0.18, 0.18, 0.19), vehicle_light=0.95, fog_distance=70.0,
+        sky_zenith=(0.52, 0.60, 0.72),
+        sky_horizon=(0.84, 0.84, 0.81),
+        cloud=(0.90, 0.90, 0.88),
+        grass=(0.33, 0.46, 0.25),
+        grass_alt=(0.42, 0.50, 0.27),
+        asphalt=(0.32, 0.32, 0.33),
+        fog=(0.84, 0.84, 0.81),
+        shadow=(0.18, 0.18, 0.19),
+        vehicle_light=0.95,
+        fog_distance=70.0,
         name="haze",
     ),
 }
-LIGHTING_WEIGHTS: Dict[str, float] = {"day": 0.35, "bright": 0.15, "overcast": 0.25, "dusk": 0.12, "haze": 0.13}
+LIGHTING_WEIGHTS: dict[str, float] = {"day": 0.35, "bright": 0.15, "overcast": 0.25, "dusk": 0.12, "haze": 0.13}
 
 
 def make_palette(rng: np.random.Generator, lighting: str = "random") -> Palette:
@@ -190,14 +224,14 @@ class SkyParams:
     [rad], of half-sizes ``width`` x ``height`` [rad]; they stay put as the ego translates (they are
     at infinity) and slide sideways as it turns."""
 
-    az: Tuple[float, ...] = ()
-    el: Tuple[float, ...] = ()
-    width: Tuple[float, ...] = ()
-    height: Tuple[float, ...] = ()
+    az: tuple[float, ...] = ()
+    el: tuple[float, ...] = ()
+    width: tuple[float, ...] = ()
+    height: tuple[float, ...] = ()
     opacity: float = 0.8
 
     @classmethod
-    def random(cls, rng: np.random.Generator, clouds: Optional[int] = None) -> "SkyParams":
+    def random(cls, rng: np.random.Generator, clouds: int | None = None) -> SkyParams:
         n = int(rng.integers(4, 12)) if clouds is None else int(clouds)
         az, el, wd, ht = [], [], [], []
         for _ in range(n):
@@ -208,4 +242,3 @@ class SkyParams:
                 wd.append(float(size * rng.uniform(0.6, 1.2)))
                 ht.append(float(size * rng.uniform(0.25, 0.45)))
         return cls(tuple(az), tuple(el), tuple(wd), tuple(ht), float(rng.uniform(0.6, 0.9)))
-

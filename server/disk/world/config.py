@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, fields, replace
-from typing import Any, Dict, Tuple
+from typing import Any
 
 import numpy as np
 
-Color = Tuple[float, float, float]
-Range = Tuple[float, float]
+Color = tuple[float, float, float]
+Range = tuple[float, float]
 
 
 @dataclass(frozen=True)
@@ -40,14 +40,14 @@ class SceneConfig:
     post_spacing: Range = (24.0, 26.0)
     tree_spacing: Range = (8.0, 40.0)
     tree_offset: Range = (2.5, 12.0)
-    vehicles: Tuple[int, int] = (0, 4)  # number of other vehicles (inclusive range)
+    vehicles: tuple[int, int] = (0, 4)  # number of other vehicles (inclusive range)
     lane_change_prob: float = 0.5
     lane_change_first: Range = (3.0, 15.0)
     lane_change_duration: Range = (3.0, 4.5)
     lane_change_gap: Range = (8.0, 25.0)
     lighting: str = "random"  # "random" or a key of PALETTES
 
-    def with_overrides(self, **overrides: Any) -> "SceneConfig":
+    def with_overrides(self, **overrides: Any) -> SceneConfig:
         names = {f.name for f in fields(self)}
         bad = sorted(set(overrides) - names)
         if bad:
@@ -55,7 +55,7 @@ class SceneConfig:
         return replace(self, **overrides)
 
 
-SCENARIOS: Dict[str, Dict[str, Any]] = {
+SCENARIOS: dict[str, dict[str, Any]] = {
     "random": {},
     "straight": {"layout": "straight"},
     "left_curve": {"layout": "left", "curve_length": (220.0, 320.0), "curve_radius": (90.0, 200.0)},
@@ -66,6 +66,7 @@ SCENARIOS: Dict[str, Dict[str, Any]] = {
     "traffic": {"vehicles": (3, 4)},
 }
 
+
 def scenario_config(name: str) -> SceneConfig:
     if name not in SCENARIOS:
         raise ValueError(f"unknown scenario {name!r}; valid scenarios: {', '.join(sorted(SCENARIOS))}")
@@ -74,4 +75,3 @@ def scenario_config(name: str) -> SceneConfig:
 
 def sample_range(rng: np.random.Generator, r: Range) -> float:
     return float(rng.uniform(r[0], r[1])) if r[1] > r[0] else float(r[0])
-

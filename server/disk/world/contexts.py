@@ -3,14 +3,16 @@ their stacked context windows, for the rollout command, the service, the evaluat
 
 from __future__ import annotations
 
-from typing import Optional, Sequence, Tuple
+from collections.abc import Sequence
 
 import numpy as np
 
 from .scene import Scene
 
 
-def make_scenes(seeds: Sequence[int], image_size: Tuple[int, int] = (64, 128), scenario: Optional[str] = None) -> list[Scene]:
+def make_scenes(
+    seeds: Sequence[int], image_size: tuple[int, int] = (64, 128), scenario: str | None = None
+) -> list[Scene]:
     """One scene per seed, of the preset ``scenario`` (``None``: the default random generator).
     An unknown scenario raises ``ValueError`` naming the valid ones."""
     if scenario:
@@ -18,7 +20,9 @@ def make_scenes(seeds: Sequence[int], image_size: Tuple[int, int] = (64, 128), s
     return [Scene(int(s), image_size=image_size) for s in seeds]
 
 
-def stacked_context(scenes: Sequence[Scene], index: int | Sequence[int], frames: int = 10) -> tuple[np.ndarray, np.ndarray]:
+def stacked_context(
+    scenes: Sequence[Scene], index: int | Sequence[int], frames: int = 10
+) -> tuple[np.ndarray, np.ndarray]:
     """The contexts of several scenes as one batch: ``(uint8 [B, frames, H, W, 3], float32 [B, frames, 3])``
     ending at frame ``index`` (one index for all, or one per scene)."""
     idx = [index] * len(scenes) if isinstance(index, (int, np.integer)) else list(index)
@@ -28,10 +32,10 @@ def stacked_context(scenes: Sequence[Scene], index: int | Sequence[int], frames:
 
 def scene_contexts(
     seeds: Sequence[int],
-    image_size: Tuple[int, int] = (64, 128),
+    image_size: tuple[int, int] = (64, 128),
     frames: int = 10,
-    scenario: Optional[str] = None,
-    index: Optional[int] = None,
+    scenario: str | None = None,
+    index: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The stacked contexts of the scenes of ``seeds`` (see :func:`make_scenes`): ``frames`` frames
     ending at frame ``index`` (default ``frames - 1``, the first full window)."""

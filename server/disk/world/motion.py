@@ -4,8 +4,8 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -192,9 +192,7 @@ class Trajectory:
     def _row(self, index: np.ndarray | int) -> np.ndarray:
         idx = np.asarray(index) - self.first_index
         if np.any(idx < 0) or np.any(idx >= len(self.times)):
-            raise IndexError(
-                f"time step out of range [{self.first_index}, {self.num_frames - 1}]: {index}"
-            )
+            raise IndexError(f"time step out of range [{self.first_index}, {self.num_frames - 1}]: {index}")
         return idx
 
     def pose(self, index: np.ndarray | int) -> np.ndarray:
@@ -206,4 +204,3 @@ class Trajectory:
 
     def speed(self, index: np.ndarray | int) -> np.ndarray:
         return self.speeds[self._row(index)]
-

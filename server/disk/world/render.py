@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import math
-from typing import Any, Optional, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -26,9 +27,9 @@ class Renderer:
 
     def __init__(
         self,
-        camera: Optional[Camera] = None,
-        palette: Optional[Palette] = None,
-        sky: Optional[SkyParams] = None,
+        camera: Camera | None = None,
+        palette: Palette | None = None,
+        sky: SkyParams | None = None,
         fog_distance: float = 140.0,
         max_distance: float = 400.0,
         prop_distance: float = 160.0,
@@ -154,7 +155,7 @@ class Renderer:
             if m.dashed:
                 period = m.dash + m.gap
 
-                def prim(x: np.ndarray) -> np.ndarray:
+                def prim(x: np.ndarray, m=m, period=period) -> np.ndarray:  # called in this iteration only
                     q = x - m.phase
                     return np.floor(q / period) * m.dash + np.minimum(np.mod(q, period), m.dash)
 
@@ -170,9 +171,9 @@ class Renderer:
         self,
         img: np.ndarray,
         ego_pose: np.ndarray,
-        props: Optional[PropSet],
+        props: PropSet | None,
         s_ego: float,
-        vehicles: Optional[np.ndarray] = None,
+        vehicles: np.ndarray | None = None,
     ) -> None:
         """Props and vehicles, drawn far to near (by the forward distance of their centres)."""
         cam = self.camera
@@ -233,7 +234,9 @@ class Renderer:
         eye = cam.position
         # shadow
         sl, sw = hl + 0.25, hw + 0.2
-        self._poly3d(img, [pt(sl, sw, 0), pt(sl, -sw, 0), pt(-sl, -sw, 0), pt(-sl, sw, 0)], fogged(np.array(pal.shadow)), 0.6)
+        self._poly3d(
+            img, [pt(sl, sw, 0), pt(sl, -sw, 0), pt(-sl, -sw, 0), pt(-sl, sw, 0)], fogged(np.array(pal.shadow)), 0.6
+        )
         faces = [
             # (outward normal, point on face, corners, colour factor, kind)
             (-fwd, pt(-hl, 0, 0), [pt(-hl, hw, 0), pt(-hl, -hw, 0), pt(-hl, -hw, h), pt(-hl, hw, h)], 1.0, "rear"),
@@ -253,11 +256,21 @@ class Renderer:
                 tl = fogged(np.array(pal.tail_light))
                 for side in (1.0, -1.0):
                     a0, a1 = side * 0.92 * hw, side * 0.62 * hw
-                    self._poly3d(img, [pt(-hl, a0, 0.4 * h), pt(-hl, a1, 0.4 * h), pt(-hl, a1, 0.52 * h), pt(-hl, a0, 0.52 * h)], tl, 1.0)
+                    self._poly3d(
+                        img,
+                        [pt(-hl, a0, 0.4 * h), pt(-hl, a1, 0.4 * h), pt(-hl, a1, 0.52 * h), pt(-hl, a0, 0.52 * h)],
+                        tl,
+                        1.0,
+                    )
             elif kind == "side":
                 b = hw if float(normal @ left) > 0 else -hw
                 z0, z1 = 0.58 * h, 0.9 * h
-                self._poly3d(img, [pt(-0.75 * hl, b, z0), pt(0.55 * hl, b, z0), pt(0.55 * hl, b, z1), pt(-0.75 * hl, b, z1)], glass, 1.0)
+                self._poly3d(
+                    img,
+                    [pt(-0.75 * hl, b, z0), pt(0.55 * hl, b, z0), pt(0.55 * hl, b, z1), pt(-0.75 * hl, b, z1)],
+                    glass,
+                    1.0,
+                )
 
     def _poly3d(self, img: np.ndarray, corners: Sequence[np.ndarray], color: np.ndarray, alpha: float) -> None:
         """Fill a planar convex polygon given by ego-frame corners: clipped against the plane 0.2 m
@@ -322,9 +335,9 @@ class Renderer:
         self,
         ego_pose: np.ndarray,
         road: Road,
-        props: Optional[PropSet] = None,
-        s_hint: Optional[float] = None,
-        vehicles: Optional[np.ndarray] = None,
+        props: PropSet | None = None,
+        s_hint: float | None = None,
+        vehicles: np.ndarray | None = None,
     ) -> np.ndarray:
         """The front view from world pose ``ego_pose`` (x, y, yaw [deg]) on ``road``.
 
@@ -423,4 +436,3 @@ def _fill_ellipse(img: np.ndarray, uc: float, vc: float, rx: float, ry: float, c
     region = img[r0:r1, c0:c1]
     region *= 1 - a
     region += a * (color * shade)
-

@@ -7,8 +7,8 @@ Coordinates: world frame = the ego frame of time step 0 at ``s = 0`` of the road
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Optional, Sequence
 
 import numpy as np
 
@@ -26,11 +26,11 @@ class CurveSegment:
     curvature: float = 0.0
 
     @classmethod
-    def straight(cls, length: float) -> "CurveSegment":
+    def straight(cls, length: float) -> CurveSegment:
         return cls(float(length), 0.0)
 
     @classmethod
-    def arc(cls, length: float, radius: float, left: bool) -> "CurveSegment":
+    def arc(cls, length: float, radius: float, left: bool) -> CurveSegment:
         return cls(float(length), (1.0 if left else -1.0) / float(radius))
 
 
@@ -96,7 +96,7 @@ class Road:
         num_lanes: int = 2,
         ds: float = 0.5,
         start: float = -100.0,
-        markings: Optional[Sequence[LaneMarking]] = None,
+        markings: Sequence[LaneMarking] | None = None,
         shoulder_width: float = 0.7,
         dash_phase: float = 0.0,
     ) -> None:
@@ -145,9 +145,7 @@ class Road:
             LaneMarking(self.half_width - 0.5 * edge, width=edge),
         ]
         for j in range(1, self.num_lanes):
-            out.append(
-                LaneMarking(-self.half_width + j * self.lane_width, width=0.15, dashed=True, phase=dash_phase)
-            )
+            out.append(LaneMarking(-self.half_width + j * self.lane_width, width=0.15, dashed=True, phase=dash_phase))
         return out
 
     # -- the reference line --------------------------------------------------------------------
@@ -164,9 +162,7 @@ class Road:
         """World ``[..., 2]`` points at arc length ``s`` and lateral ``offset`` (left positive)."""
         c = self.centerline(s)
         off = np.asarray(offset, dtype=np.float64)
-        return np.stack(
-            (c[..., 0] - np.sin(c[..., 2]) * off, c[..., 1] + np.cos(c[..., 2]) * off), axis=-1
-        )
+        return np.stack((c[..., 0] - np.sin(c[..., 2]) * off, c[..., 1] + np.cos(c[..., 2]) * off), axis=-1)
 
     def poses(self, s: np.ndarray, offset: np.ndarray | float = 0.0) -> np.ndarray:
         """World poses ``[..., 3]`` (x, y, yaw [deg]) parallel to the road at ``(s, offset)``."""
@@ -178,7 +174,7 @@ class Road:
         return self.curvature(s)
 
     def project(
-        self, x: np.ndarray, y: np.ndarray, s_guess: Optional[np.ndarray] = None, iterations: int = 3
+        self, x: np.ndarray, y: np.ndarray, s_guess: np.ndarray | None = None, iterations: int = 3
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Road coordinates of world points: ``(s, lateral offset, reference heading [rad])``.
 
@@ -223,12 +219,12 @@ class PropSet:
     tint: np.ndarray
 
     @classmethod
-    def empty(cls) -> "PropSet":
+    def empty(cls) -> PropSet:
         z = np.zeros(0)
         return cls(z.astype(np.int64), z, z, z, z, z, z, z, z, z)
 
     @classmethod
-    def build(cls, road: Road, kind, s, offset, width, height, crown_z, crown_r, tint) -> "PropSet":
+    def build(cls, road: Road, kind, s, offset, width, height, crown_z, crown_r, tint) -> PropSet:
         s = np.asarray(s, dtype=np.float64)
         order = np.argsort(s, kind="stable")
         cols = (offset, width, height, crown_z, crown_r, tint)
@@ -244,4 +240,3 @@ class PropSet:
         """Indices of the props with ``s_lo <= s < s_hi``."""
         lo, hi = np.searchsorted(self.s, [s_lo, s_hi])
         return np.arange(lo, hi)
-

@@ -4,7 +4,7 @@ and the API the rollout uses (frames, delta poses, future poses, contexts)."""
 from __future__ import annotations
 
 import math
-from typing import Any, Dict, Optional, Tuple
+from typing import Any
 
 import numpy as np
 
@@ -15,7 +15,6 @@ from .motion import SpeedProfile, SpeedTransition, Trajectory
 from .render import Renderer
 from .road import POST, TREE, CurvatureProfile, CurveSegment, PropSet, Road
 from .traffic import make_lane_changes, make_traffic
-
 
 # Independent random streams of one seed (append new ones at the end: never reorder).
 _STREAMS = ("road", "speed", "props", "sky", "traffic", "lighting", "events", "spare")
@@ -51,7 +50,9 @@ def _make_curvature(cfg: SceneConfig, rng: np.random.Generator, needed: float) -
     elif cfg.layout in ("left", "right"):
         segs = [
             CurveSegment.straight(first),
-            CurveSegment.arc(sample_range(rng, cfg.curve_length), sample_range(rng, cfg.curve_radius), cfg.layout == "left"),
+            CurveSegment.arc(
+                sample_range(rng, cfg.curve_length), sample_range(rng, cfg.curve_radius), cfg.layout == "left"
+            ),
         ]
     elif cfg.layout == "s":
         segs = [
@@ -116,9 +117,7 @@ def _make_props(cfg: SceneConfig, rng: np.random.Generator, road: Road, s_max: f
     if not kinds:
         return PropSet.empty()
     cat = np.concatenate
-    return PropSet.build(
-        road, cat(kinds), cat(ss), cat(offs), cat(widths), cat(heights), cat(cz), cat(cr), cat(tints)
-    )
+    return PropSet.build(road, cat(kinds), cat(ss), cat(offs), cat(widths), cat(heights), cat(cz), cat(cr), cat(tints))
 
 
 class Scene:
@@ -135,10 +134,10 @@ class Scene:
     def __init__(
         self,
         seed: int,
-        image_size: Tuple[int, int] = (64, 128),
+        image_size: tuple[int, int] = (64, 128),
         fps: float = 5,
-        config: Optional[SceneConfig] = None,
-        scenario: Optional[str] = None,
+        config: SceneConfig | None = None,
+        scenario: str | None = None,
         cache_frames: int = 256,
     ) -> None:
         self.seed = int(seed)
@@ -163,13 +162,15 @@ class Scene:
         self.road = Road(
             curvature, length=needed, lane_width=lane_width, num_lanes=cfg.num_lanes, dash_phase=dash_phase
         )
-        base = Trajectory(
-            self.road, self.speed_profile, lane=cfg.ego_lane, fps=self.fps, num_frames=cfg.num_frames
-        )
+        base = Trajectory(self.road, self.speed_profile, lane=cfg.ego_lane, fps=self.fps, num_frames=cfg.num_frames)
         self.lane_changes = make_lane_changes(cfg, rng["events"], self.road, base)
         if self.lane_changes:
             self.trajectory = Trajectory(
-                self.road, self.speed_profile, lane=cfg.ego_lane, fps=self.fps, num_frames=cfg.num_frames,
+                self.road,
+                self.speed_profile,
+                lane=cfg.ego_lane,
+                fps=self.fps,
+                num_frames=cfg.num_frames,
                 lane_changes=self.lane_changes,
             )
         else:
@@ -181,13 +182,13 @@ class Scene:
         self.renderer = Renderer(
             self.camera, palette=self.palette, sky=SkyParams.random(rng["sky"]), fog_distance=self.palette.fog_distance
         )
-        self._cache: Dict[int, np.ndarray] = {}
+        self._cache: dict[int, np.ndarray] = {}
         self._cache_size = int(cache_frames)
 
     @classmethod
     def from_scenario(
-        cls, name: str, seed: int, image_size: Tuple[int, int] = (64, 128), fps: float = 5, **overrides: Any
-    ) -> "Scene":
+        cls, name: str, seed: int, image_size: tuple[int, int] = (64, 128), fps: float = 5, **overrides: Any
+    ) -> Scene:
         """A scene of the preset ``name`` (see :data:`SCENARIOS`); ``overrides`` are
         :class:`SceneConfig` fields (e.g. ``num_frames=200``)."""
         cfg = scenario_config(name).with_overrides(**overrides)
@@ -224,10 +225,10 @@ class Scene:
             return img.copy()
         return img
 
-    def _boxes(self, index: int) -> Optional[np.ndarray]:
+    def _boxes(self, index: int) -> np.ndarray | None:
         return self.traffic.render_boxes(index) if len(self.traffic) else None
 
-    def render_pose(self, world_pose: np.ndarray, index: Optional[int] = None) -> np.ndarray:
+    def render_pose(self, world_pose: np.ndarray, index: int | None = None) -> np.ndarray:
         """The view from an arbitrary world pose (x, y, yaw [deg]), e.g. where a closed-loop ego
         driven by predicted poses ended up; with ``index``, the other vehicles are drawn where they
         are at that time step (without it, none are drawn); not cached."""
@@ -309,8 +310,4 @@ class Scene:
 
     def __repr__(self) -> str:
         name = self.scenario or "custom"
-        return (
-            f"Scene(seed={self.seed}, scenario={name!r}, frames={self.num_frames}, "
-            f"image_size={self.image_size})"
-        )
-
+        return f"Scene(seed={self.seed}, scenario={name!r}, frames={self.num_frames}, image_size={self.image_size})"

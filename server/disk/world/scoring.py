@@ -26,8 +26,6 @@ Sub-scores:
 
 from __future__ import annotations
 
-from typing import Dict
-
 import numpy as np
 
 from .geometry import box_corners, boxes_overlap, compose, relative
@@ -44,7 +42,7 @@ def _ego_boxes(world: np.ndarray) -> np.ndarray:
     return np.concatenate((world, np.full((n, 1), EGO_LENGTH), np.full((n, 1), EGO_WIDTH)), axis=1)
 
 
-def score_path(scene, start_index: int, path: np.ndarray) -> Dict[str, float]:
+def score_path(scene, start_index: int, path: np.ndarray) -> dict[str, float]:
     """Scores of ``path`` (see the module docstring) driven from frame ``start_index`` of
     ``scene``; returns a dict with ``no_collision, drivable_area, drivable_area_ok, progress,
     comfort, ttc, pdms`` (floats)."""

@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-from typing import Dict, Tuple
-
 # Train / validation split by seed range (half-open ``[lo, hi)``).
-SPLITS: Dict[str, Tuple[int, int]] = {"train": (0, 1_000_000), "val": (1_000_000, 2_000_000)}
+SPLITS: dict[str, tuple[int, int]] = {"train": (0, 1_000_000), "val": (1_000_000, 2_000_000)}
 
 
 def split_seeds(split: str, n: int, offset: int = 0) -> list[int]:
@@ -24,4 +22,3 @@ def split_of(seed: int) -> str:
         if lo <= int(seed) < hi:
             return name
     raise ValueError(f"seed {seed} is in no split ({SPLITS})")
-

@@ -4,8 +4,9 @@ without overlapping the ego or each other, and the ego's lane changes."""
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Sequence, Tuple
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -17,9 +18,15 @@ if TYPE_CHECKING:
     from .config import SceneConfig
 
 
-VEHICLE_COLORS: Tuple[Color, ...] = (
-    (0.70, 0.08, 0.07), (0.10, 0.22, 0.55), (0.86, 0.86, 0.84), (0.55, 0.57, 0.60),
-    (0.09, 0.09, 0.10), (0.12, 0.32, 0.18), (0.85, 0.65, 0.10), (0.35, 0.20, 0.12),
+VEHICLE_COLORS: tuple[Color, ...] = (
+    (0.70, 0.08, 0.07),
+    (0.10, 0.22, 0.55),
+    (0.86, 0.86, 0.84),
+    (0.55, 0.57, 0.60),
+    (0.09, 0.09, 0.10),
+    (0.12, 0.32, 0.18),
+    (0.85, 0.65, 0.10),
+    (0.35, 0.20, 0.12),
 )
 
 
@@ -103,7 +110,7 @@ def _conflicts(s_a, lat_a, l_a, w_a, v_a, s_b, lat_b, l_b, w_b, v_b) -> bool:
 EGO_LENGTH, EGO_WIDTH = 4.5, 1.9
 
 
-def make_traffic(cfg: "SceneConfig", rng: np.random.Generator, road: Road, traj: Trajectory) -> Traffic:
+def make_traffic(cfg: SceneConfig, rng: np.random.Generator, road: Road, traj: Trajectory) -> Traffic:
     lo, hi = int(cfg.vehicles[0]), int(cfg.vehicles[1])
     n = int(rng.integers(lo, hi + 1)) if hi > lo else lo
     accepted: list[Vehicle] = []
@@ -126,8 +133,15 @@ def make_traffic(cfg: "SceneConfig", rng: np.random.Generator, road: Road, traj:
             base = np.array(VEHICLE_COLORS[int(rng.integers(len(VEHICLE_COLORS)))])
             color = tuple(float(c) for c in np.clip(base * rng.uniform(0.9, 1.1, 3), 0.0, 1.0))
             veh = Vehicle(
-                offset=road.lane_center(lane) + float(rng.uniform(-0.15, 0.15)), gap=gap, tau=tau, amp=amp,
-                k=k, phase=float(rng.uniform(0, 2 * math.pi)), length=length, width=width, height=height,
+                offset=road.lane_center(lane) + float(rng.uniform(-0.15, 0.15)),
+                gap=gap,
+                tau=tau,
+                amp=amp,
+                k=k,
+                phase=float(rng.uniform(0, 2 * math.pi)),
+                length=length,
+                width=width,
+                height=height,
                 color=color,  # type: ignore[arg-type]
             )
             tr = Traffic(road, traj, [veh])
@@ -140,7 +154,7 @@ def make_traffic(cfg: "SceneConfig", rng: np.random.Generator, road: Road, traj:
     return Traffic(road, traj, accepted)
 
 
-def make_lane_changes(cfg: "SceneConfig", rng: np.random.Generator, road: Road, traj: Trajectory) -> list:
+def make_lane_changes(cfg: SceneConfig, rng: np.random.Generator, road: Road, traj: Trajectory) -> list:
     """Lane changes of one scene: with probability ``lane_change_prob`` a series of them (to the
     neighbouring lane and back), spaced ``lane_change_gap`` seconds apart, each only where the
     ego is fast enough (> 4 m/s) and the curve plus the lane change stay under 3.5 m/s^2 of lateral
@@ -168,4 +182,3 @@ def make_lane_changes(cfg: "SceneConfig", rng: np.random.Generator, road: Road, 
         else:
             t += 2.0
     return out
-

@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import logging
 import os
-from typing import Mapping, Optional, Sequence, Union
+from collections.abc import Mapping, Sequence
 
 import torch
 import torch.nn as nn
@@ -91,8 +91,10 @@ class EponaDCAE(nn.Module):
         self.decoder = DCAEDecoder(widths, decoder_depths, latent_channels)
         if self.has_temporal:
             if latent_channels != TEMPORAL_DIM:
-                raise ValueError(f"Epona's temporal blocks are {TEMPORAL_DIM} wide: latent_channels must be "
-                                 f"{TEMPORAL_DIM}, got {latent_channels}")
+                raise ValueError(
+                    f"Epona's temporal blocks are {TEMPORAL_DIM} wide: latent_channels must be "
+                    f"{TEMPORAL_DIM}, got {latent_channels}"
+                )
             if self.temporal_frames < 1:
                 raise ValueError(f"temporal_frames must be >= 1, got {temporal_frames}")
             blocks = TEMPORAL_BLOCKS
@@ -116,9 +118,7 @@ class EponaDCAE(nn.Module):
         ``h * w`` pixels of every frame. Frame ``j`` depends on frames ``0..j`` only."""
         b, f, c, h, w = z.shape
         if f > self.temporal_frames:
-            raise ValueError(
-                f"a window holds at most temporal_frames = {self.temporal_frames} frames, got {f}"
-            )
+            raise ValueError(f"a window holds at most temporal_frames = {self.temporal_frames} frames, got {f}")
         length = h * w
         x = z.reshape(b * f, c, length).transpose(1, 2)  # [(b f), L, C]
         for time_block, space_block in zip(self.causal_time_block, self.space_block):
@@ -159,7 +159,7 @@ class EponaDCAE(nn.Module):
 _TEMPORAL_PREFIXES = ("causal_time_block.", "space_block.")
 
 
-def _read_checkpoint(source: Union[str, os.PathLike, StateDict]) -> dict:
+def _read_checkpoint(source: str | os.PathLike | StateDict) -> dict:
     if isinstance(source, Mapping):
         sd = dict(source)
         where = "the state dict"
@@ -209,7 +209,7 @@ def _stage_ops(sd: StateDict, part: str) -> dict:
     prefix = f"{part}.stages."
     for k in sd:
         if k.startswith(prefix):
-            stage, _, op = k[len(prefix):].split(".")[:3]
+            stage, _, op = k[len(prefix) :].split(".")[:3]
             if stage.isdigit() and op.isdigit():
                 ops[int(stage)] = max(ops.get(int(stage), 0), int(op) + 1)
     return ops
@@ -224,9 +224,7 @@ def dcae_architecture(state_dict: StateDict) -> dict:
     try:
         latent = int(sd["encoder.project_out.main.op_list.0.conv.weight"].shape[0])
     except KeyError:
-        raise ValueError(
-            "not a DC-AE state dict: no key encoder.project_out.main.op_list.0.conv.weight"
-        ) from None
+        raise ValueError("not a DC-AE state dict: no key encoder.project_out.main.op_list.0.conv.weight") from None
     enc, dec = _stage_ops(sd, "encoder"), _stage_ops(sd, "decoder")
     stages = max(list(enc) + list(dec) + [0]) + 1
     if stages != 6:
@@ -258,8 +256,8 @@ def dcae_architecture(state_dict: StateDict) -> dict:
 
 
 def load_dcae_state_dict(
-    source: Union[str, os.PathLike, StateDict],
-    dcae: Optional[EponaDCAE] = None,
+    source: str | os.PathLike | StateDict,
+    dcae: EponaDCAE | None = None,
     *,
     temporal_frames: int = 6,
     encoder_temporal: bool = False,
@@ -288,13 +286,17 @@ def load_dcae_state_dict(
     if dcae is None:
         arch = dcae_architecture(sd)
         has_temporal = arch.pop("temporal")
-        dcae = EponaDCAE(**arch, encoder_temporal=has_temporal and encoder_temporal,
-                         decoder_temporal=has_temporal and decoder_temporal,
-                         temporal_frames=temporal_frames)
+        dcae = EponaDCAE(
+            **arch,
+            encoder_temporal=has_temporal and encoder_temporal,
+            decoder_temporal=has_temporal and decoder_temporal,
+            temporal_frames=temporal_frames,
+        )
     expected = dcae.state_dict()
     # BatchNorm's batch counters do not affect evaluation: a file may lack them
-    check_state_dict(sd, {k: v.shape for k, v in expected.items()}, "DC-AE checkpoint",
-                     may_lack=(".num_batches_tracked",))
+    check_state_dict(
+        sd, {k: v.shape for k, v in expected.items()}, "DC-AE checkpoint", may_lack=(".num_batches_tracked",)
+    )
     full = {k: sd.get(k, v) for k, v in expected.items()}
     dcae.load_state_dict(full, strict=True)
     return dcae.eval()
@@ -335,17 +337,17 @@ class EponaDCAECodec(FrameCodec):
         self.patch_size = int(patch_size)
         self.latent_hw = (h // dcae.downsample, w // dcae.downsample)
         self.grid = (h // f, w // f)
-        self.channels = dcae.latent_channels * self.patch_size ** 2
+        self.channels = dcae.latent_channels * self.patch_size**2
 
     @classmethod
     def from_config(
         cls,
         config: EponaConfig,
-        checkpoint: Union[str, os.PathLike, StateDict, None] = None,
+        checkpoint: str | os.PathLike | StateDict | None = None,
         *,
-        device: Union[str, torch.device] = "cpu",
+        device: str | torch.device = "cpu",
         dtype: torch.dtype = torch.float32,
-    ) -> "EponaDCAECodec":
+    ) -> EponaDCAECodec:
         """The full-size codec of an Epona configuration (``image_size``, ``patch_size``,
         ``add_encoder_temporal``, ``add_decoder_temporal``, ``temporal_patch_size``; ``vae_embed_dim``
         and ``downsample_size`` must be 32, the f32c32). With ``checkpoint`` its weights are loaded by
@@ -357,16 +359,23 @@ class EponaDCAECodec(FrameCodec):
                 f"{config.vae_embed_dim} and {config.downsample_size}"
             )
         if checkpoint is None:
-            dcae = EponaDCAE(encoder_temporal=config.add_encoder_temporal,
-                             decoder_temporal=config.add_decoder_temporal,
-                             temporal_frames=config.temporal_patch_size)
+            dcae = EponaDCAE(
+                encoder_temporal=config.add_encoder_temporal,
+                decoder_temporal=config.add_decoder_temporal,
+                temporal_frames=config.temporal_patch_size,
+            )
         else:
-            dcae = load_dcae_state_dict(checkpoint, temporal_frames=config.temporal_patch_size,
-                                        encoder_temporal=config.add_encoder_temporal,
-                                        decoder_temporal=config.add_decoder_temporal)
+            dcae = load_dcae_state_dict(
+                checkpoint,
+                temporal_frames=config.temporal_patch_size,
+                encoder_temporal=config.add_encoder_temporal,
+                decoder_temporal=config.add_decoder_temporal,
+            )
             if config.add_decoder_temporal and not dcae.decoder_temporal:
-                log.warning("the DC-AE checkpoint has no temporal blocks (MIT Han Lab's plain DC-AE): "
-                            "frames are decoded one at a time")
+                log.warning(
+                    "the DC-AE checkpoint has no temporal blocks (MIT Han Lab's plain DC-AE): "
+                    "frames are decoded one at a time"
+                )
         return cls(dcae.to(device=device, dtype=dtype), config.image_size, config.patch_size)
 
     @property

@@ -4,7 +4,7 @@ keys match) and Epona's temporal transformer blocks on the latent grid."""
 
 from __future__ import annotations
 
-from typing import Optional, Sequence
+from collections.abc import Sequence
 
 import torch
 import torch.nn as nn
@@ -49,7 +49,7 @@ class RMSNorm2d(nn.Module):
         return y.to(x.dtype)
 
 
-def _norm(kind: Optional[str], channels: int) -> Optional[nn.Module]:
+def _norm(kind: str | None, channels: int) -> nn.Module | None:
     if kind is None:
         return None
     if kind == "trms2d":
@@ -59,7 +59,7 @@ def _norm(kind: Optional[str], channels: int) -> Optional[nn.Module]:
     raise ValueError(f"norm {kind!r} is not one of the DC-AE's (trms2d, bn2d)")
 
 
-def _act(kind: Optional[str]) -> Optional[nn.Module]:
+def _act(kind: str | None) -> nn.Module | None:
     if kind is None:
         return None
     if kind == "silu":
@@ -72,8 +72,17 @@ def _act(kind: Optional[str]) -> Optional[nn.Module]:
 class ConvLayer(nn.Module):
     """Convolution (same padding), then an optional norm, then an optional activation."""
 
-    def __init__(self, cin: int, cout: int, kernel: int, *, bias: bool, norm: Optional[str] = None,
-                 act: Optional[str] = None, groups: int = 1):
+    def __init__(
+        self,
+        cin: int,
+        cout: int,
+        kernel: int,
+        *,
+        bias: bool,
+        norm: str | None = None,
+        act: str | None = None,
+        groups: int = 1,
+    ):
         super().__init__()
         self.conv = nn.Conv2d(cin, cout, kernel, padding=kernel // 2, groups=groups, bias=bias)
         self.norm = _norm(norm, cout)
@@ -91,7 +100,7 @@ class ConvLayer(nn.Module):
 class OpSequential(nn.Module):
     """Modules applied in order (``op_list``)."""
 
-    def __init__(self, ops: Sequence[Optional[nn.Module]]):
+    def __init__(self, ops: Sequence[nn.Module | None]):
         super().__init__()
         self.op_list = nn.ModuleList([op for op in ops if op is not None])
 
@@ -104,7 +113,7 @@ class OpSequential(nn.Module):
 class ResidualBlock(nn.Module):
     """``main(x) + shortcut(x)`` (``main(x)`` alone without a shortcut)."""
 
-    def __init__(self, main: nn.Module, shortcut: Optional[nn.Module]):
+    def __init__(self, main: nn.Module, shortcut: nn.Module | None):
         super().__init__()
         self.main = main
         self.shortcut = shortcut
@@ -255,9 +264,7 @@ def _stage_blocks(stage: int, width: int, depth: int, norm: str, act: str) -> li
 
 def _check_stages(widths: Sequence[int], depths: Sequence[int], what: str) -> None:
     if len(widths) != 6 or len(depths) != 6:
-        raise ValueError(
-            f"{what}: the f32c32 DC-AE has 6 stages, got widths {list(widths)} and depths {list(depths)}"
-        )
+        raise ValueError(f"{what}: the f32c32 DC-AE has 6 stages, got widths {list(widths)} and depths {list(depths)}")
     if any(d < 0 for d in depths) or depths[1] <= 0:
         raise ValueError(f"{what}: depths must be >= 0 and stage 1 must have blocks, got {list(depths)}")
 
@@ -276,8 +283,11 @@ class DCAEEncoder(nn.Module):
         for i, (width, depth) in enumerate(zip(widths, depths)):
             ops = _stage_blocks(i, width, depth, "trms2d", "silu")
             if i < len(widths) - 1 and depth > 0:
-                ops.append(ResidualBlock(ConvPixelUnshuffle(width, widths[i + 1], 2),
-                                         ChannelAveragingShortcut(width, widths[i + 1], 2)))
+                ops.append(
+                    ResidualBlock(
+                        ConvPixelUnshuffle(width, widths[i + 1], 2), ChannelAveragingShortcut(width, widths[i + 1], 2)
+                    )
+                )
             stages.append(OpSequential(ops))
         self.stages = nn.ModuleList(stages)
         self.project_out = ResidualBlock(
@@ -310,8 +320,11 @@ class DCAEDecoder(nn.Module):
         for i, (width, depth) in enumerate(zip(widths, depths)):
             ops = []
             if i < len(widths) - 1 and depth > 0:
-                ops.append(ResidualBlock(ConvPixelShuffle(widths[i + 1], width, 2),
-                                         ChannelDuplicatingShortcut(widths[i + 1], width, 2)))
+                ops.append(
+                    ResidualBlock(
+                        ConvPixelShuffle(widths[i + 1], width, 2), ChannelDuplicatingShortcut(widths[i + 1], width, 2)
+                    )
+                )
             ops += _stage_blocks(i, width, depth, self._NORMS[i], self._ACTS[i])
             stages.append(OpSequential(ops))
         self.stages = nn.ModuleList(stages)
@@ -376,8 +389,7 @@ class TokenAttention(nn.Module):
         q, k, v = self.wq(x).view(shape), self.wk(x).view(shape), self.wv(x).view(shape)
         cos, sin = _rope_angles(length, self.head_dim, x.device)
         q, k = _apply_rope(q, cos, sin), _apply_rope(k, cos, sin)
-        out = F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2),
-                                             is_causal=causal)
+        out = F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2), is_causal=causal)
         return self.wo(out.transpose(1, 2).reshape(n, length, dim))
 
 
