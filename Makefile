@@ -10,11 +10,12 @@ DEMO_STEPS ?= 20
 # a validation scene of the world (seeds from 1 000 000 on were never trained on)
 DEMO_SEED ?= 1000001
 
-.PHONY: help venv system-deps demo test bench bench-gpu smoke-epona eval train serve serve-triton loadtest clean
+.PHONY: help venv system-deps demo lint test bench bench-gpu smoke-epona eval train serve serve-triton loadtest clean
 
 help:
 	@echo "make demo   - a closed-loop DISK rollout on the embedded default model, into $(OUT)/demo"
-	@echo "make test   - the test suite"
+	@echo "make test   - make lint, then the test suite"
+	@echo "make lint   - ruff (lint and format check) and mypy over server/ and client/"
 	@echo "make bench  - benchmarks into BENCHMARKS.md"
 	@echo "make bench-gpu - Epona at full size (random weights) on one GPU, minutes, into BENCHMARKS.md"
 	@echo "make smoke-epona - one rollout step of Epona at full size on the CPU (K=2), with its peak memory"
@@ -49,7 +50,13 @@ demo: $(STAMP)
 	$(DISK) rollout --steps $(DEMO_STEPS) --seed $(DEMO_SEED) --out $(OUT)/demo --trace $(OUT)/demo/trace.json
 	$(DISK) replay $(OUT)/demo/trace.json
 
-test: $(STAMP) system-deps
+# ruff and mypy as configured in pyproject.toml ([tool.ruff], [tool.mypy]); `ruff format server client` fixes the format
+lint: $(STAMP)
+	$(VENV)/bin/ruff check server client
+	$(VENV)/bin/ruff format --check server client
+	$(VENV)/bin/mypy
+
+test: $(STAMP) system-deps lint
 	$(PY) -m pytest -q
 
 bench: $(STAMP)

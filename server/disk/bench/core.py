@@ -20,6 +20,7 @@ from pathlib import Path
 import torch
 
 from ..models import load_world_model
+from ..models.analytic import AnalyticWorldModel
 from ..models.poses import normalize_poses
 from ..orchestration import RolloutEngine
 from ..orchestration.rollout import initial_noise
@@ -97,6 +98,7 @@ def analytic_errors(seeds, steps) -> dict:
             res = engine.step(state, cfg)
             pose = normalize_poses(res.trajectory[:, 0])  # the pose VisDiT was conditioned on
             noise = initial_noise(seed, 0, "vision", model.vision_shape).unsqueeze(0)
+            assert isinstance(model, AnalyticWorldModel)
             exact = model.exact_vision(noise, cond, pose)
             errs.append(float((res.latents - exact).abs().mean()))
             evals.append(float(res.evaluations("vision")[0]))

@@ -152,7 +152,7 @@ def time_fn(fn, dev: torch.device, reps: int) -> dict:
 
 
 def time_networks(model: EponaWorldModel, batches, reps: int, deadline: float) -> dict:
-    out = {}
+    out: dict = {}
     for b in batches:
         x = {k: v.to(model.device) for k, v in meta_inputs(model.config, b, torch.device("cpu")).items()}
         x["latents"].normal_()

@@ -76,7 +76,11 @@ def run(seeds=(0, 1, 2), steps=3, throughput_steps=3) -> dict:
             _embedded_steps(engine, model, DiskConfig(**settings), [0], 1)
         for name, settings in POLICIES.items():
             cfg = DiskConfig(**settings)
-            rows = {"embedded (1 thread)": [], f"embedded ({default_threads} threads)": [], "triton": []}
+            rows: dict[str, list] = {
+                "embedded (1 thread)": [],
+                f"embedded ({default_threads} threads)": [],
+                "triton": [],
+            }
             for seed in seeds:  # interleaved
                 torch.set_num_threads(1)
                 rows["embedded (1 thread)"] += _embedded_steps(engine, model, cfg, [seed], steps)

@@ -3,6 +3,8 @@ defaults), and the deviation of a run from its full-compute reference."""
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from ..schemas import BRANCHES, DiskConfig
@@ -26,7 +28,7 @@ def open_loop(cfg: EvalConfig, run: Runner, model, scenes) -> dict:
     truth_traj = np.stack([sc.future_poses(i, horizon=h) for sc, i in win]).astype(np.float64)
     seeds = [sc.seed * 16 + w for sc in scenes for w in range(len(idx))]  # one noise per window (windows <= 16)
     k = cfg.diffusion_steps
-    out = {"windows": len(win), "indices": idx, "units": {}}
+    out: dict[str, Any] = {"windows": len(win), "indices": idx, "units": {}}
     units = out["units"]
     units["copy-last"] = {"mse": frame_mse(frames[:, -1], truth_next)}
     cv = constant_velocity(poses[:, -1], h)

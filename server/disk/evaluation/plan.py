@@ -6,6 +6,7 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
@@ -56,7 +57,7 @@ class EvalConfig:
         return sorted({min(k, max(1, round(f * k))) for f in self.uniform_fractions})
 
 
-QUICK = dict(
+QUICK: dict[str, Any] = dict(
     scenes=2,
     windows=2,
     steps=3,

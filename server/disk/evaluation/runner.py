@@ -33,6 +33,7 @@ import sys
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -164,7 +165,10 @@ def main(argv=None) -> int:
     if a.render:
         try:
             report = json.loads(Path(a.render).read_text())
-            cfg = EvalConfig(**{k_: (tuple(v) if isinstance(v, list) else v) for k_, v in report["settings"].items()})
+            saved: dict[str, Any] = {
+                k_: (tuple(v) if isinstance(v, list) else v) for k_, v in report["settings"].items()
+            }
+            cfg = EvalConfig(**saved)
         except (OSError, ValueError, KeyError, TypeError) as e:
             p.error(f"--render: cannot read the report {a.render}: {e}")
         cfg = replace(cfg, out=a.out or None, figure=a.figure or None)

@@ -54,8 +54,10 @@ class Runner:
         if self.bar is not None:
             self.bar.set_postfix_str(label[:48])
         b_all = len(seeds)
-        out_f, out_t, recs = [], [], [dict() for _ in range(steps)]
-        evals = {b: [] for b in BRANCHES}
+        out_f: list = []
+        out_t: list = []
+        recs: list[dict] = [{} for _ in range(steps)]
+        evals: dict[str, list] = {b: [] for b in BRANCHES}
         timings: dict = {}
         t0 = time.perf_counter()
         chunks = [range(i, min(b_all, i + self.cfg.batch)) for i in range(0, b_all, self.cfg.batch)]

@@ -14,6 +14,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 LEVEL = 0.95
 RESAMPLES = 2000
@@ -45,7 +46,7 @@ class Estimate:
 
 def bootstrap(
     stat: Callable[..., float],
-    *arrays: Sequence,
+    *arrays: ArrayLike,
     level: float = LEVEL,
     resamples: int = RESAMPLES,
     seed: int = 0,
@@ -73,17 +74,17 @@ def bootstrap(
     return Estimate(value, float(lo), float(hi), level, n)
 
 
-def mean_ci(values: Sequence, **kw) -> Estimate:
+def mean_ci(values: ArrayLike, **kw) -> Estimate:
     """The mean of per-unit values, with its interval."""
     return bootstrap(np.mean, values, **kw)
 
 
-def paired_diff_ci(a: Sequence, b: Sequence, **kw) -> Estimate:
+def paired_diff_ci(a: ArrayLike, b: ArrayLike, **kw) -> Estimate:
     """``mean(a) - mean(b)`` of two policies measured on the same units, paired."""
     return bootstrap(lambda x, y: float(np.mean(x) - np.mean(y)), a, b, **kw)
 
 
-def ratio_ci(a: Sequence, b: Sequence, **kw) -> Estimate:
+def ratio_ci(a: ArrayLike, b: ArrayLike, **kw) -> Estimate:
     """``mean(a) / mean(b)`` on the same units, paired."""
     return bootstrap(lambda x, y: float(np.mean(x) / np.mean(y)), a, b, **kw)
 
@@ -94,12 +95,12 @@ def psnr_of_mse(mse, peak: float = 255.0) -> float:
     return math.inf if m == 0 else 10.0 * math.log10(peak * peak / m)
 
 
-def psnr_ci(mse: Sequence, **kw) -> Estimate:
+def psnr_ci(mse: ArrayLike, **kw) -> Estimate:
     """PSNR of the pooled MSE of per-unit MSEs, with its interval."""
     return bootstrap(psnr_of_mse, mse, **kw)
 
 
-def psnr_diff_ci(mse_a: Sequence, mse_b: Sequence, **kw) -> Estimate:
+def psnr_diff_ci(mse_a: ArrayLike, mse_b: ArrayLike, **kw) -> Estimate:
     """``PSNR(a) - PSNR(b)`` [dB] on the same units, paired."""
     return bootstrap(lambda x, y: psnr_of_mse(x) - psnr_of_mse(y), mse_a, mse_b, **kw)
 

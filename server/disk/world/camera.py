@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields, replace
+from typing import Any
 
 import numpy as np
 
@@ -127,7 +128,7 @@ class Palette:
 
     def scaled(self, k: float, tint: Color = (1.0, 1.0, 1.0)) -> Palette:
         """All colours times ``k * tint`` (a per-scene exposure and white-balance jitter)."""
-        out = {}
+        out: dict[str, Any] = {}
         for f in fields(self):
             v = getattr(self, f.name)
             if isinstance(v, tuple):

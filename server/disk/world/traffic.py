@@ -115,7 +115,7 @@ def make_traffic(cfg: SceneConfig, rng: np.random.Generator, road: Road, traj: T
     n = int(rng.integers(lo, hi + 1)) if hi > lo else lo
     accepted: list[Vehicle] = []
     tracks: list[tuple] = []
-    ego = (traj.s, traj.offsets, EGO_LENGTH, EGO_WIDTH, traj.speeds)
+    ego: tuple = (traj.s, traj.offsets, EGO_LENGTH, EGO_WIDTH, traj.speeds)
     for _ in range(n):
         for _try in range(4):
             lane = int(rng.integers(road.num_lanes))
@@ -145,7 +145,7 @@ def make_traffic(cfg: SceneConfig, rng: np.random.Generator, road: Road, traj: T
                 color=color,  # type: ignore[arg-type]
             )
             tr = Traffic(road, traj, [veh])
-            track = (tr.s[:, 0], np.full(tr.s.shape[0], veh.offset), length, width, tr.states[:, 0, 5])
+            track: tuple = (tr.s[:, 0], np.full(tr.s.shape[0], veh.offset), length, width, tr.states[:, 0, 5])
             if _conflicts(*ego, *track) or any(_conflicts(*t, *track) for t in tracks):
                 continue
             accepted.append(veh)

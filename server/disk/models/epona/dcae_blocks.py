@@ -234,7 +234,9 @@ class GLUMBConv(nn.Module):
     def __init__(self, channels: int, norm: str, act: str, expand: int = 4):
         super().__init__()
         mid = channels * expand
-        self.glu_act = _act(act)
+        glu_act = _act(act)
+        assert glu_act is not None, "GLUMBConv needs a gate activation"
+        self.glu_act = glu_act
         self.inverted_conv = ConvLayer(channels, 2 * mid, 1, bias=True, act=act)
         self.depth_conv = ConvLayer(2 * mid, 2 * mid, 3, bias=True, groups=2 * mid)
         self.point_conv = ConvLayer(mid, channels, 1, bias=False, norm=norm)
@@ -275,6 +277,7 @@ class DCAEEncoder(nn.Module):
     def __init__(self, widths: Sequence[int], depths: Sequence[int], latent_channels: int):
         super().__init__()
         _check_stages(widths, depths, "encoder")
+        self.project_in: nn.Module
         if depths[0] > 0:
             self.project_in = ConvLayer(3, widths[0], 3, bias=True)
         else:
