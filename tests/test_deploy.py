@@ -12,7 +12,7 @@ import httpx
 import pytest
 import yaml
 
-from test_gateway import Gateway, free_port, settings
+from gateway_server import Gateway, free_port, settings
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"

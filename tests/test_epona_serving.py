@@ -77,7 +77,7 @@ def test_triton_streams_equal_the_embedded_engine(ckpt, tmp_path):
 def test_the_gateway_serves_the_checkpoint(ckpt):
     pytest.importorskip("fastapi")
     import httpx
-    from test_gateway import Gateway
+    from gateway_server import Gateway
 
     from disk.gateway.server import build_app
 

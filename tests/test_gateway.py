@@ -5,15 +5,14 @@ import io
 import json
 import os
 import signal
-import socket
 import threading
 import time
 
 import httpx
 import numpy as np
 import pytest
-import uvicorn
 from PIL import Image
+from gateway_server import Gateway, embedded_backend, free_port, settings
 from prom import metric, metrics
 
 from disk.gateway.app import create_app
@@ -22,42 +21,7 @@ from disk.models import load_world_model
 from disk.orchestration import RolloutEngine
 from disk.schemas import DiskConfig
 from disk.service import RolloutService
-from disk.settings import Settings
 from disk.world import Scene, scene_contexts
-
-
-def free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Gateway:
-    def __init__(self, app):
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning"))
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
-
-    def __enter__(self):
-        self.thread.start()
-        deadline = time.time() + 30
-        while not self.server.started:
-            assert time.time() < deadline, "gateway did not start"
-            time.sleep(0.05)
-        return self
-
-    def __exit__(self, *exc):
-        self.server.should_exit = True
-        self.thread.join(10)
-
-
-def settings(**kw):
-    return Settings(model="analytic", **kw)
-
-
-def embedded_backend(s):
-    return EmbeddedBackend(RolloutService(load_world_model("analytic").model, settings=s))
 
 
 @pytest.fixture(scope="module")

@@ -23,7 +23,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings as hsettings, strategies as st
 from PIL import Image
 from pydantic import ValidationError
-from test_gateway import Gateway
+from gateway_server import Gateway
 
 from disk.gateway.app import create_app, decode_frame
 from disk.gateway.backends import Backend, EmbeddedBackend, StepEvent

@@ -126,3 +126,20 @@ def test_no_import_cycles():
     found = cycles(import_graph())
     if found:
         pytest.fail("import cycles among the project's modules:\n" + "\n".join(" <-> ".join(c) for c in found))
+
+
+def test_no_test_module_imports_another():
+    """Shared test helpers live in the tests' utility modules (``gateway_server``, ``prom``, ...), not in a
+    test module that others import (which would run its fixtures' imports and hide where a helper lives)."""
+    offenders = []
+    for path in sorted((ROOT / "tests").glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and not node.level:
+                names = [node.module or ""]
+            for name in names:
+                if name.split(".")[-1].startswith("test_") or name.startswith("tests.test_"):
+                    offenders.append(f"{path.name}:{node.lineno} imports {name}")
+    assert not offenders, offenders

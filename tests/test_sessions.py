@@ -108,7 +108,7 @@ def run(gw, **body):
 
 
 def test_two_gateways_share_sessions_in_redis_and_redis_down_is_503_for_sessions_only():
-    from test_gateway import Gateway, embedded_backend, settings
+    from gateway_server import Gateway, embedded_backend, settings
 
     from disk.gateway.app import create_app
     from disk.gateway.backends import EmbeddedBackend

@@ -10,7 +10,7 @@ import time
 import httpx
 import pytest
 
-from test_gateway import Gateway, embedded_backend, free_port, settings
+from gateway_server import Gateway, embedded_backend, free_port, settings
 
 from disk.gateway.app import create_app
 
