@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from disk import viz
-from disk.world import Camera, Scene
+from disk.world import Camera, Scene, integrate_deltas
 
 PNG = b"\x89PNG\r\n\x1a\n"
 GIF = (b"GIF89a", b"GIF87a")
@@ -190,3 +190,103 @@ def test_skip_pattern_draws_the_steps_a_gate_variant_forwarded(tmp_path, monkeyp
     assert drawn["x"] == [float(i) for i, s in enumerate(rec["branches"]["trajectory"]["safety"]) if s]
     viz.plot_skip_pattern({**rec, "gate": "trajectory_to_vision_cap", "gate_steps": [7, 12]}, tmp_path / "cap.png")
     assert drawn["x"] == [7.0, 12.0]
+
+
+# -- the pixels the figures promise ----------------------------------------------------------------
+def _capture(monkeypatch):
+    """The figures ``viz`` saves, kept for a look at their pixels after the PNG is written."""
+    figs = []
+    save = viz._save_figure
+
+    def capture(fig, path, *a, **k):
+        figs.append(fig)
+        return save(fig, path, *a, **k)
+
+    monkeypatch.setattr(viz, "_save_figure", capture)
+    return figs
+
+
+class _Pixels:
+    """A drawn figure's RGB pixels, read at data coordinates of its first axes."""
+
+    def __init__(self, fig):
+        fig.canvas.draw()
+        self.rgb = np.asarray(fig.canvas.buffer_rgba())[..., :3].astype(int)
+        self.ax = fig.axes[0]
+
+    def at(self, x, y, radius=0):
+        px, py = self.ax.transData.transform((x, y))
+        row, col = int(round(self.rgb.shape[0] - py)), int(round(px))
+        return self.rgb[row - radius : row + radius + 1, col - radius : col + radius + 1].reshape(-1, 3)
+
+    def column(self, x, y):
+        return self.ax.transData.transform((x, y))[0]
+
+
+def _rgb(hex_color):
+    return np.array([int(hex_color[i : i + 2], 16) for i in (1, 3, 5)])
+
+
+def _near(pixels, color, tol=40):
+    """Whether any of ``pixels`` is within ``tol`` (max channel difference) of ``color``."""
+    return bool((np.abs(pixels - np.asarray(color)).max(axis=-1) <= tol).any())
+
+
+@pytest.mark.parametrize("k", [10, 40])
+def test_skip_pattern_cells_have_the_compute_and_skip_colours(tmp_path, monkeypatch, k):
+    figs = _capture(monkeypatch)
+    rec = _record(k, seed=3)
+    rec["warmup"] = 3
+    viz.plot_skip_pattern(rec, tmp_path / "skip.png")
+    px = _Pixels(figs[-1])
+    skip = _rgb(viz.SKIP_COLOR)
+    for branch, y in (("trajectory", 1.0), ("vision", 0.0)):
+        compute = _rgb(viz.BRANCH_COLORS[branch])
+        for i, d in enumerate(rec["branches"][branch]["decisions"]):
+            centre = px.at(i, y)
+            if d == "compute":
+                assert _near(centre, compute, 25) and not _near(centre, skip, 25), (branch, i, centre)
+            else:
+                assert _near(centre, skip, 25) and not _near(centre, compute, 60), (branch, i, centre)
+    # the warm-up steps shaded between the rows, the others white
+    shade = 0.75 * 255 + 0.25 * _rgb("#f2c14e")
+    assert _near(px.at(0.5, 0.5), shade, 6) and _near(px.at(1.5, 0.5), shade, 6)
+    assert _near(px.at(k - 1.5, 0.5), (255, 255, 255), 3)
+
+
+def test_skip_pattern_without_computes_draws_no_compute_dot(tmp_path, monkeypatch):
+    figs = _capture(monkeypatch)
+    rec = _record(12, gate="none")
+    rec["branches"]["vision"]["decisions"] = ["skip"] * 12
+    rec["warmup"] = 0
+    viz.plot_skip_pattern(rec, tmp_path / "skip.png")
+    px = _Pixels(figs[-1])
+    red = _rgb(viz.BRANCH_COLORS["vision"])
+    assert not any(_near(px.at(i, 0.0, radius=3), red, 60) for i in range(12))
+    assert all(_near(px.at(i, 0.0), _rgb(viz.SKIP_COLOR), 25) for i in range(12))
+
+
+def test_trajectory_figure_draws_the_path_where_it_is(tmp_path, monkeypatch, scene):
+    figs = _capture(monkeypatch)
+    deltas = scene.delta_poses(10, 40)  # a left curve: the path ends to the left of where it starts
+    route = np.concatenate((np.zeros((1, 3)), integrate_deltas(deltas.astype(np.float64))))
+    assert route[-1, 1] > 5.0
+    viz.plot_trajectory(deltas, tmp_path / "traj.png")
+    px = _Pixels(figs[-1])
+    blue = _rgb("#1f77b4")
+    assert all(_near(px.at(y, x, radius=1), blue, 30) for x, y, _ in route[3:]), "predicted path not drawn at its poses"
+    assert _near(px.at(0.0, 0.0), _rgb("#2ca02c"), 30)  # the start marker
+    # left is on the left: the end of a left curve lies left of the start
+    assert px.column(route[-1, 1], route[-1, 0]) < px.column(0.0, 0.0) - 20
+    # nothing drawn where the mirrored path (a right curve) would be
+    far = [(x, -y) for x, y, _ in route[20:]]
+    assert not any(_near(px.at(y, x, radius=1), blue, 60) for x, y in far)
+
+    # the ground truth, dashed, along its own poses (the mirrored path here)
+    truth = route[1:].copy()
+    truth[:, 1] *= -1
+    viz.plot_trajectory(deltas, tmp_path / "gt.png", ground_truth=truth)
+    px = _Pixels(figs[-1])
+    grey = _rgb("#333333")
+    hits = [_near(px.at(y, x, radius=3), grey, 40) for x, y, _ in truth[5:]]
+    assert np.mean(hits) > 0.9, "ground truth not drawn along its poses"
