@@ -20,8 +20,6 @@ import types
 import pytest
 import torch
 
-from epona_ref import no_cuda, reference
-
 from disk.models.epona.config import EponaConfig
 from disk.models.epona.dcae import (
     EponaDCAE,
@@ -30,6 +28,7 @@ from disk.models.epona.dcae import (
     load_dcae_state_dict,
 )
 from disk.models.epona.dcae_blocks import RMSNorm2d
+from epona_ref import no_cuda, reference
 
 WIDTHS = (8, 16, 32, 32, 64, 64)
 ENC_DEPTHS = (0, 1, 1, 1, 1, 1)
@@ -74,8 +73,9 @@ def _randomise(net: torch.nn.Module, seed: int) -> None:
                 b.copy_(0.5 + torch.rand(b.shape, generator=g))
 
 
-def build_reference(ref, *, decoder_temporal: bool = True, seed: int = 0, latent_hw=LATENT_HW,
-                    encoder_temporal: bool = False):
+def build_reference(
+    ref, *, decoder_temporal: bool = True, seed: int = 0, latent_hw=LATENT_HW, encoder_temporal: bool = False
+):
     cfg = ref.dc_ae_f32c32(
         "dc-ae-f32c32-mix-1.0",
         add_encoder_temporal=encoder_temporal,
@@ -92,8 +92,13 @@ def build_reference(ref, *, decoder_temporal: bool = True, seed: int = 0, latent
 
 
 def build_ours(decoder_temporal: bool = True) -> EponaDCAE:
-    return EponaDCAE(widths=WIDTHS, encoder_depths=ENC_DEPTHS, decoder_depths=DEC_DEPTHS,
-                     decoder_temporal=decoder_temporal, temporal_frames=FRAMES).eval()
+    return EponaDCAE(
+        widths=WIDTHS,
+        encoder_depths=ENC_DEPTHS,
+        decoder_depths=DEC_DEPTHS,
+        decoder_temporal=decoder_temporal,
+        temporal_frames=FRAMES,
+    ).eval()
 
 
 def assert_rel(ours: torch.Tensor, theirs: torch.Tensor, rtol: float = RTOL) -> None:
@@ -139,8 +144,7 @@ def test_state_dict_keys_and_shapes_equal_the_reference(ref, pair):
 def test_full_size_layout_equals_eponas(ref):
     """The released checkpoints' layout: Epona's nuPlan DC-AE at full size (on the meta device, no
     memory), 428 keys, 323.6 M parameters, read back by dcae_architecture."""
-    cfg = ref.dc_ae_f32c32("dc-ae-f32c32-mix-1.0", add_decoder_temporal=True, condition_frames=6,
-                           token_size=16 * 32)
+    cfg = ref.dc_ae_f32c32("dc-ae-f32c32-mix-1.0", add_decoder_temporal=True, condition_frames=6, token_size=16 * 32)
     with no_cuda(), torch.device("meta"):
         theirs = ref.DCAE(cfg)
         ours = EponaDCAE()
@@ -148,8 +152,13 @@ def test_full_size_layout_equals_eponas(ref):
     assert a == {k: tuple(v.shape) for k, v in ours.state_dict().items()}
     assert sum(p.numel() for p in ours.parameters()) == 323_643_820
     arch = dcae_architecture(theirs.state_dict())
-    assert arch == {"widths": (128, 256, 512, 512, 1024, 1024), "encoder_depths": (0, 4, 8, 2, 2, 2),
-                    "decoder_depths": (0, 5, 10, 2, 2, 2), "latent_channels": 32, "temporal": True}
+    assert arch == {
+        "widths": (128, 256, 512, 512, 1024, 1024),
+        "encoder_depths": (0, 4, 8, 2, 2, 2),
+        "decoder_depths": (0, 5, 10, 2, 2, 2),
+        "latent_channels": 32,
+        "temporal": True,
+    }
 
 
 def test_encode_matches_reference(pair):
@@ -163,8 +172,14 @@ def test_encoder_temporal_blocks_match_reference(ref):
     """``add_encoder_temporal`` (off in Epona's released configurations): the same blocks after the
     encoder, every frame alone."""
     theirs = build_reference(ref, encoder_temporal=True, decoder_temporal=False, seed=21)
-    ours = EponaDCAE(widths=WIDTHS, encoder_depths=ENC_DEPTHS, decoder_depths=DEC_DEPTHS,
-                     encoder_temporal=True, decoder_temporal=False, temporal_frames=FRAMES).eval()
+    ours = EponaDCAE(
+        widths=WIDTHS,
+        encoder_depths=ENC_DEPTHS,
+        decoder_depths=DEC_DEPTHS,
+        encoder_temporal=True,
+        decoder_temporal=False,
+        temporal_frames=FRAMES,
+    ).eval()
     load_dcae_state_dict(theirs.state_dict(), ours)
     x = torch.rand(2, 3, *IMAGE, generator=torch.Generator().manual_seed(22)) * 2 - 1
     z = _latents(2, 23)
@@ -229,7 +244,7 @@ def test_codec_matches_eponas_tokenizer(ref, pair, patch_size):
     tok_mod, tok = _reference_tokenizer(ref, theirs, patch_size)
     codec = EponaDCAECodec(ours, IMAGE, patch_size=patch_size)
     grid = (LATENT_HW[0] // patch_size, LATENT_HW[1] // patch_size)
-    assert codec.grid == grid and codec.channels == 32 * patch_size ** 2 and codec.window == FRAMES
+    assert codec.grid == grid and codec.channels == 32 * patch_size**2 and codec.window == FRAMES
     frames = torch.rand(2, 3, *IMAGE, generator=torch.Generator().manual_seed(4))
     with torch.no_grad(), no_cuda():
         # Epona's frames are in [-1, 1]; encode_to_z takes [b, t, 3, H, W]
@@ -288,8 +303,13 @@ def test_loader_reads_eponas_checkpoint_file_and_infers_the_architecture(ref, pa
     path = tmp_path / "dcae_td.pkl"
     torch.save({"model": theirs.state_dict()}, path)  # as Epona's DCAE.load_model reads it
     arch = dcae_architecture(theirs.state_dict())
-    assert arch == {"widths": WIDTHS, "encoder_depths": ENC_DEPTHS, "decoder_depths": DEC_DEPTHS,
-                    "latent_channels": 32, "temporal": True}
+    assert arch == {
+        "widths": WIDTHS,
+        "encoder_depths": ENC_DEPTHS,
+        "decoder_depths": DEC_DEPTHS,
+        "latent_channels": 32,
+        "temporal": True,
+    }
     net = load_dcae_state_dict(path, temporal_frames=FRAMES)
     assert net.decoder_temporal and not net.encoder_temporal
     z = _latents(FRAMES, 7)
@@ -344,7 +364,9 @@ def test_loader_errors_list_the_keys_and_load_nothing():
     msg = str(e.value)
     assert "1 missing keys: decoder.project_in.main.conv.weight" in msg
     assert "1 unexpected keys: decoder.extra.weight" in msg
-    assert "1 keys of the wrong shape: encoder.project_in.conv.conv.weight (file [5, 3, 3, 3], model [4, 3, 3, 3])" in msg
+    assert (
+        "1 keys of the wrong shape: encoder.project_in.conv.conv.weight (file [5, 3, 3, 3], model [4, 3, 3, 3])" in msg
+    )
     for k, v in target.state_dict().items():
         assert torch.equal(v, before[k]), f"{k} changed by a failed load"
 
@@ -380,8 +402,9 @@ def test_codec_from_config(pair, caplog):
     assert_rel(codec.decode_window(z)[0], (expected / 2 + 0.5).clamp(0, 1))
     # nuScenes' configuration decodes without temporal blocks: Epona's fine-tuned checkpoint has them
     with pytest.raises(ValueError, match="unexpected keys: causal_time_block"):
-        EponaDCAECodec.from_config(EponaConfig(image_size=IMAGE, add_decoder_temporal=False,
-                                               temporal_patch_size=1), theirs.state_dict())
+        EponaDCAECodec.from_config(
+            EponaConfig(image_size=IMAGE, add_decoder_temporal=False, temporal_patch_size=1), theirs.state_dict()
+        )
     with pytest.raises(ValueError, match="vae_embed_dim and downsample_size must be 32"):
         EponaDCAECodec.from_config(EponaConfig(vae_embed_dim=16))
 
@@ -401,10 +424,15 @@ def test_body_matches_diffusers_autoencoder_dc():
     converted = convert_autoencoder_dc_checkpoint_to_diffusers(original)
     blocks = ("ResBlock",) * 3 + ("EfficientViTBlock",) * 3
     ae = diffusers.AutoencoderDC(
-        latent_channels=32, encoder_block_types=blocks, decoder_block_types=blocks,
-        encoder_block_out_channels=WIDTHS, decoder_block_out_channels=WIDTHS,
-        encoder_layers_per_block=ENC_DEPTHS, decoder_layers_per_block=DEC_DEPTHS,
-        encoder_qkv_multiscales=((),) * 6, decoder_qkv_multiscales=((),) * 6,
+        latent_channels=32,
+        encoder_block_types=blocks,
+        decoder_block_types=blocks,
+        encoder_block_out_channels=WIDTHS,
+        decoder_block_out_channels=WIDTHS,
+        encoder_layers_per_block=ENC_DEPTHS,
+        decoder_layers_per_block=DEC_DEPTHS,
+        encoder_qkv_multiscales=((),) * 6,
+        decoder_qkv_multiscales=((),) * 6,
         decoder_norm_types=("batch_norm",) * 3 + ("rms_norm",) * 3,
         decoder_act_fns=("relu",) * 3 + ("silu",) * 3,
     ).eval()
@@ -418,8 +446,7 @@ def test_body_matches_diffusers_autoencoder_dc():
 
 def test_loader_rejects_the_sana_architecture():
     with pytest.raises(ValueError, match="dc-ae-f32c32-sana"):
-        load_dcae_state_dict({"encoder.stages.3.op_list.0.context_module.main.aggreg.0.0.weight":
-                              torch.zeros(1)})
+        load_dcae_state_dict({"encoder.stages.3.op_list.0.context_module.main.aggreg.0.0.weight": torch.zeros(1)})
 
 
 # -- on a GPU -------------------------------------------------------------------------------------

@@ -20,8 +20,21 @@ from disk.schemas import DiskConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 
-SMALL = dict(model="analytic", scenes=3, windows=2, steps=3, pareto_steps=2, diffusion_steps=30, batch=2,
-             resamples=200, uniform_fractions=(0.2, 0.5), thetas=(0.01, 0.03), max_skips=(4, 8), out=None, figure=None)
+SMALL = dict(
+    model="analytic",
+    scenes=3,
+    windows=2,
+    steps=3,
+    pareto_steps=2,
+    diffusion_steps=30,
+    batch=2,
+    resamples=200,
+    uniform_fractions=(0.2, 0.5),
+    thetas=(0.01, 0.03),
+    max_skips=(4, 8),
+    out=None,
+    figure=None,
+)
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +46,12 @@ def test_report_targets_baselines_and_intervals(report):
     json.dumps(report, default=float)
     ol, cl = report["open_loop"], report["closed_loop"]
     assert ol["windows"] == 6 and len(report["scenes"]) == 3 and min(report["scenes"]) >= 1_000_000
-    assert set(ol["targets"]) == {"next-frame PSNR", "trajectory L2 at 1s", "trajectory L2 at 2s", "trajectory L2 at 3s"}
+    assert set(ol["targets"]) == {
+        "next-frame PSNR",
+        "trajectory L2 at 1s",
+        "trajectory L2 at 2s",
+        "trajectory L2 at 3s",
+    }
     assert set(cl["targets"]) == {"no_collision", "drivable_area", "progress", "comfort", "patch seams"}
     for t in list(ol["targets"].values()) + list(cl["targets"].values()):
         assert t["value"]["lo"] <= t["value"]["value"] <= t["value"]["hi"]
@@ -70,8 +88,17 @@ def test_pareto_rows_fronts_and_gate(report):
             ended = c["ended_by_cap"] + c["ended_by_test"] + c["ended_by_gate"] + c["ended_by_stall"]
             assert ended + c["open_at_end"] == c["runs"] and c["cap_while_test_passes"] <= c["ended_by_cap"]
     text = render(report, EvalConfig(**SMALL))
-    for needle in ("Targets", "copy last frame", "constant velocity", "Pareto", "front", "The gate, examined",
-                   "ended by the cap", "torch thread", "min"):
+    for needle in (
+        "Targets",
+        "copy last frame",
+        "constant velocity",
+        "Pareto",
+        "front",
+        "The gate, examined",
+        "ended by the cap",
+        "torch thread",
+        "min",
+    ):
         assert needle in text
 
 
@@ -136,8 +163,21 @@ def test_disk_eval_quick_as_a_user_runs_it(tmp_path):
     bench = tmp_path / "BENCHMARKS.md"
     bench.write_text("# Benchmarks\n\n<!-- bench:other:start -->\nkept\n<!-- bench:other:end -->\n")
     env = dict(os.environ, PYTHONPATH=str(ROOT / "server"))
-    cmd = [sys.executable, "-m", "disk.cli", "eval", "--quick", "--threads", "1", "--out", str(bench),
-           "--json", str(tmp_path / "eval.json"), "--figure", str(tmp_path / "pareto.png")]
+    cmd = [
+        sys.executable,
+        "-m",
+        "disk.cli",
+        "eval",
+        "--quick",
+        "--threads",
+        "1",
+        "--out",
+        str(bench),
+        "--json",
+        str(tmp_path / "eval.json"),
+        "--figure",
+        str(tmp_path / "pareto.png"),
+    ]
     p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600, cwd=tmp_path)
     assert p.returncode == 0, p.stderr[-3000:]
     text = bench.read_text()
@@ -149,15 +189,18 @@ def test_disk_eval_quick_as_a_user_runs_it(tmp_path):
     assert (tmp_path / "pareto.png").stat().st_size > 10_000
 
 
-@pytest.mark.parametrize("args, needle", [
-    (["--scenes", "0"], "--scenes"),
-    (["--windows", "99"], "--windows"),
-    (["--steps", "2", "--pareto-steps", "3"], "--pareto-steps"),
-    (["--diffusion-steps", "1"], "--diffusion-steps"),
-    (["--threads", "0"], "--threads"),
-    (["--checkpoint", "/nonexistent/x.safetensors"], "--checkpoint"),
-    (["--model", "epona"], "--model"),
-])
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--scenes", "0"], "--scenes"),
+        (["--windows", "99"], "--windows"),
+        (["--steps", "2", "--pareto-steps", "3"], "--pareto-steps"),
+        (["--diffusion-steps", "1"], "--diffusion-steps"),
+        (["--threads", "0"], "--threads"),
+        (["--checkpoint", "/nonexistent/x.safetensors"], "--checkpoint"),
+        (["--model", "epona"], "--model"),
+    ],
+)
 def test_bad_eval_arguments_exit_2_naming_the_flag(capsys, args, needle):
     with pytest.raises(SystemExit) as e:
         main(["--model", "analytic", *args] if "--model" not in args else args)
@@ -173,4 +216,7 @@ def test_render_from_a_saved_report(report, tmp_path):
 
 
 def test_the_section_names_the_command_without_output_paths():
-    assert result_command("disk eval --quick --json /x/e.json --out=B.md --figure f.png --threads 1") == "disk eval --quick --threads 1"
+    assert (
+        result_command("disk eval --quick --json /x/e.json --out=B.md --figure f.png --threads 1")
+        == "disk eval --quick --threads 1"
+    )

@@ -20,7 +20,7 @@ PACKAGES = {"disk": ROOT / "server" / "disk", "disk_client": ROOT / "client" / "
 
 def modules() -> dict[str, Path]:
     out = {}
-    for name, base in PACKAGES.items():
+    for base in PACKAGES.values():
         for path in sorted(base.rglob("*.py")):
             rel = path.relative_to(base.parent).with_suffix("")
             parts = list(rel.parts)

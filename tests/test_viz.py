@@ -90,7 +90,12 @@ def test_save_video_gif_fallback(tmp_path, frames, monkeypatch):
 
 @pytest.mark.parametrize(
     "k,gate,all_compute",
-    [(10, "trajectory_to_vision", False), (100, "trajectory_to_vision", False), (100, "none", True), (10, "none", True)],
+    [
+        (10, "trajectory_to_vision", False),
+        (100, "trajectory_to_vision", False),
+        (100, "none", True),
+        (10, "none", True),
+    ],
 )
 def test_plot_skip_pattern(tmp_path, k, gate, all_compute):
     rec = _record(k, gate=gate, all_compute=all_compute)
@@ -132,7 +137,9 @@ def test_frame_with_trajectory(scene):
     rows = np.nonzero(changed.any(axis=1))[0]
     assert rows.max() > 200 and rows.min() < 150
     # with an explicit camera and a ground-truth path too
-    out2 = viz.frame_with_trajectory(frame, scene.future_poses(20), camera=scene.camera, ground_truth=scene.future_poses(20) * 0.9)
+    out2 = viz.frame_with_trajectory(
+        frame, scene.future_poses(20), camera=scene.camera, ground_truth=scene.future_poses(20) * 0.9
+    )
     assert not np.array_equal(out2, out)
     with pytest.raises(ValueError):
         viz.frame_with_trajectory(frame, scene.future_poses(20), camera=Camera(image_size=(32, 64)))
@@ -161,8 +168,22 @@ def test_demo_trajectory_figure_draws_the_true_path_once(tmp_path, monkeypatch):
 
     monkeypatch.setattr(viz, "_save_figure", capture)
     steps, seed = 8, 1_000_001
-    assert cli.main(["rollout", "--steps", str(steps), "--seed", str(seed), "--model", "analytic",
-                     "--out", str(tmp_path / "demo")]) == 0
+    assert (
+        cli.main(
+            [
+                "rollout",
+                "--steps",
+                str(steps),
+                "--seed",
+                str(seed),
+                "--model",
+                "analytic",
+                "--out",
+                str(tmp_path / "demo"),
+            ]
+        )
+        == 0
+    )
     truth = drawn["ground truth"]
     assert len(truth) == steps + 1 and np.allclose(truth[0], 0.0)
     length = float(np.linalg.norm(np.diff(truth, axis=0), axis=1).sum())

@@ -3,8 +3,11 @@
 import numpy as np
 import pytest
 
+from disk.viz import render_scene
 from disk.world import (
+    PALETTES,
     SCENARIOS,
+    SPLITS,
     Camera,
     Scene,
     compose,
@@ -12,12 +15,9 @@ from disk.world import (
     integrate_deltas,
     inverse,
     relative,
-    PALETTES,
-    SPLITS,
     split_of,
     split_seeds,
 )
-from disk.viz import render_scene
 
 
 @pytest.fixture(scope="module")
@@ -70,7 +70,9 @@ def test_same_seed_same_frames_different_seed_different():
     assert np.array_equal(a, b)
     assert not np.array_equal(a, c)
     assert np.array_equal(Scene(7).delta_poses(0, 30), Scene(7).delta_poses(0, 30))
-    assert np.array_equal(Scene.from_scenario("s_curve", 2).frames(5, 2), Scene.from_scenario("s_curve", 2).frames(5, 2))
+    assert np.array_equal(
+        Scene.from_scenario("s_curve", 2).frames(5, 2), Scene.from_scenario("s_curve", 2).frames(5, 2)
+    )
 
 
 def test_frame_shapes_and_dtypes(straight):
