@@ -5,15 +5,14 @@ import io
 import json
 import os
 import signal
-import socket
 import threading
 import time
 
 import httpx
 import numpy as np
 import pytest
-import uvicorn
 from PIL import Image
+from gateway_server import Gateway, embedded_backend, free_port, settings
 from prom import metric, metrics
 
 from disk.gateway.app import create_app
@@ -22,42 +21,7 @@ from disk.models import load_world_model
 from disk.orchestration import RolloutEngine
 from disk.schemas import DiskConfig
 from disk.service import RolloutService
-from disk.settings import Settings
-from disk.world import Scene
-
-
-def free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Gateway:
-    def __init__(self, app):
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning"))
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
-
-    def __enter__(self):
-        self.thread.start()
-        deadline = time.time() + 30
-        while not self.server.started:
-            assert time.time() < deadline, "gateway did not start"
-            time.sleep(0.05)
-        return self
-
-    def __exit__(self, *exc):
-        self.server.should_exit = True
-        self.thread.join(10)
-
-
-def settings(**kw):
-    return Settings(model="analytic", **kw)
-
-
-def embedded_backend(s):
-    return EmbeddedBackend(RolloutService(load_world_model("analytic").model, settings=s))
+from disk.world import Scene, scene_contexts
 
 
 @pytest.fixture(scope="module")
@@ -82,11 +46,11 @@ def decisions_of(results):
 
 def embedded_run(seed, batch, steps, config=DiskConfig()):
     model = load_world_model("analytic").model
-    ctx = [Scene(seed + b).context(index=9, frames=10) for b in range(batch)]
     import torch
 
-    state = RolloutEngine(model).start(torch.stack([torch.from_numpy(f) for f, _ in ctx]),
-                                       torch.stack([torch.from_numpy(p) for _, p in ctx]), [seed + b for b in range(batch)])
+    seeds = [seed + b for b in range(batch)]
+    frames, poses = scene_contexts(seeds, model.codec.image_size, model.context_frames)
+    state = RolloutEngine(model).start(torch.from_numpy(frames), torch.from_numpy(poses), seeds)
     return RolloutEngine(model).run(state, config, steps)
 
 

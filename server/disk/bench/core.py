@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import re
 import statistics
 import time
 from pathlib import Path
@@ -21,11 +20,13 @@ from pathlib import Path
 import torch
 
 from ..models import load_world_model
+from ..models.analytic import AnalyticWorldModel
 from ..models.poses import normalize_poses
 from ..orchestration import RolloutEngine
 from ..orchestration.rollout import initial_noise
 from ..schemas import DiskConfig
-from ..world import Scene, stacked_context
+from ..world import scene_contexts
+from . import triton as triton_bench
 from .report import write_section
 
 SECTION = "core"
@@ -48,8 +49,7 @@ def machine() -> str:
 
 
 def contexts(model, seeds):
-    t = model.context_frames
-    frames, poses = stacked_context([Scene(s, image_size=model.codec.image_size) for s in seeds], t - 1, t)
+    frames, poses = scene_contexts(seeds, model.codec.image_size, model.context_frames)
     return torch.from_numpy(frames), torch.from_numpy(poses)
 
 
@@ -79,18 +79,17 @@ def stats(results) -> dict:
     return {"k": k, "ms": ms, "evals": evals, "controller_share": share, "n": len(results)}
 
 
-def psnr(a: torch.Tensor, b: torch.Tensor) -> float:
-    mse = float(((a.float() - b.float()) ** 2).mean())
-    return float("inf") if mse == 0 else 10 * torch.log10(torch.tensor(255.0**2 / mse)).item()
-
-
 def analytic_errors(seeds, steps) -> dict:
     """Error against the exact answer of the analytic backend, per policy (rollout step 0 of each
     seed; the later steps condition on the sampled outputs, so only step 0 has one exact answer)."""
     model = load_world_model("analytic").model
     engine = RolloutEngine(model)
     rows = {}
-    for name, cfg in {"none": DiskConfig(policy="none"), "disk": DiskConfig(), "disk, reuse linear": DiskConfig(reuse="linear")}.items():
+    for name, cfg in {
+        "none": DiskConfig(policy="none"),
+        "disk": DiskConfig(),
+        "disk, reuse linear": DiskConfig(reuse="linear"),
+    }.items():
         errs, evals, times = [], [], []
         for seed in seeds:
             frames, poses = contexts(model, [seed])
@@ -99,6 +98,7 @@ def analytic_errors(seeds, steps) -> dict:
             res = engine.step(state, cfg)
             pose = normalize_poses(res.trajectory[:, 0])  # the pose VisDiT was conditioned on
             noise = initial_noise(seed, 0, "vision", model.vision_shape).unsqueeze(0)
+            assert isinstance(model, AnalyticWorldModel)
             exact = model.exact_vision(noise, cond, pose)
             errs.append(float((res.latents - exact).abs().mean()))
             evals.append(float(res.evaluations("vision")[0]))
@@ -106,7 +106,11 @@ def analytic_errors(seeds, steps) -> dict:
             for _ in range(steps):
                 engine.step(state, cfg)
             times.append((time.perf_counter() - t0) / steps)
-        rows[name] = {"error": statistics.fmean(errs), "evals": statistics.fmean(evals), "ms": 1000 * statistics.median(times)}
+        rows[name] = {
+            "error": statistics.fmean(errs),
+            "evals": statistics.fmean(evals),
+            "ms": 1000 * statistics.median(times),
+        }
     return rows
 
 
@@ -153,7 +157,8 @@ def render(core: dict[str, dict], analytic: dict, meta: dict) -> str:
         + (
             "With random weights the skip pattern is that of an untrained network and says nothing "
             "about quality; the trained checkpoint changes the evaluation counts, not the cost per evaluation."
-            if meta["random_weights"] else ""
+            if meta["random_weights"]
+            else ""
         ),
         "",
         "### Analytic backend: error against the exact answer (vision latent of rollout step 0)",
@@ -181,8 +186,6 @@ def main(argv=None) -> int:
     if not args.only_triton:
         bench_core(args)
     if not args.skip_triton:
-        from . import triton as triton_bench
-
         text = triton_bench.render(triton_bench.run())
         write_section(Path(args.out), text, triton_bench.SECTION)
         print(text)
@@ -192,7 +195,11 @@ def main(argv=None) -> int:
 def bench_core(args) -> None:
     loaded = load_world_model("tiny")
     seeds = list(range(args.seeds))
-    configs = {"none": DiskConfig(policy="none"), "disk": DiskConfig(), "disk, reuse linear": DiskConfig(reuse="linear")}
+    configs = {
+        "none": DiskConfig(policy="none"),
+        "disk": DiskConfig(),
+        "disk, reuse linear": DiskConfig(reuse="linear"),
+    }
     results = measure(loaded.model, configs, seeds, args.steps)
     core = {name: stats(r) for name, r in results.items()}
     analytic = analytic_errors(seeds, args.steps)
@@ -200,7 +207,8 @@ def bench_core(args) -> None:
         "machine": machine(),
         "command": "make bench  (python -m disk.bench --out BENCHMARKS.md"
         + (f" --seeds {args.seeds}" if args.seeds != 3 else "")
-        + (f" --steps {args.steps}" if args.steps != 4 else "") + ")",
+        + (f" --steps {args.steps}" if args.steps != 4 else "")
+        + ")",
         "weights": "random weights" if loaded.random_weights else loaded.source,
         "random_weights": loaded.random_weights,
         "seeds": seeds,
