@@ -35,6 +35,10 @@ class Settings(BaseSettings):
     backend: Literal["auto", "embedded", "triton"] = Field(
         "auto", description="auto: triton when triton_urls or triton_dns is set, else the embedded engine"
     )
+    batching: bool = Field(
+        True, description="embedded backend: concurrent rollouts advance together, one network call per diffusion "
+        "step for all of them (off: they take turns step by step)"
+    )
     triton_urls: str = Field("", description="comma-separated Triton gRPC addresses (host:port)")
     triton_dns: str = Field(
         "", description="a DNS name and gRPC port (name:port, e.g. a headless Service) resolved to every Triton server"

@@ -19,7 +19,7 @@ import logging
 import socket
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, AsyncIterator, Awaitable, Callable, Iterable, Optional
 
@@ -73,21 +73,41 @@ class Backend:
 
 class EmbeddedBackend(Backend):
     """The in-process engine. Every torch call of the backend (building the service, preparing a
-    request, each rollout step) runs on one engine thread, and concurrent rollouts take turns on it
-    step by step. With a second thread calling torch every step was about 2x slower on a 2-core
-    machine (2.4 s against 1.05 s): it fits libgomp throttling its spin-waits once there are more
-    OpenMP threads than cores (with OMP_WAIT_POLICY=PASSIVE every step is that slow)."""
+    request, each rollout step) runs on one engine thread. With a second thread calling torch every
+    step was about 2x slower on a 2-core machine (2.4 s against 1.05 s): it fits libgomp throttling
+    its spin-waits once there are more OpenMP threads than cores (with OMP_WAIT_POLICY=PASSIVE
+    every step is that slow).
+
+    ``batching`` (the setting of that name, default on): concurrent rollouts advance together and
+    each diffusion step evaluates the computing samples of all of them in one network call
+    (:mod:`disk.orchestration.batching`). Off: concurrent rollouts take turns on the engine thread
+    step by step (the serial engine)."""
 
     name = "embedded"
 
-    def __init__(self, service: RolloutService, executor: Optional[ThreadPoolExecutor] = None) -> None:
+    def __init__(self, service: RolloutService, executor: Optional[Executor] = None,
+                 batching: Optional[bool] = None) -> None:
+        from ..orchestration.batching import Batcher, BatchingNetworks
+
         self.service = service
-        self._executor = executor or ThreadPoolExecutor(max_workers=1, thread_name_prefix="disk-engine")
+        self.batching = service.settings.batching if batching is None else batching
+        if self.batching:
+            if executor is not None and not isinstance(executor, Batcher):
+                raise ValueError("executor: the batching engine runs on a Batcher")
+            self._executor = executor or Batcher()
+            if not isinstance(service.engine.networks, BatchingNetworks):
+                service.engine.networks = BatchingNetworks(service.engine.networks)
+        else:
+            self._executor = executor or ThreadPoolExecutor(max_workers=1, thread_name_prefix="disk-engine")
 
     @classmethod
     def build(cls, make_service: Callable[[], RolloutService]) -> "EmbeddedBackend":
-        """The backend with its service made on the engine thread (loading a model runs torch too)."""
-        executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="disk-engine")
+        """The backend with its service made on the engine thread (loading a model runs torch too).
+        The thread is a :class:`~disk.orchestration.batching.Batcher`, which with ``batching`` off
+        runs the serial engine's steps as a plain one-thread executor."""
+        from ..orchestration.batching import Batcher
+
+        executor = Batcher()
         return cls(executor.submit(make_service).result(), executor)
 
     @property
@@ -101,13 +121,23 @@ class EmbeddedBackend(Backend):
         import torch
 
         loop = asyncio.get_running_loop()
-
-        def on_engine(fn, *args):
-            return loop.run_in_executor(self._executor, fn, *args)
-
         f = None if frames is None else torch.from_numpy(frames)
         p = None if poses is None else torch.from_numpy(poses)
-        state = await on_engine(self.service.prepare, req, f, p)  # raises InvalidRequest
+        # raises InvalidRequest
+        state = await loop.run_in_executor(self._executor, self.service.prepare, req, f, p)
+        steps = self._batched(req, state, cancelled) if self.batching else self._serial(req, state, cancelled)
+        async for result in steps:
+            yield StepEvent(
+                step=result.step,
+                frames=result.frames.numpy(),
+                trajectory=result.trajectory.numpy(),
+                info=step_info(result, req.session_id),
+                trace=step_trace(req.disk, result, req.trace_sample) if req.trace else None,
+            )
+
+    async def _serial(self, req, state, cancelled: threading.Event):
+        """Each rollout step on the engine thread when the stream asks for it."""
+        loop = asyncio.get_running_loop()
         agen = self.service.astream(req, state, cancelled=cancelled.is_set)
 
         def next_step():
@@ -117,16 +147,36 @@ class EmbeddedBackend(Backend):
                 return None
 
         while True:
-            result = await on_engine(next_step)
+            result = await loop.run_in_executor(self._executor, next_step)
             if result is None:
                 return
-            yield StepEvent(
-                step=result.step,
-                frames=result.frames.numpy(),
-                trajectory=result.trajectory.numpy(),
-                info=step_info(result, req.session_id),
-                trace=step_trace(req.disk, result, req.trace_sample) if req.trace else None,
-            )
+            yield result
+
+    async def _batched(self, req, state, cancelled: threading.Event):
+        """The rollout in the batcher; its steps come back through a queue. A stream closed early
+        (the client went away) stops the rollout at its next diffusion step."""
+        loop = asyncio.get_running_loop()
+        queue: asyncio.Queue = asyncio.Queue()
+        gone = threading.Event()
+
+        def emit(kind, value):
+            with contextlib.suppress(RuntimeError):  # the event loop closed: nobody listens
+                loop.call_soon_threadsafe(queue.put_nowait, (kind, value))
+
+        def stop() -> bool:
+            return cancelled.is_set() or gone.is_set()
+
+        self._executor.add(self.service.astream(req, state, cancelled=stop), emit)
+        try:
+            while True:
+                kind, value = await queue.get()
+                if kind == "end":
+                    return
+                if kind == "error":
+                    raise value
+                yield value
+        finally:
+            gone.set()
 
     async def close(self) -> None:
         self._executor.shutdown(wait=False, cancel_futures=True)

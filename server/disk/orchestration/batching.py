@@ -1,0 +1,300 @@
+"""Continuous batching of concurrent rollouts in the embedded engine.
+
+Concurrent rollouts advance together, and at each diffusion step one network call evaluates the
+computing samples of all of them. Nothing of a rollout is implemented twice: every rollout runs the
+engine's own coroutines (:meth:`RolloutEngine.astep` through :meth:`RolloutService.astream`: the
+controller, the sampler and the rollout loop as they are), with :class:`BatchingNetworks` as its
+:class:`Networks`. Its calls do not evaluate anything: each suspends the rollout's coroutine and
+hands the call to the :class:`Batcher`, which drives all rollouts' coroutines on its one engine
+thread. Once every active rollout waits on a network call, the batcher merges the waiting calls of
+one network (their inputs concatenated along the batch dimension, the conditioning key by key),
+evaluates them in one call of the wrapped networks, splits the result back and resumes each
+rollout with its own part. A rollout whose step skips every sample issues no call, as alone.
+
+Scheduling:
+
+- **Lockstep rollout steps.** A rollout starts its next rollout step when no active rollout is in
+  the middle of one; a new rollout joins at that boundary. Within a step, of the networks that have
+  calls waiting the earliest in the step's order (MST, TrajDiT, VisDiT, decoder) runs, so a rollout
+  whose DISK decisions skipped ahead waits for the others and its later calls merge with theirs:
+  a step of the batch costs ``1 + max_r traj_calls_r + max_r vis_calls_r + 1`` network calls.
+- **Mixed settings.** Each rollout keeps its own controllers and its own per-sample times ``t``, so
+  rollouts with different policies, theta, C_max, gates or diffusion steps K share a batch; nothing
+  needs to match but the networks (calls merge only when they go to the same wrapped
+  :class:`Networks`). A rollout with smaller K reaches the end of its branch sooner and waits
+  for the others at the next phase (it gains nothing by running ahead: the batch is in lockstep).
+- **Leaving.** A rollout that ends, fails or is cancelled (its ``cancelled`` callback, polled by
+  the sampler between diffusion steps) leaves at once; the others go on. A merged call that fails
+  is retried call by call, so only the rollout whose input fails gets the error.
+- **Other engine work** (:meth:`Batcher.submit`: building the service, preparing a request, which
+  encode frames) runs on the same thread between two merged calls: every torch call stays on one
+  thread (see :class:`~disk.gateway.backends.EmbeddedBackend` for why).
+- **Flow control**: none; a rollout's results are handed to its ``emit`` callback as they come
+  (at most ``steps`` results per rollout).
+
+Equality with a rollout run alone: the merged call evaluates the same per-sample inputs, but the
+CPU's matrix kernels are not batch-invariant: a 2-D ``linear`` of one or two rows (the timestep
+embedding and the adaLN modulation, ``[B, C]`` inputs) takes another kernel path than one of more
+rows, and its float32 sums come out in another order. On the tiny model the first difference is in
+TrajDiT's ``time_in.mlp.in_layer`` (~7e-7), and a velocity differs from the one evaluated alone by
+up to ~2e-6. A rollout's decisions come out the same in the tests; its latents, trajectories and
+frames agree within the tolerance stated in ``tests/test_batching.py``. (DISK's own sub-batch
+evaluation has the same property: a sub-batch of the computing samples is not bit-identical to
+evaluating the whole batch.)
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from concurrent.futures import Executor, Future
+from dataclasses import dataclass, field
+from typing import Any, AsyncIterator, Callable, Optional
+
+import torch
+
+from ..models.base import Cond
+from .rollout import Networks, run_sync
+
+# the order of the networks within a rollout step; of the calls waiting, the earliest runs first
+PHASES = ("condition", "trajectory", "vision", "decode")
+
+
+class _Call:
+    """One rollout's call of one network, waiting to be merged. Awaiting it suspends the rollout's
+    coroutine up to the batcher, which resumes it with the result (or throws the error into it)."""
+
+    __slots__ = ("networks", "kind", "args", "n")
+
+    def __init__(self, networks: Networks, kind: str, args: tuple) -> None:
+        self.networks, self.kind, self.args = networks, kind, args
+        self.n = int(args[0].shape[0])
+
+    def __await__(self):
+        return (yield self)
+
+
+class BatchingNetworks(Networks):
+    """The :class:`Networks` of a rollout driven by a :class:`Batcher`: every call is handed to the
+    batcher, which evaluates it merged with other rollouts' calls on ``inner``."""
+
+    def __init__(self, inner: Networks) -> None:
+        self.inner = inner
+
+    async def condition(self, latents: torch.Tensor, poses: torch.Tensor) -> Cond:
+        return await _Call(self.inner, "condition", (latents, poses))
+
+    async def trajectory(self, x: torch.Tensor, t: torch.Tensor, cond: Cond) -> torch.Tensor:
+        return await _Call(self.inner, "trajectory", (x, t, cond))
+
+    async def vision(self, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor) -> torch.Tensor:
+        return await _Call(self.inner, "vision", (x, t, cond, pose))
+
+    async def decode(self, latents: torch.Tensor) -> torch.Tensor:
+        return await _Call(self.inner, "decode", (latents,))
+
+
+def _cat(parts: list) -> Any:
+    """Concatenate the same argument of several calls along the batch dimension."""
+    if isinstance(parts[0], dict):
+        return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+    return torch.cat(parts)
+
+
+def _split(value: Any, sizes: list[int]) -> list:
+    if isinstance(value, dict):
+        pieces = {k: v.split(sizes) for k, v in value.items()}
+        return [{k: pieces[k][j] for k in value} for j in range(len(sizes))]
+    return list(value.split(sizes))
+
+
+def _evaluate(calls: list[_Call]) -> list:
+    """Evaluate calls of one network as one call; each call's part of the result, in order."""
+    first = calls[0]
+    fn = getattr(first.networks, first.kind)
+    if len(calls) == 1:
+        return [run_sync(fn(*first.args))]
+    args = [_cat([c.args[j] for c in calls]) for j in range(len(first.args))]
+    return _split(run_sync(fn(*args)), [c.n for c in calls])
+
+
+@dataclass
+class BatchStats:
+    """What the batcher did: merged network calls per network, the rollout calls they merged and
+    the samples they evaluated."""
+
+    calls: dict[str, int] = field(default_factory=lambda: dict.fromkeys(PHASES, 0))
+    merged: dict[str, int] = field(default_factory=lambda: dict.fromkeys(PHASES, 0))
+    samples: dict[str, int] = field(default_factory=lambda: dict.fromkeys(PHASES, 0))
+    rollouts: int = 0
+    network_s: float = 0.0
+
+
+class Rollout:
+    """A rollout in the batcher: an async generator of results driven on the engine thread. Every
+    result goes to ``emit("item", value)``; the end to ``emit("end", None)``; a failure to
+    ``emit("error", exc)``. ``emit`` is called on the engine thread."""
+
+    def __init__(self, agen: AsyncIterator, emit: Callable[[str, Any], None]) -> None:
+        self.agen = agen
+        self.emit = emit
+        self.step: Any = None  # the awaitable of the rollout step in progress; None at a boundary
+        self.call: Optional[_Call] = None  # the network call it waits on
+        self.done = False
+
+    def _advance(self, send=None, throw: Optional[BaseException] = None) -> None:
+        """Run the rollout's coroutine until it waits on a network call, ends its step or ends."""
+        assert self.step is not None
+        self.call = None
+        try:
+            got = self.step.throw(throw) if throw is not None else self.step.send(send)
+        except StopIteration as stop:
+            self.step = None
+            self.emit("item", stop.value)
+            return
+        except StopAsyncIteration:
+            self._finish("end", None)
+            return
+        except BaseException as e:  # noqa: BLE001 - the rollout fails; the others go on
+            self._finish("error", e)
+            return
+        if not isinstance(got, _Call):
+            self._finish("error", RuntimeError(
+                f"the rollout awaited {type(got).__name__}, not a network call of the batcher"))
+            return
+        self.call = got
+
+    def begin_step(self) -> None:
+        self.step = self.agen.__anext__()
+        self._advance()
+
+    def _finish(self, kind: str, value: Any) -> None:
+        self.done, self.step, self.call = True, None, None
+        self.emit(kind, value)
+
+
+class Batcher(Executor):
+    """The engine thread of the embedded backend, batching the network calls of its rollouts.
+
+    As an :class:`~concurrent.futures.Executor` it runs submitted functions on that thread (so
+    ``loop.run_in_executor(batcher, ...)`` works); :meth:`add` gives it a rollout to drive."""
+
+    def __init__(self, name: str = "disk-engine") -> None:
+        self._cv = threading.Condition()
+        self._jobs: deque = deque()
+        self._new: deque = deque()
+        self._rollouts: list[Rollout] = []
+        self._shutdown = False
+        self.stats = BatchStats()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    # -- the Executor interface ---------------------------------------------------------------
+    def submit(self, fn, /, *args, **kwargs) -> Future:
+        fut: Future = Future()
+        with self._cv:
+            if self._shutdown:
+                raise RuntimeError("the batcher is shut down")
+            self._jobs.append((fut, fn, args, kwargs))
+            self._cv.notify()
+        return fut
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        with self._cv:
+            self._shutdown = True
+            if cancel_futures:
+                while self._jobs:
+                    self._jobs.popleft()[0].cancel()
+            self._cv.notify()
+        if wait and threading.current_thread() is not self._thread:
+            self._thread.join()
+
+    # -- rollouts -----------------------------------------------------------------------------
+    def add(self, agen: AsyncIterator, emit: Callable[[str, Any], None]) -> Rollout:
+        """Drive ``agen`` (e.g. :meth:`RolloutService.astream` of a service whose engine has
+        :class:`BatchingNetworks`): it joins the batch at the next rollout-step boundary."""
+        r = Rollout(agen, emit)
+        with self._cv:
+            if self._shutdown:
+                raise RuntimeError("the batcher is shut down")
+            self._new.append(r)
+            self._cv.notify()
+        return r
+
+    @property
+    def active(self) -> int:
+        return len(self._rollouts)
+
+    # -- the engine thread ----------------------------------------------------------------------
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while not (self._jobs or self._new or self._rollouts or self._shutdown):
+                    self._cv.wait()
+                if self._shutdown and not self._jobs:
+                    rollouts, self._rollouts = self._rollouts + list(self._new), []
+                    self._new.clear()
+                    break
+                jobs = list(self._jobs)
+                self._jobs.clear()
+                if not any(r.step is not None for r in self._rollouts):
+                    # a rollout-step boundary of the whole batch: newcomers join here
+                    self._rollouts.extend(self._new)
+                    self._new.clear()
+            for fut, fn, args, kwargs in jobs:
+                if fut.set_running_or_notify_cancel():
+                    try:
+                        fut.set_result(fn(*args, **kwargs))
+                    except BaseException as e:  # noqa: BLE001 - handed to the caller
+                        fut.set_exception(e)
+            self._round()
+        for r in rollouts:  # shut down: the rollouts left are told so
+            r._finish("error", RuntimeError("the engine shut down"))
+
+    def _round(self) -> None:
+        """Start the next rollout step of every rollout at a boundary (if the whole batch is at
+        one), then evaluate the waiting calls of the earliest network, merged."""
+        if not any(r.step is not None for r in self._rollouts):
+            for r in self._rollouts:
+                r.begin_step()
+        self._rollouts = [r for r in self._rollouts if not r.done]
+        waiting = [r for r in self._rollouts if r.call is not None]
+        if not waiting:
+            return
+        kind = min((r.call.kind for r in waiting), key=PHASES.index)
+        group = [r for r in waiting if r.call.kind == kind]
+        for nets in dict.fromkeys(id(r.call.networks) for r in group):
+            self._evaluate([r for r in group if id(r.call.networks) == nets])
+        self._rollouts = [r for r in self._rollouts if not r.done]
+
+    def _evaluate(self, group: list[Rollout]) -> None:
+        calls = [r.call for r in group]
+        kind = calls[0].kind
+        t0 = time.perf_counter()
+        try:
+            results = _evaluate(calls)
+        except Exception:  # noqa: BLE001 - find whose input fails: each call on its own
+            results = None
+        self.stats.network_s += time.perf_counter() - t0
+        st = self.stats
+        if results is not None:
+            st.calls[kind] += 1
+            st.merged[kind] += len(calls)
+            st.samples[kind] += sum(c.n for c in calls)
+            for r, res in zip(group, results):
+                r._advance(send=res)
+            return
+        for r, c in zip(group, calls):
+            st.calls[kind] += 1
+            st.merged[kind] += 1
+            st.samples[kind] += c.n
+            try:
+                res = _evaluate([c])
+            except Exception as e:  # noqa: BLE001 - thrown into the rollout whose call failed
+                r._advance(throw=e)
+            else:
+                r._advance(send=res[0])
+
+
+__all__ = ["PHASES", "BatchStats", "Batcher", "BatchingNetworks", "Rollout"]

@@ -1,0 +1,317 @@
+"""Continuous batching in the embedded engine (disk.orchestration.batching): concurrent rollouts
+batched at each diffusion step equal the same rollouts run alone; joining, cancelling and failing
+rollouts leave the others undisturbed; the gateway's embedded backend serves concurrent streams
+batched.
+
+Tolerance: the CPU's matrix kernels are not batch-invariant (a 2-D linear of 1 or 2 rows takes
+another kernel path than one of more rows; see the batching module), so a merged evaluation differs
+from one alone in the last bits of float32. Decisions (both branches, every diffusion step) are
+compared exactly, as are the network call counts; latents and trajectories within ``ATOL``
+(observed: ~1e-5 over the tiny model's few steps); frames (uint8) within one level of rounding.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+
+import httpx
+import pytest
+import torch
+
+from disk.models.registry import load_world_model
+from disk.orchestration import Cancelled
+from disk.orchestration.batching import Batcher, BatchingNetworks
+from disk.schemas import DiskConfig, RolloutRequest
+from disk.service import RolloutService
+from disk.settings import Settings
+
+ATOL = 1e-4  # latents and trajectories, batched vs alone (float32, batch-dependent CPU kernels)
+K = 6  # diffusion steps: quick
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.set_num_threads(1)
+    return load_world_model("tiny").model
+
+
+def settings(**kw) -> Settings:
+    return Settings(model="tiny", **kw)
+
+
+def request(seed: int, policy: str = "disk", steps: int = 2, k: int = K, **disk) -> RolloutRequest:
+    cfg = {"policy": policy, "diffusion_steps": k, "warmup": min(2, k), **disk}
+    if policy == "uniform":
+        cfg["uniform_steps"] = max(1, k // 2)
+    return RolloutRequest(steps=steps, seed=seed, disk=DiskConfig(**cfg))
+
+
+def alone(model, req: RolloutRequest) -> list:
+    """The rollout run alone, on the serial engine."""
+    svc = RolloutService(model, settings=settings())
+    state = svc.prepare(req)
+    from disk.orchestration import run_sync
+
+    agen = svc.astream(req, state)
+    out = []
+    while True:
+        try:
+            out.append(run_sync(agen.__anext__()))
+        except StopAsyncIteration:
+            return out
+
+
+class Collector:
+    """What one rollout in the batcher emitted."""
+
+    def __init__(self) -> None:
+        self.items: list = []
+        self.end: list = []
+        self.done = threading.Event()
+
+    def __call__(self, kind, value) -> None:
+        if kind == "item":
+            self.items.append(value)
+            return
+        self.end.append((kind, value))
+        self.done.set()
+
+
+def batched_service(model) -> tuple[RolloutService, Batcher]:
+    svc = RolloutService(model, settings=settings())
+    svc.engine.networks = BatchingNetworks(svc.engine.networks)
+    return svc, Batcher(name="disk-engine-test")
+
+
+def add(batcher: Batcher, svc: RolloutService, req: RolloutRequest, cancelled=None) -> Collector:
+    c = Collector()
+    state = batcher.submit(svc.prepare, req).result()
+    batcher.add(svc.astream(req, state, cancelled=cancelled), c)
+    return c
+
+
+def start_together(batcher: Batcher, svc: RolloutService, reqs, states=None) -> list[Collector]:
+    """Add the rollouts while the engine thread is held, so that they start in the same rollout step."""
+    hold = threading.Event()
+    batcher.submit(hold.wait)
+    try:
+        states = states if states is not None else [svc.prepare(r) for r in reqs]
+        cs = [Collector() for _ in reqs]
+        for r, st, c in zip(reqs, states, cs):
+            batcher.add(svc.astream(r, st), c)
+    finally:
+        hold.set()
+    return cs
+
+
+def assert_same(batched: list, ref: list) -> None:
+    assert len(batched) == len(ref)
+    for a, b in zip(batched, ref):
+        assert a.step == b.step
+        for branch in ("trajectory", "vision"):
+            ra, rb = a.records[branch], b.records[branch]
+            assert torch.equal(ra.decisions, rb.decisions), (branch, a.step)
+            assert torch.equal(ra.safety, rb.safety), (branch, a.step)
+            torch.testing.assert_close(ra.diffs, rb.diffs, rtol=1e-3, atol=1e-6)
+        assert a.network_calls == b.network_calls
+        torch.testing.assert_close(a.latents, b.latents, rtol=0, atol=ATOL)
+        torch.testing.assert_close(a.trajectory, b.trajectory, rtol=0, atol=ATOL)
+        assert int((a.frames.to(torch.int16) - b.frames.to(torch.int16)).abs().max()) <= 1
+        torch.testing.assert_close(a.beta, b.beta, rtol=0, atol=0)
+
+
+def wait_all(collectors, timeout=300) -> None:
+    for c in collectors:
+        assert c.done.wait(timeout), "a rollout did not finish"
+
+
+def test_concurrent_rollouts_batched_equal_each_alone_and_share_each_network_call(model):
+    reqs = [request(1, "disk"), request(2, "none"), request(3, "uniform"), request(4, "disk", theta=0.05, max_skips=2)]
+    refs = [alone(model, r) for r in reqs]
+    svc, batcher = batched_service(model)
+    try:
+        cs = start_together(batcher, svc, reqs)
+        wait_all(cs)
+    finally:
+        batcher.shutdown()
+    for c, ref in zip(cs, refs):
+        assert c.end == [("end", None)]
+        assert_same(c.items, ref)
+    st = batcher.stats
+    per_rollout = {b: sum(s.network_calls[b] for c in cs for s in c.items) for b in ("trajectory", "vision")}
+    # merged: per rollout step one MST call and one decoder call for all four
+    assert st.calls["condition"] == 2 and st.merged["condition"] == 8
+    assert st.calls["decode"] == 2 and st.merged["decode"] == 8
+    for b in ("trajectory", "vision"):
+        assert st.merged[b] == per_rollout[b]
+        # one call per diffusion step at most (policy none computes every step of its branch)
+        assert st.calls[b] == 2 * K, (b, st.calls[b])
+
+
+def test_rollouts_with_different_diffusion_steps_and_batches_share_a_batch(model):
+    reqs = [request(5, "disk", k=4), request(6, "none", k=8), request(7, "disk", k=6).model_copy(update={"batch": 2})]
+    refs = [alone(model, r) for r in reqs]
+    svc, batcher = batched_service(model)
+    try:
+        cs = start_together(batcher, svc, reqs)
+        wait_all(cs)
+    finally:
+        batcher.shutdown()
+    for c, ref in zip(cs, refs):
+        assert c.end == [("end", None)]
+        assert_same(c.items, ref)
+    assert batcher.stats.calls["vision"] == 2 * 8  # the longest branch sets the pace
+
+
+def test_a_rollout_joins_midway_at_a_rollout_step_boundary(model):
+    first, late = request(11, "disk", steps=3), request(12, "none", steps=2)
+    refs = [alone(model, first), alone(model, late)]
+    svc, batcher = batched_service(model)
+    try:
+        c1 = add(batcher, svc, first)
+        while not c1.items:  # the first one is into its second rollout step
+            time.sleep(0.01)
+        c2 = add(batcher, svc, late)
+        wait_all([c1, c2])
+    finally:
+        batcher.shutdown()
+    assert c1.end == c2.end == [("end", None)]
+    assert_same(c1.items, refs[0])
+    assert_same(c2.items, refs[1])
+    assert batcher.stats.merged["condition"] > batcher.stats.calls["condition"]  # they did share steps
+
+
+def test_a_cancelled_rollout_leaves_and_the_others_go_on(model):
+    reqs = [request(21, "disk", steps=3), request(22, "disk", steps=3), request(23, "none", steps=3)]
+    refs = [alone(model, reqs[0]), alone(model, reqs[2])]
+    svc, batcher = batched_service(model)
+    stop = threading.Event()
+    try:
+        c1 = add(batcher, svc, reqs[0])
+        c2 = add(batcher, svc, reqs[1], cancelled=stop.is_set)
+        c3 = add(batcher, svc, reqs[2])
+        while not c2.items:
+            time.sleep(0.01)
+        stop.set()
+        wait_all([c1, c2, c3])
+    finally:
+        batcher.shutdown()
+    (kind, err), = c2.end
+    assert kind == "error" and isinstance(err, Cancelled) and len(c2.items) < 3
+    assert_same(c1.items, refs[0])
+    assert_same(c3.items, refs[1])
+
+
+class FailingNetworks:
+    """Wraps networks: a VisDiT evaluation of any sample whose pose is NaN fails (as a network fails
+    on input it cannot take); the others evaluate as usual."""
+
+    def __init__(self, inner) -> None:
+        self.inner = inner
+        self.failed = 0
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    async def vision(self, x, t, cond, pose):
+        if bool(torch.isnan(pose).any()):
+            self.failed += 1
+            raise RuntimeError("VisDiT: NaN pose")
+        return await self.inner.vision(x, t, cond, pose)
+
+
+def test_a_failing_rollout_does_not_break_the_others(model):
+    reqs = [request(31, "disk"), request(32, "none"), request(33, "disk")]
+    refs = [alone(model, reqs[0]), alone(model, reqs[2])]
+    svc = RolloutService(model, settings=settings())
+    failing = FailingNetworks(svc.engine.networks)
+    svc.engine.networks = BatchingNetworks(failing)
+    batcher = Batcher(name="disk-engine-test")
+    try:
+        states = [svc.prepare(r) for r in reqs]
+        # rollout 1's context is NaN, so is its first predicted pose: the merged VisDiT call fails,
+        # each call is then retried on its own, and only rollout 1's fails
+        states[1].latents = torch.full_like(states[1].latents, float("nan"))
+        cs = start_together(batcher, svc, reqs, states)
+        wait_all(cs)
+    finally:
+        batcher.shutdown()
+    (kind, err), = cs[1].end
+    assert kind == "error" and "NaN pose" in str(err) and cs[1].items == []
+    assert failing.failed >= 2  # the merged call, then rollout 1's own
+    assert cs[0].end == cs[2].end == [("end", None)]
+    assert_same(cs[0].items, refs[0])
+    assert_same(cs[2].items, refs[1])
+
+
+def test_the_batcher_runs_submitted_work_and_a_foreign_await_fails_only_that_rollout(model):
+    svc, batcher = batched_service(model)
+
+    async def foreign():
+        await asyncio.sleep(0)  # not a network call of the batcher
+        yield 1
+
+    try:
+        assert batcher.submit(threading.current_thread).result().name == "disk-engine-test"
+        c = Collector()
+        batcher.add(foreign(), c)
+        assert c.done.wait(30)
+        (kind, err), = c.end
+        assert kind == "error" and "not a network call of the batcher" in str(err)
+    finally:
+        batcher.shutdown()
+    with pytest.raises(RuntimeError, match="shut down"):
+        batcher.submit(print)
+
+
+# -- the gateway --------------------------------------------------------------------------------
+
+
+async def _streams(app, bodies: list[dict]) -> list[list[dict]]:
+    import json
+
+    transport = httpx.ASGITransport(app=app)
+    async with httpx.AsyncClient(transport=transport, base_url="http://gw", timeout=300) as client:
+
+        async def one(body):
+            events = []
+            async with client.stream("POST", "/v1/rollouts", json=body, headers={"accept": "application/x-ndjson"}) as r:
+                assert r.status_code == 200, await r.aread()
+                async for line in r.aiter_lines():
+                    if line.strip():
+                        events.append(json.loads(line))
+            return events
+
+        return await asyncio.gather(*(one(b) for b in bodies))
+
+
+@pytest.mark.parametrize("batching", [True, False])
+def test_gateway_embedded_backend_serves_concurrent_streams(model, batching):
+    from disk.gateway.app import create_app
+    from disk.gateway.backends import EmbeddedBackend
+
+    s = settings(batching=batching)
+    backend = EmbeddedBackend(RolloutService(model, settings=s))
+    assert backend.batching is batching
+    bodies = [{"steps": 2, "seed": 40 + i, "disk": {"policy": p, "diffusion_steps": K, "warmup": 2}}
+              for i, p in enumerate(("disk", "none", "disk"))]
+    app = create_app(backend, s)
+    try:
+        got = asyncio.run(_streams(app, bodies))
+    finally:
+        asyncio.run(backend.close())
+    for body, events in zip(bodies, got):
+        steps = [e for e in events if e["event"] == "frame"]
+        assert [e["step"] for e in steps] == [0, 1], [e["event"] for e in events]
+        ref = alone(model, RolloutRequest(**body))
+        for e, r in zip(steps, ref):  # decisions as the rollout alone makes them
+            for b in ("trajectory", "vision"):
+                assert e["decisions"][b] == ["".join("C" if m else "S" for m in col)
+                                             for col in r.records[b].decisions.T.tolist()]
+            torch.testing.assert_close(torch.tensor(e["poses"], dtype=torch.float64), r.trajectory.to(torch.float64), rtol=0, atol=ATOL)
+        assert events[-1]["event"] == "summary"
+    if batching:
+        st = backend._executor.stats
+        assert st.merged["condition"] > st.calls["condition"], st  # the streams were batched
