@@ -4,6 +4,8 @@ reports, and fail when the failure ratio or the p95 of a stream exceeds its boun
     python loadtest/run.py [--backend embedded|triton] [--users 4] [--seconds 30] [--policy disk]
                            [--max-failure-ratio 0.01] [--max-p95-s 60] [--out out/loadtest]
     python loadtest/run.py --bench   # the table of BENCHMARKS.md: concurrencies x policies x backends
+    python loadtest/run.py --bench-batching [--users 4] [--seconds 60]
+        # the embedded engine serial (DISK_BATCHING=off) against batched (on), side by side in one run
 """
 
 from __future__ import annotations
@@ -29,14 +31,15 @@ def free_port() -> int:
 class Stack:
     """A gateway (embedded engine, or over a local Triton) on free loopback ports."""
 
-    def __init__(self, backend: str, model: str):
-        self.backend, self.model = backend, model
+    def __init__(self, backend: str, model: str, env: dict | None = None):
+        self.backend, self.model, self.extra_env = backend, model, dict(env or {})
         self.triton = None
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
 
     def __enter__(self):
-        env = dict(os.environ, DISK_MODEL=self.model, DISK_MAX_CONCURRENCY="64", PYTHONPATH=f"{ROOT / 'server'}:{ROOT / 'client'}")
+        env = dict(os.environ, DISK_MODEL=self.model, DISK_MAX_CONCURRENCY="64", PYTHONPATH=f"{ROOT / 'server'}:{ROOT / 'client'}",
+                   **self.extra_env)
         args = [sys.executable, "-m", "disk.cli", "serve", "--port", str(self.port), "--model", self.model]
         if self.backend == "triton":
             from disk.triton.launcher import TritonServer
@@ -125,21 +128,86 @@ def bench(args) -> int:
     return 0
 
 
+def load() -> str:
+    """The machine's load averages (1, 5, 15 min), for the record."""
+    return " / ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+BATCHING_TARGETS = {"throughput": 1.4, "p95": 0.6}  # issue 12: batched against serial, 4 users
+
+
+def bench_batching(args) -> int:
+    """The embedded engine serial (``DISK_BATCHING=off``, rollouts take turns step by step) against
+    batched (``on``), each policy with ``--users`` concurrent users, in one run; the result goes to
+    its own section of BENCHMARKS.md."""
+    results = []
+    for mode in ("off", "on"):
+        with Stack("embedded", args.model, env={"DISK_BATCHING": mode}) as stack:
+            for policy in ("disk", "none"):
+                before = load()
+                r = run_locust(stack.url, args.users, args.seconds, policy, args.steps,
+                               Path(args.out) / f"batching-{mode}-{policy}")
+                r.update(mode=mode, load=f"{before} before, {load()} after")
+                results.append(r)
+                print(r, flush=True)
+    by = {(r["mode"], r["policy"]): r for r in results}
+    lines = [
+        "<!-- bench:loadtest-batching:start -->",
+        "## Continuous batching in the embedded engine (`python loadtest/run.py --bench-batching`)",
+        "",
+        f"The gateway's embedded backend with `DISK_BATCHING=off` (the serial engine: concurrent rollouts take "
+        f"turns on the engine thread step by step) and `on` (they advance together, one network call per "
+        f"diffusion step for all of them), side by side in one run: locust, headless, {args.users} concurrent "
+        f"users, {args.seconds} s per cell, rollouts of {args.steps} steps, model {args.model}, K = 100, torch's "
+        "default thread count on the engine thread in both modes, on the project's 2-core CPU machine shared with "
+        "other work (load averages 1 / 5 / 15 min in the table; locust runs on the same machine).",
+        "",
+        "| batching | policy | users | rollouts | rollout steps / s | p50 stream [s] | p95 stream [s] | p95 first frame [s] | failures | load |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        lines.append(f"| {r['mode']} | {r['policy']} | {r['users']} | {r['streams']} | {r['steps_per_s']:.2f} | "
+                     f"{r['p50_s']:.2f} | {r['p95_s']:.2f} | {r['ttff_p95_s']:.2f} | {r['failures']}/{r['streams']} | {r['load']} |")
+    lines += ["", "Batched against serial (targets of issue 12: throughput >= "
+              f"{BATCHING_TARGETS['throughput']}x, p95 stream time <= {BATCHING_TARGETS['p95']}x):", ""]
+    ok = True
+    for policy in ("disk", "none"):
+        off, on = by[("off", policy)], by[("on", policy)]
+        tput = on["steps_per_s"] / off["steps_per_s"] if off["steps_per_s"] else float("nan")
+        p95 = on["p95_s"] / off["p95_s"] if off["p95_s"] else float("nan")
+        met_t, met_p = tput >= BATCHING_TARGETS["throughput"], p95 <= BATCHING_TARGETS["p95"]
+        ok &= met_t and met_p
+        lines.append(f"- policy `{policy}`: throughput {tput:.2f}x ({'met' if met_t else 'NOT met'}), "
+                     f"p95 stream time {p95:.2f}x ({'met' if met_p else 'NOT met'})")
+    lines += ["", "<!-- bench:loadtest-batching:end -->", ""]
+    from disk.bench.report import write_section
+
+    write_section(ROOT / "BENCHMARKS.md", "\n".join(lines), "loadtest-batching")
+    print("\n".join(lines))
+    return 0 if ok else 1
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--backend", choices=["embedded", "triton"], default="embedded")
     p.add_argument("--model", choices=["tiny", "analytic"], default="tiny")
-    p.add_argument("--users", type=int, default=2)
-    p.add_argument("--seconds", type=int, default=20)
+    p.add_argument("--users", type=int, default=None, help="concurrent users (2; --bench-batching: 4)")
+    p.add_argument("--seconds", type=int, default=None, help="seconds per cell (20; --bench-batching: 60)")
     p.add_argument("--steps", type=int, default=3)
     p.add_argument("--policy", default="disk")
     p.add_argument("--max-failure-ratio", type=float, default=0.01)
     p.add_argument("--max-p95-s", type=float, default=60.0)
     p.add_argument("--out", default=str(ROOT / "out" / "loadtest"))
     p.add_argument("--bench", action="store_true")
+    p.add_argument("--bench-batching", action="store_true",
+                   help="embedded engine, DISK_BATCHING off against on, side by side (its BENCHMARKS.md section)")
     a = p.parse_args(argv)
+    a.users = a.users or (4 if a.bench_batching else 2)
+    a.seconds = a.seconds or (60 if a.bench_batching else 20)
     if a.bench:
         return bench(a)
+    if a.bench_batching:
+        return bench_batching(a)
     with Stack(a.backend, a.model) as stack:
         r = run_locust(stack.url, a.users, a.seconds, a.policy, a.steps, Path(a.out))
     print(f"{r['streams']} rollouts ({r['rollouts_per_s']:.2f}/s), failures {r['failures']}, p50 {r['p50_s']:.2f} s, "

@@ -165,7 +165,7 @@ def test_rollouts_with_different_diffusion_steps_and_batches_share_a_batch(model
     assert batcher.stats.calls["vision"] == 2 * 8  # the longest branch sets the pace
 
 
-def test_a_rollout_joins_midway_at_a_rollout_step_boundary(model):
+def test_a_rollout_joins_midway_and_catches_up_within_its_first_step(model):
     first, late = request(11, "disk", steps=3), request(12, "none", steps=2)
     refs = [alone(model, first), alone(model, late)]
     svc, batcher = batched_service(model)
@@ -180,7 +180,10 @@ def test_a_rollout_joins_midway_at_a_rollout_step_boundary(model):
     assert c1.end == c2.end == [("end", None)]
     assert_same(c1.items, refs[0])
     assert_same(c2.items, refs[1])
-    assert batcher.stats.merged["condition"] > batcher.stats.calls["condition"]  # they did share steps
+    st = batcher.stats
+    # it joined in the middle of the first one's second step: its MST and TrajDiT calls ran while
+    # the first one's VisDiT calls waited, then their VisDiT calls merged, and their later steps too
+    assert st.merged["vision"] > st.calls["vision"] and st.merged["condition"] > st.calls["condition"]
 
 
 def test_a_cancelled_rollout_leaves_and_the_others_go_on(model):

@@ -13,16 +13,19 @@ rollout with its own part. A rollout whose step skips every sample issues no cal
 
 Scheduling:
 
-- **Lockstep rollout steps.** A rollout starts its next rollout step when no active rollout is in
-  the middle of one; a new rollout joins at that boundary. Within a step, of the networks that have
-  calls waiting the earliest in the step's order (MST, TrajDiT, VisDiT, decoder) runs, so a rollout
-  whose DISK decisions skipped ahead waits for the others and its later calls merge with theirs:
-  a step of the batch costs ``1 + max_r traj_calls_r + max_r vis_calls_r + 1`` network calls.
+- **Joining.** A new rollout joins at the next round, at the start of its first rollout step, and
+  a rollout that ends a step starts its next one at once. Of the networks that have calls waiting,
+  the earliest in a step's order (MST, TrajDiT, VisDiT, decoder) runs, and the calls of the later
+  ones wait: a newcomer's MST and TrajDiT calls run while the others' VisDiT calls wait, and then
+  its VisDiT calls merge with theirs; a rollout whose DISK decisions skipped ahead waits for the
+  others and its later calls merge with theirs. So rollouts that start together stay in step (a
+  step of the batch costs ``1 + max_r traj_calls_r + max_r vis_calls_r + 1`` network calls), and
+  a newcomer catches up within its first step.
 - **Mixed settings.** Each rollout keeps its own controllers and its own per-sample times ``t``, so
   rollouts with different policies, theta, C_max, gates or diffusion steps K share a batch; nothing
   needs to match but the networks (calls merge only when they go to the same wrapped
   :class:`Networks`). A rollout with smaller K reaches the end of its branch sooner and waits
-  for the others at the next phase (it gains nothing by running ahead: the batch is in lockstep).
+  for the others at the next network (its step takes as long as the longest in the batch).
 - **Leaving.** A rollout that ends, fails or is cancelled (its ``cancelled`` callback, polled by
   the sampler between diffusion steps) leaves at once; the others go on. A merged call that fails
   is retried call by call, so only the rollout whose input fails gets the error.
@@ -127,7 +130,6 @@ class BatchStats:
     calls: dict[str, int] = field(default_factory=lambda: dict.fromkeys(PHASES, 0))
     merged: dict[str, int] = field(default_factory=lambda: dict.fromkeys(PHASES, 0))
     samples: dict[str, int] = field(default_factory=lambda: dict.fromkeys(PHASES, 0))
-    rollouts: int = 0
     network_s: float = 0.0
 
 
@@ -213,7 +215,7 @@ class Batcher(Executor):
     # -- rollouts -----------------------------------------------------------------------------
     def add(self, agen: AsyncIterator, emit: Callable[[str, Any], None]) -> Rollout:
         """Drive ``agen`` (e.g. :meth:`RolloutService.astream` of a service whose engine has
-        :class:`BatchingNetworks`): it joins the batch at the next rollout-step boundary."""
+        :class:`BatchingNetworks`): it joins the batch at the next round."""
         r = Rollout(agen, emit)
         with self._cv:
             if self._shutdown:
@@ -238,10 +240,8 @@ class Batcher(Executor):
                     break
                 jobs = list(self._jobs)
                 self._jobs.clear()
-                if not any(r.step is not None for r in self._rollouts):
-                    # a rollout-step boundary of the whole batch: newcomers join here
-                    self._rollouts.extend(self._new)
-                    self._new.clear()
+                self._rollouts.extend(self._new)  # newcomers join
+                self._new.clear()
             for fut, fn, args, kwargs in jobs:
                 if fut.set_running_or_notify_cancel():
                     try:
@@ -253,10 +253,10 @@ class Batcher(Executor):
             r._finish("error", RuntimeError("the engine shut down"))
 
     def _round(self) -> None:
-        """Start the next rollout step of every rollout at a boundary (if the whole batch is at
-        one), then evaluate the waiting calls of the earliest network, merged."""
-        if not any(r.step is not None for r in self._rollouts):
-            for r in self._rollouts:
+        """Start the next rollout step of every rollout at a boundary, then evaluate the waiting
+        calls of the earliest network, merged."""
+        for r in self._rollouts:
+            if r.step is None:
                 r.begin_step()
         self._rollouts = [r for r in self._rollouts if not r.done]
         waiting = [r for r in self._rollouts if r.call is not None]
