@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import os
 import socket
 import subprocess
@@ -74,6 +75,10 @@ def run_locust(url: str, users: int, seconds: int, policy: str, steps: int, out:
            "--html", str(out / "report.html"), "--only-summary", "--stop-timeout", "120"]
     subprocess.run(cmd, env=env, check=False, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=seconds + 300)
     rows = {r["Name"]: r for r in csv.DictReader(open(f"{prefix}_stats.csv"))}
+    if "whole stream" not in rows:  # no stream ended within the time (a starved machine)
+        return {"users": users, "policy": policy, "streams": 0, "failures": 0, "failure_ratio": 1.0,
+                "rollouts_per_s": 0.0, "steps_per_s": 0.0, "p50_s": float("nan"), "p95_s": float("nan"),
+                "ttff_p50_s": float("nan"), "ttff_p95_s": float("nan")}
     whole, first = rows["whole stream"], rows["time to first frame"]
     n, fails = int(whole["Request Count"]), int(whole["Failure Count"])
     return {
@@ -141,15 +146,26 @@ def bench_batching(args) -> int:
     batched (``on``), each policy with ``--users`` concurrent users, in one run; the result goes to
     its own section of BENCHMARKS.md."""
     results = []
+    args.niceness = os.nice(0)
+    os.environ["DISK_LT_K"] = str(args.k)  # the locust users' diffusion steps
     for mode in ("off", "on"):
-        with Stack("embedded", args.model, env={"DISK_BATCHING": mode}) as stack:
-            for policy in ("disk", "none"):
+        env = {"DISK_BATCHING": mode, "DISK_THREADS": str(args.engine_threads)}
+        with Stack("embedded", args.model, env=env) as stack:
+            for policy in args.policies.split(","):
                 before = load()
                 r = run_locust(stack.url, args.users, args.seconds, policy, args.steps,
                                Path(args.out) / f"batching-{mode}-{policy}")
                 r.update(mode=mode, load=f"{before} before, {load()} after")
                 results.append(r)
                 print(r, flush=True)
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    (Path(args.out) / "batching.json").write_text(json.dumps({"args": vars(args), "results": results}, indent=1))
+    return write_batching(results, args)
+
+
+def write_batching(results: list[dict], args) -> int:
+    """The section of BENCHMARKS.md from measured results (``--render-batching`` re-renders saved ones)."""
+    policies = list(dict.fromkeys(r["policy"] for r in results))
     by = {(r["mode"], r["policy"]): r for r in results}
     lines = [
         "<!-- bench:loadtest-batching:start -->",
@@ -158,9 +174,11 @@ def bench_batching(args) -> int:
         f"The gateway's embedded backend with `DISK_BATCHING=off` (the serial engine: concurrent rollouts take "
         f"turns on the engine thread step by step) and `on` (they advance together, one network call per "
         f"diffusion step for all of them), side by side in one run: locust, headless, {args.users} concurrent "
-        f"users, {args.seconds} s per cell, rollouts of {args.steps} steps, model {args.model}, K = 100, torch's "
-        "default thread count on the engine thread in both modes, on the project's 2-core CPU machine shared with "
-        "other work (load averages 1 / 5 / 15 min in the table; locust runs on the same machine).",
+        f"users, {args.seconds} s per cell, rollouts of {args.steps} steps, model {args.model}, K = {args.k}, "
+        f"{args.engine_threads} torch thread(s) on the engine thread in both modes, on the project's 2-core CPU "
+        "machine shared with "
+        f"other work (load averages 1 / 5 / 15 min in the table; locust runs on the same machine; niceness "
+        f"{args.niceness}).",
         "",
         "| batching | policy | users | rollouts | rollout steps / s | p50 stream [s] | p95 stream [s] | p95 first frame [s] | failures | load |",
         "|---|---|---|---|---|---|---|---|---|---|",
@@ -171,7 +189,7 @@ def bench_batching(args) -> int:
     lines += ["", "Batched against serial (targets of issue 12: throughput >= "
               f"{BATCHING_TARGETS['throughput']}x, p95 stream time <= {BATCHING_TARGETS['p95']}x):", ""]
     ok = True
-    for policy in ("disk", "none"):
+    for policy in policies:
         off, on = by[("off", policy)], by[("on", policy)]
         tput = on["steps_per_s"] / off["steps_per_s"] if off["steps_per_s"] else float("nan")
         p95 = on["p95_s"] / off["p95_s"] if off["p95_s"] else float("nan")
@@ -179,7 +197,19 @@ def bench_batching(args) -> int:
         ok &= met_t and met_p
         lines.append(f"- policy `{policy}`: throughput {tput:.2f}x ({'met' if met_t else 'NOT met'}), "
                      f"p95 stream time {p95:.2f}x ({'met' if met_p else 'NOT met'})")
-    lines += ["", "<!-- bench:loadtest-batching:end -->", ""]
+    lines += [
+        "",
+        "Throughput is completed rollout steps per second over the cell's time; p95 is of whole streams (with "
+        "a few dozen streams per cell it is close to their maximum). Where the gain comes from: per diffusion "
+        "step the serial engine makes one network call per rollout, the batched one a single call for all "
+        "rollouts that compute at that step (the MST and the decoder likewise once per rollout step), and on "
+        "this CPU a call's cost grows less than linearly with its samples. Other users of the machine load both "
+        "modes alike only on average: the load columns say how far each cell's conditions were from an idle "
+        "machine; the run is not repeated (the machine is shared).",
+        "",
+        "<!-- bench:loadtest-batching:end -->",
+        "",
+    ]
     from disk.bench.report import write_section
 
     write_section(ROOT / "BENCHMARKS.md", "\n".join(lines), "loadtest-batching")
@@ -199,6 +229,11 @@ def main(argv=None) -> int:
     p.add_argument("--max-p95-s", type=float, default=60.0)
     p.add_argument("--out", default=str(ROOT / "out" / "loadtest"))
     p.add_argument("--bench", action="store_true")
+    p.add_argument("--render-batching", metavar="JSON", help="rewrite the batching section from a saved batching.json")
+    p.add_argument("--k", type=int, default=100, help="--bench-batching: diffusion steps K of the rollouts")
+    p.add_argument("--engine-threads", type=int, default=1,
+                   help="--bench-batching: torch threads of the gateway's engine (DISK_THREADS; 1: the single-thread engine)")
+    p.add_argument("--policies", default="disk,none", help="--bench-batching: the policies measured")
     p.add_argument("--bench-batching", action="store_true",
                    help="embedded engine, DISK_BATCHING off against on, side by side (its BENCHMARKS.md section)")
     a = p.parse_args(argv)
@@ -208,6 +243,9 @@ def main(argv=None) -> int:
         return bench(a)
     if a.bench_batching:
         return bench_batching(a)
+    if a.render_batching:
+        saved = json.loads(Path(a.render_batching).read_text())
+        return write_batching(saved["results"], argparse.Namespace(**saved["args"]))
     with Stack(a.backend, a.model) as stack:
         r = run_locust(stack.url, a.users, a.seconds, a.policy, a.steps, Path(a.out))
     print(f"{r['streams']} rollouts ({r['rollouts_per_s']:.2f}/s), failures {r['failures']}, p50 {r['p50_s']:.2f} s, "

@@ -6,8 +6,9 @@ batched.
 Tolerance: the CPU's matrix kernels are not batch-invariant (a 2-D linear of 1 or 2 rows takes
 another kernel path than one of more rows; see the batching module), so a merged evaluation differs
 from one alone in the last bits of float32. Decisions (both branches, every diffusion step) are
-compared exactly, as are the network call counts; latents and trajectories within ``ATOL``
-(observed: ~1e-5 over the tiny model's few steps); frames (uint8) within one level of rounding.
+compared exactly, as are the network call counts and beta; latents and trajectories within
+``ATOL`` (one velocity differs by ~2e-6; the Euler steps carry that along); frames (uint8) within one
+level of rounding.
 """
 
 from __future__ import annotations
