@@ -200,12 +200,16 @@ def write_batching(results: list[dict], args) -> int:
     lines += [
         "",
         "Throughput is completed rollout steps per second over the cell's time; p95 is of whole streams (with "
-        "a few dozen streams per cell it is close to their maximum). Where the gain comes from: per diffusion "
-        "step the serial engine makes one network call per rollout, the batched one a single call for all "
-        "rollouts that compute at that step (the MST and the decoder likewise once per rollout step), and on "
-        "this CPU a call's cost grows less than linearly with its samples. Other users of the machine load both "
-        "modes alike only on average: the load columns say how far each cell's conditions were from an idle "
-        "machine; the run is not repeated (the machine is shared).",
+        "a few dozen streams per cell it is close to their maximum). What batching saves: per diffusion step the "
+        "serial engine makes one network call per rollout, the batched one a single call for all rollouts that "
+        "compute at that step (the MST and the decoder likewise once per rollout step), which pays where a call's "
+        "cost grows less than linearly with its samples. What it does not save: preparing a request (the context "
+        "encode), the gateway's PNG and JSON work and locust's own, all on the same 2 cores; and with DISK the "
+        "rollouts' per-sample decisions differ, so fewer samples share each call, and a newcomer's MST and "
+        "TrajDiT calls run alone while the others' VisDiT calls wait for it (short streams make newcomers "
+        "frequent). The load columns say how far each cell's conditions were from an idle machine: with a load "
+        "of ~12 on 2 cores the engine thread gets a small and varying share of a core, so cells differ by noise "
+        "of the order of the effect; the run is not repeated (the machine is shared).",
         "",
         "<!-- bench:loadtest-batching:end -->",
         "",
