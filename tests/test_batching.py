@@ -7,7 +7,7 @@ Tolerance: the CPU's matrix kernels are not batch-invariant (a 2-D linear of 1 o
 another kernel path than one of more rows; see the batching module), so a merged evaluation differs
 from one alone in the last bits of float32. Decisions (both branches, every diffusion step) are
 compared exactly, as are the network call counts and beta; latents and trajectories within
-``ATOL`` (one velocity differs by ~2e-6; the Euler steps carry that along); frames (uint8) within one
+``ATOL`` (observed: up to 2e-6 on latents and 1.4e-6 on trajectories over 2 steps of K = 6); frames (uint8) within one
 level of rounding.
 """
 
@@ -20,7 +20,6 @@ import time
 import httpx
 import pytest
 import torch
-
 from disk.models.registry import load_world_model
 from disk.orchestration import Cancelled
 from disk.orchestration.batching import Batcher, BatchingNetworks
@@ -251,7 +250,7 @@ def test_a_failing_rollout_does_not_break_the_others(model):
 
 
 def test_the_batcher_runs_submitted_work_and_a_foreign_await_fails_only_that_rollout(model):
-    svc, batcher = batched_service(model)
+    _, batcher = batched_service(model)
 
     async def foreign():
         await asyncio.sleep(0)  # not a network call of the batcher
