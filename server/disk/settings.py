@@ -36,8 +36,8 @@ class Settings(BaseSettings):
         "auto", description="auto: triton when triton_urls or triton_dns is set, else the embedded engine"
     )
     batching: bool = Field(
-        True, description="embedded backend: concurrent rollouts advance together, one network call per diffusion "
-        "step for all of them (off: they take turns step by step)"
+        False, description="embedded backend: concurrent rollouts advance together, one network call per diffusion "
+        "step for all of them (off, the default until it is measured faster: they take turns step by step)"
     )
     triton_urls: str = Field("", description="comma-separated Triton gRPC addresses (host:port)")
     triton_dns: str = Field(
