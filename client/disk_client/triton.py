@@ -136,9 +136,11 @@ async def astream_rollout(
     settings: dict,
     frames: Optional[np.ndarray] = None,
     poses: Optional[np.ndarray] = None,
+    request_id: str = "",
 ) -> AsyncIterator[RolloutStep]:
     """:func:`stream_rollout` for asyncio. ``client``: a Triton gRPC address, or a
-    ``tritonclient.grpc.aio.InferenceServerClient`` to reuse (it is left open). Closing the
+    ``tritonclient.grpc.aio.InferenceServerClient`` to reuse (it is left open). ``request_id``: the
+    Triton request id (in Triton's log and traces, and in the orchestrator's log lines). Closing the
     generator early (``aclose``, ``break``) cancels the rollout on the server. A broken stream
     raises :class:`RolloutError` with the gRPC status name, as does a stream that ends without the
     rollout's final response."""
@@ -152,7 +154,7 @@ async def astream_rollout(
 
     async def requests():
         yield {"model_name": ROLLOUT_MODEL, "inputs": inputs, "parameters": parameters(settings),
-               "enable_empty_final_response": True}
+               "enable_empty_final_response": True, "request_id": request_id}
 
     responses = client.stream_infer(inputs_iterator=requests())
     try:

@@ -352,10 +352,20 @@ def cmd_triton(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int
         env["DISK_MODEL"] = args.model
     if args.checkpoint:
         env["DISK_CHECKPOINT"] = str(Path(args.checkpoint).resolve())
+    # Triton's log file and trace mode: DISK_TRITON_LOG_FILE, DISK_TRITON_TRACE* (disk.settings)
+    from .settings import get_settings
+    from .triton.launcher import trace_args
+
+    st = get_settings()
+    try:
+        trace = trace_args(st.triton_trace, st.triton_trace_file or None, st.triton_trace_rate, st.otel_endpoint)
+    except ValueError as e:
+        parser.error(str(e))
     server = TritonServer(
         model_repository=repo, host=args.host, http_port=args.http_port, grpc_port=args.grpc_port,
         metrics_port=args.metrics_port, model_config_name=args.model_config_name,
-        log_verbose=args.log_verbose, env=env,
+        log_verbose=args.log_verbose, env=env, log_file=Path(st.triton_log_file) if st.triton_log_file else None,
+        trace=trace,
     )
     return serve_forever(server)
 

@@ -67,6 +67,27 @@ class Settings(BaseSettings):
     host: str = Field("127.0.0.1", description="gateway listen address")
     port: int = Field(8080, ge=1, le=65535, description="gateway port")
 
+    # -- logs and traces (disk.logs, disk.tracing; the gateway, the Triton orchestrator, disk triton)
+    log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="lowest level logged")
+    log_format: Literal["json", "console"] = Field(
+        "json", description="json: one JSON object per line (for log collectors); console: for people at a terminal"
+    )
+    otel_exporter: Literal["none", "otlp", "console"] = Field(
+        "none", description="OpenTelemetry traces of the gateway (the otel extra): none (off), otlp (to otel_endpoint), "
+        "console (spans printed to stdout)"
+    )
+    otel_endpoint: str = Field(
+        "http://127.0.0.1:4318", description="OTLP/HTTP collector base URL (traces go to /v1/traces): the gateway's "
+        "spans, and Triton's with triton_trace=opentelemetry"
+    )
+    otel_service_name: str = Field("disk-gateway", min_length=1, max_length=100, description="service.name of the gateway's spans")
+    triton_log_file: str = Field("", description="disk triton: append Triton's log (and its models') to this file; empty: to stderr")
+    triton_trace: Literal["off", "triton", "opentelemetry"] = Field(
+        "off", description="disk triton: Triton's trace mode (triton: JSON to triton_trace_file; opentelemetry: to otel_endpoint)"
+    )
+    triton_trace_file: str = Field("", description="disk triton: the trace file of triton_trace=triton (written at shutdown)")
+    triton_trace_rate: int = Field(1, ge=1, le=1_000_000, description="disk triton: trace one request in this many")
+
     @property
     def triton_url_list(self) -> list[str]:
         return [u.strip() for u in self.triton_urls.split(",") if u.strip()]

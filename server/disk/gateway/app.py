@@ -37,6 +37,7 @@ from ..sessions import SessionsUnavailable
 from ..settings import Settings, get_settings, key_digest
 from .backends import Backend, BackendFailure, BackendUnavailable, StepEvent
 from .metrics import GatewayMetrics
+from .observe import install as install_observability
 
 NDJSON = "application/x-ndjson"
 log = logging.getLogger("disk.gateway")
@@ -151,7 +152,8 @@ def event_doc(ev: StepEvent, with_frames: bool = True) -> dict:
     return doc
 
 
-def create_app(backend: Backend, settings: Optional[Settings] = None, image_size=(64, 128), context_frames=10) -> FastAPI:
+def create_app(backend: Backend, settings: Optional[Settings] = None, image_size=(64, 128), context_frames=10,
+               tracer_provider=None) -> FastAPI:
     settings = settings or get_settings()
 
     @contextlib.asynccontextmanager
@@ -167,7 +169,8 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
         from fastapi.middleware.cors import CORSMiddleware
 
         app.add_middleware(CORSMiddleware, allow_origins=origins, allow_methods=["GET", "POST"],
-                           allow_headers=["Content-Type", "Authorization", "X-API-Key", "Accept"], max_age=600)
+                           allow_headers=["Content-Type", "Authorization", "X-API-Key", "Accept", "X-Request-ID"],
+                           expose_headers=["X-Request-ID"], max_age=600)
     metrics = GatewayMetrics(backend.server_states)
     digests = settings.api_key_digests
     active = {"n": 0}
@@ -398,6 +401,8 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
         return StreamingResponse(body_stream(), media_type=NDJSON if ndjson else "text/event-stream")
 
     install_openapi(app, settings, context_frames)
+    # request ids, log lines, the backend's events counted, traces (disk.gateway.observe)
+    install_observability(app, settings, backend, metrics, tracer_provider)
     app.state.metrics = metrics
     app.state.active = active
     return app
@@ -446,6 +451,7 @@ def install_openapi(app: FastAPI, settings: Settings, context_frames: int) -> No
             "200": {"description": "the rollout: SSE events frame / summary / error (NDJSON on Accept: "
                                    "application/x-ndjson; one JSON document with stream false)",
                     "content": {"text/event-stream": {}, NDJSON: {}, "application/json": {}}},
+            "400": {"description": "a malformed X-Request-ID header (its length and characters)", **err},
             "401": {"description": "missing or wrong API key", **err},
             "413": {"description": "body too large (bytes, or JSON values for the server's max_batch)", **err},
             "415": {"description": "Content-Type is not application/json", **err},

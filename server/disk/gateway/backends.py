@@ -15,7 +15,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import inspect
-import logging
 import socket
 import threading
 import time
@@ -25,6 +24,7 @@ from typing import Any, AsyncIterator, Awaitable, Callable, Iterable, Optional
 
 import numpy as np
 
+from ..logs import clear_context, current_request_id, get_logger
 from ..orchestration import Cancelled, run_sync
 from ..orchestration.trace import step_info, step_trace
 from ..schemas import RolloutRequest, SeedState
@@ -50,9 +50,23 @@ class BackendFailure(RuntimeError):
     """A server failed the rollout (it went away, or the rollout failed on it)."""
 
 
+class BackendEvents:
+    """What a backend reports besides its rollouts (the gateway's metrics count them)."""
+
+    def failover(self, server: str, reason: str) -> None:
+        """A rollout failed on ``server`` before its first frame (another server takes it if one is left)."""
+
+    def server_state(self, server: str, up: bool) -> None:
+        """``server`` was found up, or down, against its last known state."""
+
+    def cancelled(self) -> None:
+        """A rollout was cancelled because its client went away."""
+
+
 class Backend:
     name = "backend"
     sessions: Optional[SessionStore] = None  # where the backend keeps its sessions' summaries
+    events: BackendEvents = BackendEvents()  # the gateway sets its metrics here
 
     async def ready(self) -> bool:
         raise NotImplementedError
@@ -146,7 +160,7 @@ def _flat_settings(req: RolloutRequest, seed_states: Optional[list[SeedState]]) 
 
 # -- the Triton backend --------------------------------------------------------------------------
 
-log = logging.getLogger("disk.gateway.backends")
+log = get_logger("disk.gateway.backends")  # structured: key=value fields, the request id bound
 
 # gRPC's reconnect back-off between connection attempts of a channel, capped: its default grows to
 # 120 s, after which a restarted server was found only up to minutes later (0.5 s to 25 s seen)
@@ -280,12 +294,13 @@ class TritonBackend(Backend):
         if was is up:
             return
         server.up = up
+        self.events.server_state(server.url, up)
         if up:
-            log.info("Triton server %s is up (%s)", server.url, reason)
+            log.info("Triton server up", server=server.url, reason=reason)
             if was is False:
                 self._retire_channel(server)  # new streams on a fresh channel: no back-off to wait out
         else:
-            log.warning("Triton server %s is down: %s", server.url, reason)
+            log.warning("Triton server down", server=server.url, reason=reason)
 
     # -- the event loop, the monitor ---------------------------------------------------------
     def _bind_loop(self) -> None:
@@ -303,6 +318,7 @@ class TritonBackend(Backend):
         self._bind_loop()
 
     async def _monitor(self) -> None:
+        clear_context()  # started from whichever request came first: its lines are no part of it
         next_resolve = 0.0
         while True:
             try:
@@ -323,17 +339,17 @@ class TritonBackend(Backend):
                 got = await asyncio.wait_for(got, max(2.0, self.probe_timeout_s))
             found = list(dict.fromkeys(str(u) for u in got))
         except Exception as e:  # noqa: BLE001 - keep the pool as it is
-            log.warning("Triton discovery failed, keeping %d servers: %s", len(self.servers), _first_line(e))
+            log.warning("Triton discovery failed, keeping the pool", servers=len(self.servers), error=_first_line(e))
             return
         for u in found:
             if u not in self.servers:
                 self.servers[u] = TritonServerState(u, static=False)
-                log.info("Triton server %s discovered", u)
+                log.info("Triton server discovered", server=u)
         for u, s in list(self.servers.items()):
             if not s.static and u not in found:
                 del self.servers[u]
                 self._retire_channel(s)
-                log.info("Triton server %s left the pool (%d rollouts on it finish there)", u, s.active)
+                log.info("Triton server left the pool (its rollouts finish there)", server=u, active=s.active)
 
     async def probe_all(self) -> None:
         await asyncio.gather(*(self._probe(s) for s in list(self.servers.values())))
@@ -365,8 +381,8 @@ class TritonBackend(Backend):
         server.failures += 1
         if server.up is True and server.failures < self.probe_failures:
             # one slow answer on a loaded machine is not a dead server: it stays up for now
-            log.info("Triton server %s failed a health probe (%d of %d before it counts as down): %s",
-                     server.url, server.failures, self.probe_failures, problem)
+            log.info("Triton server failed a health probe (not down yet)", server=server.url,
+                     failures=server.failures, down_after=self.probe_failures, problem=problem)
         else:
             self._set_state(server, False, problem)
         return False
@@ -464,6 +480,9 @@ class TritonBackend(Backend):
                 if got_frame:
                     raise
                 notes.append(str(e))
+                log.warning("failover: the rollout failed before its first frame (another server takes it if one is left)",
+                            server=server.url, error=_first_line(e))
+                self.events.failover(server.url, str(e))
             finally:
                 server.active -= 1
                 if channel is not None:
@@ -477,7 +496,7 @@ class TritonBackend(Backend):
         from disk_client.triton import RolloutError, astream_rollout
 
         url = server.url
-        steps = astream_rollout(channel.client, flat, frames, poses)
+        steps = astream_rollout(channel.client, flat, frames, poses, request_id=current_request_id() or "")
         try:
             while True:
                 try:

@@ -50,6 +50,13 @@ class GatewayMetrics:
         self.skip_ratio = Histogram("disk_gateway_skip_ratio", "Skipped share of the diffusion steps per sample and rollout step", ["branch"], buckets=RATIO, registry=r)
         self.evaluations = Counter("disk_gateway_network_evaluations_total", "Diffusion steps by branch and decision", ["branch", "decision"], registry=r)
         self.errors = Counter("disk_gateway_errors_total", "Errors by kind", ["kind"], registry=r)
+        # what the backend reports (it calls failover / server_state / cancelled: see Backend.events)
+        self.failovers = Counter("disk_gateway_failovers_total", "Rollouts that failed on this server before their first "
+                                 "frame (another server takes them if one is left)", ["server"], registry=r)
+        self.server_changes = Counter("disk_gateway_backend_state_changes_total", "A backend server found up or down "
+                                      "(against its last state)", ["server", "state"], registry=r)
+        self.cancellations = Counter("disk_gateway_cancelled_rollouts_total", "Rollouts cancelled in the backend because "
+                                     "their client went away", registry=r)
 
         # every label value exported from the start (at 0), so rates and alerts see them before the first event
         for kind in ERROR_KINDS:
@@ -68,6 +75,16 @@ class GatewayMetrics:
                 self.evaluations.labels(branch=b, decision="computed").inc(s)
                 self.evaluations.labels(branch=b, decision="skipped").inc(k - s)
                 self.skip_ratio.labels(branch=b).observe((k - s) / k)
+
+    # -- the backend's events (disk.gateway.backends.BackendEvents)
+    def failover(self, server: str, reason: str) -> None:
+        self.failovers.labels(server=server).inc()
+
+    def server_state(self, server: str, up: bool) -> None:
+        self.server_changes.labels(server=server, state="up" if up else "down").inc()
+
+    def cancelled(self) -> None:
+        self.cancellations.inc()
 
     def render(self) -> bytes:
         return generate_latest(self.registry)

@@ -46,6 +46,9 @@ def build_backend(settings: Settings) -> tuple[Backend, tuple[int, int], int]:
 
 def build_app(settings: Optional[Settings] = None):
     settings = settings or get_settings()
+    from ..logs import configure
+
+    configure(settings.log_level, settings.log_format)  # structured logs (JSON lines on stderr)
     backend, size, t = build_backend(settings)
     return create_app(backend, settings, image_size=size, context_frames=t)
 
@@ -53,7 +56,8 @@ def build_app(settings: Optional[Settings] = None):
 def run(app, settings: Settings) -> None:
     import uvicorn
 
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level="info")
+    # uvicorn's own lines through the structured logs (log_config None); the gateway logs each request
+    uvicorn.run(app, host=settings.host, port=settings.port, log_config=None, access_log=False)
 
 
 def serve(settings: Optional[Settings] = None) -> None:

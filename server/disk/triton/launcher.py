@@ -6,6 +6,11 @@ own (the backend's two files plus the stub), sets ``LD_LIBRARY_PATH`` (the inter
 folder first, so the stub does not pick the system libpython) and ``PATH`` (the virtualenv's bin first,
 so the stub finds this environment's packages), starts the server on chosen ports, waits until it is
 ready and stops it cleanly.
+
+Triton's log (and whatever its model processes print: the orchestrator's JSON log lines, a stub's
+traceback) goes to ``log_file`` when one is given (appended), else to this process's stderr;
+``log_verbose`` is Triton's ``--log-verbose``. ``trace`` turns on Triton's own traces
+(:func:`trace_args`).
 """
 
 from __future__ import annotations
@@ -26,8 +31,36 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
+from ..logs import get_logger
+
 REPO_ROOT = Path(__file__).resolve().parents[3]
 DEFAULT_MODEL_REPOSITORY = REPO_ROOT / "model_repository"
+TRACE_MODES = ("off", "triton", "opentelemetry")
+log = get_logger("disk.triton.launcher")
+
+
+def trace_args(mode: str, trace_file: Optional[Path] = None, rate: int = 1, otel_endpoint: str = "",
+               service_name: str = "disk-triton") -> list[str]:
+    """tritonserver's ``--trace-config`` flags: ``triton`` mode writes a JSON list of traces (one per
+    request, each BLS request a child of its rollout's, with its ``request_id``) to ``trace_file`` at
+    shutdown; ``opentelemetry`` mode exports spans to the OTLP/HTTP collector at ``otel_endpoint``
+    (the gateway's trace context, sent in the gRPC metadata, is their parent)."""
+    if mode not in TRACE_MODES:
+        raise ValueError(f"triton_trace: one of {', '.join(TRACE_MODES)}, got {mode!r}")
+    if mode == "off":
+        return []
+    if rate < 1:
+        raise ValueError(f"triton_trace_rate: must be >= 1, got {rate}")
+    out = [f"--trace-config=mode={mode}", "--trace-config=level=TIMESTAMPS", f"--trace-config=rate={rate}",
+           "--trace-config=count=-1"]
+    if mode == "triton":
+        if not trace_file:
+            raise ValueError("triton_trace_file: triton trace mode needs a trace file")
+        return out + [f"--trace-config=triton,file={Path(trace_file).resolve()}"]
+    if not otel_endpoint:
+        raise ValueError("otel_endpoint: opentelemetry trace mode needs the collector's OTLP/HTTP URL")
+    return out + [f"--trace-config=opentelemetry,url={otel_endpoint.rstrip('/')}/v1/traces",
+                  f"--trace-config=opentelemetry,resource=service.name={service_name}"]
 
 
 def free_port() -> int:
@@ -54,8 +87,9 @@ class TritonServer:
     metrics_port: int = 8002
     host: str = "127.0.0.1"  # the address the three endpoints listen on (0.0.0.0: every interface)
     model_config_name: Optional[str] = None  # e.g. "cpu" or "gpu": configs/<name>.pbtxt of each model
-    log_verbose: int = 0
-    log_file: Optional[Path] = None
+    log_verbose: int = 0  # tritonserver --log-verbose
+    log_file: Optional[Path] = None  # Triton's log appended here; None: to this process's stderr
+    trace: list = field(default_factory=list)  # tritonserver flags from trace_args()
     env: dict = field(default_factory=dict)  # extra environment (e.g. DISK_MODEL=analytic)
     process: Optional[subprocess.Popen] = None
     _workdir: Optional[Path] = None
@@ -109,7 +143,7 @@ class TritonServer:
         ]
         if self.model_config_name:
             cmd.append(f"--model-config-name={self.model_config_name}")
-        return cmd
+        return cmd + list(self.trace)
 
     def environment(self) -> dict:
         env = dict(os.environ)
@@ -132,13 +166,21 @@ class TritonServer:
             shutil.rmtree(self._workdir, ignore_errors=True)
         self._workdir = Path(tempfile.mkdtemp(prefix="disk-triton-"))
         backend_dir = self._backend_dir(self._workdir)
-        log = open(self.log_file, "ab") if self.log_file else subprocess.DEVNULL
         self.model_repository = Path(self.model_repository).resolve()
         here = REPO_ROOT / "server"
-        self.process = subprocess.Popen(
-            self.command(backend_dir), env=self.environment(), stdout=log, stderr=subprocess.STDOUT,
-            start_new_session=True, cwd=here if (here / "disk").is_dir() else None,
-        )
+        cmd = self.command(backend_dir)
+        # Triton's log and its model processes' output: to the log file, or to our stderr (fd 2)
+        out = open(self.log_file, "ab") if self.log_file else None
+        try:
+            self.process = subprocess.Popen(
+                cmd, env=self.environment(), stdout=out if out is not None else 2, stderr=subprocess.STDOUT,
+                start_new_session=True, cwd=here if (here / "disk").is_dir() else None,
+            )
+        finally:
+            if out is not None:
+                out.close()  # the child holds its own descriptor
+        log.info("tritonserver started", pid=self.process.pid, grpc=self.grpc_url, http=self.http_url,
+                 log_file=str(self.log_file) if self.log_file else "stderr", command=" ".join(cmd))
         try:
             self.wait_ready(timeout)
         except Exception:
@@ -157,18 +199,32 @@ class TritonServer:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.process is not None and self.process.poll() is not None:
+                log.error("tritonserver exited before it was ready", status=self.process.returncode)
                 raise RuntimeError(
                     f"tritonserver exited with status {self.process.returncode} before it was ready"
-                    + (f" (log: {self.log_file})" if self.log_file else "")
+                    + (f" (log: {self.log_file}; its end:\n{self.log_tail()})" if self.log_file else " (its log: above)")
                 )
             if self.ready():
+                log.info("tritonserver ready", pid=self.process.pid if self.process else None, grpc=self.grpc_url)
                 return
             time.sleep(0.25)
         raise TimeoutError(f"tritonserver not ready after {timeout:.0f} s")
 
+    def log_tail(self, lines: int = 40) -> str:
+        """The last lines of the log file (a stub's traceback, the reason Triton stopped)."""
+        if not self.log_file:
+            return ""
+        try:
+            with open(self.log_file, "rb") as f:
+                f.seek(max(0, f.seek(0, os.SEEK_END) - 64 * 1024))
+                return b"\n".join(f.read().splitlines()[-lines:]).decode(errors="replace")
+        except OSError:
+            return ""
+
     def stop(self, timeout: float = 30.0) -> None:
         p = self.process
         if p is not None and p.poll() is None:
+            log.info("stopping tritonserver", pid=p.pid)
             p.send_signal(signal.SIGTERM)
             try:
                 p.wait(timeout)
@@ -197,6 +253,7 @@ class TritonServer:
         and the work directory stay, so :meth:`start` brings the same server back."""
         p = self.process
         if p is not None and p.poll() is None:
+            log.warning("killing tritonserver", pid=p.pid)
             os.killpg(p.pid, signal.SIGKILL)
             p.wait(10)
         self._remove_shm()
@@ -209,7 +266,11 @@ class TritonServer:
 
 
 def serve_forever(server: TritonServer) -> int:
-    """Run until SIGINT / SIGTERM, then stop the server cleanly."""
+    """Run until SIGINT / SIGTERM, then stop the server cleanly (``disk triton``; its own log lines
+    structured as the settings say, Triton's forwarded as they are)."""
+    from ..logs import configure
+
+    configure()
     stop = {"now": False}
 
     def handle(signum, frame):
@@ -225,7 +286,7 @@ def serve_forever(server: TritonServer) -> int:
     try:
         while not stop["now"]:
             if server.process is None or server.process.poll() is not None:
-                print("tritonserver exited", file=sys.stderr)
+                log.error("tritonserver exited", status=server.process.returncode if server.process else None)
                 return 1
             time.sleep(0.5)
     finally:

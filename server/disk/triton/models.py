@@ -27,9 +27,13 @@ from ..orchestration import Cancelled
 from ..schemas import MAX_ERROR_CHARS, RolloutRequest, describe_validation_error
 from ..service import InvalidRequest, RolloutService
 from ..sessions import open_session_store
+from ..logs import bind_request_id, get_logger
+from ..logs import configure as configure_logs
 from ..settings import get_settings
 from . import protocol as P
-from .networks import TritonNetworks, from_pb, to_pb
+from .networks import ROLLOUT_REQUEST, TritonNetworks, from_pb, to_pb
+
+log = get_logger("disk.triton.rollout")
 
 
 class InvalidArgument(ValueError):
@@ -142,6 +146,7 @@ class RolloutModel:
     """The ``disk_rollout`` BLS orchestrator (decoupled, ``async def execute``)."""
 
     def initialize(self, args: dict) -> None:
+        configure_logs()  # JSON lines on the stub's stderr: Triton's log (disk triton forwards it)
         self.model, params = _load(args, "rollout")
         settings = get_settings()
         sessions = open_session_store(  # DISK_SESSION_URL: Redis, shared with the gateways
@@ -187,23 +192,30 @@ class RolloutModel:
         )
 
     async def _run(self, request) -> None:
+        # this rollout's task: its log lines carry the request id, its BLS requests the id and trace
+        request_id = request.request_id()
+        bind_request_id(request_id)
+        ROLLOUT_REQUEST.set((request_id, request.trace()))
+        t_start = time.perf_counter()
         sender = request.get_response_sender()
         final = pb_utils.TRITONSERVER_RESPONSE_COMPLETE_FINAL
         try:
             req, state = self._parse(request)
         except (InvalidArgument, InvalidRequest, ValueError) as e:
             self.metrics.request("invalid")
+            log.info("rollout invalid", error=str(e)[:300])
             sender.send(_error(P.INVALID_PREFIX + str(e)[:MAX_ERROR_CHARS]), flags=final)
             return
         except Exception as e:  # noqa: BLE001 - the stream must still be closed
             self.metrics.request("error")
+            log.exception("rollout could not start")
             sender.send(_error(f"rollout could not start: {e}", pb_utils.TritonError.INTERNAL), flags=final)
             return
         self.metrics.active(+1)
-        outcome = "ok"
+        log.info("rollout started", steps=req.steps, session_id=req.session_id)
+        outcome, done = "ok", 0
         try:
             t0 = time.perf_counter()
-            done = 0
             async for result in self.service.astream(req, state, cancelled=sender.is_cancelled):
                 self.metrics.step(result, time.perf_counter() - t0)
                 done += 1
@@ -216,10 +228,12 @@ class RolloutModel:
             sender.send(flags=final)
         except Exception as e:  # noqa: BLE001 - reported to the client, the server keeps serving
             outcome = "error"
+            log.exception("rollout failed")
             sender.send(_error(f"rollout failed: {e}", pb_utils.TritonError.INTERNAL), flags=final)
         finally:
             self.metrics.active(-1)
             self.metrics.request(outcome)
+            log.info(f"rollout {outcome}", steps_done=done, duration_s=round(time.perf_counter() - t_start, 4))
 
     async def execute(self, requests):
         await asyncio.gather(*(self._run(r) for r in requests))

@@ -9,6 +9,9 @@ which Triton's dynamic batcher may merge with other rollouts' requests. Decoding
 
 from __future__ import annotations
 
+from contextvars import ContextVar
+from typing import Any, Optional
+
 import torch
 import triton_python_backend_utils as pb_utils  # only inside the Triton python backend
 from torch.utils.dlpack import from_dlpack, to_dlpack
@@ -30,10 +33,18 @@ class BackendError(RuntimeError):
     pass
 
 
+# the rollout request a BLS request belongs to: (its request id, its Triton trace), set by the
+# orchestrator for the rollout's task (and so for every network call the engine makes in it)
+ROLLOUT_REQUEST: ContextVar[Optional[tuple[str, Any]]] = ContextVar("disk_rollout_request", default=None)
+
+
 async def infer(model: str, inputs: list, outputs: list[str], device: torch.device) -> list[torch.Tensor]:
     """One BLS request; the outputs come back on ``device`` (the orchestrator's), wherever the
-    network model ran (a GPU instance answers with GPU tensors)."""
-    request = pb_utils.InferenceRequest(model_name=model, inputs=inputs, requested_output_names=outputs)
+    network model ran (a GPU instance answers with GPU tensors). It carries the rollout's request
+    id and is a child of the rollout's trace (Triton's trace mode)."""
+    parent = ROLLOUT_REQUEST.get()
+    extra = {} if parent is None else {"request_id": parent[0], "trace": parent[1]}
+    request = pb_utils.InferenceRequest(model_name=model, inputs=inputs, requested_output_names=outputs, **extra)
     response = await request.async_exec()
     if response.has_error():
         raise BackendError(f"{model}: {response.error().message()}")
