@@ -226,4 +226,5 @@ def test_a_stubs_traceback_is_forwarded_to_stderr(tmp_path, capfd):
     with pytest.raises(RuntimeError, match="exited with status"):
         server.start(timeout=120)
     err = capfd.readouterr().err
-    assert "ValueError: broken on purpose: 4c1d" in err and "Traceback" in err, err[-3000:]
+    # Triton prints a stub's exception with its frames ("At: .../model.py(3): initialize")
+    assert "ValueError: broken on purpose: 4c1d" in err and "model.py(3): initialize" in err, err[-3000:]
