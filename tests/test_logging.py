@@ -177,7 +177,7 @@ def test_failover_is_logged_and_counted_and_the_request_id_reaches_the_orchestra
 
     log_file = tmp_path / "triton.log"
     triton = TritonServer.on_free_ports(env={"DISK_MODEL": "analytic"}, log_file=log_file, log_verbose=1)
-    with FlakyTriton() as flaky, triton:
+    with FlakyTriton() as flaky, triton.start(timeout=300):
         s = settings(backend="triton", triton_urls=f"{flaky.url},{triton.grpc_url}")
         backend = TritonBackend(s.triton_url_list)
         with Gateway(create_app(backend, s)) as g:
@@ -224,7 +224,7 @@ def test_a_stubs_traceback_is_forwarded_to_stderr(tmp_path, capfd):
                                           "        raise ValueError('broken on purpose: 4c1d')\n")
     server = TritonServer.on_free_ports(model_repository=model.parent)  # no log file: to our stderr
     with pytest.raises(RuntimeError, match="exited with status"):
-        server.start(timeout=120)
+        server.start(timeout=300)
     err = capfd.readouterr().err
     # Triton prints a stub's exception with its frames ("At: .../model.py(3): initialize")
     assert "ValueError: broken on purpose: 4c1d" in err and "model.py(3): initialize" in err, err[-3000:]

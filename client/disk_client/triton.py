@@ -96,10 +96,12 @@ def stream_rollout(
     poses: Optional[np.ndarray] = None,
     timeout: float = 300.0,
     cancel_after: Optional[int] = None,
+    request_id: str = "",
 ) -> Iterator[RolloutStep]:
     """Start a rollout and yield its steps as they arrive. ``settings``: the request parameters
     (steps, seed, batch, scenario_seed, session_id, seed_states, trace, and the DISK settings).
-    ``cancel_after``: cancel the stream after that many steps (for tests and interactive use)."""
+    ``cancel_after``: cancel the stream after that many steps (for tests and interactive use).
+    ``request_id``: the Triton request id (in Triton's log and traces, the orchestrator's log)."""
     import tritonclient.grpc as grpcclient
 
     client = grpcclient.InferenceServerClient(url)
@@ -108,7 +110,7 @@ def stream_rollout(
     try:
         client.async_stream_infer(
             ROLLOUT_MODEL, rollout_inputs(grpcclient, frames, poses), parameters=parameters(settings),
-            enable_empty_final_response=True,
+            enable_empty_final_response=True, request_id=request_id,
         )
         n = 0
         while True:

@@ -7,13 +7,15 @@ with ``DISK_OTEL_EXPORTER`` (``otlp``: to ``DISK_OTEL_ENDPOINT``; ``console``), 
 provider of the caller's (tests: an in-memory exporter).
 
 Triton: its own trace mode (:func:`disk.triton.launcher.trace_args`, ``disk triton`` with
-``DISK_TRITON_TRACE``): a trace per request of ``disk_rollout`` and of each of its BLS requests to
-``mst``, ``trajdit`` and ``visdit``, which the orchestrator makes children of the rollout's
-(``trace=`` of ``pb_utils.InferenceRequest``) and gives the rollout's request id.
+``DISK_TRITON_TRACE``): ``triton`` writes a JSON trace of each ``disk_rollout`` request (with its
+request id) to a file; ``opentelemetry`` exports Triton's spans (the request, its compute) under the
+gateway's, and the orchestrator adds its own: see below.
 """
 
 from __future__ import annotations
 
+import contextlib
+import json
 from typing import Any, Optional
 
 EXTRA = "the otel extra is not installed: pip install 'disk-serve[otel]'"
@@ -75,3 +77,64 @@ def instrument_gateway(app, settings, tracer_provider: Optional[Any] = None):
     grpc_client.instrument(tracer_provider=provider)
     return provider
 
+
+
+# -- the Triton orchestrator (disk_rollout) ----------------------------------------------------------
+# With Triton's OpenTelemetry trace mode a rollout request carries its trace context
+# (``request.trace().get_context()``: Triton's span of the disk_rollout request, itself a child of
+# the gateway's gRPC span). The orchestrator then exports a ``rollout`` span under it and one span
+# per BLS request (``mst``, ``trajdit``, ``visdit``) to DISK_OTEL_ENDPOINT: the whole rollout is one
+# trace. Without the otel extra, or for a request Triton does not trace, nothing is recorded.
+
+ORCHESTRATOR_SERVICE = "disk-rollout"
+_orchestrator = {"tracer": None, "failed": False}
+
+
+def _orchestrator_tracer():
+    if _orchestrator["tracer"] is None and not _orchestrator["failed"]:
+        if not available():
+            _orchestrator["failed"] = True
+            return None
+        from opentelemetry.exporter.otlp.proto.http.trace_exporter import OTLPSpanExporter
+        from opentelemetry.sdk.resources import Resource
+        from opentelemetry.sdk.trace import TracerProvider
+        from opentelemetry.sdk.trace.export import BatchSpanProcessor
+
+        from .settings import get_settings
+
+        endpoint = get_settings().otel_endpoint.rstrip("/") + "/v1/traces"
+        provider = TracerProvider(resource=Resource.create({"service.name": ORCHESTRATOR_SERVICE}))
+        provider.add_span_processor(BatchSpanProcessor(OTLPSpanExporter(endpoint=endpoint), schedule_delay_millis=1000))
+        _orchestrator["tracer"] = provider.get_tracer("disk.triton")
+    return _orchestrator["tracer"]
+
+
+@contextlib.contextmanager
+def rollout_span(trace, request_id: str):
+    """The span of one rollout in the orchestrator, under the context Triton's trace gives it
+    (``trace``: the request's ``pb_utils`` trace); nothing when the request is not traced."""
+    try:
+        carrier = json.loads(trace.get_context() or "{}") if trace is not None else {}
+    except (AttributeError, ValueError):
+        carrier = {}
+    tracer = _orchestrator_tracer() if carrier.get("traceparent") else None
+    if tracer is None:
+        yield None
+        return
+    from opentelemetry.trace.propagation.tracecontext import TraceContextTextMapPropagator
+
+    parent = TraceContextTextMapPropagator().extract(carrier)
+    with tracer.start_as_current_span("rollout", context=parent, attributes={"disk.request_id": request_id}) as span:
+        yield span
+
+
+def network_span(model: str):
+    """A span for one BLS request to ``model`` inside the current rollout's span (if it has one)."""
+    tracer = _orchestrator["tracer"]
+    if tracer is None:
+        return contextlib.nullcontext()
+    from opentelemetry import trace
+
+    if not trace.get_current_span().is_recording():
+        return contextlib.nullcontext()
+    return tracer.start_as_current_span(model)

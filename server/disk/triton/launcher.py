@@ -56,7 +56,7 @@ def trace_args(mode: str, trace_file: Optional[Path] = None, rate: int = 1, otel
     if mode == "triton":
         if not trace_file:
             raise ValueError("triton_trace_file: triton trace mode needs a trace file")
-        return out + [f"--trace-config=triton,file={Path(trace_file).resolve()}"]
+        return out + [f"--trace-config=triton,file={Path(trace_file).resolve()}", "--trace-config=triton,log-frequency=1"]
     if not otel_endpoint:
         raise ValueError("otel_endpoint: opentelemetry trace mode needs the collector's OTLP/HTTP URL")
     return out + [f"--trace-config=opentelemetry,url={otel_endpoint.rstrip('/')}/v1/traces",

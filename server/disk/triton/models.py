@@ -30,6 +30,7 @@ from ..sessions import open_session_store
 from ..logs import bind_request_id, get_logger
 from ..logs import configure as configure_logs
 from ..settings import get_settings
+from ..tracing import rollout_span
 from . import protocol as P
 from .networks import ROLLOUT_REQUEST, TritonNetworks, from_pb, to_pb
 
@@ -192,10 +193,15 @@ class RolloutModel:
         )
 
     async def _run(self, request) -> None:
-        # this rollout's task: its log lines carry the request id, its BLS requests the id and trace
+        # this rollout's task: its log lines and its BLS requests carry the request id; with
+        # Triton's OpenTelemetry traces on, a span of its own and one per BLS request (disk.tracing)
         request_id = request.request_id()
         bind_request_id(request_id)
-        ROLLOUT_REQUEST.set((request_id, request.trace()))
+        ROLLOUT_REQUEST.set(request_id)
+        with rollout_span(request.trace(), request_id):
+            await self._rollout(request)
+
+    async def _rollout(self, request) -> None:
         t_start = time.perf_counter()
         sender = request.get_response_sender()
         final = pb_utils.TRITONSERVER_RESPONSE_COMPLETE_FINAL

@@ -10,7 +10,6 @@ which Triton's dynamic batcher may merge with other rollouts' requests. Decoding
 from __future__ import annotations
 
 from contextvars import ContextVar
-from typing import Any, Optional
 
 import torch
 import triton_python_backend_utils as pb_utils  # only inside the Triton python backend
@@ -18,6 +17,7 @@ from torch.utils.dlpack import from_dlpack, to_dlpack
 
 from ..models.base import Cond, WorldModel
 from ..orchestration.rollout import Networks
+from ..tracing import network_span
 from . import protocol as P
 
 
@@ -33,19 +33,22 @@ class BackendError(RuntimeError):
     pass
 
 
-# the rollout request a BLS request belongs to: (its request id, its Triton trace), set by the
-# orchestrator for the rollout's task (and so for every network call the engine makes in it)
-ROLLOUT_REQUEST: ContextVar[Optional[tuple[str, Any]]] = ContextVar("disk_rollout_request", default=None)
+# the request id of the rollout a BLS request belongs to, set by the orchestrator for the rollout's
+# task (and so for every network call the engine makes in it)
+ROLLOUT_REQUEST: ContextVar[str] = ContextVar("disk_rollout_request", default="")
 
 
 async def infer(model: str, inputs: list, outputs: list[str], device: torch.device) -> list[torch.Tensor]:
     """One BLS request; the outputs come back on ``device`` (the orchestrator's), wherever the
     network model ran (a GPU instance answers with GPU tensors). It carries the rollout's request
-    id and is a child of the rollout's trace (Triton's trace mode)."""
-    parent = ROLLOUT_REQUEST.get()
-    extra = {} if parent is None else {"request_id": parent[0], "trace": parent[1]}
-    request = pb_utils.InferenceRequest(model_name=model, inputs=inputs, requested_output_names=outputs, **extra)
-    response = await request.async_exec()
+    id, and has a span in the rollout's trace when the rollout has one (disk.tracing). The
+    rollout's Triton trace is not passed on (``trace=``): with tracing on, tritonserver 2.51 crashed
+    (SIGSEGV in TRITONSERVER_ServerInferAsync) on the first BLS request given it, likely because a
+    decoupled model's requests are released as soon as its async ``execute`` is scheduled."""
+    request = pb_utils.InferenceRequest(model_name=model, inputs=inputs, requested_output_names=outputs,
+                                        request_id=ROLLOUT_REQUEST.get())
+    with network_span(model):
+        response = await request.async_exec()
     if response.has_error():
         raise BackendError(f"{model}: {response.error().message()}")
     return [from_pb(pb_utils.get_output_tensor_by_name(response, name)).to(device) for name in outputs]
