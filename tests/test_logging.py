@@ -228,3 +228,19 @@ def test_a_stubs_traceback_is_forwarded_to_stderr(tmp_path, capfd):
     err = capfd.readouterr().err
     # Triton prints a stub's exception with its frames ("At: .../model.py(3): initialize")
     assert "ValueError: broken on purpose: 4c1d" in err and "model.py(3): initialize" in err, err[-3000:]
+
+
+def test_the_launchers_trace_flags_and_their_errors(tmp_path):
+    from disk.triton.launcher import trace_args
+
+    assert trace_args("off") == []
+    flags = trace_args("triton", tmp_path / "t.json", rate=10)
+    assert "--trace-config=mode=triton" in flags and "--trace-config=rate=10" in flags
+    assert f"--trace-config=triton,file={tmp_path / 't.json'}" in flags
+    flags = trace_args("opentelemetry", otel_endpoint="http://collector:4318/")
+    assert "--trace-config=opentelemetry,url=http://collector:4318/v1/traces" in flags
+    for kw, needle in (({"mode": "jaeger"}, "triton_trace: one of off, triton, opentelemetry"),
+                       ({"mode": "triton"}, "triton_trace_file"), ({"mode": "opentelemetry"}, "otel_endpoint"),
+                       ({"mode": "triton", "trace_file": "t", "rate": 0}, "triton_trace_rate")):
+        with pytest.raises(ValueError, match=needle):
+            trace_args(**kw)

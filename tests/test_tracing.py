@@ -17,6 +17,9 @@ pytest.importorskip("pytriton")
 
 from otlp_receiver import OtlpReceiver  # noqa: E402
 from test_gateway import Gateway, settings  # noqa: E402
+from test_logging import Lines  # noqa: E402
+
+from disk import logs  # noqa: E402
 
 from disk.gateway.app import create_app  # noqa: E402
 from disk.gateway.backends import TritonBackend  # noqa: E402
@@ -55,6 +58,8 @@ def test_one_rollout_is_one_trace_from_the_http_request_to_the_visdit_evaluation
             trace=trace_args("opentelemetry", otel_endpoint=collector.url))
         with triton.start(timeout=300):
             app, exporter = traced_gateway(triton)
+            lines = Lines()
+            logs.configure("info", "json", lines)
             try:
                 with Gateway(app) as g:
                     assert httpx.get(g.url + "/healthz", timeout=10).status_code == 200  # not traced
@@ -68,6 +73,7 @@ def test_one_rollout_is_one_trace_from_the_http_request_to_the_visdit_evaluation
                         time.sleep(0.1)
             finally:
                 untrace(app)
+                logs.configure("warning", "json")
             # the gateway: the HTTP request's span, and the gRPC stream's inside it
             spans = exporter.get_finished_spans()
             (server,) = [s for s in spans if s.kind.name == "SERVER"]
@@ -82,6 +88,10 @@ def test_one_rollout_is_one_trace_from_the_http_request_to_the_visdit_evaluation
             assert server.context.span_id in chain
             assert not [s for s in spans if "healthz" in s.name or "readyz" in s.name]
             trace_id = hexid(server.context.trace_id, 32)
+            # the request's log lines name its trace
+            mine = lines.request_done("traced-1")
+            assert {x["event"] for x in mine} >= {"rollout started", "rollout completed", "request"}
+            assert {x.get("trace_id") for x in mine} == {trace_id}, mine
 
             # Triton and the orchestrator: under the gateway's gRPC span, in the same trace
             vision = sum(s["evaluations"]["vision"][0] for s in steps)
