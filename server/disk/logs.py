@@ -87,6 +87,11 @@ structlog.configure(
 )
 
 
+def _drop_color_message(_logger, _method, event: dict) -> dict:
+    event.pop("color_message", None)  # uvicorn's copy of the message with terminal colours
+    return event
+
+
 class _Handler(logging.StreamHandler):
     """The one handler :func:`configure` installs (found again and replaced when it runs twice)."""
 
@@ -114,6 +119,7 @@ def configure(level: Optional[str] = None, fmt: Optional[str] = None, stream: Op
             structlog.stdlib.add_logger_name,
             structlog.processors.TimeStamper(fmt="iso", utc=True, key="time"),
             structlog.stdlib.ExtraAdder(),
+            _drop_color_message,
         ],
         processors=[
             structlog.stdlib.ProcessorFormatter.remove_processors_meta,

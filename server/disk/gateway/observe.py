@@ -126,13 +126,15 @@ def observed_stream(stream, events):
                 fields["error"] = error[:300]
             (log.warning if outcome == "failed" else log.info)(f"rollout {outcome}", **fields)
 
+    observed.__wrapped__ = stream
     return observed
 
 
 def install(app, settings, backend, metrics, tracer_provider: Optional[Any] = None) -> None:
     """Request ids, logs, the backend's events and (optionally) traces for ``app``."""
     backend.events = metrics
-    backend.stream = observed_stream(backend.stream, metrics)
+    # a backend given to a second app is wrapped once (its own stream, the new app's metrics)
+    backend.stream = observed_stream(getattr(backend.stream, "__wrapped__", backend.stream), metrics)
     app.add_middleware(RequestIdMiddleware, metrics=metrics)
     from .. import tracing
 
