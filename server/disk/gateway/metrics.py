@@ -10,10 +10,12 @@ from prometheus_client.core import GaugeMetricFamily
 from ..schemas import BRANCHES
 
 LATENCY = (0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120)
-# the kinds of disk_gateway_errors_total: answered before the stream (unauthorized 401, too_large
-# 413, invalid 422, busy 429, unavailable 503, internal 500), broken off midway (midway: in the
-# stream; backend: 502 for a non-streamed rollout) and disconnected (the client went away)
-ERROR_KINDS = ("unauthorized", "too_large", "invalid", "busy", "unavailable", "internal", "midway", "backend", "disconnected")
+# the kinds of disk_gateway_errors_total: answered before the stream (invalid_header 400: a malformed
+# X-Request-ID, unauthorized 401, too_large 413, invalid 422, busy 429, unavailable 503, internal
+# 500), broken off midway (midway: in the stream; backend: 502 for a non-streamed rollout) and
+# disconnected (the client went away)
+ERROR_KINDS = ("invalid_header", "unauthorized", "too_large", "invalid", "busy", "unavailable", "internal", "midway",
+               "backend", "disconnected")
 RATIO = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
 
 
@@ -82,6 +84,7 @@ class GatewayMetrics:
 
     def server_state(self, server: str, up: bool) -> None:
         self.server_changes.labels(server=server, state="up" if up else "down").inc()
+        self.failovers.labels(server=server)  # exported (at 0) from the server's first state on
 
     def cancelled(self) -> None:
         self.cancellations.inc()
