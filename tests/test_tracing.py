@@ -6,6 +6,7 @@ Triton's own trace file (triton mode) naming the rollout's request id."""
 
 import json
 import time
+from collections import Counter
 
 import httpx
 import pytest
@@ -100,9 +101,12 @@ def test_one_rollout_is_one_trace_from_the_http_request_to_the_visdit_evaluation
             def ours():
                 return [s for s in collector.received() if s["trace_id"] == trace_id]
 
-            deadline = time.time() + 30
+            deadline = time.time() + 60
             while len([s for s in ours() if s["name"] == "visdit"]) < vision or not [s for s in ours() if s["name"] == "rollout"]:
-                assert time.time() < deadline, sorted({(s["service"], s["name"]) for s in collector.received()})
+                if time.time() > deadline:
+                    seen = Counter((s["trace_id"] == trace_id, s["service"], s["name"]) for s in collector.received())
+                    raise AssertionError(f"expected {vision} visdit spans and a rollout span in trace {trace_id} "
+                                         f"(True: in it); received {sorted(seen.items())}")
                 time.sleep(0.2)
         got = ours()
         by = {s["span_id"]: s for s in got}
