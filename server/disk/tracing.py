@@ -80,11 +80,30 @@ def instrument_gateway(app, settings, tracer_provider: Optional[Any] = None):
 
 
 # -- the Triton orchestrator (disk_rollout) ----------------------------------------------------------
-# With Triton's OpenTelemetry trace mode a rollout request carries its trace context
-# (``request.trace().get_context()``: Triton's span of the disk_rollout request, itself a child of
-# the gateway's gRPC span). The orchestrator then exports a ``rollout`` span under it and one span
-# per BLS request (``mst``, ``trajdit``, ``visdit``) to DISK_OTEL_ENDPOINT: the whole rollout is one
-# trace. Without the otel extra, or for a request Triton does not trace, nothing is recorded.
+# The gateway sends its trace context with each rollout, as the request parameter TRACE_PARAMETER
+# (W3C traceparent; besides the gRPC metadata that Triton's OpenTelemetry mode reads, which it did
+# not always use for a stream in tests); a client that sends none still gets Triton's own context
+# in OpenTelemetry mode (``request.trace().get_context()``). With DISK_OTEL_EXPORTER=otlp where
+# Triton runs, the orchestrator exports a ``rollout`` span under that context and one span per BLS
+# request (``mst``, ``trajdit``, ``visdit``) to DISK_OTEL_ENDPOINT: the whole rollout is one trace.
+# Without the otel extra, or for a request without a trace context, nothing is recorded.
+
+TRACE_PARAMETER = "traceparent"
+
+
+def trace_parameters() -> dict:
+    """The current trace context as rollout request parameters (empty when nothing is traced)."""
+    try:
+        from opentelemetry import trace
+        from opentelemetry.trace.propagation.tracecontext import TraceContextTextMapPropagator
+    except ImportError:
+        return {}
+    if not trace.get_current_span().is_recording():
+        return {}
+    carrier: dict = {}
+    TraceContextTextMapPropagator().inject(carrier)
+    return {TRACE_PARAMETER: carrier["traceparent"]} if "traceparent" in carrier else {}
+
 
 ORCHESTRATOR_SERVICE = "disk-rollout"
 _orchestrator = {"tracer": None, "failed": False}
@@ -92,15 +111,15 @@ _orchestrator = {"tracer": None, "failed": False}
 
 def _orchestrator_tracer():
     if _orchestrator["tracer"] is None and not _orchestrator["failed"]:
-        if not available():
+        from .settings import get_settings
+
+        if get_settings().otel_exporter != "otlp" or not available():
             _orchestrator["failed"] = True
             return None
         from opentelemetry.exporter.otlp.proto.http.trace_exporter import OTLPSpanExporter
         from opentelemetry.sdk.resources import Resource
         from opentelemetry.sdk.trace import TracerProvider
         from opentelemetry.sdk.trace.export import BatchSpanProcessor
-
-        from .settings import get_settings
 
         endpoint = get_settings().otel_endpoint.rstrip("/") + "/v1/traces"
         provider = TracerProvider(resource=Resource.create({"service.name": ORCHESTRATOR_SERVICE}))
@@ -109,14 +128,23 @@ def _orchestrator_tracer():
     return _orchestrator["tracer"]
 
 
-@contextlib.contextmanager
-def rollout_span(trace, request_id: str):
-    """The span of one rollout in the orchestrator, under the context Triton's trace gives it
-    (``trace``: the request's ``pb_utils`` trace); nothing when the request is not traced."""
+def _carrier(request) -> dict:
+    """The trace context of a rollout request: the caller's (its TRACE_PARAMETER), else Triton's."""
     try:
-        carrier = json.loads(trace.get_context() or "{}") if trace is not None else {}
-    except (AttributeError, ValueError):
-        carrier = {}
+        params = json.loads(request.parameters() or "{}")
+        given = params.get(TRACE_PARAMETER) if isinstance(params, dict) else None
+        if isinstance(given, str) and given:
+            return {"traceparent": given}
+        return json.loads(request.trace().get_context() or "{}")
+    except (AttributeError, ValueError, TypeError):
+        return {}
+
+
+@contextlib.contextmanager
+def rollout_span(request, request_id: str):
+    """The span of one rollout in the orchestrator (``request``: its ``pb_utils`` request), under
+    its trace context; nothing when it has none or traces are off."""
+    carrier = _carrier(request)
     tracer = _orchestrator_tracer() if carrier.get("traceparent") else None
     if tracer is None:
         yield None

@@ -30,6 +30,7 @@ from ..orchestration.trace import step_info, step_trace
 from ..schemas import RolloutRequest, SeedState
 from ..service import InvalidRequest, RolloutService
 from ..sessions import MemorySessionStore, SessionStore
+from ..tracing import trace_parameters
 from ..triton import protocol as P
 
 
@@ -496,6 +497,7 @@ class TritonBackend(Backend):
         from disk_client.triton import RolloutError, astream_rollout
 
         url = server.url
+        flat = {**flat, **trace_parameters()}  # the trace context, when the gateway traces (disk.tracing)
         steps = astream_rollout(channel.client, flat, frames, poses, request_id=current_request_id() or "")
         try:
             while True:

@@ -30,7 +30,7 @@ from ..sessions import open_session_store
 from ..logs import bind_request_id, get_logger
 from ..logs import configure as configure_logs
 from ..settings import get_settings
-from ..tracing import rollout_span
+from ..tracing import TRACE_PARAMETER, rollout_span
 from . import protocol as P
 from .networks import ROLLOUT_REQUEST, TritonNetworks, from_pb, to_pb
 
@@ -168,6 +168,7 @@ class RolloutModel:
             raise InvalidArgument(f"parameters: not valid JSON ({str(e)[:80]})") from e
         if not isinstance(params, dict):
             raise InvalidArgument("parameters: expected key/value request parameters")
+        params.pop(TRACE_PARAMETER, None)  # the caller's trace context (disk.tracing), no setting
         try:
             req = RolloutRequest.from_flat(params, context=self.service.settings.request_limits())
         except ValidationError as e:
@@ -198,7 +199,7 @@ class RolloutModel:
         request_id = request.request_id()
         bind_request_id(request_id)
         ROLLOUT_REQUEST.set(request_id)
-        with rollout_span(request.trace(), request_id):
+        with rollout_span(request, request_id):
             await self._rollout(request)
 
     async def _rollout(self, request) -> None:
