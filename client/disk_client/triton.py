@@ -96,10 +96,12 @@ def stream_rollout(
     poses: Optional[np.ndarray] = None,
     timeout: float = 300.0,
     cancel_after: Optional[int] = None,
+    request_id: str = "",
 ) -> Iterator[RolloutStep]:
     """Start a rollout and yield its steps as they arrive. ``settings``: the request parameters
     (steps, seed, batch, scenario_seed, session_id, seed_states, trace, and the DISK settings).
-    ``cancel_after``: cancel the stream after that many steps (for tests and interactive use)."""
+    ``cancel_after``: cancel the stream after that many steps (for tests and interactive use).
+    ``request_id``: the Triton request id (in Triton's log and traces, the orchestrator's log)."""
     import tritonclient.grpc as grpcclient
 
     client = grpcclient.InferenceServerClient(url)
@@ -108,7 +110,7 @@ def stream_rollout(
     try:
         client.async_stream_infer(
             ROLLOUT_MODEL, rollout_inputs(grpcclient, frames, poses), parameters=parameters(settings),
-            enable_empty_final_response=True,
+            enable_empty_final_response=True, request_id=request_id,
         )
         n = 0
         while True:
@@ -136,9 +138,11 @@ async def astream_rollout(
     settings: dict,
     frames: Optional[np.ndarray] = None,
     poses: Optional[np.ndarray] = None,
+    request_id: str = "",
 ) -> AsyncIterator[RolloutStep]:
     """:func:`stream_rollout` for asyncio. ``client``: a Triton gRPC address, or a
-    ``tritonclient.grpc.aio.InferenceServerClient`` to reuse (it is left open). Closing the
+    ``tritonclient.grpc.aio.InferenceServerClient`` to reuse (it is left open). ``request_id``: the
+    Triton request id (in Triton's log and traces, and in the orchestrator's log lines). Closing the
     generator early (``aclose``, ``break``) cancels the rollout on the server. A broken stream
     raises :class:`RolloutError` with the gRPC status name, as does a stream that ends without the
     rollout's final response."""
@@ -152,7 +156,7 @@ async def astream_rollout(
 
     async def requests():
         yield {"model_name": ROLLOUT_MODEL, "inputs": inputs, "parameters": parameters(settings),
-               "enable_empty_final_response": True}
+               "enable_empty_final_response": True, "request_id": request_id}
 
     responses = client.stream_infer(inputs_iterator=requests())
     try:

@@ -10,10 +10,12 @@ from prometheus_client.core import GaugeMetricFamily
 from ..schemas import BRANCHES
 
 LATENCY = (0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120)
-# the kinds of disk_gateway_errors_total: answered before the stream (unauthorized 401, too_large
-# 413, invalid 422, busy 429, unavailable 503, internal 500), broken off midway (midway: in the
-# stream; backend: 502 for a non-streamed rollout) and disconnected (the client went away)
-ERROR_KINDS = ("unauthorized", "too_large", "invalid", "busy", "unavailable", "internal", "midway", "backend", "disconnected")
+# the kinds of disk_gateway_errors_total: answered before the stream (invalid_header 400: a malformed
+# X-Request-ID, unauthorized 401, too_large 413, invalid 422, busy 429, unavailable 503, internal
+# 500), broken off midway (midway: in the stream; backend: 502 for a non-streamed rollout) and
+# disconnected (the client went away)
+ERROR_KINDS = ("invalid_header", "unauthorized", "too_large", "invalid", "busy", "unavailable", "internal", "midway",
+               "backend", "disconnected")
 RATIO = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
 
 
@@ -50,6 +52,13 @@ class GatewayMetrics:
         self.skip_ratio = Histogram("disk_gateway_skip_ratio", "Skipped share of the diffusion steps per sample and rollout step", ["branch"], buckets=RATIO, registry=r)
         self.evaluations = Counter("disk_gateway_network_evaluations_total", "Diffusion steps by branch and decision", ["branch", "decision"], registry=r)
         self.errors = Counter("disk_gateway_errors_total", "Errors by kind", ["kind"], registry=r)
+        # what the backend reports (it calls failover / server_state / cancelled: see Backend.events)
+        self.failovers = Counter("disk_gateway_failovers_total", "Rollouts that failed on this server before their first "
+                                 "frame (another server takes them if one is left)", ["server"], registry=r)
+        self.server_changes = Counter("disk_gateway_backend_state_changes_total", "A backend server found up or down "
+                                      "(against its last state)", ["server", "state"], registry=r)
+        self.cancellations = Counter("disk_gateway_cancelled_rollouts_total", "Rollouts cancelled in the backend because "
+                                     "their client went away", registry=r)
 
         # every label value exported from the start (at 0), so rates and alerts see them before the first event
         for kind in ERROR_KINDS:
@@ -68,6 +77,17 @@ class GatewayMetrics:
                 self.evaluations.labels(branch=b, decision="computed").inc(s)
                 self.evaluations.labels(branch=b, decision="skipped").inc(k - s)
                 self.skip_ratio.labels(branch=b).observe((k - s) / k)
+
+    # -- the backend's events (disk.gateway.backends.BackendEvents)
+    def failover(self, server: str, reason: str) -> None:
+        self.failovers.labels(server=server).inc()
+
+    def server_state(self, server: str, up: bool) -> None:
+        self.server_changes.labels(server=server, state="up" if up else "down").inc()
+        self.failovers.labels(server=server)  # exported (at 0) from the server's first state on
+
+    def cancelled(self) -> None:
+        self.cancellations.inc()
 
     def render(self) -> bytes:
         return generate_latest(self.registry)
