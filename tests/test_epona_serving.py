@@ -66,7 +66,7 @@ def test_triton_streams_equal_the_embedded_engine(ckpt, tmp_path):
     local = embedded(ckpt, 3, 2, DiskConfig(**SETTINGS))
     for r, e in zip(remote, local, strict=True):
         for b in ("trajectory", "vision"):
-            assert r.info["decisions"][b] == ["".join("C" if m else "S" for m in col)
+            assert r.event.decisions[b] == ["".join("C" if m else "S" for m in col)
                                               for col in e.records[b].decisions.T.tolist()]
         # the same decisions; values equal up to float rounding (Triton's model processes run one
         # torch thread, the embedded engine the default count: sums are ordered differently)
@@ -88,7 +88,7 @@ def test_the_gateway_serves_the_checkpoint(ckpt):
     assert r.status_code == 200, r.text
     body = r.json()
     local = embedded(ckpt, 3, 1, DiskConfig(**SETTINGS))[0]
-    assert np.allclose(np.array(body["steps"][0]["poses"]), local.trajectory[0].numpy(), atol=1e-6)
+    assert np.allclose(np.array(body["steps"][0]["trajectory"]), local.trajectory[0].numpy(), atol=1e-6)
 
 
 def test_meta_sizes_of_the_full_model():

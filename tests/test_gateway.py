@@ -67,12 +67,18 @@ def gw():
         yield g
 
 
-def sse_events(text):
+def sse_blocks(text):
+    """The events of an SSE stream as field dicts (keep-alive comments left out, CRLF allowed)."""
     out = []
-    for block in text.strip().split("\n\n"):
-        lines = dict(line.split(": ", 1) for line in block.splitlines())
-        out.append((lines["event"], json.loads(lines["data"])))
+    for block in text.replace("\r\n", "\n").strip().split("\n\n"):
+        lines = dict(line.split(": ", 1) for line in block.splitlines() if not line.startswith(":"))
+        if lines:
+            out.append(lines)
     return out
+
+
+def sse_events(text):
+    return [(b["event"], json.loads(b["data"])) for b in sse_blocks(text)]
 
 
 def decisions_of(results):
@@ -98,8 +104,10 @@ def test_sse_stream_frames_poses_summaries(gw):
     first = events[0][1]
     img = Image.open(io.BytesIO(base64.b64decode(first["frames"][1])))
     assert img.size == (128, 64)
-    assert np.asarray(first["poses"]).shape == (2, 15, 3)
-    assert set(first["summaries"][0]) == {"trajectory", "vision"}
+    assert np.asarray(first["trajectory"]).shape == (2, 15, 3)
+    assert set(first["seed_states"][0]) == {"trajectory", "vision"}
+    assert [b["id"] for b in sse_blocks(r.text)[:3]] == ["0", "1", "2"]
+    assert r.headers["cache-control"] == "no-cache" and r.headers["x-accel-buffering"] == "no"
     want = decisions_of(embedded_run(4, 2, 3))
     assert [d["decisions"] for _, d in events[:3]] == want
     assert events[-1][1]["steps"] == 3 and len(events[-1][1]["seed_states"]) == 2
@@ -298,10 +306,7 @@ def strict_json(text):
 def strict_events(text):
     """The SSE events of a finished stream: each strict JSON (no NaN / Infinity), the frames' steps
     0, 1, ... in order, and one closing event (summary or error) with nothing after it."""
-    events = []
-    for block in text.strip().split("\n\n"):
-        lines = dict(line.split(": ", 1) for line in block.splitlines())
-        events.append((lines["event"], strict_json(lines["data"])))
+    events = [(b["event"], strict_json(b["data"])) for b in sse_blocks(text)]
     kinds = [e for e, _ in events]
     assert kinds[-1] in ("summary", "error") and set(kinds[:-1]) <= {"frame"}, kinds
     assert [d["step"] for e, d in events if e == "frame"] == list(range(len(kinds) - 1)), kinds
@@ -664,9 +669,9 @@ def test_sync_and_async_clients(gw):
     with GatewayClient(gw.url) as c:
         steps = list(c.stream_rollout(steps=2, seed=3, batch=2))
         assert [s.step for s in steps] == [0, 1] and steps[0].frames.shape == (2, 64, 128, 3)
-        assert steps[0].poses.shape == (2, 15, 3) and c.ready()
+        assert steps[0].trajectory.shape == (2, 15, 3) and c.ready()
         whole = c.rollout(steps=1, seed=3)
-        assert whole[0].decisions["vision"][0] == steps[0].decisions["vision"][0]
+        assert whole[0].event.decisions.vision[0] == steps[0].event.decisions.vision[0]
         with pytest.raises(GatewayError, match="theta"):
             list(c.stream_rollout(steps=1, disk={"theta": -1}))
 
@@ -679,7 +684,7 @@ def test_sync_and_async_clients(gw):
             return got
 
     got = asyncio.run(go())
-    assert got[0].decisions["vision"][0] == steps[0].decisions["vision"][0]
+    assert got[0].event.decisions.vision[0] == steps[0].event.decisions.vision[0]
 
 
 def test_disk_client_cli_writes_the_same_files_as_disk_rollout(gw, tmp_path):
@@ -693,7 +698,9 @@ def test_disk_client_cli_writes_the_same_files_as_disk_rollout(gw, tmp_path):
     assert any((out / n).exists() for n in ("rollout.mp4", "rollout.gif"))
     summary = json.loads((out / "summary.json").read_text())
     assert summary["config"]["theta"] == 0.02 and summary["rollout_steps"] == 2
-    assert main(["rollout", "--url", gw.url, "--steps", "1", "--theta", "-1", "--out", str(tmp_path / "bad")]) == 1
+    with pytest.raises(SystemExit) as bad:  # refused by the wire model before anything is sent
+        main(["rollout", "--url", gw.url, "--steps", "1", "--theta", "-1", "--out", str(tmp_path / "bad")])
+    assert bad.value.code == 2
     assert main(["rollout", "--url", gw.url, "--steps", "1", "--scenario", "moon", "--out", str(tmp_path / "bad")]) == 1
     assert main(["rollout", "--url", gw.url, "--steps", "1", "--scenario", "braking", "--diffusion-steps", "5",
                  "--out", str(tmp_path / "braking"), "--no-video"]) == 0

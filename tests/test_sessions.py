@@ -176,10 +176,10 @@ def test_the_triton_orchestrator_keeps_its_sessions_in_redis(tmp_path):
             first = list(stream_rollout(a.grpc_url, {"steps": 2, "seed": 3, "session_id": "t-1"}, timeout=60))
             stored = redis.Redis.from_url(r.url).get("disk:{sessions}:s:t-1")
             assert [SeedState.model_validate(d) for d in json.loads(stored)] == \
-                [SeedState.model_validate(d) for d in first[-1].info["seed_states"]]
+                [SeedState.model_validate(d) for d in first[-1].event.seed_states]
             assert 0 < redis.Redis.from_url(r.url).pttl("disk:{sessions}:s:t-1") <= 60_000
             second = list(stream_rollout(b.grpc_url, {"steps": 1, "seed": 3, "session_id": "t-1"}, timeout=60))
-            assert second[0].info["theta"][0] == 0.01 * (1 + first[-1].info["beta"][0])
+            assert second[0].event.theta[0] == 0.01 * (1 + first[-1].event.beta[0])
             r.stop()
             with pytest.raises(RolloutError, match="session store .* cannot be reached"):
                 list(stream_rollout(a.grpc_url, {"steps": 1, "session_id": "t-1"}, timeout=60))

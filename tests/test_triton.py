@@ -56,7 +56,7 @@ def assert_same(remote, local, atol):
         assert r.step == e.step
         for b in ("trajectory", "vision"):
             want = ["".join("C" if m else "S" for m in col) for col in e.records[b].decisions.T.tolist()]
-            assert r.info["decisions"][b] == want
+            assert r.event.decisions[b] == want
         assert np.abs(r.trajectory - e.trajectory.numpy()).max() <= atol
         diff = np.abs(r.frames.astype(int) - e.frames.numpy().astype(int))
         assert diff.max() <= (0 if atol == 0 else 1)
@@ -100,19 +100,19 @@ def test_client_context_instead_of_a_scenario(analytic_server):
 def test_a_sessions_second_request_is_seeded_from_the_first(analytic_server):
     url = analytic_server.grpc_url
     first = list(stream_rollout(url, {"steps": 2, "seed": 3, "session_id": "s-1"}))
-    beta = first[-1].info["beta"][0]
+    beta = first[-1].event.beta[0]
     second = list(stream_rollout(url, {"steps": 1, "seed": 3, "session_id": "s-1"}))
-    assert second[0].info["warmup"][0] == max(3, int(np.floor(0.5 * beta * 100)))
-    assert second[0].info["theta"][0] == 0.01 * (1 + beta)
+    assert second[0].event.warmup[0] == max(3, int(np.floor(0.5 * beta * 100)))
+    assert second[0].event.theta[0] == 0.01 * (1 + beta)
     assert beta > 0.03  # so the seeding is visible
     # explicit summaries win over the server's session state
     zero = {"compute": 100, "skip": 0, "compute_ratio": 1.0, "safety_ratio": 0.0}
     third = list(stream_rollout(url, {"steps": 1, "seed": 3, "session_id": "s-1",
                                       "seed_states": [{"trajectory": zero, "vision": zero}]}))
-    assert third[0].info["warmup"][0] == 3 and third[0].info["theta"][0] == 0.01
+    assert third[0].event.warmup[0] == 3 and third[0].event.theta[0] == 0.01
     # a fresh session starts from the base values
     fresh = list(stream_rollout(url, {"steps": 1, "seed": 3, "session_id": "s-2"}))
-    assert fresh[0].info["warmup"][0] == 3
+    assert fresh[0].event.warmup[0] == 3
 
 
 @pytest.mark.parametrize(
@@ -168,8 +168,8 @@ def test_metrics_move_and_skipped_steps_issue_no_network_request(analytic_server
     before = metrics(analytic_server)
     steps = list(stream_rollout(analytic_server.grpc_url, {"steps": 2, "seed": 11, "batch": 2}))
     after = metrics(analytic_server)
-    computed = {b: sum(sum(s.info["evaluations"][b]) for s in steps) for b in ("trajectory", "vision")}
-    calls = {b: sum(s.info["network_calls"][b] for s in steps) for b in ("trajectory", "vision")}
+    computed = {b: sum(sum(s.event.evaluations[b]) for s in steps) for b in ("trajectory", "vision")}
+    calls = {b: sum(s.event.network_calls[b] for s in steps) for b in ("trajectory", "vision")}
     for b in ("trajectory", "vision"):
         got = metric(after, "disk_network_evaluations_total", branch=b, decision="computed") - metric(
             before, "disk_network_evaluations_total", branch=b, decision="computed")
@@ -232,7 +232,7 @@ def test_async_client_streams_the_same_steps_and_closing_it_cancels(analytic_ser
         return got, bad.value, before, first
 
     got, bad, before, first = asyncio.run(go())
-    assert [s.info["decisions"] for s in got] == [s.info["decisions"] for s in want]
+    assert [s.event.decisions for s in got] == [s.event.decisions for s in want]
     assert all(np.array_equal(a.frames, b.frames) for a, b in zip(got, want))
     assert bad.invalid and "theta" in str(bad)
     assert first.step == 0
@@ -337,7 +337,7 @@ def test_battery_of_bad_requests_over_grpc(analytic_server):
     assert len(after) == len(before) == 2
     for a, b in zip(after, before):
         assert np.array_equal(a.frames, b.frames) and np.array_equal(a.trajectory, b.trajectory)
-        assert {k: v for k, v in a.info.items() if k != "timings"} == {k: v for k, v in b.info.items() if k != "timings"}
+        assert a.event.model_dump(exclude={"timings"}) == b.event.model_dump(exclude={"timings"})
         assert a.trace == b.trace
     ok = list(stream_rollout(url, {"steps": 1}, frames=f, poses=p))
     assert len(ok) == 1

@@ -1,18 +1,20 @@
 """Clients of the DISK-Serve HTTP gateway: :class:`GatewayClient` (sync) and
-:class:`AsyncGatewayClient` (asyncio), streaming rollouts over Server-Sent Events into typed steps."""
+:class:`AsyncGatewayClient` (asyncio), streaming rollouts over Server-Sent Events (read by
+``httpx-sse``) into :class:`~disk_client.step.Step`, the events parsed by the wire models of
+:mod:`disk_client.protocol`."""
 
 from __future__ import annotations
 
-import base64
-import io
-import itertools
-import json
 import time
-from dataclasses import dataclass, field
 from typing import AsyncIterator, Callable, Iterator, Optional
 
 import httpx
-import numpy as np
+from httpx_sse import aconnect_sse, connect_sse
+
+from .protocol import SSE, ErrorBody, ErrorEvent, RolloutResult, StepEvent
+from .step import Step
+
+__all__ = ["AsyncGatewayClient", "GatewayClient", "GatewayError", "Step"]
 
 
 class GatewayError(RuntimeError):
@@ -21,64 +23,23 @@ class GatewayError(RuntimeError):
         self.status, self.kind, self.message = status, kind, message
 
 
-@dataclass
-class Step:
-    """One streamed rollout step for every sample."""
-
-    step: int
-    frames: np.ndarray  # uint8 [B, H, W, 3]
-    poses: np.ndarray  # float32 [B, 15, 3]
-    summaries: list  # per sample {"trajectory": {...}, "vision": {...}}: pass back as seed_states
-    evaluations: dict
-    decisions: dict
-    raw: dict = field(repr=False, default_factory=dict)
-
-    @classmethod
-    def from_doc(cls, doc: dict) -> "Step":
-        from PIL import Image
-
-        frames = np.stack([np.asarray(Image.open(io.BytesIO(base64.b64decode(f))).convert("RGB")) for f in doc["frames"]])
-        return cls(doc["step"], frames, np.asarray(doc["poses"], np.float32), doc["summaries"],
-                   doc["evaluations"], doc["decisions"], doc)
-
-
-class _SSE:
-    """An incremental Server-Sent Events reader: feed it lines, it returns each complete event."""
-
-    def __init__(self) -> None:
-        self.event, self.data = None, []
-
-    def feed(self, line: str) -> Optional[tuple[str, dict]]:
-        if line.startswith("event: "):
-            self.event = line[7:]
-        elif line.startswith("data: "):
-            self.data.append(line[6:])
-        elif not line and self.event is not None:
-            out = (self.event, json.loads("\n".join(self.data)))
-            self.event, self.data = None, []
-            return out
-        return None
-
-    def close(self) -> Optional[tuple[str, dict]]:
-        return self.feed("")
-
-
-def _step_of(event: str, doc: dict) -> Optional[Step]:
+def _step_of(event: str, data: str) -> Optional[Step]:
     """A ``frame`` event as a :class:`Step`; an ``error`` event raised; other events skipped."""
     if event == "frame":
-        return Step.from_doc(doc)
+        return Step.from_event(StepEvent.model_validate_json(data))
     if event == "error":
-        raise GatewayError(200, doc.get("kind", "midway"), doc["message"])
+        err = ErrorEvent.model_validate_json(data)
+        raise GatewayError(200, err.kind, err.message)
     return None
 
 
 def _raise_for(r: httpx.Response) -> None:
     if r.status_code >= 400:
         try:
-            err = r.json()["error"]
-            raise GatewayError(r.status_code, err["kind"], err["message"])
-        except (ValueError, KeyError):
+            err = ErrorBody.model_validate_json(r.content).error
+        except ValueError:
             raise GatewayError(r.status_code, "http", r.text) from None
+        raise GatewayError(r.status_code, err.kind, err.message)
 
 
 class GatewayClient:
@@ -89,21 +50,20 @@ class GatewayClient:
     def stream_rollout(self, **request) -> Iterator[Step]:
         """POST /v1/rollouts and yield the steps as they arrive (the request's fields as keywords:
         steps, seed, batch, scenario_seed, session_id, seed_states, trace, disk={...})."""
-        with self.http.stream("POST", "/v1/rollouts", json={**request, "stream": True}) as r:
-            if r.status_code >= 400:
-                r.read()
-                _raise_for(r)
-            sse = _SSE()
-            for line in itertools.chain(r.iter_lines(), [""]):  # "" ends a last unterminated event
-                got = sse.feed(line)
-                step = got and _step_of(*got)
+        with connect_sse(self.http, "POST", "/v1/rollouts", json={**request, "stream": True},
+                         headers={"Accept": SSE}) as source:
+            if source.response.status_code >= 400:
+                source.response.read()
+                _raise_for(source.response)
+            for sse in source.iter_sse():
+                step = _step_of(sse.event, sse.data)
                 if step is not None:
                     yield step
 
     def rollout(self, **request) -> list[Step]:
         r = self.http.post("/v1/rollouts", json={**request, "stream": False})
         _raise_for(r)
-        return [Step.from_doc(d) for d in r.json()["steps"]]
+        return [Step.from_event(e) for e in RolloutResult.model_validate_json(r.content).steps]
 
     def ready(self) -> bool:
         return self.http.get("/readyz").status_code == 200
@@ -138,25 +98,20 @@ class AsyncGatewayClient:
         self.http = httpx.AsyncClient(base_url=url, headers=headers, timeout=timeout)
 
     async def stream_rollout(self, **request) -> AsyncIterator[Step]:
-        async with self.http.stream("POST", "/v1/rollouts", json={**request, "stream": True}) as r:
-            if r.status_code >= 400:
-                await r.aread()
-                _raise_for(r)
-            sse = _SSE()
-            async for line in r.aiter_lines():
-                got = sse.feed(line)
-                step = got and _step_of(*got)
+        async with aconnect_sse(self.http, "POST", "/v1/rollouts", json={**request, "stream": True},
+                                headers={"Accept": SSE}) as source:
+            if source.response.status_code >= 400:
+                await source.response.aread()
+                _raise_for(source.response)
+            async for sse in source.aiter_sse():
+                step = _step_of(sse.event, sse.data)
                 if step is not None:
                     yield step
-            got = sse.close()
-            step = got and _step_of(*got)
-            if step is not None:
-                yield step
 
     async def rollout(self, **request) -> list[Step]:
         r = await self.http.post("/v1/rollouts", json={**request, "stream": False})
         _raise_for(r)
-        return [Step.from_doc(d) for d in r.json()["steps"]]
+        return [Step.from_event(e) for e in RolloutResult.model_validate_json(r.content).steps]
 
     async def ready(self) -> bool:
         return (await self.http.get("/readyz")).status_code == 200

@@ -1,18 +1,20 @@
 """Stream a DISK rollout straight from Triton's ``disk_rollout`` model over gRPC (tritonclient):
 :func:`stream_rollout` (sync) and :func:`astream_rollout` (asyncio). Both send the same request
-(:func:`parameters`, :func:`rollout_inputs`) and read the same responses (:func:`step_of`)."""
+(:func:`parameters`, :func:`rollout_inputs`) and read the same responses (:func:`step_of`) into
+:class:`~disk_client.step.Step`; the wire names are those of :mod:`disk_client.protocol`."""
 
 from __future__ import annotations
 
 import json
 import queue
-from dataclasses import dataclass, field
 from typing import Any, AsyncIterator, Iterator, Optional
 
 import numpy as np
 
-ROLLOUT_MODEL = "disk_rollout"
-INVALID_PREFIX = "invalid request: "  # how the server marks a rollout refused for its input
+from . import protocol as P
+from .step import Step, assemble_trace
+
+__all__ = ["RolloutError", "Step", "assemble_trace", "astream_rollout", "parameters", "stream_rollout"]
 
 
 class RolloutError(RuntimeError):
@@ -27,18 +29,6 @@ class RolloutError(RuntimeError):
     @property
     def invalid(self) -> bool:
         return self.status == "INVALID_ARG"
-
-
-@dataclass
-class RolloutStep:
-    """One streamed rollout step: the frames and poses of every sample, and the step's record."""
-
-    step: int
-    frames: np.ndarray  # uint8 [B, H, W, 3]
-    trajectory: np.ndarray  # float32 [B, 15, 3]
-    info: dict  # summaries, seeding, decisions, evaluations, timings
-    trace: Optional[dict] = None  # {"config", "step"} when the request asked for traces
-    extra: dict = field(default_factory=dict)
 
 
 def parameters(settings: dict) -> dict:
@@ -61,30 +51,31 @@ def rollout_inputs(module: Any, frames: Optional[np.ndarray], poses: Optional[np
     """The optional context tensors (``module``: ``tritonclient.grpc`` or ``tritonclient.grpc.aio``)."""
     if frames is None:
         return []
-    f = module.InferInput("FRAMES", list(frames.shape), "UINT8")
+    f = module.InferInput(P.IN_FRAMES, list(frames.shape), "UINT8")
     f.set_data_from_numpy(np.ascontiguousarray(frames, dtype=np.uint8))
-    p = module.InferInput("POSES", list(poses.shape), "FP32")
+    p = module.InferInput(P.IN_POSES, list(poses.shape), "FP32")
     p.set_data_from_numpy(np.ascontiguousarray(poses, dtype=np.float32))
     return [f, p]
 
 
 def error_of(error: Any) -> RolloutError:
     """An in-band stream error as a :class:`RolloutError` (a streamed error carries no status code:
-    the server marks refused input with :data:`INVALID_PREFIX`)."""
+    the server marks refused input with :data:`~disk_client.protocol.INVALID_PREFIX`)."""
     msg = str(error.message() if hasattr(error, "message") else error)
-    status = getattr(error, "status", lambda: "")() or ("INVALID_ARG" if msg.startswith(INVALID_PREFIX) else "")
+    status = getattr(error, "status", lambda: "")() or ("INVALID_ARG" if msg.startswith(P.INVALID_PREFIX) else "")
     return RolloutError(msg, status)
 
 
-def step_of(result: Any) -> tuple[Optional[RolloutStep], bool]:
+def step_of(result: Any) -> tuple[Optional[Step], bool]:
     """One response: its step (``None`` for the empty final response) and whether it is the last."""
     step = None
-    raw = result.as_numpy("STEP")
+    raw = result.as_numpy(P.OUT_STEP)
     if raw is not None:
-        info = json.loads(raw[0])
-        trace_raw = result.as_numpy("TRACE")[0]
-        step = RolloutStep(step=info["step"], frames=result.as_numpy("FRAMES"), trajectory=result.as_numpy("TRAJECTORY"),
-                           info=info, trace=json.loads(trace_raw) if trace_raw else None)
+        event = P.StepEvent.model_validate_json(raw[0])
+        trace_raw = result.as_numpy(P.OUT_TRACE)[0]
+        if trace_raw:
+            event.trace = P.StepTrace.model_validate_json(trace_raw)
+        step = Step(result.as_numpy(P.OUT_FRAMES), result.as_numpy(P.OUT_TRAJECTORY), event)
     final = result.get_response().parameters.get("triton_final_response")
     return step, bool(final is not None and final.bool_param)
 
@@ -96,7 +87,7 @@ def stream_rollout(
     poses: Optional[np.ndarray] = None,
     timeout: float = 300.0,
     cancel_after: Optional[int] = None,
-) -> Iterator[RolloutStep]:
+) -> Iterator[Step]:
     """Start a rollout and yield its steps as they arrive. ``settings``: the request parameters
     (steps, seed, batch, scenario_seed, session_id, seed_states, trace, and the DISK settings).
     ``cancel_after``: cancel the stream after that many steps (for tests and interactive use)."""
@@ -107,7 +98,7 @@ def stream_rollout(
     client.start_stream(callback=lambda result, error: results.put((result, error)))
     try:
         client.async_stream_infer(
-            ROLLOUT_MODEL, rollout_inputs(grpcclient, frames, poses), parameters=parameters(settings),
+            P.ROLLOUT_MODEL, rollout_inputs(grpcclient, frames, poses), parameters=parameters(settings),
             enable_empty_final_response=True,
         )
         n = 0
@@ -136,7 +127,7 @@ async def astream_rollout(
     settings: dict,
     frames: Optional[np.ndarray] = None,
     poses: Optional[np.ndarray] = None,
-) -> AsyncIterator[RolloutStep]:
+) -> AsyncIterator[Step]:
     """:func:`stream_rollout` for asyncio. ``client``: a Triton gRPC address, or a
     ``tritonclient.grpc.aio.InferenceServerClient`` to reuse (it is left open). Closing the
     generator early (``aclose``, ``break``) cancels the rollout on the server. A broken stream
@@ -151,7 +142,7 @@ async def astream_rollout(
     inputs = rollout_inputs(grpcaio, frames, poses)
 
     async def requests():
-        yield {"model_name": ROLLOUT_MODEL, "inputs": inputs, "parameters": parameters(settings),
+        yield {"model_name": P.ROLLOUT_MODEL, "inputs": inputs, "parameters": parameters(settings),
                "enable_empty_final_response": True}
 
     responses = client.stream_infer(inputs_iterator=requests())
@@ -173,9 +164,3 @@ async def astream_rollout(
         if own:
             await client.close()
 
-
-def assemble_trace(steps: list[RolloutStep]) -> dict:
-    """The trace (``disk-algorithm.md`` schema) from streamed steps that carried trace entries."""
-    if not steps or steps[0].trace is None:
-        raise ValueError("the rollout was not asked for traces (trace=true)")
-    return {"config": steps[0].trace["config"], "steps": [s.trace["step"] for s in steps]}

@@ -12,80 +12,25 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import typing
 from pathlib import Path
 from typing import Optional, Sequence
 
 from pydantic import ValidationError
 
+from disk_client.flags import add_model_flags, given, namer
+
 from .models.registry import ROLLOUT_MODELS
-from .schemas import DiskConfig, Gate
+from .schemas import DiskConfig, RolloutRequest, describe_validation_error
 from .settings import Settings, get_settings
 
-# DiskConfig field -> command-line flag
-FLAGS = {
-    "policy": "--policy",
-    "reuse": "--reuse",
-    "diffusion_steps": "--diffusion-steps",
-    "theta": "--theta",
-    "warmup": "--warmup",
-    "max_skips": "--max-skips",
-    "eps": "--eps",
-    "gamma": "--gamma",
-    "lambda": "--lambda",
-    "lambda_": "--lambda",
-    "gate": "--gate",
-    "uniform_steps": "--uniform-steps",
-}
+# the request fields and service settings ``disk rollout`` takes (its DISK settings: every field)
+ROLLOUT_REQUEST = ("steps", "seed", "batch", "scenario", "trace_sample")
+ROLLOUT_SETTINGS = ("model", "checkpoint", "device", "threads")
 
 
-def _config_error(err: ValidationError) -> str:
-    msgs = []
-    for e in err.errors():
-        loc = e.get("loc") or ()
-        msg = e["msg"].removeprefix("Value error, ")
-        if loc:
-            flag = FLAGS.get(str(loc[0]), str(loc[0]))
-            msgs.append(f"{flag}: {msg} (got {e.get('input')!r})")
-        else:
-            for field, flag in FLAGS.items():
-                msg = msg.replace(f"{field} ", f"{flag} ").replace(f"({field}", f"({flag}")
-            msgs.append(msg)
-    return "; ".join(msgs)
-
-
-def disk_config_from_args(args: argparse.Namespace) -> DiskConfig:
-    values = {
-        "policy": args.policy,
-        "reuse": args.reuse,
-        "diffusion_steps": args.diffusion_steps,
-        "theta": args.theta,
-        "warmup": args.warmup,
-        "max_skips": args.max_skips,
-        "eps": args.eps,
-        "gamma": args.gamma,
-        "lambda": args.lambda_,
-        "gate": args.gate,
-        "uniform_steps": args.uniform_steps,
-    }
-    return DiskConfig.model_validate({k: v for k, v in values.items() if v is not None})
-
-
-def add_disk_arguments(p: argparse.ArgumentParser) -> None:
-    """The DISK settings as flags (defaults: those of ``disk-algorithm.md``, via DiskConfig)."""
-    d = DiskConfig()
-    g = p.add_argument_group("DISK settings")
-    g.add_argument("--policy", choices=["disk", "none", "uniform"], help=f"default {d.policy}")
-    g.add_argument("--reuse", choices=["hold", "linear"], help=f"how a skipped step forms its velocity (default {d.reuse})")
-    g.add_argument("--diffusion-steps", type=int, metavar="K", help=f"default {d.diffusion_steps}")
-    g.add_argument("--theta", type=float, help=f"relative tolerance of the smoothness test (default {d.theta})")
-    g.add_argument("--warmup", type=int, metavar="W", help=f"warm-up steps (default {d.warmup})")
-    g.add_argument("--max-skips", type=int, metavar="C_MAX", help=f"max consecutive skips (default {d.max_skips})")
-    g.add_argument("--eps", type=float, help=f"stall threshold (default {d.eps})")
-    g.add_argument("--gamma", type=float, help=f"warm-up seeding gain (default {d.gamma})")
-    g.add_argument("--lambda", dest="lambda_", type=float, help=f"threshold seeding gain (default {d.lambda_})")
-    g.add_argument("--gate", choices=list(typing.get_args(Gate)), help=f"default {d.gate} (the paper's)")
-    g.add_argument("--uniform-steps", type=int, metavar="N", help="policy uniform: computed steps per branch (default K/2)")
+def fail(parser: argparse.ArgumentParser, err: ValidationError, *flag_maps, model=None) -> None:
+    """Exit 2 with the one formatter's message, each field named by its flag."""
+    parser.error(describe_validation_error(err, flat=True, name=namer(*flag_maps, model=model)))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -102,21 +47,14 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     r = sub.add_parser("rollout", help="a closed-loop rollout on the embedded engine")
-    r.add_argument("--steps", type=int, required=True, metavar="S", help="rollout steps (frames to generate)")
-    r.add_argument("--seed", type=int, required=True, metavar="N", help="sample b uses world scene N+b and noise seed N+b")
-    r.add_argument("--scenario", default=None, help="a built-in scenario preset of the world (default: drawn from the seed)")
-    r.add_argument("--model", choices=list(ROLLOUT_MODELS), default=settings.model)
-    r.add_argument("--checkpoint", default=settings.checkpoint, metavar="PATH",
-                   help="a safetensors checkpoint, or a folder from disk convert-epona (default: packaged weights)")
-    r.add_argument("--batch", type=int, default=1, metavar="B", help="samples rolled out together")
-    r.add_argument("--sample", type=int, default=0, metavar="I", help="the sample whose frames, poses and trace are written")
-    r.add_argument("--device", default=settings.device)
-    r.add_argument("--threads", type=int, default=settings.threads, help="torch intra-op threads")
     r.add_argument("--out", required=True, metavar="DIR")
     r.add_argument("--trace", default=None, metavar="FILE", help="write the trace of sample I (disk-algorithm.md schema)")
     r.add_argument("--no-video", action="store_true", help="skip the video and the per-step figures")
-    add_disk_arguments(r)
-    r.set_defaults(handler=cmd_rollout, subparser=r)
+    request = add_model_flags(r, RolloutRequest, ROLLOUT_REQUEST, required=("steps", "seed"),
+                              flags={"trace_sample": "--sample"})
+    service = add_model_flags(r, Settings, ROLLOUT_SETTINGS, defaults=settings)
+    disk = add_model_flags(r.add_argument_group("DISK settings"), DiskConfig)
+    r.set_defaults(handler=cmd_rollout, subparser=r, flags=(request, service, disk))
 
     rp = sub.add_parser("replay", help="replay a trace: re-derive every decision from its diffs")
     rp.add_argument("trace", metavar="FILE")
@@ -140,109 +78,98 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--log-verbose", type=int, default=0)
     t.set_defaults(handler=cmd_triton, subparser=t)
 
-    g = sub.add_parser("serve", help="run the HTTP gateway (embedded engine, or Triton with --triton-url)")
-    g.add_argument("--backend", choices=["auto", "embedded", "triton"], default=None)
-    g.add_argument("--triton-url", action="append", default=None, metavar="HOST:PORT", help="a Triton gRPC address (repeatable)")
-    g.add_argument("--triton-dns", default=None, metavar="NAME:PORT", help="find the Triton servers by DNS (every address of NAME)")
-    g.add_argument("--host", default=None)
-    g.add_argument("--port", type=int, default=None)
-    g.add_argument("--model", choices=list(ROLLOUT_MODELS), default=None)
-    g.add_argument("--checkpoint", default=None, metavar="PATH",
-                   help="a safetensors checkpoint, or a folder from disk convert-epona (embedded backend)")
-    g.add_argument("--api-key", action="append", default=None, help="require this API key (repeatable)")
-    g.add_argument("--max-concurrency", type=int, default=None)
-    g.add_argument("--session-url", default=None, metavar="URL", help=Settings.model_fields["session_url"].description)
-    g.set_defaults(handler=cmd_serve, subparser=g)
+    g = sub.add_parser("serve", help="run the HTTP gateway (embedded engine, or Triton with --triton-urls)")
+    service = add_model_flags(g, Settings, defaults=settings, flags={"triton_urls": "--triton-url", "api_keys": "--api-key"},
+                              triton_urls={"action": "append"}, api_keys={"action": "append"})
+    g.set_defaults(handler=cmd_serve, subparser=g, flags=(service,))
     return parser
 
 
 # -- disk rollout ------------------------------------------------------------------------------
-def _check_rollout_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> DiskConfig:
-    settings = get_settings()
-    if not 1 <= args.steps <= settings.max_rollout_steps:
-        parser.error(f"--steps must be in [1, {settings.max_rollout_steps}], got {args.steps}")
-    if not 1 <= args.batch <= settings.max_batch:
-        parser.error(f"--batch must be in [1, {settings.max_batch}], got {args.batch}")
-    if not 0 <= args.sample < args.batch:
-        parser.error(f"--sample must be in [0, {args.batch - 1}] (--batch {args.batch}), got {args.sample}")
-    if args.seed < 0:
-        parser.error(f"--seed must be >= 0, got {args.seed}")
-    if args.threads is not None and not 1 <= args.threads <= 256:
-        parser.error(f"--threads must be in [1, 256], got {args.threads}")
-    if args.checkpoint is not None and not Path(args.checkpoint).exists():
-        parser.error(f"--checkpoint: no such file or folder: {args.checkpoint}")
+def rollout_inputs(parser: argparse.ArgumentParser, args: argparse.Namespace):
+    """The service settings and the rollout request of the flags, validated by their models with
+    the service's limits (the same validation as a request on either transport)."""
+    request_flags, settings_flags, disk_flags = args.flags
     try:
-        return disk_config_from_args(args)
+        settings = Settings(**{**get_settings().model_dump(), **given(args, settings_flags)})
     except ValidationError as e:
-        parser.error(_config_error(e))
-    raise AssertionError("unreachable")
+        fail(parser, e, settings_flags)
+    if settings.checkpoint is not None and not Path(settings.checkpoint).exists():
+        parser.error(f"--checkpoint: no such file or folder: {settings.checkpoint}")
+    if settings.model not in ROLLOUT_MODELS:
+        parser.error(f"--model: must be one of {', '.join(ROLLOUT_MODELS)}, got {settings.model!r}")
+    try:
+        req = RolloutRequest.model_validate({**given(args, request_flags), "trace": bool(args.trace),
+                                             "disk": given(args, disk_flags, DiskConfig)},
+                                            context=settings.request_limits())
+    except ValidationError as e:
+        fail(parser, e, request_flags, disk_flags, model=DiskConfig)
+    return settings, req
 
 
 def cmd_rollout(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
-    config = _check_rollout_args(parser, args)
+    settings, req = rollout_inputs(parser, args)
+    import asyncio
+
     import torch
 
     from .models import load_world_model
-    from .orchestration import RolloutEngine, build_trace, write_trace
-    from .world import Scene, stacked_context
+    from .orchestration import build_trace, write_trace
+    from .service import InvalidRequest, RolloutService
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    if settings.threads:
+        torch.set_num_threads(settings.threads)
     try:
-        loaded = load_world_model(args.model, args.checkpoint, args.device, get_settings().weight_seed)
+        loaded = load_world_model(settings.model, settings.checkpoint, settings.device, settings.weight_seed)
     except ValueError as e:
-        parser.error(f"--checkpoint: {e}" if args.checkpoint else str(e))
-    model = loaded.model
+        parser.error(f"--checkpoint: {e}" if settings.checkpoint else str(e))
     if loaded.random_weights:
         print(
-            f"WARNING: no trained weights for model '{args.model}' (no --checkpoint, none packaged): "
+            f"WARNING: no trained weights for model '{settings.model}' (no --checkpoint, none packaged): "
             f"using random weights ({loaded.source}); frames and poses are not meaningful",
             file=sys.stderr,
         )
-    seeds = [args.seed + b for b in range(args.batch)]
+    service = RolloutService(loaded.model, settings=settings)
+    to_flag = namer(*args.flags, model=DiskConfig)
     try:
-        scenes = [
-            Scene.from_scenario(args.scenario, s, image_size=model.codec.image_size)
-            if args.scenario else Scene(s, image_size=model.codec.image_size)
-            for s in seeds
-        ]
-    except ValueError as e:
-        parser.error(f"--scenario: {e}")
-    t = model.context_frames
-    frames_np, poses_np = stacked_context(scenes, t - 1, t)
-    frames, poses = torch.from_numpy(frames_np), torch.from_numpy(poses_np)
-
-    engine = RolloutEngine(model)
-    state = engine.start(frames, poses, seeds)
-    results = []
+        state = service.prepare(req)
+    except InvalidRequest as e:
+        field, sep, rest = str(e).partition(": ")
+        parser.error(f"{to_flag(field)}{sep}{rest}")
     tty = sys.stderr.isatty()
-    for s in range(args.steps):
-        results.append(engine.step(state, config))
-        if tty:
-            print(f"\rrollout step {s + 1}/{args.steps}", end="", file=sys.stderr, flush=True)
+
+    async def run() -> list:
+        out = []
+        async for result in service.astream(req, state):
+            out.append(result)
+            if tty:
+                print(f"\rrollout step {len(out)}/{req.steps}", end="", file=sys.stderr, flush=True)
+        return out
+
+    results = asyncio.run(run())
     if tty:
         print(file=sys.stderr)
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    summary = write_outputs(out, args, config, loaded, scenes, results, video=not args.no_video)
+    summary = write_outputs(out, req, settings, loaded, service.scenes(req), results, video=not args.no_video)
     if args.trace:
-        write_trace(build_trace(config, results, args.sample), args.trace)
+        write_trace(build_trace(req.disk, results, req.trace_sample), args.trace)
     print(human_summary(summary))
-    print(peak_memory(torch.device(args.device)))
+    print(peak_memory(torch.device(settings.device)))
     print(f"wrote {out}/" + (f" and {args.trace}" if args.trace else ""))
     return 0
 
 
-def write_outputs(out: Path, args, config: DiskConfig, loaded, scenes, results, video: bool = True) -> dict:
-    """The files of ``disk rollout`` for sample ``args.sample``; returns the summary."""
+def write_outputs(out: Path, req: RolloutRequest, settings: Settings, loaded, scenes, results, video: bool = True) -> dict:
+    """The files of ``disk rollout`` for sample ``req.trace_sample``; returns the summary."""
     import numpy as np
 
     from .orchestration.controller import gate_force
     from .orchestration.trace import step_entry
     from .outputs import evaluation_summary, write_rollout_files
 
-    i = args.sample
+    i, config = req.trace_sample, req.disk
     entries = []
     for r in results:
         e = step_entry(r, i)
@@ -251,13 +178,13 @@ def write_outputs(out: Path, args, config: DiskConfig, loaded, scenes, results, 
         e["gate_steps"] = [] if force is None else np.flatnonzero(force[:, i].numpy()).tolist()
         entries.append(e)
     summary = {
-        "model": args.model,
+        "model": settings.model,
         "weights": loaded.source,
         "random_weights": loaded.random_weights,
         "config": config.trace_config(),
         "rollout_steps": len(results),
         "batch": results[0].batch,
-        "seeds": [args.seed + b for b in range(results[0].batch)],
+        "seeds": [req.seed + b for b in range(results[0].batch)],
         "gate_triggers_per_step": [r.gate_triggers().tolist() for r in results],
         **evaluation_summary(
             config.diffusion_steps,
@@ -368,20 +295,17 @@ DELEGATED = {"eval": "disk.evaluation.runner", "train": "disk.training.train",
 def cmd_serve(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     from .gateway.server import build_app, run
 
-    update = {}
-    if args.checkpoint is not None and not Path(args.checkpoint).exists():
-        parser.error(f"--checkpoint: no such file or folder: {args.checkpoint}")
-    for key in ("backend", "host", "port", "model", "checkpoint", "max_concurrency", "triton_dns", "session_url"):
-        if getattr(args, key) is not None:
-            update[key] = getattr(args, key)
-    if args.triton_url:
-        update["triton_urls"] = ",".join(args.triton_url)
-    if args.api_key:
-        update["api_keys"] = ",".join(args.api_key)
+    (flags,) = args.flags
+    update = given(args, flags)
+    for key in ("triton_urls", "api_keys"):  # repeatable flags, each a comma-separated setting
+        if key in update:
+            update[key] = ",".join(update[key])
     try:
         settings = Settings(**{**get_settings().model_dump(), **update})
     except ValidationError as e:
-        parser.error("; ".join(f"--{str(x['loc'][0]).replace('_', '-')}: {x['msg']}" for x in e.errors()))
+        fail(parser, e, flags)
+    if settings.checkpoint is not None and not Path(settings.checkpoint).exists():
+        parser.error(f"--checkpoint: no such file or folder: {settings.checkpoint}")
     if settings.resolved_backend == "triton" and not (settings.triton_url_list or settings.triton_dns):
         parser.error("--triton-url: the triton backend needs at least one address (or --triton-dns)")
     try:

@@ -14,13 +14,24 @@ import torch
 
 from .models.base import WorldModel
 from .orchestration import Cancelled, Networks, RolloutEngine, RolloutState, StepResult
-from .schemas import RolloutRequest, conflicting_scenario_fields
+from .schemas import RolloutRequest, SeedState, conflicting_scenario_fields
 from .sessions import MemorySessionStore, SessionStore
 from .settings import Settings, get_settings
 
 
 class InvalidRequest(ValueError):
     """A request that breaks a limit; the message names the field and the limit."""
+
+
+def choose_seed_states(req: RolloutRequest, batch: int, stored: Optional[list[SeedState]]) -> Optional[list[SeedState]]:
+    """What seeds a request's first step, the one rule of both backends: the request's own
+    ``seed_states`` win; else the session's stored summaries (``stored``) when they fit its batch;
+    else none (an unseeded start, as a new session)."""
+    if req.seed_states is not None:
+        return req.seed_states
+    if stored is not None and len(stored) == batch:
+        return stored
+    return None
 
 
 class RolloutService:
@@ -36,20 +47,25 @@ class RolloutService:
         self.settings = settings or get_settings()
         self.sessions = sessions if sessions is not None else MemorySessionStore(self.settings.session_ttl_s, self.settings.max_sessions)
 
-    def _scenario(self, req: RolloutRequest) -> tuple[torch.Tensor, torch.Tensor]:
-        from .world import Scene, stacked_context
+    def scenes(self, req: RolloutRequest) -> list:
+        """The world scenes of a request without a client context (sample b: scene base + b)."""
+        from .world import Scene
 
         base = req.seed if req.scenario_seed is None else req.scenario_seed
         size = self.model.codec.image_size
-        t = self.model.context_frames
         try:
-            scenes = [
+            return [
                 Scene.from_scenario(req.scenario, base + b, image_size=size) if req.scenario else Scene(base + b, image_size=size)
                 for b in range(req.batch)
             ]
         except ValueError as e:
             raise InvalidRequest(f"scenario: {e}") from e
-        frames, poses = stacked_context(scenes, t - 1, t)
+
+    def _scenario(self, req: RolloutRequest) -> tuple[torch.Tensor, torch.Tensor]:
+        from .world import stacked_context
+
+        t = self.model.context_frames
+        frames, poses = stacked_context(self.scenes(req), t - 1, t)
         return torch.from_numpy(frames), torch.from_numpy(poses)
 
     def prepare(
@@ -75,11 +91,8 @@ class RolloutService:
             raise InvalidRequest(f"trace_sample: must be in [0, {batch - 1}], got {req.trace_sample}")
         if req.seed_states is not None and len(req.seed_states) != batch:
             raise InvalidRequest(f"seed_states: expected {batch} entries (one per sample), got {len(req.seed_states)}")
-        seed_states = req.seed_states
-        if seed_states is None and req.session_id is not None:
-            stored = self.sessions.get(req.session_id)
-            if stored is not None and len(stored) == batch:
-                seed_states = stored
+        stored = self.sessions.get(req.session_id) if req.seed_states is None and req.session_id is not None else None
+        seed_states = choose_seed_states(req, batch, stored)
         seeds = [req.seed + b for b in range(batch)]
         try:
             return self.engine.start(frames, poses, seeds, seed_states=seed_states, start_step=req.start_step)

@@ -51,6 +51,7 @@ class Settings(BaseSettings):
     )
     max_concurrency: int = Field(4, ge=1, le=1024, description="rollouts in flight before 429")
     max_body_bytes: int = Field(16 * 2**20, ge=1024, le=2**30, description="largest accepted request body")
+    sse_ping_s: float = Field(15.0, gt=0, le=3600, description="seconds between keep-alive comments of an SSE stream")
     step_timeout_s: float = Field(
         300.0, gt=0, le=3600, description="triton backend: a server that streams no rollout step for this long has failed"
     )

@@ -106,7 +106,7 @@ def _evals(item) -> float:
     r = item[1]
     if hasattr(r, "records"):
         return float(r.evaluations("trajectory")[0] + r.evaluations("vision")[0])
-    return float(r.info["evaluations"]["trajectory"][0] + r.info["evaluations"]["vision"][0])
+    return float(r.event.evaluations["trajectory"][0] + r.event.evaluations["vision"][0])
 
 
 def render(res: dict, k: int = 100) -> str:
@@ -129,7 +129,7 @@ def render(res: dict, k: int = 100) -> str:
             ev = statistics.fmean(_evals(x) for x in items)
             med[(policy, path)] = (m, ev)
             if path == "triton":
-                tim = [x[1].info["timings"] for x in items]
+                tim = [x[1].event.timings for x in items]
             else:
                 tim = [x[1].timings for x in items]
             comp = " / ".join(f"{1000 * statistics.median(t[c] for t in tim):.0f}" for c in ("mst_s", "trajectory_s", "vision_s", "controller_s"))

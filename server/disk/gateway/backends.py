@@ -28,7 +28,7 @@ import numpy as np
 from ..orchestration import Cancelled, run_sync
 from ..orchestration.trace import step_info, step_trace
 from ..schemas import RolloutRequest, SeedState
-from ..service import InvalidRequest, RolloutService
+from ..service import InvalidRequest, RolloutService, choose_seed_states
 from ..sessions import MemorySessionStore, SessionStore
 from ..triton import protocol as P
 
@@ -427,11 +427,10 @@ class TritonBackend(Backend):
 
     async def stream(self, req, frames, poses, cancelled: threading.Event) -> AsyncIterator[StepEvent]:
         self._bind_loop()
-        seed_states = req.seed_states
-        if seed_states is None and req.session_id is not None:
-            seed_states = await self.sessions.aget(req.session_id)  # SessionsUnavailable: 503
-            if seed_states is not None and len(seed_states) != (req.batch if frames is None else frames.shape[0]):
-                seed_states = None
+        stored = None
+        if req.seed_states is None and req.session_id is not None:
+            stored = await self.sessions.aget(req.session_id)  # SessionsUnavailable: 503
+        seed_states = choose_seed_states(req, req.batch if frames is None else frames.shape[0], stored)
         flat = _flat_settings(req, seed_states)
         tried: list[str] = []
         notes: list[str] = []
@@ -505,7 +504,9 @@ class TritonBackend(Backend):
                 except Exception as e:  # noqa: BLE001 - whatever broke, it broke on this server
                     self._retire_channel(server, channel)
                     raise BackendFailure(f"Triton at {url}: {type(e).__name__}: {_first_line(e)}") from e
-                yield StepEvent(step=step.step, frames=step.frames, trajectory=step.trajectory, info=step.info, trace=step.trace)
+                yield StepEvent(step=step.step, frames=step.frames, trajectory=step.trajectory,
+                                info=step.event.model_dump(mode="json", exclude_none=True, exclude={"trace"}),
+                                trace=step.trace and step.trace.model_dump())
                 if cancelled.is_set():
                     raise Cancelled("the client went away")
         finally:

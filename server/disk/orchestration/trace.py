@@ -16,7 +16,7 @@ from typing import Iterable, Sequence
 
 import torch
 
-from ..schemas import BRANCHES, DiskConfig
+from ..schemas import BRANCHES, DiskConfig, StepEvent
 from .controller import BranchController, BranchRecord, gate_force
 from .rollout import StepResult
 
@@ -135,29 +135,35 @@ def replay_trace(trace: dict) -> ReplayReport:
 
 
 def step_trace(config: DiskConfig, result: StepResult, sample: int) -> dict:
-    """The trace of one streamed rollout step: the config and the step entry of ``sample``
-    (a client assembles a whole trace from these)."""
+    """The trace of one streamed rollout step (:class:`~disk_client.protocol.StepTrace` as JSON): the
+    config and the step entry of ``sample`` (a client assembles a whole trace from these)."""
     return {"config": config.trace_config(), "step": step_entry(result, sample)}
 
 
-def step_info(result: StepResult, session_id: str | None = None) -> dict:
-    """What a transport reports of one rollout step, for every sample: the summaries to seed from
-    (``seed_states``), the seeding used, evaluations, decisions (one ``C``/``S`` string per sample and
-    branch), gate triggers, network calls and timings."""
-    return {
-        "step": result.step,
-        "batch": result.batch,
-        "session_id": session_id,
-        "warmup": result.warmup.tolist(),
-        "theta": result.theta.tolist(),
-        "beta": result.beta.tolist(),
-        "seed_states": [s.model_dump() for s in result.seed_states()],
-        "evaluations": {b: result.evaluations(b).tolist() for b in BRANCHES},
-        "decisions": {
+def step_event(result: StepResult, session_id: str | None = None) -> StepEvent:
+    """What a transport reports of one rollout step, for every sample (the wire's
+    :class:`~disk_client.protocol.StepEvent`, without the frames and the trajectory, which each
+    transport sends in its own encoding): the summaries to seed from, the seeding used, evaluations,
+    decisions (one ``C``/``S`` string per sample and branch), gate triggers, network calls, timings."""
+    return StepEvent(
+        step=result.step,
+        batch=result.batch,
+        session_id=session_id,
+        warmup=result.warmup.tolist(),
+        theta=result.theta.tolist(),
+        beta=result.beta.tolist(),
+        seed_states=result.seed_states(),
+        evaluations={b: result.evaluations(b).tolist() for b in BRANCHES},
+        decisions={
             b: ["".join("C" if m else "S" for m in col) for col in result.records[b].decisions.T.tolist()]
             for b in BRANCHES
         },
-        "gate_triggers": result.gate_triggers().tolist(),
-        "network_calls": result.network_calls,
-        "timings": result.timings,
-    }
+        gate_triggers=result.gate_triggers().tolist(),
+        network_calls=result.network_calls,
+        timings=result.timings,
+    )
+
+
+def step_info(result: StepResult, session_id: str | None = None) -> dict:
+    """:func:`step_event` as JSON (Triton's ``STEP`` output, the gateway backends' record)."""
+    return step_event(result, session_id).model_dump(mode="json", exclude_none=True)

@@ -120,7 +120,8 @@ class TritonServer:
         env["PATH"] = str(Path(sys.executable).parent) + os.pathsep + env.get("PATH", "")
         # the python-backend stub ignores PYTHONPATH (its sys.path: '' first, then the interpreter's
         # and the virtualenv's site-packages, where an editable install may name another checkout);
-        # start() therefore runs the server in this checkout's server/ folder, which '' names
+        # start() therefore runs the server in a folder of links to this checkout's disk and
+        # disk_client packages, which '' names
         env["PYTHONPATH"] = str(REPO_ROOT / "server") + os.pathsep + env.get("PYTHONPATH", "")
         env.update({k: str(v) for k, v in self.env.items()})
         if env.get("DISK_CHECKPOINT"):  # relative to the caller, not to the server's folder
@@ -134,10 +135,15 @@ class TritonServer:
         backend_dir = self._backend_dir(self._workdir)
         log = open(self.log_file, "ab") if self.log_file else subprocess.DEVNULL
         self.model_repository = Path(self.model_repository).resolve()
-        here = REPO_ROOT / "server"
+        here = None
+        if (REPO_ROOT / "server" / "disk").is_dir():  # a source checkout (else: the installed packages)
+            here = self._workdir / "packages"
+            here.mkdir()
+            for pkg in (REPO_ROOT / "server" / "disk", REPO_ROOT / "client" / "disk_client"):
+                (here / pkg.name).symlink_to(pkg, target_is_directory=True)
         self.process = subprocess.Popen(
             self.command(backend_dir), env=self.environment(), stdout=log, stderr=subprocess.STDOUT,
-            start_new_session=True, cwd=here if (here / "disk").is_dir() else None,
+            start_new_session=True, cwd=here,
         )
         try:
             self.wait_ready(timeout)

@@ -1,30 +1,13 @@
-"""Names shared by the Triton models, the orchestrator and the clients (one place)."""
+"""The wire names of the Triton models (declared once, in :mod:`disk_client.protocol`), and which
+weights of an Epona checkpoint each Triton model holds (the server's own business)."""
 
-MST_MODEL = "mst"
-TRAJDIT_MODEL = "trajdit"
-VISDIT_MODEL = "visdit"
-ROLLOUT_MODEL = "disk_rollout"
+from disk_client.protocol import (COND, IN_FRAMES, IN_POSES, INVALID_PREFIX, LATENTS, MST_MODEL, OUT_FRAMES,
+                                  OUT_STEP, OUT_TRACE, OUT_TRAJECTORY, POSE, POSES, ROLLOUT_MODEL, TIME, TRAJDIT_MODEL,
+                                  VELOCITY, VISDIT_MODEL, X)
 
-# network models (batched: the first dimension is the batch)
-LATENTS = "LATENTS"  # mst input, fp32 [T, tokens, C]
-POSES = "POSES"  # mst input, fp32 [T, 3]
-COND = "COND"  # mst output / branch input, fp32 [D]: the packed conditioning
-X = "X"  # branch input, fp32 [..] the noisy latent
-TIME = "T"  # branch input, fp32 [1]
-POSE = "POSE"  # visdit input, fp32 [3] the first predicted pose (normalised)
-VELOCITY = "V"  # branch output
-
-# disk_rollout (decoupled; one response per rollout step)
-IN_FRAMES = "FRAMES"  # optional uint8 [B, T, H, W, 3]: the client's own context frames
-IN_POSES = "POSES"  # optional fp32 [B, T, 3]: the client's own context ego motions
-OUT_FRAMES = "FRAMES"  # uint8 [B, H, W, 3]
-OUT_TRAJECTORY = "TRAJECTORY"  # fp32 [B, traj_len, 3] physical, relative to the current frame
-OUT_STEP = "STEP"  # BYTES [1]: JSON of the step (summaries, seeding, decisions, timings)
-OUT_TRACE = "TRACE"  # BYTES [1]: JSON step entry of the trace (empty unless asked)
-
-# a rollout refused for its input (INVALID_ARG) starts with this; a streamed error carries no status
-# code, so this is how a client tells "fix your request" from "the server failed"
-INVALID_PREFIX = "invalid request: "
+__all__ = ["COND", "IN_FRAMES", "IN_POSES", "INVALID_PREFIX", "LATENTS", "MST_MODEL", "OUT_FRAMES", "OUT_STEP",
+           "OUT_TRACE", "OUT_TRAJECTORY", "POSE", "POSES", "ROLLOUT_MODEL", "TIME", "TRAJDIT_MODEL", "VELOCITY",
+           "VISDIT_MODEL", "X", "PARTS"]
 
 # the weights of an Epona checkpoint each Triton model holds (the rest stays shapes only): VisDiT's
 # process also holds the MST's pose projectors, whose embedding of the first pose conditions it
