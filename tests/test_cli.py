@@ -15,7 +15,7 @@ ENTRY = Path(sys.executable).parent / "disk"  # the installed console script (ma
 
 
 def disk(*args, check=True):
-    env = dict(os.environ, PYTHONPATH=str(ROOT / "server"))
+    env = dict(os.environ, PYTHONPATH=f"{ROOT / 'server'}:{ROOT / 'client'}")
     cmd = [str(ENTRY)] if ENTRY.exists() else [sys.executable, "-m", "disk.cli"]
     p = subprocess.run([*cmd, *args], capture_output=True, text=True, env=env, timeout=300)
     if check and p.returncode != 0:

@@ -134,7 +134,7 @@ def test_disk_eval_quick_as_a_user_runs_it(tmp_path):
     command, and no progress bar is written to a stderr that is not a terminal."""
     bench = tmp_path / "BENCHMARKS.md"
     bench.write_text("# Benchmarks\n\n<!-- bench:other:start -->\nkept\n<!-- bench:other:end -->\n")
-    env = dict(os.environ, PYTHONPATH=str(ROOT / "server"))
+    env = dict(os.environ, PYTHONPATH=f"{ROOT / 'server'}:{ROOT / 'client'}")
     cmd = [sys.executable, "-m", "disk.cli", "eval", "--quick", "--threads", "1", "--out", str(bench),
            "--json", str(tmp_path / "eval.json"), "--figure", str(tmp_path / "pareto.png")]
     p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600, cwd=tmp_path)

@@ -15,6 +15,7 @@ import pytest
 import uvicorn
 from PIL import Image
 from prom import metric, metrics
+from sse import sse_blocks, sse_events
 
 from disk.gateway.app import create_app
 from disk.gateway.backends import EmbeddedBackend, TritonBackend
@@ -65,20 +66,6 @@ def gw():
     s = settings(max_concurrency=8, max_body_bytes=2_000_000)
     with Gateway(create_app(embedded_backend(s), s)) as g:
         yield g
-
-
-def sse_blocks(text):
-    """The events of an SSE stream as field dicts (keep-alive comments left out, CRLF allowed)."""
-    out = []
-    for block in text.replace("\r\n", "\n").strip().split("\n\n"):
-        lines = dict(line.split(": ", 1) for line in block.splitlines() if not line.startswith(":"))
-        if lines:
-            out.append(lines)
-    return out
-
-
-def sse_events(text):
-    return [(b["event"], json.loads(b["data"])) for b in sse_blocks(text)]
 
 
 def decisions_of(results):
@@ -306,7 +293,7 @@ def strict_json(text):
 def strict_events(text):
     """The SSE events of a finished stream: each strict JSON (no NaN / Infinity), the frames' steps
     0, 1, ... in order, and one closing event (summary or error) with nothing after it."""
-    events = [(b["event"], strict_json(b["data"])) for b in sse_blocks(text)]
+    events = sse_events(text, strict_json)
     kinds = [e for e, _ in events]
     assert kinds[-1] in ("summary", "error") and set(kinds[:-1]) <= {"frame"}, kinds
     assert [d["step"] for e, d in events if e == "frame"] == list(range(len(kinds) - 1)), kinds

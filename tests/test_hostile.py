@@ -23,6 +23,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings as hsettings, strategies as st
 from PIL import Image
 from pydantic import ValidationError
+from sse import sse_events
 from test_gateway import Gateway
 
 from disk.gateway.app import create_app, decode_frame
@@ -314,7 +315,7 @@ def test_extreme_valid_settings_answer_json_only(gw):
     body = {"steps": 2, "seed_states": [top], "trace": True,
             "disk": {"theta": 10, "gamma": 10, "lambda": 100, "eps": 1, "max_skips": 1000}}
     r = post(gw.url, body)
-    events = [strict_json(block.split("data: ", 1)[1]) for block in r.text.strip().split("\n\n")]
+    events = [data for _, data in sse_events(r.text, strict_json)]
     assert len(events) == 3 and events[0]["theta"] == [10 * (1 + 100 * 1.0)] and events[0]["warmup"] == [1000]
     with httpx.stream("POST", gw.url + ROLLOUTS, json=body, headers={"Accept": "application/x-ndjson"}, timeout=60) as r:
         assert [strict_json(x)["event"] for x in r.iter_lines() if x] == ["frame", "frame", "summary"]
@@ -331,7 +332,7 @@ class NaNBackend(Backend):
 
     async def stream(self, req, frames, poses, cancelled):
         z = [0]
-        info = {"seed_states": [], "evaluations": {"trajectory": z, "vision": z}, "gate_triggers": z,
+        info = {"step": 0, "batch": 1, "seed_states": [], "evaluations": {"trajectory": z, "vision": z}, "gate_triggers": z,
                 "decisions": {"trajectory": ["S"], "vision": ["S"]},
                 "warmup": [3], "theta": [0.01], "beta": [0.0], "timings": {}}
         yield StepEvent(step=0, frames=np.zeros((1, 64, 128, 3), np.uint8), trajectory=np.full((1, 15, 3), np.nan), info=info)
@@ -341,7 +342,7 @@ def test_a_value_that_is_not_finite_never_reaches_an_answer():
     s = Settings(model="analytic")
     with Gateway(create_app(NaNBackend(), s)) as g:
         r = post(g.url, {})
-        events = [strict_json(block.split("data: ", 1)[1]) for block in r.text.strip().split("\n\n")]
+        events = [data for _, data in sse_events(r.text, strict_json)]
         assert events[-1]["kind"] == "internal" and "JSON" in events[-1]["message"]
         r = post(g.url, {"stream": False})
         assert r.status_code == 500 and strict_json(r.text)["error"]["kind"] == "internal"

@@ -51,15 +51,22 @@ def _errors(*codes: int) -> dict:
 
 
 def _stream_content() -> dict:
-    """The 200 answer's content types: the stream's events are documented by their models."""
-    events = {"oneOf": [{"$ref": f"#/components/schemas/{m.__name__}"} for m in EVENTS.values()]}
+    """The 200 answer's streamed content types: each SSE event as OpenAPI 3.2 models one (``event``,
+    ``id``, ``data`` a JSON document of the event's model), one alternative per event."""
+    ref = "#/components/schemas/{}".format
+    sse = {"oneOf": [
+        {"type": "object", "required": ["event", "data"],
+         "properties": {"event": {"const": kind}, "id": {"type": "string"},
+                        "data": {"type": "string", "contentMediaType": "application/json",
+                                 "contentSchema": {"$ref": ref(model.__name__)}}}}
+        for kind, model in EVENTS.items()
+    ]}
     names = ", ".join(f"{k} ({m.__name__})" for k, m in EVENTS.items())
     return {
-        "description": f"the rollout: SSE events {names}, each data one JSON document, an id per frame, "
-                       "keep-alive comments (NDJSON on Accept: application/x-ndjson, {\"event\": ..., ...} per "
-                       "line; one RolloutResult with stream false)",
-        "content": {SSE: {"schema": {"type": "string", "description": names, "x-events": events}},
-                    NDJSON: {"schema": events}},
+        "description": f"the rollout: SSE events {names}, an id per frame, keep-alive comments; NDJSON on Accept: "
+                       "application/x-ndjson ({\"event\": kind, ...the event's fields} per line); one RolloutResult "
+                       "with stream false",
+        "content": {SSE: {"schema": sse}, NDJSON: {}},
     }
 
 

@@ -313,8 +313,9 @@ class RolloutServing:
                 await events.aclose()
         if ndjson:
             return StreamingResponse((text async for _, text, _ in stream), media_type=NDJSON), True
-        sse = (ServerSentEvent(text, event=kind, id=ident) async for kind, text, ident in stream)
+        sse = (ServerSentEvent(text, event=kind, id=ident, sep="\n") async for kind, text, ident in stream)
         return EventSourceResponse(sse, ping=self.settings.sse_ping_s, sep="\n",
+                                   ping_message_factory=lambda: ServerSentEvent(comment="ping", sep="\n"),
                                    headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"}), True
 
     async def whole(self, events: AsyncIterator[BackendStep], first, cancelled: threading.Event) -> Response:
