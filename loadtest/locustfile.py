@@ -19,6 +19,26 @@ K = int(os.environ.get("DISK_LT_K", "100"))
 KEY = os.environ.get("DISK_LT_API_KEY")
 
 
+def sse_events(lines):
+    """``(event, data)`` of each Server-Sent Event of a stream's lines (LF or CRLF: ``iter_lines``
+    splits both); comments (keep-alive pings) and ``id:`` lines are skipped."""
+    event, data = "message", []
+    for line in lines:
+        if not line:
+            if data:
+                yield event, "\n".join(data)
+            event, data = "message", []
+        elif not line.startswith(":"):
+            field, _, value = line.partition(":")
+            value = value[1:] if value.startswith(" ") else value
+            if field == "event":
+                event = value
+            elif field == "data":
+                data.append(value)
+    if data:
+        yield event, "\n".join(data)
+
+
 class RolloutUser(HttpUser):
     wait_time = between(0.0, 0.2)
 
@@ -38,16 +58,13 @@ class RolloutUser(HttpUser):
                     error = f"HTTP {r.status_code}: {r.text[:200]}"
                     r.failure(error)
                 else:
-                    event = None
-                    for line in r.iter_lines(decode_unicode=True):
-                        if line.startswith("event: "):
-                            event = line[7:]
-                        elif line.startswith("data: ") and event == "frame":
+                    for event, data in sse_events(r.iter_lines(decode_unicode=True)):
+                        if event == "frame":
                             frames += 1
                             if first is None:
                                 first = time.perf_counter() - t0
-                        elif line.startswith("data: ") and event == "error":
-                            error = json.loads(line[6:])["message"]
+                        elif event == "error":
+                            error = json.loads(data)["message"]
                     if error is None and frames != STEPS:
                         error = f"{frames} frames, expected {STEPS}"
                     if error:

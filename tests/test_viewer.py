@@ -83,8 +83,13 @@ def test_viewer_streams_frames_in_a_real_browser(tmp_path):
             # the predicted trajectory is drawn over the frame (the viewer's line colour)
             red = b.eval("(() => { const d = document.getElementById('frame').getContext('2d').getImageData(0, 0, 512, 256).data;"
                          " let n = 0; for (let i = 0; i < d.length; i += 4) n += (d[i] == 255 && d[i+1] == 45 && d[i+2] == 45); return n; })()")
-            assert red > 20, b.eval("JSON.stringify(lastEvent.poses[0])")
+            assert red > 20, b.eval("JSON.stringify(lastEvent.trajectory[0])")
             assert b.eval("document.querySelector('[name=scenario]').value") == "left_curve"
+            # the page's SSE reader skips keep-alive comments and reads CRLF-framed events
+            assert b.eval("sseEvent(': ping')") is None
+            assert b.eval("JSON.stringify(sseEvent(': ping\\nid: 4\\nevent: frame\\ndata: {\\\"step\\\": 4}'))") == '["frame",{"step":4}]'
+            crlf = "JSON.stringify(sseEvents(': ping\\r\\n\\r\\nevent: summary\\r\\ndata: {}\\r\\n\\r\\nevent: fr'))"
+            assert b.eval(crlf) == '[[["summary",{}]],"event: fr"]'
             # the skip patterns fill in row by row: one row per rollout step, each drawn
             rows = b.eval("(() => { const cv = document.getElementById('vis'), g = cv.getContext('2d'), out = [];"
                           " for (let r = 0; r < 3; r++) { const d = g.getImageData(0, r * rowHeight, cv.width, rowHeight).data;"
