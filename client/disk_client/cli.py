@@ -84,7 +84,7 @@ def main(argv=None) -> int:
     if not rec["frames"]:
         print("disk-client: the rollout returned no steps", file=sys.stderr)
         return 1
-    from disk.outputs import evaluation_summary, write_rollout_files
+    from .outputs import evaluation_summary, write_rollout_files
 
     config = rec["config"]
     summary = {"url": a.url, "config": config, "rollout_steps": len(rec["frames"]), "batch": body.get("batch", 1),

@@ -167,7 +167,7 @@ def write_outputs(out: Path, req: RolloutRequest, settings: Settings, loaded, sc
 
     from .orchestration.controller import gate_force
     from .orchestration.trace import step_entry
-    from .outputs import evaluation_summary, write_rollout_files
+    from disk_client.outputs import evaluation_summary, write_rollout_files
 
     i, config = req.trace_sample, req.disk
     entries = []

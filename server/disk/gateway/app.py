@@ -78,7 +78,7 @@ async def viewer():
 @router.get("/v1/camera", response_model=CameraInfo)
 async def camera(request: Request):
     """The front camera of the world (pinhole): what a viewer needs to draw poses on frames."""
-    from ..world.scenes import Camera
+    from disk_client.camera import Camera
 
     size = request.app.state.rollouts.image_size
     c = Camera(image_size=tuple(size))

@@ -54,8 +54,3 @@ def run(app, settings: Settings) -> None:
     import uvicorn
 
     uvicorn.run(app, host=settings.host, port=settings.port, log_level="info")
-
-
-def serve(settings: Optional[Settings] = None) -> None:
-    settings = settings or get_settings()
-    run(build_app(settings), settings)

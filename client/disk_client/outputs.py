@@ -28,7 +28,7 @@ def write_rollout_files(
     video: bool = True,
 ) -> dict:
     from . import viz
-    from .world.geometry import integrate_deltas
+    from .geometry import integrate_deltas
 
     out.mkdir(parents=True, exist_ok=True)
     viz.save_frames_png(frames, out / "frames")

@@ -1,0 +1,83 @@
+"""The one formatter of validation errors: a pydantic ``ValidationError`` as one bounded line that
+names each field (as the body, the flat transports or a command line spell it), its limit and the
+value given. The gateway (422), Triton (INVALID_ARG) and both command lines (exit 2) use it."""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Optional
+
+from pydantic_core import PydanticCustomError
+
+# at most this many problems are listed (then a count), each input shown in at most MAX_INPUT_CHARS
+# characters, the whole message at most MAX_ERROR_CHARS characters
+MAX_PROBLEMS = 20
+MAX_INPUT_CHARS = 60
+MAX_ERROR_CHARS = 4000
+
+
+def located(path: str, detail: str) -> PydanticCustomError:
+    """A problem found by a model-level check, at ``path`` below the model's own location."""
+    return PydanticCustomError("located", "{path}: {detail}", {"path": path, "detail": detail})
+
+
+def short(value: Any) -> str:
+    """``repr(value)`` in at most :data:`MAX_INPUT_CHARS` characters."""
+    text = repr(value)
+    return text if len(text) <= MAX_INPUT_CHARS else text[: MAX_INPUT_CHARS - 3] + "..."
+
+
+def field_path(loc, flat: bool = False) -> str:
+    """A pydantic location as the body spells it, the one way paths are written:
+    ``context.frames[0][3]``, ``seed_states[1].vision.compute``, ``disk.theta``. ``flat``: the DISK
+    settings as the flat transports (Triton's request parameters, the CLI) spell them (``theta``)."""
+    out = ""
+    for i, part in enumerate(loc):
+        if isinstance(part, int):
+            out += f"[{part}]"
+        elif flat and i == 0 and part == "disk":
+            continue
+        else:
+            out += f".{part}" if out else str(part)
+    return out
+
+
+def bounded_message(problems: list[str], total: Optional[int] = None) -> str:
+    """Problems joined with ``; ``: at most :data:`MAX_PROBLEMS`, then how many more, and at most
+    :data:`MAX_ERROR_CHARS` characters in all."""
+    total = len(problems) if total is None else total
+    msg = "; ".join(problems[:MAX_PROBLEMS])
+    if total > MAX_PROBLEMS:
+        msg += f"; ... and {total - MAX_PROBLEMS} more problems ({total} in all)"
+    if len(msg) > MAX_ERROR_CHARS:
+        msg = msg[: MAX_ERROR_CHARS - 40] + f" ... (message cut at {MAX_ERROR_CHARS} characters)"
+    return msg
+
+
+def describe_validation_error(err, flat: bool = True, name: Optional[Callable[[str], str]] = None) -> str:
+    """``err`` as one bounded line naming each field (:func:`field_path`), the limit and the value
+    given. ``flat``: name the DISK settings as the flat transports spell them (``theta``), else as in
+    the JSON body (``disk.theta``). ``name``: how a command line spells a path (``theta`` ->
+    ``--theta``); applied to each named field."""
+    name = name or (lambda path: path)
+    total = err.error_count()
+    parts = []
+    for e in err.errors(include_url=False)[:MAX_PROBLEMS]:
+        field = field_path(e.get("loc", ()), flat)
+        msg = e["msg"].removeprefix("Value error, ")
+        if e["type"] == "located":
+            ctx = e["ctx"]
+            sub = ctx["path"]
+            if field and sub:
+                sub = field + ("" if sub.startswith("[") else ".") + sub
+            if flat and sub:
+                sub = sub.removeprefix("disk.")
+            parts.append(f"{name(sub or field)}: {ctx['detail']}")
+        elif e["type"] == "unknown_field":
+            parts.append(f"{name(field)}: {msg}" if field else msg)
+        elif field and e["type"] == "extra_forbidden":
+            parts.append(f"{name(field)}: unknown field")
+        elif field:
+            parts.append(f"{name(field)}: {msg} (got {short(e.get('input'))})")
+        else:
+            parts.append(msg)
+    return bounded_message(parts, total)
