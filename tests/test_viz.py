@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from disk import viz
+from disk_client import viz
 from disk.world import Camera, Scene
 
 PNG = b"\x89PNG\r\n\x1a\n"
