@@ -132,7 +132,8 @@ def test_two_gateways_share_sessions_in_redis_and_redis_down_is_503_for_sessions
             assert first == first_ref and second == second_ref
             beta = first[-1]["beta"]
             assert second[0]["theta"] == [0.01 * (1 + x) for x in beta]  # seeded from the session
-            assert run(b, **{**body, "session_id": "other"})[0] == first[0]  # a new session starts unseeded
+            other = run(b, **{**body, "session_id": "other"})[0]
+            assert other["session_id"] == "other" and {**other, "session_id": "drive-1"} == first[0]  # starts unseeded
             ready = httpx.get(a.url + "/readyz").json()
             assert ready["sessions"] == {"store": "redis", "available": True}
             # Redis goes away: session requests get a clear 503, the others are served as before

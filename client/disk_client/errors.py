@@ -4,7 +4,7 @@ value given. The gateway (422), Triton (INVALID_ARG) and both command lines (exi
 
 from __future__ import annotations
 
-from typing import Any, Callable, Optional
+from typing import Any, Callable, Iterable, Optional
 
 from pydantic_core import PydanticCustomError
 
@@ -53,12 +53,15 @@ def bounded_message(problems: list[str], total: Optional[int] = None) -> str:
     return msg
 
 
-def describe_validation_error(err, flat: bool = True, name: Optional[Callable[[str], str]] = None) -> str:
+def describe_validation_error(err, flat: bool = True, name: Optional[Callable[[str], str]] = None,
+                              hidden: Iterable[str] = ()) -> str:
     """``err`` as one bounded line naming each field (:func:`field_path`), the limit and the value
     given. ``flat``: name the DISK settings as the flat transports spell them (``theta``), else as in
     the JSON body (``disk.theta``). ``name``: how a command line spells a path (``theta`` ->
-    ``--theta``); applied to each named field."""
+    ``--theta``); applied to each named field. ``hidden``: paths whose value is never shown (it may
+    hold a credential)."""
     name = name or (lambda path: path)
+    hidden = set(hidden)
     total = err.error_count()
     parts = []
     for e in err.errors(include_url=False)[:MAX_PROBLEMS]:
@@ -76,6 +79,8 @@ def describe_validation_error(err, flat: bool = True, name: Optional[Callable[[s
             parts.append(f"{name(field)}: {msg}" if field else msg)
         elif field and e["type"] == "extra_forbidden":
             parts.append(f"{name(field)}: unknown field")
+        elif field in hidden:
+            parts.append(f"{name(field)}: {msg}")
         elif field:
             parts.append(f"{name(field)}: {msg} (got {short(e.get('input'))})")
         else:

@@ -65,7 +65,11 @@ def field_kwargs(model: type[BaseModel], name: str, default: Any = PydanticUndef
     else:
         raise TypeError(f"{model.__name__}.{name}: no flag for type {f.annotation!r}")
     shown = f.default if default is PydanticUndefined else default
-    notes = [f"default: {shown!r}" if shown not in (None, PydanticUndefined, "") else "default: none"]
+    secret = isinstance(f.json_schema_extra, dict) and f.json_schema_extra.get("secret")
+    if shown in (None, PydanticUndefined, ""):
+        notes = ["default: none"]
+    else:  # a value that may hold a credential is not shown
+        notes = ["default: set, not shown" if secret else f"default: {shown!r}"]
     if env_prefix:
         notes.append(f"env {env_prefix.upper()}{name.upper()}")
     limits = limits_text(f.metadata)

@@ -30,7 +30,8 @@ ROLLOUT_SETTINGS = ("model", "checkpoint", "device", "threads")
 
 def fail(parser: argparse.ArgumentParser, err: ValidationError, *flag_maps, model=None) -> None:
     """Exit 2 with the one formatter's message, each field named by its flag."""
-    parser.error(describe_validation_error(err, flat=True, name=namer(*flag_maps, model=model)))
+    parser.error(describe_validation_error(err, flat=True, name=namer(*flag_maps, model=model),
+                                           hidden=Settings.secret_fields()))
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -47,7 +47,8 @@ class Settings(BaseSettings):
         1.0, gt=0, le=60, description="triton backend: a server that does not answer its probe within this is down"
     )
     api_keys: str = Field(
-        "", description="comma-separated API keys, each plain or as sha256:<hex digest>; empty: no authentication"
+        "", description="comma-separated API keys, each plain or as sha256:<hex digest>; empty: no authentication",
+        json_schema_extra={"secret": True},
     )
     max_concurrency: int = Field(4, ge=1, le=1024, description="rollouts in flight before 429")
     max_body_bytes: int = Field(16 * 2**20, ge=1024, le=2**30, description="largest accepted request body")
@@ -58,7 +59,7 @@ class Settings(BaseSettings):
     # -- sessions (the gateway; the Triton orchestrator when its model parameters leave them empty)
     session_url: str = Field(
         "", description="where sessions live: empty in memory (per process), redis://host:port/db in Redis "
-        "(shared by gateway replicas)"
+        "(shared by gateway replicas)", json_schema_extra={"secret": True},
     )
     session_ttl_s: float = Field(600.0, gt=0, le=30 * 86400, description="a session expires this long after its last step")
     max_sessions: int = Field(1024, ge=1, le=10_000_000, description="sessions kept (the least recently used go first)")
@@ -67,6 +68,11 @@ class Settings(BaseSettings):
     )
     host: str = Field("127.0.0.1", description="gateway listen address")
     port: int = Field(8080, ge=1, le=65535, description="gateway port")
+
+    @classmethod
+    def secret_fields(cls) -> set[str]:
+        """The settings whose values may hold a credential: never echoed in an error."""
+        return {n for n, f in cls.model_fields.items() if (f.json_schema_extra or {}).get("secret")}
 
     @property
     def triton_url_list(self) -> list[str]:

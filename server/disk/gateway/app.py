@@ -151,7 +151,7 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
     app.state.backend = backend
     app.state.metrics = metrics
     app.state.rollouts = RolloutServing(backend, settings, metrics, image_size, context_frames)
-    app.include_router(router)
+    app.router.routes.extend(router.routes)  # flat, so that app.routes lists each path
     install_openapi(app, settings, context_frames)
     return app
 
