@@ -126,15 +126,6 @@ async def watch_disconnect(request: Request, cancelled: threading.Event, every_s
         await asyncio.sleep(every_s)
 
 
-async def watch_disconnect(request: Request, cancelled: threading.Event, every_s: float = 0.25) -> None:
-    """Set ``cancelled`` when the client of ``request`` goes away (its body is read already)."""
-    while not cancelled.is_set():
-        if await request.is_disconnected():
-            cancelled.set()
-            return
-        await asyncio.sleep(every_s)
-
-
 def wire_step(ev: BackendStep, with_frames: bool = True) -> StepEvent:
     """A backend's step as the wire's event (frames as base64 PNG)."""
     return StepEvent.model_validate({
