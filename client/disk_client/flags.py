@@ -42,14 +42,14 @@ def limits_text(metadata: Iterable[Any]) -> str:
             if isinstance(m, cls):
                 parts.append(f"{op} {getattr(m, next(iter(cls.__dataclass_fields__)))}")
         if isinstance(m, at.MinLen) and m.min_length:
-            parts.append(f"at least {m.min_length} characters")
+            parts.append(f"at least {m.min_length} character{'s' if m.min_length > 1 else ''}")
         if isinstance(m, at.MaxLen):
             parts.append(f"at most {m.max_length} characters")
     return ", ".join(parts)
 
 
 def field_kwargs(model: type[BaseModel], name: str, default: Any = PydanticUndefined,
-                 env_prefix: Optional[str] = None) -> dict:
+                 env_prefix: Optional[str] = None, required: bool = False) -> dict:
     """The ``add_argument`` keywords of one field (``default`` shown in the help: the field's own
     unless given, e.g. the value the environment set)."""
     f = model.model_fields[name]
@@ -66,7 +66,9 @@ def field_kwargs(model: type[BaseModel], name: str, default: Any = PydanticUndef
         raise TypeError(f"{model.__name__}.{name}: no flag for type {f.annotation!r}")
     shown = f.default if default is PydanticUndefined else default
     secret = isinstance(f.json_schema_extra, dict) and f.json_schema_extra.get("secret")
-    if shown in (None, PydanticUndefined, ""):
+    if required:
+        notes = ["required"]
+    elif shown in (None, PydanticUndefined, ""):
         notes = ["default: none"]
     else:  # a value that may hold a credential is not shown
         notes = ["default: set, not shown" if secret else f"default: {shown!r}"]
@@ -90,7 +92,9 @@ def add_model_flags(parser, model: type[BaseModel], names: Optional[Iterable[str
     for name in names if names is not None else model.model_fields:
         flag = (flags or {}).get(name) or flag_of(field_name(model, name))
         default = getattr(defaults, name) if defaults is not None else PydanticUndefined
-        kw = field_kwargs(model, name, default, env_prefix)
+        kw = field_kwargs(model, name, default, env_prefix, required=name in required)
+        if "metavar" in kw and name in (flags or {}):
+            kw["metavar"] = flag.lstrip("-").replace("-", "_").upper()
         if name in required:
             kw.update(required=True)
             kw.pop("default")
