@@ -6,12 +6,14 @@ import socket
 import threading
 import time
 
+import httpx
 import uvicorn
 
 from disk.gateway.backends import EmbeddedBackend
 from disk.models import load_world_model
 from disk.service import RolloutService
 from disk.settings import Settings
+from prom import metric
 
 
 def free_port():
@@ -48,3 +50,17 @@ def settings(**kw):
 
 def embedded_backend(s):
     return EmbeddedBackend(RolloutService(load_world_model("analytic").model, settings=s))
+
+
+def read_until_frames(lines, n):
+    """Read an SSE stream's lines until ``n`` frame events have arrived."""
+    seen = 0
+    for line in lines:
+        if line == "event: frame":
+            seen += 1
+        if seen >= n and line.startswith("data:"):
+            return
+
+
+def gateway_metric(g, name, **labels):
+    return metric(httpx.get(g.url + "/metrics", timeout=10).text, name, **labels)

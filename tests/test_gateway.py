@@ -12,8 +12,6 @@ import httpx
 import numpy as np
 import pytest
 from PIL import Image
-from gateway_server import Gateway, embedded_backend, free_port, settings
-from prom import metric, metrics
 
 from disk.gateway.app import create_app
 from disk.gateway.backends import EmbeddedBackend, TritonBackend
@@ -22,6 +20,9 @@ from disk.orchestration import RolloutEngine
 from disk.schemas import DiskConfig
 from disk.service import RolloutService
 from disk.world import Scene, scene_contexts
+from gateway_server import Gateway, embedded_backend, free_port, gateway_metric, read_until_frames, settings
+from prom import metric, metrics
+from sse import sse_blocks, sse_events
 
 
 @pytest.fixture(scope="module")
@@ -29,14 +30,6 @@ def gw():
     s = settings(max_concurrency=8, max_body_bytes=2_000_000)
     with Gateway(create_app(embedded_backend(s), s)) as g:
         yield g
-
-
-def sse_events(text):
-    out = []
-    for block in text.strip().split("\n\n"):
-        lines = dict(line.split(": ", 1) for line in block.splitlines())
-        out.append((lines["event"], json.loads(lines["data"])))
-    return out
 
 
 def decisions_of(results):
@@ -62,8 +55,10 @@ def test_sse_stream_frames_poses_summaries(gw):
     first = events[0][1]
     img = Image.open(io.BytesIO(base64.b64decode(first["frames"][1])))
     assert img.size == (128, 64)
-    assert np.asarray(first["poses"]).shape == (2, 15, 3)
-    assert set(first["summaries"][0]) == {"trajectory", "vision"}
+    assert np.asarray(first["trajectory"]).shape == (2, 15, 3)
+    assert set(first["seed_states"][0]) == {"trajectory", "vision"}
+    assert [b["id"] for b in sse_blocks(r.text)[:3]] == ["0", "1", "2"]
+    assert r.headers["cache-control"] == "no-cache" and r.headers["x-accel-buffering"] == "no"
     want = decisions_of(embedded_run(4, 2, 3))
     assert [d["decisions"] for _, d in events[:3]] == want
     assert events[-1][1]["steps"] == 3 and len(events[-1][1]["seed_states"]) == 2
@@ -242,16 +237,6 @@ def triton_metric(server, name, **labels):
     return metric(metrics(server), name, **labels)
 
 
-def read_until_frames(lines, n):
-    """Read an SSE stream's lines until ``n`` frame events have arrived."""
-    seen = 0
-    for line in lines:
-        if line == "event: frame":
-            seen += 1
-        if seen >= n and line.startswith("data:"):
-            return
-
-
 def strict_json(text):
     def refuse(constant):
         raise ValueError(f"not strict JSON: {constant}")
@@ -262,10 +247,7 @@ def strict_json(text):
 def strict_events(text):
     """The SSE events of a finished stream: each strict JSON (no NaN / Infinity), the frames' steps
     0, 1, ... in order, and one closing event (summary or error) with nothing after it."""
-    events = []
-    for block in text.strip().split("\n\n"):
-        lines = dict(line.split(": ", 1) for line in block.splitlines())
-        events.append((lines["event"], strict_json(lines["data"])))
+    events = sse_events(text, strict_json)
     kinds = [e for e, _ in events]
     assert kinds[-1] in ("summary", "error") and set(kinds[:-1]) <= {"frame"}, kinds
     assert [d["step"] for e, d in events if e == "frame"] == list(range(len(kinds) - 1)), kinds
@@ -328,10 +310,6 @@ def wait_for(condition, timeout, what, every=0.05):
         assert time.monotonic() - t0 < timeout, what
         time.sleep(every)
     return time.monotonic() - t0
-
-
-def gateway_metric(g, name, **labels):
-    return metric(httpx.get(g.url + "/metrics", timeout=10).text, name, **labels)
 
 
 def assert_idle(g, backend, servers):
@@ -628,9 +606,9 @@ def test_sync_and_async_clients(gw):
     with GatewayClient(gw.url) as c:
         steps = list(c.stream_rollout(steps=2, seed=3, batch=2))
         assert [s.step for s in steps] == [0, 1] and steps[0].frames.shape == (2, 64, 128, 3)
-        assert steps[0].poses.shape == (2, 15, 3) and c.ready()
+        assert steps[0].trajectory.shape == (2, 15, 3) and c.ready()
         whole = c.rollout(steps=1, seed=3)
-        assert whole[0].decisions["vision"][0] == steps[0].decisions["vision"][0]
+        assert whole[0].event.decisions.vision[0] == steps[0].event.decisions.vision[0]
         with pytest.raises(GatewayError, match="theta"):
             list(c.stream_rollout(steps=1, disk={"theta": -1}))
 
@@ -643,7 +621,7 @@ def test_sync_and_async_clients(gw):
             return got
 
     got = asyncio.run(go())
-    assert got[0].decisions["vision"][0] == steps[0].decisions["vision"][0]
+    assert got[0].event.decisions.vision[0] == steps[0].event.decisions.vision[0]
 
 
 def test_disk_client_cli_writes_the_same_files_as_disk_rollout(gw, tmp_path):
@@ -657,7 +635,9 @@ def test_disk_client_cli_writes_the_same_files_as_disk_rollout(gw, tmp_path):
     assert any((out / n).exists() for n in ("rollout.mp4", "rollout.gif"))
     summary = json.loads((out / "summary.json").read_text())
     assert summary["config"]["theta"] == 0.02 and summary["rollout_steps"] == 2
-    assert main(["rollout", "--url", gw.url, "--steps", "1", "--theta", "-1", "--out", str(tmp_path / "bad")]) == 1
+    with pytest.raises(SystemExit) as bad:  # refused by the wire model before anything is sent
+        main(["rollout", "--url", gw.url, "--steps", "1", "--theta", "-1", "--out", str(tmp_path / "bad")])
+    assert bad.value.code == 2
     assert main(["rollout", "--url", gw.url, "--steps", "1", "--scenario", "moon", "--out", str(tmp_path / "bad")]) == 1
     assert main(["rollout", "--url", gw.url, "--steps", "1", "--scenario", "braking", "--diffusion-steps", "5",
                  "--out", str(tmp_path / "braking"), "--no-video"]) == 0

@@ -16,15 +16,13 @@ pytest.importorskip("opentelemetry.instrumentation.fastapi")
 pytest.importorskip("opentelemetry.instrumentation.grpc")
 pytest.importorskip("pytriton")
 
-from otlp_receiver import OtlpReceiver  # noqa: E402
-from test_gateway import Gateway, settings  # noqa: E402
-from test_logging import Lines  # noqa: E402
-
 from disk import logs  # noqa: E402
-
 from disk.gateway.app import create_app  # noqa: E402
 from disk.gateway.backends import TritonBackend  # noqa: E402
 from disk.triton.launcher import TritonServer, trace_args  # noqa: E402
+from gateway_server import Gateway, settings  # noqa: E402
+from log_lines import Lines  # noqa: E402
+from otlp_receiver import OtlpReceiver  # noqa: E402
 
 STREAM = "/inference.GRPCInferenceService/ModelStreamInfer"
 

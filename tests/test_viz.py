@@ -6,8 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from disk import viz
 from disk.world import Camera, Scene, integrate_deltas
+from disk_client import viz
 
 PNG = b"\x89PNG\r\n\x1a\n"
 GIF = (b"GIF89a", b"GIF87a")

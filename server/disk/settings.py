@@ -51,17 +51,19 @@ class Settings(BaseSettings):
         1.0, gt=0, le=60, description="triton backend: a server that does not answer its probe within this is down"
     )
     api_keys: str = Field(
-        "", description="comma-separated API keys, each plain or as sha256:<hex digest>; empty: no authentication"
+        "", description="comma-separated API keys, each plain or as sha256:<hex digest>; empty: no authentication",
+        json_schema_extra={"secret": True},
     )
     max_concurrency: int = Field(4, ge=1, le=1024, description="rollouts in flight before 429")
     max_body_bytes: int = Field(16 * 2**20, ge=1024, le=2**30, description="largest accepted request body")
+    sse_ping_s: float = Field(15.0, gt=0, le=3600, description="seconds between keep-alive comments of an SSE stream")
     step_timeout_s: float = Field(
         300.0, gt=0, le=3600, description="triton backend: a server that streams no rollout step for this long has failed"
     )
     # -- sessions (the gateway; the Triton orchestrator when its model parameters leave them empty)
     session_url: str = Field(
         "", description="where sessions live: empty in memory (per process), redis://host:port/db in Redis "
-        "(shared by gateway replicas)"
+        "(shared by gateway replicas)", json_schema_extra={"secret": True},
     )
     session_ttl_s: float = Field(600.0, gt=0, le=30 * 86400, description="a session expires this long after its last step")
     max_sessions: int = Field(1024, ge=1, le=10_000_000, description="sessions kept (the least recently used go first)")
@@ -91,6 +93,11 @@ class Settings(BaseSettings):
     )
     triton_trace_file: str = Field("", description="disk triton: the trace file of triton_trace=triton (written at shutdown)")
     triton_trace_rate: int = Field(1, ge=1, le=1_000_000, description="disk triton: trace one request in this many")
+
+    @classmethod
+    def secret_fields(cls) -> set[str]:
+        """The settings whose values may hold a credential: never echoed in an error."""
+        return {n for n, f in cls.model_fields.items() if (f.json_schema_extra or {}).get("secret")}
 
     @property
     def triton_url_list(self) -> list[str]:

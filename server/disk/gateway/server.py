@@ -58,8 +58,3 @@ def run(app, settings: Settings) -> None:
 
     # uvicorn's own lines through the structured logs (log_config None); the gateway logs each request
     uvicorn.run(app, host=settings.host, port=settings.port, log_config=None, access_log=False)
-
-
-def serve(settings: Optional[Settings] = None) -> None:
-    settings = settings or get_settings()
-    run(build_app(settings), settings)
