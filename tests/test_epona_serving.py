@@ -123,5 +123,5 @@ def test_model_configs_parse_and_the_gpu_warmup_has_epona_shapes():
         cfg = text_format.Parse((repo / name / "configs" / "gpu.pbtxt").read_text(), model_config_pb2.ModelConfig())
         (warmup,) = cfg.model_warmup
         assert {k: list(v.dims) for k, v in warmup.inputs.items()} == inputs
-        declared = {i.name for i in cfg.input}
+        declared = {i.name for i in cfg.input} - {"CKEY"}  # the COND cache key: not in the warm-up
         assert set(inputs) == declared

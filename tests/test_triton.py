@@ -89,6 +89,66 @@ def test_tiny_model_through_triton_equals_embedded(tiny_server):
     assert_same(steps, local, atol=1e-5)
 
 
+def cond_cache(text, model):
+    return {o: metric(text, "disk_cond_cache_total", model=model, outcome=o) for o in ("hit", "miss", "store")}
+
+
+def test_cond_goes_to_each_branch_model_once_per_rollout_step(analytic_server):
+    before = metrics(analytic_server)
+    steps = list(stream_rollout(analytic_server.grpc_url, {"steps": 2, "seed": 4, "batch": 2}))
+    after = metrics(analytic_server)
+    assert_same(steps, embedded("analytic", 4, 2, 2, DiskConfig()), atol=1e-5)
+    for model, b in (("trajdit", "trajectory"), ("visdit", "vision")):
+        calls = sum(s.info["network_calls"][b] for s in steps)
+        got = {k: v - cond_cache(before, model)[k] for k, v in cond_cache(after, model).items()}
+        # the first request of each rollout step stores both samples' rows, every later one hits
+        assert got == {"store": 2 * 2, "hit": calls - 2, "miss": 0}, (model, got)
+        n = metric(after, "nv_inference_request_success", model=model) - metric(before, "nv_inference_request_success", model=model)
+        assert n == calls
+
+
+@pytest.fixture(scope="module")
+def small_cache_server(tmp_path_factory):
+    """The analytic model behind branch models whose COND cache holds one sample's row."""
+    import shutil
+
+    from disk.models.base import cond_spec
+    from disk.triton.launcher import DEFAULT_MODEL_REPOSITORY
+
+    model = load_world_model("analytic").model
+    row = 4 * sum(int(np.prod(s)) for s in cond_spec(model).values())
+    repo = tmp_path_factory.mktemp("repo") / "model_repository"
+    shutil.copytree(DEFAULT_MODEL_REPOSITORY, repo)
+    for name in ("trajdit", "visdit"):
+        cfg = repo / name / "config.pbtxt"
+        text = cfg.read_text()
+        assert 'key: "cond_cache_mb" value: { string_value: "256" }' in text
+        cfg.write_text(text.replace('string_value: "256"', f'string_value: "{1.5 * row / 2**20:.6f}"'))
+    log = tmp_path_factory.mktemp("triton") / "small-cache.log"
+    server = TritonServer.on_free_ports(model_repository=repo, log_file=log, env={"DISK_MODEL": "analytic"}).start(timeout=180)
+    yield server
+    server.stop()
+
+
+def test_an_evicted_cond_is_resent_and_the_stream_is_unchanged(small_cache_server):
+    server = small_cache_server
+    cfg = {"steps": 2, "seed": 6, "batch": 2, "theta": 0.05}
+    before = metrics(server)
+    steps = list(stream_rollout(server.grpc_url, cfg))
+    after = metrics(server)
+    assert_same(steps, embedded("analytic", 6, 2, 2, DiskConfig(theta=0.05)), atol=1e-5)
+    for model, b in (("trajdit", "trajectory"), ("visdit", "vision")):
+        calls = sum(s.info["network_calls"][b] for s in steps)
+        got = {k: v - cond_cache(before, model)[k] for k, v in cond_cache(after, model).items()}
+        # two rows never fit: a two-sample request after the first misses, and is resent with COND
+        assert got["miss"] > 0 and got["hit"] + got["miss"] == calls - 2, (model, got)
+        assert got["store"] >= 2 * 2 + got["miss"]  # each resend stores the rows it carries again
+        # Triton's own count: one request per call, and one more per miss (the resend)
+        n = sum(metric(after, f"nv_inference_request_{o}", model=model) - metric(before, f"nv_inference_request_{o}", model=model)
+                for o in ("success", "failure"))
+        assert n == calls + got["miss"]
+
+
 def test_client_context_instead_of_a_scenario(analytic_server):
     scene = Scene(9)
     frames, poses = scene.context(index=9, frames=10)

@@ -29,6 +29,7 @@ from ..service import InvalidRequest, RolloutService
 from ..sessions import open_session_store
 from ..settings import get_settings
 from . import protocol as P
+from .condcache import CondCache, key_list
 from .networks import TritonNetworks, from_pb, to_pb
 
 
@@ -71,36 +72,83 @@ def _input(request, name: str):
     return None if t is None else from_pb(t)
 
 
+_WIRE = {torch.float32: "FP32", torch.int64: "INT64"}
+
+
+class CondMiss(Exception):
+    pass
+
+
 class NetworkModel:
-    """One of the three networks; ``branch`` is ``mst``, ``trajectory`` or ``vision``."""
+    """One of the three networks; ``branch`` is ``mst``, ``trajectory`` or ``vision``.
+
+    The branch models keep the packed conditioning they were sent (:class:`CondCache`, parameter
+    ``cond_cache_mb``): a request names its rows by ``CKEY`` and carries ``COND`` only when the
+    orchestrator has not sent them to this model before."""
 
     branch = "mst"
 
     def initialize(self, args: dict) -> None:
-        self.model, _ = _load(args, self.branch)
+        self.model, params = _load(args, self.branch)
         self.spec = cond_spec(self.model)
         self.device = self.model.device
         t, (n, c) = self.model.context_frames, self.model.vision_shape
         d = sum(int(np.prod(s)) for s in self.spec.values())
         self.shapes = {
             "mst": {P.LATENTS: (t, n, c), P.POSES: (t, 3)},
-            "trajectory": {P.X: tuple(self.model.trajectory_shape), P.TIME: (1,), P.COND: (d,)},
-            "vision": {P.X: (n, c), P.TIME: (1,), P.COND: (d,), P.POSE: (3,)},
+            "trajectory": {P.X: tuple(self.model.trajectory_shape), P.TIME: (1,)},
+            "vision": {P.X: (n, c), P.TIME: (1,), P.POSE: (3,)},
         }[self.branch]
+        self.cond_width = d
+        mb = float(params.get("cond_cache_mb") or 256)
+        self.cache = CondCache(int(mb * 2**20)) if self.branch != "mst" else None
+        self.cache_metric = None
+        if self.cache is not None:
+            self.cache_family = family = pb_utils.MetricFamily(  # kept: its metrics need it alive
+                "disk_cond_cache_total", "COND cache lookups and stores of a branch model", pb_utils.MetricFamily.COUNTER
+            )
+            model = json.loads(args["model_config"])["name"]
+            self.cache_metric = {o: family.Metric(labels={"model": model, "outcome": o}) for o in ("hit", "miss", "store")}
+
+    def _tensor(self, request, name: str, shape: tuple, dtype=torch.float32, required: bool = True):
+        x = _input(request, name)
+        if x is None:
+            if required:
+                raise InvalidArgument(f"{name}: missing input")
+            return None
+        if tuple(x.shape[1:]) != shape:
+            raise InvalidArgument(f"{name}: expected shape [batch, {', '.join(map(str, shape))}], got {list(x.shape)}")
+        if x.dtype != dtype:
+            raise InvalidArgument(f"{name}: expected {_WIRE[dtype]}, got {x.dtype}")
+        if dtype.is_floating_point and not bool(torch.isfinite(x).all()):
+            raise InvalidArgument(f"{name}: must be finite (found NaN or Inf)")
+        return x
 
     def _read(self, request) -> dict:
-        out = {}
-        for name, shape in self.shapes.items():
-            x = _input(request, name)
-            if x is None:
-                raise InvalidArgument(f"{name}: missing input")
-            if tuple(x.shape[1:]) != shape:
-                raise InvalidArgument(f"{name}: expected shape [batch, {', '.join(map(str, shape))}], got {list(x.shape)}")
-            if x.dtype != torch.float32:
-                raise InvalidArgument(f"{name}: expected FP32, got {x.dtype}")
-            if not bool(torch.isfinite(x).all()):
-                raise InvalidArgument(f"{name}: must be finite (found NaN or Inf)")
-            out[name] = x
+        out = {name: self._tensor(request, name, shape) for name, shape in self.shapes.items()}
+        if self.cache is None:
+            return out
+        batch = out[P.X].shape[0]
+        cond = self._tensor(request, P.COND, (self.cond_width,), required=False)
+        keys = self._tensor(request, P.COND_KEY, (2,), torch.int64, required=False)
+        for name, x in ((P.COND, cond), (P.COND_KEY, keys)):
+            if x is not None and x.shape[0] != batch:
+                raise InvalidArgument(f"{name}: expected {batch} rows (the batch of X), got {x.shape[0]}")
+        if keys is None:
+            if cond is None:
+                raise InvalidArgument(f"{P.COND}: missing input (send COND, or CKEY naming rows sent before)")
+        else:
+            names = key_list(keys)
+            if cond is not None:
+                self.cache.put(names, cond)
+                self.cache_metric["store"].increment(len(names))
+            else:
+                cond = self.cache.get(names)
+                if cond is None:
+                    self.cache_metric["miss"].increment(1)
+                    raise CondMiss(f"{P.COND_MISS}: {self.branch} holds no COND row for some of the {len(names)} keys")
+                self.cache_metric["hit"].increment(1)
+        out[P.COND] = cond
         return out
 
     def _evaluate(self, x: dict) -> torch.Tensor:
@@ -122,10 +170,13 @@ class NetworkModel:
                 good.append(i)
             except InvalidArgument as e:
                 responses[i] = _error(str(e))
+            except CondMiss as e:  # not the client's fault: the orchestrator resends with COND
+                responses[i] = _error(str(e), getattr(pb_utils.TritonError, "UNAVAILABLE", pb_utils.TritonError.INTERNAL))
         if good:
             # one evaluation for the whole dynamic batch
-            sizes = [x[next(iter(self.shapes))].shape[0] for x in inputs]
-            merged = {k: torch.cat([x[k] for x in inputs]) for k in self.shapes} if len(inputs) > 1 else inputs[0]
+            names = list(inputs[0])
+            sizes = [x[names[0]].shape[0] for x in inputs]
+            merged = {k: torch.cat([x[k] for x in inputs]) for k in names} if len(inputs) > 1 else inputs[0]
             out = self._evaluate(merged).float().contiguous()
             name = P.COND if self.branch == "mst" else P.VELOCITY
             for i, part in zip(good, torch.split(out, sizes)):

@@ -16,6 +16,7 @@ from torch.utils.dlpack import from_dlpack, to_dlpack
 from ..models.base import Cond, WorldModel
 from ..orchestration.rollout import Networks
 from . import protocol as P
+from .condcache import SentKeys, key_list, new_keys
 
 
 def to_pb(name: str, t: torch.Tensor) -> "pb_utils.Tensor":
@@ -30,45 +31,68 @@ class BackendError(RuntimeError):
     pass
 
 
+class CondMissError(BackendError):
+    """The branch model does not hold the COND rows a request named (evicted, restarted, or another
+    instance): the caller resends them."""
+
+
+def request(model: str, inputs: list, outputs: list[str], device: torch.device) -> "pb_utils.InferenceRequest":
+    """The one place a BLS request is built (per-request parameters such as a trace id go here)."""
+    kw = {}
+    if device.type == "cuda" and hasattr(pb_utils, "PreferredMemory"):
+        # outputs stay on the orchestrator's GPU: no host round trip
+        kw["preferred_memory"] = pb_utils.PreferredMemory(pb_utils.TRITONSERVER_MEMORY_GPU, device.index or 0)
+    return pb_utils.InferenceRequest(model_name=model, inputs=inputs, requested_output_names=outputs, **kw)
+
+
 async def infer(model: str, inputs: list, outputs: list[str], device: torch.device) -> list[torch.Tensor]:
     """One BLS request; the outputs come back on ``device`` (the orchestrator's), wherever the
     network model ran (a GPU instance answers with GPU tensors)."""
-    request = pb_utils.InferenceRequest(model_name=model, inputs=inputs, requested_output_names=outputs)
-    response = await request.async_exec()
+    response = await request(model, inputs, outputs, device).async_exec()
     if response.has_error():
-        raise BackendError(f"{model}: {response.error().message()}")
+        message = response.error().message()
+        raise (CondMissError if P.COND_MISS in message else BackendError)(f"{model}: {message}")
     return [from_pb(pb_utils.get_output_tensor_by_name(response, name)).to(device) for name in outputs]
 
 
 class TritonNetworks(Networks):
-    """Networks of a rollout reached by BLS; ``model`` supplies the codec and the shapes only."""
+    """Networks of a rollout reached by BLS; ``model`` supplies the codec and the shapes only.
+
+    The packed conditioning of a rollout step goes to each branch model once: :meth:`condition` names
+    its rows (``cond["keys"]``, int64 ``[id, sample]``, gathered with the other entries when the
+    engine sub-batches), and a branch request carries ``COND`` only for rows that model was not sent
+    yet, or after it answered a COND miss."""
 
     def __init__(self, model: WorldModel) -> None:
         self.model = model
+        self.sent = SentKeys()
 
     async def condition(self, latents: torch.Tensor, poses: torch.Tensor) -> Cond:
         (cond,) = await infer(
             P.MST_MODEL, [to_pb(P.LATENTS, latents.float()), to_pb(P.POSES, poses.float())], [P.COND], self.model.device
         )
-        return {"packed": cond}
+        return {"packed": cond, "keys": new_keys(cond.shape[0], cond.device)}
+
+    async def _branch(self, model: str, tensors: dict, cond: Cond) -> torch.Tensor:
+        keys = cond["keys"].cpu()  # [n, 2] int64: 16 bytes a sample
+        names = key_list(keys)
+        tensors = {**tensors, P.COND_KEY: keys}
+        if self.sent.all_sent(model, names):
+            try:
+                (v,) = await infer(model, [to_pb(k, t) for k, t in tensors.items()], [P.VELOCITY], self.model.device)
+                return v
+            except CondMissError:
+                pass
+        tensors[P.COND] = cond["packed"]
+        (v,) = await infer(model, [to_pb(k, t) for k, t in tensors.items()], [P.VELOCITY], self.model.device)
+        self.sent.mark(model, names)
+        return v
 
     async def trajectory(self, x: torch.Tensor, t: torch.Tensor, cond: Cond) -> torch.Tensor:
-        (v,) = await infer(
-            P.TRAJDIT_MODEL,
-            [to_pb(P.X, x), to_pb(P.TIME, t.reshape(-1, 1)), to_pb(P.COND, cond["packed"])],
-            [P.VELOCITY],
-            self.model.device,
-        )
-        return v
+        return await self._branch(P.TRAJDIT_MODEL, {P.X: x, P.TIME: t.reshape(-1, 1)}, cond)
 
     async def vision(self, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor) -> torch.Tensor:
-        (v,) = await infer(
-            P.VISDIT_MODEL,
-            [to_pb(P.X, x), to_pb(P.TIME, t.reshape(-1, 1)), to_pb(P.COND, cond["packed"]), to_pb(P.POSE, pose)],
-            [P.VELOCITY],
-            self.model.device,
-        )
-        return v
+        return await self._branch(P.VISDIT_MODEL, {P.X: x, P.TIME: t.reshape(-1, 1), P.POSE: pose}, cond)
 
     async def decode(self, latents: torch.Tensor) -> torch.Tensor:
         return self.model.codec.decode(latents)

@@ -13,6 +13,11 @@ X = "X"  # branch input, fp32 [..] the noisy latent
 TIME = "T"  # branch input, fp32 [1]
 POSE = "POSE"  # visdit input, fp32 [3] the first predicted pose (normalised)
 VELOCITY = "V"  # branch output
+# branch input, int64 [2] per sample: [conditioning id, sample] naming a COND row the model process
+# keeps (disk.triton.condcache); sent with COND the row is stored, sent alone it is looked up
+COND_KEY = "CKEY"
+# the error a branch model answers when it does not hold a named COND row: resend with COND
+COND_MISS = "COND cache miss"
 
 # disk_rollout (decoupled; one response per rollout step)
 IN_FRAMES = "FRAMES"  # optional uint8 [B, T, H, W, 3]: the client's own context frames
