@@ -2,7 +2,6 @@
 
 import pytest
 import torch
-
 from disk.triton.condcache import CondCache, SentKeys, key_list, new_keys
 
 

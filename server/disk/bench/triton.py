@@ -1,28 +1,305 @@
 """The Triton path against the embedded path, same seeds and settings (a section of ``make bench``).
 
 - latency per rollout step (batch 1) for policies ``none`` and ``disk``: embedded engine in this
-  process at 1 torch thread (the CPU configuration of each Triton model), the same at the default
-  thread count for reference, and Triton (gRPC stream to ``disk_rollout``, networks by BLS);
-- the serving overhead per network evaluation (policy ``none``: the extra time over 200 evaluations)
-  and per skipped step (policy ``disk``: what is left after the evaluations are paid);
-- throughput in rollout steps per second with 1 and 4 concurrent rollouts.
+  process at 1 torch thread (the CPU configuration of each Triton model) and at the default thread
+  count (the embedded path's default settings), and Triton (gRPC stream to ``disk_rollout``,
+  networks by BLS);
+- Triton's floor: BLS round trips from inside a stub to a trivial python model with our tensor
+  sizes, beside the same requests to our ``trajdit`` / ``visdit`` (a bench-only repository: the
+  model repository plus three generated models, in a temp dir);
+- the serving overhead per network evaluation and per skipped step, and a projection at Epona's
+  size from the per-call and per-byte costs;
+- throughput in rollout steps per second with 1 and 4 concurrent rollouts;
+- sizing: throughput and latency against concurrency for each network model under instance counts,
+  queue delays and thread counts (our own client, perf_analyzer's concurrency method);
+- the targets of issue 12 that this section measures, against their goals.
 """
 
 from __future__ import annotations
 
+import json
+import re
+import shutil
 import statistics
+import tempfile
 import threading
 import time
+from pathlib import Path
 
+import numpy as np
 import torch
 
 from ..models import load_world_model
+from ..models.base import cond_spec
 from ..orchestration import RolloutEngine
-from .core import contexts
 from ..schemas import DiskConfig
+from ..triton import protocol as P
+from ..triton.launcher import DEFAULT_MODEL_REPOSITORY
+from .core import contexts
 
 SECTION = "triton"
 POLICIES = {"none": {"policy": "none"}, "disk": {}}
+TARGET_RATIO = 1.2  # issue 12: Triton within 1.2x of the embedded path per rollout step
+
+
+# -- the floor: Triton's own cost of a BLS round trip, with our tensor sizes ------------------------
+
+_ECHO = '''"""Bench only: answers V = a copy of X, nothing evaluated (the floor of a BLS round trip)."""
+import torch
+import triton_python_backend_utils as pb_utils
+from torch.utils.dlpack import to_dlpack
+
+
+class TritonPythonModel:
+    def execute(self, requests):
+        out = []
+        for r in requests:
+            x = torch.from_dlpack(pb_utils.get_input_tensor_by_name(r, "X").to_dlpack()).clone()
+            out.append(pb_utils.InferenceResponse(output_tensors=[pb_utils.Tensor.from_dlpack("V", to_dlpack(x))]))
+        return out
+'''
+
+_FLOOR_BLS = '''"""Bench only: times N BLS round trips to one model from inside a python-backend stub."""
+import json
+import time
+
+import numpy as np
+import torch
+import triton_python_backend_utils as pb_utils
+from torch.utils.dlpack import to_dlpack
+
+
+def pb(name, t):
+    return pb_utils.Tensor.from_dlpack(name, to_dlpack(t.contiguous()))
+
+
+class TritonPythonModel:
+    async def execute(self, requests):
+        out = []
+        for r in requests:
+            spec = json.loads(json.loads(r.parameters())["spec"])
+            tensors = {k: torch.full(s, v, dtype=getattr(torch, d)) for k, (s, d, v) in spec["inputs"].items()}
+            first = {k: torch.full(s, v, dtype=getattr(torch, d)) for k, (s, d, v) in spec.get("first", {}).items()}
+            times = []
+            for i in range(spec["warmup"] + spec["n"]):
+                t0 = time.perf_counter()
+                send = {**tensors, **first} if i == 0 else tensors
+                req = pb_utils.InferenceRequest(model_name=spec["model"], inputs=[pb(k, v) for k, v in send.items()],
+                                                requested_output_names=["V"])
+                resp = await req.async_exec()
+                if resp.has_error():
+                    raise pb_utils.TritonModelException(resp.error().message())
+                torch.from_dlpack(pb_utils.get_output_tensor_by_name(resp, "V").to_dlpack())
+                times.append(time.perf_counter() - t0)
+            doc = json.dumps(times[spec["warmup"]:]).encode()
+            out.append(pb_utils.InferenceResponse(output_tensors=[pb_utils.Tensor("STATS", np.array([doc], dtype=np.object_))]))
+        return out
+'''
+
+
+def _dims(shape) -> str:
+    return ", ".join(str(s) for s in shape)
+
+
+def floor_repository(dst: Path, model) -> Path:
+    """A copy of the model repository plus ``floor_echo_{trajectory,vision}`` (V = X, tensors as
+    trajdit's / visdit's) and ``floor_bls`` (times BLS round trips from inside a stub)."""
+    shutil.copytree(DEFAULT_MODEL_REPOSITORY, dst)
+    n, c = model.vision_shape
+    for branch, x in (("trajectory", tuple(model.trajectory_shape)), ("vision", (n, c))):
+        d = dst / f"floor_echo_{branch}"
+        (d / "1").mkdir(parents=True)
+        (d / "1" / "model.py").write_text(_ECHO)
+        (d / "config.pbtxt").write_text(
+            f'name: "floor_echo_{branch}"\nbackend: "python"\nmax_batch_size: 64\ninput [ '
+            f'{{ name: "X", data_type: TYPE_FP32, dims: [ {_dims(x)} ] }}, {{ name: "T", data_type: TYPE_FP32, dims: [ 1 ] }}, '
+            '{ name: "COND", data_type: TYPE_FP32, dims: [ -1 ], optional: true }, '
+            '{ name: "CKEY", data_type: TYPE_INT64, dims: [ 2 ], optional: true }, '
+            '{ name: "POSE", data_type: TYPE_FP32, dims: [ 3 ], optional: true } ]\n'
+            f'output [ {{ name: "V", data_type: TYPE_FP32, dims: [ {_dims(x)} ] }} ]\n'
+            "dynamic_batching { max_queue_delay_microseconds: 0 }\ninstance_group [ { count: 1, kind: KIND_CPU } ]\n"
+        )
+    d = dst / "floor_bls"
+    (d / "1").mkdir(parents=True)
+    (d / "1" / "model.py").write_text(_FLOOR_BLS)
+    (d / "config.pbtxt").write_text(
+        'name: "floor_bls"\nbackend: "python"\nmax_batch_size: 0\n'
+        'input [ { name: "N", data_type: TYPE_INT32, dims: [ 1 ] } ]\n'
+        'output [ { name: "STATS", data_type: TYPE_STRING, dims: [ 1 ] } ]\n'
+        "instance_group [ { count: 1, kind: KIND_CPU } ]\n"
+    )
+    return dst
+
+
+def floor_cases(model) -> dict:
+    """(target model, inputs of every request, inputs of the first only) for each case: a branch
+    request naming its COND rows by key (what a cache hit sends), and one carrying COND (before)."""
+    n, c = model.vision_shape
+    d = sum(int(np.prod(s)) for s in cond_spec(model).values())
+    key = {P.COND_KEY: [[1, 2], "int64", 7]}
+    cond = {P.COND: [[1, d], "float32", 0.5]}
+    traj = {P.X: [[1, *model.trajectory_shape], "float32", 0.1], P.TIME: [[1, 1], "float32", 0.5]}
+    vis = {P.X: [[1, n, c], "float32", 0.1], P.TIME: [[1, 1], "float32", 0.5], P.POSE: [[1, 3], "float32", 0.0]}
+    return {
+        ("trajectory", "floor, COND by key"): ("floor_echo_trajectory", {**traj, **key}, {}),
+        ("trajectory", "floor, COND sent"): ("floor_echo_trajectory", {**traj, **cond}, {}),
+        ("trajectory", "ours (trajdit), COND by key"): (P.TRAJDIT_MODEL, {**traj, **key}, cond),
+        ("trajectory", "ours (trajdit), COND sent"): (P.TRAJDIT_MODEL, {**traj, **cond}, {}),
+        ("vision", "floor, COND by key"): ("floor_echo_vision", {**vis, **key}, {}),
+        ("vision", "floor, COND sent"): ("floor_echo_vision", {**vis, **cond}, {}),
+        ("vision", "ours (visdit), COND by key"): (P.VISDIT_MODEL, {**vis, **key}, cond),
+        ("vision", "ours (visdit), COND sent"): (P.VISDIT_MODEL, {**vis, **cond}, {}),
+    }, 4 * d
+
+
+def measure_floor(url: str, model, n: int = 150, warmup: int = 15) -> dict:
+    import tritonclient.grpc as grpcclient
+
+    cases, cond_bytes = floor_cases(model)
+    client = grpcclient.InferenceServerClient(url)
+    out = {"cond_bytes": cond_bytes, "calls": {}, "eval_ms": {}}
+    try:
+        for name, (target, inputs, first) in cases.items():
+            spec = {"model": target, "inputs": inputs, "first": first, "n": n, "warmup": warmup}
+            x = grpcclient.InferInput("N", [1], "INT32")
+            x.set_data_from_numpy(np.array([n], dtype=np.int32))
+            r = client.infer("floor_bls", [x], parameters={"spec": json.dumps(spec)}, timeout=600)
+            times = json.loads(r.as_numpy("STATS")[0])
+            out["calls"][name] = 1000 * statistics.median(times)
+    finally:
+        client.close()
+    # the same evaluations in this process at 1 thread (the model processes' setting)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        nn_, c = model.vision_shape
+        cond = {k: torch.full((1, *s), 0.5) for k, s in cond_spec(model).items()}
+        t = torch.full((1,), 0.5)
+        fns = {
+            "trajectory": lambda: model.trajectory_velocity(torch.full((1, *model.trajectory_shape), 0.1), t, cond),
+            "vision": lambda: model.vision_velocity(torch.full((1, nn_, c), 0.1), t, cond, torch.zeros(1, 3)),
+        }
+        with torch.inference_mode():
+            for branch, fn in fns.items():
+                times = []
+                for i in range(warmup + n // 3):
+                    t0 = time.perf_counter()
+                    fn()
+                    times.append(time.perf_counter() - t0)
+                out["eval_ms"][branch] = 1000 * statistics.median(times[warmup:])
+    finally:
+        torch.set_num_threads(threads)
+    return out
+
+
+# -- sizing: throughput and latency against concurrency for each network model ----------------------
+
+SIZING_VARIANTS = {
+    # name: {setting: value} applied to mst, trajdit and visdit alike
+    "1 instance, no delay": {"count": 1, "delay_us": 0, "threads": 1},
+    "1 instance, 2 ms delay": {"count": 1, "delay_us": 2000, "threads": 1},
+    "2 instances, no delay": {"count": 2, "delay_us": 0, "threads": 1},
+    "1 instance, 2 threads": {"count": 1, "delay_us": 0, "threads": 2},
+}
+NETWORK_MODELS = (P.MST_MODEL, P.TRAJDIT_MODEL, P.VISDIT_MODEL)
+
+
+def variant_repository(dst: Path, count: int, delay_us: int, threads: int, models=NETWORK_MODELS) -> Path:
+    """A copy of the network models' part of the repository with instance count, queue delay and
+    torch threads rewritten (the orchestrator is left out: the sweep calls the networks directly)."""
+    dst.mkdir(parents=True)
+    for name in models:
+        shutil.copytree(DEFAULT_MODEL_REPOSITORY / name, dst / name)
+        cfg = dst / name / "config.pbtxt"
+        text = cfg.read_text()
+        for pattern, new in (
+            (r"count: \d+", f"count: {count}"),
+            (r"max_queue_delay_microseconds: \d+", f"max_queue_delay_microseconds: {delay_us}"),
+            (r'key: "threads" value: \{ string_value: "\d+" \}', f'key: "threads" value: {{ string_value: "{threads}" }}'),
+        ):
+            text, k = re.subn(pattern, new, text)
+            if k != 1:
+                raise RuntimeError(f"{cfg}: expected one {pattern!r}")
+        cfg.write_text(text)
+    return dst
+
+
+def network_inputs(model, name: str) -> dict:
+    """Batch-1 request tensors of one network model (a branch request carries COND, no key)."""
+    rng = np.random.default_rng(0)
+    t, (n, c) = model.context_frames, model.vision_shape
+    d = sum(int(np.prod(s)) for s in cond_spec(model).values())
+    f = lambda *s: rng.standard_normal(s).astype(np.float32)
+    return {
+        P.MST_MODEL: {P.LATENTS: f(1, t, n, c), P.POSES: f(1, t, 3) * 0.1},
+        P.TRAJDIT_MODEL: {P.X: f(1, *model.trajectory_shape), P.TIME: np.full((1, 1), 0.5, np.float32), P.COND: f(1, d)},
+        P.VISDIT_MODEL: {P.X: f(1, n, c), P.TIME: np.full((1, 1), 0.5, np.float32), P.COND: f(1, d),
+                         P.POSE: np.zeros((1, 3), np.float32)},
+    }[name]
+
+
+def sweep(url: str, name: str, inputs: dict, concurrency: int, window_s: float, warmup: int = 3) -> dict:
+    """perf_analyzer's concurrency mode with our own client: ``concurrency`` clients each keep one
+    synchronous request outstanding for ``window_s``; throughput and latency percentiles."""
+    import tritonclient.grpc as grpcclient
+
+    lat: list[float] = []
+    lock = threading.Lock()
+    start = threading.Barrier(concurrency + 1)
+    end = [0.0]
+
+    def client():
+        c = grpcclient.InferenceServerClient(url)
+        tensors = []
+        for k, v in inputs.items():
+            x = grpcclient.InferInput(k, list(v.shape), "FP32")
+            x.set_data_from_numpy(v)
+            tensors.append(x)
+        try:
+            for _ in range(warmup):
+                c.infer(name, tensors)
+            start.wait()
+            mine = []
+            while time.perf_counter() < end[0]:
+                t0 = time.perf_counter()
+                c.infer(name, tensors)
+                mine.append(time.perf_counter() - t0)
+            with lock:
+                lat.extend(mine)
+        finally:
+            c.close()
+
+    threads = [threading.Thread(target=client) for _ in range(concurrency)]
+    for th in threads:
+        th.start()
+    end[0] = time.perf_counter() + 3600
+    start.wait()
+    t0 = time.perf_counter()
+    end[0] = t0 + window_s
+    for th in threads:
+        th.join()
+    wall = time.perf_counter() - t0
+    lat.sort()
+    q = lambda p: 1000 * lat[min(len(lat) - 1, int(p * len(lat)))]
+    return {"throughput": len(lat) / wall, "p50_ms": q(0.5), "p95_ms": q(0.95), "n": len(lat)}
+
+
+def run_sizing(model, concurrency=(1, 2, 4), window_s: float = 2.0, variants=None) -> dict:
+    from ..triton.launcher import TritonServer
+
+    out = {}
+    for vname, v in (variants or SIZING_VARIANTS).items():
+        with tempfile.TemporaryDirectory(prefix="disk-sizing-") as tmp:
+            repo = variant_repository(Path(tmp) / "repo", **v)
+            server = TritonServer.on_free_ports(model_repository=repo, env={"DISK_MODEL": "tiny"}).start(timeout=240)
+            try:
+                for name in NETWORK_MODELS:
+                    inputs = network_inputs(model, name)
+                    for c in concurrency:
+                        out[(vname, name, c)] = sweep(server.grpc_url, name, inputs, c, window_s)
+            finally:
+                server.stop()
+    return out
 
 
 def _embedded_steps(engine, model, cfg, seeds, steps):
@@ -58,48 +335,73 @@ def _throughput(fn, concurrency: int, steps: int) -> float:
     return concurrency * steps / (time.perf_counter() - t0)
 
 
-def run(seeds=(0, 1, 2), steps=3, throughput_steps=3) -> dict:
+def run(seeds=(0, 1, 2), steps=3, throughput_steps=3, sizing: bool = True, budget_s: float = 60.0) -> dict:
     from ..triton.launcher import TritonServer
 
     model = load_world_model("tiny").model
     engine = RolloutEngine(model)
     default_threads = torch.get_num_threads()
-    server = TritonServer.on_free_ports(env={"DISK_MODEL": "tiny"}).start(timeout=180)
-    res: dict = {"latency": {}, "throughput": {}, "threads": default_threads}
-    try:
-        url = server.grpc_url
-        for settings in POLICIES.values():  # warm-up of both paths
-            _triton_steps(url, settings, 0, 1)
-            _embedded_steps(engine, model, DiskConfig(**settings), [0], 1)
-        for name, settings in POLICIES.items():
-            cfg = DiskConfig(**settings)
-            rows = {"embedded (1 thread)": [], f"embedded ({default_threads} threads)": [], "triton": []}
-            for seed in seeds:  # interleaved
-                torch.set_num_threads(1)
-                rows["embedded (1 thread)"] += _embedded_steps(engine, model, cfg, [seed], steps)
-                torch.set_num_threads(default_threads)
-                rows[f"embedded ({default_threads} threads)"] += _embedded_steps(engine, model, cfg, [seed], steps)
-                rows["triton"] += _triton_steps(url, settings, seed, steps)
-            res["latency"][name] = rows
-        for name, settings in POLICIES.items():
-            cfg = DiskConfig(**settings)
+    res: dict = {"latency": {}, "throughput": {}, "threads": default_threads, "load": {}}
+    res["load"]["start"] = _load()
+    with tempfile.TemporaryDirectory(prefix="disk-bench-triton-") as tmp:
+        repo = floor_repository(Path(tmp) / "repo", model)
+        server = TritonServer.on_free_ports(model_repository=repo, env={"DISK_MODEL": "tiny"}).start(timeout=240)
+        try:
+            url = server.grpc_url
+            for settings in POLICIES.values():  # warm-up of both paths
+                _triton_steps(url, settings, 0, 1)
+                _embedded_steps(engine, model, DiskConfig(**settings), [0], 1)
+            res["floor"] = measure_floor(url, model)
+            for name, settings in POLICIES.items():
+                cfg = DiskConfig(**settings)
+                rows = {"embedded (1 thread)": [], f"embedded ({default_threads} threads)": [], "triton": []}
+                paths = {
+                    "embedded (1 thread)": (1, lambda seed, cfg=cfg: _embedded_steps(engine, model, cfg, [seed], steps)),
+                    f"embedded ({default_threads} threads)": (
+                        default_threads, lambda seed, cfg=cfg: _embedded_steps(engine, model, cfg, [seed], steps)),
+                    "triton": (default_threads, lambda seed, settings=settings: _triton_steps(url, settings, seed, steps)),
+                }
+                for seed in seeds:  # interleaved
+                    for path, (threads, fn) in paths.items():
+                        # a path past its time budget takes no more seeds (a loaded machine can make
+                        # OpenMP's spinning threads 100x slower); the table says how many it took
+                        if rows[path] and sum(t for t, _ in rows[path]) > budget_s:
+                            continue
+                        torch.set_num_threads(threads)
+                        rows[path] += fn(seed)
+                    torch.set_num_threads(default_threads)
+                res["latency"][name] = rows
+            for name, settings in POLICIES.items():
+                cfg = DiskConfig(**settings)
 
-            def remote(i, settings=settings):
-                _triton_steps(url, settings, 100 + i, throughput_steps)
+                def remote(i, settings=settings):
+                    _triton_steps(url, settings, 100 + i, throughput_steps)
 
-            res["throughput"][("triton", name, 1)] = _throughput(remote, 1, throughput_steps)
-            res["throughput"][("triton", name, 4)] = _throughput(remote, 4, throughput_steps)
-            # embedded: one rollout at a time, and four rollouts as one batch of 4 in one engine
-            t0 = time.perf_counter()
-            _embedded_steps(engine, model, cfg, [100], throughput_steps)
-            res["throughput"][("embedded", name, 1)] = throughput_steps / (time.perf_counter() - t0)
-            t0 = time.perf_counter()
-            _embedded_steps(engine, model, cfg, [100, 101, 102, 103], throughput_steps)
-            res["throughput"][("embedded (batch 4)", name, 4)] = 4 * throughput_steps / (time.perf_counter() - t0)
-    finally:
-        server.stop()
-        torch.set_num_threads(default_threads)
+                res["throughput"][("triton", name, 1)] = _throughput(remote, 1, throughput_steps)
+                res["throughput"][("triton", name, 4)] = _throughput(remote, 4, throughput_steps)
+                # embedded: one rollout at a time, and four rollouts as one batch of 4 in one engine
+                t0 = time.perf_counter()
+                _embedded_steps(engine, model, cfg, [100], throughput_steps)
+                res["throughput"][("embedded", name, 1)] = throughput_steps / (time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                _embedded_steps(engine, model, cfg, [100, 101, 102, 103], throughput_steps)
+                res["throughput"][("embedded (batch 4)", name, 4)] = 4 * throughput_steps / (time.perf_counter() - t0)
+        finally:
+            server.stop()
+            torch.set_num_threads(default_threads)
+    res["load"]["rollouts"] = _load()
+    if sizing:
+        res["sizing"] = run_sizing(model)
+        res["load"]["sizing"] = _load()
     return res
+
+
+def _load() -> str:
+    """``uptime``'s load averages: the machine is shared, so every figure names the load it ran under."""
+    try:
+        return " ".join(Path("/proc/loadavg").read_text().split()[:3])
+    except OSError:
+        return "unknown"
 
 
 def _evals(item) -> float:
@@ -111,16 +413,22 @@ def _evals(item) -> float:
 
 def render(res: dict, k: int = 100) -> str:
     lat = res["latency"]
+    dt = res["threads"]
+    load = res.get("load", {})
     lines = [
         f"<!-- bench:{SECTION}:start -->",
         "## Triton path against the embedded path (`make bench`)",
         "",
-        "Tiny model (random weights), batch 1, K = 100, CPU, same seeds and settings; Triton 2.51 from the "
+        "Tiny model, batch 1, K = 100, CPU, same seeds and settings; Triton 2.51 from the "
         "nvidia-pytriton wheel, gRPC streaming to `disk_rollout`, networks reached by BLS `async_exec`, one "
-        "torch thread per model process (the CPU configuration). Median seconds per rollout step.",
+        "torch thread per model process (the CPU configuration), the packed MST conditioning sent to "
+        "each branch model once per rollout step (COND cache). Median seconds per rollout step. "
+        f"Load averages (1/5/15 min) at the start: {load.get('start', '?')}, after the rollouts: "
+        f"{load.get('rollouts', '?')}" + (f", after the sizing sweep: {load['sizing']}" if "sizing" in load else "")
+        + " (2 cores shared with other work: read every figure with that load in mind).",
         "",
-        "| policy | path | median s / rollout step | evaluations / step | server-side components (MST / TrajDiT / VisDiT / controller, ms) |",
-        "|---|---|---|---|---|",
+        "| policy | path | rollout steps measured | median s / rollout step | evaluations / step | server-side components (MST / TrajDiT / VisDiT / controller, ms) |",
+        "|---|---|---|---|---|---|",
     ]
     med = {}
     for policy, rows in lat.items():
@@ -128,12 +436,9 @@ def render(res: dict, k: int = 100) -> str:
             m = statistics.median(t for t, _ in items)
             ev = statistics.fmean(_evals(x) for x in items)
             med[(policy, path)] = (m, ev)
-            if path == "triton":
-                tim = [x[1].info["timings"] for x in items]
-            else:
-                tim = [x[1].timings for x in items]
+            tim = [x[1].info["timings"] if path == "triton" else x[1].timings for x in items]
             comp = " / ".join(f"{1000 * statistics.median(t[c] for t in tim):.0f}" for c in ("mst_s", "trajectory_s", "vision_s", "controller_s"))
-            lines.append(f"| {policy} | {path} | {m:.3f} | {ev:.1f} | {comp} |")
+            lines.append(f"| {policy} | {path} | {len(items)} | {m:.3f} | {ev:.1f} | {comp} |")
     tn, en = med[("none", "triton")][0], med[("none", "embedded (1 thread)")][0]
     per_eval = (tn - en) / (2 * k)
     td, ed = med[("disk", "triton")][0], med[("disk", "embedded (1 thread)")][0]
@@ -147,28 +452,117 @@ def render(res: dict, k: int = 100) -> str:
         f"- serving overhead per skipped step (policy `disk`: Triton minus embedded, less {ev_d:.0f} evaluations "
         f"at the per-evaluation overhead, over {skipped:.0f} skipped steps): **{1000 * per_skip:.3f} ms** "
         "(a skipped step issues no request, which the tests check on Triton's own request counters; what "
-        "remains is the orchestrator's per-step work in the stub process, whose controller time is in the "
-        "table, and the noise of a difference of medians)",
+        "remains is the orchestrator's per-step work and the noise of a difference of medians)",
         f"- DISK speedup on the Triton path: {tn / td:.2f}x per rollout step; embedded (1 thread): {en / ed:.2f}x",
-        "",
-        "| path | policy | concurrent rollouts | rollout steps / s |",
-        "|---|---|---|---|",
     ]
+    lines += _render_floor(res, per_eval, k)
+    lines += ["", "| path | policy | concurrent rollouts | rollout steps / s |", "|---|---|---|---|"]
     for (path, policy, n), v in res["throughput"].items():
         lines.append(f"| {path} | {policy} | {n} | {v:.2f} |")
+    if res.get("sizing"):
+        lines += _render_sizing(res["sizing"])
+    # -- the targets of issue 12 this section measures
     lines += [
         "",
-        "Where the time goes: on the Triton path every computed diffusion step is one BLS request "
-        "(request set-up, a shared-memory copy of the inputs and of the packed MST conditioning, the "
-        "dynamic batcher, the stub's DLPack hand-over, the response), which is the per-evaluation overhead "
-        "above; the networks themselves cost what they cost embedded. Each TrajDiT and VisDiT request also carries "
-        "the packed MST conditioning of its samples (67 KB per sample for the tiny model), which a cache of it "
-        "inside the network processes would save. With 4 concurrent rollouts the "
-        "dynamic batcher merges their requests, and the four model processes share the 2 cores. "
-        "(With torch's default 2 threads per process, OpenMP threads spinning on the oversubscribed "
-        "cores made 4 concurrent rollouts about 10x slower than 1; hence one thread per model process.)",
+        "### Targets (issue 12) against their goals",
         "",
-        f"<!-- bench:{SECTION}:end -->",
-        "",
+        "| target | goal | measured | met |",
+        "|---|---|---|---|",
     ]
+    for policy in POLICIES:
+        for path in (f"embedded ({dt} threads)", "embedded (1 thread)"):
+            ratio = med[(policy, "triton")][0] / med[(policy, path)][0]
+            what = "at default settings" if path != "embedded (1 thread)" else "held to 1 thread, the stricter comparison"
+            lines.append(
+                f"| Triton / embedded per rollout step, policy `{policy}` (embedded {what}) | <= {TARGET_RATIO:.1f}x "
+                f"| {ratio:.2f}x | {'yes' if ratio <= TARGET_RATIO else 'no'} |"
+            )
+    if res.get("floor"):
+        f = res["floor"]
+        for branch, ours in (("trajectory", "ours (trajdit), COND by key"), ("vision", "ours (visdit), COND by key")):
+            added = f["calls"][(branch, ours)] - f["eval_ms"][branch] - f["calls"][(branch, "floor, COND by key")]
+            lines.append(
+                f"| our cost per {branch} call beyond Triton's floor and the network itself | as near 0 as measurable "
+                f"| {added:+.2f} ms | (no fixed goal) |"
+            )
+    lines += ["", f"<!-- bench:{SECTION}:end -->", ""]
     return "\n".join(lines)
+
+
+EPONA_COND_BYTES = 515 * 2048 * 4  # Epona (nuPlan): 515 MST tokens x 2048 per sample, fp32 on the wire
+EPONA_X_BYTES = {"trajectory": 15 * 3 * 4, "vision": 512 * 32 * 4}
+
+
+def _render_floor(res: dict, per_eval: float, k: int) -> list[str]:
+    f = res.get("floor")
+    if not f:
+        return []
+    c, e, cb = f["calls"], f["eval_ms"], f["cond_bytes"]
+    lines = [
+        "",
+        "### Triton's floor beside our models (BLS round trips from inside a stub, batch 1, medians)",
+        "",
+        f"`floor_bls` (generated into a temp repository by the bench) times BLS `async_exec` round trips to a trivial "
+        f"python model that answers a copy of X (`floor_echo_*`, our tensor shapes and names), and the same requests to "
+        f"our `trajdit` / `visdit`; a request either names its COND rows by key (what the orchestrator sends after the "
+        f"first request of a rollout step) or carries COND ({cb / 1000:.0f} KB a sample on tiny). The network itself, "
+        "evaluated in the bench process at 1 thread on the same tensors: "
+        + ", ".join(f"{b} {v:.2f} ms" for b, v in e.items()) + ".",
+        "",
+        "| branch | request | ms per round trip | less the network itself (ms) |",
+        "|---|---|---|---|",
+    ]
+    for (branch, what), ms in c.items():
+        net = ms - e[branch] if what.startswith("ours") else ms
+        lines.append(f"| {branch} | {what} | {ms:.2f} | {net:.2f} |")
+    call = statistics.fmean(c[(b, "floor, COND by key")] for b in ("trajectory", "vision"))
+    per_byte = statistics.fmean(c[(b, "floor, COND sent")] - c[(b, "floor, COND by key")] for b in ("trajectory", "vision")) / cb
+    per_mb = per_byte * 2**20
+    # Epona at batch 1, policy none: 2K evaluations a rollout step
+    before = sum(k * (call + (EPONA_COND_BYTES + x) * per_byte) for x in EPONA_X_BYTES.values())
+    after = sum(k * (call + x * per_byte) + EPONA_COND_BYTES * per_byte for x in EPONA_X_BYTES.values())
+    lines += [
+        "",
+        f"From the floor: a BLS round trip costs **{call:.2f} ms** per call on this machine, and each further byte "
+        f"**{per_mb:.2f} ms per MB** (COND sent minus COND by key, over its size; a difference of two noisy medians, "
+        "so a rough figure, and negative when noise wins). Our requests cost what the floor costs plus the "
+        f"network plus our own validation, cache lookup and DLPack hand-over (the last column); measured over whole "
+        f"rollout steps the overhead per evaluation is {1000 * per_eval:.2f} ms (above).",
+        "",
+        f"Projection at Epona's size (COND {EPONA_COND_BYTES / 2**20:.1f} MB a sample, X {EPONA_X_BYTES['trajectory']} B / {EPONA_X_BYTES['vision'] // 1024} KB, K = {k} per branch, "
+        f"batch 1, policy `none`, from these CPU per-call and per-byte costs): sending COND with every request would "
+        f"add about **{before / 1000:.2f} s** per rollout step; sending it once per branch model and rollout step, "
+        f"about **{after / 1000:.2f} s**, of which {2 * k * call / 1000:.2f} s is the per-call floor "
+        f"({2 * k} calls) and the rest bytes. On a GPU the evaluations cost a few ms each, so the per-call floor "
+        "(BLS round trips skipped steps do not make) then sets what Triton adds; GPU tensors cross between the "
+        "stubs as CUDA IPC handles rather than copies (not measured here: no GPU figures exist).",
+    ]
+    return lines
+
+
+def _render_sizing(sizing: dict) -> list[str]:
+    lines = [
+        "",
+        "### Sizing: throughput and latency against concurrency (each network model, batch-1 requests)",
+        "",
+        "perf_analyzer is not to be had here (the PyPI `perf-analyzer` name holds a 2 KB placeholder; the "
+        "nvidia-pytriton and tritonclient wheels do not ship it), so our own client uses its concurrency "
+        "method: N gRPC clients each keep one synchronous request outstanding for a 2 s window after "
+        "3 warm-up requests; the network models only (no orchestrator), branch requests carrying COND.",
+        "",
+        "| configuration | model | concurrency | requests / s | p50 ms | p95 ms |",
+        "|---|---|---|---|---|---|",
+    ]
+    for (v, m, c), r in sizing.items():
+        lines.append(f"| {v} | {m} | {c} | {r['throughput']:.1f} | {r['p50_ms']:.2f} | {r['p95_ms']:.2f} |")
+    variants = list(dict.fromkeys(v for v, _, _ in sizing))
+    conc = sorted({c for _, _, c in sizing})
+    lines += ["", "Chosen per model (best throughput at the highest concurrency among the configurations whose "
+              "p50 at concurrency 1 is within 10% of the best):", ""]
+    for m in NETWORK_MODELS:
+        best1 = min(sizing[(v, m, conc[0])]["p50_ms"] for v in variants)
+        ok = [v for v in variants if sizing[(v, m, conc[0])]["p50_ms"] <= 1.1 * best1]
+        pick = max(ok, key=lambda v: sizing[(v, m, conc[-1])]["throughput"])
+        lines.append(f"- `{m}`: {pick} ({sizing[(pick, m, conc[-1])]['throughput']:.1f} requests/s at concurrency {conc[-1]}, "
+                     f"p50 {sizing[(pick, m, conc[0])]['p50_ms']:.2f} ms at 1)")
+    return lines

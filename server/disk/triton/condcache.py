@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import secrets
 from collections import OrderedDict
-from typing import Iterable, Optional
+from collections.abc import Iterable
 
 import torch
 
@@ -44,7 +44,7 @@ class CondCache:
             raise ValueError(f"cond_cache_mb: must be >= 0, got {max_bytes / 2**20}")
         self.max_bytes = int(max_bytes)
         self.bytes = 0
-        self._rows: "OrderedDict[Key, torch.Tensor]" = OrderedDict()
+        self._rows: OrderedDict[Key, torch.Tensor] = OrderedDict()
         self.hits = self.misses = self.stores = self.evictions = 0
 
     def __len__(self) -> int:
@@ -70,7 +70,7 @@ class CondCache:
             self.bytes -= row.numel() * row.element_size()
             self.evictions += 1
 
-    def get(self, keys: list[Key]) -> Optional[torch.Tensor]:
+    def get(self, keys: list[Key]) -> torch.Tensor | None:
         """The rows of ``keys`` as one [n, D] tensor (a view for one key), or None if any is missing."""
         rows = []
         for key in keys:
@@ -90,7 +90,7 @@ class SentKeys:
 
     def __init__(self, max_keys: int = 65536) -> None:
         self.max_keys = max_keys
-        self._sent: "OrderedDict[tuple[str, Key], None]" = OrderedDict()
+        self._sent: OrderedDict[tuple[str, Key], None] = OrderedDict()
 
     def all_sent(self, model: str, keys: Iterable[Key]) -> bool:
         return all((model, k) in self._sent for k in keys)

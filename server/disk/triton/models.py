@@ -62,7 +62,7 @@ def _load(args: dict, role: str):
     return loaded.model, params
 
 
-def _error(message: str, code=None) -> "pb_utils.InferenceResponse":
+def _error(message: str, code=None) -> pb_utils.InferenceResponse:
     code = pb_utils.TritonError.INVALID_ARG if code is None else code
     return pb_utils.InferenceResponse(error=pb_utils.TritonError(message, code))
 
@@ -177,14 +177,15 @@ class NetworkModel:
             names = list(inputs[0])
             sizes = [x[names[0]].shape[0] for x in inputs]
             merged = {k: torch.cat([x[k] for x in inputs]) for k in names} if len(inputs) > 1 else inputs[0]
-            out = self._evaluate(merged).float().contiguous()
+            with torch.inference_mode():
+                out = self._evaluate(merged).float().contiguous()
             name = P.COND if self.branch == "mst" else P.VELOCITY
             for i, part in zip(good, torch.split(out, sizes)):
                 responses[i] = pb_utils.InferenceResponse(output_tensors=[to_pb(name, part.contiguous())])
         return responses
 
 
-def _json_tensor(name: str, doc) -> "pb_utils.Tensor":
+def _json_tensor(name: str, doc) -> pb_utils.Tensor:
     data = b"" if doc is None else json.dumps(doc, allow_nan=False).encode()  # JSON only: no NaN / Infinity
     return pb_utils.Tensor(name, np.array([data], dtype=np.object_))
 
@@ -223,7 +224,7 @@ class RolloutModel:
         return req, self.service.prepare(req, frames, poses)
 
     # -- one response per rollout step --------------------------------------------------------------
-    def _response(self, req: RolloutRequest, result) -> "pb_utils.InferenceResponse":
+    def _response(self, req: RolloutRequest, result) -> pb_utils.InferenceResponse:
         from ..orchestration.trace import step_info, step_trace
 
         doc = step_info(result, req.session_id)
@@ -274,4 +275,3 @@ class RolloutModel:
 
     async def execute(self, requests):
         await asyncio.gather(*(self._run(r) for r in requests))
-        return None

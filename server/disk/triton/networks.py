@@ -19,11 +19,11 @@ from . import protocol as P
 from .condcache import SentKeys, key_list, new_keys
 
 
-def to_pb(name: str, t: torch.Tensor) -> "pb_utils.Tensor":
+def to_pb(name: str, t: torch.Tensor) -> pb_utils.Tensor:
     return pb_utils.Tensor.from_dlpack(name, to_dlpack(t.contiguous()))
 
 
-def from_pb(t: "pb_utils.Tensor") -> torch.Tensor:
+def from_pb(t: pb_utils.Tensor) -> torch.Tensor:
     return from_dlpack(t.to_dlpack())
 
 
@@ -36,7 +36,7 @@ class CondMissError(BackendError):
     instance): the caller resends them."""
 
 
-def request(model: str, inputs: list, outputs: list[str], device: torch.device) -> "pb_utils.InferenceRequest":
+def request(model: str, inputs: list, outputs: list[str], device: torch.device) -> pb_utils.InferenceRequest:
     """The one place a BLS request is built (per-request parameters such as a trace id go here)."""
     kw = {}
     if device.type == "cuda" and hasattr(pb_utils, "PreferredMemory"):
