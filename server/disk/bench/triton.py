@@ -302,7 +302,7 @@ def run_sizing(model, concurrency=(1, 2, 4), window_s: float = 2.0, variants=Non
     return out
 
 
-def _embedded_steps(engine, model, cfg, seeds, steps):
+def _embedded_steps(engine, model, cfg, seeds, steps, deadline: float = float("inf")):
     frames, poses = contexts(model, seeds)
     state = engine.start(frames, poses, seeds)
     out = []
@@ -310,6 +310,8 @@ def _embedded_steps(engine, model, cfg, seeds, steps):
         t0 = time.perf_counter()
         r = engine.step(state, cfg)
         out.append((time.perf_counter() - t0, r))
+        if time.perf_counter() > deadline:
+            break
     return out
 
 
@@ -335,7 +337,7 @@ def _throughput(fn, concurrency: int, steps: int) -> float:
     return concurrency * steps / (time.perf_counter() - t0)
 
 
-def run(seeds=(0, 1, 2), steps=3, throughput_steps=3, sizing: bool = True, budget_s: float = 60.0) -> dict:
+def run(seeds=(0, 1, 2), steps=3, throughput_steps=2, sizing: bool = True, budget_s: float = 60.0) -> dict:
     from ..triton.launcher import TritonServer
 
     model = load_world_model("tiny").model
@@ -348,17 +350,24 @@ def run(seeds=(0, 1, 2), steps=3, throughput_steps=3, sizing: bool = True, budge
         server = TritonServer.on_free_ports(model_repository=repo, env={"DISK_MODEL": "tiny"}).start(timeout=240)
         try:
             url = server.grpc_url
+            torch.set_num_threads(1)
             for settings in POLICIES.values():  # warm-up of both paths
                 _triton_steps(url, settings, 0, 1)
                 _embedded_steps(engine, model, DiskConfig(**settings), [0], 1)
+            torch.set_num_threads(default_threads)
             res["floor"] = measure_floor(url, model)
             for name, settings in POLICIES.items():
                 cfg = DiskConfig(**settings)
                 rows = {"embedded (1 thread)": [], f"embedded ({default_threads} threads)": [], "triton": []}
+                started = {}
+
+                def emb(path, seed, cfg=cfg):
+                    started.setdefault(path, time.perf_counter())
+                    return _embedded_steps(engine, model, cfg, [seed], steps, started[path] + budget_s)
+
                 paths = {
-                    "embedded (1 thread)": (1, lambda seed, cfg=cfg: _embedded_steps(engine, model, cfg, [seed], steps)),
-                    f"embedded ({default_threads} threads)": (
-                        default_threads, lambda seed, cfg=cfg: _embedded_steps(engine, model, cfg, [seed], steps)),
+                    "embedded (1 thread)": (1, lambda seed: emb("1", seed)),
+                    f"embedded ({default_threads} threads)": (default_threads, lambda seed: emb("default", seed)),
                     "triton": (default_threads, lambda seed, settings=settings: _triton_steps(url, settings, seed, steps)),
                 }
                 for seed in seeds:  # interleaved
@@ -379,13 +388,16 @@ def run(seeds=(0, 1, 2), steps=3, throughput_steps=3, sizing: bool = True, budge
 
                 res["throughput"][("triton", name, 1)] = _throughput(remote, 1, throughput_steps)
                 res["throughput"][("triton", name, 4)] = _throughput(remote, 4, throughput_steps)
-                # embedded: one rollout at a time, and four rollouts as one batch of 4 in one engine
+                # embedded at 1 thread (as each Triton model process): one rollout at a time, and four
+                # rollouts as one batch of 4 in one engine
+                torch.set_num_threads(1)
                 t0 = time.perf_counter()
                 _embedded_steps(engine, model, cfg, [100], throughput_steps)
-                res["throughput"][("embedded", name, 1)] = throughput_steps / (time.perf_counter() - t0)
+                res["throughput"][("embedded (1 thread)", name, 1)] = throughput_steps / (time.perf_counter() - t0)
                 t0 = time.perf_counter()
                 _embedded_steps(engine, model, cfg, [100, 101, 102, 103], throughput_steps)
-                res["throughput"][("embedded (batch 4)", name, 4)] = 4 * throughput_steps / (time.perf_counter() - t0)
+                res["throughput"][("embedded (1 thread, batch 4)", name, 4)] = 4 * throughput_steps / (time.perf_counter() - t0)
+                torch.set_num_threads(default_threads)
         finally:
             server.stop()
             torch.set_num_threads(default_threads)
