@@ -471,6 +471,7 @@ def render(res: dict, k: int = 100) -> str:
     lines += ["", "| path | policy | concurrent rollouts | rollout steps / s |", "|---|---|---|---|"]
     for (path, policy, n), v in res["throughput"].items():
         lines.append(f"| {path} | {policy} | {n} | {v:.2f} |")
+    lines += _render_where(res, per_eval)
     if res.get("sizing"):
         lines += _render_sizing(res["sizing"])
     # -- the targets of issue 12 this section measures
@@ -499,6 +500,29 @@ def render(res: dict, k: int = 100) -> str:
             )
     lines += ["", f"<!-- bench:{SECTION}:end -->", ""]
     return "\n".join(lines)
+
+
+def _render_where(res: dict, per_eval: float) -> list[str]:
+    f = res.get("floor")
+    floor = (
+        f" Triton's floor, a round trip to a model that evaluates nothing, is "
+        f"{statistics.fmean(f['calls'][(b, 'floor, COND by key')] for b in ('trajectory', 'vision')):.2f} ms of it;"
+        if f else ""
+    )
+    return [
+        "",
+        f"Where the time goes: every computed diffusion step is one BLS request, {1000 * per_eval:.2f} ms per "
+        f"evaluation over whole rollout steps.{floor} the rest is our per-request work in two python stubs "
+        "(the orchestrator builds the request and reads the answer by DLPack; the branch model validates each "
+        "input, looks its COND rows up and answers by DLPack) and waiting to be scheduled: a round trip wakes "
+        "the server, the orchestrator's stub and the branch model's stub in turn, on 2 cores that other work "
+        "keeps busy. COND travels once per branch model and rollout step (a 16-byte CKEY a sample otherwise); "
+        "a skipped step makes no request. With 4 concurrent rollouts the dynamic batcher merges their "
+        "requests and the four model processes share the 2 cores. (With torch's default 2 threads per "
+        "process, OpenMP threads spinning on the oversubscribed cores made 4 concurrent rollouts about 10x "
+        "slower than 1; hence one thread per model process. The embedded path at its default thread count "
+        "suffers the same on a loaded machine, which the table above shows when it happens.)",
+    ]
 
 
 EPONA_COND_BYTES = 515 * 2048 * 4  # Epona (nuPlan): 515 MST tokens x 2048 per sample, fp32 on the wire
