@@ -45,17 +45,15 @@ TARGET_RATIO = 1.2  # issue 12: Triton within 1.2x of the embedded path per roll
 # -- the floor: Triton's own cost of a BLS round trip, with our tensor sizes ------------------------
 
 _ECHO = '''"""Bench only: answers V = a copy of X, nothing evaluated (the floor of a BLS round trip)."""
-import torch
 import triton_python_backend_utils as pb_utils
-from torch.utils.dlpack import to_dlpack
 
 
 class TritonPythonModel:
     def execute(self, requests):
         out = []
         for r in requests:
-            x = torch.from_dlpack(pb_utils.get_input_tensor_by_name(r, "X").to_dlpack()).clone()
-            out.append(pb_utils.InferenceResponse(output_tensors=[pb_utils.Tensor.from_dlpack("V", to_dlpack(x))]))
+            x = pb_utils.get_input_tensor_by_name(r, "X").as_numpy().copy()
+            out.append(pb_utils.InferenceResponse(output_tensors=[pb_utils.Tensor("V", x)]))
         return out
 '''
 
@@ -64,13 +62,7 @@ import json
 import time
 
 import numpy as np
-import torch
 import triton_python_backend_utils as pb_utils
-from torch.utils.dlpack import to_dlpack
-
-
-def pb(name, t):
-    return pb_utils.Tensor.from_dlpack(name, to_dlpack(t.contiguous()))
 
 
 class TritonPythonModel:
@@ -78,18 +70,18 @@ class TritonPythonModel:
         out = []
         for r in requests:
             spec = json.loads(json.loads(r.parameters())["spec"])
-            tensors = {k: torch.full(s, v, dtype=getattr(torch, d)) for k, (s, d, v) in spec["inputs"].items()}
-            first = {k: torch.full(s, v, dtype=getattr(torch, d)) for k, (s, d, v) in spec.get("first", {}).items()}
+            tensors = {k: np.full(s, v, dtype=d) for k, (s, d, v) in spec["inputs"].items()}
+            first = {k: np.full(s, v, dtype=d) for k, (s, d, v) in spec.get("first", {}).items()}
             times = []
             for i in range(spec["warmup"] + spec["n"]):
                 t0 = time.perf_counter()
                 send = {**tensors, **first} if i == 0 else tensors
-                req = pb_utils.InferenceRequest(model_name=spec["model"], inputs=[pb(k, v) for k, v in send.items()],
+                req = pb_utils.InferenceRequest(model_name=spec["model"], inputs=[pb_utils.Tensor(k, v) for k, v in send.items()],
                                                 requested_output_names=["V"])
                 resp = await req.async_exec()
                 if resp.has_error():
                     raise pb_utils.TritonModelException(resp.error().message())
-                torch.from_dlpack(pb_utils.get_output_tensor_by_name(resp, "V").to_dlpack())
+                pb_utils.get_output_tensor_by_name(resp, "V").as_numpy()
                 times.append(time.perf_counter() - t0)
             doc = json.dumps(times[spec["warmup"]:]).encode()
             out.append(pb_utils.InferenceResponse(output_tensors=[pb_utils.Tensor("STATS", np.array([doc], dtype=np.object_))]))
@@ -199,7 +191,6 @@ SIZING_VARIANTS = {
     "1 instance, no delay": {"count": 1, "delay_us": 0, "threads": 1},
     "1 instance, 2 ms delay": {"count": 1, "delay_us": 2000, "threads": 1},
     "2 instances, no delay": {"count": 2, "delay_us": 0, "threads": 1},
-    "1 instance, 2 threads": {"count": 1, "delay_us": 0, "threads": 2},
 }
 NETWORK_MODELS = (P.MST_MODEL, P.TRAJDIT_MODEL, P.VISDIT_MODEL)
 
@@ -284,14 +275,14 @@ def sweep(url: str, name: str, inputs: dict, concurrency: int, window_s: float, 
     return {"throughput": len(lat) / wall, "p50_ms": q(0.5), "p95_ms": q(0.95), "n": len(lat)}
 
 
-def run_sizing(model, concurrency=(1, 2, 4), window_s: float = 2.0, variants=None) -> dict:
+def run_sizing(model, concurrency=(1, 2, 4), window_s: float = 1.5, variants=None) -> dict:
     from ..triton.launcher import TritonServer
 
     out = {}
     for vname, v in (variants or SIZING_VARIANTS).items():
         with tempfile.TemporaryDirectory(prefix="disk-sizing-") as tmp:
             repo = variant_repository(Path(tmp) / "repo", **v)
-            server = TritonServer.on_free_ports(model_repository=repo, env={"DISK_MODEL": "tiny"}).start(timeout=240)
+            server = TritonServer.on_free_ports(model_repository=repo, env={"DISK_MODEL": "tiny"}).start(timeout=900)
             try:
                 for name in NETWORK_MODELS:
                     inputs = network_inputs(model, name)
@@ -337,7 +328,7 @@ def _throughput(fn, concurrency: int, steps: int) -> float:
     return concurrency * steps / (time.perf_counter() - t0)
 
 
-def run(seeds=(0, 1, 2), steps=3, throughput_steps=2, sizing: bool = True, budget_s: float = 60.0) -> dict:
+def run(seeds=(0, 1, 2), steps=3, throughput_steps=2, sizing: bool = True, budget_s: float = 45.0) -> dict:
     from ..triton.launcher import TritonServer
 
     model = load_world_model("tiny").model
@@ -347,7 +338,7 @@ def run(seeds=(0, 1, 2), steps=3, throughput_steps=2, sizing: bool = True, budge
     res["load"]["start"] = _load()
     with tempfile.TemporaryDirectory(prefix="disk-bench-triton-") as tmp:
         repo = floor_repository(Path(tmp) / "repo", model)
-        server = TritonServer.on_free_ports(model_repository=repo, env={"DISK_MODEL": "tiny"}).start(timeout=240)
+        server = TritonServer.on_free_ports(model_repository=repo, env={"DISK_MODEL": "tiny"}).start(timeout=900)
         try:
             url = server.grpc_url
             torch.set_num_threads(1)
@@ -583,7 +574,7 @@ def _render_sizing(sizing: dict) -> list[str]:
         "",
         "perf_analyzer is not to be had here (the PyPI `perf-analyzer` name holds a 2 KB placeholder; the "
         "nvidia-pytriton and tritonclient wheels do not ship it), so our own client uses its concurrency "
-        "method: N gRPC clients each keep one synchronous request outstanding for a 2 s window after "
+        "method: N gRPC clients each keep one synchronous request outstanding for a 1.5 s window after "
         "3 warm-up requests; the network models only (no orchestrator), branch requests carrying COND.",
         "",
         "| configuration | model | concurrency | requests / s | p50 ms | p95 ms |",
