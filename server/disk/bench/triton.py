@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 import statistics
@@ -470,6 +471,7 @@ def render(res: dict, k: int = 100) -> str:
         "",
         "### Targets (issue 12) against their goals",
         "",
+        *(caveat := _load_caveat(load)),
         "| target | goal | measured | met |",
         "|---|---|---|---|",
     ]
@@ -479,7 +481,7 @@ def render(res: dict, k: int = 100) -> str:
             what = "at default settings" if path != "embedded (1 thread)" else "held to 1 thread, the stricter comparison"
             lines.append(
                 f"| Triton / embedded per rollout step, policy `{policy}` (embedded {what}) | <= {TARGET_RATIO:.1f}x "
-                f"| {ratio:.2f}x | {'yes' if ratio <= TARGET_RATIO else 'no'} |"
+                f"| {ratio:.2f}x | {'yes' if ratio <= TARGET_RATIO else 'no'}{' (under load: not evidence)' if caveat else ''} |"
             )
     if res.get("floor"):
         f = res["floor"]
@@ -491,6 +493,26 @@ def render(res: dict, k: int = 100) -> str:
             )
     lines += ["", f"<!-- bench:{SECTION}:end -->", ""]
     return "\n".join(lines)
+
+
+def _load_caveat(load: dict) -> list[str]:
+    """A verdict measured on an overloaded machine says so: Triton's several processes then get a
+    larger share of the cores than the one embedded process, and OpenMP's spinning threads can make
+    a 2-thread process 40x slower."""
+    try:
+        worst = max(float(v.split()[0]) for v in load.values())
+    except (ValueError, IndexError):
+        return []
+    cores = os.cpu_count() or 1
+    if worst <= cores:
+        return []
+    return [
+        f"**Measured under a 1-minute load average of up to {worst:.1f} on {cores} cores**: the verdicts below "
+        "are not evidence either way. Triton's four model processes compete for the cores as four, the "
+        "embedded engine as one process, and the embedded engine at 2 threads meets the OpenMP spinning "
+        "described above; rerun `make bench` on an idle machine to judge the targets.",
+        "",
+    ]
 
 
 def _render_where(res: dict, per_eval: float) -> list[str]:
@@ -592,4 +614,10 @@ def _render_sizing(sizing: dict) -> list[str]:
         pick = max(ok, key=lambda v: sizing[(v, m, conc[-1])]["throughput"])
         lines.append(f"- `{m}`: {pick} ({sizing[(pick, m, conc[-1])]['throughput']:.1f} requests/s at concurrency {conc[-1]}, "
                      f"p50 {sizing[(pick, m, conc[0])]['p50_ms']:.2f} ms at 1)")
+    lines += [
+        "",
+        "The shipped CPU configuration stays at 1 instance and no queue delay per model until a choice holds "
+        "on an unloaded machine and in whole rollouts: a second instance of a branch model also holds its own "
+        "COND cache, so the first request of a rollout step to it misses once and is resent.",
+    ]
     return lines
