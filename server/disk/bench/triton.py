@@ -353,7 +353,7 @@ def run(seeds=(0, 1, 2), steps=3, throughput_steps=2, sizing: bool = True, budge
                 rows = {"embedded (1 thread)": [], f"embedded ({default_threads} threads)": [], "triton": []}
                 started = {}
 
-                def emb(path, seed, cfg=cfg):
+                def emb(path, seed, cfg=cfg, started=started):
                     started.setdefault(path, time.perf_counter())
                     return _embedded_steps(engine, model, cfg, [seed], steps, started[path] + budget_s)
 
