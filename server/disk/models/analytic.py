@@ -60,9 +60,9 @@ class AnalyticWorldModel(WorldModel):
         n = torch.arange(tokens * channels, dtype=torch.float32)
         self._s_vis = (0.05 + 0.45 * (0.5 + 0.5 * torch.sin(0.37 * n))).reshape(tokens, channels).to(self.device)
         c = torch.arange(channels, dtype=torch.float32)
-        self._pose_proj = torch.stack(
-            (torch.cos(0.3 * c), torch.sin(0.7 * c), torch.cos(1.1 * c + 0.5))
-        ).to(self.device)  # [3, C]
+        self._pose_proj = torch.stack((torch.cos(0.3 * c), torch.sin(0.7 * c), torch.cos(1.1 * c + 0.5))).to(
+            self.device
+        )  # [3, C]
         self._k = torch.arange(1, traj_len + 1, dtype=torch.float32, device=self.device)
 
     def condition(self, latents: torch.Tensor, poses: torch.Tensor) -> Cond:

@@ -20,11 +20,10 @@ Conventions (Epona's):
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import Dict
 
 import torch
 
-Cond = Dict[str, torch.Tensor]
+Cond = dict[str, torch.Tensor]
 
 
 class FrameCodec(ABC):
@@ -103,9 +102,7 @@ class WorldModel(ABC):
         """TrajDiT: one evaluation, ``x [b, traj_len, 3]`` (normalised poses) -> velocity."""
 
     @abstractmethod
-    def vision_velocity(
-        self, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor
-    ) -> torch.Tensor:
+    def vision_velocity(self, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor) -> torch.Tensor:
         """VisDiT: one evaluation, ``x [b, tokens, C]``, ``pose [b, 3]`` (the first predicted pose,
         normalised) -> velocity."""
 
@@ -114,18 +111,18 @@ class TorchNetworks:
     """A world model made of named torch networks: :meth:`networks` (checkpoint prefix -> module)
     gives the parameter counts and the prefixed state dict a checkpoint holds."""
 
-    def networks(self) -> Dict[str, "torch.nn.Module"]:
+    def networks(self) -> dict[str, torch.nn.Module]:
         raise NotImplementedError
 
-    def parameter_counts(self) -> Dict[str, int]:
+    def parameter_counts(self) -> dict[str, int]:
         return {k: sum(p.numel() for p in m.parameters()) for k, m in self.networks().items()}
 
-    def state_dict(self) -> Dict[str, torch.Tensor]:
+    def state_dict(self) -> dict[str, torch.Tensor]:
         """All weights, keys ``<prefix>.<the network's own key>``."""
         return {f"{prefix}.{k}": v for prefix, net in self.networks().items() for k, v in net.state_dict().items()}
 
 
-def cond_spec(model: WorldModel) -> Dict[str, tuple]:
+def cond_spec(model: WorldModel) -> dict[str, tuple]:
     """The per-sample shapes of a model's conditioning: the model's own ``cond_shapes()`` where it
     has one (a model whose MST lives in another process), else learned from one call on a zero
     context."""
@@ -145,7 +142,7 @@ def pack_cond(cond: Cond) -> torch.Tensor:
     return torch.cat([cond[k].reshape(b, -1).to(torch.float32) for k in sorted(cond)], dim=1)
 
 
-def unpack_cond(packed: torch.Tensor, spec: Dict[str, tuple]) -> Cond:
+def unpack_cond(packed: torch.Tensor, spec: dict[str, tuple]) -> Cond:
     """Inverse of :func:`pack_cond` given :func:`cond_spec`."""
     b = packed.shape[0]
     out: Cond = {}

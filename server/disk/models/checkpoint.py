@@ -9,7 +9,6 @@ no config, missing/unexpected keys, wrong shapes) raises :class:`ValueError`.
 from __future__ import annotations
 
 import os
-from typing import Union
 
 import torch
 from safetensors import safe_open
@@ -22,7 +21,7 @@ from .neural import NeuralWorldModel
 FORMAT = "disk-neural-v1"
 
 
-def save_checkpoint(model: NeuralWorldModel, path: Union[str, os.PathLike]) -> None:
+def save_checkpoint(model: NeuralWorldModel, path: str | os.PathLike) -> None:
     """Writes the weights of ``model`` and its configuration to ``path``."""
     tensors = {k: v.detach().to("cpu", torch.float32).contiguous() for k, v in model.state_dict().items()}
     meta = {"format": FORMAT, "config": model.config.to_json(), "name": model.name}
@@ -50,13 +49,12 @@ def _read(path: str, tensors: bool) -> tuple[ModelConfig, dict]:
         raise ValueError(f"checkpoint {path!r} has an invalid model config: {e}") from e
 
 
-def checkpoint_config(path: Union[str, os.PathLike]) -> ModelConfig:
+def checkpoint_config(path: str | os.PathLike) -> ModelConfig:
     """The model configuration stored at ``path``, without reading its weights."""
     return _read(os.fspath(path), tensors=False)[0]
 
 
-def load_checkpoint(path: Union[str, os.PathLike],
-                    device: Union[str, torch.device] = "cpu") -> NeuralWorldModel:
+def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu") -> NeuralWorldModel:
     """Rebuilds the model stored at ``path`` on ``device``."""
     path = os.fspath(path)
     cfg, tensors = _read(path, tensors=True)
@@ -66,7 +64,7 @@ def load_checkpoint(path: Union[str, os.PathLike],
     check_state_dict(tensors, expected, f"checkpoint {path!r} (config {cfg.name!r})")
 
     for prefix, net in model.networks().items():
-        sd = {k[len(prefix) + 1:]: v.float() for k, v in tensors.items() if k.startswith(prefix + ".")}
+        sd = {k[len(prefix) + 1 :]: v.float() for k, v in tensors.items() if k.startswith(prefix + ".")}
         net.load_state_dict(sd, strict=True, assign=True)
         net.requires_grad_(False)
     return model.to(device)

@@ -11,7 +11,7 @@
 from __future__ import annotations
 
 import contextlib
-from typing import List, Sequence, Union
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -22,9 +22,7 @@ from .base import FrameCodec
 
 def _check_frames(frames: torch.Tensor, image_size: tuple[int, int]) -> None:
     if frames.dim() != 4 or frames.shape[1] != 3 or tuple(frames.shape[2:]) != tuple(image_size):
-        raise ValueError(
-            f"frames must have shape [b, 3, {image_size[0]}, {image_size[1]}], got {tuple(frames.shape)}"
-        )
+        raise ValueError(f"frames must have shape [b, 3, {image_size[0]}, {image_size[1]}], got {tuple(frames.shape)}")
 
 
 class PatchCodec(FrameCodec):
@@ -53,9 +51,7 @@ class PatchCodec(FrameCodec):
 
     def decode(self, latents: torch.Tensor) -> torch.Tensor:
         if latents.dim() != 3 or tuple(latents.shape[1:]) != (self.tokens, self.channels):
-            raise ValueError(
-                f"latents must have shape [b, {self.tokens}, {self.channels}], got {tuple(latents.shape)}"
-            )
+            raise ValueError(f"latents must have shape [b, {self.tokens}, {self.channels}], got {tuple(latents.shape)}")
         b = latents.shape[0]
         (r, c), p = self.grid, self.patch
         x = ((latents.float() + 1.0) * 0.5).reshape(b, r, c, 3, p, p).permute(0, 3, 1, 4, 2, 5)
@@ -91,18 +87,20 @@ class ConvAutoencoder(nn.Module):
     def __init__(self, widths: Sequence[int], channels: int):
         super().__init__()
         widths = [int(w) for w in widths]
-        enc: List[nn.Module] = [nn.Conv2d(3, widths[0], 3, padding=1)]
+        enc: list[nn.Module] = [nn.Conv2d(3, widths[0], 3, padding=1)]
         for a, b in zip(widths[:-1], widths[1:]):
             enc += [nn.Conv2d(a, b, 3, stride=2, padding=1), _ResBlock(b)]
-        enc += [nn.GroupNorm(8 if widths[-1] % 8 == 0 else 1, widths[-1]), nn.SiLU(),
-                nn.Conv2d(widths[-1], channels, 1)]
+        enc += [
+            nn.GroupNorm(8 if widths[-1] % 8 == 0 else 1, widths[-1]),
+            nn.SiLU(),
+            nn.Conv2d(widths[-1], channels, 1),
+        ]
         self.encoder = nn.Sequential(*enc)
         rev = widths[::-1]
-        dec: List[nn.Module] = [nn.Conv2d(channels, rev[0], 1)]
+        dec: list[nn.Module] = [nn.Conv2d(channels, rev[0], 1)]
         for a, b in zip(rev[:-1], rev[1:]):
             dec += [_ResBlock(a), nn.Upsample(scale_factor=2, mode="nearest"), nn.Conv2d(a, b, 3, padding=1)]
-        dec += [nn.GroupNorm(8 if rev[-1] % 8 == 0 else 1, rev[-1]), nn.SiLU(),
-                nn.Conv2d(rev[-1], 3, 3, padding=1)]
+        dec += [nn.GroupNorm(8 if rev[-1] % 8 == 0 else 1, rev[-1]), nn.SiLU(), nn.Conv2d(rev[-1], 3, 3, padding=1)]
         self.decoder = nn.Sequential(*dec)
         self.register_buffer("mean", torch.zeros(channels))
         self.register_buffer("std", torch.ones(channels))
@@ -124,12 +122,19 @@ class ConvCodec(FrameCodec):
     ``torch.inference_mode()`` unless ``net`` is in training mode.
     """
 
-    def __init__(self, image_size: tuple[int, int], downsample: int, channels: int,
-                 widths: Sequence[int], device: Union[str, torch.device, None] = None):
+    def __init__(
+        self,
+        image_size: tuple[int, int],
+        downsample: int,
+        channels: int,
+        widths: Sequence[int],
+        device: str | torch.device | None = None,
+    ):
         h, w = int(image_size[0]), int(image_size[1])
         if 2 ** (len(widths) - 1) != downsample:
-            raise ValueError(f"{len(widths)} codec widths give downsampling {2 ** (len(widths) - 1)}, "
-                             f"config says {downsample}")
+            raise ValueError(
+                f"{len(widths)} codec widths give downsampling {2 ** (len(widths) - 1)}, config says {downsample}"
+            )
         if h % downsample or w % downsample:
             raise ValueError(f"image size {h}x{w} is not divisible by {downsample}")
         self.image_size = (h, w)
@@ -161,9 +166,7 @@ class ConvCodec(FrameCodec):
 
     def decode(self, latents: torch.Tensor) -> torch.Tensor:
         if latents.dim() != 3 or tuple(latents.shape[1:]) != (self.tokens, self.channels):
-            raise ValueError(
-                f"latents must have shape [b, {self.tokens}, {self.channels}], got {tuple(latents.shape)}"
-            )
+            raise ValueError(f"latents must have shape [b, {self.tokens}, {self.channels}], got {tuple(latents.shape)}")
         dev = self.net.mean.device
         with self._grad():
             return self.net.decode_raw(self.from_tokens(latents.to(dev, torch.float32))).float().clamp(0.0, 1.0)

@@ -18,7 +18,6 @@ from __future__ import annotations
 import dataclasses
 import json
 from dataclasses import dataclass, field
-from typing import Dict, Tuple, Union
 
 
 @dataclass(frozen=True)
@@ -38,11 +37,11 @@ class ModelConfig:
     ``latent_channels`` channels, stage widths ``codec_widths``; its weights are in the checkpoint)."""
 
     name: str
-    image_size: Tuple[int, int]
+    image_size: tuple[int, int]
     patch_size: int
     codec: str = "patch"
     latent_channels: int = 192
-    codec_widths: Tuple[int, ...] = ()
+    codec_widths: tuple[int, ...] = ()
     context_frames: int = 10
     traj_len: int = 15
     mlp_ratio: float = 4.0
@@ -79,7 +78,7 @@ class ModelConfig:
     # horizon, linear in the horizon), turned into a velocity at the interface; TrajDiT also reads
     # the constant-velocity poses
     traj_target: str = "velocity"
-    traj_residual_scale: Tuple[float, float, float] = (2.0, 1.0, 5.0)
+    traj_residual_scale: tuple[float, float, float] = (2.0, 1.0, 5.0)
     # pose quantisation of the MST pose tokens (physical units of the frame-to-frame ego motion)
     pose_x: PoseQuant = field(default_factory=lambda: PoseQuant(-2.0, 14.0, 512))
     pose_y: PoseQuant = field(default_factory=lambda: PoseQuant(-4.0, 4.0, 256))
@@ -91,14 +90,14 @@ class ModelConfig:
         if self.codec not in ("patch", "conv"):
             raise ValueError(f"unknown codec {self.codec!r} (expected 'patch' or 'conv')")
         if self.codec == "conv" and 2 ** (len(self.codec_widths) - 1) != p:
-            raise ValueError(f"a conv codec of downsampling {p} needs {p.bit_length()} stage widths, "
-                             f"config has {list(self.codec_widths)}")
+            raise ValueError(
+                f"a conv codec of downsampling {p} needs {p.bit_length()} stage widths, "
+                f"config has {list(self.codec_widths)}"
+            )
         if p <= 0 or h % p or w % p:
             raise ValueError(f"image size {h}x{w} is not divisible by patch size {p}")
         if self.codec == "patch" and self.latent_channels != 3 * p * p:
-            raise ValueError(
-                f"a patch codec of patch {p} has {3 * p * p} channels, config says {self.latent_channels}"
-            )
+            raise ValueError(f"a patch codec of patch {p} has {3 * p * p} channels, config says {self.latent_channels}")
         if not 0 <= self.mst_frames <= self.context_frames:
             raise ValueError(f"mst_frames must be in [0, {self.context_frames}], got {self.mst_frames}")
         if self.vis_target not in ("velocity", "data"):
@@ -110,12 +109,10 @@ class ModelConfig:
         for prefix in ("mst", "vis", "traj"):
             width, heads = getattr(self, f"{prefix}_width"), getattr(self, f"{prefix}_heads")
             if width % heads or (width // heads) % 4:
-                raise ValueError(
-                    f"{prefix}: width {width} / heads {heads} must give a head dim divisible by 4"
-                )
+                raise ValueError(f"{prefix}: width {width} / heads {heads} must give a head dim divisible by 4")
 
     @property
-    def grid(self) -> Tuple[int, int]:
+    def grid(self) -> tuple[int, int]:
         """The latent token grid ``(rows, cols)``."""
         return (self.image_size[0] // self.patch_size, self.image_size[1] // self.patch_size)
 
@@ -130,7 +127,7 @@ class ModelConfig:
         return json.dumps(self.to_dict(), sort_keys=True)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "ModelConfig":
+    def from_dict(cls, d: dict) -> ModelConfig:
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - known
         if unknown:
@@ -146,11 +143,11 @@ class ModelConfig:
         return cls(**d)
 
     @classmethod
-    def from_json(cls, s: str) -> "ModelConfig":
+    def from_json(cls, s: str) -> ModelConfig:
         return cls.from_dict(json.loads(s))
 
 
-CONFIGS: Dict[str, ModelConfig] = {
+CONFIGS: dict[str, ModelConfig] = {
     # CPU default: ~1 s per rollout step (1 MST + 100 TrajDiT + 100 VisDiT, batch 1, float32). The
     # frame codec is the learnt convolutional autoencoder (downsampling 8, 16 channels: 8 x 16
     # tokens); VisDiT predicts the next latent as a correction of the last one, TrajDiT the
@@ -162,15 +159,27 @@ CONFIGS: Dict[str, ModelConfig] = {
         codec="conv",
         latent_channels=16,
         codec_widths=(32, 64, 128, 128),
-        mst_width=128, mst_heads=4, mst_depth=2, mst_frames=4,
-        vis_width=128, vis_heads=4, vis_double=2, vis_single=2,
-        traj_width=64, traj_heads=2, traj_double=1, traj_single=1, traj_cond_dim=32,
-        vis_target="data", vis_residual=True, traj_target="cv_residual",
+        mst_width=128,
+        mst_heads=4,
+        mst_depth=2,
+        mst_frames=4,
+        vis_width=128,
+        vis_heads=4,
+        vis_double=2,
+        vis_single=2,
+        traj_width=64,
+        traj_heads=2,
+        traj_double=1,
+        traj_single=1,
+        traj_cond_dim=32,
+        vis_target="data",
+        vis_residual=True,
+        traj_target="cv_residual",
     ),
 }
 
 
-def get_config(name: Union[str, ModelConfig]) -> ModelConfig:
+def get_config(name: str | ModelConfig) -> ModelConfig:
     """The configuration called ``name`` (a :class:`ModelConfig` is returned as it is)."""
     if isinstance(name, ModelConfig):
         return name

@@ -7,7 +7,7 @@ partially: the error lists the missing, unexpected and mis-shaped keys (a few of
 
 from __future__ import annotations
 
-from typing import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 
 LIST_LIMIT = 8  # keys named per kind of problem (then a count)
 
@@ -18,8 +18,9 @@ def listing(keys: Iterable[str], limit: int = LIST_LIMIT) -> str:
     return shown + (f", ... ({len(keys) - limit} more)" if len(keys) > limit else "")
 
 
-def check_state_dict(tensors: Mapping, expected: Mapping[str, Sequence[int]], what: str,
-                     may_lack: Sequence[str] = ()) -> None:
+def check_state_dict(
+    tensors: Mapping, expected: Mapping[str, Sequence[int]], what: str, may_lack: Sequence[str] = ()
+) -> None:
     """Raises ``ValueError`` (``what`` does not match ...) naming the missing, unexpected and
     mis-shaped keys of ``tensors`` (anything with a ``.shape``) against ``expected`` (key -> shape).
     Keys ending in one of ``may_lack`` may be absent."""

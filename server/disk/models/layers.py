@@ -21,19 +21,17 @@ Tensor layout: tokens are ``[B, L, width]``; inside attention ``[B, heads, L, he
 from __future__ import annotations
 
 import math
-from typing import Optional, Sequence, Tuple, Union
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-Rope = Optional[Tuple[torch.Tensor, torch.Tensor]]  # (cos, sin), each [L, head_dim // 2]
+Rope = tuple[torch.Tensor, torch.Tensor] | None  # (cos, sin), each [L, head_dim // 2]
 
 
 # -- scalar embeddings ----------------------------------------------------------------------------
-def sinusoidal_embedding(
-    x: torch.Tensor, dim: int, scale: float = 1000.0, max_period: float = 10000.0
-) -> torch.Tensor:
+def sinusoidal_embedding(x: torch.Tensor, dim: int, scale: float = 1000.0, max_period: float = 10000.0) -> torch.Tensor:
     """``x [...]`` -> ``[..., dim]`` sin/cos features of ``scale * x`` (frequencies 1 .. 1/max_period).
 
     With the default ``scale = 1000`` this is the DiT/Flux timestep embedding for ``t in [0, 1]``.
@@ -41,9 +39,7 @@ def sinusoidal_embedding(
     if dim % 2:
         raise ValueError(f"embedding dim must be even, got {dim}")
     half = dim // 2
-    freqs = torch.exp(
-        -math.log(max_period) * torch.arange(half, dtype=torch.float32, device=x.device) / half
-    )
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, dtype=torch.float32, device=x.device) / half)
     args = (scale * x.float()).unsqueeze(-1) * freqs
     return torch.cat((torch.cos(args), torch.sin(args)), dim=-1)
 
@@ -102,13 +98,14 @@ class QKNorm(nn.Module):
         else:
             raise ValueError(f"unknown QK norm kind {kind!r}")
 
-    def forward(self, q: torch.Tensor, k: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, q: torch.Tensor, k: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return self.q_norm(q), self.k_norm(k)
 
 
 # -- rotary position embedding --------------------------------------------------------------------
-def axial_rope(rows: int, cols: int, head_dim: int, theta: float = 10000.0,
-               device: Union[torch.device, str, None] = None) -> torch.Tensor:
+def axial_rope(
+    rows: int, cols: int, head_dim: int, theta: float = 10000.0, device: torch.device | str | None = None
+) -> torch.Tensor:
     """Rotation angles ``[rows * cols, head_dim // 2]`` of a 2-D axial RoPE, tokens in row-major order.
 
     The first half of the rotated pairs turns with the row index, the second half with the column
@@ -125,9 +122,12 @@ def axial_rope(rows: int, cols: int, head_dim: int, theta: float = 10000.0,
     return torch.cat((ang_r, ang_c), dim=-1).reshape(rows * cols, 2 * quarter)
 
 
-def sequence_rope(segments: Sequence[Union[int, Tuple[int, int]]], head_dim: int,
-                  theta: float = 10000.0,
-                  device: Union[torch.device, str, None] = None) -> Tuple[torch.Tensor, torch.Tensor]:
+def sequence_rope(
+    segments: Sequence[int | tuple[int, int]],
+    head_dim: int,
+    theta: float = 10000.0,
+    device: torch.device | str | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """``(cos, sin)`` ``[L, head_dim // 2]`` of a sequence made of segments, in order.
 
     A segment is an ``int`` n (n tokens without position: identity rotation) or a ``(rows, cols)``
@@ -143,8 +143,9 @@ def sequence_rope(segments: Sequence[Union[int, Tuple[int, int]]], head_dim: int
     return torch.cos(ang), torch.sin(ang)
 
 
-def cached_rope(segments: Sequence[Union[int, Tuple[int, int]]], head_dim: int,
-                theta: float, device: Union[torch.device, str, None]) -> Tuple[torch.Tensor, torch.Tensor]:
+def cached_rope(
+    segments: Sequence[int | tuple[int, int]], head_dim: int, theta: float, device: torch.device | str | None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`sequence_rope` built outside inference mode and without autograd, so that a table
     cached by a module can be used both under ``torch.inference_mode()`` and in training."""
     with torch.inference_mode(False), torch.no_grad():
@@ -163,15 +164,16 @@ def apply_rope(x: torch.Tensor, rope: Rope) -> torch.Tensor:
 
 
 # -- attention ------------------------------------------------------------------------------------
-def split_heads(qkv: torch.Tensor, heads: int) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def split_heads(qkv: torch.Tensor, heads: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``[B, L, 3 * width]`` -> q, k, v each ``[B, heads, L, head_dim]``."""
     b, n, c3 = qkv.shape
     qkv = qkv.view(b, n, 3, heads, c3 // (3 * heads)).permute(2, 0, 3, 1, 4)
     return qkv[0], qkv[1], qkv[2]
 
 
-def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rope: Rope = None,
-              causal: bool = False) -> torch.Tensor:
+def attention(
+    q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rope: Rope = None, causal: bool = False
+) -> torch.Tensor:
     """Scaled dot-product attention of ``[B, H, L, D]`` q/k/v (RoPE on q and k) -> ``[B, L, H * D]``."""
     q, k = apply_rope(q, rope), apply_rope(k, rope)
     if q.dtype != v.dtype:  # RoPE/QK-norm may have changed the dtype under autocast
@@ -186,8 +188,9 @@ class MLP(nn.Sequential):
 
     def __init__(self, width: int, ratio: float = 4.0, bias: bool = True):
         hidden = int(width * ratio)
-        super().__init__(nn.Linear(width, hidden, bias=bias), nn.GELU(approximate="tanh"),
-                         nn.Linear(hidden, width, bias=bias))
+        super().__init__(
+            nn.Linear(width, hidden, bias=bias), nn.GELU(approximate="tanh"), nn.Linear(hidden, width, bias=bias)
+        )
 
 
 # -- adaLN ----------------------------------------------------------------------------------------
@@ -207,7 +210,7 @@ class Modulation(nn.Module):
         self.n = n
         self.lin = nn.Linear(cond_dim, n * width)
 
-    def forward(self, vec: torch.Tensor) -> Tuple[torch.Tensor, ...]:
+    def forward(self, vec: torch.Tensor) -> tuple[torch.Tensor, ...]:
         return self.lin(F.silu(vec)).chunk(self.n, dim=-1)
 
 
@@ -233,8 +236,9 @@ class DoubleStreamBlock(nn.Module):
     """Flux-style double-stream block: ``img`` and ``ctx`` streams with their own modulation,
     qkv, output projection and MLP; one joint attention over ``cat(ctx, img)``."""
 
-    def __init__(self, width: int, heads: int, mlp_ratio: float = 4.0,
-                 cond_dim: Optional[int] = None, qkv_bias: bool = True):
+    def __init__(
+        self, width: int, heads: int, mlp_ratio: float = 4.0, cond_dim: int | None = None, qkv_bias: bool = True
+    ):
         super().__init__()
         if width % heads:
             raise ValueError(f"width {width} not divisible by heads {heads}")
@@ -254,8 +258,9 @@ class DoubleStreamBlock(nn.Module):
         x = x + g1[:, None] * s.proj(attn)
         return x + g2[:, None] * s.mlp(modulate(s.norm2(x), sh2, sc2))
 
-    def forward(self, img: torch.Tensor, ctx: torch.Tensor, vec: torch.Tensor,
-                rope: Rope = None) -> Tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, img: torch.Tensor, ctx: torch.Tensor, vec: torch.Tensor, rope: Rope = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """``img [B, Li, w]``, ``ctx [B, Lc, w]``, ``vec [B, cond_dim]``; ``rope`` covers
         ``cat(ctx, img)``. Returns the updated ``(img, ctx)``."""
         im, cm = self.img.mod(vec), self.ctx.mod(vec)
@@ -273,8 +278,7 @@ class SingleStreamBlock(nn.Module):
     """Flux-style single-stream block: one fused ``Linear(w, 3w + r*w)`` for qkv and the MLP input,
     attention and MLP in parallel, one output ``Linear(w + r*w, w)``; modulation shift/scale/gate."""
 
-    def __init__(self, width: int, heads: int, mlp_ratio: float = 4.0,
-                 cond_dim: Optional[int] = None):
+    def __init__(self, width: int, heads: int, mlp_ratio: float = 4.0, cond_dim: int | None = None):
         super().__init__()
         if width % heads:
             raise ValueError(f"width {width} not divisible by heads {heads}")
@@ -301,7 +305,7 @@ class SingleStreamBlock(nn.Module):
 class FinalLayer(nn.Module):
     """``LayerNorm -> adaLN (shift, scale) -> Linear(w, out)``."""
 
-    def __init__(self, width: int, out_dim: int, cond_dim: Optional[int] = None):
+    def __init__(self, width: int, out_dim: int, cond_dim: int | None = None):
         super().__init__()
         self.norm = _norm(width)
         self.mod = Modulation(cond_dim or width, width, 2)

@@ -21,8 +21,6 @@ the last frame is read out, the spatial sub-block of the last block runs on the 
 
 from __future__ import annotations
 
-from typing import Optional
-
 import torch
 from torch import nn
 
@@ -99,26 +97,25 @@ class MST(nn.Module):
         self.pose_cont = nn.ModuleList(nn.Linear(POSE_CONT_FEATURES + 1, w) for _ in range(3))
         self.img_in = nn.Linear(cfg.latent_channels, w)
         self.frame_embed = nn.Parameter(torch.randn(cfg.context_frames, w) * 0.02)
-        self.blocks = nn.ModuleList(
-            MSTBlock(w, cfg.mst_heads, cfg.mlp_ratio) for _ in range(cfg.mst_depth)
-        )
+        self.blocks = nn.ModuleList(MSTBlock(w, cfg.mst_heads, cfg.mlp_ratio) for _ in range(cfg.mst_depth))
         self.norm_out = nn.LayerNorm(w, eps=1e-6)
-        self._rope: Optional[tuple] = None
+        self._rope: tuple | None = None
 
     def rope(self, device: torch.device) -> Rope:
         """RoPE of a frame's sequence (3 pose tokens without position, then the image grid)."""
         if self._rope is None or self._rope[0].device != device:
-            self._rope = cached_rope([POSE_TOKENS, self.grid], self.head_dim,
-                                     self.cfg.rope_theta, device)
+            self._rope = cached_rope([POSE_TOKENS, self.grid], self.head_dim, self.cfg.rope_theta, device)
         return self._rope
 
     def embed(self, latents: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
         """The input tokens ``[b, T, 3 + tokens, w]``."""
         cfg = self.cfg
         x, y, yaw = poses.unbind(-1)
-        quantised = (self.yaw_embed(quantize(yaw, cfg.pose_yaw)),
-                     self.x_embed(quantize(x, cfg.pose_x)),
-                     self.y_embed(quantize(y, cfg.pose_y)))
+        quantised = (
+            self.yaw_embed(quantize(yaw, cfg.pose_yaw)),
+            self.x_embed(quantize(x, cfg.pose_x)),
+            self.y_embed(quantize(y, cfg.pose_y)),
+        )
         toks = []
         for emb, v, q, lin in zip(quantised, (yaw, x, y), (cfg.pose_yaw, cfg.pose_x, cfg.pose_y), self.pose_cont):
             vn = (2.0 * (v.float() - q.lo) / (q.hi - q.lo) - 1.0).clamp(-1.5, 1.5)
@@ -133,16 +130,14 @@ class MST(nn.Module):
     def forward(self, latents: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
         cfg = self.cfg
         if latents.dim() != 4 or tuple(latents.shape[2:]) != (cfg.tokens, cfg.latent_channels):
-            raise ValueError(
-                f"latents must be [b, T, {cfg.tokens}, {cfg.latent_channels}], got {tuple(latents.shape)}"
-            )
+            raise ValueError(f"latents must be [b, T, {cfg.tokens}, {cfg.latent_channels}], got {tuple(latents.shape)}")
         b, t = latents.shape[:2]
         if tuple(poses.shape) != (b, t, 3):
             raise ValueError(f"poses must be [{b}, {t}, 3], got {tuple(poses.shape)}")
         if not 1 <= t <= cfg.context_frames:
             raise ValueError(f"the context has {t} frames, the MST takes 1..{cfg.context_frames}")
         if cfg.mst_frames and t > cfg.mst_frames:  # the MST reads the latest mst_frames frames
-            latents, poses = latents[:, -cfg.mst_frames:], poses[:, -cfg.mst_frames:]
+            latents, poses = latents[:, -cfg.mst_frames :], poses[:, -cfg.mst_frames :]
         x = self.embed(latents, poses)
         rope = self.rope(x.device)
         for i, blk in enumerate(self.blocks):

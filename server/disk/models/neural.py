@@ -13,7 +13,6 @@ shapes only (parameter counts of the full ``epona`` sizes without allocating the
 from __future__ import annotations
 
 import contextlib
-from typing import Dict, Union
 
 import torch
 from torch import nn
@@ -27,7 +26,7 @@ from .trajdit import TrajDiT
 from .visdit import VisDiT
 
 
-def make_codec(cfg: ModelConfig, device: Union[str, torch.device, None] = None) -> FrameCodec:
+def make_codec(cfg: ModelConfig, device: str | torch.device | None = None) -> FrameCodec:
     """The frame codec of a configuration (a ``conv`` codec's weights built on ``device``)."""
     if cfg.codec == "patch":
         return PatchCodec(cfg.image_size, cfg.patch_size)
@@ -49,7 +48,7 @@ class NeuralWorldModel(TorchNetworks, WorldModel):
     (PyTorch's default init drawn from the global RNG: use :func:`build_neural_model` for a
     seeded model)."""
 
-    def __init__(self, config: Union[str, ModelConfig], device: Union[str, torch.device] = "cpu"):
+    def __init__(self, config: str | ModelConfig, device: str | torch.device = "cpu"):
         cfg = get_config(config)
         self.config = cfg
         self.name = f"neural-{cfg.name}"
@@ -66,15 +65,15 @@ class NeuralWorldModel(TorchNetworks, WorldModel):
             net.requires_grad_(False)
 
     # -- plumbing ---------------------------------------------------------------------------------
-    def networks(self) -> Dict[str, nn.Module]:
+    def networks(self) -> dict[str, nn.Module]:
         """The networks by checkpoint prefix: MST, TrajDiT, VisDiT and, for a learnt codec, the
         codec (``codec``)."""
-        nets: Dict[str, nn.Module] = {"mst": self.mst, "traj": self.traj, "vis": self.vis}
+        nets: dict[str, nn.Module] = {"mst": self.mst, "traj": self.traj, "vis": self.vis}
         if isinstance(self.codec, ConvCodec):
             nets["codec"] = self.codec.net
         return nets
 
-    def to(self, device: Union[str, torch.device]) -> "NeuralWorldModel":
+    def to(self, device: str | torch.device) -> NeuralWorldModel:
         self.device = torch.device(device)
         for net in self.networks().values():
             net.to(self.device)
@@ -101,17 +100,22 @@ class NeuralWorldModel(TorchNetworks, WorldModel):
 
     def trajectory_velocity(self, x: torch.Tensor, t: torch.Tensor, cond: Cond) -> torch.Tensor:
         with torch.inference_mode(), self._ctx():
-            out = self.traj(self._in(x), self._in(t), self._in(cond["ctx"]),
-                            self._in(cond["prior"]) if "prior" in cond else None).float()
+            out = self.traj(
+                self._in(x), self._in(t), self._in(cond["ctx"]), self._in(cond["prior"]) if "prior" in cond else None
+            ).float()
         if self.config.traj_target == "cv_residual":
             return data_to_velocity(out, self._in(x), self._in(t))
         return out
 
-    def vision_velocity(self, x: torch.Tensor, t: torch.Tensor, cond: Cond,
-                        pose: torch.Tensor) -> torch.Tensor:
+    def vision_velocity(self, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor) -> torch.Tensor:
         with torch.inference_mode(), self._ctx():
-            out = self.vis(self._in(x), self._in(t), self._in(cond["ctx"]), self._in(pose),
-                           self._in(cond["last"]) if "last" in cond else None).float()
+            out = self.vis(
+                self._in(x),
+                self._in(t),
+                self._in(cond["ctx"]),
+                self._in(pose),
+                self._in(cond["last"]) if "last" in cond else None,
+            ).float()
         if self.config.vis_target == "data":
             return data_to_velocity(out, self._in(x), self._in(t))
         return out
@@ -128,8 +132,9 @@ def extra_cond(cfg: ModelConfig, latents: torch.Tensor, poses: torch.Tensor) -> 
     return out
 
 
-def build_neural_model(config: Union[str, ModelConfig], device: Union[str, torch.device] = "cpu",
-                       seed: int = 0) -> NeuralWorldModel:
+def build_neural_model(
+    config: str | ModelConfig, device: str | torch.device = "cpu", seed: int = 0
+) -> NeuralWorldModel:
     """A :class:`NeuralWorldModel` with weights drawn deterministically from ``seed``.
 
     The weights are drawn on the CPU inside a forked RNG (the caller's global RNG state is left

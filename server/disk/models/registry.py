@@ -13,7 +13,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional, Union
 
 import torch
 
@@ -31,18 +30,18 @@ class LoadedModel:
     random_weights: bool
 
 
-def packaged_checkpoint(name: str) -> Optional[Path]:
+def packaged_checkpoint(name: str) -> Path | None:
     path = WEIGHTS_DIR / f"{name}.safetensors"
     return path if path.is_file() else None
 
 
 def load_world_model(
     name: str = "tiny",
-    checkpoint: Optional[Union[str, Path]] = None,
-    device: Union[str, torch.device] = "cpu",
+    checkpoint: str | Path | None = None,
+    device: str | torch.device = "cpu",
     seed: int = 0,
-    dtype: Optional[str] = None,
-    parts: Optional[tuple] = None,
+    dtype: str | None = None,
+    parts: tuple | None = None,
 ) -> LoadedModel:
     """The world model ``name`` on ``device`` (see the module docstring for where weights come from).
     ``dtype`` (Epona: ``auto``, ``float32``, ``bfloat16``; default the ``dtype`` setting);
@@ -61,11 +60,17 @@ def load_world_model(
     from .neural import build_neural_model
 
     if checkpoint is not None and read_metadata(checkpoint) is not None:
-        return LoadedModel(load_epona_checkpoint(checkpoint, device, _dtype(dtype), compile=_compile(), parts=parts), str(checkpoint), False)
+        return LoadedModel(
+            load_epona_checkpoint(checkpoint, device, _dtype(dtype), compile=_compile(), parts=parts),
+            str(checkpoint),
+            False,
+        )
     if name == "epona" and checkpoint is None:
         from .epona.model import build_epona_model
 
-        return LoadedModel(build_epona_model(None, device, seed, _dtype(dtype), compile=_compile()), f"random(seed={seed})", True)
+        return LoadedModel(
+            build_epona_model(None, device, seed, _dtype(dtype), compile=_compile()), f"random(seed={seed})", True
+        )
     if checkpoint is not None:
         return LoadedModel(load_checkpoint(checkpoint, device), str(checkpoint), False)
     packaged = packaged_checkpoint(name)
@@ -74,7 +79,7 @@ def load_world_model(
     return LoadedModel(build_neural_model(name, device, seed), f"random(seed={seed})", True)
 
 
-def _dtype(dtype: Optional[str]) -> str:
+def _dtype(dtype: str | None) -> str:
     if dtype is not None:
         return dtype
     from ..settings import get_settings
@@ -88,7 +93,7 @@ def _compile() -> bool:
     return get_settings().compile
 
 
-def frame_spec(name: str = "tiny", checkpoint: Optional[Union[str, Path]] = None) -> tuple[tuple[int, int], int]:
+def frame_spec(name: str = "tiny", checkpoint: str | Path | None = None) -> tuple[tuple[int, int], int]:
     """The frame size ``(H, W)`` and context length of model ``name`` (or of ``checkpoint``),
     read from its configuration without building the networks: what a transport needs to check a
     client's context when the model itself runs elsewhere (the gateway in front of Triton)."""

@@ -20,14 +20,11 @@ velocity, or with ``cv_residual`` the predicted clean (normalised) poses.
 
 from __future__ import annotations
 
-from typing import Optional
-
 import torch
 from torch import nn
 
 from .config import ModelConfig
-from .layers import (DoubleStreamBlock, FinalLayer, Rope, SingleStreamBlock, TimestepEmbedder,
-                     cached_rope, mmdit_trunk)
+from .layers import DoubleStreamBlock, FinalLayer, Rope, SingleStreamBlock, TimestepEmbedder, cached_rope, mmdit_trunk
 from .mst import POSE_TOKENS
 from .poses import X_RANGE, Y_SCALE, YAW_SCALE
 from .visdit import check_t
@@ -46,36 +43,34 @@ class TrajDiT(nn.Module):
         self.ctx_in = nn.Linear(cfg.mst_width, w, bias=False)
         self.time_in = TimestepEmbedder(cd)
         self.double_blocks = nn.ModuleList(
-            DoubleStreamBlock(w, cfg.traj_heads, cfg.mlp_ratio, cond_dim=cd)
-            for _ in range(cfg.traj_double)
+            DoubleStreamBlock(w, cfg.traj_heads, cfg.mlp_ratio, cond_dim=cd) for _ in range(cfg.traj_double)
         )
         self.single_blocks = nn.ModuleList(
-            SingleStreamBlock(w, cfg.traj_heads, cfg.mlp_ratio, cond_dim=cd)
-            for _ in range(cfg.traj_single)
+            SingleStreamBlock(w, cfg.traj_heads, cfg.mlp_ratio, cond_dim=cd) for _ in range(cfg.traj_single)
         )
         self.final = FinalLayer(w, 3, cond_dim=cd)
         if cfg.traj_target == "cv_residual":
             self.prior_in = nn.Linear(3, w)
-        self._scale: Optional[torch.Tensor] = None
-        self._rope: Optional[tuple] = None
+        self._scale: torch.Tensor | None = None
+        self._rope: tuple | None = None
 
     def rope(self, device: torch.device) -> Rope:
         """RoPE of ``cat(ctx, traj)``: 3 pose tokens, the ctx grid, ``traj_len`` trajectory tokens."""
         if self._rope is None or self._rope[0].device != device:
-            self._rope = cached_rope([POSE_TOKENS, self.cfg.grid, self.cfg.traj_len],
-                                     self.head_dim, self.cfg.rope_theta, device)
+            self._rope = cached_rope(
+                [POSE_TOKENS, self.cfg.grid, self.cfg.traj_len], self.head_dim, self.cfg.rope_theta, device
+            )
         return self._rope
 
-    def forward(self, x: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor,
-                prior: Optional[torch.Tensor] = None) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor, prior: torch.Tensor | None = None
+    ) -> torch.Tensor:
         cfg = self.cfg
         b = x.shape[0]
         if tuple(x.shape[1:]) != (cfg.traj_len, 3):
             raise ValueError(f"x must be [b, {cfg.traj_len}, 3], got {tuple(x.shape)}")
         if tuple(ctx.shape) != (b, POSE_TOKENS + cfg.tokens, cfg.mst_width):
-            raise ValueError(
-                f"ctx must be [{b}, {POSE_TOKENS + cfg.tokens}, {cfg.mst_width}], got {tuple(ctx.shape)}"
-            )
+            raise ValueError(f"ctx must be [{b}, {POSE_TOKENS + cfg.tokens}, {cfg.mst_width}], got {tuple(ctx.shape)}")
         t = check_t(t, b).to(x.device)
         dtype = self.traj_in.weight.dtype
         vec = self.time_in(t)
@@ -83,8 +78,10 @@ class TrajDiT(nn.Module):
         residual = cfg.traj_target == "cv_residual"
         if residual:
             if prior is None or tuple(prior.shape) != tuple(x.shape):
-                raise ValueError(f"prior must be [{b}, {cfg.traj_len}, 3] with cv_residual, got "
-                                 f"{None if prior is None else tuple(prior.shape)}")
+                raise ValueError(
+                    f"prior must be [{b}, {cfg.traj_len}, 3] with cv_residual, got "
+                    f"{None if prior is None else tuple(prior.shape)}"
+                )
             tr = tr + self.prior_in(prior.to(dtype))
         c = self.ctx_in(ctx.to(dtype))
         rope = self.rope(x.device)

@@ -19,14 +19,21 @@ with ``vis_residual``).
 
 from __future__ import annotations
 
-from typing import Optional
-
 import torch
 from torch import nn
 
 from .config import ModelConfig
-from .layers import (DoubleStreamBlock, FinalLayer, MLPEmbedder, Rope, SingleStreamBlock,
-                     TimestepEmbedder, cached_rope, mmdit_trunk, sinusoidal_embedding)
+from .layers import (
+    DoubleStreamBlock,
+    FinalLayer,
+    MLPEmbedder,
+    Rope,
+    SingleStreamBlock,
+    TimestepEmbedder,
+    cached_rope,
+    mmdit_trunk,
+    sinusoidal_embedding,
+)
 from .mst import POSE_TOKENS
 
 POSE_FREQ_DIM = 64  # sinusoidal features per pose component
@@ -64,7 +71,7 @@ class VisDiT(nn.Module):
         self.final = FinalLayer(w, cfg.latent_channels)
         if cfg.vis_residual:
             self.last_in = nn.Linear(cfg.latent_channels, w)
-        self._rope: Optional[tuple] = None
+        self._rope: tuple | None = None
 
     def rope(self, device: torch.device) -> Rope:
         """RoPE of ``cat(ctx, img)``: 3 pose tokens (identity), the ctx grid, the image grid."""
@@ -73,16 +80,15 @@ class VisDiT(nn.Module):
             self._rope = cached_rope([POSE_TOKENS, g, g], self.head_dim, self.cfg.rope_theta, device)
         return self._rope
 
-    def forward(self, x: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor,
-                pose: torch.Tensor, last: Optional[torch.Tensor] = None) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor, pose: torch.Tensor, last: torch.Tensor | None = None
+    ) -> torch.Tensor:
         cfg = self.cfg
         b = x.shape[0]
         if tuple(x.shape[1:]) != (cfg.tokens, cfg.latent_channels):
             raise ValueError(f"x must be [b, {cfg.tokens}, {cfg.latent_channels}], got {tuple(x.shape)}")
         if tuple(ctx.shape) != (b, POSE_TOKENS + cfg.tokens, cfg.mst_width):
-            raise ValueError(
-                f"ctx must be [{b}, {POSE_TOKENS + cfg.tokens}, {cfg.mst_width}], got {tuple(ctx.shape)}"
-            )
+            raise ValueError(f"ctx must be [{b}, {POSE_TOKENS + cfg.tokens}, {cfg.mst_width}], got {tuple(ctx.shape)}")
         if tuple(pose.shape) != (b, 3):
             raise ValueError(f"pose must be [{b}, 3], got {tuple(pose.shape)}")
         t = check_t(t, b).to(x.device)
@@ -92,8 +98,10 @@ class VisDiT(nn.Module):
         img = self.img_in(x.to(dtype))
         if cfg.vis_residual:
             if last is None or tuple(last.shape) != tuple(x.shape):
-                raise ValueError(f"last must be [{b}, {cfg.tokens}, {cfg.latent_channels}] with "
-                                 f"vis_residual, got {None if last is None else tuple(last.shape)}")
+                raise ValueError(
+                    f"last must be [{b}, {cfg.tokens}, {cfg.latent_channels}] with "
+                    f"vis_residual, got {None if last is None else tuple(last.shape)}"
+                )
             img = img + self.last_in(last.to(dtype))
         c = self.ctx_in(ctx.to(dtype))
         rope = self.rope(x.device)

@@ -29,8 +29,8 @@ sigma itself.
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Optional, Sequence
 
 import numpy as np
 import torch
@@ -56,9 +56,7 @@ def uniform_compute_steps(k: int, n: int) -> list[int]:
     return [(j * k) // n for j in range(n)]
 
 
-def seed_parameters(
-    config: DiskConfig, beta: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
+def seed_parameters(config: DiskConfig, beta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Seeding of a rollout step from the previous step's cross-modal difficulty ``beta`` [B]
     (float64): ``W_s = max(W, floor(gamma * beta * K))``, ``theta_s = theta * (1 + lambda * beta)``.
 
@@ -71,7 +69,7 @@ def seed_parameters(
     return warmup, theta
 
 
-def beta_from_seeds(seeds: Sequence[Optional[SeedState]]) -> torch.Tensor:
+def beta_from_seeds(seeds: Sequence[SeedState | None]) -> torch.Tensor:
     """``beta`` [B] from per-sample seed states (``None``: a fresh rollout, beta 0)."""
     return torch.tensor([0.0 if s is None else s.beta for s in seeds], dtype=torch.float64)
 
@@ -87,8 +85,8 @@ class BranchRecord:
     # the parts of sigma ("warmup", "cap", "stall": [K, B] bool each; their OR is ``safety``) and
     # ``smooth`` [K, B]: at step i >= 2, whether the second-order test alone passed
     # (``Delta_i <= theta_s d_{i-1}``, the cap clause left out); it sets the pending decision of i + 1
-    parts: Optional[dict[str, torch.Tensor]] = None
-    smooth: Optional[torch.Tensor] = None
+    parts: dict[str, torch.Tensor] | None = None
+    smooth: torch.Tensor | None = None
 
     @property
     def compute(self) -> torch.Tensor:
@@ -99,8 +97,7 @@ class BranchRecord:
         comp = self.decisions.sum(0).tolist()
         safe = self.safety.sum(0).tolist()
         return [
-            BranchSummary(compute=c, skip=k - c, compute_ratio=c / k, safety_ratio=r / k)
-            for c, r in zip(comp, safe)
+            BranchSummary(compute=c, skip=k - c, compute_ratio=c / k, safety_ratio=r / k) for c, r in zip(comp, safe)
         ]
 
     def safety_ratio(self) -> torch.Tensor:
@@ -145,14 +142,14 @@ class BranchController:
         self.smooth = np.zeros((self.k, batch), dtype=bool)
         self.diffs = np.zeros((self.k, batch), dtype=np.float32)
         self._all = np.ones(batch, dtype=bool)
-        self._uniform: Optional[np.ndarray] = None
+        self._uniform: np.ndarray | None = None
         if self.policy == "uniform":
             self._uniform = np.zeros(self.k, dtype=bool)
             self._uniform[uniform_compute_steps(self.k, config.uniform_count)] = True
         # velocity cache: the last computed evaluation per sample (and, for reuse "linear", the one
         # before, with their times)
-        self._cache: Optional[torch.Tensor] = None
-        self._prev: Optional[torch.Tensor] = None
+        self._cache: torch.Tensor | None = None
+        self._prev: torch.Tensor | None = None
         self._t_last = np.zeros(batch, dtype=np.float64)
         self._t_prev = np.zeros(batch, dtype=np.float64)
         self._evals = np.zeros(batch, dtype=np.int64)
@@ -194,7 +191,7 @@ class BranchController:
         t_i: float,
         mask: np.ndarray,
         idx: torch.Tensor,
-        computed: Optional[torch.Tensor],
+        computed: torch.Tensor | None,
     ) -> torch.Tensor:
         """The velocity of every sample at step ``i`` (time ``t_i``): ``computed`` [n, ...] are the
         fresh evaluations of the samples ``idx`` (the True entries of ``mask``); the others are
@@ -291,7 +288,7 @@ class BranchController:
         )
 
 
-def gate_force(gate: Gate, trajectory: BranchRecord) -> Optional[torch.Tensor]:
+def gate_force(gate: Gate, trajectory: BranchRecord) -> torch.Tensor | None:
     """The vision computes ``[K, B]`` bool that ``gate`` forces from the trajectory's record, or
     ``None`` for gate ``none``. ``trajectory_to_vision`` (the paper's) forwards the trajectory's
     sigma_i as it is; the other gates forward the OR of the parts of sigma they name."""

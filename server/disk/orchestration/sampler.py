@@ -9,7 +9,7 @@ issues no call; otherwise only the computing samples are gathered, evaluated and
 from __future__ import annotations
 
 import math
-from typing import Awaitable, Callable, Optional
+from collections.abc import Awaitable, Callable
 
 import numpy as np
 import torch
@@ -19,7 +19,7 @@ from .controller import BranchController
 # Flux's time shift: mu is linear in the token count, 0.5 at 256 tokens and 1.15 at 4096 tokens.
 _MU_LO, _MU_HI, _TOK_LO, _TOK_HI = 0.5, 1.15, 256, 4096
 
-Evaluate = Callable[[torch.Tensor, torch.Tensor, Optional[torch.Tensor]], Awaitable[torch.Tensor]]
+Evaluate = Callable[[torch.Tensor, torch.Tensor, torch.Tensor | None], Awaitable[torch.Tensor]]
 
 
 def shift_mu(tokens: int) -> float:
@@ -59,8 +59,8 @@ async def sample_branch(
     evaluate: Evaluate,
     x: torch.Tensor,
     grid: torch.Tensor,
-    force: Optional[torch.Tensor] = None,
-    cancelled: Optional[Callable[[], bool]] = None,
+    force: torch.Tensor | None = None,
+    cancelled: Callable[[], bool] | None = None,
 ) -> torch.Tensor:
     """Run one branch over its K diffusion steps, under ``controller``.
 

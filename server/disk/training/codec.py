@@ -23,9 +23,9 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Optional, Sequence
 
 import numpy as np
 import torch
@@ -52,7 +52,7 @@ class CodecConfig:
     val_frames: int = 8
     seed: int = 0
     steps: int = 100_000
-    minutes: Optional[float] = 15.0
+    minutes: float | None = 15.0
     batch_size: int = 16
     crop: tuple = (32, 64)
     lr: float = 2e-3
@@ -65,10 +65,10 @@ class CodecConfig:
     checkpoint_minutes: float = 3.0
     resume: bool = False
     progress: bool = True
-    workers: Optional[int] = None
+    workers: int | None = None
     # fine-tune the decoder of the codec at ``init`` (encoder and latent statistics frozen: the
     # latent, and so a world model trained in it, stays exactly the same)
-    init: Optional[str] = None
+    init: str | None = None
     decoder_only: bool = False
 
     def to_dict(self) -> dict:
@@ -79,17 +79,22 @@ class CodecConfig:
 
 
 def codec_meta(codec: ConvCodec) -> dict:
-    return {"image_size": list(codec.image_size), "downsample": codec.image_size[0] // codec.grid[0],
-            "channels": codec.channels, "widths": list(codec_widths(codec))}
+    return {
+        "image_size": list(codec.image_size),
+        "downsample": codec.image_size[0] // codec.grid[0],
+        "channels": codec.channels,
+        "widths": list(codec_widths(codec)),
+    }
 
 
 def codec_widths(codec: ConvCodec) -> list:
     return [m.out_channels for m in codec.net.encoder if isinstance(m, torch.nn.Conv2d)][:-1]
 
 
-def save_codec(codec: ConvCodec, path, extra: Optional[dict] = None) -> None:
-    tensors = {f"codec.{k}": v.detach().to("cpu", torch.float32).contiguous()
-               for k, v in codec.net.state_dict().items()}
+def save_codec(codec: ConvCodec, path, extra: dict | None = None) -> None:
+    tensors = {
+        f"codec.{k}": v.detach().to("cpu", torch.float32).contiguous() for k, v in codec.net.state_dict().items()
+    }
     meta = {"format": FORMAT, "codec": json.dumps(codec_meta(codec))}
     if extra:
         meta["record"] = json.dumps(extra, default=float)
@@ -107,7 +112,7 @@ def load_codec(path) -> ConvCodec:
         raise ValueError(f"codec file {path!r} does not exist")
     with safe_open(path, framework="pt", device="cpu") as f:
         meta = f.metadata() or {}
-        tensors = {k[len("codec."):]: f.get_tensor(k) for k in f.keys() if k.startswith("codec.")}
+        tensors = {k[len("codec.") :]: f.get_tensor(k) for k in f.keys() if k.startswith("codec.")}
     if meta.get("format") != FORMAT:
         raise ValueError(f"{path!r} is not a codec file (format {meta.get('format')!r}, expected {FORMAT!r})")
     m = json.loads(meta["codec"])
@@ -119,7 +124,8 @@ def load_codec(path) -> ConvCodec:
 def init_codec(path) -> ConvCodec:
     """The codec of ``path``: a codec file, or the conv codec embedded in a world-model checkpoint
     (to fine-tune the decoder of a shipped model)."""
-    from ..models.checkpoint import FORMAT as MODEL_FORMAT, load_checkpoint
+    from ..models.checkpoint import FORMAT as MODEL_FORMAT
+    from ..models.checkpoint import load_checkpoint
 
     meta = {}
     if os.path.isfile(path):
@@ -144,7 +150,7 @@ def psnr_of(codec: ConvCodec, frames_u8: np.ndarray, batch: int = 32) -> float:
     se, n = 0.0, 0
     with torch.no_grad():
         for a in range(0, len(frames_u8), batch):
-            x = _to_float(frames_u8[a:a + batch])
+            x = _to_float(frames_u8[a : a + batch])
             y = codec.net.decode_raw(codec.net.encode_raw(x)).clamp(0, 1)
             se += float(((y - x) ** 2).sum())
             n += x.numel()
@@ -154,30 +160,41 @@ def psnr_of(codec: ConvCodec, frames_u8: np.ndarray, batch: int = 32) -> float:
 
 @torch.no_grad()
 def set_latent_stats(codec: ConvCodec, frames_u8: np.ndarray, batch: int = 64) -> None:
-    zs = [codec.net.encode_raw(_to_float(frames_u8[a:a + batch])) for a in range(0, len(frames_u8), batch)]
+    zs = [codec.net.encode_raw(_to_float(frames_u8[a : a + batch])) for a in range(0, len(frames_u8), batch)]
     z = torch.cat(zs).transpose(0, 1).reshape(codec.channels, -1)
     codec.net.mean.copy_(z.mean(1))
     codec.net.std.copy_(z.std(1).clamp_min(1e-3))
 
 
-def train_codec(cfg: CodecConfig, bank: Optional[SceneBank] = None,
-                val_frames: Optional[np.ndarray] = None) -> ConvCodec:
+def train_codec(cfg: CodecConfig, bank: SceneBank | None = None, val_frames: np.ndarray | None = None) -> ConvCodec:
     t_start = time.perf_counter()
     torch.set_num_threads(max(1, int(cfg.threads)))
     log = (lambda *a: print(*a, flush=True)) if cfg.progress else (lambda *a: None)
     out = Path(cfg.out)
     state_path = out.with_name(out.name + ".state.pt")
     if bank is None:
-        bank = SceneBank(training_seeds("train", cfg.num_scenes), cfg.frames_per_scene,
-                         image_size=cfg.image_size, workers=cfg.workers, offset_seed=cfg.seed + 7,
-                         progress=cfg.progress)
+        bank = SceneBank(
+            training_seeds("train", cfg.num_scenes),
+            cfg.frames_per_scene,
+            image_size=cfg.image_size,
+            workers=cfg.workers,
+            offset_seed=cfg.seed + 7,
+            progress=cfg.progress,
+        )
     if val_frames is None:
-        vb = SceneBank(training_seeds("val", cfg.val_scenes), max(cfg.val_frames, 12),
-                       image_size=cfg.image_size, workers=cfg.workers, offset_seed=cfg.seed + 8)
-        val_frames = vb.frames[:, :cfg.val_frames].reshape(-1, *vb.frames.shape[2:])
+        vb = SceneBank(
+            training_seeds("val", cfg.val_scenes),
+            max(cfg.val_frames, 12),
+            image_size=cfg.image_size,
+            workers=cfg.workers,
+            offset_seed=cfg.seed + 8,
+        )
+        val_frames = vb.frames[:, : cfg.val_frames].reshape(-1, *vb.frames.shape[2:])
     frames = bank.frames.reshape(-1, *bank.frames.shape[2:])
-    log(f"codec data: {len(frames)} training frames, {len(val_frames)} validation frames "
-        f"({time.perf_counter() - t_start:.0f} s)")
+    log(
+        f"codec data: {len(frames)} training frames, {len(val_frames)} validation frames "
+        f"({time.perf_counter() - t_start:.0f} s)"
+    )
 
     torch.manual_seed(cfg.seed)
     if cfg.init:
@@ -210,9 +227,20 @@ def train_codec(cfg: CodecConfig, bank: Optional[SceneBank] = None,
 
     def save_state():
         tmp = state_path.with_name(state_path.name + ".tmp")
-        torch.save({"net": net.state_dict(), "opt": opt.state_dict(), "rng": rng.bit_generator.state,
-                    "torch_rng": torch.get_rng_state(), "step": step, "used_s": used_s,
-                    "history": history, "val_history": val_history, "config": cfg.to_dict()}, tmp)
+        torch.save(
+            {
+                "net": net.state_dict(),
+                "opt": opt.state_dict(),
+                "rng": rng.bit_generator.state,
+                "torch_rng": torch.get_rng_state(),
+                "step": step,
+                "used_s": used_s,
+                "history": history,
+                "val_history": val_history,
+                "config": cfg.to_dict(),
+            },
+            tmp,
+        )
         os.replace(tmp, state_path)
 
     ch, cw = cfg.crop
@@ -222,15 +250,18 @@ def train_codec(cfg: CodecConfig, bank: Optional[SceneBank] = None,
     acc, n_acc = 0.0, 0
     while step < cfg.steps and (budget is None or used_s + time.perf_counter() - t_seg < budget):
         prog = max(step / cfg.steps, (used_s + time.perf_counter() - t_seg) / budget if budget else 0.0)
-        lr = cfg.lr * min(1.0, (step + 1) / cfg.warmup_steps) * (
-            cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(1.0, prog))))
+        lr = (
+            cfg.lr
+            * min(1.0, (step + 1) / cfg.warmup_steps)
+            * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(1.0, prog))))
+        )
         for g in opt.param_groups:
             g["lr"] = lr
         idx = rng.integers(0, len(frames), cfg.batch_size)
         # crops aligned to the downsampling, so a crop's latent grid is a piece of the frame's
         r0 = rng.integers(0, (h - ch) // cfg.downsample + 1, cfg.batch_size) * cfg.downsample
         c0 = rng.integers(0, (w - cw) // cfg.downsample + 1, cfg.batch_size) * cfg.downsample
-        crops = np.stack([frames[i, r:r + ch, c:c + cw] for i, r, c in zip(idx, r0, c0)])
+        crops = np.stack([frames[i, r : r + ch, c : c + cw] for i, r, c in zip(idx, r0, c0)])
         x = _to_float(crops)
         if rng.random() < 0.5:
             x = x.flip(-1)
@@ -249,11 +280,11 @@ def train_codec(cfg: CodecConfig, bank: Optional[SceneBank] = None,
         acc += float(loss.detach())
         n_acc += 1
         if step % cfg.log_every == 0:
-            history.append({"step": step, "loss": acc / n_acc, "lr": lr,
-                            "time_s": round(used_s + time.perf_counter() - t_seg, 1)})
+            history.append(
+                {"step": step, "loss": acc / n_acc, "lr": lr, "time_s": round(used_s + time.perf_counter() - t_seg, 1)}
+            )
             acc, n_acc = 0.0, 0
-            log(f"codec step {step} loss {history[-1]['loss']:.5f} lr {lr:.1e} "
-                f"({history[-1]['time_s']:.0f} s)")
+            log(f"codec step {step} loss {history[-1]['loss']:.5f} lr {lr:.1e} ({history[-1]['time_s']:.0f} s)")
         if cfg.val_every and step % cfg.val_every == 0:
             val_history.append({"step": step, "psnr": psnr_of(codec, val_frames)})
             log(f"codec step {step} validation PSNR {val_history[-1]['psnr']:.2f} dB")
@@ -270,14 +301,19 @@ def train_codec(cfg: CodecConfig, bank: Optional[SceneBank] = None,
     if not cfg.decoder_only:
         set_latent_stats(codec, frames[np.sort(stat_idx)])
     val_psnr = psnr_of(codec, val_frames)
-    record = {"config": cfg.to_dict(), "steps_done": step, "train_s": round(used_s, 1),
-              "val_psnr_db": val_psnr, "val_frames": int(len(val_frames)),
-              "train_psnr_db": psnr_of(codec, frames[np.sort(stat_idx)][:256]),
-              "history": history, "val_history": val_history}
+    record = {
+        "config": cfg.to_dict(),
+        "steps_done": step,
+        "train_s": round(used_s, 1),
+        "val_psnr_db": val_psnr,
+        "val_frames": int(len(val_frames)),
+        "train_psnr_db": psnr_of(codec, frames[np.sort(stat_idx)][:256]),
+        "history": history,
+        "val_history": val_history,
+    }
     save_codec(codec, out, record)
     out.with_suffix(".json").write_text(json.dumps(record, indent=1, default=float))
-    log(f"codec saved to {out}: validation PSNR {val_psnr:.2f} dB after {step} steps "
-        f"({used_s / 60:.1f} min)")
+    log(f"codec saved to {out}: validation PSNR {val_psnr:.2f} dB after {step} steps ({used_s / 60:.1f} min)")
     return codec
 
 
@@ -294,16 +330,19 @@ def swap_decoder(checkpoint, codec_path, out) -> None:
     old_sd, new_sd = model.codec.net.state_dict(), new.net.state_dict()
     differ = [k for k in old_sd if not k.startswith("decoder.") and not torch.equal(old_sd[k], new_sd[k])]
     if differ:
-        raise ValueError(f"codec {codec_path!r} changes the latent ({len(differ)} encoder/statistics "
-                         f"tensors differ, e.g. {differ[:3]}): only a decoder fine-tune may be swapped in")
+        raise ValueError(
+            f"codec {codec_path!r} changes the latent ({len(differ)} encoder/statistics "
+            f"tensors differ, e.g. {differ[:3]}): only a decoder fine-tune may be swapped in"
+        )
     model.codec.net.load_state_dict(new_sd)
     save_checkpoint(model, out)
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     d = CodecConfig()
-    p = argparse.ArgumentParser(prog="disk train-codec",
-                                description="Train the convolutional frame codec on world frames.")
+    p = argparse.ArgumentParser(
+        prog="disk train-codec", description="Train the convolutional frame codec on world frames."
+    )
     p.add_argument("--out", default=d.out)
     p.add_argument("--minutes", type=float, default=d.minutes)
     p.add_argument("--steps", type=int, default=d.steps)
@@ -316,12 +355,20 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--threads", type=int, default=d.threads)
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--resume", action="store_true")
-    p.add_argument("--init", default=None, help="start from this codec file (or the codec of this world-model checkpoint)")
+    p.add_argument(
+        "--init", default=None, help="start from this codec file (or the codec of this world-model checkpoint)"
+    )
     p.add_argument("--bank", default=None, help="train on the frames of this saved SceneBank (disk train's cache)")
-    p.add_argument("--decoder-only", action="store_true",
-                   help="fine-tune only the decoder of --init (the latent stays the same)")
-    p.add_argument("--swap-into", nargs=2, metavar=("CHECKPOINT", "OUT"), default=None,
-                   help="no training: write CHECKPOINT with the decoder of --init to OUT")
+    p.add_argument(
+        "--decoder-only", action="store_true", help="fine-tune only the decoder of --init (the latent stays the same)"
+    )
+    p.add_argument(
+        "--swap-into",
+        nargs=2,
+        metavar=("CHECKPOINT", "OUT"),
+        default=None,
+        help="no training: write CHECKPOINT with the decoder of --init to OUT",
+    )
     p.add_argument("--quiet", action="store_true")
     a = p.parse_args(argv)
     if a.swap_into:
@@ -329,10 +376,23 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             p.error("--swap-into needs --init (the fine-tuned codec)")
         swap_decoder(a.swap_into[0], a.init, a.swap_into[1])
         return 0
-    cfg = CodecConfig(out=a.out, minutes=a.minutes, steps=a.steps, batch_size=a.batch_size, lr=a.lr,
-                      channels=a.channels, widths=tuple(a.widths), num_scenes=a.num_scenes,
-                      frames_per_scene=a.frames_per_scene, threads=a.threads, seed=a.seed,
-                      resume=a.resume, progress=not a.quiet, init=a.init, decoder_only=a.decoder_only)
+    cfg = CodecConfig(
+        out=a.out,
+        minutes=a.minutes,
+        steps=a.steps,
+        batch_size=a.batch_size,
+        lr=a.lr,
+        channels=a.channels,
+        widths=tuple(a.widths),
+        num_scenes=a.num_scenes,
+        frames_per_scene=a.frames_per_scene,
+        threads=a.threads,
+        seed=a.seed,
+        resume=a.resume,
+        progress=not a.quiet,
+        init=a.init,
+        decoder_only=a.decoder_only,
+    )
     train_codec(cfg, bank=SceneBank.load(a.bank) if a.bank else None)
     return 0
 

@@ -27,9 +27,9 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 import torch
@@ -38,7 +38,7 @@ CONTEXT = 10
 HORIZON = 15
 
 
-def training_seeds(split: str, n: int, offset: int = 0) -> List[int]:
+def training_seeds(split: str, n: int, offset: int = 0) -> list[int]:
     """``n`` scene seeds of ``split`` ("train" / "val"): ``disk.world.split_seeds`` where it exists,
     else ``range(0, n)`` for train and ``range(1_000_000, 1_000_000 + n)`` for val."""
     try:
@@ -50,7 +50,7 @@ def training_seeds(split: str, n: int, offset: int = 0) -> List[int]:
     if fn is not None:
         try:
             seeds = [int(s) for s in fn(split, n + offset)]
-            return seeds[offset:offset + n]
+            return seeds[offset : offset + n]
         except TypeError:
             pass
     base = 0 if split == "train" else 1_000_000
@@ -93,18 +93,18 @@ def _deltas_from_zero(scene, count: int) -> np.ndarray:
 
 @dataclass
 class Batch:
-    frames: torch.Tensor        # uint8 [b, 10, H, W, 3]
-    poses: torch.Tensor         # float32 [b, 10, 3]
-    target: torch.Tensor        # uint8 [b, H, W, 3]
-    future: torch.Tensor        # float32 [b, 15, 3]
-    prev_frames: torch.Tensor   # uint8 [b, 10, H, W, 3]
-    prev_poses: torch.Tensor    # float32 [b, 10, 3]
-    prev_future: torch.Tensor   # float32 [b, 15, 3]
-    scene: np.ndarray           # int [b]: index into the bank
-    index: np.ndarray           # int [b]: scene frame index i of the current frame
-    latents: Optional[torch.Tensor] = None        # float32 [b, 10, tokens, C] (a bank with latents)
-    target_latent: Optional[torch.Tensor] = None  # float32 [b, tokens, C]
-    prev_latents: Optional[torch.Tensor] = None   # float32 [b, 10, tokens, C]
+    frames: torch.Tensor  # uint8 [b, 10, H, W, 3]
+    poses: torch.Tensor  # float32 [b, 10, 3]
+    target: torch.Tensor  # uint8 [b, H, W, 3]
+    future: torch.Tensor  # float32 [b, 15, 3]
+    prev_frames: torch.Tensor  # uint8 [b, 10, H, W, 3]
+    prev_poses: torch.Tensor  # float32 [b, 10, 3]
+    prev_future: torch.Tensor  # float32 [b, 15, 3]
+    scene: np.ndarray  # int [b]: index into the bank
+    index: np.ndarray  # int [b]: scene frame index i of the current frame
+    latents: torch.Tensor | None = None  # float32 [b, 10, tokens, C] (a bank with latents)
+    target_latent: torch.Tensor | None = None  # float32 [b, tokens, C]
+    prev_latents: torch.Tensor | None = None  # float32 [b, 10, tokens, C]
 
     @property
     def size(self) -> int:
@@ -114,9 +114,15 @@ class Batch:
 class SceneBank:
     """``num_scenes`` scenes x ``frames_per_scene`` frames rendered once into memory."""
 
-    def __init__(self, seeds: Sequence[int], frames_per_scene: int = 80,
-                 image_size=(64, 128), workers: Optional[int] = None, offset_seed: int = 0,
-                 progress: bool = False):
+    def __init__(
+        self,
+        seeds: Sequence[int],
+        frames_per_scene: int = 80,
+        image_size=(64, 128),
+        workers: int | None = None,
+        offset_seed: int = 0,
+        progress: bool = False,
+    ):
         self.seeds = [int(s) for s in seeds]
         self.frames_per_scene = int(frames_per_scene)
         if self.frames_per_scene < CONTEXT + 2:
@@ -128,7 +134,7 @@ class SceneBank:
         self.deltas = np.empty((s, f, 3), dtype=np.float32)
         self.futures = np.empty((s, f, HORIZON, 3), dtype=np.float32)
         self.starts = np.empty(s, dtype=np.int64)
-        self.latents: Optional[torch.Tensor] = None
+        self.latents: torch.Tensor | None = None
         if s == 0:  # an empty shell, filled by load()
             return
         jobs = [(seed, f, self.image_size, int(offset_seed)) for seed in self.seeds]
@@ -148,7 +154,9 @@ class SceneBank:
         if progress:
             from tqdm import tqdm
 
-            results = tqdm(results, total=len(jobs), desc="rendering scenes", unit="scene", disable=None)  # stderr; off when not a terminal
+            results = tqdm(
+                results, total=len(jobs), desc="rendering scenes", unit="scene", disable=None
+            )  # stderr; off when not a terminal
         try:
             for k, (fr, de, fu, st) in enumerate(results):
                 self.frames[k], self.deltas[k], self.futures[k], self.starts[k] = fr, de, fu, st
@@ -165,7 +173,7 @@ class SceneBank:
         flat = self.frames.reshape(s * f, h, w, 3)
         parts = []
         for a in range(0, len(flat), batch):
-            x = torch.from_numpy(flat[a:a + batch]).permute(0, 3, 1, 2).float() / 255.0
+            x = torch.from_numpy(flat[a : a + batch]).permute(0, 3, 1, 2).float() / 255.0
             parts.append(codec.encode(x))
         lat = torch.cat(parts)
         self.latents = lat.reshape(s, f, *lat.shape[1:]).contiguous()
@@ -174,14 +182,23 @@ class SceneBank:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".tmp")
-        torch.save({"seeds": self.seeds, "frames_per_scene": self.frames_per_scene,
-                    "image_size": self.image_size, "frames": torch.from_numpy(self.frames),
-                    "deltas": torch.from_numpy(self.deltas), "futures": torch.from_numpy(self.futures),
-                    "starts": torch.from_numpy(self.starts), "latents": self.latents}, tmp)
+        torch.save(
+            {
+                "seeds": self.seeds,
+                "frames_per_scene": self.frames_per_scene,
+                "image_size": self.image_size,
+                "frames": torch.from_numpy(self.frames),
+                "deltas": torch.from_numpy(self.deltas),
+                "futures": torch.from_numpy(self.futures),
+                "starts": torch.from_numpy(self.starts),
+                "latents": self.latents,
+            },
+            tmp,
+        )
         os.replace(tmp, path)
 
     @classmethod
-    def load(cls, path) -> "SceneBank":
+    def load(cls, path) -> SceneBank:
         d = torch.load(path, weights_only=False)
         bank = cls([], d["frames_per_scene"], image_size=d["image_size"])
         bank.seeds = list(d["seeds"])
@@ -201,8 +218,10 @@ class SceneBank:
         return int(self.frames.nbytes + self.deltas.nbytes + self.futures.nbytes + lat)
 
     def memory_report(self) -> str:
-        return (f"{self.num_scenes} scenes x {self.frames_per_scene} frames "
-                f"({self.frames.shape[2]}x{self.frames.shape[3]}): {self.nbytes / 2**20:.1f} MiB")
+        return (
+            f"{self.num_scenes} scenes x {self.frames_per_scene} frames "
+            f"({self.frames.shape[2]}x{self.frames.shape[3]}): {self.nbytes / 2**20:.1f} MiB"
+        )
 
     @property
     def first_index(self) -> int:
@@ -229,16 +248,19 @@ class SceneBank:
         idx = np.asarray(idx, dtype=np.int64)
         if np.any(idx < self.first_index) or np.any(idx > self.last_index):
             raise IndexError(f"window index out of [{self.first_index}, {self.last_index}]")
-        ctx = idx[:, None] + np.arange(-CONTEXT + 1, 1)[None, :]     # i-9 .. i
-        prev = ctx - 1                                              # i-10 .. i-1
+        ctx = idx[:, None] + np.arange(-CONTEXT + 1, 1)[None, :]  # i-9 .. i
+        prev = ctx - 1  # i-10 .. i-1
         sc = scenes[:, None]
         t = torch.from_numpy
         lat = {}
         if self.latents is not None:
             L = self.latents
             sct, ctxt = torch.from_numpy(sc), torch.from_numpy(ctx)
-            lat = {"latents": L[sct, ctxt], "target_latent": L[torch.from_numpy(scenes), torch.from_numpy(idx + 1)],
-                   "prev_latents": L[sct, ctxt - 1]}
+            lat = {
+                "latents": L[sct, ctxt],
+                "target_latent": L[torch.from_numpy(scenes), torch.from_numpy(idx + 1)],
+                "prev_latents": L[sct, ctxt - 1],
+            }
         return Batch(
             frames=t(self.frames[sc, ctx]),
             poses=t(self.deltas[sc, ctx]),
@@ -263,7 +285,7 @@ class SceneBank:
         return self.sample(np.random.default_rng(seed), n)
 
 
-def bank_summary(bank: SceneBank) -> Dict[str, object]:
+def bank_summary(bank: SceneBank) -> dict[str, object]:
     return {
         "num_scenes": bank.num_scenes,
         "frames_per_scene": bank.frames_per_scene,

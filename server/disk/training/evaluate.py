@@ -13,7 +13,7 @@ steps) and reports
 from __future__ import annotations
 
 import math
-from typing import Dict, Sequence, Union
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -49,13 +49,13 @@ def _psnr(mse: float) -> float:
 
 def evaluate_one_step(
     model,
-    scenes: Sequence[Union[int, object]],
+    scenes: Sequence[int | object],
     indices: Sequence[int] = (30, 60),
     diffusion_steps: int = 20,
     seed: int = 0,
     batch: int = 8,
     fps: float = 5.0,
-) -> Dict[str, float]:
+) -> dict[str, float]:
     """One sampled rollout step on every window ``(scene, index)`` of ``scenes x indices``
     (``scenes``: ``Scene`` objects or seeds). Returns mean metrics (see the module docstring)."""
     from ..orchestration import RolloutEngine
@@ -96,7 +96,7 @@ def evaluate_one_step(
     def mse(a, b):
         return float(((a - b) ** 2).mean())
 
-    out: Dict[str, float] = {"windows": int(n), "diffusion_steps": int(diffusion_steps)}
+    out: dict[str, float] = {"windows": int(n), "diffusion_steps": int(diffusion_steps)}
     out["frame_mse"] = mse(pf, target_np)
     out["frame_psnr"] = _psnr(out["frame_mse"])
     out["copy_last_mse"] = mse(last, target_np)

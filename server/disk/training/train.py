@@ -38,9 +38,9 @@ import math
 import os
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 import torch
@@ -63,30 +63,30 @@ class TrainConfig:
     model: str = "tiny"
     out: str = str(DEFAULT_OUT)
     # the trained frame codec (disk.training.codec) embedded, frozen, in a model with a conv codec
-    codec: Optional[str] = None
+    codec: str | None = None
     # start from the weights (codec included) and config of this checkpoint instead of a fresh
     # model: a fine-tune (``model``, ``codec`` and ``init_seed`` are then not used)
-    init: Optional[str] = None
+    init: str | None = None
     # noise draws (times, noises) per context window for TrajDiT and VisDiT: the MST runs once per
     # window, and TrajDiT is cheap
     draws: int = 1
     vis_draws: int = 1
     # where the resumable state goes (weights, EMA, optimizer, RNGs, history) and the latent cache
-    state_dir: Optional[str] = None
+    state_dir: str | None = None
     resume: bool = False
     # stop this run after so many steps (the schedule still spans ``steps`` / ``minutes``): a run
     # in parts, continued with ``resume``
-    segment_steps: Optional[int] = None
+    segment_steps: int | None = None
     seed: int = 0
     init_seed: int = 0
     # data
     num_scenes: int = 160
     frames_per_scene: int = 80
     val_scenes: int = 8
-    workers: Optional[int] = None
+    workers: int | None = None
     # optimisation
     steps: int = 100_000
-    minutes: Optional[float] = None
+    minutes: float | None = None
     batch_size: int = 8
     lr: float = 5e-4
     min_lr_ratio: float = 0.05
@@ -148,17 +148,19 @@ def batch_latents(model: NeuralWorldModel, batch: Batch):
     latents where it has them, else the frames encoded now."""
     t = model.context_frames
     if batch.latents is not None:
-        return (batch.latents[:, -t:].float(), batch.target_latent.float(),
-                batch.prev_latents[:, -t:].float())
-    return (encode_frames(model, batch.frames[:, -t:]), encode_frames(model, batch.target),
-            encode_frames(model, batch.prev_frames[:, -t:]))
+        return (batch.latents[:, -t:].float(), batch.target_latent.float(), batch.prev_latents[:, -t:].float())
+    return (
+        encode_frames(model, batch.frames[:, -t:]),
+        encode_frames(model, batch.target),
+        encode_frames(model, batch.prev_frames[:, -t:]),
+    )
 
 
-def networks(model: NeuralWorldModel) -> List[nn.Module]:
+def networks(model: NeuralWorldModel) -> list[nn.Module]:
     return [model.mst, model.traj, model.vis]
 
 
-def trainable_parameters(model: NeuralWorldModel) -> List[nn.Parameter]:
+def trainable_parameters(model: NeuralWorldModel) -> list[nn.Parameter]:
     return [p for net in networks(model) for p in net.parameters()]
 
 
@@ -218,14 +220,21 @@ def _repeat(x: torch.Tensor, n: int) -> torch.Tensor:
     return x if n == 1 else x.repeat_interleave(n, dim=0)
 
 
-def traj_forward(model: NeuralWorldModel, x: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor,
-                 extra: Dict[str, torch.Tensor]) -> torch.Tensor:
+def traj_forward(
+    model: NeuralWorldModel, x: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor, extra: dict[str, torch.Tensor]
+) -> torch.Tensor:
     """TrajDiT's head output (velocity, or the clean poses with ``cv_residual``)."""
     return model.traj(x, t, ctx, extra.get("prior"))
 
 
-def vis_forward(model: NeuralWorldModel, x: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor,
-                pose: torch.Tensor, extra: Dict[str, torch.Tensor]) -> torch.Tensor:
+def vis_forward(
+    model: NeuralWorldModel,
+    x: torch.Tensor,
+    t: torch.Tensor,
+    ctx: torch.Tensor,
+    pose: torch.Tensor,
+    extra: dict[str, torch.Tensor],
+) -> torch.Tensor:
     """VisDiT's head output (velocity, or the clean latent with a data head)."""
     return model.vis(x, t, ctx, pose, extra.get("last"))
 
@@ -237,10 +246,17 @@ def _clean_estimate(out: torch.Tensor, x: torch.Tensor, t: torch.Tensor, is_data
 
 
 @torch.no_grad()
-def chain_of_forward(model: NeuralWorldModel, batch: Batch, latents: torch.Tensor,
-                     poses: torch.Tensor, sel: torch.Tensor, gen: torch.Generator,
-                     t_std: float = 1.0, prev_latents: Optional[torch.Tensor] = None,
-                     replace_poses: bool = True):
+def chain_of_forward(
+    model: NeuralWorldModel,
+    batch: Batch,
+    latents: torch.Tensor,
+    poses: torch.Tensor,
+    sel: torch.Tensor,
+    gen: torch.Generator,
+    t_std: float = 1.0,
+    prev_latents: torch.Tensor | None = None,
+    replace_poses: bool = True,
+):
     """Replace, for the samples ``sel`` (bool ``[b]``), the last context latent (and, with
     ``replace_poses``, delta pose) by the model's own one-step estimates made from the context one
     frame earlier. Returns new ``(latents, poses)`` (the inputs are not modified)."""
@@ -254,22 +270,20 @@ def chain_of_forward(model: NeuralWorldModel, batch: Batch, latents: torch.Tenso
     if prev_latents is None:
         prev_latents = batch_latents(model, batch)[2]
     prev_lat = prev_latents[idx]
-    prev_poses = batch.prev_poses[idx, -model.context_frames:].float()
+    prev_poses = batch.prev_poses[idx, -model.context_frames :].float()
     ctx = model.mst(prev_lat, prev_poses)
     extra = extra_cond(cfg, prev_lat, prev_poses)
     # trajectory: one-step estimate of the future poses of frame i-1, its first pose = motion into i
     tr_data = normalize_poses(batch.prev_future[idx])
     t_tr = sample_t(n, model.traj_len, gen, t_std)
     x_tr, _ = flow_pair(tr_data, t_tr, gen)
-    tr_hat = _clean_estimate(traj_forward(model, x_tr, t_tr, ctx, extra), x_tr, t_tr,
-                             cfg.traj_target == "cv_residual")
+    tr_hat = _clean_estimate(traj_forward(model, x_tr, t_tr, ctx, extra), x_tr, t_tr, cfg.traj_target == "cv_residual")
     pose_n = tr_hat[:, 0]
     # vision: one-step estimate of frame i conditioned on the predicted pose
     vis_data = latents[idx, -1]
     t_v = sample_t(n, model.codec.tokens, gen, t_std)
     x_v, _ = flow_pair(vis_data, t_v, gen)
-    x_hat = _clean_estimate(vis_forward(model, x_v, t_v, ctx, pose_n, extra), x_v, t_v,
-                            cfg.vis_target == "data")
+    x_hat = _clean_estimate(vis_forward(model, x_v, t_v, ctx, pose_n, extra), x_v, t_v, cfg.vis_target == "data")
     if cfg.codec == "patch":  # pixel latents live in [-1, 1]
         x_hat = x_hat.clamp(-1.0, 1.0)
     latents[idx, -1] = x_hat
@@ -278,15 +292,22 @@ def chain_of_forward(model: NeuralWorldModel, batch: Batch, latents: torch.Tenso
     return latents, poses
 
 
-def compute_loss(model: NeuralWorldModel, batch: Batch, gen: torch.Generator,
-                 traj_weight: float = 1.0, cof_mask: Optional[torch.Tensor] = None,
-                 t_std: float = 1.0, draws: int = 1, vis_draws: int = 1,
-                 cof_poses: bool = True) -> Dict[str, torch.Tensor]:
+def compute_loss(
+    model: NeuralWorldModel,
+    batch: Batch,
+    gen: torch.Generator,
+    traj_weight: float = 1.0,
+    cof_mask: torch.Tensor | None = None,
+    t_std: float = 1.0,
+    draws: int = 1,
+    vis_draws: int = 1,
+    cof_poses: bool = True,
+) -> dict[str, torch.Tensor]:
     """The joint loss of one batch (see the module docstring); ``draws`` (TrajDiT) and
     ``vis_draws`` (VisDiT) noise draws per window share one MST forward."""
     cfg = model.config
     latents, target_lat, prev_lat = batch_latents(model, batch)
-    poses = batch.poses[:, -model.context_frames:].float()
+    poses = batch.poses[:, -model.context_frames :].float()
     if cof_mask is not None and bool(cof_mask.any()):
         latents, poses = chain_of_forward(model, batch, latents, poses, cof_mask, gen, t_std, prev_lat, cof_poses)
     ctx0 = model.mst(latents, poses)
@@ -320,8 +341,9 @@ def compute_loss(model: NeuralWorldModel, batch: Batch, gen: torch.Generator,
 
 
 @torch.no_grad()
-def fixed_batch_loss(model: NeuralWorldModel, batch: Batch, seed: int = 777,
-                     traj_weight: float = 1.0) -> Dict[str, float]:
+def fixed_batch_loss(
+    model: NeuralWorldModel, batch: Batch, seed: int = 777, traj_weight: float = 1.0
+) -> dict[str, float]:
     """The loss on a fixed batch with fixed noise and times (no chain of forward)."""
     gen = torch.Generator().manual_seed(seed)
     was = model.mst.training
@@ -333,7 +355,7 @@ def fixed_batch_loss(model: NeuralWorldModel, batch: Batch, seed: int = 777,
 
 
 # -- outputs --------------------------------------------------------------------------------------
-def side_paths(out: Path) -> Dict[str, Path]:
+def side_paths(out: Path) -> dict[str, Path]:
     stem = out.with_suffix("")
     return {"json": Path(f"{stem}.train.json"), "png": Path(f"{stem}.loss.png")}
 
@@ -391,11 +413,13 @@ def _state_path(cfg: TrainConfig, out: Path) -> Path:
     return d / f"{out.stem}.state.pt"
 
 
-def _bank_cache_path(cfg: TrainConfig, out: Path, split: str) -> Optional[Path]:
+def _bank_cache_path(cfg: TrainConfig, out: Path, split: str) -> Path | None:
     if not cfg.state_dir:
         return None
-    return Path(cfg.state_dir) / (f"bank-{split}-{cfg.num_scenes if split == 'train' else cfg.val_scenes}"
-                                  f"x{cfg.frames_per_scene if split == 'train' else VAL_FRAMES}-s{cfg.seed}.pt")
+    return Path(cfg.state_dir) / (
+        f"bank-{split}-{cfg.num_scenes if split == 'train' else cfg.val_scenes}"
+        f"x{cfg.frames_per_scene if split == 'train' else VAL_FRAMES}-s{cfg.seed}.pt"
+    )
 
 
 def embed_codec(model: NeuralWorldModel, path: str) -> None:
@@ -407,13 +431,15 @@ def embed_codec(model: NeuralWorldModel, path: str) -> None:
         raise ValueError(f"--codec given, but model {model.config.name!r} has a {model.config.codec!r} codec")
     trained = load_codec(path)
     if codec_meta(trained) != codec_meta(model.codec):
-        raise ValueError(f"codec {path!r} has sizes {codec_meta(trained)}, the model's config wants "
-                         f"{codec_meta(model.codec)}")
+        raise ValueError(
+            f"codec {path!r} has sizes {codec_meta(trained)}, the model's config wants {codec_meta(model.codec)}"
+        )
     model.codec.net.load_state_dict(trained.net.state_dict())
 
 
 def _banks(cfg: TrainConfig, out: Path, bank, val_bank, log):
     """The training and validation banks (rendered, or read from the state directory's cache)."""
+
     def get(split, n, frames, offset_seed, given):
         if given is not None or n <= 0:
             return given
@@ -422,8 +448,13 @@ def _banks(cfg: TrainConfig, out: Path, bank, val_bank, log):
             b = SceneBank.load(cache)
             log(f"data: {split} bank read from {cache}")
             return b
-        b = SceneBank(training_seeds(split, n), frames, workers=cfg.workers, offset_seed=offset_seed,
-                      progress=cfg.progress and split == "train")
+        b = SceneBank(
+            training_seeds(split, n),
+            frames,
+            workers=cfg.workers,
+            offset_seed=offset_seed,
+            progress=cfg.progress and split == "train",
+        )
         if cache is not None:
             b.save(cache)
         return b
@@ -433,8 +464,7 @@ def _banks(cfg: TrainConfig, out: Path, bank, val_bank, log):
     return bank, val_bank
 
 
-def train(config: TrainConfig, bank: Optional[SceneBank] = None,
-          val_bank: Optional[SceneBank] = None) -> Path:
+def train(config: TrainConfig, bank: SceneBank | None = None, val_bank: SceneBank | None = None) -> Path:
     """Train and save; returns the checkpoint path (EMA weights if ``ema_decay`` > 0)."""
     cfg = config
     t_start = time.perf_counter()
@@ -474,7 +504,8 @@ def train(config: TrainConfig, bank: Optional[SceneBank] = None,
     no_decay = [p for p in params if p.dim() < 2]
     opt = torch.optim.AdamW(
         [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
-        lr=cfg.lr, betas=tuple(cfg.betas),
+        lr=cfg.lr,
+        betas=tuple(cfg.betas),
     )
     ema = EMA(model, cfg.ema_decay) if cfg.ema_decay > 0 else None
     save_model = (lambda: ema.model) if ema is not None else (lambda: model)
@@ -482,15 +513,15 @@ def train(config: TrainConfig, bank: Optional[SceneBank] = None,
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    history: List[dict] = []
-    val_history: List[dict] = []
+    history: list[dict] = []
+    val_history: list[dict] = []
     budget_s = cfg.minutes * 60.0 if cfg.minutes else None
     acc = {"loss": 0.0, "vis": 0.0, "traj": 0.0, "n": 0, "cof": 0}
     running = None
     step = 0
     used_s = 0.0  # training-loop seconds of earlier segments (a resumed run)
-    segments: List[dict] = []
-    step_times: List[float] = []
+    segments: list[dict] = []
+    step_times: list[float] = []
     if cfg.resume and state_path.exists():
         st = torch.load(state_path, weights_only=False)
         for name, net in (("mst", model.mst), ("traj", model.traj), ("vis", model.vis)):
@@ -508,13 +539,14 @@ def train(config: TrainConfig, bank: Optional[SceneBank] = None,
         log(f"no state at {state_path}: starting afresh")
     t_loop = time.perf_counter()
     last_ckpt = t_loop
-    segments.append({"start_step": step, "threads": int(cfg.threads), "minutes": cfg.minutes,
-                     "start_loop_s": round(used_s, 1)})
+    segments.append(
+        {"start_step": step, "threads": int(cfg.threads), "minutes": cfg.minutes, "start_loop_s": round(used_s, 1)}
+    )
 
     def loop_s() -> float:
         return used_s + time.perf_counter() - t_loop
 
-    def record(done: bool, evaluation: Optional[dict] = None) -> dict:
+    def record(done: bool, evaluation: dict | None = None) -> dict:
         return {
             "config": cfg.to_dict(),
             "model_config": model.config.to_dict(),
@@ -538,14 +570,23 @@ def train(config: TrainConfig, bank: Optional[SceneBank] = None,
         state_path.parent.mkdir(parents=True, exist_ok=True)
         tmp = state_path.with_name(state_path.name + ".tmp")
         nets = ("mst", "traj", "vis")
-        torch.save({
-            "model": {n: getattr(model, n).state_dict() for n in nets},
-            "ema": {n: getattr(ema.model, n).state_dict() for n in nets} if ema is not None else None,
-            "opt": opt.state_dict(), "rng": rng.bit_generator.state, "gen": gen.get_state(),
-            "torch_rng": torch.get_rng_state(), "step": step, "used_s": loop_s(),
-            "history": history, "val_history": val_history, "segments": segments,
-            "config": cfg.to_dict(),
-        }, tmp)
+        torch.save(
+            {
+                "model": {n: getattr(model, n).state_dict() for n in nets},
+                "ema": {n: getattr(ema.model, n).state_dict() for n in nets} if ema is not None else None,
+                "opt": opt.state_dict(),
+                "rng": rng.bit_generator.state,
+                "gen": gen.get_state(),
+                "torch_rng": torch.get_rng_state(),
+                "step": step,
+                "used_s": loop_s(),
+                "history": history,
+                "val_history": val_history,
+                "segments": segments,
+                "config": cfg.to_dict(),
+            },
+            tmp,
+        )
         os.replace(tmp, state_path)
 
     def progress() -> float:
@@ -558,8 +599,16 @@ def train(config: TrainConfig, bank: Optional[SceneBank] = None,
     if cfg.progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=cfg.steps if budget_s is None else None, initial=step, desc="train", file=sys.stderr,
-                   disable=None, unit="step", dynamic_ncols=True, mininterval=10.0)  # off when not a terminal
+        bar = tqdm(
+            total=cfg.steps if budget_s is None else None,
+            initial=step,
+            desc="train",
+            file=sys.stderr,
+            disable=None,
+            unit="step",
+            dynamic_ncols=True,
+            mininterval=10.0,
+        )  # off when not a terminal
     if not val_history:
         v0 = fixed_batch_loss(save_model(), val_batch, traj_weight=cfg.traj_weight)
         val_history.append({"step": 0, **v0})
@@ -575,8 +624,9 @@ def train(config: TrainConfig, bank: Optional[SceneBank] = None,
             cof_mask = None
             if cfg.cof_prob > 0 and p >= cfg.cof_start:
                 cof_mask = torch.from_numpy(rng.random(cfg.batch_size) < cfg.cof_prob)
-            losses = compute_loss(model, batch, gen, cfg.traj_weight, cof_mask, cfg.t_logit_std,
-                                  cfg.draws, cfg.vis_draws, cfg.cof_poses)
+            losses = compute_loss(
+                model, batch, gen, cfg.traj_weight, cof_mask, cfg.t_logit_std, cfg.draws, cfg.vis_draws, cfg.cof_poses
+            )
             opt.zero_grad(set_to_none=True)
             losses["loss"].backward()
             if cfg.grad_clip > 0:
@@ -595,23 +645,38 @@ def train(config: TrainConfig, bank: Optional[SceneBank] = None,
             acc["cof"] += int(cof_mask.sum()) if cof_mask is not None else 0
             if step % cfg.log_every == 0 or step == cfg.steps:
                 n = acc["n"]
-                history.append({"step": step, "loss": acc["loss"] / n, "vis": acc["vis"] / n,
-                                "traj": acc["traj"] / n, "lr": lr,
-                                "cof_frac": acc["cof"] / (n * cfg.batch_size),
-                                "time_s": round(loop_s(), 2)})
+                history.append(
+                    {
+                        "step": step,
+                        "loss": acc["loss"] / n,
+                        "vis": acc["vis"] / n,
+                        "traj": acc["traj"] / n,
+                        "lr": lr,
+                        "cof_frac": acc["cof"] / (n * cfg.batch_size),
+                        "time_s": round(loop_s(), 2),
+                    }
+                )
                 acc = {"loss": 0.0, "vis": 0.0, "traj": 0.0, "n": 0, "cof": 0}
             if cfg.val_every and step % cfg.val_every == 0:
                 v = fixed_batch_loss(save_model(), val_batch, traj_weight=cfg.traj_weight)
                 val_history.append({"step": step, **v})
-                log(f"step {step}: validation {json.dumps({k: round(x, 5) for k, x in v.items()})} "
-                    f"({loop_s() / 60:.1f} min)")
+                log(
+                    f"step {step}: validation {json.dumps({k: round(x, 5) for k, x in v.items()})} "
+                    f"({loop_s() / 60:.1f} min)"
+                )
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(loss=f"{running:.4f}", vis=f"{lv['vis']:.4f}",
-                                traj=f"{lv['traj']:.4f}", lr=f"{lr:.1e}", refresh=False)
+                bar.set_postfix(
+                    loss=f"{running:.4f}",
+                    vis=f"{lv['vis']:.4f}",
+                    traj=f"{lv['traj']:.4f}",
+                    lr=f"{lr:.1e}",
+                    refresh=False,
+                )
             now = time.perf_counter()
-            if (cfg.checkpoint_every and step % cfg.checkpoint_every == 0) or \
-                    (cfg.checkpoint_minutes and now - last_ckpt > 60.0 * cfg.checkpoint_minutes):
+            if (cfg.checkpoint_every and step % cfg.checkpoint_every == 0) or (
+                cfg.checkpoint_minutes and now - last_ckpt > 60.0 * cfg.checkpoint_minutes
+            ):
                 write_outputs(out, save_model(), record(False))
                 save_state()
                 last_ckpt = now
@@ -631,23 +696,22 @@ def train(config: TrainConfig, bank: Optional[SceneBank] = None,
 
         t0 = time.perf_counter()
         seeds = training_seeds("val", cfg.eval_scenes, offset=cfg.val_scenes)
-        evaluation = evaluate_one_step(save_model(), seeds, indices=(30, 60),
-                                       diffusion_steps=cfg.eval_steps, seed=cfg.seed)
+        evaluation = evaluate_one_step(
+            save_model(), seeds, indices=(30, 60), diffusion_steps=cfg.eval_steps, seed=cfg.seed
+        )
         evaluation["eval_s"] = round(time.perf_counter() - t0, 2)
-        log("evaluation: " + json.dumps({k: round(v, 4) if isinstance(v, float) else v
-                                         for k, v in evaluation.items()}))
+        log("evaluation: " + json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in evaluation.items()}))
         write_outputs(out, save_model(), record(True, evaluation))
     log(f"saved {out} after {step} steps ({time.perf_counter() - t_start:.0f} s)")
     return out
 
 
-
-
 # -- command line ---------------------------------------------------------------------------------
 def _parser() -> argparse.ArgumentParser:
     d = TrainConfig()
-    p = argparse.ArgumentParser(prog="python -m disk.training.train",
-                                description="Train the tiny neural world model on the CPU.")
+    p = argparse.ArgumentParser(
+        prog="python -m disk.training.train", description="Train the tiny neural world model on the CPU."
+    )
     p.add_argument("--out", default=d.out, help=f"checkpoint path (default {d.out})")
     p.add_argument("--codec", default=d.codec, help="trained frame codec (python -m disk.training.codec) to embed")
     p.add_argument("--draws", type=int, default=d.draws, help="TrajDiT noise draws per context window")
@@ -668,8 +732,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--ema-decay", type=float, default=d.ema_decay)
     p.add_argument("--cof-prob", type=float, default=d.cof_prob)
     p.add_argument("--cof-start", type=float, default=d.cof_start)
-    p.add_argument("--no-cof-poses", action="store_true",
-                   help="chain of forward replaces only the last latent, not the last delta pose")
+    p.add_argument(
+        "--no-cof-poses",
+        action="store_true",
+        help="chain of forward replaces only the last latent, not the last delta pose",
+    )
     p.add_argument("--init", default=d.init, help="fine-tune: start from this checkpoint's weights and config")
     p.add_argument("--num-scenes", type=int, default=d.num_scenes)
     p.add_argument("--frames-per-scene", type=int, default=d.frames_per_scene)
@@ -689,20 +756,46 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     a = _parser().parse_args(argv)
     cfg = TrainConfig(
-        codec=a.codec, init=a.init, cof_poses=not a.no_cof_poses, draws=a.draws, vis_draws=a.vis_draws, segment_steps=a.segment_steps, state_dir=a.state_dir, resume=a.resume,
-        val_windows=a.val_windows, log_every=a.log_every,
-        out=a.out, steps=a.steps, minutes=a.minutes, batch_size=a.batch_size, lr=a.lr,
-        warmup_steps=a.warmup_steps, weight_decay=a.weight_decay, grad_clip=a.grad_clip,
-        traj_weight=a.traj_weight, ema_decay=a.ema_decay, cof_prob=a.cof_prob,
-        cof_start=a.cof_start, num_scenes=a.num_scenes, frames_per_scene=a.frames_per_scene,
-        val_scenes=a.val_scenes, workers=a.workers, seed=a.seed, init_seed=a.init_seed,
-        threads=a.threads, checkpoint_every=a.checkpoint_every,
-        checkpoint_minutes=a.checkpoint_minutes, val_every=a.val_every,
-        eval_scenes=a.eval_scenes, eval_steps=a.eval_steps, eval_at_end=not a.no_eval,
-        zero_init_out=not a.no_zero_init, progress=not a.quiet,
+        codec=a.codec,
+        init=a.init,
+        cof_poses=not a.no_cof_poses,
+        draws=a.draws,
+        vis_draws=a.vis_draws,
+        segment_steps=a.segment_steps,
+        state_dir=a.state_dir,
+        resume=a.resume,
+        val_windows=a.val_windows,
+        log_every=a.log_every,
+        out=a.out,
+        steps=a.steps,
+        minutes=a.minutes,
+        batch_size=a.batch_size,
+        lr=a.lr,
+        warmup_steps=a.warmup_steps,
+        weight_decay=a.weight_decay,
+        grad_clip=a.grad_clip,
+        traj_weight=a.traj_weight,
+        ema_decay=a.ema_decay,
+        cof_prob=a.cof_prob,
+        cof_start=a.cof_start,
+        num_scenes=a.num_scenes,
+        frames_per_scene=a.frames_per_scene,
+        val_scenes=a.val_scenes,
+        workers=a.workers,
+        seed=a.seed,
+        init_seed=a.init_seed,
+        threads=a.threads,
+        checkpoint_every=a.checkpoint_every,
+        checkpoint_minutes=a.checkpoint_minutes,
+        val_every=a.val_every,
+        eval_scenes=a.eval_scenes,
+        eval_steps=a.eval_steps,
+        eval_at_end=not a.no_eval,
+        zero_init_out=not a.no_zero_init,
+        progress=not a.quiet,
     )
     train(cfg)
     return 0

@@ -17,8 +17,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Dict, Optional, Sequence, Union
 
 import torch
 from safetensors import safe_open
@@ -30,7 +30,9 @@ from .model import PREFIXES, VAE_PREFIX, EponaWorldModel, resolve_dtype
 
 FORMAT = "disk-epona-v1"
 WEIGHTS_FILE = "model.safetensors"
-def expected_shapes(cfg: EponaConfig, with_vae: bool) -> Dict[str, tuple]:
+
+
+def expected_shapes(cfg: EponaConfig, with_vae: bool) -> dict[str, tuple]:
     model = EponaWorldModel(cfg, "meta", torch.float32, with_vae=with_vae)
     return {k: tuple(v.shape) for k, v in model.state_dict().items()}
 
@@ -47,12 +49,15 @@ def _torch_load(path: str, trust_pickle: bool):
         # a file in torch's legacy (non-zip) format cannot be memory-mapped
         return torch.load(path, map_location="cpu", weights_only=not trust_pickle)
     except Exception as e:  # unpickling errors come in many types
-        hint = " (it holds Python objects besides tensors: pass --trust-pickle if you trust its source)" \
-            if "weights_only" in str(e) or "Unsupported global" in str(e) else ""
+        hint = (
+            " (it holds Python objects besides tensors: pass --trust-pickle if you trust its source)"
+            if "weights_only" in str(e) or "Unsupported global" in str(e)
+            else ""
+        )
         raise ValueError(f"checkpoint {path!r} cannot be read by torch.load{hint}: {e}") from e
 
 
-def read_epona_state_dict(path: Union[str, os.PathLike], trust_pickle: bool = False) -> Dict[str, torch.Tensor]:
+def read_epona_state_dict(path: str | os.PathLike, trust_pickle: bool = False) -> dict[str, torch.Tensor]:
     """The world-model weights of an Epona checkpoint, keys renamed to ours (``model.*``, ``dit.*``,
     ``traj_dit.*``). Anything else in the state dict is an error naming the keys."""
     path = os.fspath(path)
@@ -61,10 +66,10 @@ def read_epona_state_dict(path: Union[str, os.PathLike], trust_pickle: bool = Fa
         obj = obj["model_state_dict"]
     if not isinstance(obj, dict) or not all(isinstance(v, torch.Tensor) for v in obj.values()):
         raise ValueError(f"checkpoint {path!r} holds no state dict (expected a 'model_state_dict' of tensors)")
-    out: Dict[str, torch.Tensor] = {}
+    out: dict[str, torch.Tensor] = {}
     foreign = []
     for key, value in obj.items():
-        k = key[len("module."):] if key.startswith("module.") else key
+        k = key[len("module.") :] if key.startswith("module.") else key
         prefix = k.split(".", 1)[0]
         if prefix in PREFIXES:
             out[k] = value
@@ -77,17 +82,21 @@ def read_epona_state_dict(path: Union[str, os.PathLike], trust_pickle: bool = Fa
         )
     absent = [p for p in PREFIXES if not any(k.startswith(p + ".") for k in out)]
     if absent:
-        names = {"model": "MST (module.model.)", "dit": "VisDiT (module.dit.)", "traj_dit": "TrajDiT (module.traj_dit.)"}
+        names = {
+            "model": "MST (module.model.)",
+            "dit": "VisDiT (module.dit.)",
+            "traj_dit": "TrajDiT (module.traj_dit.)",
+        }
         raise ValueError(f"checkpoint {path!r} has no {', no '.join(names[p] for p in absent)}")
     return out
 
 
 def convert_epona(
-    checkpoint: Union[str, os.PathLike],
-    config: Union[str, os.PathLike, EponaConfig],
-    out: Union[str, os.PathLike],
-    vae: Optional[Union[str, os.PathLike]] = None,
-    dtype: Optional[str] = None,
+    checkpoint: str | os.PathLike,
+    config: str | os.PathLike | EponaConfig,
+    out: str | os.PathLike,
+    vae: str | os.PathLike | None = None,
+    dtype: str | None = None,
     trust_pickle: bool = False,
 ) -> Path:
     """Epona's checkpoint (+ config file, + optionally its DC-AE) -> our checkpoint folder ``out``.
@@ -98,25 +107,34 @@ def convert_epona(
     if vae is not None:
         from .dcae import dcae_architecture, load_dcae_state_dict
 
-        dcae = load_dcae_state_dict(vae, temporal_frames=cfg.temporal_patch_size,
-                                    encoder_temporal=cfg.add_encoder_temporal,
-                                    decoder_temporal=cfg.add_decoder_temporal)
+        dcae = load_dcae_state_dict(
+            vae,
+            temporal_frames=cfg.temporal_patch_size,
+            encoder_temporal=cfg.add_encoder_temporal,
+            decoder_temporal=cfg.add_decoder_temporal,
+        )
         arch = dcae_architecture(dcae.state_dict())
         if arch["latent_channels"] != cfg.vae_embed_dim:
-            raise ValueError(f"--vae: the DC-AE has {arch['latent_channels']} latent channels, the config's "
-                             f"vae_embed_dim is {cfg.vae_embed_dim}")
+            raise ValueError(
+                f"--vae: the DC-AE has {arch['latent_channels']} latent channels, the config's "
+                f"vae_embed_dim is {cfg.vae_embed_dim}"
+            )
         # ours records the DC-AE as it is (MIT Han Lab's has no temporal blocks)
         cfg = dataclasses.replace(
-            cfg, dcae_widths=tuple(arch["widths"]), dcae_encoder_depths=tuple(arch["encoder_depths"]),
-            dcae_decoder_depths=tuple(arch["decoder_depths"]), add_encoder_temporal=dcae.encoder_temporal,
+            cfg,
+            dcae_widths=tuple(arch["widths"]),
+            dcae_encoder_depths=tuple(arch["encoder_depths"]),
+            dcae_decoder_depths=tuple(arch["decoder_depths"]),
+            add_encoder_temporal=dcae.encoder_temporal,
             add_decoder_temporal=dcae.decoder_temporal,
         )
         for k, v in dcae.state_dict().items():
             tensors[f"{VAE_PREFIX}.{k}"] = v
     check_state_dict(tensors, expected_shapes(cfg, vae is not None), f"checkpoint {os.fspath(checkpoint)!r}")
     cast = None if dtype is None else resolve_dtype(dtype, torch.device("cpu"))
-    tensors = {k: (v.to(cast) if cast is not None and v.is_floating_point() else v).contiguous()
-               for k, v in tensors.items()}
+    tensors = {
+        k: (v.to(cast) if cast is not None and v.is_floating_point() else v).contiguous() for k, v in tensors.items()
+    }
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)
     meta = {
@@ -132,31 +150,37 @@ def convert_epona(
     return target
 
 
-def save_epona_checkpoint(model: EponaWorldModel, out: Union[str, os.PathLike]) -> Path:
+def save_epona_checkpoint(model: EponaWorldModel, out: str | os.PathLike) -> Path:
     """Our checkpoint folder of ``model`` (its weights as they are)."""
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    meta = {"format": FORMAT, "config": model.config.to_json(), "has_vae": json.dumps(model.has_vae),
-            "source": json.dumps({"checkpoint": None, "vae": None})}
+    meta = {
+        "format": FORMAT,
+        "config": model.config.to_json(),
+        "has_vae": json.dumps(model.has_vae),
+        "source": json.dumps({"checkpoint": None, "vae": None}),
+    }
     save_file(tensors, os.fspath(folder / WEIGHTS_FILE), metadata=meta)
     return folder / WEIGHTS_FILE
 
 
 # -- reading ours --------------------------------------------------------------------------------
-def weights_file(path: Union[str, os.PathLike]) -> str:
+def weights_file(path: str | os.PathLike) -> str:
     """The weights file of a checkpoint given as its folder or as the file itself."""
     p = Path(path)
     return os.fspath(p / WEIGHTS_FILE if p.is_dir() else p)
 
 
-def read_metadata(path: Union[str, os.PathLike]) -> Optional[dict]:
+def read_metadata(path: str | os.PathLike) -> dict | None:
     """The metadata of our Epona checkpoint at ``path`` or ``None`` when it is not one (a missing
     or unreadable file raises ``ValueError``)."""
     f = weights_file(path)
     if not os.path.isfile(f):
-        raise ValueError(f"checkpoint {os.fspath(path)!r} does not exist" +
-                         (f" (no {WEIGHTS_FILE} in the folder)" if Path(path).is_dir() else ""))
+        raise ValueError(
+            f"checkpoint {os.fspath(path)!r} does not exist"
+            + (f" (no {WEIGHTS_FILE} in the folder)" if Path(path).is_dir() else "")
+        )
     try:
         with safe_open(f, framework="pt", device="cpu") as fh:
             meta = fh.metadata() or {}
@@ -165,7 +189,7 @@ def read_metadata(path: Union[str, os.PathLike]) -> Optional[dict]:
     return meta if meta.get("format") == FORMAT else None
 
 
-def epona_checkpoint_config(path: Union[str, os.PathLike]) -> EponaConfig:
+def epona_checkpoint_config(path: str | os.PathLike) -> EponaConfig:
     meta = read_metadata(path)
     if meta is None:
         raise ValueError(f"checkpoint {os.fspath(path)!r} is not an Epona checkpoint (format {FORMAT!r})")
@@ -176,11 +200,11 @@ def epona_checkpoint_config(path: Union[str, os.PathLike]) -> EponaConfig:
 
 
 def load_epona_checkpoint(
-    path: Union[str, os.PathLike],
-    device: Union[str, torch.device] = "cpu",
-    dtype: Union[str, torch.dtype, None] = None,
+    path: str | os.PathLike,
+    device: str | torch.device = "cpu",
+    dtype: str | torch.dtype | None = None,
     compile: bool = False,
-    parts: Optional[Sequence[str]] = None,
+    parts: Sequence[str] | None = None,
 ) -> EponaWorldModel:
     """Rebuilds the model stored at ``path`` (folder or file) on ``device`` in ``dtype``.
 
@@ -208,13 +232,19 @@ def load_epona_checkpoint(
     model.device = device
     with safe_open(f, framework="pt", device="cpu") as fh:
         shapes = {k: tuple(fh.get_slice(k).get_shape()) for k in fh.keys()}
-        check_state_dict({k: torch.empty(s, device="meta") for k, s in shapes.items()},
-                         {k: tuple(v.shape) for k, v in model.state_dict().items()}, f"checkpoint {f!r}")
+        check_state_dict(
+            {k: torch.empty(s, device="meta") for k, s in shapes.items()},
+            {k: tuple(v.shape) for k, v in model.state_dict().items()},
+            f"checkpoint {f!r}",
+        )
         tensors = {k: fh.get_tensor(k) for k in shapes if _wanted(k)}
     loaded = {}
     for prefix, net in model.networks().items():
-        sd = {k[len(prefix) + 1:]: v.to(device, model.dtype) if v.is_floating_point() else v.to(device)
-              for k, v in tensors.items() if k.startswith(prefix + ".")}
+        sd = {
+            k[len(prefix) + 1 :]: v.to(device, model.dtype) if v.is_floating_point() else v.to(device)
+            for k, v in tensors.items()
+            if k.startswith(prefix + ".")
+        }
         if not sd:
             continue  # not wanted here: shapes only
         whole = len(sd) == len(net.state_dict())

@@ -15,14 +15,13 @@ import dataclasses
 import json
 import os
 from dataclasses import dataclass
-from typing import Tuple, Union
 
 
 @dataclass(frozen=True)
 class EponaConfig:
     """Epona's model fields (defaults: the nuPlan release, ``dit_config_dcae_nuplan.py``)."""
 
-    image_size: Tuple[int, int] = (512, 1024)
+    image_size: tuple[int, int] = (512, 1024)
     # DC-AE latent: channels and spatial downsampling; ``patch_size`` latent pixels per token side
     vae_embed_dim: int = 32
     downsample_size: int = 32
@@ -32,12 +31,12 @@ class EponaConfig:
     temporal_patch_size: int = 6
     # the DC-AE body (Epona's file does not set these: its f32c32 is fixed; ours records the widths
     # and depths a converted DC-AE has, so reduced-width DC-AEs convert too)
-    dcae_widths: Tuple[int, ...] = (128, 256, 512, 512, 1024, 1024)
-    dcae_encoder_depths: Tuple[int, ...] = (0, 4, 8, 2, 2, 2)
-    dcae_decoder_depths: Tuple[int, ...] = (0, 5, 10, 2, 2, 2)
+    dcae_widths: tuple[int, ...] = (128, 256, 512, 512, 1024, 1024)
+    dcae_encoder_depths: tuple[int, ...] = (0, 4, 8, 2, 2, 2)
+    dcae_decoder_depths: tuple[int, ...] = (0, 5, 10, 2, 2, 2)
     # MST (Epona's SpatialTemporalTransformer): [MST blocks, VisDiT double blocks, VisDiT single]
     condition_frames: int = 10
-    n_layer: Tuple[int, int, int] = (12, 6, 6)
+    n_layer: tuple[int, int, int] = (12, 6, 6)
     n_head: int = 16
     n_embd: int = 2048
     block_size: int = 1
@@ -47,13 +46,13 @@ class EponaConfig:
     # VisDiT (Epona's FluxDiT)
     n_embd_dit: int = 2048
     n_head_dit: int = 16
-    axes_dim_dit: Tuple[int, ...] = (16, 56, 56)
+    axes_dim_dit: tuple[int, ...] = (16, 56, 56)
     # TrajDiT: [double blocks, single blocks]
     traj_len: int = 15
-    n_layer_traj: Tuple[int, int] = (1, 1)
+    n_layer_traj: tuple[int, int] = (1, 1)
     n_embd_dit_traj: int = 1024
     n_head_dit_traj: int = 8
-    axes_dim_dit_traj: Tuple[int, ...] = (16, 56, 56)
+    axes_dim_dit_traj: tuple[int, ...] = (16, 56, 56)
     # trajectory normalisation (x -> 2x / pose_x_bound - 1, y -> y / pose_y_bound, yaw -> yaw / yaw_bound)
     pose_x_bound: float = 50.0
     pose_y_bound: float = 10.0
@@ -79,7 +78,7 @@ class EponaConfig:
 
     # -- sizes derived as Epona derives them -------------------------------------------------------
     @property
-    def latent_hw(self) -> Tuple[int, int]:
+    def latent_hw(self) -> tuple[int, int]:
         """``(h, w)``: the token grid of one frame."""
         f = self.downsample_size * self.patch_size
         return (self.image_size[0] // f, self.image_size[1] // f)
@@ -91,7 +90,7 @@ class EponaConfig:
     @property
     def vae_emb_dim(self) -> int:
         """Channels of one image token: ``vae_embed_dim * patch_size ** 2``."""
-        return self.vae_embed_dim * self.patch_size ** 2
+        return self.vae_embed_dim * self.patch_size**2
 
     @property
     def pose_token_size(self) -> int:
@@ -119,7 +118,7 @@ class EponaConfig:
         return json.dumps(self.to_dict(), sort_keys=True)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "EponaConfig":
+    def from_dict(cls, d: dict) -> EponaConfig:
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - known
         if unknown:
@@ -128,7 +127,7 @@ class EponaConfig:
         return cls(**d)
 
     @classmethod
-    def from_json(cls, s: str) -> "EponaConfig":
+    def from_json(cls, s: str) -> EponaConfig:
         return cls.from_dict(json.loads(s))
 
 
@@ -136,16 +135,24 @@ class EponaConfig:
 # fraction of a second; for the equivalence tests and the CPU smoke run of ``make bench-gpu``.
 SMALL = EponaConfig(
     image_size=(64, 128),
-    n_layer=(2, 1, 1), n_head=4, n_embd=64,
-    n_embd_dit=64, n_head_dit=4, axes_dim_dit=(4, 6, 6),
-    n_layer_traj=(1, 1), n_embd_dit_traj=32, n_head_dit_traj=2, axes_dim_dit_traj=(4, 6, 6),
+    n_layer=(2, 1, 1),
+    n_head=4,
+    n_embd=64,
+    n_embd_dit=64,
+    n_head_dit=4,
+    axes_dim_dit=(4, 6, 6),
+    n_layer_traj=(1, 1),
+    n_embd_dit_traj=32,
+    n_head_dit_traj=2,
+    axes_dim_dit_traj=(4, 6, 6),
     num_sampling_steps=10,
-    dcae_widths=(8, 16, 32, 32, 64, 64), dcae_encoder_depths=(0, 1, 1, 1, 1, 1),
+    dcae_widths=(8, 16, 32, 32, 64, 64),
+    dcae_encoder_depths=(0, 1, 1, 1, 1, 1),
     dcae_decoder_depths=(0, 1, 2, 1, 1, 1),
 )
 
 
-def read_epona_config(path: Union[str, os.PathLike]) -> EponaConfig:
+def read_epona_config(path: str | os.PathLike) -> EponaConfig:
     """The :class:`EponaConfig` of an Epona config file (its fields that shape the model; the rest,
     such as data paths and training settings, are ignored). The file is parsed, not executed."""
     path = os.fspath(path)
@@ -166,9 +173,7 @@ def read_epona_config(path: Union[str, os.PathLike]) -> EponaConfig:
                 try:
                     values[target.id] = ast.literal_eval(node.value)
                 except ValueError:
-                    raise ValueError(
-                        f"config {path!r}: {target.id} is not a literal (line {node.lineno})"
-                    ) from None
+                    raise ValueError(f"config {path!r}: {target.id} is not a literal (line {node.lineno})") from None
     if not values:
         raise ValueError(f"config {path!r} sets none of Epona's model fields")
     try:

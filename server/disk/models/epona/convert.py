@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from typing import Optional, Sequence
+from collections.abc import Sequence
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -15,30 +15,50 @@ def build_parser() -> argparse.ArgumentParser:
         prog="disk convert-epona",
         description="convert Epona's released world model (and its DC-AE) into a DISK-Serve checkpoint folder",
     )
-    p.add_argument("--checkpoint", required=True, metavar="EPONA.pkl",
-                   help="Epona's world-model checkpoint (torch.save file with a 'model_state_dict')")
-    p.add_argument("--config", required=True, metavar="EPONA_CONFIG.py",
-                   help="Epona's config file of that checkpoint (configs/dit_config_dcae_*.py)")
-    p.add_argument("--vae", default=None, metavar="DCAE",
-                   help="the DC-AE checkpoint (Epona's fine-tuned one or MIT Han Lab's dc-ae-f32c32); "
-                        "without it frames cannot be encoded or decoded")
+    p.add_argument(
+        "--checkpoint",
+        required=True,
+        metavar="EPONA.pkl",
+        help="Epona's world-model checkpoint (torch.save file with a 'model_state_dict')",
+    )
+    p.add_argument(
+        "--config",
+        required=True,
+        metavar="EPONA_CONFIG.py",
+        help="Epona's config file of that checkpoint (configs/dit_config_dcae_*.py)",
+    )
+    p.add_argument(
+        "--vae",
+        default=None,
+        metavar="DCAE",
+        help="the DC-AE checkpoint (Epona's fine-tuned one or MIT Han Lab's dc-ae-f32c32); "
+        "without it frames cannot be encoded or decoded",
+    )
     p.add_argument("--out", required=True, metavar="DIR", help="the checkpoint folder to write (model.safetensors)")
-    p.add_argument("--dtype", choices=["float32", "bfloat16"], default=None,
-                   help="cast the weights (default: keep the file's dtypes)")
-    p.add_argument("--trust-pickle", action="store_true",
-                   help="let torch.load unpickle Python objects besides tensors (only for files you trust)")
+    p.add_argument(
+        "--dtype",
+        choices=["float32", "bfloat16"],
+        default=None,
+        help="cast the weights (default: keep the file's dtypes)",
+    )
+    p.add_argument(
+        "--trust-pickle",
+        action="store_true",
+        help="let torch.load unpickle Python objects besides tensors (only for files you trust)",
+    )
     return p
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     from .checkpoint import convert_epona, epona_checkpoint_config, expected_shapes
 
     t0 = time.perf_counter()
     try:
-        path = convert_epona(args.checkpoint, args.config, args.out, vae=args.vae, dtype=args.dtype,
-                             trust_pickle=args.trust_pickle)
+        path = convert_epona(
+            args.checkpoint, args.config, args.out, vae=args.vae, dtype=args.dtype, trust_pickle=args.trust_pickle
+        )
         shapes = expected_shapes(epona_checkpoint_config(args.out), args.vae is not None)
     except ValueError as e:
         print(f"disk convert-epona: error: {e}", file=sys.stderr)

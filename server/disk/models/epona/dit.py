@@ -46,13 +46,23 @@ to bf16 (inputs are cast to the weights' dtype). Attention is ``F.scaled_dot_pro
 
 from __future__ import annotations
 
-from typing import Dict, Sequence, Tuple
+from collections.abc import Sequence
 
 import torch
 from torch import nn
 
-from ..layers import MLP, MLPEmbedder, Modulation, RMSNorm, Rope, attention, mmdit_trunk, modulate
-from ..layers import sinusoidal_embedding, split_heads
+from ..layers import (
+    MLP,
+    MLPEmbedder,
+    Modulation,
+    RMSNorm,
+    Rope,
+    attention,
+    mmdit_trunk,
+    modulate,
+    sinusoidal_embedding,
+    split_heads,
+)
 from ..visdit import check_t
 from .config import EponaConfig
 
@@ -144,20 +154,21 @@ class _DoubleStreamBlock(nn.Module):
             setattr(self, f"{stream}_norm2", _layer_norm(width))
             setattr(self, f"{stream}_mlp", MLP(width, mlp_ratio))
 
-    def _qkv(self, stream: str, x: torch.Tensor, mod: Tuple[torch.Tensor, ...]):
+    def _qkv(self, stream: str, x: torch.Tensor, mod: tuple[torch.Tensor, ...]):
         attn: _StreamAttention = getattr(self, f"{stream}_attn")
         h = modulate(getattr(self, f"{stream}_norm1")(x), mod[0], mod[1])
         q, k, v = split_heads(attn.qkv(h), self.heads)
         q, k = attn.norm(q, k, v)
         return q, k, v
 
-    def _finish(self, stream: str, x: torch.Tensor, a: torch.Tensor, mod: Tuple[torch.Tensor, ...]):
+    def _finish(self, stream: str, x: torch.Tensor, a: torch.Tensor, mod: tuple[torch.Tensor, ...]):
         x = x + mod[2][:, None] * getattr(self, f"{stream}_attn").proj(a)
         h = modulate(getattr(self, f"{stream}_norm2")(x), mod[3], mod[4])
         return x + mod[5][:, None] * getattr(self, f"{stream}_mlp")(h)
 
-    def forward(self, img: torch.Tensor, cond: torch.Tensor, vec: torch.Tensor,
-                rope: Rope) -> Tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, img: torch.Tensor, cond: torch.Tensor, vec: torch.Tensor, rope: Rope
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """``img [b, Li, w]``, ``cond [b, Lc, w]``, ``vec [b, w]``; ``rope`` covers ``cat(cond, img)``."""
         im, cm = self.img_mod(vec), self.cond_mod(vec)
         iq, ik, iv = self._qkv("img", img, im)
@@ -188,7 +199,8 @@ class _SingleStreamBlock(nn.Module):
     def forward(self, x: torch.Tensor, vec: torch.Tensor, rope: Rope) -> torch.Tensor:
         shift, scale, gate = self.modulation(vec)
         qkv, mlp = self.linear1(modulate(self.pre_norm(x), shift, scale)).split(
-            (3 * self.width, self.mlp_hidden), dim=-1)
+            (3 * self.width, self.mlp_hidden), dim=-1
+        )
         q, k, v = split_heads(qkv, self.heads)
         q, k = self.norm(q, k, v)
         a = attention(q, k, v, rope)
@@ -216,23 +228,30 @@ class _EponaDiT(nn.Module):
     Subclasses register their input layer(s) first, then call :meth:`_build_trunk`, so that the
     parameters come in Epona's order."""
 
-    x_shape: Tuple[int, int]
+    x_shape: tuple[int, int]
 
-    def _build_trunk(self, cfg: EponaConfig, width: int, heads: int, double: int, single: int,
-                     axes_dim: Sequence[int], out_channels: int) -> None:
+    def _build_trunk(
+        self,
+        cfg: EponaConfig,
+        width: int,
+        heads: int,
+        double: int,
+        single: int,
+        axes_dim: Sequence[int],
+        out_channels: int,
+    ) -> None:
         if width % heads or width // heads != sum(axes_dim):
-            raise ValueError(
-                f"hidden size {width} / {heads} heads must equal sum(axes_dim) = {sum(axes_dim)}")
+            raise ValueError(f"hidden size {width} / {heads} heads must equal sum(axes_dim) = {sum(axes_dim)}")
         self.cfg = cfg
         self.width, self.heads, self.axes_dim = width, heads, tuple(axes_dim)
         self.cond_shape = (cfg.total_token_size, cfg.n_embd)
         self.cond_in = nn.Linear(cfg.n_embd, width)
         self.double_blocks = nn.ModuleList(
-            _DoubleStreamBlock(width, heads, MLP_RATIO, qkv_bias=True) for _ in range(double))
-        self.single_blocks = nn.ModuleList(
-            _SingleStreamBlock(width, heads, MLP_RATIO) for _ in range(single))
+            _DoubleStreamBlock(width, heads, MLP_RATIO, qkv_bias=True) for _ in range(double)
+        )
+        self.single_blocks = nn.ModuleList(_SingleStreamBlock(width, heads, MLP_RATIO) for _ in range(single))
         self.final_layer = _LastLayer(width, out_channels)
-        self._ropes: Dict[torch.device, Rope] = {}
+        self._ropes: dict[torch.device, Rope] = {}
 
     def x_ids(self) -> torch.Tensor:
         raise NotImplementedError
@@ -256,8 +275,7 @@ class _EponaDiT(nn.Module):
             raise ValueError(f"x must be [b, {self.x_shape[0]}, {self.x_shape[1]}], got {tuple(x.shape)}")
         b = x.shape[0]
         if tuple(cond.shape) != (b, *self.cond_shape):
-            raise ValueError(
-                f"cond must be [{b}, {self.cond_shape[0]}, {self.cond_shape[1]}], got {tuple(cond.shape)}")
+            raise ValueError(f"cond must be [{b}, {self.cond_shape[0]}, {self.cond_shape[1]}], got {tuple(cond.shape)}")
         return b
 
     def _time_vec(self, t: torch.Tensor, b: int, device: torch.device, dtype: torch.dtype):
@@ -266,8 +284,7 @@ class _EponaDiT(nn.Module):
 
     def _trunk(self, x: torch.Tensor, cond: torch.Tensor, vec: torch.Tensor) -> torch.Tensor:
         c = self.cond_in(cond)
-        return mmdit_trunk(self.double_blocks, self.single_blocks, self.final_layer, x, c, vec,
-                           self.rope(x.device))
+        return mmdit_trunk(self.double_blocks, self.single_blocks, self.final_layer, x, c, vec, self.rope(x.device))
 
 
 class EponaFluxDiT(_EponaDiT):
@@ -294,14 +311,12 @@ class EponaFluxDiT(_EponaDiT):
         self.img_in = nn.Linear(cfg.vae_emb_dim, w)
         self.time_in = MLPEmbedder(TIME_FREQ_DIM, w)
         self.vector_in = MLPEmbedder(self.vec_in_dim, w)
-        self._build_trunk(cfg, w, cfg.n_head_dit, cfg.n_layer[1], cfg.n_layer[2], cfg.axes_dim_dit,
-                          cfg.vae_emb_dim)
+        self._build_trunk(cfg, w, cfg.n_head_dit, cfg.n_layer[1], cfg.n_layer[2], cfg.axes_dim_dit, cfg.vae_emb_dim)
 
     def x_ids(self) -> torch.Tensor:
         return image_ids(*self.cfg.latent_hw)
 
-    def velocity(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor,
-                 y: torch.Tensor) -> torch.Tensor:
+    def velocity(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         b = self._check(x, cond)
         if tuple(y.shape) != (b, self.vec_in_dim):
             raise ValueError(f"y must be [{b}, {self.vec_in_dim}], got {tuple(y.shape)}")
@@ -331,8 +346,15 @@ class EponaTrajDiT(_EponaDiT):
         self.x_shape = (cfg.traj_len, cfg.traj_token_size)
         self.traj_in = nn.Linear(cfg.traj_token_size, w)
         self.time_in = MLPEmbedder(TIME_FREQ_DIM, w)
-        self._build_trunk(cfg, w, cfg.n_head_dit_traj, cfg.n_layer_traj[0], cfg.n_layer_traj[1],
-                          cfg.axes_dim_dit_traj, cfg.traj_token_size)
+        self._build_trunk(
+            cfg,
+            w,
+            cfg.n_head_dit_traj,
+            cfg.n_layer_traj[0],
+            cfg.n_layer_traj[1],
+            cfg.axes_dim_dit_traj,
+            cfg.traj_token_size,
+        )
 
     def x_ids(self) -> torch.Tensor:
         return trajectory_ids(self.cfg.traj_len)

@@ -29,7 +29,6 @@ runs under bf16 autocast; float32 weights on the CPU run in float32. Outputs are
 from __future__ import annotations
 
 import contextlib
-from typing import Dict, Optional, Union
 
 import torch
 from torch import nn
@@ -72,16 +71,23 @@ def _dcae_codec(cfg: EponaConfig) -> FrameCodec:
     from .dcae import EponaDCAE, EponaDCAECodec
 
     if cfg.vae_embed_dim != 32 or cfg.downsample_size != 32:
-        raise ValueError(f"the Epona DC-AE is the f32c32: vae_embed_dim and downsample_size must be 32, "
-                         f"got {cfg.vae_embed_dim} and {cfg.downsample_size}")
-    dcae = EponaDCAE(widths=cfg.dcae_widths, encoder_depths=cfg.dcae_encoder_depths,
-                     decoder_depths=cfg.dcae_decoder_depths, latent_channels=cfg.vae_embed_dim,
-                     encoder_temporal=cfg.add_encoder_temporal, decoder_temporal=cfg.add_decoder_temporal,
-                     temporal_frames=cfg.temporal_patch_size)
+        raise ValueError(
+            f"the Epona DC-AE is the f32c32: vae_embed_dim and downsample_size must be 32, "
+            f"got {cfg.vae_embed_dim} and {cfg.downsample_size}"
+        )
+    dcae = EponaDCAE(
+        widths=cfg.dcae_widths,
+        encoder_depths=cfg.dcae_encoder_depths,
+        decoder_depths=cfg.dcae_decoder_depths,
+        latent_channels=cfg.vae_embed_dim,
+        encoder_temporal=cfg.add_encoder_temporal,
+        decoder_temporal=cfg.add_decoder_temporal,
+        temporal_frames=cfg.temporal_patch_size,
+    )
     return EponaDCAECodec(dcae, tuple(cfg.image_size), cfg.patch_size)
 
 
-def resolve_dtype(dtype: Union[str, torch.dtype, None], device: torch.device) -> torch.dtype:
+def resolve_dtype(dtype: str | torch.dtype | None, device: torch.device) -> torch.dtype:
     """``None`` / ``"auto"``: bfloat16 on CUDA, float32 elsewhere."""
     if isinstance(dtype, torch.dtype):
         return dtype
@@ -103,9 +109,9 @@ class EponaWorldModel(TorchNetworks, WorldModel):
 
     def __init__(
         self,
-        config: Optional[EponaConfig] = None,
-        device: Union[str, torch.device] = "cpu",
-        dtype: Union[str, torch.dtype, None] = None,
+        config: EponaConfig | None = None,
+        device: str | torch.device = "cpu",
+        dtype: str | torch.dtype | None = None,
         with_vae: bool = True,
         compile: bool = False,
     ):
@@ -130,10 +136,10 @@ class EponaWorldModel(TorchNetworks, WorldModel):
             self._traj_forward = torch.compile(self.traj_dit.velocity, dynamic=True)
 
     # -- plumbing ---------------------------------------------------------------------------------
-    def networks(self) -> Dict[str, nn.Module]:
+    def networks(self) -> dict[str, nn.Module]:
         """The networks by checkpoint prefix (``model`` = MST, ``dit`` = VisDiT, ``traj_dit``, and
         ``vae`` = the DC-AE when there is one)."""
-        nets: Dict[str, nn.Module] = {"model": self.stt, "dit": self.dit, "traj_dit": self.traj_dit}
+        nets: dict[str, nn.Module] = {"model": self.stt, "dit": self.dit, "traj_dit": self.traj_dit}
         if self.has_vae:
             nets[VAE_PREFIX] = self.codec.dcae
         return nets
@@ -158,7 +164,7 @@ class EponaWorldModel(TorchNetworks, WorldModel):
         """Epona's own grid (float32 arithmetic, as its ``get_schedule``), as float64 values."""
         return epona_schedule(steps, tokens).double()
 
-    def cond_shapes(self) -> Dict[str, tuple]:
+    def cond_shapes(self) -> dict[str, tuple]:
         """The per-sample shape of the conditioning: the MST tokens of the last frame."""
         return {"ctx": (self.config.total_token_size, self.config.n_embd)}
 
@@ -209,10 +215,10 @@ class EponaWorldModel(TorchNetworks, WorldModel):
 
 
 def build_epona_model(
-    config: Optional[EponaConfig] = None,
-    device: Union[str, torch.device] = "cpu",
+    config: EponaConfig | None = None,
+    device: str | torch.device = "cpu",
     seed: int = 0,
-    dtype: Union[str, torch.dtype, None] = None,
+    dtype: str | torch.dtype | None = None,
     with_vae: bool = True,
     compile: bool = False,
 ) -> EponaWorldModel:

@@ -57,12 +57,10 @@ Details of the reference reproduced here, or deliberately not:
 
 from __future__ import annotations
 
-from typing import Dict, Optional, Tuple
-
 import torch
 from torch import nn
 
-from ..layers import Rope, apply_rope, attention
+from ..layers import Rope, attention
 from .config import EponaConfig
 
 POSE_FEATURES = 512  # sin/cos features of each pose scalar (Epona's yaw_pose_emb_dim)
@@ -71,8 +69,7 @@ TIME_EMB_ROWS = 50  # rows of the learned time embedding in Epona's checkpoints
 ROPE_THETA = 1000.0
 
 
-def pose_features(values: torch.Tensor, dim: int = POSE_FEATURES,
-                  max_period: float = POSE_MAX_PERIOD) -> torch.Tensor:
+def pose_features(values: torch.Tensor, dim: int = POSE_FEATURES, max_period: float = POSE_MAX_PERIOD) -> torch.Tensor:
     """``values [...]`` (a pose index over its vocabulary size, in [0, 1]) -> ``[..., dim]``:
     ``sin`` then ``cos`` of ``values * max_period ** (i / (dim / 2))``, ``i = 0 .. dim/2 - 1``."""
     half = dim // 2
@@ -81,8 +78,9 @@ def pose_features(values: torch.Tensor, dim: int = POSE_FEATURES,
     return torch.cat((torch.sin(args), torch.cos(args)), dim=-1)
 
 
-def epona_rope(h: int, w: int, head_dim: int, theta: float = ROPE_THETA,
-               device: Optional[torch.device] = None) -> Tuple[torch.Tensor, torch.Tensor]:
+def epona_rope(
+    h: int, w: int, head_dim: int, theta: float = ROPE_THETA, device: torch.device | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """``(cos, sin)`` ``[h * w, head_dim // 2]`` of Epona's 2-D axial RoPE of the image tokens
     (consecutive pairs of each head's channels rotate; float32).
 
@@ -105,8 +103,9 @@ def epona_rope(h: int, w: int, head_dim: int, theta: float = ROPE_THETA,
 
 def _projector(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
     """``Linear -> GELU -> Linear -> LayerNorm``, bias-free linears (keys ``0``, ``2``, ``3``)."""
-    return nn.Sequential(nn.Linear(d_in, d_hidden, bias=False), nn.GELU(),
-                         nn.Linear(d_hidden, d_out, bias=False), nn.LayerNorm(d_out))
+    return nn.Sequential(
+        nn.Linear(d_in, d_hidden, bias=False), nn.GELU(), nn.Linear(d_hidden, d_out, bias=False), nn.LayerNorm(d_out)
+    )
 
 
 class _Attention(nn.Module):
@@ -126,8 +125,9 @@ class _Attention(nn.Module):
         b, n, c = x.shape
         return x.view(b, n, self.heads, c // self.heads).transpose(1, 2)
 
-    def forward(self, x: torch.Tensor, rope: Rope = None, causal: bool = False,
-                last_only: bool = False) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, rope: Rope = None, causal: bool = False, last_only: bool = False
+    ) -> torch.Tensor:
         """``x [B, n, w]`` -> ``[B, n, w]``; ``last_only``: the output of the last query only,
         ``[B, 1, w]`` (then no mask is needed: the last position sees all)."""
         q_in = x[:, -1:] if last_only else x
@@ -145,11 +145,13 @@ class _Block(nn.Module):
         self.ln1 = nn.LayerNorm(width)
         self.ln2 = nn.LayerNorm(width)
         self.attn = _Attention(width, heads)
-        self.mlp = nn.Sequential(nn.Linear(width, 4 * width, bias=False), nn.GELU(),
-                                 nn.Linear(4 * width, width, bias=False))
+        self.mlp = nn.Sequential(
+            nn.Linear(width, 4 * width, bias=False), nn.GELU(), nn.Linear(4 * width, width, bias=False)
+        )
 
-    def forward(self, x: torch.Tensor, rope: Rope = None, causal: bool = False,
-                last_only: bool = False) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, rope: Rope = None, causal: bool = False, last_only: bool = False
+    ) -> torch.Tensor:
         h = self.attn(self.ln1(x), rope, causal, last_only)
         x = (x[:, -1:] if last_only else x) + h
         return x + self.mlp(self.ln2(x))
@@ -210,12 +212,10 @@ class EponaSTT(nn.Module):
         self.pose_x_projector = _projector(POSE_FEATURES, POSE_FEATURES, c)
         self.pose_y_projector = _projector(POSE_FEATURES, POSE_FEATURES, c)
         self.yaw_projector = _projector(POSE_FEATURES, POSE_FEATURES, c)
-        self.causal_time_space_blocks = nn.ModuleList(
-            _TimeSpaceBlock(c, cfg.n_head) for _ in range(cfg.n_layer[0])
-        )
-        self._rope: Dict[torch.device, Tuple[torch.Tensor, torch.Tensor]] = {}
+        self.causal_time_space_blocks = nn.ModuleList(_TimeSpaceBlock(c, cfg.n_head) for _ in range(cfg.n_layer[0]))
+        self._rope: dict[torch.device, tuple[torch.Tensor, torch.Tensor]] = {}
 
-    def rope(self, device: torch.device) -> Tuple[torch.Tensor, torch.Tensor]:
+    def rope(self, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
         """``(cos, sin)`` ``[3 + L, head_dim // 2]`` of a frame's sequence (float32, cached per
         device): identity on the three pose tokens, :func:`epona_rope` on the image tokens."""
         if device not in self._rope:
@@ -237,11 +237,14 @@ class EponaSTT(nn.Module):
         if pose_indices.dim() != 3 or pose_indices.shape[-1] != 2:
             raise ValueError(f"pose_indices must have shape [b, T, 2], got {tuple(pose_indices.shape)}")
         if tuple(yaw_indices.shape) != (*pose_indices.shape[:2], 1):
-            raise ValueError(f"yaw_indices must have shape [b, T, 1] = {(*pose_indices.shape[:2], 1)}, "
-                             f"got {tuple(yaw_indices.shape)}")
+            raise ValueError(
+                f"yaw_indices must have shape [b, T, 1] = {(*pose_indices.shape[:2], 1)}, "
+                f"got {tuple(yaw_indices.shape)}"
+            )
 
-    def pose_tokens(self, pose_indices: torch.Tensor,
-                    yaw_indices: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def pose_tokens(
+        self, pose_indices: torch.Tensor, yaw_indices: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``pose_indices [b, T, 2]``, ``yaw_indices [b, T, 1]`` -> the projected (yaw, x, y)
         embeddings, each ``[b, T, n_embd]``."""
         self._check_poses(pose_indices, yaw_indices)
@@ -260,8 +263,9 @@ class EponaSTT(nn.Module):
 
     # -- the transformer --------------------------------------------------------------------------
     @torch.no_grad()
-    def evaluate(self, latents: torch.Tensor, pose_indices: torch.Tensor, yaw_indices: torch.Tensor,
-                 sample_last: bool = True) -> Tuple[torch.Tensor, torch.Tensor]:
+    def evaluate(
+        self, latents: torch.Tensor, pose_indices: torch.Tensor, yaw_indices: torch.Tensor, sample_last: bool = True
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """``(features, pose_emb)`` of a context window (see the module docstring for the shapes).
 
         ``latents [b, F, L, C_vae]`` with ``1 <= F <= condition_frames``; ``pose_indices
@@ -275,11 +279,14 @@ class EponaSTT(nn.Module):
         if not 1 <= f <= self.condition_frames:
             raise ValueError(f"latents has {f} frames; must be 1 .. condition_frames = {self.condition_frames}")
         if (n_img, c_vae) != (self.img_tokens, self.cfg.vae_emb_dim):
-            raise ValueError(f"latents must have {self.img_tokens} tokens of {self.cfg.vae_emb_dim} "
-                             f"channels per frame, got {n_img} x {c_vae}")
+            raise ValueError(
+                f"latents must have {self.img_tokens} tokens of {self.cfg.vae_emb_dim} "
+                f"channels per frame, got {n_img} x {c_vae}"
+            )
         if pose_indices.dim() != 3 or tuple(pose_indices.shape[:2]) != (b, f + 1):
-            raise ValueError(f"pose_indices must have shape [b, F + 1, 2] = {(b, f + 1, 2)}, "
-                             f"got {tuple(pose_indices.shape)}")
+            raise ValueError(
+                f"pose_indices must have shape [b, F + 1, 2] = {(b, f + 1, 2)}, got {tuple(pose_indices.shape)}"
+            )
         yaw, px, py = self.pose_tokens(pose_indices, yaw_indices)  # each [b, F + 1, w]
 
         img = self.img_projector(latents)
