@@ -84,6 +84,9 @@ class ConvAutoencoder(nn.Module):
     data after the codec is trained), so the flow's unit-variance noise matches the latent's scale.
     """
 
+    mean: torch.Tensor  # buffers, registered in __init__
+    std: torch.Tensor
+
     def __init__(self, widths: Sequence[int], channels: int):
         super().__init__()
         widths = [int(w) for w in widths]

@@ -21,7 +21,7 @@ Tensor layout: tokens are ``[B, L, width]``; inside attention ``[B, heads, L, he
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -317,16 +317,18 @@ class FinalLayer(nn.Module):
 
 
 def mmdit_trunk(
-    double_blocks: Sequence[DoubleStreamBlock],
-    single_blocks: Sequence[SingleStreamBlock],
-    final: FinalLayer,
+    double_blocks: Iterable[nn.Module],
+    single_blocks: Iterable[nn.Module],
+    final: nn.Module,
     x: torch.Tensor,
     ctx: torch.Tensor,
     vec: torch.Tensor,
     rope: Rope,
 ) -> torch.Tensor:
     """The Flux-style trunk shared by VisDiT and TrajDiT: double-stream blocks over (x, ctx), then
-    single-stream blocks over ``[ctx, x]``, then the final adaLN layer on the ``x`` tokens."""
+    single-stream blocks over ``[ctx, x]``, then the final adaLN layer on the ``x`` tokens. The blocks
+    and ``final`` are any modules with the call signatures of :class:`DoubleStreamBlock`,
+    :class:`SingleStreamBlock` and :class:`FinalLayer` (Epona's own layers among them)."""
     for blk in double_blocks:
         x, ctx = blk(x, ctx, vec, rope)
     lc = ctx.shape[1]

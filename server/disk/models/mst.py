@@ -21,6 +21,9 @@ the last frame is read out, the spatial sub-block of the last block runs on the 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import cast
+
 import torch
 from torch import nn
 
@@ -117,7 +120,8 @@ class MST(nn.Module):
             self.y_embed(quantize(y, cfg.pose_y)),
         )
         toks = []
-        for emb, v, q, lin in zip(quantised, (yaw, x, y), (cfg.pose_yaw, cfg.pose_x, cfg.pose_y), self.pose_cont):
+        pose_cont = cast(Sequence[nn.Linear], self.pose_cont)
+        for emb, v, q, lin in zip(quantised, (yaw, x, y), (cfg.pose_yaw, cfg.pose_x, cfg.pose_y), pose_cont):
             vn = (2.0 * (v.float() - q.lo) / (q.hi - q.lo) - 1.0).clamp(-1.5, 1.5)
             feats = torch.cat((vn.unsqueeze(-1), sinusoidal_embedding(vn, POSE_CONT_FEATURES, scale=10.0)), dim=-1)
             toks.append(emb + lin(feats.to(lin.weight.dtype)))

@@ -11,6 +11,7 @@ says, except ``analytic``, which has no weights.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -93,6 +94,13 @@ def _compile() -> bool:
     return get_settings().compile
 
 
+def _hw(size: Sequence[int]) -> tuple[int, int]:
+    """``(H, W)`` of a configured frame size (a tuple, or a list read from JSON; every config checks
+    that it has two entries)."""
+    h, w = size
+    return (h, w)
+
+
 def frame_spec(name: str = "tiny", checkpoint: str | Path | None = None) -> tuple[tuple[int, int], int]:
     """The frame size ``(H, W)`` and context length of model ``name`` (or of ``checkpoint``),
     read from its configuration without building the networks: what a transport needs to check a
@@ -103,7 +111,7 @@ def frame_spec(name: str = "tiny", checkpoint: str | Path | None = None) -> tupl
         from .analytic import AnalyticWorldModel
 
         m = AnalyticWorldModel()
-        return tuple(m.codec.image_size), m.context_frames
+        return _hw(m.codec.image_size), m.context_frames
     from .checkpoint import checkpoint_config
     from .config import get_config
     from .epona.checkpoint import epona_checkpoint_config, read_metadata
@@ -111,9 +119,9 @@ def frame_spec(name: str = "tiny", checkpoint: str | Path | None = None) -> tupl
 
     if checkpoint is not None and read_metadata(checkpoint) is not None:
         e = epona_checkpoint_config(checkpoint)
-        return tuple(e.image_size), e.condition_frames
+        return _hw(e.image_size), e.condition_frames
     if name == "epona" and checkpoint is None:
         e = EponaConfig()
-        return tuple(e.image_size), e.condition_frames
+        return _hw(e.image_size), e.condition_frames
     cfg = checkpoint_config(checkpoint) if checkpoint is not None else get_config(name)
-    return tuple(cfg.image_size), cfg.context_frames
+    return _hw(cfg.image_size), cfg.context_frames

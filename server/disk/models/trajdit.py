@@ -87,6 +87,7 @@ class TrajDiT(nn.Module):
         rope = self.rope(x.device)
         out = mmdit_trunk(self.double_blocks, self.single_blocks, self.final, tr, c, vec, rope)
         if residual:
+            assert prior is not None  # checked above
             if self._scale is None or self._scale.device != out.device:
                 self._scale = residual_scale(cfg).to(out.device)
             return prior.to(out.dtype) + self._scale.to(out.dtype) * out

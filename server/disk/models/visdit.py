@@ -106,4 +106,7 @@ class VisDiT(nn.Module):
         c = self.ctx_in(ctx.to(dtype))
         rope = self.rope(x.device)
         out = mmdit_trunk(self.double_blocks, self.single_blocks, self.final, img, c, vec, rope)
-        return last.to(out.dtype) + out if cfg.vis_residual else out
+        if cfg.vis_residual:
+            assert last is not None  # checked above
+            return last.to(out.dtype) + out
+        return out

@@ -217,6 +217,7 @@ class BranchController:
             return self._cache
         if n == 0 and bool((self._evals >= 2).all()):
             # every sample extrapolates from its last two evaluations
+            assert self._prev is not None  # n == 0 here only past the return above: linear with a _prev
             coef = (t_i - self._t_last) / (self._t_last - self._t_prev)
             coef_t = torch.from_numpy(coef).to(device=self._cache.device, dtype=self._cache.dtype)
             coef_t = coef_t.reshape(-1, *([1] * (self._cache.dim() - 1)))

@@ -127,7 +127,7 @@ def init_codec(path) -> ConvCodec:
     from ..models.checkpoint import FORMAT as MODEL_FORMAT
     from ..models.checkpoint import load_checkpoint
 
-    meta = {}
+    meta: dict[str, str] = {}
     if os.path.isfile(path):
         with safe_open(os.fspath(path), framework="pt", device="cpu") as f:
             meta = f.metadata() or {}

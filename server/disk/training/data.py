@@ -27,8 +27,10 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from multiprocessing.context import BaseContext
+from multiprocessing.pool import Pool
 from pathlib import Path
 
 import numpy as np
@@ -141,10 +143,13 @@ class SceneBank:
         if workers is None:
             workers = min(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 2, 2)
         workers = max(1, min(int(workers), len(jobs)))
+        results: Iterable[tuple]
+        pool: Pool | None
         if workers == 1:
             results = map(_render_one, jobs)
             pool = None
         else:
+            ctx: BaseContext
             try:
                 ctx = mp.get_context("fork")
             except ValueError:  # pragma: no cover - no fork on this platform

@@ -148,6 +148,7 @@ def batch_latents(model: NeuralWorldModel, batch: Batch):
     latents where it has them, else the frames encoded now."""
     t = model.context_frames
     if batch.latents is not None:
+        assert batch.target_latent is not None and batch.prev_latents is not None  # set with latents
         return (batch.latents[:, -t:].float(), batch.target_latent.float(), batch.prev_latents[:, -t:].float())
     return (
         encode_frames(model, batch.frames[:, -t:]),
@@ -160,7 +161,7 @@ def networks(model: NeuralWorldModel) -> list[nn.Module]:
     return [model.mst, model.traj, model.vis]
 
 
-def trainable_parameters(model: NeuralWorldModel) -> list[nn.Parameter]:
+def trainable_parameters(model: NeuralWorldModel) -> list[torch.Tensor]:
     return [p for net in networks(model) for p in net.parameters()]
 
 
@@ -194,6 +195,7 @@ class EMA:
         self.model = build_neural_model(model.config, "cpu", 0)
         self.copy_from(model)
         if isinstance(model.codec, ConvCodec):
+            assert isinstance(self.model.codec, ConvCodec)  # built from the same config
             self.model.codec.net.load_state_dict(model.codec.net.state_dict())
 
     def copy_from(self, model: NeuralWorldModel) -> None:

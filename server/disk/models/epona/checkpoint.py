@@ -214,6 +214,7 @@ def load_epona_checkpoint(
     key of the file is checked all the same."""
     cfg = epona_checkpoint_config(path)
     meta = read_metadata(path)
+    assert meta is not None  # epona_checkpoint_config raised otherwise
     has_vae = json.loads(meta.get("has_vae", "false"))
     f = weights_file(path)
     device = torch.device(device)

@@ -91,7 +91,9 @@ def context_ids(n: int) -> torch.Tensor:
     return torch.zeros(n, 3)
 
 
-def rope_table(ids: torch.Tensor, axes_dim: Sequence[int], theta: float = ROPE_THETA) -> Rope:
+def rope_table(
+    ids: torch.Tensor, axes_dim: Sequence[int], theta: float = ROPE_THETA
+) -> tuple[torch.Tensor, torch.Tensor]:
     """``(cos, sin)``, each ``[L, sum(axes_dim) // 2]`` float32, of position ids ``[L, len(axes_dim)]``.
 
     Axis ``a`` owns ``axes_dim[a] // 2`` consecutive rotated pairs with frequencies
@@ -141,6 +143,10 @@ class _DoubleStreamBlock(nn.Module):
     """Epona's ``DoubleStreamBlock``: the ``img`` (here: the noisy input, image or trajectory) and
     ``cond`` streams, each with its modulation (6 chunks: shift/scale/gate before attention, then
     before the MLP), attention weights and MLP; one joint attention over ``cat(cond, img)``."""
+
+    # registered by name in __init__ (Epona's parameter names); declared here for the type checker
+    img_mod: Modulation
+    cond_mod: Modulation
 
     def __init__(self, width: int, heads: int, mlp_ratio: float, qkv_bias: bool):
         super().__init__()
@@ -229,6 +235,7 @@ class _EponaDiT(nn.Module):
     parameters come in Epona's order."""
 
     x_shape: tuple[int, int]
+    time_in: MLPEmbedder  # registered by each subclass, before the trunk
 
     def _build_trunk(
         self,

@@ -29,6 +29,7 @@ runs under bf16 autocast; float32 weights on the CPU run in float32. Outputs are
 from __future__ import annotations
 
 import contextlib
+from typing import TYPE_CHECKING, cast
 
 import torch
 from torch import nn
@@ -40,6 +41,9 @@ from .schedule import epona_schedule
 from .stt import EponaSTT
 from .tokens import denormalize_traj, normalize_traj, poses_to_indices, yaws_to_indices
 
+if TYPE_CHECKING:
+    from .dcae import EponaDCAECodec
+
 # our checkpoint's key prefixes, one per network (Epona's attribute names)
 PREFIXES = ("model", "dit", "traj_dit")
 VAE_PREFIX = "vae"
@@ -50,7 +54,8 @@ class NoCodec(FrameCodec):
     frames cannot be encoded or decoded."""
 
     def __init__(self, cfg: EponaConfig):
-        self.image_size = tuple(cfg.image_size)
+        h, w = cfg.image_size  # two ints: EponaConfig checks it
+        self.image_size = (h, w)
         self.grid = cfg.latent_hw
         self.channels = cfg.vae_emb_dim
 
@@ -141,7 +146,7 @@ class EponaWorldModel(TorchNetworks, WorldModel):
         ``vae`` = the DC-AE when there is one)."""
         nets: dict[str, nn.Module] = {"model": self.stt, "dit": self.dit, "traj_dit": self.traj_dit}
         if self.has_vae:
-            nets[VAE_PREFIX] = self.codec.dcae
+            nets[VAE_PREFIX] = cast("EponaDCAECodec", self.codec).dcae  # has_vae: not the NoCodec
         return nets
 
     @property
