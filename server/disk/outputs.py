@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import json
 import statistics
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Optional, Sequence
 
 import numpy as np
 
@@ -24,7 +24,7 @@ def write_rollout_files(
     trajectories: np.ndarray,  # [S, 15, 3] of the sample
     step_entries: Sequence[dict],  # per step {"step", "gate", "warmup", "branches": {b: {"decisions", "safety"}}}
     summary: dict,
-    truth: Optional[np.ndarray] = None,  # the world's own path [S, 3] relative to the start frame
+    truth: np.ndarray | None = None,  # the world's own path [S, 3] relative to the start frame
     video: bool = True,
 ) -> dict:
     from . import viz
@@ -49,7 +49,9 @@ def write_rollout_files(
         figs = out / "skip_patterns"
         figs.mkdir(exist_ok=True)
         for e in step_entries:
-            viz.plot_skip_pattern(e, figs / f"step_{int(e['step']):03d}.png", title=f"rollout step {e['step']}: sample {sample}")
+            viz.plot_skip_pattern(
+                e, figs / f"step_{int(e['step']):03d}.png", title=f"rollout step {e['step']}: sample {sample}"
+            )
         viz.plot_trajectory(list(motions), out / "trajectory.png", ground_truth=truth)
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
