@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Tuple
 
 import numpy as np
 
@@ -18,7 +17,7 @@ class Camera:
 
     Ego frame: x forward, y left, z up. Camera frame (OpenCV): X right, Y down, Z forward."""
 
-    image_size: Tuple[int, int] = (64, 128)
+    image_size: tuple[int, int] = (64, 128)
     hfov_deg: float = 70.0
     height: float = 1.5
     pitch_deg: float = 4.0

@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Iterable
 
 import numpy as np
 from pydantic import ValidationError
@@ -52,8 +52,14 @@ def record(steps: Iterable[Step], sample: int) -> dict:
             evals[b].append(s.event.evaluations[b])
         for k, v in s.event.timings.items():
             timings.setdefault(k, []).append(v)
-    return {"frames": frames, "trajectories": trajs, "entries": entries, "evaluations": evals,
-            "timings": timings, "config": config}
+    return {
+        "frames": frames,
+        "trajectories": trajs,
+        "entries": entries,
+        "evaluations": evals,
+        "timings": timings,
+        "config": config,
+    }
 
 
 def main(argv=None) -> int:
@@ -87,13 +93,27 @@ def main(argv=None) -> int:
     from .outputs import evaluation_summary, write_rollout_files
 
     config = rec["config"]
-    summary = {"url": a.url, "config": config, "rollout_steps": len(rec["frames"]), "batch": body.get("batch", 1),
-               **evaluation_summary(config["diffusion_steps"], rec["evaluations"], rec["timings"])}
-    write_rollout_files(Path(a.out), sample, np.stack(rec["frames"]), np.stack(rec["trajectories"]), rec["entries"],
-                        summary, video=not a.no_video)
+    summary = {
+        "url": a.url,
+        "config": config,
+        "rollout_steps": len(rec["frames"]),
+        "batch": body.get("batch", 1),
+        **evaluation_summary(config["diffusion_steps"], rec["evaluations"], rec["timings"]),
+    }
+    write_rollout_files(
+        Path(a.out),
+        sample,
+        np.stack(rec["frames"]),
+        np.stack(rec["trajectories"]),
+        rec["entries"],
+        summary,
+        video=not a.no_video,
+    )
     ev = summary["mean_evaluations_per_step"]
-    print(f"{len(rec['frames'])} rollout steps: TrajDiT {ev['trajectory']:.1f}, VisDiT {ev['vision']:.1f} evaluations "
-          f"per step (K={config['diffusion_steps']}); wrote {a.out}/")
+    print(
+        f"{len(rec['frames'])} rollout steps: TrajDiT {ev['trajectory']:.1f}, VisDiT {ev['vision']:.1f} evaluations "
+        f"per step (K={config['diffusion_steps']}); wrote {a.out}/"
+    )
     return 0
 
 

@@ -4,7 +4,8 @@ value given. The gateway (422), Triton (INVALID_ARG) and both command lines (exi
 
 from __future__ import annotations
 
-from typing import Any, Callable, Iterable, Optional
+from collections.abc import Callable, Iterable
+from typing import Any
 
 from pydantic_core import PydanticCustomError
 
@@ -41,7 +42,7 @@ def field_path(loc, flat: bool = False) -> str:
     return out
 
 
-def bounded_message(problems: list[str], total: Optional[int] = None) -> str:
+def bounded_message(problems: list[str], total: int | None = None) -> str:
     """Problems joined with ``; ``: at most :data:`MAX_PROBLEMS`, then how many more, and at most
     :data:`MAX_ERROR_CHARS` characters in all."""
     total = len(problems) if total is None else total
@@ -53,8 +54,9 @@ def bounded_message(problems: list[str], total: Optional[int] = None) -> str:
     return msg
 
 
-def describe_validation_error(err, flat: bool = True, name: Optional[Callable[[str], str]] = None,
-                              hidden: Iterable[str] = ()) -> str:
+def describe_validation_error(
+    err, flat: bool = True, name: Callable[[str], str] | None = None, hidden: Iterable[str] = ()
+) -> str:
     """``err`` as one bounded line naming each field (:func:`field_path`), the limit and the value
     given. ``flat``: name the DISK settings as the flat transports spell them (``theta``), else as in
     the JSON body (``disk.theta``). ``name``: how a command line spells a path (``theta`` ->

@@ -10,7 +10,8 @@ from __future__ import annotations
 import argparse
 import types
 import typing
-from typing import Any, Iterable, Mapping, Optional, Union
+from collections.abc import Iterable, Mapping
+from typing import Any, Union
 
 import annotated_types as at
 from pydantic import BaseModel
@@ -48,8 +49,13 @@ def limits_text(metadata: Iterable[Any]) -> str:
     return ", ".join(parts)
 
 
-def field_kwargs(model: type[BaseModel], name: str, default: Any = PydanticUndefined,
-                 env_prefix: Optional[str] = None, required: bool = False) -> dict:
+def field_kwargs(
+    model: type[BaseModel],
+    name: str,
+    default: Any = PydanticUndefined,
+    env_prefix: str | None = None,
+    required: bool = False,
+) -> dict:
     """The ``add_argument`` keywords of one field (``default`` shown in the help: the field's own
     unless given, e.g. the value the environment set)."""
     f = model.model_fields[name]
@@ -80,9 +86,16 @@ def field_kwargs(model: type[BaseModel], name: str, default: Any = PydanticUndef
     return kw
 
 
-def add_model_flags(parser, model: type[BaseModel], names: Optional[Iterable[str]] = None, *,
-                    defaults: Optional[BaseModel] = None, flags: Optional[Mapping[str, str]] = None,
-                    required: Iterable[str] = (), **extra: dict) -> dict[str, str]:
+def add_model_flags(
+    parser,
+    model: type[BaseModel],
+    names: Iterable[str] | None = None,
+    *,
+    defaults: BaseModel | None = None,
+    flags: Mapping[str, str] | None = None,
+    required: Iterable[str] = (),
+    **extra: dict,
+) -> dict[str, str]:
     """One flag per field of ``model`` (``names``: those fields, default all) on ``parser`` (a parser
     or an argument group). ``defaults``: an instance whose values the help shows; ``flags``: a flag
     other than ``--field-name`` for some fields; ``extra``: per field more ``add_argument`` keywords.
@@ -104,7 +117,7 @@ def add_model_flags(parser, model: type[BaseModel], names: Optional[Iterable[str
     return out
 
 
-def given(args: argparse.Namespace, flags: Mapping[str, str], model: Optional[type[BaseModel]] = None) -> dict:
+def given(args: argparse.Namespace, flags: Mapping[str, str], model: type[BaseModel] | None = None) -> dict:
     """The fields set on the command line (by wire name when ``model`` is given: ``lambda``)."""
     out = {}
     for name in flags.values():
@@ -113,7 +126,7 @@ def given(args: argparse.Namespace, flags: Mapping[str, str], model: Optional[ty
     return out
 
 
-def namer(*flag_maps: Mapping[str, str], model: Optional[type[BaseModel]] = None):
+def namer(*flag_maps: Mapping[str, str], model: type[BaseModel] | None = None):
     """A path -> flag function for :func:`~disk_client.errors.describe_validation_error`."""
     by_field = {}
     for m in flag_maps:

@@ -6,7 +6,7 @@
 from __future__ import annotations
 
 import time
-from typing import AsyncIterator, Callable, Iterator, Optional
+from collections.abc import AsyncIterator, Callable, Iterator
 
 import httpx
 from httpx_sse import aconnect_sse, connect_sse
@@ -23,7 +23,7 @@ class GatewayError(RuntimeError):
         self.status, self.kind, self.message = status, kind, message
 
 
-def _step_of(event: str, data: str) -> Optional[Step]:
+def _step_of(event: str, data: str) -> Step | None:
     """A ``frame`` event as a :class:`Step`; an ``error`` event raised; other events skipped."""
     if event == "frame":
         return Step.from_event(StepEvent.model_validate_json(data))
@@ -43,15 +43,16 @@ def _raise_for(r: httpx.Response) -> None:
 
 
 class GatewayClient:
-    def __init__(self, url: str, api_key: Optional[str] = None, timeout: float = 300.0):
+    def __init__(self, url: str, api_key: str | None = None, timeout: float = 300.0):
         headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
         self.http = httpx.Client(base_url=url, headers=headers, timeout=timeout)
 
     def stream_rollout(self, **request) -> Iterator[Step]:
         """POST /v1/rollouts and yield the steps as they arrive (the request's fields as keywords:
         steps, seed, batch, scenario_seed, session_id, seed_states, trace, disk={...})."""
-        with connect_sse(self.http, "POST", "/v1/rollouts", json={**request, "stream": True},
-                         headers={"Accept": SSE}) as source:
+        with connect_sse(
+            self.http, "POST", "/v1/rollouts", json={**request, "stream": True}, headers={"Accept": SSE}
+        ) as source:
             if source.response.status_code >= 400:
                 source.response.read()
                 _raise_for(source.response)
@@ -68,7 +69,7 @@ class GatewayClient:
     def ready(self) -> bool:
         return self.http.get("/readyz").status_code == 200
 
-    def wait_ready(self, timeout_s: float, alive: Optional[Callable[[], bool]] = None, poll_s: float = 0.3) -> bool:
+    def wait_ready(self, timeout_s: float, alive: Callable[[], bool] | None = None, poll_s: float = 0.3) -> bool:
         """Polls ``/readyz`` until it answers 200 (True), ``timeout_s`` passes or ``alive()`` (e.g.
         the gateway's process still running) turns False (False); unreachable counts as not ready."""
         deadline = time.monotonic() + timeout_s
@@ -93,13 +94,14 @@ class GatewayClient:
 
 
 class AsyncGatewayClient:
-    def __init__(self, url: str, api_key: Optional[str] = None, timeout: float = 300.0):
+    def __init__(self, url: str, api_key: str | None = None, timeout: float = 300.0):
         headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
         self.http = httpx.AsyncClient(base_url=url, headers=headers, timeout=timeout)
 
     async def stream_rollout(self, **request) -> AsyncIterator[Step]:
-        async with aconnect_sse(self.http, "POST", "/v1/rollouts", json={**request, "stream": True},
-                                headers={"Accept": SSE}) as source:
+        async with aconnect_sse(
+            self.http, "POST", "/v1/rollouts", json={**request, "stream": True}, headers={"Accept": SSE}
+        ) as source:
             if source.response.status_code >= 400:
                 await source.response.aread()
                 _raise_for(source.response)

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import json
 import re
-from typing import Annotated, Any, Literal, Optional
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 from pydantic_core import PydanticCustomError
@@ -100,9 +100,14 @@ class WireModel(BaseModel):
                 names = ", ".join(short(k) for k in unknown[:MAX_PROBLEMS])
                 more = f" and {len(unknown) - MAX_PROBLEMS} more" if len(unknown) > MAX_PROBLEMS else ""
                 raise PydanticCustomError(
-                    "unknown_field", "unknown field{s} {names}{more} (allowed: {allowed})",
-                    {"s": "s" if len(unknown) > 1 else "", "names": names, "more": more,
-                     "allowed": ", ".join(sorted(known))},
+                    "unknown_field",
+                    "unknown field{s} {names}{more} (allowed: {allowed})",
+                    {
+                        "s": "s" if len(unknown) > 1 else "",
+                        "names": names,
+                        "more": more,
+                        "allowed": ", ".join(sorted(known)),
+                    },
                 )
         return data
 
@@ -126,23 +131,35 @@ class DiskConfig(WireModel):
 
     model_config = ConfigDict(**STRICT, frozen=True)
 
-    policy: Policy = Field("disk", description="disk: the DISK controller; none: every step computed; uniform: "
-                           "N evenly spaced computed steps")
-    reuse: Reuse = Field("hold", description="how a skipped step forms its velocity: the cached one (hold) or "
-                         "extrapolated from the last two (linear)")
+    policy: Policy = Field(
+        "disk",
+        description="disk: the DISK controller; none: every step computed; uniform: N evenly spaced computed steps",
+    )
+    reuse: Reuse = Field(
+        "hold",
+        description="how a skipped step forms its velocity: the cached one (hold) or "
+        "extrapolated from the last two (linear)",
+    )
     diffusion_steps: int = Field(100, ge=1, le=MAX_DIFFUSION_STEPS, description="K, diffusion steps per branch")
-    theta: float = Field(0.01, ge=0.0, le=10.0, allow_inf_nan=False,
-                         description="relative tolerance of the smoothness test")
+    theta: float = Field(
+        0.01, ge=0.0, le=10.0, allow_inf_nan=False, description="relative tolerance of the smoothness test"
+    )
     warmup: int = Field(3, ge=0, le=MAX_DIFFUSION_STEPS, description="W, warm-up steps (<= K; default min(3, K))")
     max_skips: int = Field(4, ge=0, le=MAX_DIFFUSION_STEPS, description="C_max, most consecutive skips")
     eps: float = Field(1e-6, ge=0.0, le=1.0, allow_inf_nan=False, description="stall threshold")
     gamma: float = Field(0.5, ge=0.0, le=10.0, allow_inf_nan=False, description="warm-up seeding gain")
-    lambda_: float = Field(1.0, ge=0.0, le=100.0, allow_inf_nan=False, alias="lambda",
-                           description="threshold seeding gain")
-    gate: Gate = Field("trajectory_to_vision", description="trajectory_to_vision (the paper's): the trajectory's "
-                       "sigma forces vision compute; none; or a variant forwarding only part of it")
-    uniform_steps: Optional[int] = Field(
-        None, ge=1, le=MAX_DIFFUSION_STEPS,
+    lambda_: float = Field(
+        1.0, ge=0.0, le=100.0, allow_inf_nan=False, alias="lambda", description="threshold seeding gain"
+    )
+    gate: Gate = Field(
+        "trajectory_to_vision",
+        description="trajectory_to_vision (the paper's): the trajectory's "
+        "sigma forces vision compute; none; or a variant forwarding only part of it",
+    )
+    uniform_steps: int | None = Field(
+        None,
+        ge=1,
+        le=MAX_DIFFUSION_STEPS,
         description="policy uniform: computed steps per branch (<= K; default K // 2)",
     )
 
@@ -158,7 +175,7 @@ class DiskConfig(WireModel):
 
     @field_validator("warmup", "uniform_steps")
     @classmethod
-    def _at_most_k(cls, v: Optional[int], info: ValidationInfo) -> Optional[int]:
+    def _at_most_k(cls, v: int | None, info: ValidationInfo) -> int | None:
         k = info.data.get("diffusion_steps")
         if v is not None and k is not None and v > k:
             raise ValueError(f"must be <= diffusion_steps ({k})")
@@ -188,7 +205,7 @@ class DiskConfig(WireModel):
         return out
 
     @classmethod
-    def from_trace_config(cls, cfg: dict) -> "DiskConfig":
+    def from_trace_config(cls, cfg: dict) -> DiskConfig:
         return cls.model_validate(cfg)
 
 
@@ -230,16 +247,27 @@ class RolloutRequest(WireModel):
     own context (frames and poses passed as tensors beside the request) is used.
     """
 
-    steps: int = Field(1, ge=1, json_schema_extra={"maximum": MAX_ROLLOUT_STEPS},
-                       description="rollout steps (at most the server's max_rollout_steps)")
+    steps: int = Field(
+        1,
+        ge=1,
+        json_schema_extra={"maximum": MAX_ROLLOUT_STEPS},
+        description="rollout steps (at most the server's max_rollout_steps)",
+    )
     seed: int = Field(0, ge=0, lt=MAX_SEED, description="noise seed of sample 0; sample b uses seed + b")
-    batch: int = Field(1, ge=1, json_schema_extra={"maximum": MAX_BATCH},
-                       description="samples of a built-in scenario (at most the server's max_batch)")
-    scenario_seed: Optional[int] = Field(None, ge=0, lt=MAX_SEED, description="world scene of sample 0 (+b)")
-    scenario: Optional[str] = Field(None, min_length=1, max_length=MAX_NAME_CHARS, description="a scenario preset (GET /v1/scenarios)")
-    session_id: Optional[str] = Field(None, min_length=1, max_length=MAX_ID_CHARS)
-    seed_states: Optional[list[SeedState]] = Field(
-        None, max_length=MAX_BATCH,
+    batch: int = Field(
+        1,
+        ge=1,
+        json_schema_extra={"maximum": MAX_BATCH},
+        description="samples of a built-in scenario (at most the server's max_batch)",
+    )
+    scenario_seed: int | None = Field(None, ge=0, lt=MAX_SEED, description="world scene of sample 0 (+b)")
+    scenario: str | None = Field(
+        None, min_length=1, max_length=MAX_NAME_CHARS, description="a scenario preset (GET /v1/scenarios)"
+    )
+    session_id: str | None = Field(None, min_length=1, max_length=MAX_ID_CHARS)
+    seed_states: list[SeedState] | None = Field(
+        None,
+        max_length=MAX_BATCH,
         description="explicit seeding, one per sample (compute + skip = diffusion_steps)",
     )
     start_step: int = Field(0, ge=0, le=MAX_START_STEP, description="rollout step index of the first step (noise)")
@@ -266,24 +294,28 @@ class RolloutRequest(WireModel):
         return v
 
     @model_validator(mode="after")
-    def _seed_states_match_k(self) -> "RolloutRequest":
+    def _seed_states_match_k(self) -> RolloutRequest:
         k = self.disk.diffusion_steps
         for b, state in enumerate(self.seed_states or ()):
             for branch in BRANCHES:
                 s = getattr(state, branch)
                 if s.compute + s.skip != k:
-                    raise located(f"seed_states[{b}].{branch}",
-                                  f"compute + skip must equal diffusion_steps ({k}), got {s.compute} + {s.skip}")
+                    raise located(
+                        f"seed_states[{b}].{branch}",
+                        f"compute + skip must equal diffusion_steps ({k}), got {s.compute} + {s.skip}",
+                    )
         return self
 
     @classmethod
-    def from_flat(cls, params: dict, context: Optional[dict] = None) -> "RolloutRequest":
+    def from_flat(cls, params: dict, context: dict | None = None) -> RolloutRequest:
         """From flat key/values (Triton request parameters): DISK settings sit beside the others;
         ``seed_states`` is a JSON string; a float setting is a decimal string or an integer."""
         params = dict(params)
         if "disk" in params:  # flat: the DISK settings are parameters of their own
-            raise ValueError("disk: unknown field (on this transport the DISK settings are request parameters "
-                             "of their own: theta, warmup, ...)")
+            raise ValueError(
+                "disk: unknown field (on this transport the DISK settings are request parameters "
+                "of their own: theta, warmup, ...)"
+            )
         disk_keys = set(DiskConfig.model_fields) | {"lambda"}
         disk = {k: params.pop(k) for k in list(params) if k in disk_keys}
         for k, v in disk.items():
@@ -304,15 +336,20 @@ class ClientContext(WireModel):
     are checked against the server's limits before any entry is, so a body of wrong entries costs
     at most B x T x 4 problems."""
 
-    frames: list[Annotated[list[Annotated[str, Field(json_schema_extra={"contentEncoding": "base64",
-                                                                        "contentMediaType": "image/png"})]],
-                           Field(min_length=1, max_length=MAX_CONTEXT_FRAMES)]] = Field(
-        ..., min_length=1, max_length=MAX_BATCH, description="[B][T] base64 PNG frames of the model's frame size"
-    )
-    poses: list[Annotated[list[Annotated[list[PoseValue], Field(min_length=3, max_length=3)]],
-                          Field(min_length=1, max_length=MAX_CONTEXT_FRAMES)]] = Field(
-        ..., min_length=1, max_length=MAX_BATCH, description="[B][T][3] ego motions (x m, y m, yaw deg)"
-    )
+    frames: list[
+        Annotated[
+            list[
+                Annotated[str, Field(json_schema_extra={"contentEncoding": "base64", "contentMediaType": "image/png"})]
+            ],
+            Field(min_length=1, max_length=MAX_CONTEXT_FRAMES),
+        ]
+    ] = Field(..., min_length=1, max_length=MAX_BATCH, description="[B][T] base64 PNG frames of the model's frame size")
+    poses: list[
+        Annotated[
+            list[Annotated[list[PoseValue], Field(min_length=3, max_length=3)]],
+            Field(min_length=1, max_length=MAX_CONTEXT_FRAMES),
+        ]
+    ] = Field(..., min_length=1, max_length=MAX_BATCH, description="[B][T][3] ego motions (x m, y m, yaw deg)")
 
     @model_validator(mode="before")
     @classmethod
@@ -340,16 +377,19 @@ SCENARIO_FIELDS = ("batch", "scenario", "scenario_seed")
 class RolloutBody(RolloutRequest):
     """``POST /v1/rollouts``: a rollout request, optionally with the client's own context."""
 
-    context: Optional[ClientContext] = Field(None, description="the client's own context instead of a scenario")
+    context: ClientContext | None = Field(None, description="the client's own context instead of a scenario")
     stream: bool = Field(True, description="false: the whole rollout as one JSON document")
 
     @model_validator(mode="after")
-    def _context_or_scenario(self) -> "RolloutBody":
+    def _context_or_scenario(self) -> RolloutBody:
         if self.context is not None:
             clash = conflicting_scenario_fields(self)
             if clash:
-                raise located("context", f"cannot be combined with {', '.join(clash)} (a context replaces the "
-                              "built-in scenario; its batch is the number of samples it holds)")
+                raise located(
+                    "context",
+                    f"cannot be combined with {', '.join(clash)} (a context replaces the "
+                    "built-in scenario; its batch is the number of samples it holds)",
+                )
         return self
 
 
@@ -363,8 +403,6 @@ def json_value_bound(max_batch: int, context_frames: int) -> int:
     per sample its context frames, their poses and a seed state), checked before a body is parsed:
     the parse of a body of a million tiny values costs seconds however small each problem is."""
     return 512 + max_batch * (6 * context_frames + 32)
-
-
 
 
 # -- the answers: one event per rollout step, the summary, the error ------------------------------
@@ -409,31 +447,37 @@ class StepEvent(BaseModel):
 
     step: int = Field(..., description="rollout step index")
     batch: int
-    session_id: Optional[str] = None
+    session_id: str | None = None
     warmup: list[int] = Field(..., description="per sample W_s used by this step")
     theta: list[float] = Field(..., description="per sample theta_s used by this step")
     beta: list[float] = Field(..., description="per sample beta_s of this step (seeds the next)")
-    seed_states: list[SeedState] = Field(..., description="per sample the summaries of this step: pass them back as seed_states")
+    seed_states: list[SeedState] = Field(
+        ..., description="per sample the summaries of this step: pass them back as seed_states"
+    )
     evaluations: BranchCounts = Field(..., description="network evaluations per sample")
     decisions: BranchDecisions
     gate_triggers: list[int] = Field(..., description="per sample the vision steps the gate forced")
     network_calls: dict[str, int] = Field(default_factory=dict, description="network calls of the batch")
     timings: dict[str, float] = Field(default_factory=dict, description="seconds per component")
-    frames: Optional[list[str]] = Field(
-        None, description="per sample the generated frame as base64 PNG (gateway; a tensor on Triton)",
-        json_schema_extra={"items": {"contentEncoding": "base64", "contentMediaType": "image/png"}})
-    trajectory: Optional[list[list[list[float]]]] = Field(
-        None, description="per sample 15 predicted poses [x m, y m, yaw deg] relative to the current frame "
-        "(gateway; a tensor on Triton)")
-    trace: Optional[StepTrace] = Field(None, description="when the request set trace")
+    frames: list[str] | None = Field(
+        None,
+        description="per sample the generated frame as base64 PNG (gateway; a tensor on Triton)",
+        json_schema_extra={"items": {"contentEncoding": "base64", "contentMediaType": "image/png"}},
+    )
+    trajectory: list[list[list[float]]] | None = Field(
+        None,
+        description="per sample 15 predicted poses [x m, y m, yaw deg] relative to the current frame "
+        "(gateway; a tensor on Triton)",
+    )
+    trace: StepTrace | None = Field(None, description="when the request set trace")
 
 
 class SummaryEvent(BaseModel):
     """The end of a rollout (the ``summary`` event, a non-streamed answer's ``summary``)."""
 
     steps: int
-    mean_evaluations_per_step: Optional[BranchMeans] = None
-    seed_states: Optional[list[SeedState]] = Field(None, description="the last step's summaries")
+    mean_evaluations_per_step: BranchMeans | None = None
+    seed_states: list[SeedState] | None = Field(None, description="the last step's summaries")
 
 
 class ErrorEvent(BaseModel):
@@ -459,14 +503,20 @@ def summarize(steps: list[StepEvent]) -> SummaryEvent:
     """The summary event of the streamed steps."""
     if not steps:
         return SummaryEvent(steps=0)
-    mean = {b: sum(sum(getattr(s.evaluations, b)) / len(getattr(s.evaluations, b)) for s in steps) / len(steps)
-            for b in BRANCHES}
-    return SummaryEvent(steps=len(steps), mean_evaluations_per_step=BranchMeans(**mean), seed_states=steps[-1].seed_states)
+    mean = {
+        b: sum(sum(getattr(s.evaluations, b)) / len(getattr(s.evaluations, b)) for s in steps) / len(steps)
+        for b in BRANCHES
+    }
+    return SummaryEvent(
+        steps=len(steps), mean_evaluations_per_step=BranchMeans(**mean), seed_states=steps[-1].seed_states
+    )
 
 
 # -- the gateway's answers (what its OpenAPI document promises) ---------------------------------
 class ErrorDetail(BaseModel):
-    kind: str = Field(..., description="unauthorized, unsupported_media_type, too_large, invalid, busy, backend, unavailable, ...")
+    kind: str = Field(
+        ..., description="unauthorized, unsupported_media_type, too_large, invalid, busy, backend, unavailable, ..."
+    )
     message: str = Field(..., max_length=MAX_ERROR_CHARS, description="names the field and the limit")
 
 

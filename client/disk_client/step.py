@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import base64
 import io
+from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Iterable, Optional
 
 import numpy as np
 
@@ -29,7 +29,7 @@ class Step:
         return self.event.step
 
     @property
-    def trace(self) -> Optional[StepTrace]:
+    def trace(self) -> StepTrace | None:
         return self.event.trace
 
     @property
@@ -38,14 +38,15 @@ class Step:
         return self.event.seed_states
 
     @classmethod
-    def from_event(cls, event: StepEvent) -> "Step":
+    def from_event(cls, event: StepEvent) -> Step:
         """From the gateway's event (frames as base64 PNG, the trajectory as lists)."""
         from PIL import Image
 
         if event.frames is None or event.trajectory is None:
             raise ValueError("a gateway step event carries frames and trajectory")
-        frames = np.stack([np.asarray(Image.open(io.BytesIO(base64.b64decode(f))).convert("RGB"))
-                           for f in event.frames])
+        frames = np.stack(
+            [np.asarray(Image.open(io.BytesIO(base64.b64decode(f))).convert("RGB")) for f in event.frames]
+        )
         trajectory = np.asarray(event.trajectory, np.float32)
         return cls(frames, trajectory, event.model_copy(update={"frames": None, "trajectory": None}))
 

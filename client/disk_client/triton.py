@@ -7,7 +7,8 @@ from __future__ import annotations
 
 import json
 import queue
-from typing import Any, AsyncIterator, Iterator, Optional
+from collections.abc import AsyncIterator, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -47,7 +48,7 @@ def parameters(settings: dict) -> dict:
     return out
 
 
-def rollout_inputs(module: Any, frames: Optional[np.ndarray], poses: Optional[np.ndarray]) -> list:
+def rollout_inputs(module: Any, frames: np.ndarray | None, poses: np.ndarray | None) -> list:
     """The optional context tensors (``module``: ``tritonclient.grpc`` or ``tritonclient.grpc.aio``)."""
     if frames is None:
         return []
@@ -66,7 +67,7 @@ def error_of(error: Any) -> RolloutError:
     return RolloutError(msg, status)
 
 
-def step_of(result: Any) -> tuple[Optional[Step], bool]:
+def step_of(result: Any) -> tuple[Step | None, bool]:
     """One response: its step (``None`` for the empty final response) and whether it is the last."""
     step = None
     raw = result.as_numpy(P.OUT_STEP)
@@ -83,10 +84,10 @@ def step_of(result: Any) -> tuple[Optional[Step], bool]:
 def stream_rollout(
     url: str,
     settings: dict,
-    frames: Optional[np.ndarray] = None,
-    poses: Optional[np.ndarray] = None,
+    frames: np.ndarray | None = None,
+    poses: np.ndarray | None = None,
     timeout: float = 300.0,
-    cancel_after: Optional[int] = None,
+    cancel_after: int | None = None,
     request_id: str = "",
 ) -> Iterator[Step]:
     """Start a rollout and yield its steps as they arrive. ``settings``: the request parameters
@@ -96,12 +97,15 @@ def stream_rollout(
     import tritonclient.grpc as grpcclient
 
     client = grpcclient.InferenceServerClient(url)
-    results: "queue.Queue" = queue.Queue()
+    results: queue.Queue = queue.Queue()
     client.start_stream(callback=lambda result, error: results.put((result, error)))
     try:
         client.async_stream_infer(
-            P.ROLLOUT_MODEL, rollout_inputs(grpcclient, frames, poses), parameters=parameters(settings),
-            enable_empty_final_response=True, request_id=request_id,
+            P.ROLLOUT_MODEL,
+            rollout_inputs(grpcclient, frames, poses),
+            parameters=parameters(settings),
+            enable_empty_final_response=True,
+            request_id=request_id,
         )
         n = 0
         while True:
@@ -127,8 +131,8 @@ def stream_rollout(
 async def astream_rollout(
     client: Any,
     settings: dict,
-    frames: Optional[np.ndarray] = None,
-    poses: Optional[np.ndarray] = None,
+    frames: np.ndarray | None = None,
+    poses: np.ndarray | None = None,
     request_id: str = "",
 ) -> AsyncIterator[Step]:
     """:func:`stream_rollout` for asyncio. ``client``: a Triton gRPC address, or a
@@ -146,8 +150,13 @@ async def astream_rollout(
     inputs = rollout_inputs(grpcaio, frames, poses)
 
     async def requests():
-        yield {"model_name": P.ROLLOUT_MODEL, "inputs": inputs, "parameters": parameters(settings),
-               "enable_empty_final_response": True, "request_id": request_id}
+        yield {
+            "model_name": P.ROLLOUT_MODEL,
+            "inputs": inputs,
+            "parameters": parameters(settings),
+            "enable_empty_final_response": True,
+            "request_id": request_id,
+        }
 
     responses = client.stream_infer(inputs_iterator=requests())
     try:
@@ -167,4 +176,3 @@ async def astream_rollout(
         responses.cancel()
         if own:
             await client.close()
-

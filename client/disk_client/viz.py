@@ -10,9 +10,10 @@ tensors are accepted and converted.
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from fractions import Fraction
 from pathlib import Path
-from typing import Any, Mapping, Optional, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -147,9 +148,7 @@ def _write_mp4(imgs: np.ndarray, path: Path, fps: float) -> None:
         container.close()
 
 
-def save_video(
-    frames: Any, path: str | Path, fps: float = 5, scale: int = 4, fmt: Optional[str] = None
-) -> Path:
+def save_video(frames: Any, path: str | Path, fps: float = 5, scale: int = 4, fmt: str | None = None) -> Path:
     """Write a video of the frames, nearest-neighbour upscaled by ``scale``.
 
     MP4 (H.264 via PyAV's libx264, else MPEG-4 Part 2; yuv420p; sizes padded to even) when ``av``
@@ -217,8 +216,8 @@ SKIP_COLOR = "#888888"
 def plot_skip_pattern(
     step_record: Mapping[str, Any],
     path: str | Path,
-    title: Optional[str] = None,
-    warmup: Optional[int] = None,
+    title: str | None = None,
+    warmup: int | None = None,
 ) -> Path:
     """The compute/skip pattern of one rollout step over its K diffusion steps (as Figure 4 of the
     DISK paper): Trajectory on top, Vision below; a filled dot = compute, an ``x`` = skip; dotted
@@ -237,9 +236,7 @@ def plot_skip_pattern(
     dec = {b: _decisions(branches[b], b) for b in ("trajectory", "vision")}
     k = dec["trajectory"].size
     if k == 0 or dec["vision"].size != k:
-        raise ValueError(
-            f"both branches need the same, non-zero number of decisions, got {k} and {dec['vision'].size}"
-        )
+        raise ValueError(f"both branches need the same, non-zero number of decisions, got {k} and {dec['vision'].size}")
     safety = {}
     for b in ("trajectory", "vision"):
         s = branches[b].get("safety")
@@ -266,16 +263,32 @@ def plot_skip_pattern(
     if warmup:
         ax.axvspan(-0.5, warmup - 0.5, color="#f2c14e", alpha=0.25, lw=0, label=f"warm-up ({warmup})")
     if gated.size:
-        ax.vlines(gated, rows["vision"], rows["trajectory"], colors="#444444", linestyles=":", lw=1.0,
-                  label="safety gate", zorder=1)
+        ax.vlines(
+            gated,
+            rows["vision"],
+            rows["trajectory"],
+            colors="#444444",
+            linestyles=":",
+            lw=1.0,
+            label="safety gate",
+            zorder=1,
+        )
     for b, y in rows.items():
         c = dec[b]
         col = BRANCH_COLORS[b]
         ax.plot(steps[c], np.full(int(c.sum()), y), "o", ms=ms, color=col, mec=col, zorder=3)
-        ax.plot(steps[~c], np.full(int((~c).sum()), y), "x", ms=ms * 1.1, mew=max(0.8, ms / 5),
-                color=SKIP_COLOR, zorder=3)
-        ax.annotate(f"Compute: {int(c.sum())}, Skip: {int((~c).sum())}", xy=(1.01, y),
-                    xycoords=("axes fraction", "data"), va="center", ha="left", fontsize=9, color=col)
+        ax.plot(
+            steps[~c], np.full(int((~c).sum()), y), "x", ms=ms * 1.1, mew=max(0.8, ms / 5), color=SKIP_COLOR, zorder=3
+        )
+        ax.annotate(
+            f"Compute: {int(c.sum())}, Skip: {int((~c).sum())}",
+            xy=(1.01, y),
+            xycoords=("axes fraction", "data"),
+            va="center",
+            ha="left",
+            fontsize=9,
+            color=col,
+        )
     ax.set_yticks([rows["vision"], rows["trajectory"]], ["Vision", "Trajectory"])
     ax.set_ylim(-0.6, 1.6)
     ax.set_xlim(-0.5 - 0.01 * k, k - 0.5 + 0.01 * k)
@@ -301,9 +314,7 @@ def plot_skip_pattern(
         Line2D([], [], ls="", marker="o", ms=6, color="#444444", label="compute"),
         Line2D([], [], ls="", marker="x", ms=6, mew=1.5, color=SKIP_COLOR, label="skip"),
     ]
-    ax.legend(
-        handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.32), ncol=4, fontsize=8, frameon=False
-    )
+    ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.32), ncol=4, fontsize=8, frameon=False)
     return _save_figure(fig, path)
 
 
@@ -317,7 +328,7 @@ def plot_trajectory(
     poses_per_step: Any,
     path: str | Path,
     ground_truth: Any = None,
-    title: Optional[str] = None,
+    title: str | None = None,
 ) -> Path:
     """The ego path of a rollout, top-down (x forward up, y lateral with left to the left).
 
@@ -394,12 +405,12 @@ def _clip_near(points: np.ndarray, depth: np.ndarray, near: float) -> list[np.nd
 def frame_with_trajectory(
     frame: Any,
     future_poses: Any,
-    camera: Optional[Camera] = None,
+    camera: Camera | None = None,
     scale: int = 4,
     color: Sequence[int] = (255, 70, 30),
     ground_truth: Any = None,
     gt_color: Sequence[int] = (40, 170, 255),
-    line_width: Optional[int] = None,
+    line_width: int | None = None,
 ) -> np.ndarray:
     """The frame upscaled by ``scale`` with the future poses ``[T, 3]`` (relative to this frame)
     drawn on the ground plane as a polyline from the ego, projected with ``camera`` (the

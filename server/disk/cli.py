@@ -12,8 +12,8 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Optional, Sequence
 
 from pydantic import ValidationError
 
@@ -30,17 +30,19 @@ ROLLOUT_SETTINGS = ("model", "checkpoint", "device", "threads")
 
 def fail(parser: argparse.ArgumentParser, err: ValidationError, *flag_maps, model=None) -> None:
     """Exit 2 with the one formatter's message, each field named by its flag."""
-    parser.error(describe_validation_error(err, flat=True, name=namer(*flag_maps, model=model),
-                                           hidden=Settings.secret_fields()))
+    parser.error(
+        describe_validation_error(err, flat=True, name=namer(*flag_maps, model=model), hidden=Settings.secret_fields())
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
     settings = get_settings()
     parser = argparse.ArgumentParser(
-        prog="disk", description="DISK-Serve: dynamic inference skipping for driving world models",
+        prog="disk",
+        description="DISK-Serve: dynamic inference skipping for driving world models",
         epilog="also: disk train-codec ... (train the frame codec), disk train ... (train the tiny model on the world), "
-               "disk eval ... (the evaluation), disk convert-epona ... (Epona's released weights into a checkpoint); "
-               "see --help of each",
+        "disk eval ... (the evaluation), disk convert-epona ... (Epona's released weights into a checkpoint); "
+        "see --help of each",
     )
     from . import __version__
 
@@ -49,10 +51,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("rollout", help="a closed-loop rollout on the embedded engine")
     r.add_argument("--out", required=True, metavar="DIR")
-    r.add_argument("--trace", default=None, metavar="FILE", help="write the trace of sample I (disk-algorithm.md schema)")
+    r.add_argument(
+        "--trace", default=None, metavar="FILE", help="write the trace of sample I (disk-algorithm.md schema)"
+    )
     r.add_argument("--no-video", action="store_true", help="skip the video and the per-step figures")
-    request = add_model_flags(r, RolloutRequest, ROLLOUT_REQUEST, required=("steps", "seed"),
-                              flags={"trace_sample": "--sample"})
+    request = add_model_flags(
+        r, RolloutRequest, ROLLOUT_REQUEST, required=("steps", "seed"), flags={"trace_sample": "--sample"}
+    )
     service = add_model_flags(r, Settings, ROLLOUT_SETTINGS, defaults=settings)
     disk = add_model_flags(r.add_argument_group("DISK settings"), DiskConfig)
     r.set_defaults(handler=cmd_rollout, subparser=r, flags=(request, service, disk))
@@ -68,20 +73,30 @@ def build_parser() -> argparse.ArgumentParser:
     w.set_defaults(handler=cmd_world, subparser=w)
 
     t = sub.add_parser("triton", help="run the bundled Triton Inference Server on the model repository (CPU)")
-    t.add_argument("--model-repository", default=None, metavar="DIR", help="default: the repository's model_repository/")
+    t.add_argument(
+        "--model-repository", default=None, metavar="DIR", help="default: the repository's model_repository/"
+    )
     t.add_argument("--host", default="127.0.0.1", help="address to listen on (0.0.0.0: every interface)")
     t.add_argument("--http-port", type=int, default=8000)
     t.add_argument("--grpc-port", type=int, default=8001)
     t.add_argument("--metrics-port", type=int, default=8002)
-    t.add_argument("--model-config-name", default=None, metavar="NAME", help="configs/NAME.pbtxt of each model (cpu, gpu)")
+    t.add_argument(
+        "--model-config-name", default=None, metavar="NAME", help="configs/NAME.pbtxt of each model (cpu, gpu)"
+    )
     t.add_argument("--model", choices=list(ROLLOUT_MODELS), default=None, help="sets DISK_MODEL for the models")
     t.add_argument("--checkpoint", default=None, metavar="PATH", help="sets DISK_CHECKPOINT for the models")
     t.add_argument("--log-verbose", type=int, default=0)
     t.set_defaults(handler=cmd_triton, subparser=t)
 
     g = sub.add_parser("serve", help="run the HTTP gateway (embedded engine, or Triton with --triton-urls)")
-    service = add_model_flags(g, Settings, defaults=settings, flags={"triton_urls": "--triton-url", "api_keys": "--api-key"},
-                              triton_urls={"action": "append"}, api_keys={"action": "append"})
+    service = add_model_flags(
+        g,
+        Settings,
+        defaults=settings,
+        flags={"triton_urls": "--triton-url", "api_keys": "--api-key"},
+        triton_urls={"action": "append"},
+        api_keys={"action": "append"},
+    )
     g.set_defaults(handler=cmd_serve, subparser=g, flags=(service,))
     return parser
 
@@ -100,9 +115,10 @@ def rollout_inputs(parser: argparse.ArgumentParser, args: argparse.Namespace):
     if settings.model not in ROLLOUT_MODELS:
         parser.error(f"--model: must be one of {', '.join(ROLLOUT_MODELS)}, got {settings.model!r}")
     try:
-        req = RolloutRequest.model_validate({**given(args, request_flags), "trace": bool(args.trace),
-                                             "disk": given(args, disk_flags, DiskConfig)},
-                                            context=settings.request_limits())
+        req = RolloutRequest.model_validate(
+            {**given(args, request_flags), "trace": bool(args.trace), "disk": given(args, disk_flags, DiskConfig)},
+            context=settings.request_limits(),
+        )
     except ValidationError as e:
         fail(parser, e, request_flags, disk_flags, model=DiskConfig)
     return settings, req
@@ -142,7 +158,9 @@ def cmd_rollout(parser: argparse.ArgumentParser, args: argparse.Namespace) -> in
     async def run() -> list:
         out = []
         # progress on stderr, off when it is not a terminal (disable=None)
-        with tqdm(total=req.steps, desc="rollout", unit="step", file=sys.stderr, disable=None, dynamic_ncols=True) as bar:
+        with tqdm(
+            total=req.steps, desc="rollout", unit="step", file=sys.stderr, disable=None, dynamic_ncols=True
+        ) as bar:
             async for result in service.astream(req, state):
                 out.append(result)
                 bar.update(1)
@@ -161,13 +179,16 @@ def cmd_rollout(parser: argparse.ArgumentParser, args: argparse.Namespace) -> in
     return 0
 
 
-def write_outputs(out: Path, req: RolloutRequest, settings: Settings, loaded, scenes, results, video: bool = True) -> dict:
+def write_outputs(
+    out: Path, req: RolloutRequest, settings: Settings, loaded, scenes, results, video: bool = True
+) -> dict:
     """The files of ``disk rollout`` for sample ``req.trace_sample``; returns the summary."""
     import numpy as np
 
+    from disk_client.outputs import evaluation_summary, write_rollout_files
+
     from .orchestration.controller import gate_force
     from .orchestration.trace import step_entry
-    from disk_client.outputs import evaluation_summary, write_rollout_files
 
     i, config = req.trace_sample, req.disk
     entries = []
@@ -195,8 +216,14 @@ def write_outputs(out: Path, req: RolloutRequest, settings: Settings, loaded, sc
     # the world's own ego path over the same frames (the context ends at frame context_frames - 1)
     truth = scenes[i].future_poses(loaded.model.context_frames - 1, horizon=len(results))
     return write_rollout_files(
-        out, i, np.stack([r.frames[i].numpy() for r in results]), np.stack([r.trajectory[i].numpy() for r in results]),
-        entries, summary, truth=truth, video=video,
+        out,
+        i,
+        np.stack([r.frames[i].numpy() for r in results]),
+        np.stack([r.trajectory[i].numpy() for r in results]),
+        entries,
+        summary,
+        truth=truth,
+        video=video,
     )
 
 
@@ -289,17 +316,27 @@ def cmd_triton(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int
     except ValueError as e:
         parser.error(str(e))
     server = TritonServer(
-        model_repository=repo, host=args.host, http_port=args.http_port, grpc_port=args.grpc_port,
-        metrics_port=args.metrics_port, model_config_name=args.model_config_name,
-        log_verbose=args.log_verbose, env=env, log_file=Path(st.triton_log_file) if st.triton_log_file else None,
+        model_repository=repo,
+        host=args.host,
+        http_port=args.http_port,
+        grpc_port=args.grpc_port,
+        metrics_port=args.metrics_port,
+        model_config_name=args.model_config_name,
+        log_verbose=args.log_verbose,
+        env=env,
+        log_file=Path(st.triton_log_file) if st.triton_log_file else None,
         trace=trace,
     )
     return serve_forever(server)
 
 
 # subcommands with their own argument parsers
-DELEGATED = {"eval": "disk.evaluation.runner", "train": "disk.training.train",
-             "convert-epona": "disk.models.epona.convert", "train-codec": "disk.training.codec"}
+DELEGATED = {
+    "eval": "disk.evaluation.runner",
+    "train": "disk.training.train",
+    "convert-epona": "disk.models.epona.convert",
+    "train-codec": "disk.training.codec",
+}
 
 
 def cmd_serve(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
@@ -326,7 +363,7 @@ def cmd_serve(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     return 0
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in DELEGATED:
         import importlib

@@ -19,7 +19,7 @@ import logging
 import re
 import sys
 import uuid
-from typing import IO, Optional
+from typing import IO
 
 import structlog
 
@@ -38,8 +38,10 @@ def check_request_id(value: str) -> str:
     if len(value) > REQUEST_ID_MAX_CHARS:
         raise ValueError(f"{REQUEST_ID_HEADER}: must be <= {REQUEST_ID_MAX_CHARS} characters, got {len(value)}")
     if not _REQUEST_ID.fullmatch(value):
-        raise ValueError(f"{REQUEST_ID_HEADER}: only {REQUEST_ID_CHARSET} allowed, "
-                         f"got {value[:40].encode('ascii', 'backslashreplace').decode()!r}")
+        raise ValueError(
+            f"{REQUEST_ID_HEADER}: only {REQUEST_ID_CHARSET} allowed, "
+            f"got {value[:40].encode('ascii', 'backslashreplace').decode()!r}"
+        )
     return value
 
 
@@ -58,7 +60,7 @@ def unbind(tokens: dict) -> None:
     structlog.contextvars.reset_contextvars(**tokens)
 
 
-def current_request_id() -> Optional[str]:
+def current_request_id() -> str | None:
     return structlog.contextvars.get_contextvars().get("request_id")
 
 
@@ -96,7 +98,7 @@ class _Handler(logging.StreamHandler):
     """The one handler :func:`configure` installs (found again and replaced when it runs twice)."""
 
 
-def configure(level: Optional[str] = None, fmt: Optional[str] = None, stream: Optional[IO[str]] = None) -> None:
+def configure(level: str | None = None, fmt: str | None = None, stream: IO[str] | None = None) -> None:
     """Structured logs to ``stream`` (default: stderr) at ``level`` in ``fmt``; both default to the
     settings (``DISK_LOG_LEVEL``, ``DISK_LOG_FORMAT``). Safe to call again (it replaces its own
     handler, and leaves other handlers alone)."""
@@ -109,24 +111,27 @@ def configure(level: Optional[str] = None, fmt: Optional[str] = None, stream: Op
         raise ValueError(f"log_level: one of {', '.join(LEVELS)}, got {level!r}")
     if fmt not in FORMATS:
         raise ValueError(f"log_format: one of {', '.join(FORMATS)}, got {fmt!r}")
-    renderer = (structlog.processors.JSONRenderer(default=str) if fmt == "json"
-                else structlog.dev.ConsoleRenderer(colors=False))
+    renderer = (
+        structlog.processors.JSONRenderer(default=str) if fmt == "json" else structlog.dev.ConsoleRenderer(colors=False)
+    )
     handler = _Handler(stream if stream is not None else sys.stderr)
-    handler.setFormatter(structlog.stdlib.ProcessorFormatter(
-        foreign_pre_chain=[
-            structlog.contextvars.merge_contextvars,  # at format time: in the thread that logs
-            structlog.stdlib.add_log_level,
-            structlog.stdlib.add_logger_name,
-            structlog.processors.TimeStamper(fmt="iso", utc=True, key="time"),
-            structlog.stdlib.ExtraAdder(),
-            _drop_color_message,
-        ],
-        processors=[
-            structlog.stdlib.ProcessorFormatter.remove_processors_meta,
-            structlog.processors.format_exc_info if fmt == "json" else (lambda _l, _m, ed: ed),
-            renderer,
-        ],
-    ))
+    handler.setFormatter(
+        structlog.stdlib.ProcessorFormatter(
+            foreign_pre_chain=[
+                structlog.contextvars.merge_contextvars,  # at format time: in the thread that logs
+                structlog.stdlib.add_log_level,
+                structlog.stdlib.add_logger_name,
+                structlog.processors.TimeStamper(fmt="iso", utc=True, key="time"),
+                structlog.stdlib.ExtraAdder(),
+                _drop_color_message,
+            ],
+            processors=[
+                structlog.stdlib.ProcessorFormatter.remove_processors_meta,
+                structlog.processors.format_exc_info if fmt == "json" else (lambda _l, _m, ed: ed),
+                renderer,
+            ],
+        )
+    )
     root = logging.getLogger()
     for h in [h for h in root.handlers if isinstance(h, _Handler)]:
         root.removeHandler(h)

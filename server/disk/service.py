@@ -8,7 +8,7 @@ both serve requests through this one class.
 
 from __future__ import annotations
 
-from typing import AsyncIterator, Callable, Optional
+from collections.abc import AsyncIterator, Callable
 
 import torch
 
@@ -23,7 +23,7 @@ class InvalidRequest(ValueError):
     """A request that breaks a limit; the message names the field and the limit."""
 
 
-def choose_seed_states(req: RolloutRequest, batch: int, stored: Optional[list[SeedState]]) -> Optional[list[SeedState]]:
+def choose_seed_states(req: RolloutRequest, batch: int, stored: list[SeedState] | None) -> list[SeedState] | None:
     """What seeds a request's first step, the one rule of both backends: the request's own
     ``seed_states`` win; else the session's stored summaries (``stored``) when they fit its batch;
     else none (an unseeded start, as a new session)."""
@@ -38,14 +38,18 @@ class RolloutService:
     def __init__(
         self,
         model: WorldModel,
-        networks: Optional[Networks] = None,
-        settings: Optional[Settings] = None,
-        sessions: Optional[SessionStore] = None,
+        networks: Networks | None = None,
+        settings: Settings | None = None,
+        sessions: SessionStore | None = None,
     ) -> None:
         self.model = model
         self.engine = RolloutEngine(model, networks)
         self.settings = settings or get_settings()
-        self.sessions = sessions if sessions is not None else MemorySessionStore(self.settings.session_ttl_s, self.settings.max_sessions)
+        self.sessions = (
+            sessions
+            if sessions is not None
+            else MemorySessionStore(self.settings.session_ttl_s, self.settings.max_sessions)
+        )
 
     def scenes(self, req: RolloutRequest) -> list:
         """The world scenes of a request without a client context (sample b: scene base + b)."""
@@ -65,7 +69,7 @@ class RolloutService:
         return torch.from_numpy(frames), torch.from_numpy(poses)
 
     def prepare(
-        self, req: RolloutRequest, frames: Optional[torch.Tensor] = None, poses: Optional[torch.Tensor] = None
+        self, req: RolloutRequest, frames: torch.Tensor | None = None, poses: torch.Tensor | None = None
     ) -> RolloutState:
         """Validate ``req`` against the service limits and build its rollout state."""
         s = self.settings
@@ -74,8 +78,10 @@ class RolloutService:
         if (frames is None) != (poses is None):
             raise InvalidRequest("frames and poses: pass both (the client's own context) or neither (a scenario)")
         if frames is not None and conflicting_scenario_fields(req):
-            raise InvalidRequest(f"{', '.join(conflicting_scenario_fields(req))}: cannot be combined with a client "
-                                 "context (the frames and poses replace the built-in scenario)")
+            raise InvalidRequest(
+                f"{', '.join(conflicting_scenario_fields(req))}: cannot be combined with a client "
+                "context (the frames and poses replace the built-in scenario)"
+            )
         if frames is None:
             if req.batch > s.max_batch:
                 raise InvalidRequest(f"batch: must be <= {s.max_batch} (max_batch) (got {req.batch})")
@@ -96,7 +102,7 @@ class RolloutService:
             raise InvalidRequest(str(e)) from e
 
     async def astream(
-        self, req: RolloutRequest, state: RolloutState, cancelled: Optional[Callable[[], bool]] = None
+        self, req: RolloutRequest, state: RolloutState, cancelled: Callable[[], bool] | None = None
     ) -> AsyncIterator[StepResult]:
         """The rollout steps of ``req``; raises :class:`Cancelled` when ``cancelled()`` turns true."""
         for _ in range(req.steps):

@@ -25,7 +25,7 @@ import logging
 import threading
 import time
 from collections import OrderedDict
-from typing import Callable, Optional
+from collections.abc import Callable
 
 from pydantic import ValidationError
 
@@ -51,7 +51,7 @@ class SessionStore:
         self.ttl_s = float(ttl_s)
         self.max_sessions = int(max_sessions)
 
-    def get(self, session_id: str) -> Optional[list[SeedState]]:
+    def get(self, session_id: str) -> list[SeedState] | None:
         raise NotImplementedError
 
     def put(self, session_id: str, states: list[SeedState]) -> None:
@@ -61,7 +61,7 @@ class SessionStore:
         """Whether the store answers now (for ``/readyz``; never raises)."""
         return True
 
-    async def aget(self, session_id: str) -> Optional[list[SeedState]]:
+    async def aget(self, session_id: str) -> list[SeedState] | None:
         return await asyncio.to_thread(self.get, session_id)
 
     async def aput(self, session_id: str, states: list[SeedState]) -> None:
@@ -78,9 +78,9 @@ class MemorySessionStore(SessionStore):
         super().__init__(ttl_s, max_sessions)
         self._clock = clock
         self._lock = threading.Lock()
-        self._items: "OrderedDict[str, tuple[float, list[SeedState]]]" = OrderedDict()
+        self._items: OrderedDict[str, tuple[float, list[SeedState]]] = OrderedDict()
 
-    def get(self, session_id: str) -> Optional[list[SeedState]]:
+    def get(self, session_id: str) -> list[SeedState] | None:
         now = self._clock()
         with self._lock:
             item = self._items.get(session_id)
@@ -101,7 +101,7 @@ class MemorySessionStore(SessionStore):
             while len(self._items) > self.max_sessions:
                 self._items.popitem(last=False)
 
-    async def aget(self, session_id: str) -> Optional[list[SeedState]]:
+    async def aget(self, session_id: str) -> list[SeedState] | None:
         return self.get(session_id)  # no I/O: no thread needed
 
     async def aput(self, session_id: str, states: list[SeedState]) -> None:
@@ -126,7 +126,9 @@ now = string.format('%d', now)
 redis.call('SET', KEYS[3], now)
 """
 
-_PUT = _CLOCK + """
+_PUT = (
+    _CLOCK
+    + """
 local ttl = tonumber(ARGV[3])
 redis.call('SET', KEYS[2], ARGV[2], 'PX', ttl)
 redis.call('ZADD', KEYS[1], now, ARGV[1])
@@ -138,24 +140,30 @@ if over > 0 then
 end
 return over
 """
+)
 
-_GET = """
+_GET = (
+    """
 local v = redis.call('GET', KEYS[2])
 if not v then
   redis.call('ZREM', KEYS[1], ARGV[1])
   return v
 end
-""" + _CLOCK + """
+"""
+    + _CLOCK
+    + """
 redis.call('ZADD', KEYS[1], 'XX', now, ARGV[1])
 return v
 """
+)
 
 
 class RedisSessionStore(SessionStore):
     name = "redis"
 
-    def __init__(self, url: str, ttl_s: float = 600.0, max_sessions: int = 1024, namespace: str = "disk",
-                 timeout_s: float = 2.0) -> None:
+    def __init__(
+        self, url: str, ttl_s: float = 600.0, max_sessions: int = 1024, namespace: str = "disk", timeout_s: float = 2.0
+    ) -> None:
         super().__init__(ttl_s, max_sessions)
         import redis
         from redis.backoff import NoBackoff
@@ -163,13 +171,19 @@ class RedisSessionStore(SessionStore):
 
         self._errors = (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError)
         self._redis = redis.Redis.from_url(
-            url, socket_connect_timeout=timeout_s, socket_timeout=timeout_s,
-            retry=Retry(NoBackoff(), 1), retry_on_error=[redis.exceptions.ConnectionError],
+            url,
+            socket_connect_timeout=timeout_s,
+            socket_timeout=timeout_s,
+            retry=Retry(NoBackoff(), 1),
+            retry_on_error=[redis.exceptions.ConnectionError],
         )
         kw = self._redis.connection_pool.connection_kwargs
         # where, without any password the URL may hold
-        self.where = f"redis://{kw.get('host', '?')}:{kw.get('port', '?')}/{kw.get('db', 0)}" \
-            if "host" in kw else f"redis+unix://{kw.get('path', '?')}"
+        self.where = (
+            f"redis://{kw.get('host', '?')}:{kw.get('port', '?')}/{kw.get('db', 0)}"
+            if "host" in kw
+            else f"redis+unix://{kw.get('path', '?')}"
+        )
         self._index = f"{namespace}:{{sessions}}:index"
         self._clock = f"{namespace}:{{sessions}}:clock"
         self._prefix = f"{namespace}:{{sessions}}:s:"
@@ -177,10 +191,12 @@ class RedisSessionStore(SessionStore):
         self._get = self._redis.register_script(_GET)
 
     def _unavailable(self, e: Exception) -> SessionsUnavailable:
-        return SessionsUnavailable(f"sessions: the session store at {self.where} cannot be reached ({e}); "
-                                   "requests without session_id are not affected")
+        return SessionsUnavailable(
+            f"sessions: the session store at {self.where} cannot be reached ({e}); "
+            "requests without session_id are not affected"
+        )
 
-    def get(self, session_id: str) -> Optional[list[SeedState]]:
+    def get(self, session_id: str) -> list[SeedState] | None:
         try:
             raw = self._get(keys=[self._index, self._prefix + session_id, self._clock], args=[session_id])
         except self._errors as e:
@@ -198,8 +214,10 @@ class RedisSessionStore(SessionStore):
     def put(self, session_id: str, states: list[SeedState]) -> None:
         value = json.dumps([s.model_dump(mode="json") for s in states])
         try:
-            self._put(keys=[self._index, self._prefix + session_id, self._clock],
-                      args=[session_id, value, max(1, round(self.ttl_s * 1000)), self.max_sessions, self._prefix])
+            self._put(
+                keys=[self._index, self._prefix + session_id, self._clock],
+                args=[session_id, value, max(1, round(self.ttl_s * 1000)), self.max_sessions, self._prefix],
+            )
         except self._errors as e:
             raise self._unavailable(e) from e
 

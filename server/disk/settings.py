@@ -8,7 +8,7 @@ from __future__ import annotations
 import hashlib
 import re
 from functools import lru_cache
-from typing import Literal, Optional
+from typing import Literal
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -20,9 +20,9 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="DISK_", extra="ignore")
 
     model: Literal["tiny", "analytic", "epona"] = Field("tiny", description="world model by name")
-    checkpoint: Optional[str] = Field(None, description="a safetensors checkpoint (default: packaged weights)")
+    checkpoint: str | None = Field(None, description="a safetensors checkpoint (default: packaged weights)")
     device: str = Field("cpu", description="torch device: cpu, cuda, cuda:1, ...")
-    threads: Optional[int] = Field(None, ge=1, le=256, description="torch intra-op threads (default: torch's)")
+    threads: int | None = Field(None, ge=1, le=256, description="torch intra-op threads (default: torch's)")
     max_rollout_steps: int = Field(200, ge=1, le=MAX_ROLLOUT_STEPS, description="bound on rollout steps per request")
     max_batch: int = Field(16, ge=1, le=MAX_BATCH, description="bound on samples per request")
     weight_seed: int = Field(0, ge=0, lt=2**63, description="seed of random weights when no checkpoint exists")
@@ -36,8 +36,9 @@ class Settings(BaseSettings):
         "auto", description="auto: triton when triton_urls or triton_dns is set, else the embedded engine"
     )
     batching: bool = Field(
-        False, description="embedded backend: concurrent rollouts advance together, one network call per diffusion "
-        "step for all of them (off, the default until it is measured faster: they take turns step by step)"
+        False,
+        description="embedded backend: concurrent rollouts advance together, one network call per diffusion "
+        "step for all of them (off, the default until it is measured faster: they take turns step by step)",
     )
     triton_urls: str = Field("", description="comma-separated Triton gRPC addresses (host:port)")
     triton_dns: str = Field(
@@ -51,24 +52,33 @@ class Settings(BaseSettings):
         1.0, gt=0, le=60, description="triton backend: a server that does not answer its probe within this is down"
     )
     api_keys: str = Field(
-        "", description="comma-separated API keys, each plain or as sha256:<hex digest>; empty: no authentication",
+        "",
+        description="comma-separated API keys, each plain or as sha256:<hex digest>; empty: no authentication",
         json_schema_extra={"secret": True},
     )
     max_concurrency: int = Field(4, ge=1, le=1024, description="rollouts in flight before 429")
     max_body_bytes: int = Field(16 * 2**20, ge=1024, le=2**30, description="largest accepted request body")
     sse_ping_s: float = Field(15.0, gt=0, le=3600, description="seconds between keep-alive comments of an SSE stream")
     step_timeout_s: float = Field(
-        300.0, gt=0, le=3600, description="triton backend: a server that streams no rollout step for this long has failed"
+        300.0,
+        gt=0,
+        le=3600,
+        description="triton backend: a server that streams no rollout step for this long has failed",
     )
     # -- sessions (the gateway; the Triton orchestrator when its model parameters leave them empty)
     session_url: str = Field(
-        "", description="where sessions live: empty in memory (per process), redis://host:port/db in Redis "
-        "(shared by gateway replicas)", json_schema_extra={"secret": True},
+        "",
+        description="where sessions live: empty in memory (per process), redis://host:port/db in Redis "
+        "(shared by gateway replicas)",
+        json_schema_extra={"secret": True},
     )
-    session_ttl_s: float = Field(600.0, gt=0, le=30 * 86400, description="a session expires this long after its last step")
+    session_ttl_s: float = Field(
+        600.0, gt=0, le=30 * 86400, description="a session expires this long after its last step"
+    )
     max_sessions: int = Field(1024, ge=1, le=10_000_000, description="sessions kept (the least recently used go first)")
     cors_origins: str = Field(
-        "", description="comma-separated origins whose web pages may call the gateway (CORS); empty: none (no CORS headers); *: any"
+        "",
+        description="comma-separated origins whose web pages may call the gateway (CORS); empty: none (no CORS headers); *: any",
     )
     host: str = Field("127.0.0.1", description="gateway listen address")
     port: int = Field(8080, ge=1, le=65535, description="gateway port")
@@ -79,19 +89,28 @@ class Settings(BaseSettings):
         "json", description="json: one JSON object per line (for log collectors); console: for people at a terminal"
     )
     otel_exporter: Literal["none", "otlp", "console"] = Field(
-        "none", description="OpenTelemetry traces of the gateway (the otel extra): none (off), otlp (to otel_endpoint), "
-        "console (spans printed to stdout)"
+        "none",
+        description="OpenTelemetry traces of the gateway (the otel extra): none (off), otlp (to otel_endpoint), "
+        "console (spans printed to stdout)",
     )
     otel_endpoint: str = Field(
-        "http://127.0.0.1:4318", description="OTLP/HTTP collector base URL (traces go to /v1/traces): the gateway's "
-        "spans, and Triton's with triton_trace=opentelemetry"
+        "http://127.0.0.1:4318",
+        description="OTLP/HTTP collector base URL (traces go to /v1/traces): the gateway's "
+        "spans, and Triton's with triton_trace=opentelemetry",
     )
-    otel_service_name: str = Field("disk-gateway", min_length=1, max_length=100, description="service.name of the gateway's spans")
-    triton_log_file: str = Field("", description="disk triton: append Triton's log (and its models') to this file; empty: to stderr")
+    otel_service_name: str = Field(
+        "disk-gateway", min_length=1, max_length=100, description="service.name of the gateway's spans"
+    )
+    triton_log_file: str = Field(
+        "", description="disk triton: append Triton's log (and its models') to this file; empty: to stderr"
+    )
     triton_trace: Literal["off", "triton", "opentelemetry"] = Field(
-        "off", description="disk triton: Triton's trace mode (triton: JSON to triton_trace_file; opentelemetry: to otel_endpoint)"
+        "off",
+        description="disk triton: Triton's trace mode (triton: JSON to triton_trace_file; opentelemetry: to otel_endpoint)",
     )
-    triton_trace_file: str = Field("", description="disk triton: the trace file of triton_trace=triton (written at shutdown)")
+    triton_trace_file: str = Field(
+        "", description="disk triton: the trace file of triton_trace=triton (written at shutdown)"
+    )
     triton_trace_rate: int = Field(1, ge=1, le=1_000_000, description="disk triton: trace one request in this many")
 
     @classmethod
@@ -112,7 +131,7 @@ class Settings(BaseSettings):
             raise ValueError(f"triton_dns: expected NAME:PORT with a port in [1, 65535], got {v!r}")
         return v
 
-    def request_limits(self, context_frames: Optional[int] = None) -> dict:
+    def request_limits(self, context_frames: int | None = None) -> dict:
         """The validation context of a rollout request (``disk.schemas``): this server's limits."""
         out = {"max_rollout_steps": self.max_rollout_steps, "max_batch": self.max_batch}
         if context_frames is not None:

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import json
-from typing import Any, Optional
+from typing import Any
 
 EXTRA = "the otel extra is not installed: pip install 'disk-serve[otel]'"
 UNTRACED_PATHS = "healthz,readyz,metrics"
@@ -33,7 +33,7 @@ def available() -> bool:
     return True
 
 
-def make_provider(settings, exporter: Optional[Any] = None):
+def make_provider(settings, exporter: Any | None = None):
     """A tracer provider for the gateway: ``exporter``'s, or the one ``settings.otel_exporter``
     names (spans batched; a given exporter gets them one by one, as tests want)."""
     from opentelemetry.sdk.resources import Resource
@@ -58,7 +58,7 @@ def make_provider(settings, exporter: Optional[Any] = None):
     return provider
 
 
-def instrument_gateway(app, settings, tracer_provider: Optional[Any] = None):
+def instrument_gateway(app, settings, tracer_provider: Any | None = None):
     """Traces for the gateway ``app`` and its gRPC streams to Triton; the provider, or None when
     traces are off. The gRPC instrumentation is process-wide (channels opened after this call)."""
     if tracer_provider is None and settings.otel_exporter == "none":
@@ -76,7 +76,6 @@ def instrument_gateway(app, settings, tracer_provider: Optional[Any] = None):
         grpc_client.uninstrument()
     grpc_client.instrument(tracer_provider=provider)
     return provider
-
 
 
 # -- the Triton orchestrator (disk_rollout) ----------------------------------------------------------

@@ -175,7 +175,7 @@ def measure_floor(url: str, model, n: int = 150, warmup: int = 15) -> dict:
         with torch.inference_mode():
             for branch, fn in fns.items():
                 times = []
-                for i in range(warmup + n // 3):
+                for _ in range(warmup + n // 3):
                     t0 = time.perf_counter()
                     fn()
                     times.append(time.perf_counter() - t0)
@@ -207,7 +207,10 @@ def variant_repository(dst: Path, count: int, delay_us: int, threads: int, model
         for pattern, new in (
             (r"count: \d+", f"count: {count}"),
             (r"max_queue_delay_microseconds: \d+", f"max_queue_delay_microseconds: {delay_us}"),
-            (r'key: "threads" value: \{ string_value: "\d+" \}', f'key: "threads" value: {{ string_value: "{threads}" }}'),
+            (
+                r'key: "threads" value: \{ string_value: "\d+" \}',
+                f'key: "threads" value: {{ string_value: "{threads}" }}',
+            ),
         ):
             text, k = re.subn(pattern, new, text)
             if k != 1:
@@ -224,9 +227,17 @@ def network_inputs(model, name: str) -> dict:
     f = lambda *s: rng.standard_normal(s).astype(np.float32)
     return {
         P.MST_MODEL: {P.LATENTS: f(1, t, n, c), P.POSES: f(1, t, 3) * 0.1},
-        P.TRAJDIT_MODEL: {P.X: f(1, *model.trajectory_shape), P.TIME: np.full((1, 1), 0.5, np.float32), P.COND: f(1, d)},
-        P.VISDIT_MODEL: {P.X: f(1, n, c), P.TIME: np.full((1, 1), 0.5, np.float32), P.COND: f(1, d),
-                         P.POSE: np.zeros((1, 3), np.float32)},
+        P.TRAJDIT_MODEL: {
+            P.X: f(1, *model.trajectory_shape),
+            P.TIME: np.full((1, 1), 0.5, np.float32),
+            P.COND: f(1, d),
+        },
+        P.VISDIT_MODEL: {
+            P.X: f(1, n, c),
+            P.TIME: np.full((1, 1), 0.5, np.float32),
+            P.COND: f(1, d),
+            P.POSE: np.zeros((1, 3), np.float32),
+        },
     }[name]
 
 
@@ -363,7 +374,10 @@ def run(seeds=(0, 1, 2), steps=3, throughput_steps=2, sizing: bool = True, budge
                 paths = {
                     "embedded (1 thread)": (1, lambda seed: emb("1", seed)),
                     f"embedded ({default_threads} threads)": (default_threads, lambda seed: emb("default", seed)),
-                    "triton": (default_threads, lambda seed, settings=settings: _triton_steps(url, settings, seed, steps)),
+                    "triton": (
+                        default_threads,
+                        lambda seed, settings=settings: _triton_steps(url, settings, seed, steps),
+                    ),
                 }
                 for seed in seeds:  # interleaved
                     for path, (threads, fn) in paths.items():
@@ -391,7 +405,9 @@ def run(seeds=(0, 1, 2), steps=3, throughput_steps=2, sizing: bool = True, budge
                 res["throughput"][("embedded (1 thread)", name, 1)] = throughput_steps / (time.perf_counter() - t0)
                 t0 = time.perf_counter()
                 _embedded_steps(engine, model, cfg, [100, 101, 102, 103], throughput_steps)
-                res["throughput"][("embedded (1 thread, batch 4)", name, 4)] = 4 * throughput_steps / (time.perf_counter() - t0)
+                res["throughput"][("embedded (1 thread, batch 4)", name, 4)] = (
+                    4 * throughput_steps / (time.perf_counter() - t0)
+                )
                 torch.set_num_threads(default_threads)
         finally:
             server.stop()
@@ -431,7 +447,8 @@ def render(res: dict, k: int = 100) -> str:
         "torch thread per model process (the CPU configuration), the packed MST conditioning sent to "
         "each branch model once per rollout step (COND cache). Median seconds per rollout step. "
         f"Load averages (1/5/15 min) at the start: {load.get('start', '?')}, after the rollouts: "
-        f"{load.get('rollouts', '?')}" + (f", after the sizing sweep: {load['sizing']}" if "sizing" in load else "")
+        f"{load.get('rollouts', '?')}"
+        + (f", after the sizing sweep: {load['sizing']}" if "sizing" in load else "")
         + " (2 cores shared with other work: read every figure with that load in mind).",
         "",
         "| policy | path | rollout steps measured | median s / rollout step | evaluations / step | server-side components (MST / TrajDiT / VisDiT / controller, ms) |",
@@ -444,7 +461,10 @@ def render(res: dict, k: int = 100) -> str:
             ev = statistics.fmean(_evals(x) for x in items)
             med[(policy, path)] = (m, ev)
             tim = [x[1].info["timings"] if path == "triton" else x[1].timings for x in items]
-            comp = " / ".join(f"{1000 * statistics.median(t[c] for t in tim):.0f}" for c in ("mst_s", "trajectory_s", "vision_s", "controller_s"))
+            comp = " / ".join(
+                f"{1000 * statistics.median(t[c] for t in tim):.0f}"
+                for c in ("mst_s", "trajectory_s", "vision_s", "controller_s")
+            )
             lines.append(f"| {policy} | {path} | {len(items)} | {m:.3f} | {ev:.1f} | {comp} |")
     tn, en = med[("none", "triton")][0], med[("none", "embedded (1 thread)")][0]
     per_eval = (tn - en) / (2 * k)
@@ -481,7 +501,9 @@ def render(res: dict, k: int = 100) -> str:
     for policy in POLICIES:
         for path in (f"embedded ({dt} threads)", "embedded (1 thread)"):
             ratio = med[(policy, "triton")][0] / med[(policy, path)][0]
-            what = "at default settings" if path != "embedded (1 thread)" else "held to 1 thread, the stricter comparison"
+            what = (
+                "at default settings" if path != "embedded (1 thread)" else "held to 1 thread, the stricter comparison"
+            )
             lines.append(
                 f"| Triton / embedded per rollout step, policy `{policy}` (embedded {what}) | <= {TARGET_RATIO:.1f}x "
                 f"| {ratio:.2f}x | {'yes' if ratio <= TARGET_RATIO else 'no'}{' (under load: not evidence)' if caveat else ''} |"
@@ -523,7 +545,8 @@ def _render_where(res: dict, per_eval: float) -> list[str]:
     floor = (
         f" Triton's floor, a round trip to a model that evaluates nothing, is "
         f"{statistics.fmean(f['calls'][(b, 'floor, COND by key')] for b in ('trajectory', 'vision')):.2f} ms of it;"
-        if f else ""
+        if f
+        else ""
     )
     return [
         "",
@@ -559,7 +582,8 @@ def _render_floor(res: dict, per_eval: float, k: int) -> list[str]:
         f"our `trajdit` / `visdit`; a request either names its COND rows by key (what the orchestrator sends after the "
         f"first request of a rollout step) or carries COND ({cb / 1000:.0f} KB a sample on tiny). The network itself, "
         "evaluated in the bench process at 1 thread on the same tensors: "
-        + ", ".join(f"{b} {v:.2f} ms" for b, v in e.items()) + ".",
+        + ", ".join(f"{b} {v:.2f} ms" for b, v in e.items())
+        + ".",
         "",
         "| branch | request | ms per round trip | less the network itself (ms) |",
         "|---|---|---|---|",
@@ -568,7 +592,10 @@ def _render_floor(res: dict, per_eval: float, k: int) -> list[str]:
         net = ms - e[branch] if what.startswith("ours") else ms
         lines.append(f"| {branch} | {what} | {ms:.2f} | {net:.2f} |")
     call = statistics.fmean(c[(b, "floor, COND by key")] for b in ("trajectory", "vision"))
-    per_byte = statistics.fmean(c[(b, "floor, COND sent")] - c[(b, "floor, COND by key")] for b in ("trajectory", "vision")) / cb
+    per_byte = (
+        statistics.fmean(c[(b, "floor, COND sent")] - c[(b, "floor, COND by key")] for b in ("trajectory", "vision"))
+        / cb
+    )
     per_mb = per_byte * 2**20
     # Epona at batch 1, policy none: 2K evaluations a rollout step
     before = sum(k * (call + (EPONA_COND_BYTES + x) * per_byte) for x in EPONA_X_BYTES.values())
@@ -609,14 +636,20 @@ def _render_sizing(sizing: dict) -> list[str]:
         lines.append(f"| {v} | {m} | {c} | {r['throughput']:.1f} | {r['p50_ms']:.2f} | {r['p95_ms']:.2f} |")
     variants = list(dict.fromkeys(v for v, _, _ in sizing))
     conc = sorted({c for _, _, c in sizing})
-    lines += ["", "Chosen per model (best throughput at the highest concurrency among the configurations whose "
-              "p50 at concurrency 1 is within 10% of the best):", ""]
+    lines += [
+        "",
+        "Chosen per model (best throughput at the highest concurrency among the configurations whose "
+        "p50 at concurrency 1 is within 10% of the best):",
+        "",
+    ]
     for m in NETWORK_MODELS:
         best1 = min(sizing[(v, m, conc[0])]["p50_ms"] for v in variants)
         ok = [v for v in variants if sizing[(v, m, conc[0])]["p50_ms"] <= 1.1 * best1]
         pick = max(ok, key=lambda v: sizing[(v, m, conc[-1])]["throughput"])
-        lines.append(f"- `{m}`: {pick} ({sizing[(pick, m, conc[-1])]['throughput']:.1f} requests/s at concurrency {conc[-1]}, "
-                     f"p50 {sizing[(pick, m, conc[0])]['p50_ms']:.2f} ms at 1)")
+        lines.append(
+            f"- `{m}`: {pick} ({sizing[(pick, m, conc[-1])]['throughput']:.1f} requests/s at concurrency {conc[-1]}, "
+            f"p50 {sizing[(pick, m, conc[0])]['p50_ms']:.2f} ms at 1)"
+        )
     lines += [
         "",
         "The shipped CPU configuration stays at 1 instance and no queue delay per model until a choice holds "

@@ -20,10 +20,11 @@ from __future__ import annotations
 import asyncio
 import contextlib
 from pathlib import Path
-from typing import Optional
 
 from fastapi import APIRouter, FastAPI, Request
 from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse
+
+from disk_client.protocol import EVENTS, NDJSON, SSE
 
 from ..schemas import CameraInfo, ErrorBody, Health, Readiness, RolloutBody, RolloutResult, ScenarioInfo
 from ..settings import Settings, get_settings
@@ -31,7 +32,6 @@ from .backends import Backend
 from .metrics import GatewayMetrics
 from .observe import install as install_observability
 from .rollouts import RolloutServing, decode_context, decode_frame, dumps, png_b64  # noqa: F401 - the gateway's API
-from disk_client.protocol import EVENTS, NDJSON, SSE
 
 STATIC = Path(__file__).resolve().parent / "static"
 router = APIRouter()
@@ -47,7 +47,7 @@ def _errors(*codes: int) -> dict:
         429: "too many rollouts in flight (Retry-After)",
         502: "a non-streamed rollout failed midway on its server",
         503: "no backend server can take the rollout, or (kind sessions) the session store cannot be reached "
-             "for a request with session_id",
+        "for a request with session_id",
     }
     return {c: {"model": ErrorBody, "description": what[c]} for c in codes}
 
@@ -56,18 +56,29 @@ def _stream_content() -> dict:
     """The 200 answer's streamed content types: each SSE event as OpenAPI 3.2 models one (``event``,
     ``id``, ``data`` a JSON document of the event's model), one alternative per event."""
     ref = "#/components/schemas/{}".format
-    sse = {"oneOf": [
-        {"type": "object", "required": ["event", "data"],
-         "properties": {"event": {"const": kind}, "id": {"type": "string"},
-                        "data": {"type": "string", "contentMediaType": "application/json",
-                                 "contentSchema": {"$ref": ref(model.__name__)}}}}
-        for kind, model in EVENTS.items()
-    ]}
+    sse = {
+        "oneOf": [
+            {
+                "type": "object",
+                "required": ["event", "data"],
+                "properties": {
+                    "event": {"const": kind},
+                    "id": {"type": "string"},
+                    "data": {
+                        "type": "string",
+                        "contentMediaType": "application/json",
+                        "contentSchema": {"$ref": ref(model.__name__)},
+                    },
+                },
+            }
+            for kind, model in EVENTS.items()
+        ]
+    }
     names = ", ".join(f"{k} ({m.__name__})" for k, m in EVENTS.items())
     return {
         "description": f"the rollout: SSE events {names}, an id per frame, keep-alive comments; NDJSON on Accept: "
-                       "application/x-ndjson ({\"event\": kind, ...the event's fields} per line); one RolloutResult "
-                       "with stream false",
+        'application/x-ndjson ({"event": kind, ...the event\'s fields} per line); one RolloutResult '
+        "with stream false",
         "content": {SSE: {"schema": sse}, NDJSON: {}},
     }
 
@@ -84,8 +95,12 @@ async def camera(request: Request):
 
     size = request.app.state.rollouts.image_size
     c = Camera(image_size=tuple(size))
-    return CameraInfo(image_size=list(size), intrinsics=c.intrinsics.tolist(), rotation=c.rotation.tolist(),
-                      position=c.position.tolist())
+    return CameraInfo(
+        image_size=list(size),
+        intrinsics=c.intrinsics.tolist(),
+        rotation=c.rotation.tolist(),
+        position=c.position.tolist(),
+    )
 
 
 @router.get("/v1/scenarios", response_model=ScenarioInfo)
@@ -102,8 +117,11 @@ async def healthz():
     return Health(status="ok")
 
 
-@router.get("/readyz", response_model=Readiness,
-            responses={503: {"model": Readiness, "description": "no backend server is reachable"}})
+@router.get(
+    "/readyz",
+    response_model=Readiness,
+    responses={503: {"model": Readiness, "description": "no backend server is reachable"}},
+)
 async def readyz(request: Request):
     backend: Backend = request.app.state.backend
     ok = await backend.ready()
@@ -111,29 +129,43 @@ async def readyz(request: Request):
     if backend.sessions is not None:
         # reported, not required: without the session store only session requests fail (503), so a
         # gateway stays ready for the others
-        doc["sessions"] = {"store": backend.sessions.name,
-                           "available": await asyncio.to_thread(backend.sessions.available)}
+        doc["sessions"] = {
+            "store": backend.sessions.name,
+            "available": await asyncio.to_thread(backend.sessions.available),
+        }
     return JSONResponse(doc, status_code=200 if ok else 503)
 
 
-@router.get("/metrics", response_class=PlainTextResponse,
-            responses={200: {"description": "Prometheus text format 0.0.4",
-                             "content": {"text/plain": {"schema": {"type": "string"}}}}})
+@router.get(
+    "/metrics",
+    response_class=PlainTextResponse,
+    responses={
+        200: {"description": "Prometheus text format 0.0.4", "content": {"text/plain": {"schema": {"type": "string"}}}}
+    },
+)
 async def metrics_endpoint(request: Request):
     return PlainTextResponse(request.app.state.metrics.render(), media_type="text/plain; version=0.0.4")
 
 
-@router.post("/v1/rollouts", response_model=RolloutResult,
-             responses={200: _stream_content(), **_errors(400, 401, 413, 415, 422, 429, 502, 503)},
-             openapi_extra={"requestBody": {"required": False, "content": {"application/json": {
-                 "schema": {"$ref": "#/components/schemas/RolloutBody"}}}}})
+@router.post(
+    "/v1/rollouts",
+    response_model=RolloutResult,
+    responses={200: _stream_content(), **_errors(400, 401, 413, 415, 422, 429, 502, 503)},
+    openapi_extra={
+        "requestBody": {
+            "required": False,
+            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/RolloutBody"}}},
+        }
+    },
+)
 async def rollouts(request: Request):
     """A rollout (the body is read by the handler itself, for the size limit and the order of its checks)."""
     return await request.app.state.rollouts(request)
 
 
-def create_app(backend: Backend, settings: Optional[Settings] = None, image_size=(64, 128), context_frames=10,
-               tracer_provider=None) -> FastAPI:
+def create_app(
+    backend: Backend, settings: Settings | None = None, image_size=(64, 128), context_frames=10, tracer_provider=None
+) -> FastAPI:
     settings = settings or get_settings()
 
     @contextlib.asynccontextmanager
@@ -142,15 +174,24 @@ def create_app(backend: Backend, settings: Optional[Settings] = None, image_size
         yield
         await backend.close()
 
-    app = FastAPI(title="DISK-Serve gateway", version="0.1.0", lifespan=lifespan,
-                  description="Streams DISK rollouts of a driving world model (frames and ego poses).")
+    app = FastAPI(
+        title="DISK-Serve gateway",
+        version="0.1.0",
+        lifespan=lifespan,
+        description="Streams DISK rollouts of a driving world model (frames and ego poses).",
+    )
     origins = settings.cors_origin_list
     if origins:  # off by default: no CORS headers, so a browser lets no other origin read an answer
         from fastapi.middleware.cors import CORSMiddleware
 
-        app.add_middleware(CORSMiddleware, allow_origins=origins, allow_methods=["GET", "POST"],
-                           allow_headers=["Content-Type", "Authorization", "X-API-Key", "Accept", "X-Request-ID"],
-                           expose_headers=["X-Request-ID"], max_age=600)
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=origins,
+            allow_methods=["GET", "POST"],
+            allow_headers=["Content-Type", "Authorization", "X-API-Key", "Accept", "X-Request-ID"],
+            expose_headers=["X-Request-ID"],
+            max_age=600,
+        )
     metrics = GatewayMetrics(backend.server_states)
     app.state.backend = backend
     app.state.metrics = metrics

@@ -18,9 +18,10 @@ import inspect
 import socket
 import threading
 import time
+from collections.abc import AsyncIterator, Awaitable, Callable, Iterable
 from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any, AsyncIterator, Awaitable, Callable, Iterable, Optional
+from typing import Any
 
 import numpy as np
 
@@ -40,7 +41,7 @@ class StepEvent:
     frames: np.ndarray  # uint8 [B, H, W, 3]
     trajectory: np.ndarray  # float32 [B, T, 3]
     info: dict
-    trace: Optional[dict] = None
+    trace: dict | None = None
 
 
 class BackendUnavailable(RuntimeError):
@@ -66,7 +67,7 @@ class BackendEvents:
 
 class Backend:
     name = "backend"
-    sessions: Optional[SessionStore] = None  # where the backend keeps its sessions' summaries
+    sessions: SessionStore | None = None  # where the backend keeps its sessions' summaries
     events: BackendEvents = BackendEvents()  # the gateway sets its metrics here
 
     async def ready(self) -> bool:
@@ -78,7 +79,7 @@ class Backend:
     async def start(self) -> None:
         """Called in the serving event loop before the first request."""
 
-    def server_states(self) -> dict[str, Optional[bool]]:
+    def server_states(self) -> dict[str, bool | None]:
         """Each backend server and whether it is up (``None``: not known yet)."""
         return {}
 
@@ -100,8 +101,7 @@ class EmbeddedBackend(Backend):
 
     name = "embedded"
 
-    def __init__(self, service: RolloutService, executor: Optional[Executor] = None,
-                 batching: Optional[bool] = None) -> None:
+    def __init__(self, service: RolloutService, executor: Executor | None = None, batching: bool | None = None) -> None:
         from ..orchestration.batching import Batcher, BatchingNetworks
 
         self.service = service
@@ -116,7 +116,7 @@ class EmbeddedBackend(Backend):
             self._executor = executor or ThreadPoolExecutor(max_workers=1, thread_name_prefix="disk-engine")
 
     @classmethod
-    def build(cls, make_service: Callable[[], RolloutService]) -> "EmbeddedBackend":
+    def build(cls, make_service: Callable[[], RolloutService]) -> EmbeddedBackend:
         """The backend with its service made on the engine thread (loading a model runs torch too).
         The thread is a :class:`~disk.orchestration.batching.Batcher`, which with ``batching`` off
         runs the serial engine's steps as a plain one-thread executor."""
@@ -197,7 +197,7 @@ class EmbeddedBackend(Backend):
         self._executor.shutdown(wait=False, cancel_futures=True)
 
 
-def _flat_settings(req: RolloutRequest, seed_states: Optional[list[SeedState]]) -> dict:
+def _flat_settings(req: RolloutRequest, seed_states: list[SeedState] | None) -> dict:
     """The request as the flat settings of ``disk_rollout`` (the DISK settings beside the others)."""
     fields = set(RolloutRequest.model_fields) - {"disk", "seed_states"}  # not a RolloutBody's extras
     # only what the client set: the server's defaults are the same, and a client context must not
@@ -265,11 +265,11 @@ class _Channel:
 class TritonServerState:
     url: str
     static: bool = True  # named in triton_urls (kept), or found by discovery (dropped when it goes)
-    up: Optional[bool] = None  # None: not probed yet (a candidate; a failure fails over)
+    up: bool | None = None  # None: not probed yet (a candidate; a failure fails over)
     reason: str = "not probed yet"
     failures: int = 0  # health probes failed in a row
     active: int = 0
-    channel: Optional[_Channel] = None
+    channel: _Channel | None = None
 
 
 class TritonBackend(Backend):
@@ -301,12 +301,12 @@ class TritonBackend(Backend):
     def __init__(
         self,
         urls: Iterable[str] = (),
-        sessions: Optional[SessionStore] = None,
+        sessions: SessionStore | None = None,
         step_timeout_s: float = 300.0,
         probe_interval_s: float = 1.0,
         probe_timeout_s: float = 1.0,
         probe_failures: int = 2,
-        resolver: Optional[Callable[[], Any]] = None,
+        resolver: Callable[[], Any] | None = None,
         resolve_interval_s: float = 5.0,
     ) -> None:
         urls = list(dict.fromkeys(urls))
@@ -323,8 +323,8 @@ class TritonBackend(Backend):
         self.probe_failures = probe_failures  # failed probes in a row that mark an up server down
         self.resolver = resolver
         self.resolve_interval_s = resolve_interval_s
-        self._loop: Optional[asyncio.AbstractEventLoop] = None
-        self._monitor_task: Optional[asyncio.Task] = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._monitor_task: asyncio.Task | None = None
         self._tasks: set = set()  # channels being closed
         self._turn = 0
 
@@ -337,7 +337,7 @@ class TritonBackend(Backend):
     def active(self) -> dict[str, int]:
         return {u: s.active for u, s in self.servers.items()}
 
-    def server_states(self) -> dict[str, Optional[bool]]:
+    def server_states(self) -> dict[str, bool | None]:
         return {u: s.up for u, s in self.servers.items()}
 
     def _set_state(self, server: TritonServerState, up: bool, reason: str) -> None:
@@ -409,7 +409,7 @@ class TritonBackend(Backend):
         """One health probe on a channel of its own, closed afterwards."""
         client = self._aio.InferenceServerClient(server.url, channel_args=CHANNEL_ARGS)
 
-        async def check() -> Optional[str]:
+        async def check() -> str | None:
             if not await client.is_server_ready():
                 return "server not ready"
             if not await client.is_model_ready(P.ROLLOUT_MODEL):  # its rollout model must be loaded too
@@ -432,8 +432,13 @@ class TritonBackend(Backend):
         server.failures += 1
         if server.up is True and server.failures < self.probe_failures:
             # one slow answer on a loaded machine is not a dead server: it stays up for now
-            log.info("Triton server failed a health probe (not down yet)", server=server.url,
-                     failures=server.failures, down_after=self.probe_failures, problem=problem)
+            log.info(
+                "Triton server failed a health probe (not down yet)",
+                server=server.url,
+                failures=server.failures,
+                down_after=self.probe_failures,
+                problem=problem,
+            )
         else:
             self._set_state(server, False, problem)
         return False
@@ -458,7 +463,7 @@ class TritonBackend(Backend):
         if channel.retired and channel.streams == 0:
             self._close_later(channel)
 
-    def _retire_channel(self, server: TritonServerState, channel: Optional[_Channel] = None) -> None:
+    def _retire_channel(self, server: TritonServerState, channel: _Channel | None = None) -> None:
         """New streams to ``server`` get a fresh channel (``channel``: only if it is still the one)."""
         if channel is not None and server.channel is not channel:
             return
@@ -480,7 +485,7 @@ class TritonBackend(Backend):
         task.add_done_callback(self._tasks.discard)
 
     # -- rollouts ----------------------------------------------------------------------------
-    def _pick(self, exclude: list[str]) -> Optional[TritonServerState]:
+    def _pick(self, exclude: list[str]) -> TritonServerState | None:
         """The server for the next rollout, counted against it at once (no await in between, so
         requests arriving together see each other's choice)."""
         servers = [s for u, s in self.servers.items() if u not in exclude and s.up is not False]
@@ -530,8 +535,11 @@ class TritonBackend(Backend):
                 if got_frame:
                     raise
                 notes.append(str(e))
-                log.warning("failover: the rollout failed before its first frame (another server takes it if one is left)",
-                            server=server.url, error=_first_line(e))
+                log.warning(
+                    "failover: the rollout failed before its first frame (another server takes it if one is left)",
+                    server=server.url,
+                    error=_first_line(e),
+                )
                 self.events.failover(server.url, str(e))
             finally:
                 server.active -= 1
@@ -575,9 +583,13 @@ class TritonBackend(Backend):
                 except Exception as e:  # noqa: BLE001 - whatever broke, it broke on this server
                     self._retire_channel(server, channel)
                     raise BackendFailure(f"Triton at {url}: {type(e).__name__}: {_first_line(e)}") from e
-                yield StepEvent(step=step.step, frames=step.frames, trajectory=step.trajectory,
-                                info=step.event.model_dump(mode="json", exclude_none=True, exclude={"trace"}),
-                                trace=step.trace and step.trace.model_dump())
+                yield StepEvent(
+                    step=step.step,
+                    frames=step.frames,
+                    trajectory=step.trajectory,
+                    info=step.event.model_dump(mode="json", exclude_none=True, exclude={"trace"}),
+                    trace=step.trace and step.trace.model_dump(),
+                )
                 if cancelled.is_set():
                     raise Cancelled("the client went away")
         finally:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Callable, Optional
+from collections.abc import Callable
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from prometheus_client.core import GaugeMetricFamily
@@ -14,8 +14,18 @@ LATENCY = (0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120)
 # X-Request-ID, unauthorized 401, too_large 413, invalid 422, busy 429, unavailable 503, internal
 # 500), broken off midway (midway: in the stream; backend: 502 for a non-streamed rollout) and
 # disconnected (the client went away)
-ERROR_KINDS = ("invalid_header", "unauthorized", "too_large", "invalid", "busy", "unavailable", "internal", "midway",
-               "backend", "disconnected")
+ERROR_KINDS = (
+    "invalid_header",
+    "unauthorized",
+    "too_large",
+    "invalid",
+    "busy",
+    "unavailable",
+    "internal",
+    "midway",
+    "backend",
+    "disconnected",
+)
 RATIO = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
 
 
@@ -28,7 +38,9 @@ class BackendUp:
         self.states = states
 
     def _family(self) -> GaugeMetricFamily:
-        return GaugeMetricFamily("disk_gateway_backend_up", "Backend server up (passes its health probe)", labels=["server"])
+        return GaugeMetricFamily(
+            "disk_gateway_backend_up", "Backend server up (passes its health probe)", labels=["server"]
+        )
 
     def describe(self):
         yield self._family()
@@ -41,24 +53,55 @@ class BackendUp:
 
 
 class GatewayMetrics:
-    def __init__(self, backend_states: Optional[Callable[[], dict]] = None) -> None:
+    def __init__(self, backend_states: Callable[[], dict] | None = None) -> None:
         r = self.registry = CollectorRegistry()
         if backend_states is not None:
             r.register(BackendUp(backend_states))
-        self.duration = Histogram("disk_gateway_request_duration_seconds", "Whole rollout request duration", buckets=LATENCY, registry=r)
-        self.first_frame = Histogram("disk_gateway_time_to_first_frame_seconds", "Time from request to the first frame", buckets=LATENCY, registry=r)
-        self.frames = Counter("disk_gateway_frames_streamed_total", "Frames sent to clients (one per sample and step)", registry=r)
+        self.duration = Histogram(
+            "disk_gateway_request_duration_seconds", "Whole rollout request duration", buckets=LATENCY, registry=r
+        )
+        self.first_frame = Histogram(
+            "disk_gateway_time_to_first_frame_seconds",
+            "Time from request to the first frame",
+            buckets=LATENCY,
+            registry=r,
+        )
+        self.frames = Counter(
+            "disk_gateway_frames_streamed_total", "Frames sent to clients (one per sample and step)", registry=r
+        )
         self.active = Gauge("disk_gateway_active_rollouts", "Rollouts in flight", registry=r)
-        self.skip_ratio = Histogram("disk_gateway_skip_ratio", "Skipped share of the diffusion steps per sample and rollout step", ["branch"], buckets=RATIO, registry=r)
-        self.evaluations = Counter("disk_gateway_network_evaluations_total", "Diffusion steps by branch and decision", ["branch", "decision"], registry=r)
+        self.skip_ratio = Histogram(
+            "disk_gateway_skip_ratio",
+            "Skipped share of the diffusion steps per sample and rollout step",
+            ["branch"],
+            buckets=RATIO,
+            registry=r,
+        )
+        self.evaluations = Counter(
+            "disk_gateway_network_evaluations_total",
+            "Diffusion steps by branch and decision",
+            ["branch", "decision"],
+            registry=r,
+        )
         self.errors = Counter("disk_gateway_errors_total", "Errors by kind", ["kind"], registry=r)
         # what the backend reports (it calls failover / server_state / cancelled: see Backend.events)
-        self.failovers = Counter("disk_gateway_failovers_total", "Rollouts that failed on this server before their first "
-                                 "frame (another server takes them if one is left)", ["server"], registry=r)
-        self.server_changes = Counter("disk_gateway_backend_state_changes_total", "A backend server found up or down "
-                                      "(against its last state)", ["server", "state"], registry=r)
-        self.cancellations = Counter("disk_gateway_cancelled_rollouts_total", "Rollouts cancelled in the backend because "
-                                     "their client went away", registry=r)
+        self.failovers = Counter(
+            "disk_gateway_failovers_total",
+            "Rollouts that failed on this server before their first frame (another server takes them if one is left)",
+            ["server"],
+            registry=r,
+        )
+        self.server_changes = Counter(
+            "disk_gateway_backend_state_changes_total",
+            "A backend server found up or down (against its last state)",
+            ["server", "state"],
+            registry=r,
+        )
+        self.cancellations = Counter(
+            "disk_gateway_cancelled_rollouts_total",
+            "Rollouts cancelled in the backend because their client went away",
+            registry=r,
+        )
 
         # every label value exported from the start (at 0), so rates and alerts see them before the first event
         for kind in ERROR_KINDS:

@@ -21,7 +21,7 @@ from __future__ import annotations
 import asyncio
 import json
 import time
-from typing import Any, Optional
+from typing import Any
 
 import structlog
 
@@ -70,18 +70,32 @@ class RequestIdMiddleware:
                 if self.metrics is not None:
                     self.metrics.errors.labels(kind="invalid_header").inc()
                 body = json.dumps({"error": {"kind": "invalid_header", "message": problem}}).encode()
-                await send_with_id({"type": "http.response.start", "status": 400, "headers": [
-                    (b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+                await send_with_id(
+                    {
+                        "type": "http.response.start",
+                        "status": 400,
+                        "headers": [
+                            (b"content-type", b"application/json"),
+                            (b"content-length", str(len(body)).encode()),
+                        ],
+                    }
+                )
                 await send_with_id({"type": "http.response.body", "body": body})
                 return
             await self.app(scope, receive, send_with_id)
         finally:
-            log.info("request", method=scope.get("method"), path=scope.get("path"), status=status["code"],
-                     duration_s=round(time.perf_counter() - t0, 4), **({"problem": problem} if problem else {}))
+            log.info(
+                "request",
+                method=scope.get("method"),
+                path=scope.get("path"),
+                status=status["code"],
+                duration_s=round(time.perf_counter() - t0, 4),
+                **({"problem": problem} if problem else {}),
+            )
             unbind(tokens)
 
 
-def _trace_attribute(request_id: str) -> Optional[str]:
+def _trace_attribute(request_id: str) -> str | None:
     """The request id on the request's span, and the span's trace id (when traces are on)."""
     try:
         from opentelemetry import trace
@@ -130,7 +144,7 @@ def observed_stream(stream, events):
     return observed
 
 
-def install(app, settings, backend, metrics, tracer_provider: Optional[Any] = None) -> None:
+def install(app, settings, backend, metrics, tracer_provider: Any | None = None) -> None:
     """Request ids, logs, the backend's events and (optionally) traces for ``app``."""
     backend.events = metrics
     # a backend given to a second app is wrapped once (its own stream, the new app's metrics)

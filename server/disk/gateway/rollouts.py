@@ -16,7 +16,7 @@ import json
 import logging
 import threading
 import time
-from typing import AsyncIterator, Optional
+from collections.abc import AsyncIterator
 
 import numpy as np
 from fastapi import Request
@@ -25,15 +25,23 @@ from pydantic import ValidationError
 from sse_starlette.sse import EventSourceResponse, ServerSentEvent
 from starlette.requests import ClientDisconnect
 
-from ..schemas import (MAX_ERROR_CHARS, ErrorEvent, RolloutBody, RolloutResult, StepEvent, describe_validation_error,
-                       json_value_bound)
+from disk_client.protocol import NDJSON, summarize
+
+from ..schemas import (
+    MAX_ERROR_CHARS,
+    ErrorEvent,
+    RolloutBody,
+    RolloutResult,
+    StepEvent,
+    describe_validation_error,
+    json_value_bound,
+)
 from ..service import InvalidRequest
 from ..sessions import SessionsUnavailable
 from ..settings import Settings, key_digest
 from .backends import Backend, BackendFailure, BackendUnavailable
 from .backends import StepEvent as BackendStep
 from .metrics import GatewayMetrics
-from disk_client.protocol import NDJSON, summarize
 
 log = logging.getLogger("disk.gateway")
 
@@ -69,8 +77,14 @@ def decode_frame(s: str, where: str, image_size) -> np.ndarray:
     except (binascii.Error, ValueError) as e:
         raise InvalidRequest(f"{where}: not a base64 PNG (not valid base64)") from e
     if not data.startswith(PNG_SIGNATURE):
-        kind = next((k for sig, k in ((b"\xff\xd8\xff", "JPEG"), (b"GIF8", "GIF"), (b"BM", "BMP"),
-                                       (b"RIFF", "RIFF/WebP")) if data.startswith(sig)), "not an image")
+        kind = next(
+            (
+                k
+                for sig, k in ((b"\xff\xd8\xff", "JPEG"), (b"GIF8", "GIF"), (b"BM", "BMP"), (b"RIFF", "RIFF/WebP"))
+                if data.startswith(sig)
+            ),
+            "not an image",
+        )
         raise InvalidRequest(f"{where}: not a base64 PNG ({kind}; only PNG is accepted)")
     # the IHDR chunk comes first: length 13, type, width, height (big-endian)
     if len(data) < 33 or data[12:16] != b"IHDR":
@@ -81,8 +95,10 @@ def decode_frame(s: str, where: str, image_size) -> np.ndarray:
     try:
         with Image.open(io.BytesIO(data), formats=["PNG"]) as img:
             if img.size != (w, h) or getattr(img, "n_frames", 1) != 1:
-                raise InvalidRequest(f"{where}: expected one {w}x{h} frame, got {img.size[0]}x{img.size[1]} "
-                                     f"with {getattr(img, 'n_frames', 1)} frames")
+                raise InvalidRequest(
+                    f"{where}: expected one {w}x{h} frame, got {img.size[0]}x{img.size[1]} "
+                    f"with {getattr(img, 'n_frames', 1)} frames"
+                )
             arr = np.asarray(img.convert("RGB"))
     except InvalidRequest:
         raise
@@ -128,12 +144,14 @@ async def watch_disconnect(request: Request, cancelled: threading.Event, every_s
 
 def wire_step(ev: BackendStep, with_frames: bool = True) -> StepEvent:
     """A backend's step as the wire's event (frames as base64 PNG)."""
-    return StepEvent.model_validate({
-        **ev.info,
-        "trajectory": ev.trajectory.tolist(),
-        "frames": [png_b64(f) for f in ev.frames] if with_frames else None,
-        "trace": ev.trace,
-    })
+    return StepEvent.model_validate(
+        {
+            **ev.info,
+            "trajectory": ev.trajectory.tolist(),
+            "frames": [png_b64(f) for f in ev.frames] if with_frames else None,
+            "trace": ev.trace,
+        }
+    )
 
 
 def as_json(model) -> str:
@@ -144,7 +162,7 @@ def as_json(model) -> str:
 class Refused(Exception):
     """An answer before any rollout runs: status, error kind, message and headers."""
 
-    def __init__(self, status: int, kind: str, message: str, headers: Optional[dict] = None):
+    def __init__(self, status: int, kind: str, message: str, headers: dict | None = None):
         super().__init__(message)
         self.status, self.kind, self.message, self.headers = status, kind, message, headers
 
@@ -168,7 +186,7 @@ def refusal_of(e: BaseException, midway: bool) -> Refused:
 class Slot:
     """One of ``max_concurrency`` rollouts in flight; :meth:`release` is the one way out (idempotent)."""
 
-    def __init__(self, serving: "RolloutServing", t_start: float) -> None:
+    def __init__(self, serving: RolloutServing, t_start: float) -> None:
         self.serving, self.t_start, self.held = serving, t_start, True
         serving.active += 1
         serving.metrics.active.inc()
@@ -194,8 +212,9 @@ class RolloutServing:
 
     def error(self, status: int, kind: str, message: str, headers=None) -> JSONResponse:
         self.metrics.errors.labels(kind=kind).inc()
-        return JSONResponse({"error": {"kind": kind, "message": message[:MAX_ERROR_CHARS]}}, status_code=status,
-                            headers=headers)
+        return JSONResponse(
+            {"error": {"kind": kind, "message": message[:MAX_ERROR_CHARS]}}, status_code=status, headers=headers
+        )
 
     def authorized(self, request: Request) -> bool:
         if not self.digests:
@@ -214,7 +233,9 @@ class RolloutServing:
         media = request.headers.get("content-type", "").split(";")[0].strip().lower()
         if media != "application/json":
             # a web page may send text/plain, a form or no type cross-site without a CORS preflight
-            raise Refused(415, "unsupported_media_type", f"Content-Type: must be application/json, got {media[:60] or 'none'}")
+            raise Refused(
+                415, "unsupported_media_type", f"Content-Type: must be application/json, got {media[:60] or 'none'}"
+            )
         length = request.headers.get("content-length")
         if length is not None and length.isdigit() and int(length) > s.max_body_bytes:
             raise Refused(413, "too_large", f"body: must be <= {s.max_body_bytes} bytes, got {length[:20]}")
@@ -231,8 +252,11 @@ class RolloutServing:
         raw = b"".join(chunks) or b"{}"
         values = raw.count(b",")
         if values > self.value_bound:
-            raise Refused(413, "too_large", f"body: must hold <= {self.value_bound} JSON values "
-                                            f"(max_batch {s.max_batch}), got {values}")
+            raise Refused(
+                413,
+                "too_large",
+                f"body: must hold <= {self.value_bound} JSON values (max_batch {s.max_batch}), got {values}",
+            )
         return raw
 
     def parse_body(self, raw: bytes) -> RolloutBody:
@@ -244,13 +268,17 @@ class RolloutServing:
 
     async def __call__(self, request: Request) -> Response:
         t_start = time.perf_counter()
-        slot: Optional[Slot] = None
+        slot: Slot | None = None
         try:
             raw = await self.read_body(request)
             body = await asyncio.to_thread(self.parse_body, raw)  # off the event loop: large bodies take a while
             if self.active >= self.settings.max_concurrency:
-                raise Refused(429, "busy", f"{self.active} rollouts in flight (max_concurrency "
-                                           f"{self.settings.max_concurrency})", {"Retry-After": "1"})
+                raise Refused(
+                    429,
+                    "busy",
+                    f"{self.active} rollouts in flight (max_concurrency {self.settings.max_concurrency})",
+                    {"Retry-After": "1"},
+                )
             # the slot is taken before anything is awaited, so no more than max_concurrency get past here
             slot = Slot(self, t_start)
             # decoding a client's PNG frames is real work: off the event loop
@@ -270,8 +298,9 @@ class RolloutServing:
             if slot is not None:
                 slot.release()
 
-    async def start(self, request: Request, body: RolloutBody, frames, poses, slot: Slot,
-                    t_start: float) -> tuple[Response, bool]:
+    async def start(
+        self, request: Request, body: RolloutBody, frames, poses, slot: Slot, t_start: float
+    ) -> tuple[Response, bool]:
         """Start the backend's stream; the first step decides the status code (an invalid request or
         no backend is answered before any byte of the stream). Returns the answer and whether it
         is a stream (which then holds ``slot``)."""
@@ -305,15 +334,19 @@ class RolloutServing:
         if ndjson:
             return StreamingResponse((text async for _, text, _ in stream), media_type=NDJSON), True
         sse = (ServerSentEvent(text, event=kind, id=ident, sep="\n") async for kind, text, ident in stream)
-        return EventSourceResponse(sse, ping=self.settings.sse_ping_s, sep="\n",
-                                   ping_message_factory=lambda: ServerSentEvent(comment="ping", sep="\n"),
-                                   headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"}), True
+        return EventSourceResponse(
+            sse,
+            ping=self.settings.sse_ping_s,
+            sep="\n",
+            ping_message_factory=lambda: ServerSentEvent(comment="ping", sep="\n"),
+            headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
+        ), True
 
     async def whole(self, events: AsyncIterator[BackendStep], first, cancelled: threading.Event) -> Response:
         """A non-streamed rollout: one JSON document (the slot stays with the handler)."""
         steps = []
         try:
-            for ev in ([first] if first is not None else []):
+            for ev in [first] if first is not None else []:
                 self.metrics.observe_step(ev)
                 steps.append(wire_step(ev))
             async for ev in events:
@@ -329,8 +362,9 @@ class RolloutServing:
             raise Refused(500, "internal", f"rollout output is not valid JSON: {e}") from None
         return Response(text, media_type="application/json")
 
-    async def events(self, events: AsyncIterator[BackendStep], first, cancelled: threading.Event, slot: Slot,
-                     ndjson: bool):
+    async def events(
+        self, events: AsyncIterator[BackendStep], first, cancelled: threading.Event, slot: Slot, ndjson: bool
+    ):
         """The stream's events as (kind, text, id): a ``frame`` per step, then ``summary`` or ``error``;
         the text is the SSE data, or with ``ndjson`` a whole NDJSON line. It holds the slot and
         releases it when the stream ends, however it ends."""
@@ -360,8 +394,11 @@ class RolloutServing:
             cancelled.set()
             self.metrics.errors.labels(kind="midway").inc()
             kind = refusal_of(e, midway=True).kind
-            error = ErrorEvent(kind=kind if kind in ("backend", "sessions") else "internal",
-                               message=f"rollout failed midway: {e}"[:MAX_ERROR_CHARS], steps_streamed=len(steps))
+            error = ErrorEvent(
+                kind=kind if kind in ("backend", "sessions") else "internal",
+                message=f"rollout failed midway: {e}"[:MAX_ERROR_CHARS],
+                steps_streamed=len(steps),
+            )
             yield "error", text("error", error), None
         finally:
             cancelled.set()

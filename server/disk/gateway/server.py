@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from typing import Optional
-
 from ..sessions import open_session_store
 from ..settings import Settings, get_settings
 from .app import create_app
@@ -21,8 +19,11 @@ def build_backend(settings: Settings) -> tuple[Backend, tuple[int, int], int]:
     if settings.resolved_backend == "triton":
         size, t = frame_spec(settings.model, settings.checkpoint)
         backend = TritonBackend(
-            settings.triton_url_list, sessions=sessions, step_timeout_s=settings.step_timeout_s,
-            probe_interval_s=settings.triton_probe_interval_s, probe_timeout_s=settings.triton_probe_timeout_s,
+            settings.triton_url_list,
+            sessions=sessions,
+            step_timeout_s=settings.step_timeout_s,
+            probe_interval_s=settings.triton_probe_interval_s,
+            probe_timeout_s=settings.triton_probe_timeout_s,
             resolver=dns_resolver(settings.triton_dns) if settings.triton_dns else None,
             resolve_interval_s=settings.triton_dns_interval_s,
         )
@@ -36,15 +37,18 @@ def build_backend(settings: Settings) -> tuple[Backend, tuple[int, int], int]:
             import torch
 
             torch.set_num_threads(settings.threads)
-        return RolloutService(load_world_model(settings.model, settings.checkpoint, settings.device).model,
-                              settings=settings, sessions=sessions)
+        return RolloutService(
+            load_world_model(settings.model, settings.checkpoint, settings.device).model,
+            settings=settings,
+            sessions=sessions,
+        )
 
     backend = EmbeddedBackend.build(make_service)
     model = backend.service.model
     return backend, model.codec.image_size, model.context_frames
 
 
-def build_app(settings: Optional[Settings] = None):
+def build_app(settings: Settings | None = None):
     settings = settings or get_settings()
     from ..logs import configure
 

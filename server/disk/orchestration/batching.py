@@ -51,9 +51,10 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
+from collections.abc import AsyncIterator, Callable
 from concurrent.futures import Executor, Future
 from dataclasses import dataclass, field
-from typing import Any, AsyncIterator, Callable, Optional
+from typing import Any
 
 import torch
 
@@ -142,10 +143,10 @@ class Rollout:
         self.agen = agen
         self.emit = emit
         self.step: Any = None  # the awaitable of the rollout step in progress; None at a boundary
-        self.call: Optional[_Call] = None  # the network call it waits on
+        self.call: _Call | None = None  # the network call it waits on
         self.done = False
 
-    def _advance(self, send=None, throw: Optional[BaseException] = None) -> None:
+    def _advance(self, send=None, throw: BaseException | None = None) -> None:
         """Run the rollout's coroutine until it waits on a network call, ends its step or ends."""
         assert self.step is not None
         self.call = None
@@ -162,8 +163,9 @@ class Rollout:
             self._finish("error", e)
             return
         if not isinstance(got, _Call):
-            self._finish("error", RuntimeError(
-                f"the rollout awaited {type(got).__name__}, not a network call of the batcher"))
+            self._finish(
+                "error", RuntimeError(f"the rollout awaited {type(got).__name__}, not a network call of the batcher")
+            )
             return
         self.call = got
 

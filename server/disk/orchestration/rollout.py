@@ -14,8 +14,9 @@ calls with BLS requests.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Coroutine, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Coroutine, Optional, Sequence, TypeVar
+from typing import TypeVar
 
 import torch
 
@@ -144,7 +145,7 @@ class StepResult:
 class RolloutEngine:
     """Runs DISK rollouts of one world model. Transport-free; see the module docstring."""
 
-    def __init__(self, model: WorldModel, networks: Optional[Networks] = None) -> None:
+    def __init__(self, model: WorldModel, networks: Networks | None = None) -> None:
         self.model = model
         self.networks = networks if networks is not None else LocalNetworks(model)
         self.device = model.device
@@ -162,7 +163,7 @@ class RolloutEngine:
         frames: torch.Tensor,
         poses: torch.Tensor,
         seeds: Sequence[int],
-        seed_states: Optional[Sequence[Optional[SeedState]]] = None,
+        seed_states: Sequence[SeedState | None] | None = None,
         start_step: int = 0,
     ) -> RolloutState:
         """A rollout state from a context: ``frames`` uint8 [B, T, H, W, 3] and ``poses`` float
@@ -180,7 +181,7 @@ class RolloutEngine:
         latents: torch.Tensor,
         poses: torch.Tensor,
         seeds: Sequence[int],
-        seed_states: Optional[Sequence[Optional[SeedState]]] = None,
+        seed_states: Sequence[SeedState | None] | None = None,
         start_step: int = 0,
     ) -> RolloutState:
         b = latents.shape[0]
@@ -223,7 +224,7 @@ class RolloutEngine:
         self,
         state: RolloutState,
         config: DiskConfig,
-        cancelled: Optional[Callable[[], bool]] = None,
+        cancelled: Callable[[], bool] | None = None,
     ) -> StepResult:
         """Run one rollout step for the whole batch and advance ``state``."""
         net = self.networks
@@ -247,14 +248,12 @@ class RolloutEngine:
             [initial_noise(s, state.step, "trajectory", self.model.trajectory_shape) for s in state.seeds]
         ).to(dev)
 
-        async def eval_traj(x: torch.Tensor, t: torch.Tensor, idx: Optional[torch.Tensor]) -> torch.Tensor:
+        async def eval_traj(x: torch.Tensor, t: torch.Tensor, idx: torch.Tensor | None) -> torch.Tensor:
             calls["trajectory"] += 1
             return await net.trajectory(x, t, gather_cond(cond, None if idx is None else idx.to(dev)))
 
         t0 = time.perf_counter()
-        traj = await sample_branch(
-            traj_ctrl, eval_traj, x_traj, self.grid(k, self.model.traj_len), cancelled=cancelled
-        )
+        traj = await sample_branch(traj_ctrl, eval_traj, x_traj, self.grid(k, self.model.traj_len), cancelled=cancelled)
         _sync(dev)
         timings["trajectory_s"] = time.perf_counter() - t0
         traj_rec = traj_ctrl.record()
@@ -262,11 +261,11 @@ class RolloutEngine:
         # -- vision branch, conditioned on the first predicted pose, gated by the trajectory
         pose = traj[:, 0, :].contiguous()
         vis_ctrl = BranchController(config, warmup, theta, b, dev)
-        x_vis = torch.stack(
-            [initial_noise(s, state.step, "vision", self.model.vision_shape) for s in state.seeds]
-        ).to(dev)
+        x_vis = torch.stack([initial_noise(s, state.step, "vision", self.model.vision_shape) for s in state.seeds]).to(
+            dev
+        )
 
-        async def eval_vis(x: torch.Tensor, t: torch.Tensor, idx: Optional[torch.Tensor]) -> torch.Tensor:
+        async def eval_vis(x: torch.Tensor, t: torch.Tensor, idx: torch.Tensor | None) -> torch.Tensor:
             calls["vision"] += 1
             if idx is None:
                 return await net.vision(x, t, cond, pose)

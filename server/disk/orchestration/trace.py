@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Sequence
 
 import torch
 
@@ -75,9 +75,7 @@ class ReplayReport:
 def _replay_branch(
     config: DiskConfig, warmup: int, theta: float, diffs: Sequence[float], force: torch.Tensor | None
 ) -> BranchRecord:
-    ctrl = BranchController(
-        config, torch.tensor([warmup]), torch.tensor([theta], dtype=torch.float64), batch=1
-    )
+    ctrl = BranchController(config, torch.tensor([warmup]), torch.tensor([theta], dtype=torch.float64), batch=1)
     for i, d in enumerate(diffs):
         ctrl.decide(i, None if force is None else force[i])
         ctrl.observe_diff(i, torch.tensor([d], dtype=torch.float32))

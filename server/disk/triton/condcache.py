@@ -29,7 +29,9 @@ Key = tuple[int, int]
 def new_keys(batch: int, device: torch.device | str = "cpu") -> torch.Tensor:
     """The int64 key rows ``[id, sample]`` of one fresh conditioning result of ``batch`` samples."""
     cid = secrets.randbits(63)
-    return torch.stack([torch.full((batch,), cid, dtype=torch.int64), torch.arange(batch, dtype=torch.int64)], 1).to(device)
+    return torch.stack([torch.full((batch,), cid, dtype=torch.int64), torch.arange(batch, dtype=torch.int64)], 1).to(
+        device
+    )
 
 
 def key_list(keys: torch.Tensor) -> list[Key]:

@@ -29,7 +29,6 @@ import urllib.error
 import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
 
 from ..logs import get_logger
 
@@ -39,8 +38,9 @@ TRACE_MODES = ("off", "triton", "opentelemetry")
 log = get_logger("disk.triton.launcher")
 
 
-def trace_args(mode: str, trace_file: Optional[Path] = None, rate: int = 1, otel_endpoint: str = "",
-               service_name: str = "disk-triton") -> list[str]:
+def trace_args(
+    mode: str, trace_file: Path | None = None, rate: int = 1, otel_endpoint: str = "", service_name: str = "disk-triton"
+) -> list[str]:
     """tritonserver's ``--trace-config`` flags: ``triton`` mode writes a JSON list of traces (one per
     request, each BLS request a child of its rollout's, with its ``request_id``) to ``trace_file`` at
     shutdown; ``opentelemetry`` mode exports spans to the OTLP/HTTP collector at ``otel_endpoint``
@@ -51,16 +51,25 @@ def trace_args(mode: str, trace_file: Optional[Path] = None, rate: int = 1, otel
         return []
     if rate < 1:
         raise ValueError(f"triton_trace_rate: must be >= 1, got {rate}")
-    out = [f"--trace-config=mode={mode}", "--trace-config=level=TIMESTAMPS", f"--trace-config=rate={rate}",
-           "--trace-config=count=-1"]
+    out = [
+        f"--trace-config=mode={mode}",
+        "--trace-config=level=TIMESTAMPS",
+        f"--trace-config=rate={rate}",
+        "--trace-config=count=-1",
+    ]
     if mode == "triton":
         if not trace_file:
             raise ValueError("triton_trace_file: triton trace mode needs a trace file")
-        return out + [f"--trace-config=triton,file={Path(trace_file).resolve()}", "--trace-config=triton,log-frequency=1"]
+        return out + [
+            f"--trace-config=triton,file={Path(trace_file).resolve()}",
+            "--trace-config=triton,log-frequency=1",
+        ]
     if not otel_endpoint:
         raise ValueError("otel_endpoint: opentelemetry trace mode needs the collector's OTLP/HTTP URL")
-    return out + [f"--trace-config=opentelemetry,url={otel_endpoint.rstrip('/')}/v1/traces",
-                  f"--trace-config=opentelemetry,resource=service.name={service_name}"]
+    return out + [
+        f"--trace-config=opentelemetry,url={otel_endpoint.rstrip('/')}/v1/traces",
+        f"--trace-config=opentelemetry,resource=service.name={service_name}",
+    ]
 
 
 def free_port() -> int:
@@ -86,16 +95,16 @@ class TritonServer:
     grpc_port: int = 8001
     metrics_port: int = 8002
     host: str = "127.0.0.1"  # the address the three endpoints listen on (0.0.0.0: every interface)
-    model_config_name: Optional[str] = None  # e.g. "cpu" or "gpu": configs/<name>.pbtxt of each model
+    model_config_name: str | None = None  # e.g. "cpu" or "gpu": configs/<name>.pbtxt of each model
     log_verbose: int = 0  # tritonserver --log-verbose
-    log_file: Optional[Path] = None  # Triton's log appended here; None: to this process's stderr
+    log_file: Path | None = None  # Triton's log appended here; None: to this process's stderr
     trace: list = field(default_factory=list)  # tritonserver flags from trace_args()
     env: dict = field(default_factory=dict)  # extra environment (e.g. DISK_MODEL=analytic)
-    process: Optional[subprocess.Popen] = None
-    _workdir: Optional[Path] = None
+    process: subprocess.Popen | None = None
+    _workdir: Path | None = None
 
     @classmethod
-    def on_free_ports(cls, **kw) -> "TritonServer":
+    def on_free_ports(cls, **kw) -> TritonServer:
         return cls(http_port=free_port(), grpc_port=free_port(), metrics_port=free_port(), **kw)
 
     @property
@@ -162,7 +171,7 @@ class TritonServer:
             env["DISK_CHECKPOINT"] = str(Path(env["DISK_CHECKPOINT"]).resolve())
         return env
 
-    def start(self, timeout: float = 120.0) -> "TritonServer":
+    def start(self, timeout: float = 120.0) -> TritonServer:
         if self._workdir is not None:  # left by a kill
             shutil.rmtree(self._workdir, ignore_errors=True)
         self._workdir = Path(tempfile.mkdtemp(prefix="disk-triton-"))
@@ -179,14 +188,24 @@ class TritonServer:
         out = open(self.log_file, "ab") if self.log_file else None
         try:
             self.process = subprocess.Popen(
-                cmd, env=self.environment(), stdout=out if out is not None else 2, stderr=subprocess.STDOUT,
-                start_new_session=True, cwd=here,
+                cmd,
+                env=self.environment(),
+                stdout=out if out is not None else 2,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+                cwd=here,
             )
         finally:
             if out is not None:
                 out.close()  # the child holds its own descriptor
-        log.info("tritonserver started", pid=self.process.pid, grpc=self.grpc_url, http=self.http_url,
-                 log_file=str(self.log_file) if self.log_file else "stderr", command=" ".join(cmd))
+        log.info(
+            "tritonserver started",
+            pid=self.process.pid,
+            grpc=self.grpc_url,
+            http=self.http_url,
+            log_file=str(self.log_file) if self.log_file else "stderr",
+            command=" ".join(cmd),
+        )
         try:
             self.wait_ready(timeout)
         except Exception:
@@ -208,7 +227,11 @@ class TritonServer:
                 log.error("tritonserver exited before it was ready", status=self.process.returncode)
                 raise RuntimeError(
                     f"tritonserver exited with status {self.process.returncode} before it was ready"
-                    + (f" (log: {self.log_file}; its end:\n{self.log_tail()})" if self.log_file else " (its log: above)")
+                    + (
+                        f" (log: {self.log_file}; its end:\n{self.log_tail()})"
+                        if self.log_file
+                        else " (its log: above)"
+                    )
                 )
             if self.ready():
                 log.info("tritonserver ready", pid=self.process.pid if self.process else None, grpc=self.grpc_url)
@@ -264,7 +287,7 @@ class TritonServer:
             p.wait(10)
         self._remove_shm()
 
-    def __enter__(self) -> "TritonServer":
+    def __enter__(self) -> TritonServer:
         return self.start() if self.process is None else self
 
     def __exit__(self, *exc) -> None:

@@ -21,14 +21,26 @@ class RolloutMetrics:
             return family
 
         F.COUNTER, F.GAUGE, F.HISTOGRAM = (
-            pb_utils.MetricFamily.COUNTER, pb_utils.MetricFamily.GAUGE, pb_utils.MetricFamily.HISTOGRAM
+            pb_utils.MetricFamily.COUNTER,
+            pb_utils.MetricFamily.GAUGE,
+            pb_utils.MetricFamily.HISTOGRAM,
         )
-        evals = F("disk_network_evaluations_total", "Diffusion steps by branch and decision (computed: a network evaluation; skipped: reused)", F.COUNTER)
+        evals = F(
+            "disk_network_evaluations_total",
+            "Diffusion steps by branch and decision (computed: a network evaluation; skipped: reused)",
+            F.COUNTER,
+        )
         self.evals = {
             (b, d): evals.Metric(labels={"branch": b, "decision": d}) for b in BRANCHES for d in ("computed", "skipped")
         }
-        self.gate = F("disk_gate_triggers_total", "Diffusion steps where the trajectory's safety flag forced vision compute", F.COUNTER).Metric(labels={})
-        self.step_hist = F("disk_rollout_step_duration_seconds", "Duration of one rollout step", F.HISTOGRAM).Metric(labels={}, buckets=STEP_BUCKETS)
+        self.gate = F(
+            "disk_gate_triggers_total",
+            "Diffusion steps where the trajectory's safety flag forced vision compute",
+            F.COUNTER,
+        ).Metric(labels={})
+        self.step_hist = F("disk_rollout_step_duration_seconds", "Duration of one rollout step", F.HISTOGRAM).Metric(
+            labels={}, buckets=STEP_BUCKETS
+        )
         comp = F("disk_component_duration_seconds", "Duration of one component within a rollout step", F.HISTOGRAM)
         self.components = {c: comp.Metric(labels={"component": c}, buckets=STEP_BUCKETS) for c in COMPONENTS}
         self.active_gauge = F("disk_active_rollouts", "Rollout requests in progress", F.GAUGE).Metric(labels={})

@@ -21,14 +21,14 @@ import torch
 import triton_python_backend_utils as pb_utils  # only inside the Triton python backend
 from pydantic import ValidationError
 
+from ..logs import bind_request_id, get_logger
+from ..logs import configure as configure_logs
 from ..models import load_world_model
 from ..models.base import cond_spec, pack_cond, unpack_cond
 from ..orchestration import Cancelled
 from ..schemas import MAX_ERROR_CHARS, RolloutRequest, describe_validation_error
 from ..service import InvalidRequest, RolloutService
 from ..sessions import open_session_store
-from ..logs import bind_request_id, get_logger
-from ..logs import configure as configure_logs
 from ..settings import get_settings
 from ..tracing import TRACE_PARAMETER, rollout_span
 from . import protocol as P
@@ -54,8 +54,6 @@ def _device(args: dict, params: dict) -> str:
     return params.get("device") or "cpu"
 
 
-
-
 def _load(args: dict, role: str):
     params = _parameters(args)
     settings = get_settings()
@@ -63,7 +61,9 @@ def _load(args: dict, role: str):
         torch.set_num_threads(int(params["threads"]))
     name = params.get("model") or settings.model
     checkpoint = params.get("checkpoint") or settings.checkpoint
-    loaded = load_world_model(name, checkpoint or None, _device(args, params), settings.weight_seed, parts=P.PARTS[role])
+    loaded = load_world_model(
+        name, checkpoint or None, _device(args, params), settings.weight_seed, parts=P.PARTS[role]
+    )
     return loaded.model, params
 
 
@@ -110,10 +110,14 @@ class NetworkModel:
         self.cache_metric = None
         if self.cache is not None:
             self.cache_family = family = pb_utils.MetricFamily(  # kept: its metrics need it alive
-                "disk_cond_cache_total", "COND cache lookups and stores of a branch model", pb_utils.MetricFamily.COUNTER
+                "disk_cond_cache_total",
+                "COND cache lookups and stores of a branch model",
+                pb_utils.MetricFamily.COUNTER,
             )
             model = json.loads(args["model_config"])["name"]
-            self.cache_metric = {o: family.Metric(labels={"model": model, "outcome": o}) for o in ("hit", "miss", "store")}
+            self.cache_metric = {
+                o: family.Metric(labels={"model": model, "outcome": o}) for o in ("hit", "miss", "store")
+            }
 
     def _tensor(self, request, name: str, shape: tuple, dtype=torch.float32, required: bool = True):
         x = _input(request, name)
@@ -176,7 +180,9 @@ class NetworkModel:
             except InvalidArgument as e:
                 responses[i] = _error(str(e))
             except CondMiss as e:  # not the client's fault: the orchestrator resends with COND
-                responses[i] = _error(str(e), getattr(pb_utils.TritonError, "UNAVAILABLE", pb_utils.TritonError.INTERNAL))
+                responses[i] = _error(
+                    str(e), getattr(pb_utils.TritonError, "UNAVAILABLE", pb_utils.TritonError.INTERNAL)
+                )
         if good:
             # one evaluation for the whole dynamic batch
             names = list(inputs[0])
@@ -203,7 +209,8 @@ class RolloutModel:
         self.model, params = _load(args, "rollout")
         settings = get_settings()
         sessions = open_session_store(  # DISK_SESSION_URL: Redis, shared with the gateways
-            settings.session_url, ttl_s=float(params.get("session_ttl_s") or settings.session_ttl_s),
+            settings.session_url,
+            ttl_s=float(params.get("session_ttl_s") or settings.session_ttl_s),
             max_sessions=int(params.get("max_sessions") or settings.max_sessions),
         )
         self.service = RolloutService(self.model, TritonNetworks(self.model), sessions=sessions)

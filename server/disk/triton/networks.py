@@ -50,8 +50,9 @@ def request(model: str, inputs: list, outputs: list[str], device: torch.device) 
     if device.type == "cuda" and hasattr(pb_utils, "PreferredMemory"):
         # outputs stay on the orchestrator's GPU: no host round trip
         kw["preferred_memory"] = pb_utils.PreferredMemory(pb_utils.TRITONSERVER_MEMORY_GPU, device.index or 0)
-    return pb_utils.InferenceRequest(model_name=model, inputs=inputs, requested_output_names=outputs,
-                                     request_id=ROLLOUT_REQUEST.get(), **kw)
+    return pb_utils.InferenceRequest(
+        model_name=model, inputs=inputs, requested_output_names=outputs, request_id=ROLLOUT_REQUEST.get(), **kw
+    )
 
 
 async def infer(model: str, inputs: list, outputs: list[str], device: torch.device) -> list[torch.Tensor]:

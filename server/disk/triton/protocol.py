@@ -1,13 +1,52 @@
 """The wire names of the Triton models (declared once, in :mod:`disk_client.protocol`), and which
 weights of an Epona checkpoint each Triton model holds (the server's own business)."""
 
-from disk_client.protocol import (COND, COND_KEY, COND_MISS, IN_FRAMES, IN_POSES, INVALID_PREFIX, LATENTS, MST_MODEL, OUT_FRAMES,
-                                  OUT_STEP, OUT_TRACE, OUT_TRAJECTORY, POSE, POSES, ROLLOUT_MODEL, TIME, TRAJDIT_MODEL,
-                                  VELOCITY, VISDIT_MODEL, X)
+from disk_client.protocol import (
+    COND,
+    COND_KEY,
+    COND_MISS,
+    IN_FRAMES,
+    IN_POSES,
+    INVALID_PREFIX,
+    LATENTS,
+    MST_MODEL,
+    OUT_FRAMES,
+    OUT_STEP,
+    OUT_TRACE,
+    OUT_TRAJECTORY,
+    POSE,
+    POSES,
+    ROLLOUT_MODEL,
+    TIME,
+    TRAJDIT_MODEL,
+    VELOCITY,
+    VISDIT_MODEL,
+    X,
+)
 
-__all__ = ["COND", "COND_KEY", "COND_MISS", "IN_FRAMES", "IN_POSES", "INVALID_PREFIX", "LATENTS", "MST_MODEL",
-           "OUT_FRAMES", "OUT_STEP", "OUT_TRACE", "OUT_TRAJECTORY", "POSE", "POSES", "ROLLOUT_MODEL", "TIME",
-           "TRAJDIT_MODEL", "VELOCITY", "VISDIT_MODEL", "X", "PARTS"]
+__all__ = [
+    "COND",
+    "COND_KEY",
+    "COND_MISS",
+    "IN_FRAMES",
+    "IN_POSES",
+    "INVALID_PREFIX",
+    "LATENTS",
+    "MST_MODEL",
+    "OUT_FRAMES",
+    "OUT_STEP",
+    "OUT_TRACE",
+    "OUT_TRAJECTORY",
+    "POSE",
+    "POSES",
+    "ROLLOUT_MODEL",
+    "TIME",
+    "TRAJDIT_MODEL",
+    "VELOCITY",
+    "VISDIT_MODEL",
+    "X",
+    "PARTS",
+]
 
 # the weights of an Epona checkpoint each Triton model holds (the rest stays shapes only): VisDiT's
 # process also holds the MST's pose projectors, whose embedding of the first pose conditions it

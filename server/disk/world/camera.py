@@ -4,13 +4,10 @@ and the sky's clouds."""
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, fields, replace
 from typing import Any
 
 import numpy as np
-
-from disk_client.camera import Camera  # the pinhole model, shared with the client's figures
 
 from .config import Color
 
