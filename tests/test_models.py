@@ -129,7 +129,7 @@ def test_zero_correction_gives_the_baselines(model):
     the constant-velocity extrapolation of the last motion: the two baselines the model starts from."""
     from disk.models.poses import constant_velocity_poses, normalize_poses
     from disk.training.evaluate import constant_velocity
-    from disk.training.train import zero_init_outputs
+    from disk.training.objective import zero_init_outputs
 
     m = build_neural_model("tiny", seed=5)
     zero_init_outputs(m)

@@ -11,8 +11,8 @@ from disk.models.checkpoint import load_checkpoint
 from disk.models.neural import build_neural_model
 from disk.training.data import SceneBank, training_seeds
 from disk.training.evaluate import constant_velocity, evaluate_one_step
-from disk.training.train import (TrainConfig, chain_of_forward, compute_loss, encode_frames,
-                                 lr_at, sample_t, side_paths, train, zero_init_outputs)
+from disk.training.objective import chain_of_forward, compute_loss, encode_frames, sample_t, zero_init_outputs
+from disk.training.train import TrainConfig, lr_at, side_paths, train
 from disk.world import Scene
 
 FRAMES = 24

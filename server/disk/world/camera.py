@@ -9,7 +9,11 @@ from typing import Any
 
 import numpy as np
 
+from disk_client.camera import Camera  # the pinhole model, shared with the client's figures
+
 from .config import Color
+
+__all__ = ["Camera", "Palette", "SkyParams", "make_palette", "PALETTES", "LIGHTING_WEIGHTS"]
 
 
 @dataclass(frozen=True)
