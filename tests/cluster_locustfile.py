@@ -65,6 +65,10 @@ class SessionUser(HttpUser):
             if not line:
                 event = None
                 continue
+            if line.startswith(":"):  # an SSE comment (the gateway's keep-alive ping)
+                continue
+            if line.startswith("id: ") and line[4:].isdigit():
+                continue
             if line.startswith("event: ") and event is None:
                 event = line[7:]
                 continue
@@ -77,7 +81,7 @@ class SessionUser(HttpUser):
                 rec["garbled"].append(line[:80])
                 continue
             if event == "frame":
-                if len(doc.get("frames", [])) != 1 or len(doc.get("poses", [])) != 1:
+                if len(doc.get("frames", [])) != 1 or len(doc.get("trajectory", [])) != 1:
                     rec["garbled"].append(f"frame {doc.get('step')}: {len(doc.get('frames', []))} frames")
                 rec["steps"].append(doc["step"])
                 rec.setdefault("t_first", time.time())

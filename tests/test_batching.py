@@ -20,6 +20,7 @@ import time
 import httpx
 import pytest
 import torch
+
 from disk.models.registry import load_world_model
 from disk.orchestration import Cancelled
 from disk.orchestration.batching import Batcher, BatchingNetworks
@@ -313,7 +314,7 @@ def test_gateway_embedded_backend_serves_concurrent_streams(model, batching):
             for b in ("trajectory", "vision"):
                 assert e["decisions"][b] == ["".join("C" if m else "S" for m in col)
                                              for col in r.records[b].decisions.T.tolist()]
-            torch.testing.assert_close(torch.tensor(e["poses"], dtype=torch.float64), r.trajectory.to(torch.float64), rtol=0, atol=ATOL)
+            torch.testing.assert_close(torch.tensor(e["trajectory"], dtype=torch.float64), r.trajectory.to(torch.float64), rtol=0, atol=ATOL)
         assert events[-1]["event"] == "summary"
     if batching:
         st = backend._executor.stats

@@ -54,8 +54,8 @@ def test_every_model_has_the_same_variants():
 
 @pytest.mark.parametrize("model,variant", variants())
 def test_config_parses_and_its_warmup_fits_its_inputs(model, variant):
-    """Each file parses as Triton's ModelConfig protobuf; each warm-up sample feeds exactly the declared
-    inputs, with their data types, and dims that fit the declared dims (-1: any size)."""
+    """Each file parses as Triton's ModelConfig protobuf; each warm-up sample feeds the declared
+    inputs (all required ones), with their data types, and dims that fit the declared dims (-1: any size)."""
     pytest.importorskip("tritonclient.grpc")
     from tritonclient.grpc import model_config_pb2 as pb
 
@@ -64,7 +64,9 @@ def test_config_parses_and_its_warmup_fits_its_inputs(model, variant):
     declared = {i.name: i for i in cfg.input}
     for sample in cfg.model_warmup:
         assert sample.name and sample.batch_size >= 1
-        assert set(sample.inputs) == {i.name for i in cfg.input if not i.optional}, sample.name
+        # every required input, and optional ones only where declared (the branch models' COND is optional:
+        # a request may name a cached row by CKEY instead; the warm-up sends COND, a real evaluation)
+        assert {i.name for i in cfg.input if not i.optional} <= set(sample.inputs) <= set(declared), sample.name
         for name, data in sample.inputs.items():
             spec = declared[name]
             assert data.data_type == spec.data_type, name

@@ -97,7 +97,7 @@ def test_cond_goes_to_each_branch_model_once_per_rollout_step(analytic_server):
     after = metrics(analytic_server)
     assert_same(steps, embedded("analytic", 4, 2, 2, DiskConfig()), atol=1e-5)
     for model, b in (("trajdit", "trajectory"), ("visdit", "vision")):
-        calls = sum(s.info["network_calls"][b] for s in steps)
+        calls = sum(s.event.network_calls[b] for s in steps)
         got = {k: v - cond_cache(before, model)[k] for k, v in cond_cache(after, model).items()}
         # the first request of each rollout step stores both samples' rows, every later one hits
         assert got == {"store": 2 * 2, "hit": calls - 2, "miss": 0}, (model, got)
@@ -136,7 +136,7 @@ def test_an_evicted_cond_is_resent_and_the_stream_is_unchanged(small_cache_serve
     after = metrics(server)
     assert_same(steps, embedded("analytic", 6, 2, 2, DiskConfig(theta=0.05)), atol=1e-5)
     for model, b in (("trajdit", "trajectory"), ("visdit", "vision")):
-        calls = sum(s.info["network_calls"][b] for s in steps)
+        calls = sum(s.event.network_calls[b] for s in steps)
         got = {k: v - cond_cache(before, model)[k] for k, v in cond_cache(after, model).items()}
         # two rows never fit: a two-sample request after the first misses, and is resent with COND
         assert got["miss"] > 0 and got["hit"] + got["miss"] == calls - 2, (model, got)

@@ -197,7 +197,7 @@ def rollout_steps(model: EponaWorldModel, k: int, steps: int) -> dict:
     return out
 
 
-def triton_steps(model: EponaWorldModel, k: int, steps: int, config_name: str, timeout: float) -> dict:
+def triton_steps(model: EponaWorldModel, k: int, steps: int, config_name: str | None, timeout: float) -> dict:
     """The same rollout steps through Triton, on a checkpoint of ``model``'s random weights."""
     from disk_client.triton import stream_rollout
 
@@ -367,7 +367,12 @@ def main(argv=None) -> int:
     else:
         try:
             res["triton"] = triton_steps(
-                model, k, args.steps, "gpu" if dev.type == "cuda" else "cpu", timeout=left - 60
+                # on the CPU the default configs: configs/cpu.pbtxt warms up on the tiny model's shapes
+                model,
+                k,
+                args.steps,
+                "gpu" if dev.type == "cuda" else None,
+                timeout=left - 60,
             )
         except Exception as e:  # a benchmark reports what it could not measure
             res["triton"] = f"{type(e).__name__}: {e}"

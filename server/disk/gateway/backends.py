@@ -64,6 +64,9 @@ class BackendEvents:
     def cancelled(self) -> None:
         """A rollout was cancelled because its client went away."""
 
+    def server_left(self, server: str) -> None:
+        """``server`` left the pool (discovery no longer lists it): its per-server series end."""
+
 
 class Backend:
     name = "backend"
@@ -401,6 +404,7 @@ class TritonBackend(Backend):
                 del self.servers[u]
                 self._retire_channel(s)
                 log.info("Triton server left the pool (its rollouts finish there)", server=u, active=s.active)
+                self.events.server_left(u)
 
     async def probe_all(self) -> None:
         await asyncio.gather(*(self._probe(s) for s in list(self.servers.values())))

@@ -132,5 +132,16 @@ class GatewayMetrics:
     def cancelled(self) -> None:
         self.cancellations.inc()
 
+    def server_left(self, server: str) -> None:
+        for metric, labels in (
+            (self.failovers, [(server,)]),
+            (self.server_changes, [(server, "up"), (server, "down")]),
+        ):
+            for values in labels:
+                try:
+                    metric.remove(*values)
+                except KeyError:  # never exported with these labels
+                    pass
+
     def render(self) -> bytes:
         return generate_latest(self.registry)
