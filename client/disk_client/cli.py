@@ -8,13 +8,14 @@ import argparse
 import sys
 from collections.abc import Iterable
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 from pydantic import ValidationError
 
 from .errors import describe_validation_error
 from .flags import add_model_flags, given, namer
-from .protocol import DiskConfig, RolloutRequest
+from .protocol import DiskConfig, RolloutRequest, StepTrace
 from .step import Step
 
 # the request fields the command takes (trace and trace_sample are its own: --sample)
@@ -42,12 +43,18 @@ def build_parser() -> argparse.ArgumentParser:
 def record(steps: Iterable[Step], sample: int) -> dict:
     """The one loop over a streamed rollout: sample ``sample``'s frames, trajectories and trace
     entries, every sample's evaluations, the timings and the trace config."""
-    frames, trajs, entries, evals, timings, config = [], [], [], {"trajectory": [], "vision": []}, {}, None
+    frames: list[np.ndarray] = []
+    trajs: list[np.ndarray] = []
+    entries: list[dict[str, Any]] = []
+    evals: dict[str, list[Any]] = {"trajectory": [], "vision": []}
+    timings: dict[str, list[Any]] = {}
+    config: dict[str, Any] | None = None
     for s in steps:
         frames.append(s.frames[sample])
         trajs.append(s.trajectory[sample])
-        config = s.trace.config
-        entries.append({**s.trace.step, "gate": config["gate"]})
+        trace = cast(StepTrace, s.trace)  # the rollout was asked for traces
+        config = trace.config
+        entries.append({**trace.step, "gate": config["gate"]})
         for b in evals:
             evals[b].append(s.event.evaluations[b])
         for k, v in s.event.timings.items():

@@ -100,7 +100,7 @@ def add_model_flags(
     or an argument group). ``defaults``: an instance whose values the help shows; ``flags``: a flag
     other than ``--field-name`` for some fields; ``extra``: per field more ``add_argument`` keywords.
     Returns ``{flag: field}`` for :func:`given` and for naming fields in errors."""
-    env_prefix = model.model_config.get("env_prefix")
+    env_prefix = typing.cast("str | None", model.model_config.get("env_prefix"))
     out = {}
     for name in names if names is not None else model.model_fields:
         flag = (flags or {}).get(name) or flag_of(field_name(model, name))

@@ -8,6 +8,7 @@ import base64
 import io
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 
@@ -56,4 +57,4 @@ def assemble_trace(steps: Iterable[Step]) -> dict:
     steps = list(steps)
     if not steps or steps[0].trace is None:
         raise ValueError("the rollout was not asked for traces (trace=true)")
-    return {"config": steps[0].trace.config, "steps": [s.trace.step for s in steps]}
+    return {"config": steps[0].trace.config, "steps": [cast(StepTrace, s.trace).step for s in steps]}

@@ -8,7 +8,7 @@ from __future__ import annotations
 import json
 import queue
 from collections.abc import AsyncIterator, Iterator
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -54,6 +54,7 @@ def rollout_inputs(module: Any, frames: np.ndarray | None, poses: np.ndarray | N
         return []
     f = module.InferInput(P.IN_FRAMES, list(frames.shape), "UINT8")
     f.set_data_from_numpy(np.ascontiguousarray(frames, dtype=np.uint8))
+    poses = cast(np.ndarray, poses)  # given together with frames
     p = module.InferInput(P.IN_POSES, list(poses.shape), "FP32")
     p.set_data_from_numpy(np.ascontiguousarray(poses, dtype=np.float32))
     return [f, p]

@@ -15,11 +15,13 @@ returned in the answer's ``X-Request-ID`` and passed to Triton as the gRPC reque
 
 from __future__ import annotations
 
+import contextvars
 import logging
 import re
 import sys
 import uuid
-from typing import IO
+from collections.abc import Mapping, MutableMapping
+from typing import IO, Any
 
 import structlog
 
@@ -49,13 +51,13 @@ def new_request_id() -> str:
     return uuid.uuid4().hex
 
 
-def bind_request_id(request_id: str) -> dict:
+def bind_request_id(request_id: str) -> Mapping[str, contextvars.Token[Any]]:
     """Bind ``request_id`` into every log line of the current context (an asyncio task or thread
     and what it starts); returns the tokens that :func:`unbind` takes."""
     return structlog.contextvars.bind_contextvars(request_id=request_id)
 
 
-def unbind(tokens: dict) -> None:
+def unbind(tokens: Mapping[str, contextvars.Token[Any]]) -> None:
     """Undo a :func:`bind_request_id`."""
     structlog.contextvars.reset_contextvars(**tokens)
 
@@ -89,7 +91,7 @@ structlog.configure(
 )
 
 
-def _drop_color_message(_logger, _method, event: dict) -> dict:
+def _drop_color_message(_logger: Any, _method: str, event: MutableMapping[str, Any]) -> MutableMapping[str, Any]:
     event.pop("color_message", None)  # uvicorn's copy of the message with terminal colours
     return event
 

@@ -96,6 +96,7 @@ class RolloutService:
         stored = self.sessions.get(req.session_id) if req.seed_states is None and req.session_id is not None else None
         seed_states = choose_seed_states(req, batch, stored)
         seeds = [req.seed + b for b in range(batch)]
+        assert poses is not None  # both or neither, checked above; a scenario gives both
         try:
             return self.engine.start(frames, poses, seeds, seed_states=seed_states, start_step=req.start_step)
         except ValueError as e:

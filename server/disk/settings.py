@@ -8,7 +8,7 @@ from __future__ import annotations
 import hashlib
 import re
 from functools import lru_cache
-from typing import Literal
+from typing import Literal, cast
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -116,7 +116,7 @@ class Settings(BaseSettings):
     @classmethod
     def secret_fields(cls) -> set[str]:
         """The settings whose values may hold a credential: never echoed in an error."""
-        return {n for n, f in cls.model_fields.items() if (f.json_schema_extra or {}).get("secret")}
+        return {n for n, f in cls.model_fields.items() if cast(dict, f.json_schema_extra or {}).get("secret")}
 
     @property
     def triton_url_list(self) -> list[str]:

@@ -105,7 +105,7 @@ def trace_parameters() -> dict:
 
 
 ORCHESTRATOR_SERVICE = "disk-rollout"
-_orchestrator = {"tracer": None, "failed": False}
+_orchestrator: dict[str, Any] = {"tracer": None, "failed": False}
 
 
 def _orchestrator_tracer():

@@ -21,7 +21,7 @@ from __future__ import annotations
 import asyncio
 import json
 import time
-from typing import Any
+from typing import Any, cast
 
 import structlog
 
@@ -135,12 +135,12 @@ def observed_stream(stream, events):
                 outcome = "cancelled"  # it broke because it was cancelled
             if outcome == "cancelled":
                 events.cancelled()
-            fields = {"steps_streamed": done, "duration_s": round(time.perf_counter() - t0, 4)}
+            fields: dict[str, Any] = {"steps_streamed": done, "duration_s": round(time.perf_counter() - t0, 4)}
             if error is not None and outcome != "cancelled":
                 fields["error"] = error[:300]
             (log.warning if outcome == "failed" else log.info)(f"rollout {outcome}", **fields)
 
-    observed.__wrapped__ = stream
+    cast(Any, observed).__wrapped__ = stream
     return observed
 
 

@@ -54,7 +54,7 @@ from collections import deque
 from collections.abc import AsyncIterator, Callable
 from concurrent.futures import Executor, Future
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import torch
 
@@ -264,14 +264,14 @@ class Batcher(Executor):
         waiting = [r for r in self._rollouts if r.call is not None]
         if not waiting:
             return
-        kind = min((r.call.kind for r in waiting), key=PHASES.index)
-        group = [r for r in waiting if r.call.kind == kind]
-        for nets in dict.fromkeys(id(r.call.networks) for r in group):
-            self._evaluate([r for r in group if id(r.call.networks) == nets])
+        kind = min((cast(_Call, r.call).kind for r in waiting), key=PHASES.index)
+        group = [r for r in waiting if cast(_Call, r.call).kind == kind]
+        for nets in dict.fromkeys(id(cast(_Call, r.call).networks) for r in group):
+            self._evaluate([r for r in group if id(cast(_Call, r.call).networks) == nets])
         self._rollouts = [r for r in self._rollouts if not r.done]
 
     def _evaluate(self, group: list[Rollout]) -> None:
-        calls = [r.call for r in group]
+        calls = [cast(_Call, r.call) for r in group]  # the group: rollouts waiting on a call
         kind = calls[0].kind
         t0 = time.perf_counter()
         try:

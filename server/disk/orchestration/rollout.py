@@ -21,7 +21,7 @@ from typing import TypeVar
 import torch
 
 from ..models.base import Cond, WorldModel, gather_cond
-from ..schemas import BRANCHES, MAX_POSE_ABS, DiskConfig, SeedState
+from ..schemas import BRANCHES, MAX_POSE_ABS, DiskConfig, Gate, SeedState
 from .controller import BranchController, BranchRecord, beta_from_seeds, cross_modal_beta, gate_force, seed_parameters
 from .sampler import sample_branch
 
@@ -117,7 +117,7 @@ class StepResult:
     theta: torch.Tensor  # [B] theta_s used
     beta: torch.Tensor  # [B] beta_s of this step (seeds the next one)
     records: dict[str, BranchRecord]
-    gate: str
+    gate: Gate
     timings: dict[str, float] = field(default_factory=dict)
     network_calls: dict[str, int] = field(default_factory=dict)
 

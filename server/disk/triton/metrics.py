@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import triton_python_backend_utils as pb_utils  # only inside the Triton python backend
 
 from ..schemas import BRANCHES
@@ -13,14 +15,14 @@ COMPONENTS = ("mst", "trajectory", "vision", "decode", "controller")
 class RolloutMetrics:
     def __init__(self) -> None:
         # the families must outlive their metrics: keep them referenced
-        self._families = []
+        self._families: list[Any] = []
 
         def F(name, description, kind):
             family = pb_utils.MetricFamily(name=name, description=description, kind=kind)
             self._families.append(family)
             return family
 
-        F.COUNTER, F.GAUGE, F.HISTOGRAM = (
+        COUNTER, GAUGE, HISTOGRAM = (
             pb_utils.MetricFamily.COUNTER,
             pb_utils.MetricFamily.GAUGE,
             pb_utils.MetricFamily.HISTOGRAM,
@@ -28,7 +30,7 @@ class RolloutMetrics:
         evals = F(
             "disk_network_evaluations_total",
             "Diffusion steps by branch and decision (computed: a network evaluation; skipped: reused)",
-            F.COUNTER,
+            COUNTER,
         )
         self.evals = {
             (b, d): evals.Metric(labels={"branch": b, "decision": d}) for b in BRANCHES for d in ("computed", "skipped")
@@ -36,17 +38,17 @@ class RolloutMetrics:
         self.gate = F(
             "disk_gate_triggers_total",
             "Diffusion steps where the trajectory's safety flag forced vision compute",
-            F.COUNTER,
+            COUNTER,
         ).Metric(labels={})
-        self.step_hist = F("disk_rollout_step_duration_seconds", "Duration of one rollout step", F.HISTOGRAM).Metric(
+        self.step_hist = F("disk_rollout_step_duration_seconds", "Duration of one rollout step", HISTOGRAM).Metric(
             labels={}, buckets=STEP_BUCKETS
         )
-        comp = F("disk_component_duration_seconds", "Duration of one component within a rollout step", F.HISTOGRAM)
+        comp = F("disk_component_duration_seconds", "Duration of one component within a rollout step", HISTOGRAM)
         self.components = {c: comp.Metric(labels={"component": c}, buckets=STEP_BUCKETS) for c in COMPONENTS}
-        self.active_gauge = F("disk_active_rollouts", "Rollout requests in progress", F.GAUGE).Metric(labels={})
-        req = F("disk_rollout_requests_total", "Rollout requests by outcome", F.COUNTER)
+        self.active_gauge = F("disk_active_rollouts", "Rollout requests in progress", GAUGE).Metric(labels={})
+        req = F("disk_rollout_requests_total", "Rollout requests by outcome", COUNTER)
         self.requests = {o: req.Metric(labels={"outcome": o}) for o in ("ok", "invalid", "cancelled", "error")}
-        self.steps = F("disk_rollout_steps_total", "Rollout steps completed", F.COUNTER).Metric(labels={})
+        self.steps = F("disk_rollout_steps_total", "Rollout steps completed", COUNTER).Metric(labels={})
 
     def step(self, result, seconds: float) -> None:
         k = result.records["trajectory"].decisions.shape[0]

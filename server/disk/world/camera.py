@@ -9,6 +9,8 @@ from typing import Any
 
 import numpy as np
 
+from disk_client.camera import Camera as Camera  # re-exported: the pinhole model, shared with the client
+
 from .config import Color
 
 
