@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import json
 import queue
-from collections.abc import AsyncIterator, Iterator
+from collections.abc import AsyncGenerator, Iterator
 from typing import Any, cast
 
 import numpy as np
@@ -135,7 +135,7 @@ async def astream_rollout(
     frames: np.ndarray | None = None,
     poses: np.ndarray | None = None,
     request_id: str = "",
-) -> AsyncIterator[Step]:
+) -> AsyncGenerator[Step, None]:
     """:func:`stream_rollout` for asyncio. ``client``: a Triton gRPC address, or a
     ``tritonclient.grpc.aio.InferenceServerClient`` to reuse (it is left open). ``request_id``: the
     Triton request id (in Triton's log and traces, and in the orchestrator's log lines). Closing the

@@ -8,7 +8,7 @@ both serve requests through this one class.
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncGenerator, Callable
 
 import torch
 
@@ -104,7 +104,7 @@ class RolloutService:
 
     async def astream(
         self, req: RolloutRequest, state: RolloutState, cancelled: Callable[[], bool] | None = None
-    ) -> AsyncIterator[StepResult]:
+    ) -> AsyncGenerator[StepResult, None]:
         """The rollout steps of ``req``; raises :class:`Cancelled` when ``cancelled()`` turns true."""
         for _ in range(req.steps):
             if cancelled is not None and cancelled():

@@ -18,7 +18,7 @@ import inspect
 import socket
 import threading
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable, Iterable
+from collections.abc import AsyncGenerator, Awaitable, Callable, Iterable
 from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
@@ -73,7 +73,7 @@ class Backend:
     async def ready(self) -> bool:
         raise NotImplementedError
 
-    def stream(self, req: RolloutRequest, frames, poses, cancelled: threading.Event) -> AsyncIterator[StepEvent]:
+    def stream(self, req: RolloutRequest, frames, poses, cancelled: threading.Event) -> AsyncGenerator[StepEvent, None]:
         raise NotImplementedError
 
     async def start(self) -> None:
@@ -109,7 +109,7 @@ class EmbeddedBackend(Backend):
         if self.batching:
             if executor is not None and not isinstance(executor, Batcher):
                 raise ValueError("executor: the batching engine runs on a Batcher")
-            self._executor = executor or Batcher()
+            self._executor: Executor = executor or Batcher()
             if not isinstance(service.engine.networks, BatchingNetworks):
                 service.engine.networks = BatchingNetworks(service.engine.networks)
         else:
@@ -126,13 +126,13 @@ class EmbeddedBackend(Backend):
         return cls(executor.submit(make_service).result(), executor)
 
     @property
-    def sessions(self) -> SessionStore:
+    def sessions(self) -> SessionStore:  # type: ignore[override]  # a read-only view of the service's store
         return self.service.sessions
 
     async def ready(self) -> bool:
         return True
 
-    async def stream(self, req, frames, poses, cancelled: threading.Event) -> AsyncIterator[StepEvent]:
+    async def stream(self, req, frames, poses, cancelled: threading.Event) -> AsyncGenerator[StepEvent, None]:
         import torch
 
         loop = asyncio.get_running_loop()
@@ -234,7 +234,7 @@ def _cancelling() -> bool:
     """Whether the running task itself is being cancelled (a CancelledError can also come out of a
     gRPC call whose channel was closed, which is a failure of the server, not a cancellation)."""
     task = asyncio.current_task()
-    return task is not None and task.cancelling() > 0
+    return task is not None and task.cancelling() > 0  # type: ignore[attr-defined]  # Python 3.11+
 
 
 def dns_resolver(name_port: str) -> Callable[[], Awaitable[list[str]]]:
@@ -297,6 +297,7 @@ class TritonBackend(Backend):
     """
 
     name = "triton"
+    sessions: SessionStore  # always a store (a memory one unless given)
 
     def __init__(
         self,
@@ -385,6 +386,7 @@ class TritonBackend(Backend):
 
     async def _resolve(self) -> None:
         try:
+            assert self.resolver is not None  # the monitor resolves only with a resolver
             got = self.resolver()
             if inspect.isawaitable(got):
                 got = await asyncio.wait_for(got, max(2.0, self.probe_timeout_s))
@@ -497,7 +499,7 @@ class TritonBackend(Backend):
         servers[best].active += 1
         return servers[best]
 
-    async def stream(self, req, frames, poses, cancelled: threading.Event) -> AsyncIterator[StepEvent]:
+    async def stream(self, req, frames, poses, cancelled: threading.Event) -> AsyncGenerator[StepEvent, None]:
         self._bind_loop()
         stored = None
         if req.seed_states is None and req.session_id is not None:
@@ -547,7 +549,7 @@ class TritonBackend(Backend):
                     self._release(channel)
         raise BackendUnavailable(f"no Triton server could run the rollout: {'; '.join(notes) or 'no server known'}")
 
-    async def _stream_one(self, server, channel, flat, frames, poses, cancelled) -> AsyncIterator[StepEvent]:
+    async def _stream_one(self, server, channel, flat, frames, poses, cancelled) -> AsyncGenerator[StepEvent, None]:
         """One rollout on one server. Every failure of the server comes out as
         :class:`BackendFailure` naming it (and new streams to it get a fresh channel); refused input
         as :class:`InvalidRequest`."""
@@ -588,7 +590,7 @@ class TritonBackend(Backend):
                     frames=step.frames,
                     trajectory=step.trajectory,
                     info=step.event.model_dump(mode="json", exclude_none=True, exclude={"trace"}),
-                    trace=step.trace and step.trace.model_dump(),
+                    trace=step.trace.model_dump() if step.trace is not None else None,
                 )
                 if cancelled.is_set():
                     raise Cancelled("the client went away")
