@@ -23,6 +23,7 @@ from pathlib import Path
 
 from fastapi import APIRouter, FastAPI, Request
 from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse
+from pydantic import BaseModel
 
 from disk_client.protocol import EVENTS, NDJSON, SSE
 
@@ -225,7 +226,8 @@ def install_openapi(app: FastAPI, settings: Settings, context_frames: int) -> No
             return app.openapi_schema
         doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
         schemas = doc.setdefault("components", {}).setdefault("schemas", {})
-        for model in (RolloutBody, *EVENTS.values()):
+        documented: tuple[type[BaseModel], ...] = (RolloutBody, *EVENTS.values())
+        for model in documented:
             s = model.model_json_schema(ref_template="#/components/schemas/{model}")
             schemas.update(s.pop("$defs", {}))
             schemas[model.__name__] = s
@@ -242,4 +244,4 @@ def install_openapi(app: FastAPI, settings: Settings, context_frames: int) -> No
         app.openapi_schema = doc
         return doc
 
-    app.openapi = openapi
+    app.openapi = openapi  # type: ignore[method-assign]  # FastAPI's documented way to extend the schema

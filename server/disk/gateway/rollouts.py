@@ -16,7 +16,7 @@ import json
 import logging
 import threading
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncGenerator, Sequence
 
 import numpy as np
 from fastapi import Request
@@ -120,7 +120,8 @@ def decode_context(body: RolloutBody, image_size, context_frames):
     batch = len(ctx.frames)
     if len(ctx.poses) != batch:
         raise InvalidRequest(f"context.poses: expected {batch} samples (as context.frames), got {len(ctx.poses)}")
-    for name, rows in (("frames", ctx.frames), ("poses", ctx.poses)):
+    counted: tuple[tuple[str, Sequence[Sequence[object]]], ...] = (("frames", ctx.frames), ("poses", ctx.poses))
+    for name, rows in counted:
         for b, sample in enumerate(rows):
             if len(sample) != context_frames:
                 raise InvalidRequest(f"context.{name}[{b}]: expected {context_frames} frames, got {len(sample)}")
@@ -342,7 +343,7 @@ class RolloutServing:
             headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
         ), True
 
-    async def whole(self, events: AsyncIterator[BackendStep], first, cancelled: threading.Event) -> Response:
+    async def whole(self, events: AsyncGenerator[BackendStep, None], first, cancelled: threading.Event) -> Response:
         """A non-streamed rollout: one JSON document (the slot stays with the handler)."""
         steps = []
         try:
@@ -363,7 +364,7 @@ class RolloutServing:
         return Response(text, media_type="application/json")
 
     async def events(
-        self, events: AsyncIterator[BackendStep], first, cancelled: threading.Event, slot: Slot, ndjson: bool
+        self, events: AsyncGenerator[BackendStep, None], first, cancelled: threading.Event, slot: Slot, ndjson: bool
     ):
         """The stream's events as (kind, text, id): a ``frame`` per step, then ``summary`` or ``error``;
         the text is the SSE data, or with ``ndjson`` a whole NDJSON line. It holds the slot and

@@ -43,9 +43,9 @@ def build_backend(settings: Settings) -> tuple[Backend, tuple[int, int], int]:
             sessions=sessions,
         )
 
-    backend = EmbeddedBackend.build(make_service)
-    model = backend.service.model
-    return backend, model.codec.image_size, model.context_frames
+    embedded = EmbeddedBackend.build(make_service)
+    model = embedded.service.model
+    return embedded, model.codec.image_size, model.context_frames
 
 
 def build_app(settings: Settings | None = None):

@@ -39,7 +39,11 @@ log = get_logger("disk.triton.launcher")
 
 
 def trace_args(
-    mode: str, trace_file: Path | None = None, rate: int = 1, otel_endpoint: str = "", service_name: str = "disk-triton"
+    mode: str,
+    trace_file: str | Path | None = None,
+    rate: int = 1,
+    otel_endpoint: str = "",
+    service_name: str = "disk-triton",
 ) -> list[str]:
     """tritonserver's ``--trace-config`` flags: ``triton`` mode writes a JSON list of traces (one per
     request, each BLS request a child of its rollout's, with its ``request_id``) to ``trace_file`` at

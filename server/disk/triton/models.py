@@ -15,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import json
 import time
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -107,7 +108,7 @@ class NetworkModel:
         self.cond_width = d
         mb = float(params.get("cond_cache_mb") or 256)
         self.cache = CondCache(int(mb * 2**20)) if self.branch != "mst" else None
-        self.cache_metric = None
+        self.cache_metric: dict[str, Any] | None = None
         if self.cache is not None:
             self.cache_family = family = pb_utils.MetricFamily(  # kept: its metrics need it alive
                 "disk_cond_cache_total",
@@ -148,15 +149,16 @@ class NetworkModel:
                 raise InvalidArgument(f"{P.COND}: missing input (send COND, or CKEY naming rows sent before)")
         else:
             names = key_list(keys)
+            metric = cast("dict[str, Any]", self.cache_metric)  # made with the cache
             if cond is not None:
                 self.cache.put(names, cond)
-                self.cache_metric["store"].increment(len(names))
+                metric["store"].increment(len(names))
             else:
                 cond = self.cache.get(names)
                 if cond is None:
-                    self.cache_metric["miss"].increment(1)
+                    metric["miss"].increment(1)
                     raise CondMiss(f"{P.COND_MISS}: {self.branch} holds no COND row for some of the {len(names)} keys")
-                self.cache_metric["hit"].increment(1)
+                metric["hit"].increment(1)
         out[P.COND] = cond
         return out
 
