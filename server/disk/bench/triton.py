@@ -25,7 +25,9 @@ import statistics
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -124,7 +126,7 @@ def floor_repository(dst: Path, model) -> Path:
     return dst
 
 
-def floor_cases(model) -> dict:
+def floor_cases(model) -> tuple[dict, int]:
     """(target model, inputs of every request, inputs of the first only) for each case: a branch
     request naming its COND rows by key (what a cache hit sends), and one carrying COND (before)."""
     n, c = model.vision_shape
@@ -224,7 +226,10 @@ def network_inputs(model, name: str) -> dict:
     rng = np.random.default_rng(0)
     t, (n, c) = model.context_frames, model.vision_shape
     d = sum(int(np.prod(s)) for s in cond_spec(model).values())
-    f = lambda *s: rng.standard_normal(s).astype(np.float32)
+
+    def f(*s: int) -> np.ndarray:
+        return rng.standard_normal(s).astype(np.float32)
+
     return {
         P.MST_MODEL: {P.LATENTS: f(1, t, n, c), P.POSES: f(1, t, 3) * 0.1},
         P.TRAJDIT_MODEL: {
@@ -364,14 +369,18 @@ def run(seeds=(0, 1, 2), steps=3, throughput_steps=2, sizing: bool = True, budge
             res["floor"] = measure_floor(url, model)
             for name, settings in POLICIES.items():
                 cfg = DiskConfig(**settings)
-                rows = {"embedded (1 thread)": [], f"embedded ({default_threads} threads)": [], "triton": []}
-                started = {}
+                rows: dict[str, list[Any]] = {
+                    "embedded (1 thread)": [],
+                    f"embedded ({default_threads} threads)": [],
+                    "triton": [],
+                }
+                started: dict[str, float] = {}
 
                 def emb(path, seed, cfg=cfg, started=started):
                     started.setdefault(path, time.perf_counter())
                     return _embedded_steps(engine, model, cfg, [seed], steps, started[path] + budget_s)
 
-                paths = {
+                paths: dict[str, tuple[int, Callable[[int], Any]]] = {
                     "embedded (1 thread)": (1, lambda seed: emb("1", seed)),
                     f"embedded ({default_threads} threads)": (default_threads, lambda seed: emb("default", seed)),
                     "triton": (
