@@ -496,7 +496,7 @@ class RolloutResult(BaseModel):
 
 
 # the names of the streamed events and what each carries
-EVENTS = {"frame": StepEvent, "summary": SummaryEvent, "error": ErrorEvent}
+EVENTS: dict[str, type[BaseModel]] = {"frame": StepEvent, "summary": SummaryEvent, "error": ErrorEvent}
 
 
 def summarize(steps: list[StepEvent]) -> SummaryEvent:

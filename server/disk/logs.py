@@ -21,7 +21,7 @@ import re
 import sys
 import uuid
 from collections.abc import Mapping, MutableMapping
-from typing import IO, Any
+from typing import IO, Any, cast
 
 import structlog
 
@@ -51,10 +51,10 @@ def new_request_id() -> str:
     return uuid.uuid4().hex
 
 
-def bind_request_id(request_id: str) -> Mapping[str, contextvars.Token[Any]]:
+def bind_request_id(request_id: str) -> dict[str, contextvars.Token[Any]]:
     """Bind ``request_id`` into every log line of the current context (an asyncio task or thread
     and what it starts); returns the tokens that :func:`unbind` takes."""
-    return structlog.contextvars.bind_contextvars(request_id=request_id)
+    return cast("dict[str, contextvars.Token[Any]]", structlog.contextvars.bind_contextvars(request_id=request_id))
 
 
 def unbind(tokens: Mapping[str, contextvars.Token[Any]]) -> None:

@@ -152,7 +152,7 @@ def measure_floor(url: str, model, n: int = 150, warmup: int = 15) -> dict:
 
     cases, cond_bytes = floor_cases(model)
     client = grpcclient.InferenceServerClient(url)
-    out = {"cond_bytes": cond_bytes, "calls": {}, "eval_ms": {}}
+    out: dict[str, Any] = {"cond_bytes": cond_bytes, "calls": {}, "eval_ms": {}}
     try:
         for name, (target, inputs, first) in cases.items():
             spec = {"model": target, "inputs": inputs, "first": first, "n": n, "warmup": warmup}
@@ -380,13 +380,13 @@ def run(seeds=(0, 1, 2), steps=3, throughput_steps=2, sizing: bool = True, budge
                     started.setdefault(path, time.perf_counter())
                     return _embedded_steps(engine, model, cfg, [seed], steps, started[path] + budget_s)
 
+                def tri(seed: int, settings: dict = settings) -> Any:
+                    return _triton_steps(url, settings, seed, steps)
+
                 paths: dict[str, tuple[int, Callable[[int], Any]]] = {
                     "embedded (1 thread)": (1, lambda seed: emb("1", seed)),
                     f"embedded ({default_threads} threads)": (default_threads, lambda seed: emb("default", seed)),
-                    "triton": (
-                        default_threads,
-                        lambda seed, settings=settings: _triton_steps(url, settings, seed, steps),
-                    ),
+                    "triton": (default_threads, tri),
                 }
                 for seed in seeds:  # interleaved
                     for path, (threads, fn) in paths.items():

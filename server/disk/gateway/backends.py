@@ -21,7 +21,7 @@ import time
 from collections.abc import AsyncGenerator, Awaitable, Callable, Iterable
 from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -33,6 +33,9 @@ from ..service import InvalidRequest, RolloutService, choose_seed_states
 from ..sessions import MemorySessionStore, SessionStore
 from ..tracing import trace_parameters
 from ..triton import protocol as P
+
+if TYPE_CHECKING:
+    from ..orchestration.batching import Batcher
 
 
 @dataclass
@@ -181,7 +184,8 @@ class EmbeddedBackend(Backend):
         def stop() -> bool:
             return cancelled.is_set() or gone.is_set()
 
-        self._executor.add(self.service.astream(req, state, cancelled=stop), emit)
+        batcher = cast("Batcher", self._executor)  # batching runs on a Batcher
+        batcher.add(self.service.astream(req, state, cancelled=stop), emit)
         try:
             while True:
                 kind, value = await queue.get()
