@@ -8,7 +8,7 @@ both serve requests through this one class.
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncGenerator, Callable
 
 import torch
 
@@ -96,6 +96,7 @@ class RolloutService:
         stored = self.sessions.get(req.session_id) if req.seed_states is None and req.session_id is not None else None
         seed_states = choose_seed_states(req, batch, stored)
         seeds = [req.seed + b for b in range(batch)]
+        assert poses is not None  # both or neither, checked above; a scenario gives both
         try:
             return self.engine.start(frames, poses, seeds, seed_states=seed_states, start_step=req.start_step)
         except ValueError as e:
@@ -103,7 +104,7 @@ class RolloutService:
 
     async def astream(
         self, req: RolloutRequest, state: RolloutState, cancelled: Callable[[], bool] | None = None
-    ) -> AsyncIterator[StepResult]:
+    ) -> AsyncGenerator[StepResult, None]:
         """The rollout steps of ``req``; raises :class:`Cancelled` when ``cancelled()`` turns true."""
         for _ in range(req.steps):
             if cancelled is not None and cancelled():

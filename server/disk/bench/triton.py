@@ -22,7 +22,9 @@ import statistics
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -101,20 +103,24 @@ def run(seeds=(0, 1, 2), steps=3, throughput_steps=2, sizing: bool = True, budge
             res["floor"] = measure_floor(url, model)
             for name, settings in POLICIES.items():
                 cfg = DiskConfig(**settings)
-                rows = {"embedded (1 thread)": [], f"embedded ({default_threads} threads)": [], "triton": []}
-                started = {}
+                rows: dict[str, list[Any]] = {
+                    "embedded (1 thread)": [],
+                    f"embedded ({default_threads} threads)": [],
+                    "triton": [],
+                }
+                started: dict[str, float] = {}
 
                 def emb(path, seed, cfg=cfg, started=started):
                     started.setdefault(path, time.perf_counter())
                     return _embedded_steps(engine, model, cfg, [seed], steps, started[path] + budget_s)
 
-                paths = {
+                def tri(seed: int, settings: dict = settings) -> Any:
+                    return _triton_steps(url, settings, seed, steps)
+
+                paths: dict[str, tuple[int, Callable[[int], Any]]] = {
                     "embedded (1 thread)": (1, lambda seed: emb("1", seed)),
                     f"embedded ({default_threads} threads)": (default_threads, lambda seed: emb("default", seed)),
-                    "triton": (
-                        default_threads,
-                        lambda seed, settings=settings: _triton_steps(url, settings, seed, steps),
-                    ),
+                    "triton": (default_threads, tri),
                 }
                 for seed in seeds:  # interleaved
                     for path, (threads, fn) in paths.items():

@@ -12,6 +12,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -38,6 +39,7 @@ class TritonPythonModel:
 _FLOOR_BLS = '''"""Bench only: times N BLS round trips to one model from inside a python-backend stub."""
 import json
 import time
+from typing import Any
 
 import numpy as np
 import triton_python_backend_utils as pb_utils
@@ -101,7 +103,7 @@ def floor_repository(dst: Path, model) -> Path:
     return dst
 
 
-def floor_cases(model) -> dict:
+def floor_cases(model) -> tuple[dict, int]:
     """(target model, inputs of every request, inputs of the first only) for each case: a branch
     request naming its COND rows by key (what a cache hit sends), and one carrying COND (before)."""
     n, c = model.vision_shape
@@ -127,7 +129,7 @@ def measure_floor(url: str, model, n: int = 150, warmup: int = 15) -> dict:
 
     cases, cond_bytes = floor_cases(model)
     client = grpcclient.InferenceServerClient(url)
-    out = {"cond_bytes": cond_bytes, "calls": {}, "eval_ms": {}}
+    out: dict[str, Any] = {"cond_bytes": cond_bytes, "calls": {}, "eval_ms": {}}
     try:
         for name, (target, inputs, first) in cases.items():
             spec = {"model": target, "inputs": inputs, "first": first, "n": n, "warmup": warmup}
@@ -201,7 +203,10 @@ def network_inputs(model, name: str) -> dict:
     rng = np.random.default_rng(0)
     t, (n, c) = model.context_frames, model.vision_shape
     d = sum(int(np.prod(s)) for s in cond_spec(model).values())
-    f = lambda *s: rng.standard_normal(s).astype(np.float32)
+
+    def f(*s: int) -> np.ndarray:
+        return rng.standard_normal(s).astype(np.float32)
+
     return {
         P.MST_MODEL: {P.LATENTS: f(1, t, n, c), P.POSES: f(1, t, 3) * 0.1},
         P.TRAJDIT_MODEL: {
