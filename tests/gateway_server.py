@@ -64,3 +64,26 @@ def read_until_frames(lines, n):
 
 def gateway_metric(g, name, **labels):
     return metric(httpx.get(g.url + "/metrics", timeout=10).text, name, **labels)
+
+
+def decisions_of(results):
+    """Per rollout step and branch, each sample's C (computed) / S (skipped) string."""
+    return [{b: ["".join("C" if m else "S" for m in col) for col in r.records[b].decisions.T.tolist()]
+             for b in ("trajectory", "vision")} for r in results]
+
+
+def embedded_run(seed, batch, steps, config=None):
+    """The same rollout in the embedded engine (the analytic model), for streams to equal."""
+    import torch
+
+    from disk.orchestration import RolloutEngine
+    from disk.schemas import DiskConfig
+    from disk.world import scene_contexts
+
+    model = load_world_model("analytic").model
+    config = config if config is not None else DiskConfig()
+
+    seeds = [seed + b for b in range(batch)]
+    frames, poses = scene_contexts(seeds, model.codec.image_size, model.context_frames)
+    state = RolloutEngine(model).start(torch.from_numpy(frames), torch.from_numpy(poses), seeds)
+    return RolloutEngine(model).run(state, config, steps)
