@@ -207,9 +207,9 @@ def write_batching(results: list[dict], args) -> int:
         "encode), the gateway's PNG and JSON work and locust's own, all on the same 2 cores; and with DISK the "
         "rollouts' per-sample decisions differ, so fewer samples share each call, and a newcomer's MST and "
         "TrajDiT calls run alone while the others' VisDiT calls wait for it (short streams make newcomers "
-        "frequent). The load columns say how far each cell's conditions were from an idle machine: with a load "
-        "of ~12 on 2 cores the engine thread gets a small and varying share of a core, so cells differ by noise "
-        "of the order of the effect; the run is not repeated (the machine is shared).",
+        "frequent). The load columns say how far each cell's conditions were from an idle machine (2 cores: a "
+        "load well above 2 leaves the engine thread a small and varying share of a core, and cells then differ by "
+        "noise of the order of the effect).",
         "",
         "<!-- bench:loadtest-batching:end -->",
         "",
