@@ -174,7 +174,8 @@ def _evals(item) -> float:
     r = item[1]
     if hasattr(r, "records"):
         return float(r.evaluations("trajectory")[0] + r.evaluations("vision")[0])
-    return float(r.info["evaluations"]["trajectory"][0] + r.info["evaluations"]["vision"][0])
+    ev = r.event.evaluations  # a client Step: the step event's counts per sample
+    return float(ev.trajectory[0] + ev.vision[0])
 
 
 def render(res: dict, k: int = 100) -> str:
@@ -203,7 +204,7 @@ def render(res: dict, k: int = 100) -> str:
             m = statistics.median(t for t, _ in items)
             ev = statistics.fmean(_evals(x) for x in items)
             med[(policy, path)] = (m, ev)
-            tim = [x[1].info["timings"] if path == "triton" else x[1].timings for x in items]
+            tim = [x[1].event.timings if path == "triton" else x[1].timings for x in items]
             comp = " / ".join(
                 f"{1000 * statistics.median(t[c] for t in tim):.0f}"
                 for c in ("mst_s", "trajectory_s", "vision_s", "controller_s")
