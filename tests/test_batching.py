@@ -128,8 +128,9 @@ def wait_all(collectors, timeout=300) -> None:
         assert c.done.wait(timeout), "a rollout did not finish"
 
 
-def test_concurrent_rollouts_batched_equal_each_alone_and_share_each_network_call(model):
-    reqs = [request(1, "disk"), request(2, "none"), request(3, "uniform"), request(4, "disk", theta=0.05, max_skips=2)]
+def together_equal_each_alone(model, reqs):
+    """Run ``reqs`` batched, started together; each ends normally and equals the rollout run alone.
+    Returns the collectors and the batcher's call statistics."""
     refs = [alone(model, r) for r in reqs]
     svc, batcher = batched_service(model)
     try:
@@ -140,7 +141,12 @@ def test_concurrent_rollouts_batched_equal_each_alone_and_share_each_network_cal
     for c, ref in zip(cs, refs):
         assert c.end == [("end", None)]
         assert_same(c.items, ref)
-    st = batcher.stats
+    return cs, batcher.stats
+
+
+def test_concurrent_rollouts_batched_equal_each_alone_and_share_each_network_call(model):
+    reqs = [request(1, "disk"), request(2, "none"), request(3, "uniform"), request(4, "disk", theta=0.05, max_skips=2)]
+    cs, st = together_equal_each_alone(model, reqs)
     per_rollout = {b: sum(s.network_calls[b] for c in cs for s in c.items) for b in ("trajectory", "vision")}
     # merged: per rollout step one MST call and one decoder call for all four
     assert st.calls["condition"] == 2 and st.merged["condition"] == 8
@@ -153,17 +159,8 @@ def test_concurrent_rollouts_batched_equal_each_alone_and_share_each_network_cal
 
 def test_rollouts_with_different_diffusion_steps_and_batches_share_a_batch(model):
     reqs = [request(5, "disk", k=4), request(6, "none", k=8), request(7, "disk", k=6).model_copy(update={"batch": 2})]
-    refs = [alone(model, r) for r in reqs]
-    svc, batcher = batched_service(model)
-    try:
-        cs = start_together(batcher, svc, reqs)
-        wait_all(cs)
-    finally:
-        batcher.shutdown()
-    for c, ref in zip(cs, refs):
-        assert c.end == [("end", None)]
-        assert_same(c.items, ref)
-    assert batcher.stats.calls["vision"] == 2 * 8  # the longest branch sets the pace
+    _, st = together_equal_each_alone(model, reqs)
+    assert st.calls["vision"] == 2 * 8  # the longest branch sets the pace
 
 
 def test_a_rollout_joins_midway_and_catches_up_within_its_first_step(model):

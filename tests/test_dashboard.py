@@ -117,7 +117,7 @@ def query(base: str, expr: str) -> list:
 def test_every_panel_variable_and_rule_against_a_real_prometheus(tmp_path):
     pytest.importorskip("pytriton")
     from disk.gateway.app import create_app
-    from disk.gateway.backends import TritonBackend
+    from disk.gateway.triton_backend import TritonBackend
     from disk.triton.launcher import TritonServer
 
     triton = TritonServer.on_free_ports(env={"DISK_MODEL": "analytic"}, log_file=tmp_path / "t.log").start(timeout=180)

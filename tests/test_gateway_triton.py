@@ -11,7 +11,7 @@ import httpx
 import pytest
 
 from disk.gateway.app import create_app
-from disk.gateway.backends import TritonBackend
+from disk.gateway.triton_backend import TritonBackend
 from gateway_server import Gateway, decisions_of, embedded_run, free_port, gateway_metric, read_until_frames, settings
 from prom import metric, metrics
 from sse import sse_events
@@ -316,7 +316,7 @@ def test_triton_servers_found_by_a_resolver_join_and_leave_the_pool(tritons):
 
 
 def test_the_gateway_finds_triton_by_dns(tritons):
-    from disk.gateway.backends import dns_resolver
+    from disk.gateway.triton_backend import dns_resolver
     from disk.gateway.server import build_app
 
     a, _ = tritons

@@ -142,7 +142,7 @@ class FlakyTriton:
 
 def test_failover_is_logged_and_counted_and_the_request_id_reaches_the_orchestrators_log(tmp_path, lines):
     pytest.importorskip("pytriton")
-    from disk.gateway.backends import TritonBackend
+    from disk.gateway.triton_backend import TritonBackend
     from disk.triton.launcher import TritonServer
 
     log_file = tmp_path / "triton.log"

@@ -18,7 +18,7 @@ pytest.importorskip("pytriton")
 
 from disk import logs  # noqa: E402
 from disk.gateway.app import create_app  # noqa: E402
-from disk.gateway.backends import TritonBackend  # noqa: E402
+from disk.gateway.triton_backend import TritonBackend  # noqa: E402
 from disk.triton.launcher import TritonServer, trace_args  # noqa: E402
 from gateway_server import Gateway, settings  # noqa: E402
 from log_lines import Lines  # noqa: E402

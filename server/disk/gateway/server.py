@@ -5,7 +5,8 @@ from __future__ import annotations
 from ..sessions import open_session_store
 from ..settings import Settings, get_settings
 from .app import create_app
-from .backends import Backend, EmbeddedBackend, TritonBackend, dns_resolver
+from .backends import Backend, EmbeddedBackend
+from .triton_backend import TritonBackend, dns_resolver
 
 
 def build_backend(settings: Settings) -> tuple[Backend, tuple[int, int], int]:
