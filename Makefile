@@ -21,7 +21,7 @@ DEMO_STEPS ?= 20
 # a validation scene of the world (seeds from 1 000 000 on were never trained on)
 DEMO_SEED ?= 1000001
 
-.PHONY: help venv system-deps demo lint test bench bench-gpu smoke-epona eval train train-finetune serve serve-triton loadtest clean
+.PHONY: help venv system-deps demo lint test bench bench-gpu smoke-epona eval train train-finetune train-traj serve serve-triton loadtest clean
 
 help:
 	@echo "make demo   - a closed-loop DISK rollout on the embedded default model, into $(OUT)/demo (installs torch, CPU, and the package: no Triton)"
@@ -32,7 +32,8 @@ help:
 	@echo "make smoke-epona - one rollout step of Epona at full size on the CPU (K=2), with its peak memory"
 	@echo "make eval   - the evaluation on 16 held-out scenes into BENCHMARKS.md (about 20 min; QUICK=1: about 1 min)"
 	@echo "make train  - train the frame codec, then the tiny model, on the synthetic world (about 1 h 40 min; RESUME=1 continues)"
-	@echo "make train-finetune - the fine-tune that made the shipped checkpoint from make train's (about 1 h; RESUME=1 continues)"
+	@echo "make train-finetune - the fine-tune of make train's checkpoint (about 1 h; RESUME=1 continues)"
+	@echo "make train-traj - then TrajDiT alone on frozen MST features: the shipped checkpoint (about 1 h; RESUME=1 continues)"
 	@echo "make serve  - the HTTP gateway on :8080 (embedded engine; TRITON=host:port for the Triton backend)"
 	@echo "make loadtest - locust against a local gateway, pass/fail on failure ratio and p95 (BACKEND=triton)"
 	@echo "make serve-triton - the Triton server on model_repository/ (CPU, configs/cpu.pbtxt; MODEL=analytic for the analytic backend)"
@@ -131,6 +132,20 @@ train-finetune: $(STAMP)
 	cp $(FT_DIR)/tiny.train.json server/disk/weights/tiny.finetune.json
 	cp $(FT_DIR)/tiny.loss.png server/disk/weights/tiny.finetune.loss.png
 	$(PY) -c "import json; p='server/disk/weights/tiny.codec.json'; d=json.load(open(p)); d['decoder_fine_tune_2']=json.load(open('$(FT_DIR)/codec_ft.json')); json.dump(d, open(p, 'w'), indent=1)"
+
+# then TrajDiT alone (make train-traj): 60 min on the frozen MST features of the checkpoint before
+# it (kept as $(TRAJ_DIR)/init.safetensors), the best EMA chosen on held-out validation scenes that
+# make eval does not report on; MST, VisDiT and codec unchanged
+TRAJ_DIR ?= $(OUT)/train-traj
+train-traj: $(STAMP)
+	@mkdir -p $(TRAJ_DIR)
+	@test -f $(TRAJ_DIR)/init.safetensors || cp server/disk/weights/tiny.safetensors $(TRAJ_DIR)/init.safetensors
+	OMP_WAIT_POLICY=PASSIVE $(DISK) train-traj --init $(TRAJ_DIR)/init.safetensors --out $(TRAJ_DIR)/tiny.safetensors \
+	  --state-dir $(TRAJ_DIR) $(if $(wildcard $(FT_DIR)/bank-train-120x60-s0.pt),--bank $(FT_DIR)/bank-train-120x60-s0.pt) \
+	  --num-scenes 120 --frames-per-scene 60 --minutes 60 --batch-size 128 --lr 2e-4 --ema-decay 0.998 --eval-every 300 \
+	  --threads 2 $(if $(RESUME),--resume)
+	cp $(TRAJ_DIR)/tiny.safetensors server/disk/weights/tiny.safetensors
+	cp $(TRAJ_DIR)/tiny.traj.json server/disk/weights/tiny.traj.json
 
 serve: $(STAMP)
 	$(DISK) serve $(if $(MODEL),--model $(MODEL)) $(if $(TRITON),--triton-url $(TRITON))

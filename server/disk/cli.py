@@ -41,6 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="disk",
         description="DISK-Serve: dynamic inference skipping for driving world models",
         epilog="also: disk train-codec ... (train the frame codec), disk train ... (train the tiny model on the world), "
+        "disk train-traj ... (fine-tune TrajDiT alone on frozen MST features), "
         "disk eval ... (the evaluation), disk convert-epona ... (Epona's released weights into a checkpoint); "
         "see --help of each",
     )
@@ -336,6 +337,7 @@ DELEGATED = {
     "train": "disk.training.train",
     "convert-epona": "disk.models.epona.convert",
     "train-codec": "disk.training.codec",
+    "train-traj": "disk.training.traj_finetune",
 }
 
 

@@ -10,10 +10,11 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..models.poses import constant_velocity_poses
 from ..orchestration import RolloutEngine
 from ..orchestration.controller import BranchRecord
 from ..schemas import BRANCHES, DiskConfig
-from ..world.geometry import compose, integrate_deltas
+from ..world.geometry import integrate_deltas
 from ..world.scoring import score_path
 from .plan import Costs, EvalConfig, expected_evals
 
@@ -132,14 +133,9 @@ def seam_ratio(frames: np.ndarray, patch: int) -> np.ndarray:
 
 
 def constant_velocity(last: np.ndarray, horizon: int) -> np.ndarray:
-    """``[n, 3]`` last frame-to-frame motions -> ``[n, horizon, 3]`` poses relative to the current
-    frame, the motion repeated (composed in SE(2))."""
-    out = np.empty((len(last), horizon, 3), dtype=np.float64)
-    p = np.asarray(last, np.float64)
-    out[:, 0] = p
-    for j in range(1, horizon):
-        out[:, j] = compose(out[:, j - 1], last.astype(np.float64))
-    return out
+    """``[n, 3]`` last frame-to-frame motions -> ``[n, horizon, 3]`` float64 poses relative to the
+    current frame, the motion repeated (:func:`disk.models.poses.constant_velocity_poses`)."""
+    return constant_velocity_poses(torch.from_numpy(np.asarray(last, np.float64)), horizon).numpy()
 
 
 def driving_scores(scenes, start, paths) -> dict:

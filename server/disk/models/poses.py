@@ -24,8 +24,9 @@ def denormalize_poses(poses: torch.Tensor) -> torch.Tensor:
 def constant_velocity_poses(motion: torch.Tensor, horizon: int) -> torch.Tensor:
     """``[b, 3]`` frame-to-frame motions (physical) -> ``[b, horizon, 3]`` poses relative to the
     current frame that repeat the motion (SE(2) composition, yaw in degrees, not wrapped): the
-    constant-velocity extrapolation."""
-    motion = motion.float()
+    constant-velocity extrapolation, in float64 for float64 motions, else float32 (the one
+    implementation: the model's prior and the evaluation's baseline)."""
+    motion = motion if motion.dtype == torch.float64 else motion.float()
     dx, dy, dyaw = motion.unbind(-1)
     poses = []
     x = torch.zeros_like(dx)

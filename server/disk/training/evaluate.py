@@ -18,7 +18,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from ..world.geometry import compose
+from ..evaluation.running import constant_velocity
 
 HORIZONS_S = (1.0, 2.0, 3.0)
 
@@ -29,18 +29,6 @@ def _scene(s, image_size):
     from .data import _make_scene
 
     return _make_scene(int(s), image_size)
-
-
-def constant_velocity(delta: np.ndarray, horizon: int = 15) -> np.ndarray:
-    """``[b, 3]`` last frame-to-frame motions -> ``[b, horizon, 3]`` poses relative to the current
-    frame, repeating the motion."""
-    out = np.empty((delta.shape[0], horizon, 3), dtype=np.float64)
-    p = delta.astype(np.float64)
-    out[:, 0] = p
-    for k in range(1, horizon):
-        p = compose(p, delta.astype(np.float64))
-        out[:, k] = p
-    return out
 
 
 def _psnr(mse: float) -> float:

@@ -10,6 +10,7 @@ import torch
 from torch import nn
 
 from ..models.codec import ConvCodec
+from ..models.config import ModelConfig
 from ..models.neural import NeuralWorldModel, build_neural_model, extra_cond
 from ..models.poses import denormalize_poses, normalize_poses
 from ..models.trajdit import residual_scale
@@ -181,6 +182,19 @@ def chain_of_forward(
     return latents, poses
 
 
+def traj_loss(
+    cfg: ModelConfig, out: torch.Tensor, data: torch.Tensor, velocity: torch.Tensor | None = None
+) -> torch.Tensor:
+    """TrajDiT's loss: with ``cv_residual`` the clean poses' error in units of the correction's
+    scale, else the velocity's error (``velocity``: the target ``data - noise``)."""
+    if cfg.traj_target == "cv_residual":
+        scale = residual_scale(cfg).to(out.device)
+        return torch.mean(((out - data) / scale) ** 2)
+    if velocity is None:
+        raise ValueError("a velocity head's loss needs the target velocity")
+    return torch.mean((out - velocity) ** 2)
+
+
 def compute_loss(
     model: NeuralWorldModel,
     batch: Batch,
@@ -209,12 +223,7 @@ def compute_loss(
     t_tr = sample_t(b, model.traj_len, gen, t_std)
     x_tr, tgt_tr = flow_pair(tr_data, t_tr, gen)
     out_tr = traj_forward(model, x_tr, t_tr, ctx, extra)
-    if cfg.traj_target == "cv_residual":
-        # the clean poses, the error measured in units of the correction's scale
-        scale = residual_scale(cfg).to(out_tr.device)
-        loss_tr = torch.mean(((out_tr - tr_data) / scale) ** 2)
-    else:
-        loss_tr = torch.mean((out_tr - tgt_tr) ** 2)
+    loss_tr = traj_loss(cfg, out_tr, tr_data, tgt_tr)
     # vision branch (teacher-forced on the real first future pose)
     extra = {k: _repeat(v, vis_draws) for k, v in extra0.items()}
     ctx = _repeat(ctx0, vis_draws)

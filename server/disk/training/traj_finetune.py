@@ -1,0 +1,331 @@
+"""TrajDiT fine-tuned alone, on the frozen MST features of a checkpoint (``disk train-traj``).
+
+The joint training (:mod:`disk.training.train`) spends most of its time in the MST and VisDiT, so
+TrajDiT sees few samples. Here the MST, VisDiT and codec of ``init`` stay as they are: the MST
+tokens and the constant-velocity prior of every training window are computed once (and cached),
+and TrajDiT is trained on them with large batches, under the same objective as the joint training
+(:func:`disk.training.objective.traj_loss`), with an EMA of its weights.
+
+Selection: every ``eval_every`` steps the EMA is sampled (the engine's own trajectory velocity and
+Euler sampler, ``diffusion_steps`` steps) on held-out windows of ``select_scenes`` validation
+scenes that start ``select_offset`` seeds into the validation split, so they are disjoint from the
+scenes ``disk eval`` reports on (the first validation seeds). The score is the mean, over the 1, 2
+and 3 s horizons, of the open-loop L2 divided by constant velocity's; the best EMA (the initial
+weights included) is written into a copy of ``init``. Nothing else of the checkpoint changes.
+
+Resumable (``--resume``): the state (weights, EMA, optimizer, RNGs, log, best) is saved every
+``checkpoint_minutes`` in ``state_dir``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import hashlib
+import json
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..evaluation.metrics import l2_at_horizons
+from ..evaluation.plan import val_seeds
+from ..evaluation.running import constant_velocity
+from ..models.checkpoint import load_checkpoint, save_checkpoint
+from ..models.neural import NeuralWorldModel, extra_cond
+from ..models.poses import denormalize_poses, normalize_poses
+from ..orchestration.sampler import euler_sample, time_grid
+from .data import SceneBank, training_seeds
+from .objective import encode_frames, flow_pair, sample_t, traj_loss
+
+
+def _f(default, help: str, **kw):
+    return field(default=default, metadata={"help": help, **kw})
+
+
+@dataclass
+class TrajFinetuneConfig:
+    """The settings of ``disk train-traj`` (each field is a flag of the same name)."""
+
+    init: str = _f("", "the checkpoint whose TrajDiT is fine-tuned (its MST, VisDiT and codec are kept)")
+    out: str = _f("", "where the fine-tuned checkpoint goes")
+    state_dir: str = _f("", "resumable state and the feature cache (default: the directory of --out)")
+    resume: bool = _f(False, "continue the run saved in --state-dir")
+    bank: str = _f("", "a saved training bank (disk train's bank-train-*.pt) instead of rendering one")
+    num_scenes: int = _f(120, "training scenes rendered when no --bank is given")
+    frames_per_scene: int = _f(60, "frames per rendered training scene")
+    seed: int = _f(0, "the bank's frame offsets, the noise and the batches")
+    minutes: float = _f(50.0, "the training loop's time budget")
+    steps: int = _f(1_000_000, "the most optimizer steps")
+    batch_size: int = _f(128, "windows per step (one noise draw each)")
+    lr: float = _f(2e-4, "AdamW learning rate (constant after warm-up)")
+    warmup_steps: int = _f(50, "linear learning-rate warm-up")
+    weight_decay: float = _f(0.0, "AdamW weight decay")
+    grad_clip: float = _f(1.0, "gradient norm clip")
+    ema_decay: float = _f(0.998, "EMA of TrajDiT's weights (what is evaluated and shipped)")
+    eval_every: int = _f(300, "steps between selection evaluations")
+    select_scenes: int = _f(24, "held-out validation scenes of the selection")
+    select_offset: int = _f(100, "how many validation seeds the selection skips (those disk eval reports on)")
+    select_windows: int = _f(6, "windows per selection scene")
+    select_draws: int = _f(2, "noise draws per selection window")
+    diffusion_steps: int = _f(100, "sampler steps of the selection")
+    threads: int = _f(2, "torch threads")
+    checkpoint_minutes: float = _f(5.0, "minutes between saved states")
+    progress: bool = _f(True, "print progress")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+# -- features -------------------------------------------------------------------------------------
+@torch.no_grad()
+def features(model: NeuralWorldModel, latents: torch.Tensor, poses: torch.Tensor, chunk: int = 64):
+    """The MST tokens and the constant-velocity prior of context windows (``[n, T, tokens, C]``
+    latents, ``[n, T, 3]`` delta poses), as TrajDiT reads them."""
+    ctx, prior = [], []
+    for a in range(0, len(latents), chunk):
+        lat, pos = latents[a : a + chunk].float(), poses[a : a + chunk].float()
+        cond = model.condition(lat, pos)
+        ctx.append(cond["ctx"].float())
+        prior.append(extra_cond(model.config, lat, pos)["prior"])
+    return torch.cat(ctx), torch.cat(prior)
+
+
+def bank_features(model: NeuralWorldModel, bank: SceneBank) -> dict[str, torch.Tensor]:
+    """Every window of ``bank``: ``ctx``, ``prior`` and the normalised future poses ``data``."""
+    if bank.latents is None:
+        bank.attach_latents(model.codec)
+    t = model.context_frames
+    idx = np.arange(bank.first_index, bank.last_index + 1)
+    scenes = np.repeat(np.arange(bank.num_scenes), len(idx))
+    frames = np.tile(idx, bank.num_scenes)
+    ctx, prior, data = [], [], []
+    for a in range(0, len(scenes), 256):
+        b = bank.window(scenes[a : a + 256], frames[a : a + 256])
+        assert b.latents is not None  # attached above
+        c, p = features(model, b.latents[:, -t:], b.poses[:, -t:])
+        ctx.append(c)
+        prior.append(p)
+        data.append(normalize_poses(b.future.float()))
+    return {"ctx": torch.cat(ctx), "prior": torch.cat(prior), "data": torch.cat(data)}
+
+
+def selection_features(model: NeuralWorldModel, cfg: TrajFinetuneConfig) -> dict[str, torch.Tensor]:
+    """The held-out selection windows: ``ctx``, ``prior``, the true future poses ``truth`` and
+    constant velocity's ``cv`` (physical units, float64)."""
+    from ..world import Scene, stacked_context
+
+    t, h = model.context_frames, model.traj_len
+    scenes = [Scene(s, image_size=model.codec.image_size) for s in val_seeds(cfg.select_scenes, cfg.select_offset)]
+    last = scenes[0].num_frames - h - 2
+    idx = [int(v) for v in np.linspace(t - 1, last, cfg.select_windows)]
+    win = [(sc, i) for sc in scenes for i in idx]
+    frames, poses = stacked_context([sc for sc, _ in win], [i for _, i in win], t)
+    truth = np.stack([sc.future_poses(i, horizon=h) for sc, i in win]).astype(np.float64)
+    with torch.no_grad():
+        lat = encode_frames(model, torch.from_numpy(frames))
+    ctx, prior = features(model, lat, torch.from_numpy(poses))
+    return {
+        "ctx": ctx,
+        "prior": prior,
+        "truth": torch.from_numpy(truth),
+        "cv": torch.from_numpy(constant_velocity(poses[:, -1], h)),
+    }
+
+
+# -- selection ------------------------------------------------------------------------------------
+def open_loop_ratios(model: NeuralWorldModel, sel: dict[str, torch.Tensor], steps: int, draws: int) -> dict:
+    """Sampled open-loop L2 over constant velocity's at each horizon (means over windows, then
+    over ``draws`` noise draws), through the engine's trajectory velocity and Euler sampler."""
+    cond = {"ctx": sel["ctx"], "prior": sel["prior"]}
+    truth = sel["truth"].numpy()
+    cv = {k: float(v.mean()) for k, v in l2_at_horizons(sel["cv"].numpy(), truth).items()}
+    grid = time_grid(steps, model.traj_len)
+    ratios: dict[str, list[float]] = {k: [] for k in cv}
+    for d in range(draws):
+        g = torch.Generator().manual_seed(1000 + d)
+        x = torch.randn(len(truth), model.traj_len, 3, generator=g)
+        poses = denormalize_poses(euler_sample(lambda x, t: model.trajectory_velocity(x, t, cond), x, grid))
+        for k, v in l2_at_horizons(poses.double().numpy(), truth).items():
+            ratios[k].append(float(v.mean()) / cv[k])
+    out = {k: float(np.mean(v)) for k, v in ratios.items()}
+    out["score"] = float(np.mean(list(out.values())))
+    return out
+
+
+# -- the run --------------------------------------------------------------------------------------
+def _cache_key(cfg: TrajFinetuneConfig) -> str:
+    h = hashlib.sha256()
+    with open(cfg.init, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    spec = [cfg.bank or f"{cfg.num_scenes}x{cfg.frames_per_scene}-s{cfg.seed}", cfg.select_scenes, cfg.select_offset]
+    spec.append(cfg.select_windows)
+    h.update(json.dumps(spec).encode())
+    return h.hexdigest()[:16]
+
+
+def _load_features(model: NeuralWorldModel, cfg: TrajFinetuneConfig, state_dir: Path, log) -> tuple[dict, dict]:
+    path = state_dir / f"traj-features-{_cache_key(cfg)}.pt"
+    if path.exists():
+        d = torch.load(path, weights_only=True)
+        log(f"features read from {path}")
+        return d["train"], d["select"]
+    t0 = time.perf_counter()
+    if cfg.bank:
+        bank = SceneBank.load(cfg.bank)
+    else:
+        bank = SceneBank(training_seeds("train", cfg.num_scenes), cfg.frames_per_scene, offset_seed=cfg.seed)
+    train = bank_features(model, bank)
+    select = selection_features(model, cfg)
+    state_dir.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save({"train": train, "select": select}, tmp)
+    os.replace(tmp, path)
+    log(
+        f"features: {len(train['ctx'])} training and {len(select['ctx'])} selection windows ({time.perf_counter() - t0:.0f} s)"
+    )
+    return train, select
+
+
+def finetune(cfg: TrajFinetuneConfig) -> Path:
+    """Run (or resume) the fine-tune; returns the written checkpoint."""
+    if not cfg.init or not cfg.out:
+        raise ValueError("--init and --out are required")
+    torch.set_num_threads(max(1, cfg.threads))
+    log = (lambda *a: print(*a, flush=True)) if cfg.progress else (lambda *a: None)
+    out = Path(cfg.out)
+    state_dir = Path(cfg.state_dir) if cfg.state_dir else out.parent
+    state_path = state_dir / f"{out.stem}.traj-state.pt"
+    model = load_checkpoint(cfg.init)
+    if model.config.traj_target != "cv_residual":
+        raise ValueError(f"train-traj needs a cv_residual TrajDiT, {cfg.init!r} has {model.config.traj_target!r}")
+    train, select = _load_features(model, cfg, state_dir, log)
+
+    traj = model.traj
+    ema = copy.deepcopy(traj)
+    traj.requires_grad_(True)
+    traj.train()
+    opt = torch.optim.AdamW(traj.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    step, used_s, history = 0, 0.0, []
+    best: dict = {}
+    if cfg.resume and state_path.exists():
+        st = torch.load(state_path, weights_only=False)
+        traj.load_state_dict(st["traj"])
+        ema.load_state_dict(st["ema"])
+        opt.load_state_dict(st["opt"])
+        gen.set_state(st["gen"])
+        rng.bit_generator.state = st["rng"]
+        step, used_s, history, best = st["step"], st["used_s"], st["history"], st["best"]
+        log(f"resumed at step {step} ({used_s / 60:.1f} min used)")
+
+    def evaluate() -> dict:
+        keep = model.traj
+        model.traj = ema
+        ema.eval()
+        try:
+            return open_loop_ratios(model, select, cfg.diffusion_steps, cfg.select_draws)
+        finally:
+            model.traj = keep
+
+    if not best:
+        r = evaluate()
+        best = {"step": 0, "ratios": r, "weights": copy.deepcopy(ema.state_dict())}
+        history.append({"step": 0, "ratios": r})
+        log(f"step 0 (the initial weights): {_fmt(r)}")
+
+    def save_state() -> None:
+        st = {"traj": traj.state_dict(), "ema": ema.state_dict(), "opt": opt.state_dict(), "gen": gen.get_state()}
+        st.update(rng=rng.bit_generator.state, step=step, used_s=loop_s(), history=history, best=best)
+        tmp = state_path.with_name(state_path.name + ".tmp")
+        torch.save(st, tmp)
+        os.replace(tmp, state_path)
+
+    n, h = len(train["ctx"]), model.traj_len
+    t_loop = last_save = time.perf_counter()
+
+    def loop_s() -> float:
+        return used_s + time.perf_counter() - t_loop
+
+    while step < cfg.steps and loop_s() < cfg.minutes * 60:
+        j = torch.from_numpy(rng.integers(0, n, cfg.batch_size))
+        data = train["data"][j]
+        t = sample_t(cfg.batch_size, h, gen)
+        x, _ = flow_pair(data, t, gen)
+        loss = traj_loss(model.config, traj(x, t, train["ctx"][j], train["prior"][j]), data)
+        for g in opt.param_groups:
+            g["lr"] = cfg.lr * min(1.0, (step + 1) / max(1, cfg.warmup_steps))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(traj.parameters(), cfg.grad_clip)
+        opt.step()
+        step += 1
+        with torch.no_grad():
+            d = min(cfg.ema_decay, (1.0 + step) / (10.0 + step))
+            torch._foreach_lerp_(list(ema.parameters()), [p.detach() for p in traj.parameters()], 1.0 - d)
+        if step % cfg.eval_every == 0:
+            r = evaluate()
+            history.append({"step": step, "loss": float(loss.detach()), "ratios": r, "minutes": loop_s() / 60})
+            mark = ""
+            if r["score"] < best["ratios"]["score"]:
+                best = {"step": step, "ratios": r, "weights": copy.deepcopy(ema.state_dict())}
+                mark = " (best)"
+            log(f"step {step} loss {float(loss.detach()):.4f} {_fmt(r)} {loop_s() / 60:.1f} min{mark}")
+        if time.perf_counter() - last_save > cfg.checkpoint_minutes * 60:
+            save_state()
+            last_save = time.perf_counter()
+    save_state()
+
+    model.traj = ema
+    ema.load_state_dict(best["weights"])
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    save_checkpoint(model, tmp)
+    os.replace(tmp, out)
+    record = {
+        "config": cfg.to_dict(),
+        "best_step": best["step"],
+        "best": best["ratios"],
+        "steps": step,
+        "minutes": round(loop_s() / 60, 2),
+        "threads": cfg.threads,
+        "history": history,
+    }
+    out.with_suffix(".traj.json").write_text(json.dumps(record, indent=1))
+    log(f"wrote {out} (EMA of step {best['step']}: {_fmt(best['ratios'])})")
+    return out
+
+
+def _fmt(r: dict) -> str:
+    return " ".join(f"{k} {v:.3f}" for k, v in r.items())
+
+
+# -- CLI ------------------------------------------------------------------------------------------
+def _parser() -> argparse.ArgumentParser:
+    """One flag per :class:`TrajFinetuneConfig` field (type, default and help from the field)."""
+    p = argparse.ArgumentParser(prog="disk train-traj", description=__doc__.split("\n\n")[0])
+    for f in dataclasses.fields(TrajFinetuneConfig):
+        flag = "--" + f.name.replace("_", "-")
+        help_ = f"{f.metadata['help']} (default: {f.default})"
+        if isinstance(f.default, bool):
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default, help=help_)
+        else:
+            p.add_argument(flag, type=type(f.default), default=f.default, help=help_)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    a = _parser().parse_args(argv)
+    finetune(TrajFinetuneConfig(**vars(a)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

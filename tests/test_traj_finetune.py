@@ -1,0 +1,100 @@
+"""``disk train-traj``: TrajDiT fine-tuned alone on frozen MST features of a checkpoint."""
+
+import json
+
+import pytest
+import torch
+
+from disk.evaluation.plan import EvalConfig, val_seeds
+from disk.models.checkpoint import load_checkpoint
+from disk.models.registry import packaged_checkpoint
+from disk.training.data import SceneBank, training_seeds
+from disk.training.traj_finetune import (
+    TrajFinetuneConfig,
+    _parser,
+    finetune,
+    open_loop_ratios,
+    selection_features,
+)
+
+SMALL = dict(
+    select_scenes=2,
+    select_windows=2,
+    select_draws=1,
+    diffusion_steps=4,
+    batch_size=8,
+    threads=1,
+    progress=False,
+    checkpoint_minutes=0.0,
+    lr=1e-3,
+    warmup_steps=1,
+)
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    path = packaged_checkpoint("tiny")
+    if path is None:
+        pytest.skip("no packaged tiny checkpoint")
+    return path
+
+
+@pytest.fixture(scope="module")
+def bank_path(tmp_path_factory):
+    path = tmp_path_factory.mktemp("bank") / "bank.pt"
+    SceneBank(training_seeds("train", 2), frames_per_scene=16, workers=1, offset_seed=3).save(path)
+    return path
+
+
+def test_selection_is_disjoint_from_the_reported_scenes():
+    cfg = TrajFinetuneConfig()
+    assert not set(val_seeds(cfg.select_scenes, cfg.select_offset)) & set(val_seeds(EvalConfig().scenes))
+
+
+def test_no_correction_is_constant_velocity(shipped):
+    """A TrajDiT whose head outputs no correction samples the constant-velocity poses: its L2 ratio
+    to constant velocity is 1 at every horizon (the sampler lands on the predicted data)."""
+    model = load_checkpoint(shipped)
+    sel = selection_features(model, TrajFinetuneConfig(**SMALL))
+    with torch.no_grad():
+        model.traj.final.linear.weight.zero_()
+        model.traj.final.linear.bias.zero_()
+    r = open_loop_ratios(model, sel, steps=4, draws=1)
+    for k in ("1s", "2s", "3s"):
+        assert r[k] == pytest.approx(1.0, abs=1e-4)
+
+
+def test_finetune_changes_only_trajdit_and_resumes(shipped, bank_path, tmp_path):
+    out = tmp_path / "ft.safetensors"
+    cfg = TrajFinetuneConfig(init=str(shipped), out=str(out), bank=str(bank_path), steps=4, eval_every=2, **SMALL)
+    finetune(cfg)
+    rec = json.loads(out.with_suffix(".traj.json").read_text())
+    assert rec["steps"] == 4 and [h["step"] for h in rec["history"]] == [0, 2, 4]
+    assert rec["best_step"] in (0, 2, 4)
+    best = min(rec["history"], key=lambda h: h["ratios"]["score"])
+    assert rec["best"] == best["ratios"]
+    a, b = load_checkpoint(shipped), load_checkpoint(out)
+    assert a.config == b.config
+    sa, sb = a.state_dict(), b.state_dict()
+    assert sa.keys() == sb.keys()
+    for k in sa:
+        if not k.startswith("traj."):
+            assert torch.equal(sa[k], sb[k]), k
+    if rec["best_step"]:
+        assert any(not torch.equal(sa[k], sb[k]) for k in sa if k.startswith("traj."))
+    # the run continues where it stopped, on the cached features
+    finetune(TrajFinetuneConfig(**{**cfg.to_dict(), "steps": 6, "resume": True}))
+    rec2 = json.loads(out.with_suffix(".traj.json").read_text())
+    assert rec2["steps"] == 6 and [h["step"] for h in rec2["history"]] == [0, 2, 4, 6]
+    assert rec2["history"][:3] == rec["history"]
+
+
+def test_flags_are_the_config_fields():
+    p = _parser()
+    dests = {a.dest for a in p._actions if a.dest != "help"}
+    assert dests == {f for f in TrajFinetuneConfig.__dataclass_fields__}
+    a = p.parse_args(["--init", "x", "--out", "y", "--no-progress", "--lr", "1e-3"])
+    cfg = TrajFinetuneConfig(**vars(a))
+    assert (cfg.init, cfg.progress, cfg.lr) == ("x", False, 1e-3)
+    with pytest.raises(SystemExit):
+        p.parse_args(["--batch-size", "many"])
