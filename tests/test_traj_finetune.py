@@ -1,5 +1,6 @@
 """``disk train-traj``: TrajDiT fine-tuned alone on frozen MST features of a checkpoint."""
 
+import dataclasses
 import json
 
 import pytest
@@ -98,3 +99,41 @@ def test_flags_are_the_config_fields():
     assert (cfg.init, cfg.progress, cfg.lr) == ("x", False, 1e-3)
     with pytest.raises(SystemExit):
         p.parse_args(["--batch-size", "many"])
+
+
+def test_extending_trajdit_with_motions_keeps_what_it_computes(shipped):
+    from disk.training.traj_finetune import with_motion
+
+    model = load_checkpoint(shipped)
+    ext = with_motion(model, 4)
+    assert ext.config.traj_motion == 4 and model.config.traj_motion == 0
+    gen = torch.Generator().manual_seed(0)
+    lat = torch.randn(2, model.context_frames, *model.vision_shape, generator=gen)
+    pos = torch.tensor([2.0, 0.0, 0.5]) + 0.05 * torch.randn(2, model.context_frames, 3, generator=gen)
+    c0, c1 = model.condition(lat, pos), ext.condition(lat, pos)
+    assert "motion" not in c0 and tuple(c1["motion"].shape) == (2, 4, 3)
+    x, t = torch.randn(2, model.traj_len, 3, generator=gen), torch.tensor([0.2, 0.8])
+    assert torch.equal(model.trajectory_velocity(x, t, c0), ext.trajectory_velocity(x, t, c1))
+    with pytest.raises(ValueError, match="motion must be"):
+        ext.traj(x, t, c1["ctx"], c1["prior"], None)
+    with pytest.raises(ValueError, match="already reads"):
+        with_motion(ext, 2)
+
+
+def test_motion_features_known_answer():
+    from disk.models.config import get_config
+    from disk.models.poses import MOTION_CENTER, MOTION_CHANGE_UNIT, MOTION_UNIT, motion_features
+
+    steady = torch.tensor(MOTION_CENTER).repeat(1, 3, 1)  # [1, 3, 3]
+    assert torch.equal(motion_features(steady), torch.zeros(1, 3, 3))
+    accel = torch.tensor([[[2.0, 0.0, 0.0], [2.1, 0.0, 0.2], [2.2, 0.0, 0.4]]])
+    f = motion_features(accel)
+    assert f[0, 0].tolist() == pytest.approx([(2.2 - MOTION_CENTER[0]) / MOTION_UNIT[0], 0.0, 0.4 / MOTION_UNIT[2]])
+    for k in (1, 2):  # the mean change per frame, k frames back: 0.1 m and 0.2 deg
+        want = [0.1 / MOTION_CHANGE_UNIT[0], 0.0, 0.2 / MOTION_CHANGE_UNIT[2]]
+        assert f[0, k].tolist() == pytest.approx(want, rel=1e-5)  # float32
+    tiny = get_config("tiny")
+    with pytest.raises(ValueError, match="cv_residual"):
+        dataclasses.replace(tiny, traj_target="velocity", traj_motion=2)
+    with pytest.raises(ValueError, match="traj_motion must be in"):
+        dataclasses.replace(tiny, traj_motion=tiny.context_frames + 1)

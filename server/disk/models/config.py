@@ -79,6 +79,12 @@ class ModelConfig:
     # the constant-velocity poses
     traj_target: str = "velocity"
     traj_residual_scale: tuple[float, float, float] = (2.0, 1.0, 5.0)
+    # how many of the context's latest frame-to-frame motions TrajDiT reads unquantised, in its
+    # adaLN conditioning (0: none; needs cv_residual): the MST's pose tokens quantise a motion to
+    # 3 cm and 0.12 deg, coarser than the change of motion between frames in our world (1.2 cm and
+    # 0.12 deg standard deviation), so acceleration and a changing curvature do not reach TrajDiT
+    # through them (see :func:`disk.models.poses.motion_features`)
+    traj_motion: int = 0
     # pose quantisation of the MST pose tokens (physical units of the frame-to-frame ego motion)
     pose_x: PoseQuant = field(default_factory=lambda: PoseQuant(-2.0, 14.0, 512))
     pose_y: PoseQuant = field(default_factory=lambda: PoseQuant(-4.0, 4.0, 256))
@@ -106,6 +112,10 @@ class ModelConfig:
             raise ValueError("vis_residual needs vis_target 'data'")
         if self.traj_target not in ("velocity", "cv_residual"):
             raise ValueError(f"unknown traj_target {self.traj_target!r} (expected 'velocity' or 'cv_residual')")
+        if not 0 <= self.traj_motion <= self.context_frames:
+            raise ValueError(f"traj_motion must be in [0, {self.context_frames}], got {self.traj_motion}")
+        if self.traj_motion and self.traj_target != "cv_residual":
+            raise ValueError("traj_motion needs traj_target 'cv_residual'")
         for prefix in ("mst", "vis", "traj"):
             width, heads = getattr(self, f"{prefix}_width"), getattr(self, f"{prefix}_heads")
             if width % heads or (width // heads) % 4:

@@ -21,7 +21,7 @@ from .base import Cond, FrameCodec, TorchNetworks, WorldModel
 from .codec import ConvCodec, PatchCodec
 from .config import ModelConfig, get_config
 from .mst import MST
-from .poses import constant_velocity_poses, normalize_poses
+from .poses import constant_velocity_poses, motion_features, normalize_poses
 from .trajdit import TrajDiT
 from .visdit import VisDiT
 
@@ -91,7 +91,8 @@ class NeuralWorldModel(TorchNetworks, WorldModel):
     def condition(self, latents: torch.Tensor, poses: torch.Tensor) -> Cond:
         """``ctx``: the MST tokens; with ``vis_residual`` also ``last`` (the last context latent),
         with ``traj_target = "cv_residual"`` also ``prior`` (the constant-velocity poses of the
-        last context motion, normalised)."""
+        last context motion, normalised), with ``traj_motion`` also ``motion`` (the latest
+        motions' features, :func:`~disk.models.poses.motion_features`)."""
         with torch.inference_mode(), self._ctx():
             latents, poses = self._in(latents), self._in(poses)
             cond = {"ctx": self.mst(latents, poses).float()}
@@ -101,7 +102,11 @@ class NeuralWorldModel(TorchNetworks, WorldModel):
     def trajectory_velocity(self, x: torch.Tensor, t: torch.Tensor, cond: Cond) -> torch.Tensor:
         with torch.inference_mode(), self._ctx():
             out = self.traj(
-                self._in(x), self._in(t), self._in(cond["ctx"]), self._in(cond["prior"]) if "prior" in cond else None
+                self._in(x),
+                self._in(t),
+                self._in(cond["ctx"]),
+                self._in(cond["prior"]) if "prior" in cond else None,
+                self._in(cond["motion"]) if "motion" in cond else None,
             ).float()
         if self.config.traj_target == "cv_residual":
             return data_to_velocity(out, self._in(x), self._in(t))
@@ -129,6 +134,8 @@ def extra_cond(cfg: ModelConfig, latents: torch.Tensor, poses: torch.Tensor) -> 
         out["last"] = latents[:, -1].float()
     if cfg.traj_target == "cv_residual":
         out["prior"] = normalize_poses(constant_velocity_poses(poses[:, -1], cfg.traj_len)).float()
+    if cfg.traj_motion:
+        out["motion"] = motion_features(poses[:, -cfg.traj_motion :])
     return out
 
 

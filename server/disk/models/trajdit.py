@@ -14,7 +14,13 @@ normalised) are read too (``Linear(3 -> w)`` added to the trajectory tokens), an
 the clean poses as ``prior + scale * output`` (``scale`` from ``traj_residual_scale``, linear in
 the horizon, in normalised units).
 
-``forward(x, t, ctx[, prior])`` returns the head's output ``[b, traj_len, 3]``: the rectified-flow
+With ``traj_motion = n`` TrajDiT also reads the features of the context's latest ``n``
+frame-to-frame motions, unquantised (``motion [b, n, 3]``, :func:`disk.models.poses.motion_features`):
+``Linear(3n -> cd), SiLU, Linear(cd -> cd)``, the last layer zero at initialisation, added to the
+timestep embedding (the adaLN conditioning of every block), so a checkpoint without it is extended
+without changing what it computes.
+
+``forward(x, t, ctx[, prior[, motion]])`` returns the head's output ``[b, traj_len, 3]``: the rectified-flow
 velocity, or with ``cv_residual`` the predicted clean (normalised) poses.
 """
 
@@ -51,6 +57,10 @@ class TrajDiT(nn.Module):
         self.final = FinalLayer(w, 3, cond_dim=cd)
         if cfg.traj_target == "cv_residual":
             self.prior_in = nn.Linear(3, w)
+        if cfg.traj_motion:
+            self.motion_in = nn.Sequential(nn.Linear(3 * cfg.traj_motion, cd), nn.SiLU(), nn.Linear(cd, cd))
+            nn.init.zeros_(self.motion_in[2].weight)
+            nn.init.zeros_(self.motion_in[2].bias)
         self._scale: torch.Tensor | None = None
         self._rope: tuple | None = None
 
@@ -63,7 +73,12 @@ class TrajDiT(nn.Module):
         return self._rope
 
     def forward(
-        self, x: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor, prior: torch.Tensor | None = None
+        self,
+        x: torch.Tensor,
+        t: torch.Tensor,
+        ctx: torch.Tensor,
+        prior: torch.Tensor | None = None,
+        motion: torch.Tensor | None = None,
     ) -> torch.Tensor:
         cfg = self.cfg
         b = x.shape[0]
@@ -74,6 +89,13 @@ class TrajDiT(nn.Module):
         t = check_t(t, b).to(x.device)
         dtype = self.traj_in.weight.dtype
         vec = self.time_in(t)
+        if cfg.traj_motion:
+            if motion is None or tuple(motion.shape) != (b, cfg.traj_motion, 3):
+                raise ValueError(
+                    f"motion must be [{b}, {cfg.traj_motion}, 3] with traj_motion, got "
+                    f"{None if motion is None else tuple(motion.shape)}"
+                )
+            vec = vec + self.motion_in(motion.to(dtype).reshape(b, -1))
         tr = self.traj_in(x.to(dtype)) + self.pos_embed.to(dtype)
         residual = cfg.traj_target == "cv_residual"
         if residual:

@@ -114,7 +114,7 @@ def traj_forward(
     model: NeuralWorldModel, x: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor, extra: dict[str, torch.Tensor]
 ) -> torch.Tensor:
     """TrajDiT's head output (velocity, or the clean poses with ``cv_residual``)."""
-    return model.traj(x, t, ctx, extra.get("prior"))
+    return model.traj(x, t, ctx, extra.get("prior"), extra.get("motion"))
 
 
 def vis_forward(

@@ -37,7 +37,7 @@ from ..evaluation.metrics import l2_at_horizons
 from ..evaluation.plan import val_seeds
 from ..evaluation.running import constant_velocity
 from ..models.checkpoint import load_checkpoint, save_checkpoint
-from ..models.neural import NeuralWorldModel, extra_cond
+from ..models.neural import NeuralWorldModel, build_neural_model
 from ..models.poses import denormalize_poses, normalize_poses
 from ..orchestration.sampler import euler_sample, time_grid
 from .data import SceneBank, training_seeds
@@ -74,6 +74,7 @@ class TrajFinetuneConfig:
     select_windows: int = _f(6, "windows per selection scene")
     select_draws: int = _f(2, "noise draws per selection window")
     diffusion_steps: int = _f(100, "sampler steps of the selection")
+    traj_motion: int = _f(0, "extend TrajDiT to read the latest N unquantised motions (ModelConfig.traj_motion)")
     threads: int = _f(2, "torch threads")
     checkpoint_minutes: float = _f(5.0, "minutes between saved states")
     progress: bool = _f(True, "print progress")
@@ -83,17 +84,37 @@ class TrajFinetuneConfig:
 
 
 # -- features -------------------------------------------------------------------------------------
+TRAJ_COND = ("ctx", "prior", "motion")  # the conditioning TrajDiT reads (motion with traj_motion)
+
+
 @torch.no_grad()
-def features(model: NeuralWorldModel, latents: torch.Tensor, poses: torch.Tensor, chunk: int = 64):
-    """The MST tokens and the constant-velocity prior of context windows (``[n, T, tokens, C]``
-    latents, ``[n, T, 3]`` delta poses), as TrajDiT reads them."""
-    ctx, prior = [], []
+def features(model: NeuralWorldModel, latents: torch.Tensor, poses: torch.Tensor, chunk: int = 64) -> dict:
+    """TrajDiT's conditioning of context windows (``[n, T, tokens, C]`` latents, ``[n, T, 3]`` delta
+    poses): the MST tokens, the constant-velocity prior and, with ``traj_motion``, the motions."""
+    parts: dict[str, list[torch.Tensor]] = {}
     for a in range(0, len(latents), chunk):
-        lat, pos = latents[a : a + chunk].float(), poses[a : a + chunk].float()
-        cond = model.condition(lat, pos)
-        ctx.append(cond["ctx"].float())
-        prior.append(extra_cond(model.config, lat, pos)["prior"])
-    return torch.cat(ctx), torch.cat(prior)
+        cond = model.condition(latents[a : a + chunk].float(), poses[a : a + chunk].float())
+        for k in TRAJ_COND:
+            if k in cond:
+                parts.setdefault(k, []).append(cond[k].float())
+    return {k: torch.cat(v) for k, v in parts.items()}
+
+
+def with_motion(model: NeuralWorldModel, n: int) -> NeuralWorldModel:
+    """``model`` with a TrajDiT that also reads the latest ``n`` motions (``traj_motion``): every
+    weight carried over, the new input's last layer zero, so it computes what ``model`` does."""
+    if n == model.config.traj_motion:
+        return model
+    if model.config.traj_motion:
+        raise ValueError(f"the checkpoint's TrajDiT already reads {model.config.traj_motion} motions")
+    new = build_neural_model(dataclasses.replace(model.config, traj_motion=n), "cpu", 0)
+    for name, net in model.networks().items():
+        target = new.networks()[name]
+        missing, unexpected = target.load_state_dict(net.state_dict(), strict=name != "traj")
+        if unexpected or any(not k.startswith("motion_in.") for k in missing):
+            raise ValueError(f"traj: cannot extend ({missing=}, {unexpected=})")
+        target.requires_grad_(False)
+    return new
 
 
 def bank_features(model: NeuralWorldModel, bank: SceneBank) -> dict[str, torch.Tensor]:
@@ -104,15 +125,15 @@ def bank_features(model: NeuralWorldModel, bank: SceneBank) -> dict[str, torch.T
     idx = np.arange(bank.first_index, bank.last_index + 1)
     scenes = np.repeat(np.arange(bank.num_scenes), len(idx))
     frames = np.tile(idx, bank.num_scenes)
-    ctx, prior, data = [], [], []
+    parts: dict[str, list[torch.Tensor]] = {}
     for a in range(0, len(scenes), 256):
         b = bank.window(scenes[a : a + 256], frames[a : a + 256])
         assert b.latents is not None  # attached above
-        c, p = features(model, b.latents[:, -t:], b.poses[:, -t:])
-        ctx.append(c)
-        prior.append(p)
-        data.append(normalize_poses(b.future.float()))
-    return {"ctx": torch.cat(ctx), "prior": torch.cat(prior), "data": torch.cat(data)}
+        f = features(model, b.latents[:, -t:], b.poses[:, -t:])
+        f["data"] = normalize_poses(b.future.float())
+        for k, v in f.items():
+            parts.setdefault(k, []).append(v)
+    return {k: torch.cat(v) for k, v in parts.items()}
 
 
 def selection_features(model: NeuralWorldModel, cfg: TrajFinetuneConfig) -> dict[str, torch.Tensor]:
@@ -129,10 +150,8 @@ def selection_features(model: NeuralWorldModel, cfg: TrajFinetuneConfig) -> dict
     truth = np.stack([sc.future_poses(i, horizon=h) for sc, i in win]).astype(np.float64)
     with torch.no_grad():
         lat = encode_frames(model, torch.from_numpy(frames))
-    ctx, prior = features(model, lat, torch.from_numpy(poses))
     return {
-        "ctx": ctx,
-        "prior": prior,
+        **features(model, lat, torch.from_numpy(poses)),
         "truth": torch.from_numpy(truth),
         "cv": torch.from_numpy(constant_velocity(poses[:, -1], h)),
     }
@@ -142,7 +161,7 @@ def selection_features(model: NeuralWorldModel, cfg: TrajFinetuneConfig) -> dict
 def open_loop_ratios(model: NeuralWorldModel, sel: dict[str, torch.Tensor], steps: int, draws: int) -> dict:
     """Sampled open-loop L2 over constant velocity's at each horizon (means over windows, then
     over ``draws`` noise draws), through the engine's trajectory velocity and Euler sampler."""
-    cond = {"ctx": sel["ctx"], "prior": sel["prior"]}
+    cond = {k: sel[k] for k in TRAJ_COND if k in sel}
     truth = sel["truth"].numpy()
     cv = {k: float(v.mean()) for k, v in l2_at_horizons(sel["cv"].numpy(), truth).items()}
     grid = time_grid(steps, model.traj_len)
@@ -165,7 +184,7 @@ def _cache_key(cfg: TrajFinetuneConfig) -> str:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     spec = [cfg.bank or f"{cfg.num_scenes}x{cfg.frames_per_scene}-s{cfg.seed}", cfg.select_scenes, cfg.select_offset]
-    spec.append(cfg.select_windows)
+    spec += [cfg.select_windows, cfg.traj_motion]
     h.update(json.dumps(spec).encode())
     return h.hexdigest()[:16]
 
@@ -205,6 +224,7 @@ def finetune(cfg: TrajFinetuneConfig) -> Path:
     model = load_checkpoint(cfg.init)
     if model.config.traj_target != "cv_residual":
         raise ValueError(f"train-traj needs a cv_residual TrajDiT, {cfg.init!r} has {model.config.traj_target!r}")
+    model = with_motion(model, cfg.traj_motion)
     train, select = _load_features(model, cfg, state_dir, log)
 
     traj = model.traj
@@ -259,7 +279,8 @@ def finetune(cfg: TrajFinetuneConfig) -> Path:
         data = train["data"][j]
         t = sample_t(cfg.batch_size, h, gen)
         x, _ = flow_pair(data, t, gen)
-        loss = traj_loss(model.config, traj(x, t, train["ctx"][j], train["prior"][j]), data)
+        motion = train["motion"][j] if "motion" in train else None
+        loss = traj_loss(model.config, traj(x, t, train["ctx"][j], train["prior"][j], motion), data)
         for g in opt.param_groups:
             g["lr"] = cfg.lr * min(1.0, (step + 1) / max(1, cfg.warmup_steps))
         opt.zero_grad(set_to_none=True)
