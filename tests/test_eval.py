@@ -163,8 +163,21 @@ def test_disk_eval_quick_as_a_user_runs_it(tmp_path):
     bench = tmp_path / "BENCHMARKS.md"
     bench.write_text("# Benchmarks\n\n<!-- bench:other:start -->\nkept\n<!-- bench:other:end -->\n")
     env = dict(os.environ, PYTHONPATH=f"{ROOT / 'server'}:{ROOT / 'client'}")
-    cmd = [sys.executable, "-m", "disk.cli", "eval", "--quick", "--threads", "1", "--out", str(bench),
-           "--json", str(tmp_path / "eval.json"), "--figure", str(tmp_path / "pareto.png")]
+    cmd = [
+        sys.executable,
+        "-m",
+        "disk.cli",
+        "eval",
+        "--quick",
+        "--threads",
+        "1",
+        "--out",
+        str(bench),
+        "--json",
+        str(tmp_path / "eval.json"),
+        "--figure",
+        str(tmp_path / "pareto.png"),
+    ]
     p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600, cwd=tmp_path)
     assert p.returncode == 0, p.stderr[-3000:]
     text = bench.read_text()
@@ -207,3 +220,17 @@ def test_the_section_names_the_command_without_output_paths():
         result_command("disk eval --quick --json /x/e.json --out=B.md --figure f.png --threads 1")
         == "disk eval --quick --threads 1"
     )
+
+
+def test_constant_acceleration_baseline():
+    """Steady motion: constant acceleration is constant velocity; a changing one keeps changing,
+    damped per frame, with the lateral motion held."""
+    from disk.evaluation.running import CA_DAMPING, constant_acceleration, constant_velocity
+
+    steady = np.tile(np.array([[2.0, 0.01, 0.5]]), (3, 1))[None]
+    np.testing.assert_allclose(constant_acceleration(steady, 15), constant_velocity(steady[:, -1], 15), atol=1e-12)
+    speeding = np.array([[[2.0, 0.0, 0.0], [2.1, 0.05, 0.0]]])
+    ca = constant_acceleration(speeding, 3)
+    d = CA_DAMPING
+    assert ca[0, 0].tolist() == pytest.approx([2.1 + 0.1 * d, 0.05, 0.0])
+    assert ca[0, 2, 0] == pytest.approx(3 * 2.1 + 0.1 * (d + (d + d**2) + (d + d**2 + d**3)))

@@ -13,7 +13,7 @@ from ..world.geometry import integrate_deltas
 from . import stats
 from .metrics import l2_at_horizons
 from .plan import SEAM_MARGIN, TARGET_L2_1S_RATIO, TARGET_PSNR_GAIN_DB, TARGET_SCORES, EvalConfig
-from .running import Run, Runner, constant_velocity, driving_scores, frame_mse, seam_ratio
+from .running import Run, Runner, constant_acceleration, constant_velocity, driving_scores, frame_mse, seam_ratio
 
 
 def open_loop(cfg: EvalConfig, run: Runner, model, scenes) -> dict:
@@ -33,6 +33,8 @@ def open_loop(cfg: EvalConfig, run: Runner, model, scenes) -> dict:
     units["copy-last"] = {"mse": frame_mse(frames[:, -1], truth_next)}
     cv = constant_velocity(poses[:, -1], h)
     units["constant velocity"] = {f"l2_{s}": v for s, v in l2_at_horizons(cv, truth_traj).items()}
+    ca = constant_acceleration(poses, h)
+    units["constant acceleration"] = {f"l2_{s}": v for s, v in l2_at_horizons(ca, truth_traj).items()}
     for label, c in (("none", DiskConfig(policy="none", diffusion_steps=k)), ("disk", DiskConfig(diffusion_steps=k))):
         r = run.rollout(frames, poses, seeds, c, 1, f"open loop: {label}")
         u = {"mse": frame_mse(r.frames[:, 0], truth_next)}
@@ -69,6 +71,15 @@ def open_loop(cfg: EvalConfig, run: Runner, model, scenes) -> dict:
             "met_with_ci": ratio.hi <= limit if hz == "1s" else ratio.hi < limit,
         }
     out["targets"] = targets
+    cau = units["constant acceleration"]
+    out["constant_acceleration"] = {
+        hz: {
+            "value": stats.mean_ci(cau[f"l2_{hz}"], resamples=rs).as_dict(),
+            "ratio": stats.ratio_ci(n[f"l2_{hz}"], cau[f"l2_{hz}"], resamples=rs).as_dict(),
+        }
+        for hz in ("1s", "2s", "3s")
+        if f"l2_{hz}" in n
+    }
     out["disk_vs_none"] = {
         "frame_psnr_diff_db": stats.psnr_diff_ci(units["disk"]["mse"], n["mse"], resamples=rs).as_dict(),
         **{

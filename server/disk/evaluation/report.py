@@ -9,6 +9,7 @@ from pathlib import Path
 from ..schemas import DiskConfig
 from . import stats
 from .plan import SECTION, TARGET_SCORES, EvalConfig, disk_label, gate_label
+from .running import CA_DAMPING
 
 
 # -- reporting ---------------------------------------------------------------------------------
@@ -163,6 +164,17 @@ def render(report: dict, cfg: EvalConfig) -> str:
         )
     met = sum(t["met"] for t in list(ol["targets"].values()) + list(cl["targets"].values()))
     total = len(ol["targets"]) + len(cl["targets"])
+    ca = ol.get("constant_acceleration")
+    if ca:
+        lines += [
+            "",
+            "A stronger kinematic baseline, not a target: damped constant acceleration (the last change of the "
+            f"forward motion and yaw rate kept, damped {CA_DAMPING:g} per frame). Its L2 "
+            + ", ".join(f"at {hz} {_e(v['value'])} m" for hz, v in ca.items())
+            + "; the model over it "
+            + ", ".join(f"{_e(v['ratio'])} at {hz}" for hz, v in ca.items())
+            + ".",
+        ]
     lines += [
         "",
         f"{met} of {total} targets met (point estimates). Open loop: one rollout step, policy `none`, from the true "

@@ -14,7 +14,7 @@ from ..models.poses import constant_velocity_poses
 from ..orchestration import RolloutEngine
 from ..orchestration.controller import BranchRecord
 from ..schemas import BRANCHES, DiskConfig
-from ..world.geometry import integrate_deltas
+from ..world.geometry import compose, integrate_deltas
 from ..world.scoring import score_path
 from .plan import Costs, EvalConfig, expected_evals
 
@@ -136,6 +136,31 @@ def constant_velocity(last: np.ndarray, horizon: int) -> np.ndarray:
     """``[n, 3]`` last frame-to-frame motions -> ``[n, horizon, 3]`` float64 poses relative to the
     current frame, the motion repeated (:func:`disk.models.poses.constant_velocity_poses`)."""
     return constant_velocity_poses(torch.from_numpy(np.asarray(last, np.float64)), horizon).numpy()
+
+
+# the damping per frame of the constant-acceleration baseline, chosen on the training scenes' windows
+# (0.9 of {1, 0.9, 0.8, 0.7, 0.5} gave the smallest L2 at 2 s and 3 s there)
+CA_DAMPING = 0.9
+
+
+def constant_acceleration(motions: np.ndarray, horizon: int, damping: float = CA_DAMPING) -> np.ndarray:
+    """``[n, T >= 2, 3]`` context motions -> ``[n, horizon, 3]`` float64 poses relative to the
+    current frame: a kinematic baseline stronger than constant velocity. The forward motion and
+    the yaw per frame keep changing by the last change between frames, damped by ``damping`` per
+    frame (the motion ``k`` frames ahead is ``last + change * sum_{j<=k} damping^j``); the lateral
+    motion is held."""
+    m = np.asarray(motions, np.float64)
+    last, change = m[:, -1], m[:, -1] - m[:, -2]
+    change[:, 1] = 0.0
+    gain = np.cumsum(damping ** np.arange(1, horizon + 1))
+    steps = last[:, None, :] + change[:, None, :] * gain[None, :, None]
+    out = np.empty((len(m), horizon, 3))
+    pose = steps[:, 0]
+    out[:, 0] = pose
+    for j in range(1, horizon):
+        pose = compose(pose, steps[:, j])
+        out[:, j] = pose
+    return out
 
 
 def driving_scores(scenes, start, paths) -> dict:
