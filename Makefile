@@ -33,7 +33,7 @@ help:
 	@echo "make eval   - the evaluation on 16 held-out scenes into BENCHMARKS.md (about 20 min; QUICK=1: about 1 min)"
 	@echo "make train  - train the frame codec, then the tiny model, on the synthetic world (about 1 h 40 min; RESUME=1 continues)"
 	@echo "make train-finetune - the fine-tune of make train's checkpoint (about 1 h; RESUME=1 continues)"
-	@echo "make train-traj - then TrajDiT alone on frozen MST features: the shipped checkpoint (about 1 h; RESUME=1 continues)"
+	@echo "make train-traj - then TrajDiT alone on frozen MST features: the shipped checkpoint (about 45 min; RESUME=1 continues)"
 	@echo "make serve  - the HTTP gateway on :8080 (embedded engine; TRITON=host:port for the Triton backend)"
 	@echo "make loadtest - locust against a local gateway, pass/fail on failure ratio and p95 (BACKEND=triton)"
 	@echo "make serve-triton - the Triton server on model_repository/ (CPU, configs/cpu.pbtxt; MODEL=analytic for the analytic backend)"
@@ -134,7 +134,7 @@ train-finetune: $(STAMP)
 	$(PY) -c "import json; p='server/disk/weights/tiny.codec.json'; d=json.load(open(p)); d['decoder_fine_tune_2']=json.load(open('$(FT_DIR)/codec_ft.json')); json.dump(d, open(p, 'w'), indent=1)"
 
 # then TrajDiT alone (make train-traj), extended to read the latest 4 motions unquantised (traj_motion):
-# 60 min on the frozen MST features of the checkpoint before
+# 41 min on the frozen MST features of the checkpoint before
 # it (kept as $(TRAJ_DIR)/init.safetensors), the best EMA chosen on held-out validation scenes that
 # make eval does not report on; MST, VisDiT and codec unchanged
 TRAJ_DIR ?= $(OUT)/train-traj
@@ -143,7 +143,7 @@ train-traj: $(STAMP)
 	@test -f $(TRAJ_DIR)/init.safetensors || cp server/disk/weights/tiny.safetensors $(TRAJ_DIR)/init.safetensors
 	OMP_WAIT_POLICY=PASSIVE $(DISK) train-traj --init $(TRAJ_DIR)/init.safetensors --out $(TRAJ_DIR)/tiny.safetensors \
 	  --state-dir $(TRAJ_DIR) $(if $(wildcard $(FT_DIR)/bank-train-120x60-s0.pt),--bank $(FT_DIR)/bank-train-120x60-s0.pt) \
-	  --num-scenes 120 --frames-per-scene 60 --traj-motion 4 --minutes 60 --batch-size 128 --lr 4e-4 --ema-decay 0.998 \
+	  --num-scenes 120 --frames-per-scene 60 --traj-motion 4 --minutes 41 --batch-size 128 --lr 4e-4 --ema-decay 0.998 \
   --eval-every 300 \
 	  --threads 2 $(if $(RESUME),--resume)
 	cp $(TRAJ_DIR)/tiny.safetensors server/disk/weights/tiny.safetensors
