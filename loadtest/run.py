@@ -11,6 +11,7 @@ reports, and fail when the failure ratio or the p95 of a stream exceeds its boun
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import json
 import os
@@ -32,8 +33,9 @@ def free_port() -> int:
 class Stack:
     """A gateway (embedded engine, or over a local Triton) on free loopback ports."""
 
-    def __init__(self, backend: str, model: str, env: dict | None = None):
+    def __init__(self, backend: str, model: str, env: dict | None = None, log: Path | None = None):
         self.backend, self.model, self.extra_env = backend, model, dict(env or {})
+        self.log = log  # the gateway's log lines (stderr) go here; None: discarded
         self.triton = None
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
@@ -47,7 +49,10 @@ class Stack:
 
             self.triton = TritonServer.on_free_ports(env={"DISK_MODEL": self.model}).start(timeout=180)
             args += ["--triton-url", self.triton.grpc_url]
-        self.gateway = subprocess.Popen(args, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        err = open(self.log, "w") if self.log is not None else subprocess.DEVNULL  # noqa: SIM115 - closed in __exit__
+        self.gateway = subprocess.Popen(args, env=env, stdout=subprocess.DEVNULL, stderr=err)
+        if self.log is not None:
+            err.close()  # the gateway holds its own descriptor
         from disk_client.gateway import GatewayClient
 
         with GatewayClient(self.url, timeout=2) as client:
@@ -141,23 +146,46 @@ def load() -> str:
 BATCHING_TARGETS = {"throughput": 1.4, "p95": 0.6}  # issue 12: batched against serial, 4 users
 
 
+def warm_up(url: str, policy: str, k: int) -> None:
+    """One unmeasured rollout step, so that no cell pays for the gateway's first torch calls."""
+    from disk_client.gateway import GatewayClient
+
+    with GatewayClient(url, timeout=300) as client:
+        client.rollout(steps=1, seed=0, disk={"policy": policy, "diffusion_steps": k})
+
+
+def engine_stats(log: Path) -> dict | None:
+    """The embedded engine's time accounting, as the gateway logged it when it stopped."""
+    found = None
+    for line in log.read_text(errors="replace").splitlines():
+        if '"engine stats"' in line:
+            with contextlib.suppress(ValueError):
+                found = json.loads(line).get("engine")
+    return found
+
+
 def bench_batching(args) -> int:
     """The embedded engine serial (``DISK_BATCHING=off``, rollouts take turns step by step) against
     batched (``on``), each policy with ``--users`` concurrent users, in one run; the result goes to
-    its own section of BENCHMARKS.md."""
+    its own section of BENCHMARKS.md. Each cell has a gateway of its own, warmed up by one
+    unmeasured rollout step, whose engine reports where its time went (``engine`` in
+    batching.json: merged batch sizes per network, network, job and idle seconds)."""
     results = []
     args.niceness = os.nice(0)
     os.environ["DISK_LT_K"] = str(args.k)  # the locust users' diffusion steps
     for mode in ("off", "on"):
         env = {"DISK_BATCHING": mode, "DISK_THREADS": str(args.engine_threads)}
-        with Stack("embedded", args.model, env=env) as stack:
-            for policy in args.policies.split(","):
+        for policy in args.policies.split(","):
+            out = Path(args.out) / f"batching-{mode}-{policy}"
+            out.mkdir(parents=True, exist_ok=True)
+            with Stack("embedded", args.model, env=env, log=out / "gateway.log") as stack:
+                warm_up(stack.url, policy, args.k)
                 before = load()
-                r = run_locust(stack.url, args.users, args.seconds, policy, args.steps,
-                               Path(args.out) / f"batching-{mode}-{policy}")
+                r = run_locust(stack.url, args.users, args.seconds, policy, args.steps, out)
                 r.update(mode=mode, load=f"{before} before, {load()} after")
-                results.append(r)
-                print(r, flush=True)
+            r["engine"] = engine_stats(out / "gateway.log")
+            results.append(r)
+            print(r, flush=True)
     Path(args.out).mkdir(parents=True, exist_ok=True)
     (Path(args.out) / "batching.json").write_text(json.dumps({"args": vars(args), "results": results}, indent=1))
     return write_batching(results, args)
@@ -186,6 +214,17 @@ def write_batching(results: list[dict], args) -> int:
     for r in results:
         lines.append(f"| {r['mode']} | {r['policy']} | {r['users']} | {r['streams']} | {r['steps_per_s']:.2f} | "
                      f"{r['p50_s']:.2f} | {r['p95_s']:.2f} | {r['ttff_p95_s']:.2f} | {r['failures']}/{r['streams']} | {r['load']} |")
+    engine = [r for r in results if r.get("engine")]
+    if engine:
+        lines += ["", "Where the engine thread's time went in each cell (from the gateway's engine stats; the warm-up "
+                  "step included): seconds in network calls, in other engine work (preparing requests, and with "
+                  "batching off the serial engine's steps), idle; mean samples per VisDiT / TrajDiT call.", ""]
+        for r in engine:
+            e = r["engine"]
+            mean = {k: e["samples"][k] / e["calls"][k] if e["calls"][k] else 0.0 for k in ("vision", "trajectory")}
+            lines.append(f"- {r['mode']} / {r['policy']}: network {e['network_s']:.1f} s, jobs {e['jobs_s']:.1f} s "
+                         f"({e['jobs']}), idle {e['idle_s']:.1f} s; samples per call: VisDiT {mean['vision']:.2f}, "
+                         f"TrajDiT {mean['trajectory']:.2f}")
     lines += ["", "Batched against serial (targets of issue 12: throughput >= "
               f"{BATCHING_TARGETS['throughput']}x, p95 stream time <= {BATCHING_TARGETS['p95']}x):", ""]
     ok = True

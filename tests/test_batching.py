@@ -155,6 +155,15 @@ def test_concurrent_rollouts_batched_equal_each_alone_and_share_each_network_cal
         assert st.merged[b] == per_rollout[b]
         # one call per diffusion step at most (policy none computes every step of its branch)
         assert st.calls[b] == 2 * K, (b, st.calls[b])
+    # the histogram of merged batch sizes: each MST and decoder call carried all four samples, and
+    # per network the histogram adds up to the calls and the samples counted
+    assert st.sizes["condition"] == {4: 2} and st.sizes["decode"] == {4: 2}
+    for kind in ("condition", "trajectory", "vision", "decode"):
+        assert sum(st.sizes[kind].values()) == st.calls[kind]
+        assert sum(n * c for n, c in st.sizes[kind].items()) == st.samples[kind]
+    assert st.sizes["vision"][4] >= 1  # a step where all four computed
+    summary = st.summary()
+    assert summary["sizes"]["condition"] == {"4": 2} and summary["jobs"] >= 1
 
 
 def test_rollouts_with_different_diffusion_steps_and_batches_share_a_batch(model):
@@ -288,6 +297,35 @@ async def _streams(app, bodies: list[dict]) -> list[list[dict]]:
         return await asyncio.gather(*(one(b) for b in bodies))
 
 
+def test_a_failing_round_fails_its_rollouts_and_the_engine_thread_goes_on(model):
+    """A fault outside any rollout's coroutine (here its ``emit`` raises) fails the rollouts of that
+    round instead of ending the engine thread, which would leave every stream waiting forever."""
+    svc, batcher = batched_service(model)
+    try:
+        errors: list = []
+        done = threading.Event()
+
+        def broken(kind, value):
+            if kind == "item":
+                raise RuntimeError("emit broke")
+            errors.append((kind, value))
+            done.set()
+
+        state = batcher.submit(svc.prepare, request(31, "none", steps=1)).result()
+        batcher.add(svc.astream(request(31, "none", steps=1), state), broken)
+        assert done.wait(120), "the rollout of the failed round was not told"
+        assert errors[0][0] == "error" and "emit broke" in str(errors[0][1])
+        # the engine thread still runs submitted work and new rollouts
+        assert batcher.submit(lambda: 41).result(timeout=60) == 41
+        req = request(32, "disk", steps=1)
+        c = add(batcher, svc, req)
+        wait_all([c])
+        assert c.end == [("end", None)]
+        assert_same(c.items, alone(model, req))
+    finally:
+        batcher.shutdown()
+
+
 @pytest.mark.parametrize("batching", [True, False])
 def test_gateway_embedded_backend_serves_concurrent_streams(model, batching):
     from disk.gateway.app import create_app
@@ -316,3 +354,9 @@ def test_gateway_embedded_backend_serves_concurrent_streams(model, batching):
     if batching:
         st = backend._executor.stats
         assert st.merged["condition"] > st.calls["condition"], st  # the streams were batched
+    stats = backend.engine_stats()  # what the gateway logs when it stops (None on a plain thread pool)
+    if batching:
+        assert stats is not None and stats["batching"] is True and stats["jobs"] >= len(bodies), stats
+        assert sum(stats["sizes"]["condition"].values()) == stats["calls"]["condition"]
+    else:
+        assert stats is None

@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, cast
 
 import numpy as np
 
+from ..logs import get_logger
 from ..orchestration import run_sync
 from ..orchestration.trace import step_info, step_trace
 from ..schemas import RolloutRequest
@@ -31,6 +32,8 @@ from ..sessions import SessionStore
 
 if TYPE_CHECKING:
     from ..orchestration.batching import Batcher
+
+log = get_logger("disk.gateway.backends")  # the Triton backend logs under the same name
 
 
 @dataclass
@@ -195,5 +198,17 @@ class EmbeddedBackend(Backend):
         finally:
             gone.set()
 
+    def engine_stats(self) -> dict | None:
+        """Where the engine thread's time went (``BatchStats.summary``): merged batch sizes per
+        network, time in network calls, in submitted work (preparing requests; with batching off
+        also the serial engine's rollout steps) and idle; ``None`` without a batcher."""
+        from ..orchestration.batching import Batcher
+
+        ex = self._executor
+        return {"batching": self.batching, **ex.stats.summary()} if isinstance(ex, Batcher) else None
+
     async def close(self) -> None:
+        stats = self.engine_stats()
+        if stats is not None:
+            log.info("engine stats", engine=stats)
         self._executor.shutdown(wait=False, cancel_futures=True)

@@ -48,9 +48,11 @@ evaluating the whole batch.)
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import AsyncIterator, Callable
 from concurrent.futures import Executor, Future
 from dataclasses import dataclass, field
@@ -60,6 +62,8 @@ import torch
 
 from ..models.base import Cond
 from .rollout import Networks, run_sync
+
+log = logging.getLogger("disk.orchestration.batching")
 
 # the order of the networks within a rollout step; of the calls waiting, the earliest runs first
 PHASES = ("condition", "trajectory", "vision", "decode")
@@ -125,13 +129,46 @@ def _evaluate(calls: list[_Call]) -> list:
 
 @dataclass
 class BatchStats:
-    """What the batcher did: merged network calls per network, the rollout calls they merged and
-    the samples they evaluated."""
+    """What the batcher did: merged network calls per network, the rollout calls they merged, the
+    samples they evaluated, and where the engine thread's time went.
+
+    ``sizes[kind]``: how many network calls evaluated how many samples (the histogram of merged
+    batch sizes); ``network_s`` and ``seconds[kind]``: time in the network calls (all, and per
+    network); ``jobs_s``: time in submitted work (building the service, preparing requests: the
+    context encode, which is not batched); ``idle_s``: time with nothing to do."""
 
     calls: dict[str, int] = field(default_factory=lambda: dict.fromkeys(PHASES, 0))
     merged: dict[str, int] = field(default_factory=lambda: dict.fromkeys(PHASES, 0))
     samples: dict[str, int] = field(default_factory=lambda: dict.fromkeys(PHASES, 0))
+    sizes: dict[str, Counter] = field(default_factory=lambda: {k: Counter() for k in PHASES})
+    seconds: dict[str, float] = field(default_factory=lambda: dict.fromkeys(PHASES, 0.0))
     network_s: float = 0.0
+    jobs: int = 0
+    jobs_s: float = 0.0
+    idle_s: float = 0.0
+
+    def count(self, kind: str, calls: list[_Call], seconds: float) -> None:
+        """One network call of ``kind`` that evaluated ``calls`` merged."""
+        self.calls[kind] += 1
+        self.merged[kind] += len(calls)
+        n = sum(c.n for c in calls)
+        self.samples[kind] += n
+        self.sizes[kind][n] += 1
+        self.seconds[kind] += seconds
+
+    def summary(self) -> dict:
+        """A JSON-able summary (the gateway logs it when the engine stops)."""
+        return {
+            "calls": dict(self.calls),
+            "merged": dict(self.merged),
+            "samples": dict(self.samples),
+            "sizes": {k: {str(n): c for n, c in sorted(v.items())} for k, v in self.sizes.items()},
+            "seconds": {k: round(v, 3) for k, v in self.seconds.items()},
+            "network_s": round(self.network_s, 3),
+            "jobs": self.jobs,
+            "jobs_s": round(self.jobs_s, 3),
+            "idle_s": round(self.idle_s, 3),
+        }
 
 
 class Rollout:
@@ -234,8 +271,10 @@ class Batcher(Executor):
     def _run(self) -> None:
         while True:
             with self._cv:
+                t0 = time.perf_counter()
                 while not (self._jobs or self._new or self._rollouts or self._shutdown):
                     self._cv.wait()
+                self.stats.idle_s += time.perf_counter() - t0
                 if self._shutdown and not self._jobs:
                     rollouts, self._rollouts = self._rollouts + list(self._new), []
                     self._new.clear()
@@ -246,11 +285,24 @@ class Batcher(Executor):
                 self._new.clear()
             for fut, fn, args, kwargs in jobs:
                 if fut.set_running_or_notify_cancel():
+                    t0 = time.perf_counter()
                     try:
                         fut.set_result(fn(*args, **kwargs))
                     except BaseException as e:  # noqa: BLE001 - handed to the caller
                         fut.set_exception(e)
-            self._round()
+                    self.stats.jobs += 1
+                    self.stats.jobs_s += time.perf_counter() - t0
+            try:
+                self._round()
+            except Exception as e:  # noqa: BLE001 - a bug in a round must not stop the engine thread
+                # (every stream would then wait forever): the rollouts of this round fail, the
+                # batcher keeps serving new ones and submitted work
+                log.exception("a batching round failed; its rollouts fail with it")
+                failed, self._rollouts = self._rollouts, []
+                for r in failed:
+                    if not r.done:
+                        with contextlib.suppress(Exception):
+                            r._finish("error", RuntimeError(f"the batching engine failed: {e!r}"))
         for r in rollouts:  # shut down: the rollouts left are told so
             r._finish("error", RuntimeError("the engine shut down"))
 
@@ -278,23 +330,27 @@ class Batcher(Executor):
             results = _evaluate(calls)
         except Exception:  # noqa: BLE001 - find whose input fails: each call on its own
             results = None
-        self.stats.network_s += time.perf_counter() - t0
+        dt = time.perf_counter() - t0
         st = self.stats
+        st.network_s += dt
         if results is not None:
-            st.calls[kind] += 1
-            st.merged[kind] += len(calls)
-            st.samples[kind] += sum(c.n for c in calls)
+            st.count(kind, calls, dt)
             for r, res in zip(group, results):
                 r._advance(send=res)
             return
         for r, c in zip(group, calls):
-            st.calls[kind] += 1
-            st.merged[kind] += 1
-            st.samples[kind] += c.n
+            t0 = time.perf_counter()
             try:
                 res = _evaluate([c])
             except Exception as e:  # noqa: BLE001 - thrown into the rollout whose call failed
-                r._advance(throw=e)
+                res, err = None, e
+            else:
+                err = None
+            dt = time.perf_counter() - t0
+            st.network_s += dt
+            st.count(kind, [c], dt)
+            if err is not None:
+                r._advance(throw=err)
             else:
                 r._advance(send=res[0])
 
