@@ -147,11 +147,12 @@ BATCHING_TARGETS = {"throughput": 1.4, "p95": 0.6}  # issue 12: batched against 
 
 
 def warm_up(url: str, policy: str, k: int) -> None:
-    """One unmeasured rollout step, so that no cell pays for the gateway's first torch calls."""
+    """One unmeasured rollout step, so that no cell pays for the gateway's first torch calls (few
+    diffusion steps: the first calls cost the same at any K, and the engine stats stay the cell's)."""
     from disk_client.gateway import GatewayClient
 
     with GatewayClient(url, timeout=300) as client:
-        client.rollout(steps=1, seed=0, disk={"policy": policy, "diffusion_steps": k})
+        client.rollout(steps=1, seed=0, disk={"policy": policy, "diffusion_steps": min(k, 4)})
 
 
 def engine_stats(log: Path) -> dict | None:
@@ -217,7 +218,7 @@ def write_batching(results: list[dict], args) -> int:
     engine = [r for r in results if r.get("engine")]
     if engine:
         lines += ["", "Where the engine thread's time went in each cell (from the gateway's engine stats; the warm-up "
-                  "step included): seconds in network calls, in other engine work (preparing requests, and with "
+                  "step of K <= 4 included): seconds in network calls, in other engine work (preparing requests, and with "
                   "batching off the serial engine's steps), idle; mean samples per VisDiT / TrajDiT call.", ""]
         for r in engine:
             e = r["engine"]

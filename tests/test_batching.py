@@ -360,3 +360,16 @@ def test_gateway_embedded_backend_serves_concurrent_streams(model, batching):
         assert sum(stats["sizes"]["condition"].values()) == stats["calls"]["condition"]
     else:
         assert stats is None
+
+
+def test_engine_stats_count_serving_not_loading_the_model(model):
+    from disk.gateway.backends import EmbeddedBackend
+
+    backend = EmbeddedBackend.build(lambda: RolloutService(model, settings=settings(batching=True)))
+    try:
+        stats = backend.engine_stats()
+        assert stats is not None and stats["batching"] is True
+        assert stats["jobs"] == 0 and stats["jobs_s"] == 0.0  # building the service is not counted
+        assert all(n == 0 for n in stats["calls"].values())
+    finally:
+        asyncio.run(backend.close())

@@ -124,10 +124,12 @@ class EmbeddedBackend(Backend):
         """The backend with its service made on the engine thread (loading a model runs torch too).
         The thread is a :class:`~disk.orchestration.batching.Batcher`, which with ``batching`` off
         runs the serial engine's steps as a plain one-thread executor."""
-        from ..orchestration.batching import Batcher
+        from ..orchestration.batching import Batcher, BatchStats
 
         executor = Batcher()
-        return cls(executor.submit(make_service).result(), executor)
+        service = executor.submit(make_service).result()
+        executor.stats = BatchStats()  # the engine stats count serving, not loading the model
+        return cls(service, executor)
 
     @property
     def sessions(self) -> SessionStore:  # type: ignore[override]  # a read-only view of the service's store
