@@ -340,19 +340,19 @@ class Batcher(Executor):
             return
         for r, c in zip(group, calls):
             t0 = time.perf_counter()
+            err: Exception | None = None
+            alone: list = []
             try:
-                res = _evaluate([c])
+                alone = _evaluate([c])
             except Exception as e:  # noqa: BLE001 - thrown into the rollout whose call failed
-                res, err = None, e
-            else:
-                err = None
+                err = e
             dt = time.perf_counter() - t0
             st.network_s += dt
             st.count(kind, [c], dt)
             if err is not None:
                 r._advance(throw=err)
             else:
-                r._advance(send=res[0])
+                r._advance(send=alone[0])
 
 
 __all__ = ["PHASES", "BatchStats", "Batcher", "BatchingNetworks", "Rollout"]
