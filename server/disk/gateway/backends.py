@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, cast
 
 import numpy as np
 
+from ..logs import get_logger
 from ..orchestration import run_sync
 from ..orchestration.trace import step_info, step_trace
 from ..schemas import RolloutRequest
@@ -31,6 +32,8 @@ from ..sessions import SessionStore
 
 if TYPE_CHECKING:
     from ..orchestration.batching import Batcher
+
+log = get_logger("disk.gateway.backends")  # the Triton backend logs under the same name
 
 
 @dataclass
@@ -121,10 +124,12 @@ class EmbeddedBackend(Backend):
         """The backend with its service made on the engine thread (loading a model runs torch too).
         The thread is a :class:`~disk.orchestration.batching.Batcher`, which with ``batching`` off
         runs the serial engine's steps as a plain one-thread executor."""
-        from ..orchestration.batching import Batcher
+        from ..orchestration.batching import Batcher, BatchStats
 
         executor = Batcher()
-        return cls(executor.submit(make_service).result(), executor)
+        service = executor.submit(make_service).result()
+        executor.stats = BatchStats()  # the engine stats count serving, not loading the model
+        return cls(service, executor)
 
     @property
     def sessions(self) -> SessionStore:  # type: ignore[override]  # a read-only view of the service's store
@@ -195,5 +200,17 @@ class EmbeddedBackend(Backend):
         finally:
             gone.set()
 
+    def engine_stats(self) -> dict | None:
+        """Where the engine thread's time went (``BatchStats.summary``): merged batch sizes per
+        network, time in network calls, in submitted work (preparing requests; with batching off
+        also the serial engine's rollout steps) and idle; ``None`` without a batcher."""
+        from ..orchestration.batching import Batcher
+
+        ex = self._executor
+        return {"batching": self.batching, **ex.stats.summary()} if isinstance(ex, Batcher) else None
+
     async def close(self) -> None:
+        stats = self.engine_stats()
+        if stats is not None:
+            log.info("engine stats", engine=stats)
         self._executor.shutdown(wait=False, cancel_futures=True)
