@@ -34,6 +34,7 @@ from ..schemas import DiskConfig
 from ..world import scene_contexts
 from .triton_sizing import (
     NETWORK_MODELS,
+    SYNC,
     floor_repository,
     measure_floor,
     run_sizing,
@@ -187,7 +188,8 @@ def render(res: dict, k: int = 100) -> str:
         "## Triton path against the embedded path (`make bench`)",
         "",
         f"Tiny model ({res.get('weights', 'random weights')}, the same in both paths), batch 1, K = 100, CPU, same seeds and settings; Triton 2.51 from the "
-        "nvidia-pytriton wheel, gRPC streaming to `disk_rollout`, networks reached by BLS `async_exec`, one "
+        "nvidia-pytriton wheel, gRPC streaming to `disk_rollout`, networks reached by BLS (`exec` while one rollout "
+        "runs, `async_exec` while several do), one "
         "torch thread per model process (the CPU configuration), the packed MST conditioning sent to "
         "each branch model once per rollout step (COND cache). Median seconds per rollout step. "
         f"Load averages (1/5/15 min) at the start: {load.get('start', '?')}, after the rollouts: "
@@ -255,7 +257,9 @@ def render(res: dict, k: int = 100) -> str:
     if res.get("floor"):
         f = res["floor"]
         for branch, ours in (("trajectory", "ours (trajdit), COND by key"), ("vision", "ours (visdit), COND by key")):
-            added = f["calls"][(branch, ours)] - f["eval_ms"][branch] - f["calls"][(branch, "floor, COND by key")]
+            # the orchestrator's way with one rollout: exec() (sync), where the measurement has it
+            sfx = SYNC if (branch, ours + SYNC) in f["calls"] else ""
+            added = f["calls"][(branch, ours + sfx)] - f["eval_ms"][branch] - f["calls"][(branch, "floor, COND by key" + sfx)]
             lines.append(
                 f"| our cost per {branch} call beyond Triton's floor and the network itself | as near 0 as measurable "
                 f"| {added:+.2f} ms | (no fixed goal) |"
@@ -321,7 +325,7 @@ def _render_floor(res: dict, per_eval: float, k: int) -> list[str]:
         "",
         "### Triton's floor beside our models (BLS round trips from inside a stub, batch 1, medians)",
         "",
-        f"`floor_bls` (generated into a temp repository by the bench) times BLS `async_exec` round trips to a trivial "
+        f"`floor_bls` (generated into a temp repository by the bench) times BLS `async_exec` (and, marked *sync exec*, `exec`) round trips to a trivial "
         f"python model that answers a copy of X (`floor_echo_*`, our tensor shapes and names), and the same requests to "
         f"our `trajdit` / `visdit`; a request either names its COND rows by key (what the orchestrator sends after the "
         f"first request of a rollout step) or carries COND ({cb / 1000:.0f} KB a sample on tiny). The network itself, "

@@ -36,7 +36,8 @@ class TritonPythonModel:
         return out
 '''
 
-_FLOOR_BLS = '''"""Bench only: times N BLS round trips to one model from inside a python-backend stub."""
+_FLOOR_BLS = '''"""Bench only: times N BLS round trips to one model from inside a python-backend stub
+(``async_exec``, or ``exec`` with spec "sync": what the orchestrator uses while it runs one rollout)."""
 import json
 import time
 from typing import Any
@@ -58,7 +59,7 @@ class TritonPythonModel:
                 send = {**tensors, **first} if i == 0 else tensors
                 req = pb_utils.InferenceRequest(model_name=spec["model"], inputs=[pb_utils.Tensor(k, v) for k, v in send.items()],
                                                 requested_output_names=["V"])
-                resp = await req.async_exec()
+                resp = req.exec() if spec.get("sync") else await req.async_exec()
                 if resp.has_error():
                     raise pb_utils.TritonModelException(resp.error().message())
                 pb_utils.get_output_tensor_by_name(resp, "V").as_numpy()
@@ -104,15 +105,16 @@ def floor_repository(dst: Path, model) -> Path:
 
 
 def floor_cases(model) -> tuple[dict, int]:
-    """(target model, inputs of every request, inputs of the first only) for each case: a branch
-    request naming its COND rows by key (what a cache hit sends), and one carrying COND (before)."""
+    """(target model, inputs of every request, inputs of the first only, sync) for each case: a branch
+    request naming its COND rows by key (what a cache hit sends), and one carrying COND (before);
+    ``async_exec`` round trips, and ``exec`` ones (sync: the orchestrator's way with one rollout)."""
     n, c = model.vision_shape
     d = sum(int(np.prod(s)) for s in cond_spec(model).values())
     key = {P.COND_KEY: [[1, 2], "int64", 7]}
     cond = {P.COND: [[1, d], "float32", 0.5]}
     traj = {P.X: [[1, *model.trajectory_shape], "float32", 0.1], P.TIME: [[1, 1], "float32", 0.5]}
     vis = {P.X: [[1, n, c], "float32", 0.1], P.TIME: [[1, 1], "float32", 0.5], P.POSE: [[1, 3], "float32", 0.0]}
-    return {
+    cases = {
         ("trajectory", "floor, COND by key"): ("floor_echo_trajectory", {**traj, **key}, {}),
         ("trajectory", "floor, COND sent"): ("floor_echo_trajectory", {**traj, **cond}, {}),
         ("trajectory", "ours (trajdit), COND by key"): (P.TRAJDIT_MODEL, {**traj, **key}, cond),
@@ -121,7 +123,15 @@ def floor_cases(model) -> tuple[dict, int]:
         ("vision", "floor, COND sent"): ("floor_echo_vision", {**vis, **cond}, {}),
         ("vision", "ours (visdit), COND by key"): (P.VISDIT_MODEL, {**vis, **key}, cond),
         ("vision", "ours (visdit), COND sent"): (P.VISDIT_MODEL, {**vis, **cond}, {}),
-    }, 4 * d
+    }
+    out = {k: (*v, False) for k, v in cases.items()}
+    for branch, ours in (("trajectory", "ours (trajdit), COND by key"), ("vision", "ours (visdit), COND by key")):
+        for what in ("floor, COND by key", ours):
+            out[(branch, what + SYNC)] = (*cases[(branch, what)], True)
+    return out, 4 * d
+
+
+SYNC = ", sync exec"  # the suffix of a case timed with exec() instead of async_exec()
 
 
 def measure_floor(url: str, model, n: int = 150, warmup: int = 15) -> dict:
@@ -131,8 +141,8 @@ def measure_floor(url: str, model, n: int = 150, warmup: int = 15) -> dict:
     client = grpcclient.InferenceServerClient(url)
     out: dict[str, Any] = {"cond_bytes": cond_bytes, "calls": {}, "eval_ms": {}}
     try:
-        for name, (target, inputs, first) in cases.items():
-            spec = {"model": target, "inputs": inputs, "first": first, "n": n, "warmup": warmup}
+        for name, (target, inputs, first, sync) in cases.items():
+            spec = {"model": target, "inputs": inputs, "first": first, "n": n, "warmup": warmup, "sync": sync}
             x = grpcclient.InferInput("N", [1], "INT32")
             x.set_data_from_numpy(np.array([n], dtype=np.int32))
             r = client.infer("floor_bls", [x], parameters={"spec": json.dumps(spec)}, timeout=600)

@@ -34,9 +34,10 @@ from ..settings import get_settings
 from ..tracing import TRACE_PARAMETER, rollout_span
 from . import protocol as P
 from .condcache import CondCache, key_list
-from .networks import ROLLOUT_REQUEST, TritonNetworks, from_pb, to_pb
+from .networks import ROLLOUT_REQUEST, TritonNetworks, active_rollout, from_pb, throttled, to_pb
 
 log = get_logger("disk.triton.rollout")
+CANCEL_POLL_S = 0.02  # how often a rollout asks Triton whether its stream was cancelled
 
 
 class InvalidArgument(ValueError):
@@ -260,7 +261,7 @@ class RolloutModel:
         request_id = request.request_id()
         bind_request_id(request_id)
         ROLLOUT_REQUEST.set(request_id)
-        with rollout_span(request, request_id):
+        with rollout_span(request, request_id), active_rollout():
             await self._rollout(request)
 
     async def _rollout(self, request) -> None:
@@ -284,7 +285,8 @@ class RolloutModel:
         outcome, done = "ok", 0
         try:
             t0 = time.perf_counter()
-            async for result in self.service.astream(req, state, cancelled=sender.is_cancelled):
+            cancelled = throttled(sender.is_cancelled, CANCEL_POLL_S)
+            async for result in self.service.astream(req, state, cancelled=cancelled):
                 self.metrics.step(result, time.perf_counter() - t0)
                 done += 1
                 # the last step's response closes the stream itself (clients that do not ask for an

@@ -9,6 +9,9 @@ which Triton's dynamic batcher may merge with other rollouts' requests. Decoding
 
 from __future__ import annotations
 
+import contextlib
+import time
+from collections.abc import Callable, Iterator
 from contextvars import ContextVar
 
 import torch
@@ -39,6 +42,36 @@ class BackendError(RuntimeError):
 ROLLOUT_REQUEST: ContextVar[str] = ContextVar("disk_rollout_request", default="")
 
 
+# rollouts in progress in this orchestrator process (they share its one event loop)
+_active = {"rollouts": 0}
+
+
+@contextlib.contextmanager
+def active_rollout() -> Iterator[None]:
+    """Counts a rollout as in progress while the block runs (see :func:`infer`)."""
+    _active["rollouts"] += 1
+    try:
+        yield
+    finally:
+        _active["rollouts"] -= 1
+
+
+def throttled(poll: Callable[[], bool], interval_s: float) -> Callable[[], bool]:
+    """``poll`` asked at most once per ``interval_s`` (a True answer is kept): the response sender's
+    ``is_cancelled`` is a round trip to the Triton process, and the engine asks at every diffusion
+    step, skipped ones included."""
+    state = {"next": 0.0, "cancelled": False}
+
+    def check() -> bool:
+        now = time.monotonic()
+        if not state["cancelled"] and now >= state["next"]:
+            state["cancelled"] = bool(poll())
+            state["next"] = now + interval_s
+        return state["cancelled"]
+
+    return check
+
+
 class CondMissError(BackendError):
     """The branch model does not hold the COND rows a request named (evicted, restarted, or another
     instance): the caller resends them."""
@@ -61,9 +94,16 @@ async def infer(model: str, inputs: list, outputs: list[str], device: torch.devi
     id, and has a span in the rollout's trace when the rollout has one (disk.tracing). The
     rollout's Triton trace is not passed on (``trace=``): with tracing on, tritonserver 2.51 crashed
     (SIGSEGV in TRITONSERVER_ServerInferAsync) on the first BLS request given it, likely because a
-    decoupled model's requests are released as soon as its async ``execute`` is scheduled."""
+    decoupled model's requests are released as soon as its async ``execute`` is scheduled.
+
+    While this is the only rollout in progress, the request waits in the event loop's own thread
+    (``exec``): nothing else needs the loop meanwhile, and ``async_exec`` would hand the wait to an
+    executor thread and the answer back to the loop, two more thread wake-ups per request (0.42 ms
+    against 0.66 ms per round trip measured, TRITON_FINDINGS.md). Concurrent rollouts use
+    ``async_exec`` so that their requests are in flight together (and batched by Triton)."""
     with network_span(model):
-        response = await request(model, inputs, outputs, device).async_exec()
+        req = request(model, inputs, outputs, device)
+        response = req.exec() if _active["rollouts"] <= 1 else await req.async_exec()
     if response.has_error():
         message = response.error().message()
         raise (CondMissError if P.COND_MISS in message else BackendError)(f"{model}: {message}")

@@ -1,0 +1,95 @@
+"""The Triton section of ``make bench`` renders from a measurement (its render once crashed after a
+wire change and nothing caught it). The measurement here is small and real but taken without a
+Triton server: the analytic model's embedded rollouts, and the Triton path's rows built from the
+same results through the wire's own STEP document (what ``disk_rollout`` sends and the client
+parses); no timing is asserted."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import torch
+
+from disk.bench import triton as bench
+from disk.bench.triton_sizing import NETWORK_MODELS, SIZING_VARIANTS, floor_cases
+from disk.models import load_world_model
+from disk.orchestration import RolloutEngine
+from disk.orchestration.trace import step_info
+from disk.schemas import DiskConfig
+from disk_client import protocol as P
+from disk_client.step import Step
+
+K = 8
+
+
+def _wire(result) -> Step:
+    """A StepResult as the Triton client sees it: the STEP JSON parsed into the client's event."""
+    event = P.StepEvent.model_validate_json(json.dumps(step_info(result)))
+    return Step(result.frames.numpy(), result.trajectory.numpy(), event)
+
+
+def _measurement() -> dict:
+    model = load_world_model("analytic").model
+    engine = RolloutEngine(model)
+    threads = torch.get_num_threads()
+    res: dict = {"latency": {}, "throughput": {}, "threads": threads, "weights": "analytic", "load": {}}
+    res["load"]["start"] = bench._load()
+    for name, settings in bench.POLICIES.items():
+        cfg = DiskConfig(**{**settings, "diffusion_steps": K})
+        emb = bench._embedded_steps(engine, model, cfg, [0], 2)
+        res["latency"][name] = {
+            "embedded (1 thread)": emb,
+            f"embedded ({threads} threads)": bench._embedded_steps(engine, model, cfg, [1], 2),
+            "triton": [(t, _wire(r)) for t, r in emb],
+        }
+        for path, n in (("triton", 1), ("triton", 4), ("embedded (1 thread)", 1)):
+            t0 = time.perf_counter()
+            bench._embedded_steps(engine, model, cfg, list(range(n)), 1)
+            res["throughput"][(path, name, n)] = n / (time.perf_counter() - t0)
+    cases, cond_bytes = floor_cases(model)
+    t0 = time.perf_counter()
+    model.condition(torch.zeros(1, model.context_frames, *model.vision_shape), torch.zeros(1, model.context_frames, 3))
+    ms = 1000 * (time.perf_counter() - t0)
+    res["floor"] = {
+        "cond_bytes": cond_bytes,
+        "calls": {name: ms * (2 + i) for i, name in enumerate(cases)},
+        "eval_ms": {"trajectory": ms, "vision": ms},
+    }
+    res["sizing"] = {
+        (v, m, c): {"throughput": 100.0 / c, "p50_ms": ms * c, "p95_ms": 2 * ms * c, "n": 10}
+        for v in SIZING_VARIANTS
+        for m in NETWORK_MODELS
+        for c in (1, 2, 4)
+    }
+    res["load"]["rollouts"] = res["load"]["sizing"] = bench._load()
+    return res
+
+
+def test_the_triton_section_renders_from_a_measurement():
+    res = _measurement()
+    text = bench.render(res, k=K)
+    lines = text.splitlines()
+    assert lines[0] == f"<!-- bench:{bench.SECTION}:start -->"
+    assert lines[-1] == f"<!-- bench:{bench.SECTION}:end -->"
+    for policy, rows in res["latency"].items():
+        for path in rows:
+            assert any(line.startswith(f"| {policy} | {path} | 2 |") for line in lines), (policy, path)
+    assert "serving overhead per network evaluation" in text
+    assert "### Triton's floor beside our models" in text
+    for (branch, what) in res["floor"]["calls"]:
+        assert any(line.startswith(f"| {branch} | {what} |") for line in lines), what
+    assert "### Sizing" in text and "### Targets (issue 12) against their goals" in text
+    targets = [line for line in lines if line.startswith("| Triton / embedded per rollout step")]
+    assert len(targets) == 2 * len(bench.POLICIES)
+    assert sum(line.startswith("| our cost per ") for line in lines) == 2
+    # every table row has as many cells as its header
+    header = None
+    for line in lines:
+        if not line.startswith("|"):
+            header = None
+            continue
+        cells = line.count("|")
+        if header is None:
+            header = cells
+        assert cells == header, line
