@@ -77,7 +77,7 @@ def test_the_triton_section_renders_from_a_measurement():
             assert any(line.startswith(f"| {policy} | {path} | 2 |") for line in lines), (policy, path)
     assert "serving overhead per network evaluation" in text
     assert "### Triton's floor beside our models" in text
-    for (branch, what) in res["floor"]["calls"]:
+    for branch, what in res["floor"]["calls"]:
         assert any(line.startswith(f"| {branch} | {what} |") for line in lines), what
     assert "### Sizing" in text and "### Targets (issue 12) against their goals" in text
     targets = [line for line in lines if line.startswith("| Triton / embedded per rollout step")]

@@ -259,7 +259,11 @@ def render(res: dict, k: int = 100) -> str:
         for branch, ours in (("trajectory", "ours (trajdit), COND by key"), ("vision", "ours (visdit), COND by key")):
             # the orchestrator's way with one rollout: exec() (sync), where the measurement has it
             sfx = SYNC if (branch, ours + SYNC) in f["calls"] else ""
-            added = f["calls"][(branch, ours + sfx)] - f["eval_ms"][branch] - f["calls"][(branch, "floor, COND by key" + sfx)]
+            added = (
+                f["calls"][(branch, ours + sfx)]
+                - f["eval_ms"][branch]
+                - f["calls"][(branch, "floor, COND by key" + sfx)]
+            )
             lines.append(
                 f"| our cost per {branch} call beyond Triton's floor and the network itself | as near 0 as measurable "
                 f"| {added:+.2f} ms | (no fixed goal) |"
