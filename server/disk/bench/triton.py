@@ -46,13 +46,17 @@ TARGET_RATIO = 1.2  # issue 12: Triton within 1.2x of the embedded path per roll
 
 
 def _embedded_steps(engine, model, cfg, seeds, steps, deadline: float = float("inf")):
+    # the first step includes rendering and encoding the scene's context, as the Triton path's first
+    # step does (the orchestrator prepares the rollout after the request arrives)
+    t0 = time.perf_counter()
     frames, poses = scene_contexts(seeds, model.codec.image_size, model.context_frames)
     state = engine.start(torch.from_numpy(frames), torch.from_numpy(poses), seeds)
     out = []
     for _ in range(steps):
-        t0 = time.perf_counter()
         r = engine.step(state, cfg)
-        out.append((time.perf_counter() - t0, r))
+        t1 = time.perf_counter()
+        out.append((t1 - t0, r))
+        t0 = t1
         if time.perf_counter() > deadline:
             break
     return out
