@@ -399,3 +399,31 @@ def test_battery_of_bad_requests_over_grpc(analytic_server):
         assert a.trace == b.trace
     ok = list(stream_rollout(url, {"steps": 1}, frames=f, poses=p))
     assert len(ok) == 1
+
+
+def test_a_rollout_joined_by_another_mid_stream_and_both_equal_the_engine(analytic_server):
+    """The orchestrator's BLS requests wait in its event loop (exec) while one rollout runs, and go
+    by async_exec once a second one joins; both streams still equal the embedded engine."""
+    import threading
+
+    out, ends = {}, {}
+    first_step = threading.Event()
+
+    def run(seed, steps):
+        got = []
+        for s in stream_rollout(analytic_server.grpc_url, {"steps": steps, "seed": seed}):
+            got.append(s)
+            first_step.set()
+        ends[seed] = time.monotonic()
+        out[seed] = got
+
+    a = threading.Thread(target=run, args=(7, 20))
+    a.start()
+    assert first_step.wait(120)
+    b = threading.Thread(target=run, args=(8, 3))
+    b.start()
+    a.join(300)
+    b.join(300)
+    assert ends[8] < ends[7], "the second rollout did not run beside the first"
+    assert_same(out[7], embedded("analytic", 7, 1, 20, DiskConfig()), atol=1e-5)
+    assert_same(out[8], embedded("analytic", 8, 1, 3, DiskConfig()), atol=1e-5)

@@ -9,6 +9,7 @@ which Triton's dynamic batcher may merge with other rollouts' requests. Decoding
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import time
 from collections.abc import Callable, Iterator
@@ -60,14 +61,15 @@ def throttled(poll: Callable[[], bool], interval_s: float) -> Callable[[], bool]
     """``poll`` asked at most once per ``interval_s`` (a True answer is kept): the response sender's
     ``is_cancelled`` is a round trip to the Triton process, and the engine asks at every diffusion
     step, skipped ones included."""
-    state = {"next": 0.0, "cancelled": False}
+    next_poll, cancelled = 0.0, False
 
     def check() -> bool:
+        nonlocal next_poll, cancelled
         now = time.monotonic()
-        if not state["cancelled"] and now >= state["next"]:
-            state["cancelled"] = bool(poll())
-            state["next"] = now + interval_s
-        return state["cancelled"]
+        if not cancelled and now >= next_poll:
+            cancelled = bool(poll())
+            next_poll = now + interval_s
+        return cancelled
 
     return check
 
@@ -100,10 +102,17 @@ async def infer(model: str, inputs: list, outputs: list[str], device: torch.devi
     (``exec``): nothing else needs the loop meanwhile, and ``async_exec`` would hand the wait to an
     executor thread and the answer back to the loop, two more thread wake-ups per request (0.42 ms
     against 0.66 ms per round trip measured, TRITON_FINDINGS.md). Concurrent rollouts use
-    ``async_exec`` so that their requests are in flight together (and batched by Triton)."""
+    ``async_exec`` so that their requests are in flight together (and batched by Triton); a rollout
+    that arrives while one runs alone starts within one network call."""
     with network_span(model):
         req = request(model, inputs, outputs, device)
-        response = req.exec() if _active["rollouts"] <= 1 else await req.async_exec()
+        if _active["rollouts"] <= 1:
+            response = req.exec()
+            # exec never suspends this task: yield once so that a rollout that arrived meanwhile
+            # starts now (and this one's next request goes by async_exec), not after this rollout
+            await asyncio.sleep(0)
+        else:
+            response = await req.async_exec()
     if response.has_error():
         message = response.error().message()
         raise (CondMissError if P.COND_MISS in message else BackendError)(f"{model}: {message}")
