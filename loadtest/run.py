@@ -174,16 +174,16 @@ def bench_batching(args) -> int:
     results = []
     args.niceness = os.nice(0)
     os.environ["DISK_LT_K"] = str(args.k)  # the locust users' diffusion steps
-    for mode in ("off", "on"):
-        env = {"DISK_BATCHING": mode, "DISK_THREADS": str(args.engine_threads)}
+    for mode, threads in cells(args):
+        env = {"DISK_BATCHING": mode, "DISK_THREADS": str(threads)}
         for policy in args.policies.split(","):
-            out = Path(args.out) / f"batching-{mode}-{policy}"
+            out = Path(args.out) / f"batching-{mode}-{threads}t-{policy}"
             out.mkdir(parents=True, exist_ok=True)
             with Stack("embedded", args.model, env=env, log=out / "gateway.log") as stack:
                 warm_up(stack.url, policy, args.k)
                 before = load()
                 r = run_locust(stack.url, args.users, args.seconds, policy, args.steps, out)
-                r.update(mode=mode, load=f"{before} before, {load()} after")
+                r.update(mode=mode, threads=threads, load=f"{before} before, {load()} after")
             r["engine"] = engine_stats(out / "gateway.log")
             results.append(r)
             print(r, flush=True)
@@ -192,10 +192,20 @@ def bench_batching(args) -> int:
     return write_batching(results, args)
 
 
+def cells(args) -> list[tuple[str, int]]:
+    """The (batching, engine threads) cells of ``--bench-batching``: serial at ``--engine-threads``
+    (the single-thread engine), then batched at each of ``--batched-threads``."""
+    batched = [int(t) for t in str(args.batched_threads or args.engine_threads).split(",")]
+    return [("off", args.engine_threads)] + [("on", t) for t in batched]
+
+
+def _cell(r: dict) -> str:
+    return f"{r['mode']}, {r.get('threads', 1)} thread(s)"
+
+
 def write_batching(results: list[dict], args) -> int:
     """The section of BENCHMARKS.md from measured results (``--render-batching`` re-renders saved ones)."""
-    policies = list(dict.fromkeys(r["policy"] for r in results))
-    by = {(r["mode"], r["policy"]): r for r in results}
+    serial = {r["policy"]: r for r in results if r["mode"] == "off"}
     lines = [
         "<!-- bench:loadtest-batching:start -->",
         "## Continuous batching in the embedded engine (`python loadtest/run.py --bench-batching`)",
@@ -204,16 +214,17 @@ def write_batching(results: list[dict], args) -> int:
         f"turns on the engine thread step by step) and `on` (they advance together, one network call per "
         f"diffusion step for all of them), side by side in one run: locust, headless, {args.users} concurrent "
         f"users, {args.seconds} s per cell, rollouts of {args.steps} steps, model {args.model}, K = {args.k}, "
-        f"{args.engine_threads} torch thread(s) on the engine thread in both modes, on the project's 2-core CPU "
+        "torch threads on the engine thread as in the table (the serial engine at "
+        f"{args.engine_threads}: today's single-thread engine), on the project's 2-core CPU "
         "machine shared with "
         f"other work (load averages 1 / 5 / 15 min in the table; locust runs on the same machine; niceness "
         f"{args.niceness}).",
         "",
-        "| batching | policy | users | rollouts | rollout steps / s | p50 stream [s] | p95 stream [s] | p95 first frame [s] | failures | load |",
+        "| batching, engine threads | policy | users | rollouts | rollout steps / s | p50 stream [s] | p95 stream [s] | p95 first frame [s] | failures | load |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
-        lines.append(f"| {r['mode']} | {r['policy']} | {r['users']} | {r['streams']} | {r['steps_per_s']:.2f} | "
+        lines.append(f"| {_cell(r)} | {r['policy']} | {r['users']} | {r['streams']} | {r['steps_per_s']:.2f} | "
                      f"{r['p50_s']:.2f} | {r['p95_s']:.2f} | {r['ttff_p95_s']:.2f} | {r['failures']}/{r['streams']} | {r['load']} |")
     engine = [r for r in results if r.get("engine")]
     if engine:
@@ -223,19 +234,21 @@ def write_batching(results: list[dict], args) -> int:
         for r in engine:
             e = r["engine"]
             mean = {k: e["samples"][k] / e["calls"][k] if e["calls"][k] else 0.0 for k in ("vision", "trajectory")}
-            lines.append(f"- {r['mode']} / {r['policy']}: network {e['network_s']:.1f} s, jobs {e['jobs_s']:.1f} s "
+            lines.append(f"- {_cell(r)} / {r['policy']}: network {e['network_s']:.1f} s, jobs {e['jobs_s']:.1f} s "
                          f"({e['jobs']}), idle {e['idle_s']:.1f} s; samples per call: VisDiT {mean['vision']:.2f}, "
                          f"TrajDiT {mean['trajectory']:.2f}")
     lines += ["", "Batched against serial (targets of issue 12: throughput >= "
               f"{BATCHING_TARGETS['throughput']}x, p95 stream time <= {BATCHING_TARGETS['p95']}x):", ""]
     ok = True
-    for policy in policies:
-        off, on = by[("off", policy)], by[("on", policy)]
+    for on in (r for r in results if r["mode"] == "on"):
+        policy = on["policy"]
+        off = serial[policy]
         tput = on["steps_per_s"] / off["steps_per_s"] if off["steps_per_s"] else float("nan")
         p95 = on["p95_s"] / off["p95_s"] if off["p95_s"] else float("nan")
         met_t, met_p = tput >= BATCHING_TARGETS["throughput"], p95 <= BATCHING_TARGETS["p95"]
         ok &= met_t and met_p
-        lines.append(f"- policy `{policy}`: throughput {tput:.2f}x ({'met' if met_t else 'NOT met'}), "
+        lines.append(f"- policy `{policy}`, batched at {on.get('threads', 1)} thread(s) against serial at "
+                     f"{off.get('threads', 1)}: throughput {tput:.2f}x ({'met' if met_t else 'NOT met'}), "
                      f"p95 stream time {p95:.2f}x ({'met' if met_p else 'NOT met'})")
     lines += [
         "",
@@ -277,6 +290,8 @@ def main(argv=None) -> int:
     p.add_argument("--k", type=int, default=100, help="--bench-batching: diffusion steps K of the rollouts")
     p.add_argument("--engine-threads", type=int, default=1,
                    help="--bench-batching: torch threads of the gateway's engine (DISK_THREADS; 1: the single-thread engine)")
+    p.add_argument("--batched-threads", default=None,
+                   help="--bench-batching: the batched cells' engine threads, comma-separated (default: --engine-threads)")
     p.add_argument("--policies", default="disk,none", help="--bench-batching: the policies measured")
     p.add_argument("--bench-batching", action="store_true",
                    help="embedded engine, DISK_BATCHING off against on, side by side (its BENCHMARKS.md section)")

@@ -71,7 +71,16 @@ class RolloutService:
     def prepare(
         self, req: RolloutRequest, frames: torch.Tensor | None = None, poses: torch.Tensor | None = None
     ) -> RolloutState:
-        """Validate ``req`` against the service limits and build its rollout state."""
+        """Validate ``req`` against the service limits and build its rollout state
+        (:meth:`context`, then :meth:`start`)."""
+        return self.start(req, *self.context(req, frames, poses))
+
+    def context(
+        self, req: RolloutRequest, frames: torch.Tensor | None = None, poses: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Validate ``req`` against the service limits; its context: the client's ``frames`` and
+        ``poses``, else its scenario's, rendered (no network: a caller may run this off the
+        engine's thread)."""
         s = self.settings
         if req.steps > s.max_rollout_steps:
             raise InvalidRequest(f"steps: must be <= {s.max_rollout_steps} (max_rollout_steps) (got {req.steps})")
@@ -93,10 +102,16 @@ class RolloutService:
             raise InvalidRequest(f"trace_sample: must be in [0, {batch - 1}], got {req.trace_sample}")
         if req.seed_states is not None and len(req.seed_states) != batch:
             raise InvalidRequest(f"seed_states: expected {batch} entries (one per sample), got {len(req.seed_states)}")
+        assert poses is not None  # both or neither, checked above; a scenario gives both
+        return frames, poses
+
+    def start(self, req: RolloutRequest, frames: torch.Tensor, poses: torch.Tensor) -> RolloutState:
+        """The rollout state of a validated request and its :meth:`context` (encodes the
+        context: the engine's work)."""
+        batch = frames.shape[0] if frames.dim() else 0
         stored = self.sessions.get(req.session_id) if req.seed_states is None and req.session_id is not None else None
         seed_states = choose_seed_states(req, batch, stored)
         seeds = [req.seed + b for b in range(batch)]
-        assert poses is not None  # both or neither, checked above; a scenario gives both
         try:
             return self.engine.start(frames, poses, seeds, seed_states=seed_states, start_step=req.start_step)
         except ValueError as e:

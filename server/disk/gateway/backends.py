@@ -144,8 +144,10 @@ class EmbeddedBackend(Backend):
         loop = asyncio.get_running_loop()
         f = None if frames is None else torch.from_numpy(frames)
         p = None if poses is None else torch.from_numpy(poses)
-        # raises InvalidRequest
-        state = await loop.run_in_executor(self._executor, self.service.prepare, req, f, p)
+        # raises InvalidRequest; a scenario is rendered off the engine's thread (numpy), which
+        # would otherwise stall every rollout it serves (a batch stands still meanwhile)
+        f, p = await asyncio.to_thread(self.service.context, req, f, p)
+        state = await loop.run_in_executor(self._executor, self.service.start, req, f, p)
         steps = self._batched(req, state, cancelled) if self.batching else self._serial(req, state, cancelled)
         async for result in steps:
             yield StepEvent(
