@@ -137,3 +137,15 @@ def test_motion_features_known_answer():
         dataclasses.replace(tiny, traj_target="velocity", traj_motion=2)
     with pytest.raises(ValueError, match="traj_motion must be in"):
         dataclasses.replace(tiny, traj_motion=tiny.context_frames + 1)
+
+
+def test_motion_noise_is_measured_and_recorded(shipped, bank_path, tmp_path):
+    """``motion_noise``: the context motions get noise of the size of init's own first-pose error,
+    measured on the selection windows, in training and in the selection; the record says its std."""
+    out = tmp_path / "noisy.safetensors"
+    finetune(TrajFinetuneConfig(init=str(shipped), out=str(out), bank=str(bank_path), steps=2, eval_every=2,
+                                traj_motion=4, motion_noise=1.0, **SMALL))
+    rec = json.loads(out.with_suffix(".traj.json").read_text())
+    std = rec["motion_noise_std"]
+    assert len(std) == 3 and all(v > 0 for v in std)
+    assert load_checkpoint(out).config.traj_motion == 4

@@ -132,6 +132,14 @@ def extra_cond(cfg: ModelConfig, latents: torch.Tensor, poses: torch.Tensor) -> 
     out: Cond = {}
     if cfg.vis_residual:
         out["last"] = latents[:, -1].float()
+    out.update(motion_cond(cfg, poses))
+    return out
+
+
+def motion_cond(cfg: ModelConfig, poses: torch.Tensor) -> Cond:
+    """The conditioning TrajDiT reads from the context's delta ``poses [b, T, 3]`` besides the
+    MST tokens: ``prior`` with ``cv_residual``, ``motion`` with ``traj_motion``."""
+    out: Cond = {}
     if cfg.traj_target == "cv_residual":
         out["prior"] = normalize_poses(constant_velocity_poses(poses[:, -1], cfg.traj_len)).float()
     if cfg.traj_motion:

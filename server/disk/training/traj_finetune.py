@@ -37,7 +37,7 @@ from ..evaluation.metrics import l2_at_horizons
 from ..evaluation.plan import val_seeds
 from ..evaluation.running import constant_velocity
 from ..models.checkpoint import load_checkpoint, save_checkpoint
-from ..models.neural import NeuralWorldModel, build_neural_model
+from ..models.neural import NeuralWorldModel, build_neural_model, motion_cond
 from ..models.poses import denormalize_poses, normalize_poses
 from ..orchestration.sampler import euler_sample, time_grid
 from .data import SceneBank, training_seeds
@@ -75,6 +75,12 @@ class TrajFinetuneConfig:
     select_draws: int = _f(2, "noise draws per selection window")
     diffusion_steps: int = _f(100, "sampler steps of the selection")
     traj_motion: int = _f(0, "extend TrajDiT to read the latest N unquantised motions (ModelConfig.traj_motion)")
+    motion_noise: float = _f(
+        0.0,
+        "Gaussian noise added to every context motion in training (prior and motion features recomputed), "
+        "its std this multiple of init's sampled first-pose error on the selection windows (per x, y, yaw): "
+        "in closed loop the motions are the model's own",
+    )
     threads: int = _f(2, "torch threads")
     checkpoint_minutes: float = _f(5.0, "minutes between saved states")
     progress: bool = _f(True, "print progress")
@@ -131,6 +137,7 @@ def bank_features(model: NeuralWorldModel, bank: SceneBank) -> dict[str, torch.T
         assert b.latents is not None  # attached above
         f = features(model, b.latents[:, -t:], b.poses[:, -t:])
         f["data"] = normalize_poses(b.future.float())
+        f["motions"] = b.poses[:, -t:].float()  # raw, for the motion noise
         for k, v in f.items():
             parts.setdefault(k, []).append(v)
     return {k: torch.cat(v) for k, v in parts.items()}
@@ -152,6 +159,7 @@ def selection_features(model: NeuralWorldModel, cfg: TrajFinetuneConfig) -> dict
         lat = encode_frames(model, torch.from_numpy(frames))
     return {
         **features(model, lat, torch.from_numpy(poses)),
+        "motions": torch.from_numpy(poses).float(),
         "truth": torch.from_numpy(truth),
         "cv": torch.from_numpy(constant_velocity(poses[:, -1], h)),
     }
@@ -177,6 +185,23 @@ def open_loop_ratios(model: NeuralWorldModel, sel: dict[str, torch.Tensor], step
     return out
 
 
+def first_pose_error(model: NeuralWorldModel, sel: dict[str, torch.Tensor], steps: int) -> torch.Tensor:
+    """The std (x, y, yaw) of the sampled first pose's error on the selection windows: the error
+    of the motion the model hands its next rollout step. (On a copy of TrajDiT: what it caches
+    under inference mode must not reach the training.)"""
+    cond = {k: sel[k] for k in TRAJ_COND if k in sel}
+    keep = model.traj
+    model.traj = copy.deepcopy(keep)
+    x = torch.randn(len(sel["truth"]), model.traj_len, 3, generator=torch.Generator().manual_seed(999))
+    try:
+        poses = denormalize_poses(
+            euler_sample(lambda x, t: model.trajectory_velocity(x, t, cond), x, time_grid(steps, model.traj_len))
+        )
+    finally:
+        model.traj = keep
+    return (poses[:, 0].double() - sel["truth"][:, 0]).std(0).float()
+
+
 # -- the run --------------------------------------------------------------------------------------
 def _cache_key(cfg: TrajFinetuneConfig) -> str:
     h = hashlib.sha256()
@@ -184,7 +209,7 @@ def _cache_key(cfg: TrajFinetuneConfig) -> str:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     spec = [cfg.bank or f"{cfg.num_scenes}x{cfg.frames_per_scene}-s{cfg.seed}", cfg.select_scenes, cfg.select_offset]
-    spec += [cfg.select_windows, cfg.traj_motion]
+    spec += [cfg.select_windows, cfg.traj_motion, "motions"]
     h.update(json.dumps(spec).encode())
     return h.hexdigest()[:16]
 
@@ -227,6 +252,15 @@ def finetune(cfg: TrajFinetuneConfig) -> Path:
     model = with_motion(model, cfg.traj_motion)
     train, select = _load_features(model, cfg, state_dir, log)
 
+    noise_std = None  # from init's TrajDiT (before a resumed state is loaded)
+    if cfg.motion_noise > 0:
+        noise_std = cfg.motion_noise * first_pose_error(model, select, cfg.diffusion_steps)
+        log(f"motion noise std (x, y, yaw): {[round(v, 5) for v in noise_std.tolist()]}")
+        # the selection too: its windows' motions with noise of that size (drawn once), a stand-in for
+        # the closed loop, where the motions are the model's own
+        g = torch.Generator().manual_seed(cfg.seed + 7)
+        moved = select["motions"] + noise_std * torch.randn(select["motions"].shape, generator=g)
+        select = {**select, **motion_cond(model.config, moved)}
     traj = model.traj
     ema = copy.deepcopy(traj)
     traj.requires_grad_(True)
@@ -279,8 +313,16 @@ def finetune(cfg: TrajFinetuneConfig) -> Path:
         data = train["data"][j]
         t = sample_t(cfg.batch_size, h, gen)
         x, _ = flow_pair(data, t, gen)
-        motion = train["motion"][j] if "motion" in train else None
-        loss = traj_loss(model.config, traj(x, t, train["ctx"][j], train["prior"][j], motion), data)
+        if noise_std is not None:
+            moved = motion_cond(
+                model.config,
+                train["motions"][j]
+                + noise_std * torch.randn(cfg.batch_size, *train["motions"].shape[1:], generator=gen),
+            )
+            prior, motion = moved["prior"], moved.get("motion")
+        else:
+            prior, motion = train["prior"][j], (train["motion"][j] if "motion" in train else None)
+        loss = traj_loss(model.config, traj(x, t, train["ctx"][j], prior, motion), data)
         for g in opt.param_groups:
             g["lr"] = cfg.lr * min(1.0, (step + 1) / max(1, cfg.warmup_steps))
         opt.zero_grad(set_to_none=True)
@@ -317,6 +359,7 @@ def finetune(cfg: TrajFinetuneConfig) -> Path:
         "steps": step,
         "minutes": round(loop_s() / 60, 2),
         "threads": cfg.threads,
+        "motion_noise_std": None if noise_std is None else noise_std.tolist(),
         "history": history,
     }
     out.with_suffix(".traj.json").write_text(json.dumps(record, indent=1))
