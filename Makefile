@@ -133,21 +133,24 @@ train-finetune: $(STAMP)
 	cp $(FT_DIR)/tiny.loss.png server/disk/weights/tiny.finetune.loss.png
 	$(PY) -c "import json; p='server/disk/weights/tiny.codec.json'; d=json.load(open(p)); d['decoder_fine_tune_2']=json.load(open('$(FT_DIR)/codec_ft.json')); json.dump(d, open(p, 'w'), indent=1)"
 
-# then TrajDiT alone (make train-traj), extended to read the latest 4 motions unquantised (traj_motion):
-# 41 min on the frozen MST features of the checkpoint before
-# it (kept as $(TRAJ_DIR)/init.safetensors), the best EMA chosen on held-out validation scenes that
-# make eval does not report on; MST, VisDiT and codec unchanged
+# then TrajDiT alone (make train-traj), extended to read the latest 4 motions unquantised (traj_motion),
+# on the frozen MST features of the checkpoint before it (kept as $(TRAJ_DIR)/init.safetensors): 41 min,
+# then 15 min more with noise of the size of its own first-pose error on the context motions (in closed
+# loop they are its own); each stage keeps the best EMA on held-out validation scenes that make eval
+# does not report on; MST, VisDiT and codec unchanged (the shipped run's exact commands: the record)
 TRAJ_DIR ?= $(OUT)/train-traj
+TRAJ_BANK = $(if $(wildcard $(FT_DIR)/bank-train-120x60-s0.pt),--bank $(FT_DIR)/bank-train-120x60-s0.pt)
 train-traj: $(STAMP)
 	@mkdir -p $(TRAJ_DIR)
 	@test -f $(TRAJ_DIR)/init.safetensors || cp server/disk/weights/tiny.safetensors $(TRAJ_DIR)/init.safetensors
-	OMP_WAIT_POLICY=PASSIVE $(DISK) train-traj --init $(TRAJ_DIR)/init.safetensors --out $(TRAJ_DIR)/tiny.safetensors \
-	  --state-dir $(TRAJ_DIR) $(if $(wildcard $(FT_DIR)/bank-train-120x60-s0.pt),--bank $(FT_DIR)/bank-train-120x60-s0.pt) \
-	  --num-scenes 120 --frames-per-scene 60 --traj-motion 4 --minutes 41 --batch-size 128 --lr 4e-4 --ema-decay 0.998 \
-  --eval-every 300 \
-	  --threads 2 $(if $(RESUME),--resume)
+	OMP_WAIT_POLICY=PASSIVE $(DISK) train-traj --init $(TRAJ_DIR)/init.safetensors --out $(TRAJ_DIR)/motion.safetensors \
+	  --state-dir $(TRAJ_DIR) $(TRAJ_BANK) --num-scenes 120 --frames-per-scene 60 --traj-motion 4 --minutes 41 \
+	  --batch-size 128 --lr 4e-4 --ema-decay 0.998 --eval-every 300 --threads 2 $(if $(RESUME),--resume)
+	OMP_WAIT_POLICY=PASSIVE $(DISK) train-traj --init $(TRAJ_DIR)/motion.safetensors --out $(TRAJ_DIR)/tiny.safetensors \
+	  --state-dir $(TRAJ_DIR) $(TRAJ_BANK) --num-scenes 120 --frames-per-scene 60 --traj-motion 4 --motion-noise 1.0 \
+	  --minutes 15 --batch-size 128 --lr 2e-4 --ema-decay 0.998 --eval-every 200 --threads 2 $(if $(RESUME),--resume)
 	cp $(TRAJ_DIR)/tiny.safetensors server/disk/weights/tiny.safetensors
-	cp $(TRAJ_DIR)/tiny.traj.json server/disk/weights/tiny.traj.json
+	$(PY) -c "import json; json.dump({'motion': json.load(open('$(TRAJ_DIR)/motion.traj.json')), 'motion_noise': json.load(open('$(TRAJ_DIR)/tiny.traj.json'))}, open('server/disk/weights/tiny.traj.json', 'w'), indent=1)"
 
 serve: $(STAMP)
 	$(DISK) serve $(if $(MODEL),--model $(MODEL)) $(if $(TRITON),--triton-url $(TRITON))

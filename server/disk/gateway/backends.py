@@ -146,8 +146,8 @@ class EmbeddedBackend(Backend):
         p = None if poses is None else torch.from_numpy(poses)
         # raises InvalidRequest; a scenario is rendered off the engine's thread (numpy), which
         # would otherwise stall every rollout it serves (a batch stands still meanwhile)
-        f, p = await asyncio.to_thread(self.service.context, req, f, p)
-        state = await loop.run_in_executor(self._executor, self.service.start, req, f, p)
+        ctx_frames, ctx_poses = await asyncio.to_thread(self.service.context, req, f, p)
+        state = await loop.run_in_executor(self._executor, self.service.start, req, ctx_frames, ctx_poses)
         steps = self._batched(req, state, cancelled) if self.batching else self._serial(req, state, cancelled)
         async for result in steps:
             yield StepEvent(

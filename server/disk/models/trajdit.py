@@ -58,9 +58,10 @@ class TrajDiT(nn.Module):
         if cfg.traj_target == "cv_residual":
             self.prior_in = nn.Linear(3, w)
         if cfg.traj_motion:
-            self.motion_in = nn.Sequential(nn.Linear(3 * cfg.traj_motion, cd), nn.SiLU(), nn.Linear(cd, cd))
-            nn.init.zeros_(self.motion_in[2].weight)
-            nn.init.zeros_(self.motion_in[2].bias)
+            last = nn.Linear(cd, cd)
+            nn.init.zeros_(last.weight)
+            nn.init.zeros_(last.bias)
+            self.motion_in = nn.Sequential(nn.Linear(3 * cfg.traj_motion, cd), nn.SiLU(), last)
         self._scale: torch.Tensor | None = None
         self._rope: tuple | None = None
 

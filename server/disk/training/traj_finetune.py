@@ -258,8 +258,8 @@ def finetune(cfg: TrajFinetuneConfig) -> Path:
         log(f"motion noise std (x, y, yaw): {[round(v, 5) for v in noise_std.tolist()]}")
         # the selection too: its windows' motions with noise of that size (drawn once), a stand-in for
         # the closed loop, where the motions are the model's own
-        g = torch.Generator().manual_seed(cfg.seed + 7)
-        moved = select["motions"] + noise_std * torch.randn(select["motions"].shape, generator=g)
+        sel_gen = torch.Generator().manual_seed(cfg.seed + 7)
+        moved = select["motions"] + noise_std * torch.randn(select["motions"].shape, generator=sel_gen)
         select = {**select, **motion_cond(model.config, moved)}
     traj = model.traj
     ema = copy.deepcopy(traj)
@@ -323,8 +323,8 @@ def finetune(cfg: TrajFinetuneConfig) -> Path:
         else:
             prior, motion = train["prior"][j], (train["motion"][j] if "motion" in train else None)
         loss = traj_loss(model.config, traj(x, t, train["ctx"][j], prior, motion), data)
-        for g in opt.param_groups:
-            g["lr"] = cfg.lr * min(1.0, (step + 1) / max(1, cfg.warmup_steps))
+        for group in opt.param_groups:
+            group["lr"] = cfg.lr * min(1.0, (step + 1) / max(1, cfg.warmup_steps))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(traj.parameters(), cfg.grad_clip)
