@@ -7,8 +7,10 @@ Tolerance: the CPU's matrix kernels are not batch-invariant (a 2-D linear of 1 o
 another kernel path than one of more rows; see the batching module), so a merged evaluation differs
 from one alone in the last bits of float32. Decisions (both branches, every diffusion step) are
 compared exactly, as are the network call counts and beta; latents and trajectories within
-``ATOL`` (observed: up to 2e-6 on latents and 1.4e-6 on trajectories over 2 steps of K = 6); frames (uint8) within one
-level of rounding.
+``ATOL`` (observed: up to 2e-6 over 2 steps of K = 6), trajectories within ``TRAJ_ATOL`` (m and deg; observed: up to
+4.3e-4 deg at the 3 s horizon of the second step: the shipped TrajDiT reads the context motions' frame-to-frame changes
+in units of about 1 cm and 0.1 deg (``traj_motion``), so a last-bit difference in a step's first pose reaches the next
+step's trajectory amplified; 1.4e-6 before it did); frames (uint8) within one level of rounding.
 """
 
 from __future__ import annotations
@@ -28,7 +30,8 @@ from disk.schemas import DiskConfig, RolloutRequest
 from disk.service import RolloutService
 from disk.settings import Settings
 
-ATOL = 1e-4  # latents and trajectories, batched vs alone (float32, batch-dependent CPU kernels)
+ATOL = 1e-4  # latents, batched vs alone (float32, batch-dependent CPU kernels)
+TRAJ_ATOL = 2e-3  # trajectories [m, deg], batched vs alone (the motion input amplifies last-bit differences)
 K = 6  # diffusion steps: quick
 
 
@@ -118,7 +121,7 @@ def assert_same(batched: list, ref: list) -> None:
             torch.testing.assert_close(ra.diffs, rb.diffs, rtol=1e-3, atol=1e-6)
         assert a.network_calls == b.network_calls
         torch.testing.assert_close(a.latents, b.latents, rtol=0, atol=ATOL)
-        torch.testing.assert_close(a.trajectory, b.trajectory, rtol=0, atol=ATOL)
+        torch.testing.assert_close(a.trajectory, b.trajectory, rtol=0, atol=TRAJ_ATOL)
         assert int((a.frames.to(torch.int16) - b.frames.to(torch.int16)).abs().max()) <= 1
         torch.testing.assert_close(a.beta, b.beta, rtol=0, atol=0)
 
@@ -349,7 +352,7 @@ def test_gateway_embedded_backend_serves_concurrent_streams(model, batching):
             for b in ("trajectory", "vision"):
                 assert e["decisions"][b] == ["".join("C" if m else "S" for m in col)
                                              for col in r.records[b].decisions.T.tolist()]
-            torch.testing.assert_close(torch.tensor(e["trajectory"], dtype=torch.float64), r.trajectory.to(torch.float64), rtol=0, atol=ATOL)
+            torch.testing.assert_close(torch.tensor(e["trajectory"], dtype=torch.float64), r.trajectory.to(torch.float64), rtol=0, atol=TRAJ_ATOL)
         assert events[-1]["event"] == "summary"
     if batching:
         st = backend._executor.stats
