@@ -102,9 +102,11 @@ def test_flags_are_the_config_fields():
 
 
 def test_extending_trajdit_with_motions_keeps_what_it_computes(shipped):
+    from disk.models.neural import build_neural_model
     from disk.training.traj_finetune import with_motion
 
-    model = load_checkpoint(shipped)
+    shipped_cfg = load_checkpoint(shipped).config
+    model = build_neural_model(dataclasses.replace(shipped_cfg, traj_motion=0), "cpu", 0)  # no motion input
     ext = with_motion(model, 4)
     assert ext.config.traj_motion == 4 and model.config.traj_motion == 0
     gen = torch.Generator().manual_seed(0)
@@ -118,6 +120,7 @@ def test_extending_trajdit_with_motions_keeps_what_it_computes(shipped):
         ext.traj(x, t, c1["ctx"], c1["prior"], None)
     with pytest.raises(ValueError, match="already reads"):
         with_motion(ext, 2)
+    assert with_motion(ext, 0) is ext and with_motion(ext, 4) is ext
 
 
 def test_motion_features_known_answer():

@@ -74,7 +74,9 @@ class TrajFinetuneConfig:
     select_windows: int = _f(6, "windows per selection scene")
     select_draws: int = _f(2, "noise draws per selection window")
     diffusion_steps: int = _f(100, "sampler steps of the selection")
-    traj_motion: int = _f(0, "extend TrajDiT to read the latest N unquantised motions (ModelConfig.traj_motion)")
+    traj_motion: int = _f(
+        0, "extend TrajDiT to read the latest N unquantised motions (ModelConfig.traj_motion; 0: as init has it)"
+    )
     motion_noise: float = _f(
         0.0,
         "Gaussian noise added to every context motion in training (prior and motion features recomputed), "
@@ -108,8 +110,9 @@ def features(model: NeuralWorldModel, latents: torch.Tensor, poses: torch.Tensor
 
 def with_motion(model: NeuralWorldModel, n: int) -> NeuralWorldModel:
     """``model`` with a TrajDiT that also reads the latest ``n`` motions (``traj_motion``): every
-    weight carried over, the new input's last layer zero, so it computes what ``model`` does."""
-    if n == model.config.traj_motion:
+    weight carried over, the new input's last layer zero, so it computes what ``model`` does
+    (``n = 0``: ``model`` as it is, whatever it reads)."""
+    if n in (0, model.config.traj_motion):
         return model
     if model.config.traj_motion:
         raise ValueError(f"the checkpoint's TrajDiT already reads {model.config.traj_motion} motions")
