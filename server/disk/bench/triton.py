@@ -34,7 +34,6 @@ from ..schemas import DiskConfig
 from ..world import scene_contexts
 from .triton_sizing import (
     NETWORK_MODELS,
-    SYNC,
     floor_repository,
     measure_floor,
     run_sizing,
@@ -192,8 +191,7 @@ def render(res: dict, k: int = 100) -> str:
         "## Triton path against the embedded path (`make bench`)",
         "",
         f"Tiny model ({res.get('weights', 'random weights')}, the same in both paths), batch 1, K = 100, CPU, same seeds and settings; Triton 2.51 from the "
-        "nvidia-pytriton wheel, gRPC streaming to `disk_rollout`, networks reached by BLS (`exec` while one rollout "
-        "runs, `async_exec` while several do), one "
+        "nvidia-pytriton wheel, gRPC streaming to `disk_rollout`, networks reached by BLS `async_exec`, one "
         "torch thread per model process (the CPU configuration), the packed MST conditioning sent to "
         "each branch model once per rollout step (COND cache). Median seconds per rollout step. "
         f"Load averages (1/5/15 min) at the start: {load.get('start', '?')}, after the rollouts: "
@@ -261,8 +259,7 @@ def render(res: dict, k: int = 100) -> str:
     if res.get("floor"):
         f = res["floor"]
         for branch, ours in (("trajectory", "ours (trajdit), COND by key"), ("vision", "ours (visdit), COND by key")):
-            # the orchestrator's way with one rollout: exec() (sync), where the measurement has it
-            sfx = SYNC if (branch, ours + SYNC) in f["calls"] else ""
+            sfx = ""  # the orchestrator's way: async_exec (the floor's exec cases are shown beside)
             added = (
                 f["calls"][(branch, ours + sfx)]
                 - f["eval_ms"][branch]

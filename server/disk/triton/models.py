@@ -34,7 +34,7 @@ from ..settings import get_settings
 from ..tracing import TRACE_PARAMETER, rollout_span
 from . import protocol as P
 from .condcache import CondCache, key_list
-from .networks import ROLLOUT_REQUEST, TritonNetworks, active_rollout, from_pb, throttled, to_pb
+from .networks import ROLLOUT_REQUEST, TritonNetworks, from_pb, throttled, to_pb
 
 log = get_logger("disk.triton.rollout")
 CANCEL_POLL_S = 0.02  # how often a rollout asks Triton whether its stream was cancelled
@@ -261,7 +261,7 @@ class RolloutModel:
         request_id = request.request_id()
         bind_request_id(request_id)
         ROLLOUT_REQUEST.set(request_id)
-        with rollout_span(request, request_id), active_rollout():
+        with rollout_span(request, request_id):
             await self._rollout(request)
 
     async def _rollout(self, request) -> None:

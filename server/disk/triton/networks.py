@@ -9,10 +9,8 @@ which Triton's dynamic batcher may merge with other rollouts' requests. Decoding
 
 from __future__ import annotations
 
-import asyncio
-import contextlib
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from contextvars import ContextVar
 
 import torch
@@ -41,20 +39,6 @@ class BackendError(RuntimeError):
 # the request id of the rollout a BLS request belongs to, set by the orchestrator for the rollout's
 # task (and so for every network call the engine makes in it)
 ROLLOUT_REQUEST: ContextVar[str] = ContextVar("disk_rollout_request", default="")
-
-
-# rollouts in progress in this orchestrator process (they share its one event loop)
-_active = {"rollouts": 0}
-
-
-@contextlib.contextmanager
-def active_rollout() -> Iterator[None]:
-    """Counts a rollout as in progress while the block runs (see :func:`infer`)."""
-    _active["rollouts"] += 1
-    try:
-        yield
-    finally:
-        _active["rollouts"] -= 1
 
 
 def throttled(poll: Callable[[], bool], interval_s: float) -> Callable[[], bool]:
@@ -98,21 +82,12 @@ async def infer(model: str, inputs: list, outputs: list[str], device: torch.devi
     (SIGSEGV in TRITONSERVER_ServerInferAsync) on the first BLS request given it, likely because a
     decoupled model's requests are released as soon as its async ``execute`` is scheduled.
 
-    While this is the only rollout in progress, the request waits in the event loop's own thread
-    (``exec``): nothing else needs the loop meanwhile, and ``async_exec`` would hand the wait to an
-    executor thread and the answer back to the loop, two more thread wake-ups per request (0.42 ms
-    against 0.66 ms per round trip measured, TRITON_FINDINGS.md). Concurrent rollouts use
-    ``async_exec`` so that their requests are in flight together (and batched by Triton); a rollout
-    that arrives while one runs alone starts within one network call."""
+    ``async_exec`` always: waiting in the event loop's own thread (``exec``) while one rollout runs
+    saves two thread wake-ups per request (0.42 against 0.66 ms a round trip, measured), but it was
+    withdrawn: with it a branch model's stub was once reported unhealthy under the cluster test's
+    load, which the ``async_exec`` path has not shown; not understood, so not shipped."""
     with network_span(model):
-        req = request(model, inputs, outputs, device)
-        if _active["rollouts"] <= 1:
-            response = req.exec()
-            # exec never suspends this task: yield once so that a rollout that arrived meanwhile
-            # starts now (and this one's next request goes by async_exec), not after this rollout
-            await asyncio.sleep(0)
-        else:
-            response = await req.async_exec()
+        response = await request(model, inputs, outputs, device).async_exec()
     if response.has_error():
         message = response.error().message()
         raise (CondMissError if P.COND_MISS in message else BackendError)(f"{model}: {message}")
