@@ -13,6 +13,11 @@ scenes ``disk eval`` reports on (the first validation seeds). The score is the m
 and 3 s horizons, of the open-loop L2 divided by constant velocity's; the best EMA (the initial
 weights included) is written into a copy of ``init``. Nothing else of the checkpoint changes.
 
+``--traj-motion N`` first extends TrajDiT to read the latest N context motions unquantised
+(:func:`with_motion`, computing what it did until trained). ``--motion-noise m`` adds Gaussian noise
+of ``m`` times init's own sampled first-pose error (measured on the selection windows) to every
+context motion, in training and in the selection: in a closed loop the motions are the model's own.
+
 Resumable (``--resume``): the state (weights, EMA, optimizer, RNGs, log, best) is saved every
 ``checkpoint_minutes`` in ``state_dir``.
 """
