@@ -14,7 +14,7 @@ from ..models.poses import constant_velocity_poses
 from ..orchestration import RolloutEngine
 from ..orchestration.controller import BranchRecord
 from ..schemas import BRANCHES, DiskConfig
-from ..world.geometry import compose, integrate_deltas
+from ..world.geometry import integrate_deltas
 from ..world.scoring import score_path
 from .plan import Costs, EvalConfig, expected_evals
 
@@ -153,14 +153,7 @@ def constant_acceleration(motions: np.ndarray, horizon: int, damping: float = CA
     last, change = m[:, -1], m[:, -1] - m[:, -2]
     change[:, 1] = 0.0
     gain = np.cumsum(damping ** np.arange(1, horizon + 1))
-    steps = last[:, None, :] + change[:, None, :] * gain[None, :, None]
-    out = np.empty((len(m), horizon, 3))
-    pose = steps[:, 0]
-    out[:, 0] = pose
-    for j in range(1, horizon):
-        pose = compose(pose, steps[:, j])
-        out[:, j] = pose
-    return out
+    return integrate_deltas(last[:, None, :] + change[:, None, :] * gain[None, :, None])
 
 
 def driving_scores(scenes, start, paths) -> dict:

@@ -91,12 +91,16 @@ class EMA:
         self.model.traj.load_state_dict(model.traj.state_dict())
         self.model.vis.load_state_dict(model.vis.state_dict())
 
-    @torch.no_grad()
     def update(self, model: NeuralWorldModel, step: int) -> None:
-        d = min(self.decay, (1.0 + step) / (10.0 + step))
-        src = trainable_parameters(model)
-        dst = trainable_parameters(self.model)
-        torch._foreach_lerp_(dst, [p.detach() for p in src], 1.0 - d)
+        ema_update(trainable_parameters(self.model), trainable_parameters(model), self.decay, step)
+
+
+@torch.no_grad()
+def ema_update(dst: list[torch.Tensor], src: list[torch.Tensor], decay: float, step: int) -> None:
+    """``dst`` moved towards ``src`` by the EMA of ``decay``, warmed up over the first steps
+    (``min(decay, (1 + step) / (10 + step))``)."""
+    d = min(decay, (1.0 + step) / (10.0 + step))
+    torch._foreach_lerp_(dst, [p.detach() for p in src], 1.0 - d)
 
 
 # -- the loss -------------------------------------------------------------------------------------

@@ -46,7 +46,7 @@ from ..models.neural import NeuralWorldModel, build_neural_model, motion_cond
 from ..models.poses import denormalize_poses, normalize_poses
 from ..orchestration.sampler import euler_sample, time_grid
 from .data import SceneBank, training_seeds
-from .objective import encode_frames, flow_pair, sample_t, traj_loss
+from .objective import ema_update, encode_frames, flow_pair, sample_t, traj_loss
 
 
 def _f(default, help: str, **kw):
@@ -174,18 +174,23 @@ def selection_features(model: NeuralWorldModel, cfg: TrajFinetuneConfig) -> dict
 
 
 # -- selection ------------------------------------------------------------------------------------
+def sample_poses(model: NeuralWorldModel, sel: dict[str, torch.Tensor], steps: int, seed: int) -> torch.Tensor:
+    """The selection windows' future poses (physical) sampled from noise of ``seed``, through the
+    engine's trajectory velocity and Euler sampler."""
+    cond = {k: sel[k] for k in TRAJ_COND if k in sel}
+    x = torch.randn(len(sel["truth"]), model.traj_len, 3, generator=torch.Generator().manual_seed(seed))
+    grid = time_grid(steps, model.traj_len)
+    return denormalize_poses(euler_sample(lambda x, t: model.trajectory_velocity(x, t, cond), x, grid))
+
+
 def open_loop_ratios(model: NeuralWorldModel, sel: dict[str, torch.Tensor], steps: int, draws: int) -> dict:
     """Sampled open-loop L2 over constant velocity's at each horizon (means over windows, then
-    over ``draws`` noise draws), through the engine's trajectory velocity and Euler sampler."""
-    cond = {k: sel[k] for k in TRAJ_COND if k in sel}
+    over ``draws`` noise draws)."""
     truth = sel["truth"].numpy()
     cv = {k: float(v.mean()) for k, v in l2_at_horizons(sel["cv"].numpy(), truth).items()}
-    grid = time_grid(steps, model.traj_len)
     ratios: dict[str, list[float]] = {k: [] for k in cv}
     for d in range(draws):
-        g = torch.Generator().manual_seed(1000 + d)
-        x = torch.randn(len(truth), model.traj_len, 3, generator=g)
-        poses = denormalize_poses(euler_sample(lambda x, t: model.trajectory_velocity(x, t, cond), x, grid))
+        poses = sample_poses(model, sel, steps, 1000 + d)
         for k, v in l2_at_horizons(poses.double().numpy(), truth).items():
             ratios[k].append(float(v.mean()) / cv[k])
     out = {k: float(np.mean(v)) for k, v in ratios.items()}
@@ -197,14 +202,10 @@ def first_pose_error(model: NeuralWorldModel, sel: dict[str, torch.Tensor], step
     """The std (x, y, yaw) of the sampled first pose's error on the selection windows: the error
     of the motion the model hands its next rollout step. (On a copy of TrajDiT: what it caches
     under inference mode must not reach the training.)"""
-    cond = {k: sel[k] for k in TRAJ_COND if k in sel}
     keep = model.traj
     model.traj = copy.deepcopy(keep)
-    x = torch.randn(len(sel["truth"]), model.traj_len, 3, generator=torch.Generator().manual_seed(999))
     try:
-        poses = denormalize_poses(
-            euler_sample(lambda x, t: model.trajectory_velocity(x, t, cond), x, time_grid(steps, model.traj_len))
-        )
+        poses = sample_poses(model, sel, steps, 999)
     finally:
         model.traj = keep
     return (poses[:, 0].double() - sel["truth"][:, 0]).std(0).float()
@@ -338,9 +339,7 @@ def finetune(cfg: TrajFinetuneConfig) -> Path:
         torch.nn.utils.clip_grad_norm_(traj.parameters(), cfg.grad_clip)
         opt.step()
         step += 1
-        with torch.no_grad():
-            d = min(cfg.ema_decay, (1.0 + step) / (10.0 + step))
-            torch._foreach_lerp_(list(ema.parameters()), [p.detach() for p in traj.parameters()], 1.0 - d)
+        ema_update(list(ema.parameters()), list(traj.parameters()), cfg.ema_decay, step)
         if step % cfg.eval_every == 0:
             r = evaluate()
             history.append({"step": step, "loss": float(loss.detach()), "ratios": r, "minutes": loop_s() / 60})
