@@ -152,3 +152,21 @@ def test_motion_noise_is_measured_and_recorded(shipped, bank_path, tmp_path):
     std = rec["motion_noise_std"]
     assert len(std) == 3 and all(v > 0 for v in std)
     assert load_checkpoint(out).config.traj_motion == 4
+
+
+def test_uniform_motion_noise_scores_clean_and_noisy_motions(shipped, bank_path, tmp_path):
+    """``noise_uniform``: the selection scores the clean and the noisy motions, and its score is the
+    mean of the two (both recorded at every evaluation); it needs ``motion_noise``."""
+    out = tmp_path / "mixed.safetensors"
+    finetune(TrajFinetuneConfig(init=str(shipped), out=str(out), bank=str(bank_path), steps=2, eval_every=2,
+                                traj_motion=4, motion_noise=1.0, noise_uniform=True, **SMALL))
+    rec = json.loads(out.with_suffix(".traj.json").read_text())
+    for h in rec["history"]:
+        r = h["ratios"]
+        assert {"clean 1s", "noisy 3s", "clean score", "noisy score"} <= set(r)
+        assert r["score"] == pytest.approx((r["clean score"] + r["noisy score"]) / 2)
+    # the initial weights read the motions: noise on them changes what they sample
+    assert rec["history"][0]["ratios"]["clean score"] != rec["history"][0]["ratios"]["noisy score"]
+    with pytest.raises(ValueError, match="--noise-uniform needs --motion-noise"):
+        finetune(TrajFinetuneConfig(init=str(shipped), out=str(out), bank=str(bank_path), steps=1,
+                                    noise_uniform=True, **SMALL))

@@ -17,6 +17,8 @@ weights included) is written into a copy of ``init``. Nothing else of the checkp
 (:func:`with_motion`, computing what it did until trained). ``--motion-noise m`` adds Gaussian noise
 of ``m`` times init's own sampled first-pose error (measured on the selection windows) to every
 context motion, in training and in the selection: in a closed loop the motions are the model's own.
+With ``--noise-uniform`` each training window's noise is scaled by a factor drawn from [0, 1], and the
+selection scores clean and noisy motions alike.
 
 Resumable (``--resume``): the state (weights, EMA, optimizer, RNGs, log, best) is saved every
 ``checkpoint_minutes`` in ``state_dir``.
@@ -87,6 +89,13 @@ class TrajFinetuneConfig:
         "Gaussian noise added to every context motion in training (prior and motion features recomputed), "
         "its std this multiple of init's sampled first-pose error on the selection windows (per x, y, yaw): "
         "in closed loop the motions are the model's own",
+    )
+    noise_uniform: bool = _f(
+        False,
+        "with --motion-noise: each training window's noise scaled by a factor drawn uniformly from [0, 1] "
+        "(so TrajDiT may tell a clean history from a noisy one by its jitter), and the selection's score the "
+        "mean of its scores on the clean and on the noisy motions (open loop the motions are the world's, "
+        "in closed loop the model's own)",
     )
     threads: int = _f(2, "torch threads")
     checkpoint_minutes: float = _f(5.0, "minutes between saved states")
@@ -262,6 +271,9 @@ def finetune(cfg: TrajFinetuneConfig) -> Path:
     train, select = _load_features(model, cfg, state_dir, log)
 
     noise_std = None  # from init's TrajDiT (before a resumed state is loaded)
+    selections = {"": select}  # scored by the mean of their scores
+    if cfg.noise_uniform and cfg.motion_noise <= 0:
+        raise ValueError("--noise-uniform needs --motion-noise > 0")
     if cfg.motion_noise > 0:
         noise_std = cfg.motion_noise * first_pose_error(model, select, cfg.diffusion_steps)
         log(f"motion noise std (x, y, yaw): {[round(v, 5) for v in noise_std.tolist()]}")
@@ -269,7 +281,8 @@ def finetune(cfg: TrajFinetuneConfig) -> Path:
         # the closed loop, where the motions are the model's own
         sel_gen = torch.Generator().manual_seed(cfg.seed + 7)
         moved = select["motions"] + noise_std * torch.randn(select["motions"].shape, generator=sel_gen)
-        select = {**select, **motion_cond(model.config, moved)}
+        noisy = {**select, **motion_cond(model.config, moved)}
+        selections = {"clean ": select, "noisy ": noisy} if cfg.noise_uniform else {"": noisy}
     traj = model.traj
     ema = copy.deepcopy(traj)
     traj.requires_grad_(True)
@@ -294,9 +307,15 @@ def finetune(cfg: TrajFinetuneConfig) -> Path:
         model.traj = ema
         ema.eval()
         try:
-            return open_loop_ratios(model, select, cfg.diffusion_steps, cfg.select_draws)
+            parts = {name: open_loop_ratios(model, sel, cfg.diffusion_steps, cfg.select_draws)
+                     for name, sel in selections.items()}
         finally:
             model.traj = keep
+        if len(parts) == 1:
+            return parts[""]
+        r = {f"{name}{k}": v for name, p in parts.items() for k, v in p.items()}
+        r["score"] = float(np.mean([p["score"] for p in parts.values()]))
+        return r
 
     if not best:
         r = evaluate()
@@ -323,11 +342,10 @@ def finetune(cfg: TrajFinetuneConfig) -> Path:
         t = sample_t(cfg.batch_size, h, gen)
         x, _ = flow_pair(data, t, gen)
         if noise_std is not None:
-            moved = motion_cond(
-                model.config,
-                train["motions"][j]
-                + noise_std * torch.randn(cfg.batch_size, *train["motions"].shape[1:], generator=gen),
-            )
+            noise = noise_std * torch.randn(cfg.batch_size, *train["motions"].shape[1:], generator=gen)
+            if cfg.noise_uniform:
+                noise = noise * torch.rand(cfg.batch_size, 1, 1, generator=gen)
+            moved = motion_cond(model.config, train["motions"][j] + noise)
             prior, motion = moved["prior"], moved.get("motion")
         else:
             prior, motion = train["prior"][j], (train["motion"][j] if "motion" in train else None)
