@@ -36,9 +36,10 @@ class Settings(BaseSettings):
         "auto", description="auto: triton when triton_urls or triton_dns is set, else the embedded engine"
     )
     batching: bool = Field(
-        False,
+        True,
         description="embedded backend: concurrent rollouts advance together, one network call per diffusion "
-        "step for all of them (off, the default until it is measured faster: they take turns step by step)",
+        "step for all of them (off: they take turns step by step, and a rollout's outputs are bit for bit "
+        "those of it run alone, also under concurrency)",
     )
     triton_urls: str = Field("", description="comma-separated Triton gRPC addresses (host:port)")
     triton_dns: str = Field(
