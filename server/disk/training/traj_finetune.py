@@ -307,8 +307,10 @@ def finetune(cfg: TrajFinetuneConfig) -> Path:
         model.traj = ema
         ema.eval()
         try:
-            parts = {name: open_loop_ratios(model, sel, cfg.diffusion_steps, cfg.select_draws)
-                     for name, sel in selections.items()}
+            parts = {
+                name: open_loop_ratios(model, sel, cfg.diffusion_steps, cfg.select_draws)
+                for name, sel in selections.items()
+            }
         finally:
             model.traj = keep
         if len(parts) == 1:
