@@ -154,7 +154,9 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default torch's)")
     p.add_argument("--json", default=None, metavar="FILE")
     p.add_argument("--out", default="BENCHMARKS.md", help="benchmarks file to write the section into ('' for none)")
-    p.add_argument("--figure", default=d.figure)
+    p.add_argument(
+        "--figure", default=d.figure, help="where the Pareto figure goes ('' for none; --out does not decide it)"
+    )
     p.add_argument(
         "--render",
         default=None,
