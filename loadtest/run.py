@@ -4,7 +4,7 @@ reports, and fail when the failure ratio or the p95 of a stream exceeds its boun
     python loadtest/run.py [--backend embedded|triton] [--users 4] [--seconds 30] [--policy disk]
                            [--max-failure-ratio 0.01] [--max-p95-s 60] [--out out/loadtest]
     python loadtest/run.py --bench   # the table of BENCHMARKS.md: concurrencies x policies x backends
-    python loadtest/run.py --bench-batching [--users 4] [--seconds 60]
+    python loadtest/run.py --bench-batching [--users 4] [--seconds 120] [--batched-threads 1,2]
         # the embedded engine serial (DISK_BATCHING=off) against batched (on), side by side in one run
 """
 
@@ -279,7 +279,7 @@ def main(argv=None) -> int:
     p.add_argument("--backend", choices=["embedded", "triton"], default="embedded")
     p.add_argument("--model", choices=["tiny", "analytic"], default="tiny")
     p.add_argument("--users", type=int, default=None, help="concurrent users (2; --bench-batching: 4)")
-    p.add_argument("--seconds", type=int, default=None, help="seconds per cell (20; --bench-batching: 60)")
+    p.add_argument("--seconds", type=int, default=None, help="seconds per cell (20; --bench-batching: 120: a 60 s cell holds too few streams of `none`)")
     p.add_argument("--steps", type=int, default=3)
     p.add_argument("--policy", default="disk")
     p.add_argument("--max-failure-ratio", type=float, default=0.01)
@@ -290,14 +290,14 @@ def main(argv=None) -> int:
     p.add_argument("--k", type=int, default=100, help="--bench-batching: diffusion steps K of the rollouts")
     p.add_argument("--engine-threads", type=int, default=1,
                    help="--bench-batching: torch threads of the gateway's engine (DISK_THREADS; 1: the single-thread engine)")
-    p.add_argument("--batched-threads", default=None,
-                   help="--bench-batching: the batched cells' engine threads, comma-separated (default: --engine-threads)")
+    p.add_argument("--batched-threads", default="1,2",
+                   help="--bench-batching: the batched cells' engine threads, comma-separated (default: 1,2)")
     p.add_argument("--policies", default="disk,none", help="--bench-batching: the policies measured")
     p.add_argument("--bench-batching", action="store_true",
                    help="embedded engine, DISK_BATCHING off against on, side by side (its BENCHMARKS.md section)")
     a = p.parse_args(argv)
     a.users = a.users or (4 if a.bench_batching else 2)
-    a.seconds = a.seconds or (60 if a.bench_batching else 20)
+    a.seconds = a.seconds or (120 if a.bench_batching else 20)
     if a.bench:
         return bench(a)
     if a.bench_batching:
