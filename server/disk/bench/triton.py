@@ -259,12 +259,8 @@ def render(res: dict, k: int = 100) -> str:
     if res.get("floor"):
         f = res["floor"]
         for branch, ours in (("trajectory", "ours (trajdit), COND by key"), ("vision", "ours (visdit), COND by key")):
-            sfx = ""  # the orchestrator's way: async_exec (the floor's exec cases are shown beside)
-            added = (
-                f["calls"][(branch, ours + sfx)]
-                - f["eval_ms"][branch]
-                - f["calls"][(branch, "floor, COND by key" + sfx)]
-            )
+            # the orchestrator's way, async_exec (the floor's exec cases are shown beside, not used here)
+            added = f["calls"][(branch, ours)] - f["eval_ms"][branch] - f["calls"][(branch, "floor, COND by key")]
             lines.append(
                 f"| our cost per {branch} call beyond Triton's floor and the network itself | as near 0 as measurable "
                 f"| {added:+.2f} ms | (no fixed goal) |"

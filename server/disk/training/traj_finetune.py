@@ -220,6 +220,18 @@ def first_pose_error(model: NeuralWorldModel, sel: dict[str, torch.Tensor], step
     return (poses[:, 0].double() - sel["truth"][:, 0]).std(0).float()
 
 
+def noisy_motion_cond(
+    model: NeuralWorldModel, motions: torch.Tensor, std: torch.Tensor, gen: torch.Generator, uniform: bool = False
+) -> dict[str, torch.Tensor]:
+    """TrajDiT's motion conditioning (:func:`motion_cond`) of ``motions [n, T, 3]`` with Gaussian
+    noise of ``std`` (x, y, yaw) on every motion; ``uniform``: each window's noise scaled by a
+    factor drawn from [0, 1]."""
+    noise = std * torch.randn(motions.shape, generator=gen)
+    if uniform:
+        noise = noise * torch.rand(len(motions), 1, 1, generator=gen)
+    return motion_cond(model.config, motions + noise)
+
+
 # -- the run --------------------------------------------------------------------------------------
 def _cache_key(cfg: TrajFinetuneConfig) -> str:
     h = hashlib.sha256()
@@ -280,8 +292,7 @@ def finetune(cfg: TrajFinetuneConfig) -> Path:
         # the selection too: its windows' motions with noise of that size (drawn once), a stand-in for
         # the closed loop, where the motions are the model's own
         sel_gen = torch.Generator().manual_seed(cfg.seed + 7)
-        moved = select["motions"] + noise_std * torch.randn(select["motions"].shape, generator=sel_gen)
-        noisy = {**select, **motion_cond(model.config, moved)}
+        noisy = {**select, **noisy_motion_cond(model, select["motions"], noise_std, sel_gen)}
         selections = {"clean ": select, "noisy ": noisy} if cfg.noise_uniform else {"": noisy}
     traj = model.traj
     ema = copy.deepcopy(traj)
@@ -344,10 +355,7 @@ def finetune(cfg: TrajFinetuneConfig) -> Path:
         t = sample_t(cfg.batch_size, h, gen)
         x, _ = flow_pair(data, t, gen)
         if noise_std is not None:
-            noise = noise_std * torch.randn(cfg.batch_size, *train["motions"].shape[1:], generator=gen)
-            if cfg.noise_uniform:
-                noise = noise * torch.rand(cfg.batch_size, 1, 1, generator=gen)
-            moved = motion_cond(model.config, train["motions"][j] + noise)
+            moved = noisy_motion_cond(model, train["motions"][j], noise_std, gen, cfg.noise_uniform)
             prior, motion = moved["prior"], moved.get("motion")
         else:
             prior, motion = train["prior"][j], (train["motion"][j] if "motion" in train else None)
