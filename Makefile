@@ -76,8 +76,8 @@ demo: $(DEMO_STAMP)
 
 # ruff and mypy as configured in pyproject.toml ([tool.ruff], [tool.mypy]); `ruff format server client` fixes the format
 lint: $(STAMP)
-	$(VENV)/bin/ruff check server client
-	$(VENV)/bin/ruff format --check server client
+	$(VENV)/bin/ruff check server client loadtest
+	$(VENV)/bin/ruff format --check server client loadtest
 	$(VENV)/bin/mypy
 
 test: $(STAMP) system-deps lint

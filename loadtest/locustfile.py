@@ -44,16 +44,21 @@ class RolloutUser(HttpUser):
 
     @task
     def rollout(self):
-        body = {"steps": STEPS, "seed": random.randrange(10_000), "scenario_seed": 1_000_000 + random.randrange(1000),
-                "disk": {"policy": POLICY, "diffusion_steps": K}}
+        body = {
+            "steps": STEPS,
+            "seed": random.randrange(10_000),
+            "scenario_seed": 1_000_000 + random.randrange(1000),
+            "disk": {"policy": POLICY, "diffusion_steps": K},
+        }
         headers = {"Authorization": f"Bearer {KEY}"} if KEY else {}
         t0 = time.perf_counter()
         first = None
         frames = 0
         error = None
         try:
-            with self.client.post("/v1/rollouts", json=body, headers=headers, stream=True, catch_response=True,
-                                  name="/v1/rollouts") as r:
+            with self.client.post(
+                "/v1/rollouts", json=body, headers=headers, stream=True, catch_response=True, name="/v1/rollouts"
+            ) as r:
                 if r.status_code != 200:
                     error = f"HTTP {r.status_code}: {r.text[:200]}"
                     r.failure(error)
@@ -75,7 +80,19 @@ class RolloutUser(HttpUser):
             error = str(e)
         total = time.perf_counter() - t0
         fire = events.request.fire
-        fire(request_type="SSE", name="time to first frame", response_time=1000 * (first if first is not None else total),
-             response_length=0, exception=None if first is not None else RuntimeError(error or "no frame"), context={})
-        fire(request_type="SSE", name="whole stream", response_time=1000 * total, response_length=frames,
-             exception=RuntimeError(error) if error else None, context={})
+        fire(
+            request_type="SSE",
+            name="time to first frame",
+            response_time=1000 * (first if first is not None else total),
+            response_length=0,
+            exception=None if first is not None else RuntimeError(error or "no frame"),
+            context={},
+        )
+        fire(
+            request_type="SSE",
+            name="whole stream",
+            response_time=1000 * total,
+            response_length=frames,
+            exception=RuntimeError(error) if error else None,
+            context={},
+        )

@@ -41,8 +41,13 @@ class Stack:
         self.url = f"http://127.0.0.1:{self.port}"
 
     def __enter__(self):
-        env = dict(os.environ, DISK_MODEL=self.model, DISK_MAX_CONCURRENCY="64", PYTHONPATH=f"{ROOT / 'server'}:{ROOT / 'client'}",
-                   **self.extra_env)
+        env = dict(
+            os.environ,
+            DISK_MODEL=self.model,
+            DISK_MAX_CONCURRENCY="64",
+            PYTHONPATH=f"{ROOT / 'server'}:{ROOT / 'client'}",
+            **self.extra_env,
+        )
         args = [sys.executable, "-m", "disk.cli", "serve", "--port", str(self.port), "--model", self.model]
         if self.backend == "triton":
             from disk.triton.launcher import TritonServer
@@ -75,24 +80,61 @@ def run_locust(url: str, users: int, seconds: int, policy: str, steps: int, out:
     out.mkdir(parents=True, exist_ok=True)
     prefix = out / "stats"
     env = dict(os.environ, DISK_LT_POLICY=policy, DISK_LT_STEPS=str(steps))
-    cmd = [sys.executable, "-m", "locust", "-f", str(ROOT / "loadtest" / "locustfile.py"), "--headless",
-           "-u", str(users), "-r", str(users), "-t", f"{seconds}s", "--host", url, "--csv", str(prefix),
-           "--html", str(out / "report.html"), "--only-summary", "--stop-timeout", "120"]
-    subprocess.run(cmd, env=env, check=False, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=seconds + 300)
+    cmd = [
+        sys.executable,
+        "-m",
+        "locust",
+        "-f",
+        str(ROOT / "loadtest" / "locustfile.py"),
+        "--headless",
+        "-u",
+        str(users),
+        "-r",
+        str(users),
+        "-t",
+        f"{seconds}s",
+        "--host",
+        url,
+        "--csv",
+        str(prefix),
+        "--html",
+        str(out / "report.html"),
+        "--only-summary",
+        "--stop-timeout",
+        "120",
+    ]
+    subprocess.run(
+        cmd, env=env, check=False, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=seconds + 300
+    )
     rows = {r["Name"]: r for r in csv.DictReader(open(f"{prefix}_stats.csv"))}
     if "whole stream" not in rows:  # no stream ended within the time (a starved machine)
-        return {"users": users, "policy": policy, "streams": 0, "failures": 0, "failure_ratio": 1.0,
-                "rollouts_per_s": 0.0, "steps_per_s": 0.0, "p50_s": float("nan"), "p95_s": float("nan"),
-                "ttff_p50_s": float("nan"), "ttff_p95_s": float("nan")}
+        return {
+            "users": users,
+            "policy": policy,
+            "streams": 0,
+            "failures": 0,
+            "failure_ratio": 1.0,
+            "rollouts_per_s": 0.0,
+            "steps_per_s": 0.0,
+            "p50_s": float("nan"),
+            "p95_s": float("nan"),
+            "ttff_p50_s": float("nan"),
+            "ttff_p95_s": float("nan"),
+        }
     whole, first = rows["whole stream"], rows["time to first frame"]
     n, fails = int(whole["Request Count"]), int(whole["Failure Count"])
     return {
-        "users": users, "policy": policy, "streams": n, "failures": fails,
+        "users": users,
+        "policy": policy,
+        "streams": n,
+        "failures": fails,
         "failure_ratio": fails / n if n else 1.0,
         "rollouts_per_s": n / seconds,
         "steps_per_s": (n - fails) * steps / seconds,
-        "p50_s": float(whole["50%"]) / 1000, "p95_s": float(whole["95%"]) / 1000,
-        "ttff_p50_s": float(first["50%"]) / 1000, "ttff_p95_s": float(first["95%"]) / 1000,
+        "p50_s": float(whole["50%"]) / 1000,
+        "p95_s": float(whole["95%"]) / 1000,
+        "ttff_p50_s": float(first["50%"]) / 1000,
+        "ttff_p95_s": float(first["95%"]) / 1000,
     }
 
 
@@ -102,7 +144,14 @@ def bench(args) -> int:
         with Stack(backend, args.model) as stack:
             for policy in ("none", "disk"):
                 for users in (1, 4):
-                    r = run_locust(stack.url, users, args.seconds, policy, args.steps, Path(args.out) / f"{backend}-{policy}-{users}")
+                    r = run_locust(
+                        stack.url,
+                        users,
+                        args.seconds,
+                        policy,
+                        args.steps,
+                        Path(args.out) / f"{backend}-{policy}-{users}",
+                    )
                     r["backend"] = backend
                     results.append(r)
                     print(r, flush=True)
@@ -118,8 +167,10 @@ def bench(args) -> int:
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
-        lines.append(f"| {r['backend']} | {r['policy']} | {r['users']} | {r['rollouts_per_s']:.2f} | {r['steps_per_s']:.2f} | "
-                     f"{r['p50_s']:.2f} | {r['p95_s']:.2f} | {r['ttff_p50_s']:.2f} | {r['ttff_p95_s']:.2f} | {r['failures']}/{r['streams']} |")
+        lines.append(
+            f"| {r['backend']} | {r['policy']} | {r['users']} | {r['rollouts_per_s']:.2f} | {r['steps_per_s']:.2f} | "
+            f"{r['p50_s']:.2f} | {r['p95_s']:.2f} | {r['ttff_p50_s']:.2f} | {r['ttff_p95_s']:.2f} | {r['failures']}/{r['streams']} |"
+        )
     lines += [
         "",
         "The embedded backend runs every torch call on one engine thread, and concurrent rollouts take turns "
@@ -224,21 +275,33 @@ def write_batching(results: list[dict], args) -> int:
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
-        lines.append(f"| {_cell(r)} | {r['policy']} | {r['users']} | {r['streams']} | {r['steps_per_s']:.2f} | "
-                     f"{r['p50_s']:.2f} | {r['p95_s']:.2f} | {r['ttff_p95_s']:.2f} | {r['failures']}/{r['streams']} | {r['load']} |")
+        lines.append(
+            f"| {_cell(r)} | {r['policy']} | {r['users']} | {r['streams']} | {r['steps_per_s']:.2f} | "
+            f"{r['p50_s']:.2f} | {r['p95_s']:.2f} | {r['ttff_p95_s']:.2f} | {r['failures']}/{r['streams']} | {r['load']} |"
+        )
     engine = [r for r in results if r.get("engine")]
     if engine:
-        lines += ["", "Where the engine thread's time went in each cell (from the gateway's engine stats; the warm-up "
-                  "step of K <= 4 included): seconds in network calls, in other engine work (preparing requests, and with "
-                  "batching off the serial engine's steps), idle; mean samples per VisDiT / TrajDiT call.", ""]
+        lines += [
+            "",
+            "Where the engine thread's time went in each cell (from the gateway's engine stats; the warm-up "
+            "step of K <= 4 included): seconds in network calls, in other engine work (preparing requests, and with "
+            "batching off the serial engine's steps), idle; mean samples per VisDiT / TrajDiT call.",
+            "",
+        ]
         for r in engine:
             e = r["engine"]
             mean = {k: e["samples"][k] / e["calls"][k] if e["calls"][k] else 0.0 for k in ("vision", "trajectory")}
-            lines.append(f"- {_cell(r)} / {r['policy']}: network {e['network_s']:.1f} s, jobs {e['jobs_s']:.1f} s "
-                         f"({e['jobs']}), idle {e['idle_s']:.1f} s; samples per call: VisDiT {mean['vision']:.2f}, "
-                         f"TrajDiT {mean['trajectory']:.2f}")
-    lines += ["", "Batched against serial (targets of issue 12: throughput >= "
-              f"{BATCHING_TARGETS['throughput']}x, p95 stream time <= {BATCHING_TARGETS['p95']}x):", ""]
+            lines.append(
+                f"- {_cell(r)} / {r['policy']}: network {e['network_s']:.1f} s, jobs {e['jobs_s']:.1f} s "
+                f"({e['jobs']}), idle {e['idle_s']:.1f} s; samples per call: VisDiT {mean['vision']:.2f}, "
+                f"TrajDiT {mean['trajectory']:.2f}"
+            )
+    lines += [
+        "",
+        "Batched against serial (targets of issue 12: throughput >= "
+        f"{BATCHING_TARGETS['throughput']}x, p95 stream time <= {BATCHING_TARGETS['p95']}x):",
+        "",
+    ]
     ok = True
     for on in (r for r in results if r["mode"] == "on"):
         policy = on["policy"]
@@ -247,9 +310,11 @@ def write_batching(results: list[dict], args) -> int:
         p95 = on["p95_s"] / off["p95_s"] if off["p95_s"] else float("nan")
         met_t, met_p = tput >= BATCHING_TARGETS["throughput"], p95 <= BATCHING_TARGETS["p95"]
         ok &= met_t and met_p
-        lines.append(f"- policy `{policy}`, batched at {on.get('threads', 1)} thread(s) against serial at "
-                     f"{off.get('threads', 1)}: throughput {tput:.2f}x ({'met' if met_t else 'NOT met'}), "
-                     f"p95 stream time {p95:.2f}x ({'met' if met_p else 'NOT met'})")
+        lines.append(
+            f"- policy `{policy}`, batched at {on.get('threads', 1)} thread(s) against serial at "
+            f"{off.get('threads', 1)}: throughput {tput:.2f}x ({'met' if met_t else 'NOT met'}), "
+            f"p95 stream time {p95:.2f}x ({'met' if met_p else 'NOT met'})"
+        )
     lines += [
         "",
         "Throughput is completed rollout steps per second over the cell's time; p95 is of whole streams (with "
@@ -279,7 +344,12 @@ def main(argv=None) -> int:
     p.add_argument("--backend", choices=["embedded", "triton"], default="embedded")
     p.add_argument("--model", choices=["tiny", "analytic"], default="tiny")
     p.add_argument("--users", type=int, default=None, help="concurrent users (2; --bench-batching: 4)")
-    p.add_argument("--seconds", type=int, default=None, help="seconds per cell (20; --bench-batching: 120: a 60 s cell holds too few streams of `none`)")
+    p.add_argument(
+        "--seconds",
+        type=int,
+        default=None,
+        help="seconds per cell (20; --bench-batching: 120: a 60 s cell holds too few streams of `none`)",
+    )
     p.add_argument("--steps", type=int, default=3)
     p.add_argument("--policy", default="disk")
     p.add_argument("--max-failure-ratio", type=float, default=0.01)
@@ -288,13 +358,23 @@ def main(argv=None) -> int:
     p.add_argument("--bench", action="store_true")
     p.add_argument("--render-batching", metavar="JSON", help="rewrite the batching section from a saved batching.json")
     p.add_argument("--k", type=int, default=100, help="--bench-batching: diffusion steps K of the rollouts")
-    p.add_argument("--engine-threads", type=int, default=1,
-                   help="--bench-batching: torch threads of the gateway's engine (DISK_THREADS; 1: the single-thread engine)")
-    p.add_argument("--batched-threads", default="1,2",
-                   help="--bench-batching: the batched cells' engine threads, comma-separated (default: 1,2)")
+    p.add_argument(
+        "--engine-threads",
+        type=int,
+        default=1,
+        help="--bench-batching: torch threads of the gateway's engine (DISK_THREADS; 1: the single-thread engine)",
+    )
+    p.add_argument(
+        "--batched-threads",
+        default="1,2",
+        help="--bench-batching: the batched cells' engine threads, comma-separated (default: 1,2)",
+    )
     p.add_argument("--policies", default="disk,none", help="--bench-batching: the policies measured")
-    p.add_argument("--bench-batching", action="store_true",
-                   help="embedded engine, DISK_BATCHING off against on, side by side (its BENCHMARKS.md section)")
+    p.add_argument(
+        "--bench-batching",
+        action="store_true",
+        help="embedded engine, DISK_BATCHING off against on, side by side (its BENCHMARKS.md section)",
+    )
     a = p.parse_args(argv)
     a.users = a.users or (4 if a.bench_batching else 2)
     a.seconds = a.seconds or (120 if a.bench_batching else 20)
@@ -307,8 +387,10 @@ def main(argv=None) -> int:
         return write_batching(saved["results"], argparse.Namespace(**saved["args"]))
     with Stack(a.backend, a.model) as stack:
         r = run_locust(stack.url, a.users, a.seconds, a.policy, a.steps, Path(a.out))
-    print(f"{r['streams']} rollouts ({r['rollouts_per_s']:.2f}/s), failures {r['failures']}, p50 {r['p50_s']:.2f} s, "
-          f"p95 {r['p95_s']:.2f} s, first frame p95 {r['ttff_p95_s']:.2f} s; reports in {a.out}/")
+    print(
+        f"{r['streams']} rollouts ({r['rollouts_per_s']:.2f}/s), failures {r['failures']}, p50 {r['p50_s']:.2f} s, "
+        f"p95 {r['p95_s']:.2f} s, first frame p95 {r['ttff_p95_s']:.2f} s; reports in {a.out}/"
+    )
     bad = []
     if r["failure_ratio"] > a.max_failure_ratio:
         bad.append(f"failure ratio {r['failure_ratio']:.3f} > {a.max_failure_ratio}")
