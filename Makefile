@@ -26,7 +26,7 @@ DEMO_SEED ?= 1000001
 help:
 	@echo "make demo   - a closed-loop DISK rollout on the embedded default model, into $(OUT)/demo (installs torch, CPU, and the package: no Triton)"
 	@echo "make test   - make lint, then the test suite"
-	@echo "make lint   - ruff (lint and format check) and mypy over server/ and client/"
+	@echo "make lint   - ruff (lint and format check) over server/, client/ and loadtest/, mypy over server/ and client/"
 	@echo "make bench  - benchmarks into BENCHMARKS.md"
 	@echo "make bench-gpu - Epona at full size (random weights) on one GPU, minutes, into BENCHMARKS.md"
 	@echo "make smoke-epona - one rollout step of Epona at full size on the CPU (K=2), with its peak memory"
