@@ -135,8 +135,8 @@ train-finetune: $(STAMP)
 
 # then TrajDiT alone (make train-traj), extended to read the latest 4 motions unquantised (traj_motion),
 # on the frozen MST features of the checkpoint before it (kept as $(TRAJ_DIR)/init.safetensors): 41 min,
-# then 15 min more with noise of the size of its own first-pose error on the context motions (in closed
-# loop they are its own), scaled per window by a factor drawn from [0, 1] (--noise-uniform); each stage
+# then 15 min more with noise of half the size of its own first-pose error on the context motions (in
+# closed loop they are its own), scaled per window by a factor drawn from [0, 1] (--noise-uniform); each stage
 # keeps the best EMA on held-out validation scenes that make eval does not report on; MST, VisDiT and
 # codec unchanged (the shipped run's exact commands: the record)
 TRAJ_DIR ?= $(OUT)/train-traj
@@ -148,7 +148,7 @@ train-traj: $(STAMP)
 	  --state-dir $(TRAJ_DIR) $(TRAJ_BANK) --num-scenes 120 --frames-per-scene 60 --traj-motion 4 --minutes 41 \
 	  --batch-size 128 --lr 4e-4 --ema-decay 0.998 --eval-every 300 --threads 2 $(if $(RESUME),--resume)
 	OMP_WAIT_POLICY=PASSIVE $(DISK) train-traj --init $(TRAJ_DIR)/motion.safetensors --out $(TRAJ_DIR)/tiny.safetensors \
-	  --state-dir $(TRAJ_DIR) $(TRAJ_BANK) --num-scenes 120 --frames-per-scene 60 --traj-motion 4 --motion-noise 1.0 --noise-uniform \
+	  --state-dir $(TRAJ_DIR) $(TRAJ_BANK) --num-scenes 120 --frames-per-scene 60 --traj-motion 4 --motion-noise 0.5 --noise-uniform \
 	  --minutes 15 --batch-size 128 --lr 2e-4 --ema-decay 0.998 --eval-every 200 --threads 2 $(if $(RESUME),--resume)
 	cp $(TRAJ_DIR)/tiny.safetensors server/disk/weights/tiny.safetensors
 	$(PY) -c "import json; json.dump({'motion': json.load(open('$(TRAJ_DIR)/motion.traj.json')), 'motion_noise': json.load(open('$(TRAJ_DIR)/tiny.traj.json'))}, open('server/disk/weights/tiny.traj.json', 'w'), indent=1)"
