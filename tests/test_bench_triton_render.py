@@ -12,11 +12,12 @@ import time
 import torch
 
 from disk.bench import triton as bench
-from disk.bench.triton_sizing import NETWORK_MODELS, SIZING_VARIANTS, floor_cases
+from disk.bench.triton_sizing import NETWORK_MODELS, SHIPPED_VARIANT, SIZING_VARIANTS, choose, floor_cases
 from disk.models import load_world_model
 from disk.orchestration import RolloutEngine
 from disk.orchestration.trace import step_info
 from disk.schemas import DiskConfig
+from disk.triton.launcher import DEFAULT_MODEL_REPOSITORY
 from disk_client import protocol as P
 from disk_client.step import Step
 
@@ -62,6 +63,21 @@ def _measurement() -> dict:
         for m in NETWORK_MODELS
         for c in (1, 2, 4)
     }
+    # whole rollouts under the shipped configuration and the choice: the embedded engine's rollouts
+    # at 1 and 4 samples stand in for the servers' cells
+    picks = choose(res["sizing"])
+    res["sizing_rollouts"] = {}
+    for name in ("shipped", "chosen"):
+        for policy, settings in bench.POLICIES.items():
+            cfg = DiskConfig(**{**settings, "diffusion_steps": K})
+            for n in (1, 4):
+                cells = []
+                for _ in range(2):
+                    t0 = time.perf_counter()
+                    bench._embedded_steps(engine, model, cfg, list(range(n)), 1)
+                    cells.append(n / (time.perf_counter() - t0))
+                res["sizing_rollouts"][(name, policy, n)] = cells
+    res["picks"] = picks
     res["load"]["rollouts"] = res["load"]["sizing"] = bench._load()
     return res
 
@@ -80,6 +96,12 @@ def test_the_triton_section_renders_from_a_measurement():
     for branch, what in res["floor"]["calls"]:
         assert any(line.startswith(f"| {branch} | {what} |") for line in lines), what
     assert "### Sizing" in text and "### Targets (issue 12) against their goals" in text
+    for m, pick in res["picks"].items():
+        assert any(line.startswith(f"- `{m}`: {pick} (") for line in lines), m
+    for name, policy, n in res["sizing_rollouts"]:
+        assert any(line.startswith(f"| {name} | {policy} | {n} |") for line in lines), (name, policy, n)
+    assert sum("the choice over the shipped configuration" in line for line in lines) == 2 * len(bench.POLICIES)
+    assert ("The choice holds in whole rollouts" in text) != ("The choice does not hold in whole rollouts" in text)
     targets = [line for line in lines if line.startswith("| Triton / embedded per rollout step")]
     assert len(targets) == 2 * len(bench.POLICIES)
     assert sum(line.startswith("| our cost per ") for line in lines) == 2
@@ -93,3 +115,17 @@ def test_the_triton_section_renders_from_a_measurement():
         if header is None:
             header = cells
         assert cells == header, line
+
+
+def test_the_sizing_compares_against_what_the_repository_ships():
+    """SHIPPED_VARIANT is what every network model's configurations hold (the default one and the
+    CPU one), so the whole-rollout comparison measures the shipped configuration."""
+    import re
+
+    shipped = SIZING_VARIANTS[SHIPPED_VARIANT]
+    for m in NETWORK_MODELS:
+        for cfg in (DEFAULT_MODEL_REPOSITORY / m / "config.pbtxt", DEFAULT_MODEL_REPOSITORY / m / "configs" / "cpu.pbtxt"):
+            text = cfg.read_text()
+            assert re.findall(r"count: (\d+)", text) == [str(shipped["count"])], cfg
+            assert re.findall(r"max_queue_delay_microseconds: (\d+)", text) == [str(shipped["delay_us"])], cfg
+            assert re.findall(r'key: "threads" value: \{ string_value: "(\d+)" \}', text) == [str(shipped["threads"])], cfg

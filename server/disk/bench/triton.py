@@ -33,9 +33,11 @@ from ..orchestration import RolloutEngine
 from ..schemas import DiskConfig
 from ..world import scene_contexts
 from .triton_sizing import (
-    NETWORK_MODELS,
+    SHIPPED_VARIANT,
+    choose,
     floor_repository,
     measure_floor,
+    rollout_repository,
     run_sizing,
 )
 
@@ -163,7 +165,45 @@ def run(seeds=(0, 1, 2), steps=3, throughput_steps=2, sizing: bool = True, budge
     if sizing:
         res["sizing"] = run_sizing(model)
         res["load"]["sizing"] = _load()
+        picks = choose(res["sizing"])
+        if any(v != SHIPPED_VARIANT for v in picks.values()):
+            res["sizing_rollouts"] = rollout_sizing(picks, throughput_steps + 1)
+            res["load"]["sizing_rollouts"] = _load()
     return res
+
+
+def rollout_sizing(picks: dict[str, str], steps: int, concurrency=(1, 4), repeats: int = 2) -> dict:
+    """Whole rollouts through ``disk_rollout``: the shipped configuration (every network model at
+    :data:`SHIPPED_VARIANT`) against the sizing's choice per model, both servers up at once (idle
+    model processes take no CPU) and their cells interleaved; rollout steps per second with
+    ``concurrency`` rollouts of ``steps`` steps at a time, ``repeats`` cells each (the list)."""
+    from ..triton.launcher import TritonServer
+
+    configs = {"shipped": {}, "chosen": picks}
+    out: dict = {}
+    servers: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory(prefix="disk-bench-sizing-rollouts-") as tmp:
+        try:
+            for name, variants in configs.items():
+                repo = rollout_repository(Path(tmp) / name, variants)
+                env = {"DISK_MODEL": "tiny"}
+                servers[name] = TritonServer.on_free_ports(model_repository=repo, env=env).start(timeout=900)
+            for server in servers.values():  # warm-up: every instance sees requests
+                for settings in POLICIES.values():
+                    _throughput(lambda i, u=server.grpc_url, s=settings: _triton_steps(u, s, i, 1), 4, 1)
+            for policy, settings in POLICIES.items():
+                for n in concurrency:
+                    for _ in range(repeats):
+                        for name, server in servers.items():
+
+                            def remote(i, u=server.grpc_url, s=settings):
+                                _triton_steps(u, s, 100 + i, steps)
+
+                            out.setdefault((name, policy, n), []).append(_throughput(remote, n, steps))
+        finally:
+            for server in servers.values():
+                server.stop()
+    return out
 
 
 def _load() -> str:
@@ -236,7 +276,7 @@ def render(res: dict, k: int = 100) -> str:
         lines.append(f"| {path} | {policy} | {n} | {v:.2f} |")
     lines += _render_where(res, per_eval)
     if res.get("sizing"):
-        lines += _render_sizing(res["sizing"])
+        lines += _render_sizing(res["sizing"], res.get("sizing_rollouts"))
     # -- the targets of issue 12 this section measures
     lines += [
         "",
@@ -368,7 +408,7 @@ def _render_floor(res: dict, per_eval: float, k: int) -> list[str]:
     return lines
 
 
-def _render_sizing(sizing: dict) -> list[str]:
+def _render_sizing(sizing: dict, rollouts: dict | None = None) -> list[str]:
     lines = [
         "",
         "### Sizing: throughput and latency against concurrency (each network model, batch-1 requests)",
@@ -383,26 +423,51 @@ def _render_sizing(sizing: dict) -> list[str]:
     ]
     for (v, m, c), r in sizing.items():
         lines.append(f"| {v} | {m} | {c} | {r['throughput']:.1f} | {r['p50_ms']:.2f} | {r['p95_ms']:.2f} |")
-    variants = list(dict.fromkeys(v for v, _, _ in sizing))
     conc = sorted({c for _, _, c in sizing})
+    picks = choose(sizing)
     lines += [
         "",
         "Chosen per model (best throughput at the highest concurrency among the configurations whose "
         "p50 at concurrency 1 is within 10% of the best):",
         "",
     ]
-    for m in NETWORK_MODELS:
-        best1 = min(sizing[(v, m, conc[0])]["p50_ms"] for v in variants)
-        ok = [v for v in variants if sizing[(v, m, conc[0])]["p50_ms"] <= 1.1 * best1]
-        pick = max(ok, key=lambda v: sizing[(v, m, conc[-1])]["throughput"])
+    for m, pick in picks.items():
         lines.append(
             f"- `{m}`: {pick} ({sizing[(pick, m, conc[-1])]['throughput']:.1f} requests/s at concurrency {conc[-1]}, "
             f"p50 {sizing[(pick, m, conc[0])]['p50_ms']:.2f} ms at 1)"
         )
+    if not rollouts:
+        lines += ["", f"Every model's choice is the shipped configuration ({SHIPPED_VARIANT}): nothing to change."]
+        return lines
     lines += [
         "",
-        "The shipped CPU configuration stays at 1 instance and no queue delay per model until a choice holds "
-        "on an unloaded machine and in whole rollouts: a second instance of a branch model also holds its own "
-        "COND cache, so the first request of a rollout step to it misses once and is resent.",
+        "Whole rollouts through `disk_rollout` (the sizing's choice per model against the shipped "
+        f"configuration: {SHIPPED_VARIANT}, for every model; both servers up at once, their cells "
+        f"interleaved; each cell a set of concurrent rollouts, {len(next(iter(rollouts.values())))} cells "
+        "each): rollout steps / s. A second "
+        "instance of a branch model holds its own COND cache, so the first request of a rollout step to "
+        "it misses once and is resent; what that costs is in these figures.",
+        "",
+        "| configuration | policy | concurrent rollouts | rollout steps / s (each cell) | median |",
+        "|---|---|---|---|---|",
+    ]
+    for (cname, policy, n), vals in rollouts.items():
+        cells = ", ".join(f"{v:.2f}" for v in vals)
+        lines.append(f"| {cname} | {policy} | {n} | {cells} | {statistics.median(vals):.2f} |")
+    lines.append("")
+    holds = True
+    for policy in POLICIES:
+        for n in sorted({n for _, _, n in rollouts}):
+            r = statistics.median(rollouts[("chosen", policy, n)]) / statistics.median(rollouts[("shipped", policy, n)])
+            lines.append(f"- policy `{policy}`, {n} concurrent: the choice over the shipped configuration {r:.2f}x")
+            holds = holds and r >= (1.05 if n > 1 else 0.95)
+    lines += [
+        "",
+        (
+            "The choice holds in whole rollouts (at least 1.05x with concurrent rollouts, within 5% alone)."
+            if holds
+            else "The choice does not hold in whole rollouts (it needs at least 1.05x with concurrent rollouts and "
+            "within 5% alone): the shipped configuration stays."
+        ),
     ]
     return lines

@@ -183,6 +183,23 @@ SIZING_VARIANTS = {
     "2 instances, no delay": {"count": 2, "delay_us": 0, "threads": 1},
 }
 NETWORK_MODELS = (P.MST_MODEL, P.TRAJDIT_MODEL, P.VISDIT_MODEL)
+SHIPPED_VARIANT = "1 instance, no delay"  # what model_repository's configurations hold (checked by the tests)
+
+
+def _rewrite(cfg: Path, count: int, delay_us: int, threads: int) -> None:
+    text = cfg.read_text()
+    for pattern, new in (
+        (r"count: \d+", f"count: {count}"),
+        (r"max_queue_delay_microseconds: \d+", f"max_queue_delay_microseconds: {delay_us}"),
+        (
+            r'key: "threads" value: \{ string_value: "\d+" \}',
+            f'key: "threads" value: {{ string_value: "{threads}" }}',
+        ),
+    ):
+        text, k = re.subn(pattern, new, text)
+        if k != 1:
+            raise RuntimeError(f"{cfg}: expected one {pattern!r}")
+    cfg.write_text(text)
 
 
 def variant_repository(dst: Path, count: int, delay_us: int, threads: int, models=NETWORK_MODELS) -> Path:
@@ -191,21 +208,30 @@ def variant_repository(dst: Path, count: int, delay_us: int, threads: int, model
     dst.mkdir(parents=True)
     for name in models:
         shutil.copytree(DEFAULT_MODEL_REPOSITORY / name, dst / name)
-        cfg = dst / name / "config.pbtxt"
-        text = cfg.read_text()
-        for pattern, new in (
-            (r"count: \d+", f"count: {count}"),
-            (r"max_queue_delay_microseconds: \d+", f"max_queue_delay_microseconds: {delay_us}"),
-            (
-                r'key: "threads" value: \{ string_value: "\d+" \}',
-                f'key: "threads" value: {{ string_value: "{threads}" }}',
-            ),
-        ):
-            text, k = re.subn(pattern, new, text)
-            if k != 1:
-                raise RuntimeError(f"{cfg}: expected one {pattern!r}")
-        cfg.write_text(text)
+        _rewrite(dst / name / "config.pbtxt", count, delay_us, threads)
     return dst
+
+
+def rollout_repository(dst: Path, variants: dict[str, str]) -> Path:
+    """A copy of the whole repository (the orchestrator included) with each network model in
+    ``variants`` (model name: a :data:`SIZING_VARIANTS` name) rewritten to that configuration."""
+    shutil.copytree(DEFAULT_MODEL_REPOSITORY, dst)
+    for name, variant in variants.items():
+        _rewrite(dst / name / "config.pbtxt", **SIZING_VARIANTS[variant])
+    return dst
+
+
+def choose(sizing: dict) -> dict[str, str]:
+    """Per network model, the configuration with the best throughput at the highest concurrency
+    among those whose p50 at concurrency 1 is within 10% of the best."""
+    variants = list(dict.fromkeys(v for v, _, _ in sizing))
+    conc = sorted({c for _, _, c in sizing})
+    picks = {}
+    for m in NETWORK_MODELS:
+        best1 = min(sizing[(v, m, conc[0])]["p50_ms"] for v in variants)
+        ok = [v for v in variants if sizing[(v, m, conc[0])]["p50_ms"] <= 1.1 * best1]
+        picks[m] = max(ok, key=lambda v: sizing[(v, m, conc[-1])]["throughput"])
+    return picks
 
 
 def network_inputs(model, name: str) -> dict:
