@@ -101,7 +101,8 @@ def test_the_triton_section_renders_from_a_measurement():
     for name, policy, n in res["sizing_rollouts"]:
         assert any(line.startswith(f"| {name} | {policy} | {n} |") for line in lines), (name, policy, n)
     assert sum("the choice over the shipped configuration" in line for line in lines) == 2 * len(bench.POLICIES)
-    assert ("The choice holds in whole rollouts" in text) != ("The choice does not hold in whole rollouts" in text)
+    verdicts = ("The choice holds in whole rollouts", "A trade, not a choice", "The choice does not hold")
+    assert sum(v in text for v in verdicts) == 1
     targets = [line for line in lines if line.startswith("| Triton / embedded per rollout step")]
     assert len(targets) == 2 * len(bench.POLICIES)
     assert sum(line.startswith("| our cost per ") for line in lines) == 2

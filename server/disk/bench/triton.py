@@ -455,19 +455,26 @@ def _render_sizing(sizing: dict, rollouts: dict | None = None) -> list[str]:
         cells = ", ".join(f"{v:.2f}" for v in vals)
         lines.append(f"| {cname} | {policy} | {n} | {cells} | {statistics.median(vals):.2f} |")
     lines.append("")
-    holds = True
+    ratio = {}
     for policy in POLICIES:
         for n in sorted({n for _, _, n in rollouts}):
             r = statistics.median(rollouts[("chosen", policy, n)]) / statistics.median(rollouts[("shipped", policy, n)])
+            ratio[(policy, n)] = r
             lines.append(f"- policy `{policy}`, {n} concurrent: the choice over the shipped configuration {r:.2f}x")
-            holds = holds and r >= (1.05 if n > 1 else 0.95)
-    lines += [
-        "",
-        (
-            "The choice holds in whole rollouts (at least 1.05x with concurrent rollouts, within 5% alone)."
-            if holds
-            else "The choice does not hold in whole rollouts (it needs at least 1.05x with concurrent rollouts and "
-            "within 5% alone): the shipped configuration stays."
-        ),
-    ]
+    gains = all(r >= 1.05 for (_, n), r in ratio.items() if n > 1)
+    alone = all(r >= 0.95 for (_, n), r in ratio.items() if n == 1)
+    worst_alone = min(r for (_, n), r in ratio.items() if n == 1)
+    verdict = {
+        (True, True): "The choice holds in whole rollouts (at least 1.05x with concurrent rollouts, within 5% alone).",
+        (True, False): "A trade, not a choice that holds: more throughput with concurrent rollouts, but a single "
+        f"rollout down to {worst_alone:.2f}x (its requests spread over the instances, each of which answers its "
+        "first request of a rollout step with a COND miss). The shipped configuration stays: it "
+        "serves the single rollout that the Triton target above measures; for many concurrent rollouts the "
+        "choice is the one to deploy.",
+        (False, True): "The choice does not hold in whole rollouts (it gains under 5% with concurrent rollouts): "
+        "the shipped configuration stays.",
+        (False, False): "The choice does not hold in whole rollouts (under 5% gained with concurrent rollouts and "
+        "slower alone): the shipped configuration stays.",
+    }[(gains, alone)]
+    lines += ["", verdict]
     return lines
