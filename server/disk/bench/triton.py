@@ -463,14 +463,14 @@ def _render_sizing(sizing: dict, rollouts: dict | None = None) -> list[str]:
             lines.append(f"- policy `{policy}`, {n} concurrent: the choice over the shipped configuration {r:.2f}x")
     gains = all(r >= 1.05 for (_, n), r in ratio.items() if n > 1)
     alone = all(r >= 0.95 for (_, n), r in ratio.items() if n == 1)
-    worst_alone = min(r for (_, n), r in ratio.items() if n == 1)
+    worst_alone = min((r for (_, n), r in ratio.items() if n == 1), default=float("nan"))
     verdict = {
         (True, True): "The choice holds in whole rollouts (at least 1.05x with concurrent rollouts, within 5% alone).",
         (True, False): "A trade, not a choice that holds: more throughput with concurrent rollouts, but a single "
         f"rollout down to {worst_alone:.2f}x (its requests spread over the instances, each of which answers its "
         "first request of a rollout step with a COND miss). The shipped configuration stays: it "
-        "serves the single rollout that the Triton target above measures; for many concurrent rollouts the "
-        "choice is the one to deploy.",
+        "serves the single rollout that the Triton target above measures; where many rollouts run at once, "
+        "the choice gives more throughput.",
         (False, True): "The choice does not hold in whole rollouts (it gains under 5% with concurrent rollouts): "
         "the shipped configuration stays.",
         (False, False): "The choice does not hold in whole rollouts (under 5% gained with concurrent rollouts and "
