@@ -12,7 +12,15 @@ import time
 import torch
 
 from disk.bench import triton as bench
-from disk.bench.triton_sizing import NETWORK_MODELS, SHIPPED_VARIANT, SIZING_VARIANTS, choose, floor_cases
+from disk.bench.triton_sizing import (
+    NETWORK_MODELS,
+    SHIPPED_VARIANT,
+    SIZING_VARIANTS,
+    choose,
+    floor_cases,
+    read_settings,
+    rollout_repository,
+)
 from disk.models import load_world_model
 from disk.orchestration import RolloutEngine
 from disk.orchestration.trace import step_info
@@ -121,12 +129,17 @@ def test_the_triton_section_renders_from_a_measurement():
 def test_the_sizing_compares_against_what_the_repository_ships():
     """SHIPPED_VARIANT is what every network model's configurations hold (the default one and the
     CPU one), so the whole-rollout comparison measures the shipped configuration."""
-    import re
-
-    shipped = SIZING_VARIANTS[SHIPPED_VARIANT]
+    shipped = {name: [value] for name, value in SIZING_VARIANTS[SHIPPED_VARIANT].items()}
     for m in NETWORK_MODELS:
         for cfg in (DEFAULT_MODEL_REPOSITORY / m / "config.pbtxt", DEFAULT_MODEL_REPOSITORY / m / "configs" / "cpu.pbtxt"):
-            text = cfg.read_text()
-            assert re.findall(r"count: (\d+)", text) == [str(shipped["count"])], cfg
-            assert re.findall(r"max_queue_delay_microseconds: (\d+)", text) == [str(shipped["delay_us"])], cfg
-            assert re.findall(r'key: "threads" value: \{ string_value: "(\d+)" \}', text) == [str(shipped["threads"])], cfg
+            assert read_settings(cfg) == shipped, cfg
+
+
+def test_a_variant_rewrites_each_setting_once(tmp_path):
+    """What the sweep and the whole-rollout check start: each network model's configuration with
+    the variant's values, read back through the same patterns."""
+    variants = dict.fromkeys(NETWORK_MODELS, "2 instances, no delay")
+    repo = rollout_repository(tmp_path / "repo", variants)
+    want = {name: [value] for name, value in SIZING_VARIANTS["2 instances, no delay"].items()}
+    for m in NETWORK_MODELS:
+        assert read_settings(repo / m / "config.pbtxt") == want, m

@@ -186,19 +186,26 @@ NETWORK_MODELS = (P.MST_MODEL, P.TRAJDIT_MODEL, P.VISDIT_MODEL)
 SHIPPED_VARIANT = "1 instance, no delay"  # what model_repository's configurations hold (checked by the tests)
 
 
+# each sizing setting's value in a model's config.pbtxt (the digits after a fixed prefix)
+SETTING_PATTERNS = {
+    "count": r"(?<=count: )\d+",
+    "delay_us": r"(?<=max_queue_delay_microseconds: )\d+",
+    "threads": r'(?<=key: "threads" value: \{ string_value: ")\d+',
+}
+
+
+def read_settings(cfg: Path) -> dict[str, list[int]]:
+    """Every value of each sizing setting in ``cfg`` (one each in a network model's configuration)."""
+    text = cfg.read_text()
+    return {name: [int(v) for v in re.findall(pattern, text)] for name, pattern in SETTING_PATTERNS.items()}
+
+
 def _rewrite(cfg: Path, count: int, delay_us: int, threads: int) -> None:
     text = cfg.read_text()
-    for pattern, new in (
-        (r"count: \d+", f"count: {count}"),
-        (r"max_queue_delay_microseconds: \d+", f"max_queue_delay_microseconds: {delay_us}"),
-        (
-            r'key: "threads" value: \{ string_value: "\d+" \}',
-            f'key: "threads" value: {{ string_value: "{threads}" }}',
-        ),
-    ):
-        text, k = re.subn(pattern, new, text)
+    for name, value in (("count", count), ("delay_us", delay_us), ("threads", threads)):
+        text, k = re.subn(SETTING_PATTERNS[name], str(value), text)
         if k != 1:
-            raise RuntimeError(f"{cfg}: expected one {pattern!r}")
+            raise RuntimeError(f"{cfg}: expected one {SETTING_PATTERNS[name]!r}")
     cfg.write_text(text)
 
 
