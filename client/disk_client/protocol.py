@@ -46,6 +46,16 @@ VELOCITY = "V"  # branch output
 COND_KEY = "CKEY"
 # the error a branch model answers when it does not hold a named COND row: resend with COND
 COND_MISS = "COND cache miss"
+# a branch model also samples its whole branch in one request (the orchestrator's ``triton_sampling``
+# ``per_branch``): X is then the initial noise, with COND (no CKEY), POSE (visdit) and these; T absent
+SAMPLER = "SAMPLER"  # BYTES [1]: JSON of the request's DISK settings (DiskConfig)
+GRID = "GRID"  # fp64 [K + 1]: the time grid
+WARMUP = "WARMUP"  # int64 [1]: the sample's seeded W_s
+THETA = "THETA"  # fp64 [1]: the sample's seeded theta_s
+FORCE = "FORCE"  # bool [K]: visdit: the computes the gate forces (absent: no gate)
+SAMPLE = "SAMPLE"  # branch output, fp32 [..]: the clean sample
+RECORD = "RECORD"  # branch output, fp32 [8, K]: what the controller did (BranchRecord.pack)
+CONTROLLER_S = "CONTROLLER_S"  # branch output, fp64 [1]: the controller's own seconds (the request's)
 
 # disk_rollout (decoupled; one response per rollout step)
 IN_FRAMES = "FRAMES"  # optional uint8 [B, T, H, W, 3]: the client's own context frames

@@ -102,6 +102,12 @@ class Settings(BaseSettings):
     otel_service_name: str = Field(
         "disk-gateway", min_length=1, max_length=100, description="service.name of the gateway's spans"
     )
+    triton_sampling: Literal["per_branch", "per_evaluation"] = Field(
+        "per_branch",
+        description="the Triton orchestrator: per_branch sends each branch's whole sampling (its K diffusion "
+        "steps, the controller with them) to the branch model in one request; per_evaluation sends one request "
+        "per computed diffusion step, which Triton's dynamic batcher merges across concurrent rollouts",
+    )
     triton_log_file: str = Field(
         "", description="disk triton: append Triton's log (and its models') to this file; empty: to stderr"
     )

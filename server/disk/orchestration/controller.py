@@ -104,6 +104,32 @@ class BranchRecord:
         k = self.decisions.shape[0]
         return self.safety.sum(0).to(torch.float64) / k
 
+    # the record as one float32 tensor [B, len(PACKED), K] (for transports; d_i are float32 and
+    # every flag is 0 or 1, so the round trip is exact)
+    PACKED = ("decisions", "safety", "diffs", "forced", *(f"parts.{p}" for p in SIGMA_PARTS), "smooth")
+
+    def pack(self) -> torch.Tensor:
+        if self.parts is None or self.smooth is None:
+            raise ValueError("record: only a controller's full record (parts and smooth) can be packed")
+        parts = self.parts
+        rows = [self.decisions, self.safety, self.diffs, self.forced, *(parts[p] for p in SIGMA_PARTS), self.smooth]
+        return torch.stack([r.to(torch.float32) for r in rows]).permute(2, 0, 1).contiguous()
+
+    @classmethod
+    def unpack(cls, packed: torch.Tensor) -> BranchRecord:
+        if packed.dim() != 3 or packed.shape[1] != len(cls.PACKED):
+            raise ValueError(f"record: expected shape [B, {len(cls.PACKED)}, K], got {list(packed.shape)}")
+        rows = packed.detach().cpu().permute(1, 2, 0)  # [fields, K, B]
+        flag = {name: (rows[i] != 0).contiguous() for i, name in enumerate(cls.PACKED)}
+        return cls(
+            decisions=flag["decisions"],
+            safety=flag["safety"],
+            diffs=rows[cls.PACKED.index("diffs")].contiguous(),
+            forced=flag["forced"],
+            parts={p: flag[f"parts.{p}"] for p in SIGMA_PARTS},
+            smooth=flag["smooth"],
+        )
+
 
 class BranchController:
     """Per-branch, per-rollout-step controller state for a batch of B samples.

@@ -16,7 +16,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Coroutine, Sequence
 from dataclasses import dataclass, field
-from typing import TypeVar
+from typing import TypeVar, cast
 
 import torch
 
@@ -54,9 +54,69 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
+@dataclass
+class BranchSampling:
+    """What sampling one branch over its K diffusion steps needs besides the networks: the
+    settings, each sample's seeded W_s and theta_s, the time grid and, for the vision, the gate's
+    forced computes ``force`` [K, B] (``None``: no gate)."""
+
+    branch: str  # "trajectory" or "vision"
+    config: DiskConfig
+    warmup: torch.Tensor  # [B] int64
+    theta: torch.Tensor  # [B] float64
+    grid: torch.Tensor  # [K + 1] float64
+    force: torch.Tensor | None = None
+
+
+@dataclass
+class Sampled:
+    """One branch sampled: the clean sample, the controller's record, its own time."""
+
+    x: torch.Tensor
+    record: BranchRecord
+    controller_s: float
+
+    @property
+    def calls(self) -> int:
+        """Network calls the sampler made: one per diffusion step that computes any sample."""
+        return int(self.record.decisions.any(dim=1).sum())
+
+
 class Networks:
     """The network calls of a rollout step. The embedded implementation calls the model in
-    process; a transport overrides the methods with remote calls."""
+    process; a transport overrides the methods with remote calls.
+
+    :meth:`sample` is the one branch-sampling loop (the controller and the sampler over the branch's
+    network calls). A transport may instead send the whole of it to where the network runs, which
+    runs this same method over its in-process networks (the Triton branch models do)."""
+
+    async def sample(
+        self,
+        plan: BranchSampling,
+        x: torch.Tensor,
+        cond: Cond,
+        pose: torch.Tensor | None = None,
+        cancelled: Callable[[], bool] | None = None,
+    ) -> Sampled:
+        """Sample one branch from its initial noise ``x`` [B, ...]; ``pose`` [B, 3] conditions the
+        vision."""
+        if plan.branch not in BRANCH_ID:
+            raise ValueError(f"branch: one of {', '.join(BRANCH_ID)}, got {plan.branch!r}")
+        if plan.branch == "vision" and pose is None:
+            raise ValueError("pose: the vision branch needs the first predicted pose")
+        b, dev = x.shape[0], x.device
+        ctrl = BranchController(plan.config, plan.warmup, plan.theta, b, dev)
+
+        async def evaluate(xs: torch.Tensor, t: torch.Tensor, idx: torch.Tensor | None) -> torch.Tensor:
+            i = None if idx is None else idx.to(dev)
+            c = gather_cond(cond, i)
+            if plan.branch == "trajectory":
+                return await self.trajectory(xs, t, c)
+            p = cast(torch.Tensor, pose)
+            return await self.vision(xs, t, c, p if i is None else p.index_select(0, i))
+
+        out = await sample_branch(ctrl, evaluate, x, plan.grid, force=plan.force, cancelled=cancelled)
+        return Sampled(out, ctrl.record(), ctrl.overhead_s)
 
     async def condition(self, latents: torch.Tensor, poses: torch.Tensor) -> Cond:
         raise NotImplementedError
@@ -229,11 +289,9 @@ class RolloutEngine:
         """Run one rollout step for the whole batch and advance ``state``."""
         net = self.networks
         dev = self.device
-        b = state.batch
         k = config.diffusion_steps
         warmup, theta = seed_parameters(config, state.beta)
         timings: dict[str, float] = {}
-        calls = {"trajectory": 0, "vision": 0}
         t_start = time.perf_counter()
 
         _sync(dev)
@@ -243,50 +301,35 @@ class RolloutEngine:
         timings["mst_s"] = time.perf_counter() - t0
 
         # -- trajectory branch
-        traj_ctrl = BranchController(config, warmup, theta, b, dev)
         x_traj = torch.stack(
             [initial_noise(s, state.step, "trajectory", self.model.trajectory_shape) for s in state.seeds]
         ).to(dev)
-
-        async def eval_traj(x: torch.Tensor, t: torch.Tensor, idx: torch.Tensor | None) -> torch.Tensor:
-            calls["trajectory"] += 1
-            return await net.trajectory(x, t, gather_cond(cond, None if idx is None else idx.to(dev)))
-
+        plan = BranchSampling("trajectory", config, warmup, theta, self.grid(k, self.model.traj_len))
         t0 = time.perf_counter()
-        traj = await sample_branch(traj_ctrl, eval_traj, x_traj, self.grid(k, self.model.traj_len), cancelled=cancelled)
+        traj_out = await net.sample(plan, x_traj, cond, cancelled=cancelled)
         _sync(dev)
         timings["trajectory_s"] = time.perf_counter() - t0
-        traj_rec = traj_ctrl.record()
+        traj, traj_rec = traj_out.x, traj_out.record
 
         # -- vision branch, conditioned on the first predicted pose, gated by the trajectory
         pose = traj[:, 0, :].contiguous()
-        vis_ctrl = BranchController(config, warmup, theta, b, dev)
         x_vis = torch.stack([initial_noise(s, state.step, "vision", self.model.vision_shape) for s in state.seeds]).to(
             dev
         )
-
-        async def eval_vis(x: torch.Tensor, t: torch.Tensor, idx: torch.Tensor | None) -> torch.Tensor:
-            calls["vision"] += 1
-            if idx is None:
-                return await net.vision(x, t, cond, pose)
-            i = idx.to(dev)
-            return await net.vision(x, t, gather_cond(cond, i), pose.index_select(0, i))
-
         force = gate_force(config.gate, traj_rec) if config.policy == "disk" else None
+        plan = BranchSampling("vision", config, warmup, theta, self.grid(k, self.model.codec.tokens), force)
         t0 = time.perf_counter()
-        vis = await sample_branch(
-            vis_ctrl, eval_vis, x_vis, self.grid(k, self.model.codec.tokens), force=force, cancelled=cancelled
-        )
+        vis_out = await net.sample(plan, x_vis, cond, pose, cancelled=cancelled)
         _sync(dev)
         timings["vision_s"] = time.perf_counter() - t0
-        vis_rec = vis_ctrl.record()
+        vis, vis_rec = vis_out.x, vis_out.record
 
         # -- decode the frame
         t0 = time.perf_counter()
         img = await net.decode(vis)
         frames = (img.clamp(0, 1) * 255.0).round().to(torch.uint8).permute(0, 2, 3, 1).contiguous().cpu()
         timings["decode_s"] = time.perf_counter() - t0
-        timings["controller_s"] = traj_ctrl.overhead_s + vis_ctrl.overhead_s
+        timings["controller_s"] = traj_out.controller_s + vis_out.controller_s
 
         # -- summaries, seeding and the sliding window
         beta = cross_modal_beta(traj_rec, vis_rec)
@@ -305,7 +348,7 @@ class RolloutEngine:
             beta=beta,
             records={"trajectory": traj_rec, "vision": vis_rec},
             gate=config.gate if config.policy == "disk" else "none",
-            network_calls=calls,
+            network_calls={"trajectory": traj_out.calls, "vision": vis_out.calls},
         )
         state.step += 1
         timings["total_s"] = time.perf_counter() - t_start
@@ -322,10 +365,12 @@ class RolloutEngine:
 
 __all__ = [
     "BRANCHES",
+    "BranchSampling",
     "LocalNetworks",
     "Networks",
     "RolloutEngine",
     "RolloutState",
+    "Sampled",
     "StepResult",
     "initial_noise",
     "run_sync",

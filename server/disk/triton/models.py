@@ -27,7 +27,8 @@ from ..logs import configure as configure_logs
 from ..models import load_world_model
 from ..models.base import cond_spec, pack_cond, unpack_cond
 from ..orchestration import Cancelled
-from ..schemas import MAX_ERROR_CHARS, RolloutRequest, describe_validation_error
+from ..orchestration.rollout import BranchSampling, LocalNetworks, run_sync
+from ..schemas import MAX_ERROR_CHARS, DiskConfig, RolloutRequest, describe_validation_error
 from ..service import InvalidRequest, RolloutService
 from ..sessions import open_session_store
 from ..settings import get_settings
@@ -79,7 +80,7 @@ def _input(request, name: str):
     return None if t is None else from_pb(t)
 
 
-_WIRE = {torch.float32: "FP32", torch.int64: "INT64"}
+_WIRE = {torch.float32: "FP32", torch.float64: "FP64", torch.int64: "INT64", torch.bool: "BOOL"}
 
 
 class CondMiss(Exception):
@@ -89,9 +90,14 @@ class CondMiss(Exception):
 class NetworkModel:
     """One of the three networks; ``branch`` is ``mst``, ``trajectory`` or ``vision``.
 
-    The branch models keep the packed conditioning they were sent (:class:`CondCache`, parameter
-    ``cond_cache_mb``): a request names its rows by ``CKEY`` and carries ``COND`` only when the
-    orchestrator has not sent them to this model before."""
+    A branch model answers two kinds of request. An evaluation (``X``, ``T``, the conditioning):
+    the velocity ``V``. The branch models keep the packed conditioning they were sent
+    (:class:`CondCache`, parameter ``cond_cache_mb``): such a request names its rows by ``CKEY``
+    and carries ``COND`` only when the orchestrator has not sent them to this model before. A
+    sampling (``SAMPLER`` present: the initial noise ``X``, ``COND``, the grid and the seeded
+    parameters, see :mod:`disk_client.protocol`): the branch's whole sampling, run by
+    :meth:`disk.orchestration.Networks.sample` over this process's network, answering the clean
+    ``SAMPLE``, the controller's ``RECORD`` and ``CONTROLLER_S``."""
 
     branch = "mst"
 
@@ -163,6 +169,56 @@ class NetworkModel:
         out[P.COND] = cond
         return out
 
+    def _read_sample(self, request) -> tuple[BranchSampling, dict]:
+        names = {name: shape for name, shape in self.shapes.items() if name != P.TIME}
+        out = {name: self._tensor(request, name, shape) for name, shape in names.items()}
+        out[P.COND] = self._tensor(request, P.COND, (self.cond_width,))
+        batch = out[P.X].shape[0]
+        raw = pb_utils.get_input_tensor_by_name(request, P.SAMPLER).as_numpy().reshape(-1)
+        if raw.shape[0] != batch or any(r != raw[0] for r in raw):
+            raise InvalidArgument(f"{P.SAMPLER}: expected the same settings for each of the {batch} rows")
+        try:
+            text = raw[0].decode() if isinstance(raw[0], bytes) else str(raw[0])
+            config = DiskConfig.model_validate_json(text)
+        except (ValidationError, UnicodeDecodeError) as e:
+            detail = describe_validation_error(e) if isinstance(e, ValidationError) else "not UTF-8"
+            raise InvalidArgument(f"{P.SAMPLER}: {detail}"[:MAX_ERROR_CHARS]) from e
+        k = config.diffusion_steps
+        grid = self._tensor(request, P.GRID, (k + 1,), torch.float64)
+        warmup = self._tensor(request, P.WARMUP, (1,), torch.int64)
+        theta = self._tensor(request, P.THETA, (1,), torch.float64)
+        force = self._tensor(request, P.FORCE, (k,), torch.bool, required=False)
+        for name, x in ((P.GRID, grid), (P.WARMUP, warmup), (P.THETA, theta), (P.FORCE, force), *out.items()):
+            if x is not None and x.shape[0] != batch:
+                raise InvalidArgument(f"{name}: expected {batch} rows (the batch of X), got {x.shape[0]}")
+        if bool((grid != grid[:1]).any()):
+            raise InvalidArgument(f"{P.GRID}: expected the same time grid for each of the {batch} rows")
+        if bool((warmup < 0).any()):
+            raise InvalidArgument(f"{P.WARMUP}: must be >= 0, got {int(warmup.min())}")
+        if bool((theta < 0).any()):
+            raise InvalidArgument(f"{P.THETA}: must be >= 0, got {float(theta.min()):g}")
+        plan = BranchSampling(
+            self.branch,
+            config,
+            warmup[:, 0].clone(),
+            theta[:, 0].clone(),
+            grid[0].clone(),
+            None if force is None else force.T.contiguous(),
+        )
+        return plan, out
+
+    def _sample(self, plan: BranchSampling, x: dict) -> list:
+        dev = self.device
+        cond = unpack_cond(x[P.COND].to(dev), self.spec)
+        pose = x[P.POSE].to(dev) if self.branch == "vision" else None
+        done = run_sync(LocalNetworks(self.model).sample(plan, x[P.X].to(dev), cond, pose))
+        b = done.x.shape[0]
+        return [
+            to_pb(P.SAMPLE, done.x.float()),
+            to_pb(P.RECORD, done.record.pack()),
+            to_pb(P.CONTROLLER_S, torch.full((b, 1), done.controller_s, dtype=torch.float64)),
+        ]
+
     def _evaluate(self, x: dict) -> torch.Tensor:
         dev = self.device
         if self.branch == "mst":
@@ -178,6 +234,14 @@ class NetworkModel:
         good, inputs = [], []
         for i, r in enumerate(requests):
             try:
+                if self.branch != "mst" and pb_utils.get_input_tensor_by_name(r, P.SAMPLER) is not None:
+                    # a whole branch's sampling: run on its own (its K evaluations are its batch)
+                    plan, x = self._read_sample(r)
+                    try:
+                        responses[i] = pb_utils.InferenceResponse(output_tensors=self._sample(plan, x))
+                    except Exception as e:  # noqa: BLE001 - this request fails, the batch goes on
+                        responses[i] = _error(f"{self.branch} sampling failed: {e}", pb_utils.TritonError.INTERNAL)
+                    continue
                 inputs.append(self._read(r))
                 good.append(i)
             except InvalidArgument as e:
@@ -216,7 +280,8 @@ class RolloutModel:
             ttl_s=float(params.get("session_ttl_s") or settings.session_ttl_s),
             max_sessions=int(params.get("max_sessions") or settings.max_sessions),
         )
-        self.service = RolloutService(self.model, TritonNetworks(self.model), sessions=sessions)
+        networks = TritonNetworks(self.model, settings.triton_sampling)
+        self.service = RolloutService(self.model, networks, sessions=sessions)
         from .metrics import RolloutMetrics
 
         self.metrics = RolloutMetrics()

@@ -12,13 +12,17 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from contextvars import ContextVar
+from typing import cast
 
+import numpy as np
 import torch
 import triton_python_backend_utils as pb_utils  # only inside the Triton python backend
 from torch.utils.dlpack import from_dlpack, to_dlpack
 
 from ..models.base import Cond, WorldModel
-from ..orchestration.rollout import Networks
+from ..orchestration.controller import BranchRecord
+from ..orchestration.rollout import BranchSampling, Networks, Sampled
+from ..orchestration.sampler import Cancelled
 from ..tracing import network_span
 from . import protocol as P
 from .condcache import SentKeys, key_list, new_keys
@@ -97,13 +101,20 @@ async def infer(model: str, inputs: list, outputs: list[str], device: torch.devi
 class TritonNetworks(Networks):
     """Networks of a rollout reached by BLS; ``model`` supplies the codec and the shapes only.
 
-    The packed conditioning of a rollout step goes to each branch model once: :meth:`condition` names
-    its rows (``cond["keys"]``, int64 ``[id, sample]``, gathered with the other entries when the
-    engine sub-batches), and a branch request carries ``COND`` only for rows that model was not sent
-    yet, or after it answered a COND miss."""
+    ``sampling`` ``per_branch`` (the default): a branch's whole sampling is one request to its
+    model, which runs :meth:`Networks.sample` over its in-process network and answers the clean
+    sample and the controller's record; cancellation is then asked between branches.
+    ``per_evaluation``: the sampling runs here and each computed diffusion step is one request. The
+    packed conditioning of a rollout step then goes to each branch model once: :meth:`condition`
+    names its rows (``cond["keys"]``, int64 ``[id, sample]``, gathered with the other entries when
+    the engine sub-batches), and a branch request carries ``COND`` only for rows that model was not
+    sent yet, or after it answered a COND miss."""
 
-    def __init__(self, model: WorldModel) -> None:
+    def __init__(self, model: WorldModel, sampling: str = "per_branch") -> None:
+        if sampling not in ("per_branch", "per_evaluation"):
+            raise ValueError(f"triton_sampling: per_branch or per_evaluation, got {sampling!r}")
         self.model = model
+        self.sampling = sampling
         self.sent = SentKeys()
 
     async def condition(self, latents: torch.Tensor, poses: torch.Tensor) -> Cond:
@@ -126,6 +137,36 @@ class TritonNetworks(Networks):
         (v,) = await infer(model, [to_pb(k, t) for k, t in tensors.items()], [P.VELOCITY], self.model.device)
         self.sent.mark(model, names)
         return v
+
+    async def sample(
+        self,
+        plan: BranchSampling,
+        x: torch.Tensor,
+        cond: Cond,
+        pose: torch.Tensor | None = None,
+        cancelled: Callable[[], bool] | None = None,
+    ) -> Sampled:
+        if self.sampling == "per_evaluation":
+            return await super().sample(plan, x, cond, pose, cancelled)
+        if cancelled is not None and cancelled():
+            raise Cancelled(f"cancelled before the {plan.branch} branch")
+        b, k = x.shape[0], plan.config.diffusion_steps
+        config = np.array([plan.config.model_dump_json(by_alias=True).encode()] * b, dtype=np.object_).reshape(b, 1)
+        inputs = [
+            to_pb(P.X, x),
+            to_pb(P.COND, cond["packed"]),
+            to_pb(P.GRID, plan.grid.to(torch.float64).reshape(1, -1).expand(b, -1)),
+            to_pb(P.WARMUP, torch.as_tensor(plan.warmup).to(torch.int64).reshape(b, 1)),
+            to_pb(P.THETA, torch.as_tensor(plan.theta).to(torch.float64).reshape(b, 1)),
+            pb_utils.Tensor(P.SAMPLER, config),
+        ]
+        if plan.branch == "vision":
+            inputs.append(to_pb(P.POSE, cast(torch.Tensor, pose)))
+        if plan.force is not None:
+            inputs.append(pb_utils.Tensor(P.FORCE, plan.force.T.contiguous().numpy().astype(bool).reshape(b, k)))
+        model = P.TRAJDIT_MODEL if plan.branch == "trajectory" else P.VISDIT_MODEL
+        out, record, seconds = await infer(model, inputs, [P.SAMPLE, P.RECORD, P.CONTROLLER_S], self.model.device)
+        return Sampled(out, BranchRecord.unpack(record), float(seconds.reshape(-1)[0]))
 
     async def trajectory(self, x: torch.Tensor, t: torch.Tensor, cond: Cond) -> torch.Tensor:
         return await self._branch(P.TRAJDIT_MODEL, {P.X: x, P.TIME: t.reshape(-1, 1)}, cond)
