@@ -51,8 +51,9 @@ def _measurement() -> dict:
             "embedded (1 thread)": emb,
             f"embedded ({threads} threads)": bench._embedded_steps(engine, model, cfg, [1], 2),
             "triton": [(t, _wire(r)) for t, r in emb],
+            bench.PER_EVALUATION: [(t, _wire(r)) for t, r in emb],
         }
-        for path, n in (("triton", 1), ("triton", 4), ("embedded (1 thread)", 1)):
+        for path, n in (("triton", 1), ("triton", 4), (bench.PER_EVALUATION, 4), ("embedded (1 thread)", 1)):
             t0 = time.perf_counter()
             bench._embedded_steps(engine, model, cfg, list(range(n)), 1)
             res["throughput"][(path, name, n)] = n / (time.perf_counter() - t0)
@@ -113,6 +114,8 @@ def test_the_triton_section_renders_from_a_measurement():
     assert sum(v in text for v in verdicts) == 1
     targets = [line for line in lines if line.startswith("| Triton / embedded per rollout step")]
     assert len(targets) == 2 * len(bench.POLICIES)
+    assert sum("`triton_sampling` `per_evaluation` (not the default)" in line for line in lines) == len(bench.POLICIES)
+    assert "a branch per request): Triton minus embedded at 1 thread, per rollout step" in text
     assert sum(line.startswith("| our cost per ") for line in lines) == 2
     # every table row has as many cells as its header
     header = None

@@ -123,5 +123,6 @@ def test_model_configs_parse_and_the_gpu_warmup_has_epona_shapes():
         cfg = text_format.Parse((repo / name / "configs" / "gpu.pbtxt").read_text(), model_config_pb2.ModelConfig())
         (warmup,) = cfg.model_warmup
         assert {k: list(v.dims) for k, v in warmup.inputs.items()} == inputs
-        declared = {i.name for i in cfg.input} - {"CKEY"}  # the COND cache key: not in the warm-up
+        # not in the warm-up (an evaluation): the COND cache key and a whole branch's sampling inputs
+        declared = {i.name for i in cfg.input} - {"CKEY", "SAMPLER", "GRID", "WARMUP", "THETA", "FORCE"}
         assert set(inputs) == declared

@@ -110,7 +110,7 @@ def served(servers):
 def served_since(servers, before, want):
     """Wait until each server has finished ``want`` more rollouts than ``before`` (its counter
     moves as a rollout ends), and no more."""
-    wait_for(lambda: all(d - x >= w for d, x, w in zip(served(servers), before, want)), 10, "rollouts not counted", every=0.1)
+    wait_for(lambda: all(d - x >= w for d, x, w in zip(served(servers), before, want)), 10, f"rollouts not counted: {served(servers)} {before} {want}", every=0.1)
     assert [d - x for d, x in zip(served(servers), before)] == want
 
 
@@ -286,6 +286,8 @@ def test_triton_servers_found_by_a_resolver_join_and_leave_the_pool(tritons):
         assert sorted(backend.urls) == sorted([a.grpc_url, b.grpc_url])
         listed["broken"] = False
         # a leaves while a rollout runs on it: no new rollouts go there, the running one finishes
+        # (counted from before it starts: a short rollout may end before the pool changes)
+        before = served(tritons)
         st = Stream(g.url, {"steps": 8})
         st.start()
         assert st.started.wait(60)
@@ -294,7 +296,6 @@ def test_triton_servers_found_by_a_resolver_join_and_leave_the_pool(tritons):
         listed["now"] = [off]
         wait_for(lambda: backend.urls == [off], 5, "the server did not leave the pool")
         assert 'server="' + on + '"' not in httpx.get(g.url + "/metrics").text
-        before = served(tritons)
         answers = together(lambda: httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "stream": False}, timeout=60), 2)
         assert [r.status_code for r in answers] == [200, 200]
         assert [e for e, _ in st.events()] == ["frame"] * 8 + ["summary"]

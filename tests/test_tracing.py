@@ -93,9 +93,10 @@ def test_one_rollout_is_one_trace_from_the_http_request_to_the_visdit_evaluation
             assert {x["event"] for x in mine} >= {"rollout started", "rollout completed", "request"}
             assert {x.get("trace_id") for x in mine} == {trace_id}, mine
 
-            # the orchestrator: under the gateway's request span, in the same trace
-            vision = sum(s["evaluations"]["vision"][0] for s in steps)
-            trajectory = sum(s["evaluations"]["trajectory"][0] for s in steps)
+            # the orchestrator: under the gateway's request span, in the same trace; one BLS request
+            # per branch and rollout step (triton_sampling per_branch, the default)
+            vision = trajectory = len(steps)
+            assert all(s["evaluations"]["vision"][0] > 1 for s in steps)  # several evaluations in each
 
             def ours():
                 return [s for s in collector.received() if s["trace_id"] == trace_id]
@@ -121,7 +122,7 @@ def test_one_rollout_is_one_trace_from_the_http_request_to_the_visdit_evaluation
         (model,) = triton_span()
         assert model["service"] == "disk-triton" and model["attributes"]["triton.request_id"] == "traced-1"
         assert rollout["attributes"]["disk.request_id"] == "traced-1"
-        # one span per network evaluation the rollout reports (batch 1: one BLS request each)
+        # one span per BLS request: MST, TrajDiT and VisDiT once a rollout step
         names = [s["name"] for s in got if s["parent_span_id"] == rollout["span_id"]]
         assert names.count("visdit") == vision > 0 and names.count("trajdit") == trajectory > 0
         assert names.count("mst") >= 1 and set(names) == {"mst", "trajdit", "visdit"}

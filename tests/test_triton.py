@@ -20,14 +20,23 @@ from disk_client.triton import RolloutError, assemble_trace, stream_rollout  # n
 from prom import metric, metrics  # noqa: E402
 
 
-def start(model, tmp_path_factory):
-    log = tmp_path_factory.mktemp("triton") / f"{model}.log"
-    return TritonServer.on_free_ports(log_file=log, env={"DISK_MODEL": model}).start(timeout=180)
+def start(model, tmp_path_factory, sampling="per_branch"):
+    log = tmp_path_factory.mktemp("triton") / f"{model}-{sampling}.log"
+    env = {"DISK_MODEL": model, "DISK_TRITON_SAMPLING": sampling}
+    return TritonServer.on_free_ports(log_file=log, env=env).start(timeout=180)
 
 
 @pytest.fixture(scope="module")
 def analytic_server(tmp_path_factory):
     server = start("analytic", tmp_path_factory)
+    yield server
+    server.stop()
+
+
+@pytest.fixture(scope="module")
+def per_evaluation_server(tmp_path_factory):
+    """The orchestrator sends one BLS request per computed diffusion step (triton_sampling)."""
+    server = start("analytic", tmp_path_factory, "per_evaluation")
     yield server
     server.stop()
 
@@ -91,10 +100,10 @@ def cond_cache(text, model):
     return {o: metric(text, "disk_cond_cache_total", model=model, outcome=o) for o in ("hit", "miss", "store")}
 
 
-def test_cond_goes_to_each_branch_model_once_per_rollout_step(analytic_server):
-    before = metrics(analytic_server)
-    steps = list(stream_rollout(analytic_server.grpc_url, {"steps": 2, "seed": 4, "batch": 2}))
-    after = metrics(analytic_server)
+def test_cond_goes_to_each_branch_model_once_per_rollout_step(per_evaluation_server):
+    before = metrics(per_evaluation_server)
+    steps = list(stream_rollout(per_evaluation_server.grpc_url, {"steps": 2, "seed": 4, "batch": 2}))
+    after = metrics(per_evaluation_server)
     assert_same(steps, embedded("analytic", 4, 2, 2, DiskConfig()), atol=1e-5)
     for model, b in (("trajdit", "trajectory"), ("visdit", "vision")):
         calls = sum(s.event.network_calls[b] for s in steps)
@@ -123,7 +132,8 @@ def small_cache_server(tmp_path_factory):
         assert 'key: "cond_cache_mb" value: { string_value: "256" }' in text
         cfg.write_text(text.replace('string_value: "256"', f'string_value: "{1.5 * row / 2**20:.6f}"'))
     log = tmp_path_factory.mktemp("triton") / "small-cache.log"
-    server = TritonServer.on_free_ports(model_repository=repo, log_file=log, env={"DISK_MODEL": "analytic"}).start(timeout=180)
+    env = {"DISK_MODEL": "analytic", "DISK_TRITON_SAMPLING": "per_evaluation"}
+    server = TritonServer.on_free_ports(model_repository=repo, log_file=log, env=env).start(timeout=180)
     yield server
     server.stop()
 
@@ -222,10 +232,13 @@ def test_bad_context_tensors_and_the_server_keeps_serving(analytic_server):
     assert len(ok) == 1
 
 
-def test_metrics_move_and_skipped_steps_issue_no_network_request(analytic_server):
-    before = metrics(analytic_server)
-    steps = list(stream_rollout(analytic_server.grpc_url, {"steps": 2, "seed": 11, "batch": 2}))
-    after = metrics(analytic_server)
+@pytest.mark.parametrize("sampling", ["per_branch", "per_evaluation"])
+def test_metrics_move_and_skipped_steps_issue_no_network_request(analytic_server, per_evaluation_server, sampling):
+    server = analytic_server if sampling == "per_branch" else per_evaluation_server
+    before = metrics(server)
+    steps = list(stream_rollout(server.grpc_url, {"steps": 2, "seed": 11, "batch": 2}))
+    after = metrics(server)
+    assert_same(steps, embedded("analytic", 11, 2, 2, DiskConfig()), atol=1e-5)
     computed = {b: sum(sum(s.event.evaluations[b]) for s in steps) for b in ("trajectory", "vision")}
     calls = {b: sum(s.event.network_calls[b] for s in steps) for b in ("trajectory", "vision")}
     for b in ("trajectory", "vision"):
@@ -235,10 +248,12 @@ def test_metrics_move_and_skipped_steps_issue_no_network_request(analytic_server
         skipped = metric(after, "disk_network_evaluations_total", branch=b, decision="skipped") - metric(
             before, "disk_network_evaluations_total", branch=b, decision="skipped")
         assert skipped == 2 * 2 * 100 - computed[b]
-    # Triton's own counters: one request per call the orchestrator made, fewer than K per step
+    # Triton's own counters: per evaluation, one request per call the sampler made, fewer than K per
+    # step; per branch, one request per rollout step (both samples in it), whatever the calls inside
     for model, b in (("trajdit", "trajectory"), ("visdit", "vision")):
         n = metric(after, "nv_inference_request_success", model=model) - metric(before, "nv_inference_request_success", model=model)
-        assert n == calls[b] < 2 * 100
+        assert calls[b] < 2 * 100
+        assert n == (calls[b] if sampling == "per_evaluation" else 2), (model, n, calls[b])
     assert metric(after, "disk_rollout_steps_total") - metric(before, "disk_rollout_steps_total") == 2
     assert metric(after, "disk_rollout_step_duration_seconds_count") - metric(before, "disk_rollout_step_duration_seconds_count") == 2
     assert metric(after, "disk_component_duration_seconds_count", component="vision") >= 2
@@ -427,3 +442,92 @@ def test_a_rollout_joined_by_another_mid_stream_and_both_equal_the_engine(analyt
     assert ends[8] < ends[7], "the second rollout did not run beside the first"
     assert_same(out[7], embedded("analytic", 7, 1, 20, DiskConfig()), atol=1e-5)
     assert_same(out[8], embedded("analytic", 8, 1, 3, DiskConfig()), atol=1e-5)
+
+
+def sampling_inputs(model, branch, config, batch=1):
+    """A whole-branch sampling request's tensors (disk_client.protocol) for the analytic model."""
+    from disk.models.base import pack_cond
+    from disk.orchestration.controller import seed_parameters
+
+    g = torch.Generator().manual_seed(0)
+    t, (n, c) = model.context_frames, model.vision_shape
+    cond = model.condition(torch.randn(batch, t, n, c, generator=g), torch.zeros(batch, t, 3))
+    shape = model.trajectory_shape if branch == "trajectory" else model.vision_shape
+    tokens = model.traj_len if branch == "trajectory" else model.codec.tokens
+    warmup, theta = seed_parameters(config, torch.zeros(batch, dtype=torch.float64))
+    grid = model.time_grid(config.diffusion_steps, tokens)
+    x = {
+        "X": torch.randn(batch, *shape, generator=g).numpy(),
+        "COND": pack_cond(cond).numpy(),
+        "GRID": grid.reshape(1, -1).repeat(batch, 1).numpy(),
+        "WARMUP": warmup.reshape(batch, 1).numpy(),
+        "THETA": theta.reshape(batch, 1).numpy(),
+        "SAMPLER": np.array([[config.model_dump_json(by_alias=True).encode()]] * batch, dtype=np.object_),
+    }
+    if branch == "vision":
+        x["POSE"] = np.zeros((batch, 3), dtype=np.float32)
+    return x, cond, grid, warmup, theta
+
+
+def infer_raw(url, model, arrays, outputs):
+    import tritonclient.grpc as grpcclient
+
+    wire = {np.float32: "FP32", np.float64: "FP64", np.int64: "INT64", np.bool_: "BOOL", np.object_: "BYTES"}
+    client = grpcclient.InferenceServerClient(url)
+    try:
+        tensors = []
+        for name, arr in arrays.items():
+            t = grpcclient.InferInput(name, list(arr.shape), wire[arr.dtype.type])
+            t.set_data_from_numpy(arr)
+            tensors.append(t)
+        out = client.infer(model, tensors, outputs=[grpcclient.InferRequestedOutput(o) for o in outputs])
+        return {o: out.as_numpy(o) for o in outputs}
+    finally:
+        client.close()
+
+
+@pytest.mark.parametrize("branch, model", [("trajectory", "trajdit"), ("vision", "visdit")])
+def test_a_branch_models_sampling_equals_the_embedded_one(analytic_server, branch, model):
+    from disk.orchestration import LocalNetworks, run_sync
+    from disk.orchestration.controller import BranchRecord
+    from disk.orchestration.rollout import BranchSampling
+
+    m = load_world_model("analytic").model
+    config = DiskConfig(diffusion_steps=30, theta=0.05)
+    arrays, cond, grid, warmup, theta = sampling_inputs(m, branch, config, batch=2)
+    got = infer_raw(analytic_server.grpc_url, model, arrays, ["SAMPLE", "RECORD", "CONTROLLER_S"])
+    plan = BranchSampling(branch, config, warmup, theta, grid)
+    pose = torch.zeros(2, 3) if branch == "vision" else None
+    want = run_sync(LocalNetworks(m).sample(plan, torch.from_numpy(arrays["X"]), cond, pose))
+    assert np.abs(got["SAMPLE"] - want.x.numpy()).max() <= 1e-5
+    rec = BranchRecord.unpack(torch.from_numpy(got["RECORD"].copy()))
+    assert torch.equal(rec.decisions, want.record.decisions) and 0 < int(rec.decisions.sum()) < 2 * 30
+    assert got["CONTROLLER_S"].shape == (2, 1) and float(got["CONTROLLER_S"][0, 0]) >= 0
+
+
+@pytest.mark.parametrize(
+    "change, needle",
+    [
+        (lambda a: a.update(SAMPLER=np.array([[b"{not json"]], dtype=np.object_)), "SAMPLER"),
+        (lambda a: a.update(SAMPLER=np.array([[b'{"theta": -1}']], dtype=np.object_)), "theta"),
+        (lambda a: a.update(GRID=a["GRID"][:, :-1].copy()), "GRID: expected shape [batch, 31]"),
+        (lambda a: a.update(GRID=np.full_like(a["GRID"], np.nan)), "GRID: must be finite"),
+        (lambda a: a.update(WARMUP=-a["WARMUP"] - 1), "WARMUP: must be >= 0"),
+        (lambda a: a.update(THETA=a["THETA"].astype(np.float32)), "'THETA' data-type is 'FP32', but model 'visdit' expects 'FP64'"),  # Triton's own check
+        (lambda a: a.pop("COND"), "COND: missing input"),
+        (lambda a: a.pop("GRID"), "GRID: missing input"),
+        (lambda a: a.update(FORCE=np.zeros((1, 7), dtype=bool)), "FORCE: expected shape [batch, 30]"),
+    ],
+)
+def test_bad_sampling_requests_get_invalid_arg_naming_the_field(analytic_server, change, needle):
+    from tritonclient.utils import InferenceServerException
+
+    m = load_world_model("analytic").model
+    arrays = sampling_inputs(m, "vision", DiskConfig(diffusion_steps=30), batch=1)[0]
+    change(arrays)
+    with pytest.raises(InferenceServerException) as e:
+        infer_raw(analytic_server.grpc_url, "visdit", arrays, ["SAMPLE"])
+    assert "INVALID_ARG" in str(e.value.status()) and needle in e.value.message(), e.value.message()
+    # the model keeps serving
+    good = sampling_inputs(m, "vision", DiskConfig(diffusion_steps=5), batch=1)[0]
+    assert infer_raw(analytic_server.grpc_url, "visdit", good, ["SAMPLE"])["SAMPLE"].shape == (1, *m.vision_shape)

@@ -23,6 +23,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +45,9 @@ from .triton_sizing import (
 SECTION = "triton"
 POLICIES = {"none": {"policy": "none"}, "disk": {}}
 TARGET_RATIO = 1.2  # issue 12: Triton within 1.2x of the embedded path per rollout step
+# the Triton paths measured, by the orchestrator's triton_sampling: "triton" is the default
+TRITON_PATHS = {"triton": "per_branch", "triton (per evaluation)": "per_evaluation"}
+PER_EVALUATION = "triton (per evaluation)"
 
 
 def _embedded_steps(engine, model, cfg, seeds, steps, deadline: float = float("inf")):
@@ -98,21 +102,30 @@ def run(seeds=(0, 1, 2), steps=3, throughput_steps=2, sizing: bool = True, budge
     res["load"]["start"] = _load()
     with tempfile.TemporaryDirectory(prefix="disk-bench-triton-") as tmp:
         repo = floor_repository(Path(tmp) / "repo", model)
-        server = TritonServer.on_free_ports(model_repository=repo, env={"DISK_MODEL": "tiny"}).start(timeout=900)
+        # the default (a branch's whole sampling per request) and per-evaluation BLS, both up at once
+        servers = {
+            path: TritonServer.on_free_ports(
+                model_repository=repo, env={"DISK_MODEL": "tiny", "DISK_TRITON_SAMPLING": sampling}
+            )
+            for path, sampling in TRITON_PATHS.items()
+        }
         try:
-            url = server.grpc_url
+            for server in servers.values():
+                server.start(timeout=900)
+            urls = {path: server.grpc_url for path, server in servers.items()}
             torch.set_num_threads(1)
-            for settings in POLICIES.values():  # warm-up of both paths
-                _triton_steps(url, settings, 0, 1)
+            for settings in POLICIES.values():  # warm-up of every path
+                for url in urls.values():
+                    _triton_steps(url, settings, 0, 1)
                 _embedded_steps(engine, model, DiskConfig(**settings), [0], 1)
             torch.set_num_threads(default_threads)
-            res["floor"] = measure_floor(url, model)
+            res["floor"] = measure_floor(urls["triton"], model)
             for name, settings in POLICIES.items():
                 cfg = DiskConfig(**settings)
                 rows: dict[str, list[Any]] = {
                     "embedded (1 thread)": [],
                     f"embedded ({default_threads} threads)": [],
-                    "triton": [],
+                    **{path: [] for path in TRITON_PATHS},
                 }
                 started: dict[str, float] = {}
 
@@ -120,13 +133,13 @@ def run(seeds=(0, 1, 2), steps=3, throughput_steps=2, sizing: bool = True, budge
                     started.setdefault(path, time.perf_counter())
                     return _embedded_steps(engine, model, cfg, [seed], steps, started[path] + budget_s)
 
-                def tri(seed: int, settings: dict = settings) -> Any:
+                def tri(seed: int, url: str, settings: dict = settings) -> Any:
                     return _triton_steps(url, settings, seed, steps)
 
                 paths: dict[str, tuple[int, Callable[[int], Any]]] = {
                     "embedded (1 thread)": (1, lambda seed: emb("1", seed)),
                     f"embedded ({default_threads} threads)": (default_threads, lambda seed: emb("default", seed)),
-                    "triton": (default_threads, tri),
+                    **{path: (default_threads, partial(tri, url=url)) for path, url in urls.items()},
                 }
                 for seed in seeds:  # interleaved
                     for path, (threads, fn) in paths.items():
@@ -140,12 +153,13 @@ def run(seeds=(0, 1, 2), steps=3, throughput_steps=2, sizing: bool = True, budge
                 res["latency"][name] = rows
             for name, settings in POLICIES.items():
                 cfg = DiskConfig(**settings)
+                for path, url in urls.items():
 
-                def remote(i, settings=settings):
-                    _triton_steps(url, settings, 100 + i, throughput_steps)
+                    def remote(i, settings=settings, url=url):
+                        _triton_steps(url, settings, 100 + i, throughput_steps)
 
-                res["throughput"][("triton", name, 1)] = _throughput(remote, 1, throughput_steps)
-                res["throughput"][("triton", name, 4)] = _throughput(remote, 4, throughput_steps)
+                    res["throughput"][(path, name, 1)] = _throughput(remote, 1, throughput_steps)
+                    res["throughput"][(path, name, 4)] = _throughput(remote, 4, throughput_steps)
                 # embedded at 1 thread (as each Triton model process): one rollout at a time, and four
                 # rollouts as one batch of 4 in one engine
                 torch.set_num_threads(1)
@@ -159,7 +173,8 @@ def run(seeds=(0, 1, 2), steps=3, throughput_steps=2, sizing: bool = True, budge
                 )
                 torch.set_num_threads(default_threads)
         finally:
-            server.stop()
+            for server in servers.values():
+                server.stop()
             torch.set_num_threads(default_threads)
     res["load"]["rollouts"] = _load()
     if sizing:
@@ -230,10 +245,14 @@ def render(res: dict, k: int = 100) -> str:
         f"<!-- bench:{SECTION}:start -->",
         "## Triton path against the embedded path (`make bench`)",
         "",
-        f"Tiny model ({res.get('weights', 'random weights')}, the same in both paths), batch 1, K = 100, CPU, same seeds and settings; Triton 2.51 from the "
+        f"Tiny model ({res.get('weights', 'random weights')}, the same in every path), batch 1, K = 100, CPU, same seeds and settings; Triton 2.51 from the "
         "nvidia-pytriton wheel, gRPC streaming to `disk_rollout`, networks reached by BLS `async_exec`, one "
-        "torch thread per model process (the CPU configuration), the packed MST conditioning sent to "
-        "each branch model once per rollout step (COND cache). Median seconds per rollout step. "
+        "torch thread per model process (the CPU configuration). Two Triton servers, both up: `triton` is the "
+        "default (`triton_sampling` `per_branch`: each branch's whole sampling, its K diffusion steps and "
+        "the controller with them, is one request to the branch model, so a rollout step makes three BLS "
+        "requests: MST, TrajDiT, VisDiT); `triton (per evaluation)` sends one request per computed diffusion "
+        "step, the packed MST conditioning to each branch model once per rollout step (COND cache). "
+        "Median seconds per rollout step. "
         f"Load averages (1/5/15 min) at the start: {load.get('start', '?')}, after the rollouts: "
         f"{load.get('rollouts', '?')}"
         + (f", after the sizing sweep: {load['sizing']}" if "sizing" in load else "")
@@ -248,27 +267,32 @@ def render(res: dict, k: int = 100) -> str:
             m = statistics.median(t for t, _ in items)
             ev = statistics.fmean(_evals(x) for x in items)
             med[(policy, path)] = (m, ev)
-            tim = [x[1].event.timings if path == "triton" else x[1].timings for x in items]
+            tim = [x[1].event.timings if path.startswith("triton") else x[1].timings for x in items]
             comp = " / ".join(
                 f"{1000 * statistics.median(t[c] for t in tim):.0f}"
                 for c in ("mst_s", "trajectory_s", "vision_s", "controller_s")
             )
             lines.append(f"| {policy} | {path} | {len(items)} | {m:.3f} | {ev:.1f} | {comp} |")
-    tn, en = med[("none", "triton")][0], med[("none", "embedded (1 thread)")][0]
+    pe = PER_EVALUATION if ("none", PER_EVALUATION) in med else "triton"
+    en, ed = med[("none", "embedded (1 thread)")][0], med[("disk", "embedded (1 thread)")][0]
+    tn, td = med[("none", pe)][0], med[("disk", pe)][0]
     per_eval = (tn - en) / (2 * k)
-    td, ed = med[("disk", "triton")][0], med[("disk", "embedded (1 thread)")][0]
-    ev_d = med[("disk", "triton")][1]
+    ev_d = med[("disk", pe)][1]
     skipped = 2 * k - ev_d
     per_skip = ((td - ed) - per_eval * ev_d) / skipped if skipped else float("nan")
+    bn, bd = med[("none", "triton")][0], med[("disk", "triton")][0]
     lines += [
         "",
-        f"- serving overhead per network evaluation (policy `none`, Triton minus embedded at 1 thread, over "
-        f"{2 * k} evaluations): **{1000 * per_eval:.2f} ms**",
-        f"- serving overhead per skipped step (policy `disk`: Triton minus embedded, less {ev_d:.0f} evaluations "
-        f"at the per-evaluation overhead, over {skipped:.0f} skipped steps): **{1000 * per_skip:.3f} ms** "
+        f"- `triton` (the default, a branch per request): Triton minus embedded at 1 thread, per rollout step: "
+        f"**{1000 * (bn - en):+.0f} ms** (`none`), **{1000 * (bd - ed):+.0f} ms** (`disk`); three BLS requests a step",
+        f"- `{pe}`: serving overhead per network evaluation (policy `none`, Triton minus embedded at 1 thread, "
+        f"over {2 * k} evaluations): **{1000 * per_eval:.2f} ms**",
+        f"- `{pe}`: serving overhead per skipped step (policy `disk`: Triton minus embedded, less {ev_d:.0f} "
+        f"evaluations at the per-evaluation overhead, over {skipped:.0f} skipped steps): **{1000 * per_skip:.3f} ms** "
         "(a skipped step issues no request, which the tests check on Triton's own request counters; what "
         "remains is the orchestrator's per-step work and the noise of a difference of medians)",
-        f"- DISK speedup on the Triton path: {tn / td:.2f}x per rollout step; embedded (1 thread): {en / ed:.2f}x",
+        f"- DISK speedup per rollout step: `triton` {bn / bd:.2f}x, `{pe}` {tn / td:.2f}x, embedded (1 thread) "
+        f"{en / ed:.2f}x",
     ]
     lines += _render_floor(res, per_eval, k)
     lines += ["", "| path | policy | concurrent rollouts | rollout steps / s |", "|---|---|---|---|"]
@@ -295,6 +319,14 @@ def render(res: dict, k: int = 100) -> str:
             lines.append(
                 f"| Triton / embedded per rollout step, policy `{policy}` (embedded {what}) | <= {TARGET_RATIO:.1f}x "
                 f"| {ratio:.2f}x | {'yes' if ratio <= TARGET_RATIO else 'no'}{' (under load: not evidence)' if caveat else ''} |"
+            )
+    if pe != "triton":
+        for policy in POLICIES:
+            ratio = med[(policy, pe)][0] / med[(policy, f"embedded ({dt} threads)")][0]
+            lines.append(
+                f"| the same with `triton_sampling` `per_evaluation` (not the default), policy `{policy}` "
+                f"(embedded at default settings) | <= {TARGET_RATIO:.1f}x | {ratio:.2f}x | "
+                f"{'yes' if ratio <= TARGET_RATIO else 'no'} (for the record: not the target's path) |"
             )
     if res.get("floor"):
         f = res["floor"]
@@ -339,17 +371,21 @@ def _render_where(res: dict, per_eval: float) -> list[str]:
     )
     return [
         "",
-        f"Where the time goes: every computed diffusion step is one BLS request, {1000 * per_eval:.2f} ms per "
-        f"evaluation over whole rollout steps.{floor} the rest is our per-request work in two python stubs "
-        "(the orchestrator builds the request and reads the answer by DLPack; the branch model validates each "
-        "input, looks its COND rows up and answers by DLPack) and waiting to be scheduled: a round trip wakes "
-        "the server, the orchestrator's stub and the branch model's stub in turn, on 2 cores that other work "
-        "keeps busy. COND travels once per branch model and rollout step (a 16-byte CKEY a sample otherwise); "
-        "a skipped step makes no request. With 4 concurrent rollouts the dynamic batcher merges their "
-        "requests and the four model processes share the 2 cores. (With torch's default 2 threads per "
-        "process, OpenMP threads spinning on the oversubscribed cores made 4 concurrent rollouts about 10x "
-        "slower than 1; hence one thread per model process. The embedded path at its default thread count "
-        "suffers the same on a loaded machine, which the table above shows when it happens.)",
+        "Where the time goes. Per evaluation: every computed diffusion step is one BLS request, "
+        f"{1000 * per_eval:.2f} ms per evaluation over whole rollout steps.{floor} the rest is our per-request "
+        "work in two python stubs (the orchestrator builds the request and reads the answer by DLPack; the "
+        "branch model validates each input, looks its COND rows up and answers by DLPack), waiting to be "
+        "scheduled (a round trip wakes the server, the orchestrator's stub and the branch model's stub in "
+        "turn), and a forward that costs more CPU time in a stub that sleeps between requests than in a "
+        "process that never sleeps (measured: see the hand-written section below). Per branch (the default): "
+        "a branch's K evaluations run back to back in its model's process, so what Triton adds is three round "
+        "trips a rollout step and the sampling request's bytes (the noise, COND once, the grid; the record "
+        "back). With 4 concurrent rollouts, per evaluation, the dynamic batcher merges their requests at each "
+        "diffusion step; per branch, a branch model runs one rollout's sampling after another while the other "
+        "branch model serves another rollout. (With torch's default 2 threads per process, OpenMP threads "
+        "spinning on the oversubscribed cores made 4 concurrent rollouts about 10x slower than 1; hence one "
+        "thread per model process. The embedded path at its default thread count suffers the same on a loaded "
+        "machine, which the table above shows when it happens.)",
     ]
 
 
@@ -389,6 +425,7 @@ def _render_floor(res: dict, per_eval: float, k: int) -> list[str]:
     # Epona at batch 1, policy none: 2K evaluations a rollout step
     before = sum(k * (call + (EPONA_COND_BYTES + x) * per_byte) for x in EPONA_X_BYTES.values())
     after = sum(k * (call + x * per_byte) + EPONA_COND_BYTES * per_byte for x in EPONA_X_BYTES.values())
+    per_branch = 3 * call + sum(EPONA_COND_BYTES + 2 * x for x in EPONA_X_BYTES.values()) * per_byte
     lines += [
         "",
         f"From the floor: a BLS round trip costs **{call:.2f} ms** per call on this machine, and each further byte "
@@ -403,7 +440,9 @@ def _render_floor(res: dict, per_eval: float, k: int) -> list[str]:
         f"about **{after / 1000:.2f} s**, of which {2 * k * call / 1000:.2f} s is the per-call floor "
         f"({2 * k} calls) and the rest bytes. On a GPU the evaluations cost a few ms each, so the per-call floor "
         "(BLS round trips skipped steps do not make) then sets what Triton adds; GPU tensors cross between the "
-        "stubs as CUDA IPC handles rather than copies (not measured here: no GPU figures exist).",
+        "stubs as CUDA IPC handles rather than copies (not measured here: no GPU figures exist). Per branch "
+        f"(the default): three calls a rollout step and COND once to each branch model, about "
+        f"**{per_branch / 1000:.2f} s** a rollout step, whatever K and the policy.",
     ]
     return lines
 
@@ -444,9 +483,9 @@ def _render_sizing(sizing: dict, rollouts: dict | None = None) -> list[str]:
         "Whole rollouts through `disk_rollout` (the sizing's choice per model against the shipped "
         f"configuration: {SHIPPED_VARIANT}, for every model; both servers up at once, their cells "
         f"interleaved; each cell a set of concurrent rollouts, {len(next(iter(rollouts.values())))} cells "
-        "each): rollout steps / s. A second "
-        "instance of a branch model holds its own COND cache, so the first request of a rollout step to "
-        "it misses once and is resent; what that costs is in these figures.",
+        "each), the orchestrator at its default `triton_sampling` (`per_branch`: a branch's sampling per "
+        "request, so a second instance of a branch model lets two rollouts sample that branch at once): "
+        "rollout steps / s.",
         "",
         "| configuration | policy | concurrent rollouts | rollout steps / s (each cell) | median |",
         "|---|---|---|---|---|",
@@ -467,8 +506,7 @@ def _render_sizing(sizing: dict, rollouts: dict | None = None) -> list[str]:
     verdict = {
         (True, True): "The choice holds in whole rollouts (at least 1.05x with concurrent rollouts, within 5% alone).",
         (True, False): "A trade, not a choice that holds: more throughput with concurrent rollouts, but a single "
-        f"rollout down to {worst_alone:.2f}x (its requests spread over the instances, each of which answers its "
-        "first request of a rollout step with a COND miss). The shipped configuration stays: it "
+        f"rollout down to {worst_alone:.2f}x. The shipped configuration stays: it "
         "serves the single rollout that the Triton target above measures; where many rollouts run at once, "
         "the choice gives more throughput.",
         (False, True): "The choice does not hold in whole rollouts (it gains under 5% with concurrent rollouts): "
