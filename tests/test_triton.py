@@ -517,6 +517,8 @@ def test_a_branch_models_sampling_equals_the_embedded_one(analytic_server, branc
         (lambda a: a.pop("COND"), "COND: missing input"),
         (lambda a: a.pop("GRID"), "GRID: missing input"),
         (lambda a: a.update(FORCE=np.zeros((1, 7), dtype=bool)), "FORCE: expected shape [batch, 30]"),
+        (lambda a: a.update(THREADS=np.array([[-1]], dtype=np.int64)), "THREADS: must be in [0, 256]"),
+        (lambda a: a.update(THREADS=np.array([[100000]], dtype=np.int64)), "THREADS: must be in [0, 256]"),
     ],
 )
 def test_bad_sampling_requests_get_invalid_arg_naming_the_field(analytic_server, change, needle):
@@ -528,6 +530,7 @@ def test_bad_sampling_requests_get_invalid_arg_naming_the_field(analytic_server,
     with pytest.raises(InferenceServerException) as e:
         infer_raw(analytic_server.grpc_url, "visdit", arrays, ["SAMPLE"])
     assert "INVALID_ARG" in str(e.value.status()) and needle in e.value.message(), e.value.message()
-    # the model keeps serving
+    # the model keeps serving (and takes a thread count for the sampling)
     good = sampling_inputs(m, "vision", DiskConfig(diffusion_steps=5), batch=1)[0]
+    good["THREADS"] = np.array([[1]], dtype=np.int64)
     assert infer_raw(analytic_server.grpc_url, "visdit", good, ["SAMPLE"])["SAMPLE"].shape == (1, *m.vision_shape)

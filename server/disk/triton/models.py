@@ -39,6 +39,7 @@ from .networks import ROLLOUT_REQUEST, TritonNetworks, from_pb, throttled, to_pb
 
 log = get_logger("disk.triton.rollout")
 CANCEL_POLL_S = 0.02  # how often a rollout asks Triton whether its stream was cancelled
+MAX_THREADS = 256  # bound on a sampling request's THREADS (the ``threads`` setting's bound)
 
 
 class InvalidArgument(ValueError):
@@ -103,6 +104,7 @@ class NetworkModel:
 
     def initialize(self, args: dict) -> None:
         self.model, params = _load(args, self.branch)
+        self.threads = torch.get_num_threads()  # the configured count (parameter ``threads``)
         self.spec = cond_spec(self.model)
         self.device = self.model.device
         t, (n, c) = self.model.context_frames, self.model.vision_shape
@@ -188,7 +190,9 @@ class NetworkModel:
         warmup = self._tensor(request, P.WARMUP, (1,), torch.int64)
         theta = self._tensor(request, P.THETA, (1,), torch.float64)
         force = self._tensor(request, P.FORCE, (k,), torch.bool, required=False)
-        for name, x in ((P.GRID, grid), (P.WARMUP, warmup), (P.THETA, theta), (P.FORCE, force), *out.items()):
+        threads = self._tensor(request, P.THREADS, (1,), torch.int64, required=False)
+        checked = ((P.GRID, grid), (P.WARMUP, warmup), (P.THETA, theta), (P.FORCE, force), (P.THREADS, threads))
+        for name, x in (*checked, *out.items()):
             if x is not None and x.shape[0] != batch:
                 raise InvalidArgument(f"{name}: expected {batch} rows (the batch of X), got {x.shape[0]}")
         if bool((grid != grid[:1]).any()):
@@ -197,6 +201,11 @@ class NetworkModel:
             raise InvalidArgument(f"{P.WARMUP}: must be >= 0, got {int(warmup.min())}")
         if bool((theta < 0).any()):
             raise InvalidArgument(f"{P.THETA}: must be >= 0, got {float(theta.min()):g}")
+        if threads is not None and not bool(((threads >= 0) & (threads <= MAX_THREADS)).all()):
+            raise InvalidArgument(
+                f"{P.THREADS}: must be in [0, {MAX_THREADS}] (0: the model's own), got {threads.tolist()}"
+            )
+        out[P.THREADS] = int(threads.max()) if threads is not None else 0
         plan = BranchSampling(
             self.branch,
             config,
@@ -207,7 +216,12 @@ class NetworkModel:
         )
         return plan, out
 
+    def _use_threads(self, n: int) -> None:
+        if n and n != torch.get_num_threads():
+            torch.set_num_threads(n)
+
     def _sample(self, plan: BranchSampling, x: dict) -> list:
+        self._use_threads(x[P.THREADS] or self.threads)
         dev = self.device
         cond = unpack_cond(x[P.COND].to(dev), self.spec)
         pose = x[P.POSE].to(dev) if self.branch == "vision" else None
@@ -251,6 +265,7 @@ class NetworkModel:
                     str(e), getattr(pb_utils.TritonError, "UNAVAILABLE", pb_utils.TritonError.INTERNAL)
                 )
         if good:
+            self._use_threads(self.threads)
             # one evaluation for the whole dynamic batch
             names = list(inputs[0])
             sizes = [x[names[0]].shape[0] for x in inputs]
@@ -280,7 +295,18 @@ class RolloutModel:
             ttl_s=float(params.get("session_ttl_s") or settings.session_ttl_s),
             max_sessions=int(params.get("max_sessions") or settings.max_sessions),
         )
-        networks = TritonNetworks(self.model, settings.triton_sampling)
+        # torch threads a branch model samples with while this rollout is the orchestrator's only one
+        # (0: the branch model's own count): one branch model computes at a time then, so it may
+        # take the cores that concurrent rollouts' branch models would otherwise share
+        alone = int(params.get("branch_threads_alone") or 0)
+        if not 0 <= alone <= MAX_THREADS:
+            raise ValueError(f"branch_threads_alone: must be in [0, {MAX_THREADS}], got {alone}")
+        self.rollouts = 0  # in flight in this instance
+
+        def threads() -> int:
+            return alone if self.rollouts == 1 else 0
+
+        networks = TritonNetworks(self.model, settings.triton_sampling, threads)
         self.service = RolloutService(self.model, networks, sessions=sessions)
         from .metrics import RolloutMetrics
 
@@ -346,6 +372,7 @@ class RolloutModel:
             sender.send(_error(f"rollout could not start: {e}", pb_utils.TritonError.INTERNAL), flags=final)
             return
         self.metrics.active(+1)
+        self.rollouts += 1
         log.info("rollout started", steps=req.steps, session_id=req.session_id)
         outcome, done = "ok", 0
         try:
@@ -366,6 +393,7 @@ class RolloutModel:
             log.exception("rollout failed")
             sender.send(_error(f"rollout failed: {e}", pb_utils.TritonError.INTERNAL), flags=final)
         finally:
+            self.rollouts -= 1
             self.metrics.active(-1)
             self.metrics.request(outcome)
             log.info(f"rollout {outcome}", steps_done=done, duration_s=round(time.perf_counter() - t_start, 4))

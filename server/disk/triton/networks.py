@@ -103,18 +103,23 @@ class TritonNetworks(Networks):
 
     ``sampling`` ``per_branch`` (the default): a branch's whole sampling is one request to its
     model, which runs :meth:`Networks.sample` over its in-process network and answers the clean
-    sample and the controller's record; cancellation is then asked between branches.
+    sample and the controller's record; cancellation is then asked between branches. ``threads``,
+    asked before each such request, gives the torch threads the branch model samples with (0: its
+    own count).
     ``per_evaluation``: the sampling runs here and each computed diffusion step is one request. The
     packed conditioning of a rollout step then goes to each branch model once: :meth:`condition`
     names its rows (``cond["keys"]``, int64 ``[id, sample]``, gathered with the other entries when
     the engine sub-batches), and a branch request carries ``COND`` only for rows that model was not
     sent yet, or after it answered a COND miss."""
 
-    def __init__(self, model: WorldModel, sampling: str = "per_branch") -> None:
+    def __init__(
+        self, model: WorldModel, sampling: str = "per_branch", threads: Callable[[], int] | None = None
+    ) -> None:
         if sampling not in ("per_branch", "per_evaluation"):
             raise ValueError(f"triton_sampling: per_branch or per_evaluation, got {sampling!r}")
         self.model = model
         self.sampling = sampling
+        self.threads = threads  # the torch threads to ask a branch model to sample with (0: its own)
         self.sent = SentKeys()
 
     async def condition(self, latents: torch.Tensor, poses: torch.Tensor) -> Cond:
@@ -162,6 +167,9 @@ class TritonNetworks(Networks):
         ]
         if plan.branch == "vision":
             inputs.append(to_pb(P.POSE, cast(torch.Tensor, pose)))
+        n = self.threads() if self.threads is not None else 0
+        if n:
+            inputs.append(to_pb(P.THREADS, torch.full((b, 1), n, dtype=torch.int64)))
         if plan.force is not None:
             inputs.append(pb_utils.Tensor(P.FORCE, plan.force.T.contiguous().numpy().astype(bool).reshape(b, k)))
         model = P.TRAJDIT_MODEL if plan.branch == "trajectory" else P.VISDIT_MODEL
