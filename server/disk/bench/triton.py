@@ -306,7 +306,8 @@ def render(res: dict, k: int = 100) -> str:
         "",
         "### Targets (issue 12) against their goals",
         "",
-        *(caveat := _load_caveat(load)),
+        # the targets' rollouts ran between these two readings (the sizing sweep's own load comes after)
+        *(caveat := _load_caveat({k: v for k, v in load.items() if k in ("start", "rollouts")})),
         "| target | goal | measured | met |",
         "|---|---|---|---|",
     ]
