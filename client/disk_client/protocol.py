@@ -53,7 +53,9 @@ GRID = "GRID"  # fp64 [K + 1]: the time grid
 WARMUP = "WARMUP"  # int64 [1]: the sample's seeded W_s
 THETA = "THETA"  # fp64 [1]: the sample's seeded theta_s
 FORCE = "FORCE"  # bool [K]: visdit: the computes the gate forces (absent: no gate)
-THREADS = "THREADS"  # optional int64 [1]: torch threads for this sampling (absent or 0: the model's own)
+# any network model, optional int64 [1]: the torch threads to compute this request with (absent or 0:
+# the model's own ``threads``; a dynamic batch takes the largest asked)
+THREADS = "THREADS"
 SAMPLE = "SAMPLE"  # branch output, fp32 [..]: the clean sample
 RECORD = "RECORD"  # branch output, fp32 [8, K]: what the controller did (BranchRecord.pack)
 CONTROLLER_S = "CONTROLLER_S"  # branch output, fp64 [1]: the controller's own seconds (the request's)

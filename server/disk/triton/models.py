@@ -143,6 +143,15 @@ class NetworkModel:
             raise InvalidArgument(f"{name}: must be finite (found NaN or Inf)")
         return x
 
+    def _threads(self, request) -> int:
+        """The request's THREADS (0: none asked)."""
+        t = self._tensor(request, P.THREADS, (1,), torch.int64, required=False)
+        if t is None:
+            return 0
+        if not bool(((t >= 0) & (t <= MAX_THREADS)).all()):
+            raise InvalidArgument(f"{P.THREADS}: must be in [0, {MAX_THREADS}] (0: the model's own), got {t.tolist()}")
+        return int(t.max()) if t.numel() else 0
+
     def _read(self, request) -> dict:
         out = {name: self._tensor(request, name, shape) for name, shape in self.shapes.items()}
         if self.cache is None:
@@ -190,8 +199,7 @@ class NetworkModel:
         warmup = self._tensor(request, P.WARMUP, (1,), torch.int64)
         theta = self._tensor(request, P.THETA, (1,), torch.float64)
         force = self._tensor(request, P.FORCE, (k,), torch.bool, required=False)
-        threads = self._tensor(request, P.THREADS, (1,), torch.int64, required=False)
-        checked = ((P.GRID, grid), (P.WARMUP, warmup), (P.THETA, theta), (P.FORCE, force), (P.THREADS, threads))
+        checked = ((P.GRID, grid), (P.WARMUP, warmup), (P.THETA, theta), (P.FORCE, force))
         for name, x in (*checked, *out.items()):
             if x is not None and x.shape[0] != batch:
                 raise InvalidArgument(f"{name}: expected {batch} rows (the batch of X), got {x.shape[0]}")
@@ -201,11 +209,7 @@ class NetworkModel:
             raise InvalidArgument(f"{P.WARMUP}: must be >= 0, got {int(warmup.min())}")
         if bool((theta < 0).any()):
             raise InvalidArgument(f"{P.THETA}: must be >= 0, got {float(theta.min()):g}")
-        if threads is not None and not bool(((threads >= 0) & (threads <= MAX_THREADS)).all()):
-            raise InvalidArgument(
-                f"{P.THREADS}: must be in [0, {MAX_THREADS}] (0: the model's own), got {threads.tolist()}"
-            )
-        out[P.THREADS] = int(threads.max()) if threads is not None else 0
+        out[P.THREADS] = self._threads(request)
         plan = BranchSampling(
             self.branch,
             config,
@@ -245,7 +249,7 @@ class NetworkModel:
 
     def execute(self, requests):
         responses = [None] * len(requests)
-        good, inputs = [], []
+        good, inputs, threads = [], [], 0
         for i, r in enumerate(requests):
             try:
                 if self.branch != "mst" and pb_utils.get_input_tensor_by_name(r, P.SAMPLER) is not None:
@@ -256,8 +260,10 @@ class NetworkModel:
                     except Exception as e:  # noqa: BLE001 - this request fails, the batch goes on
                         responses[i] = _error(f"{self.branch} sampling failed: {e}", pb_utils.TritonError.INTERNAL)
                     continue
+                asked = self._threads(r)
                 inputs.append(self._read(r))
                 good.append(i)
+                threads = max(threads, asked)
             except InvalidArgument as e:
                 responses[i] = _error(str(e))
             except CondMiss as e:  # not the client's fault: the orchestrator resends with COND
@@ -265,7 +271,7 @@ class NetworkModel:
                     str(e), getattr(pb_utils.TritonError, "UNAVAILABLE", pb_utils.TritonError.INTERNAL)
                 )
         if good:
-            self._use_threads(self.threads)
+            self._use_threads(threads or self.threads)
             # one evaluation for the whole dynamic batch
             names = list(inputs[0])
             sizes = [x[names[0]].shape[0] for x in inputs]
@@ -295,12 +301,12 @@ class RolloutModel:
             ttl_s=float(params.get("session_ttl_s") or settings.session_ttl_s),
             max_sessions=int(params.get("max_sessions") or settings.max_sessions),
         )
-        # torch threads a branch model samples with while this rollout is the orchestrator's only one
-        # (0: the branch model's own count): one branch model computes at a time then, so it may
-        # take the cores that concurrent rollouts' branch models would otherwise share
-        alone = int(params.get("branch_threads_alone") or 0)
+        # torch threads the network models and the frame decoder compute with while this rollout is
+        # the orchestrator's only one (0: each one's own count): one of them computes at a time then,
+        # so it may take the cores that concurrent rollouts' models would otherwise share
+        alone = int(params.get("threads_alone") or 0)
         if not 0 <= alone <= MAX_THREADS:
-            raise ValueError(f"branch_threads_alone: must be in [0, {MAX_THREADS}], got {alone}")
+            raise ValueError(f"threads_alone: must be in [0, {MAX_THREADS}], got {alone}")
         self.rollouts = 0  # in flight in this instance
 
         def threads() -> int:

@@ -104,8 +104,8 @@ class TritonNetworks(Networks):
     ``sampling`` ``per_branch`` (the default): a branch's whole sampling is one request to its
     model, which runs :meth:`Networks.sample` over its in-process network and answers the clean
     sample and the controller's record; cancellation is then asked between branches. ``threads``,
-    asked before each such request, gives the torch threads the branch model samples with (0: its
-    own count).
+    asked before each request and decode, gives the torch threads to compute it with (``THREADS``;
+    0: the model's own count).
     ``per_evaluation``: the sampling runs here and each computed diffusion step is one request. The
     packed conditioning of a rollout step then goes to each branch model once: :meth:`condition`
     names its rows (``cond["keys"]``, int64 ``[id, sample]``, gathered with the other entries when
@@ -119,19 +119,29 @@ class TritonNetworks(Networks):
             raise ValueError(f"triton_sampling: per_branch or per_evaluation, got {sampling!r}")
         self.model = model
         self.sampling = sampling
-        self.threads = threads  # the torch threads to ask a branch model to sample with (0: its own)
+        self.threads = threads  # the torch threads to ask for (0: the model's own)
         self.sent = SentKeys()
 
+    def _asked(self) -> int:
+        return self.threads() if self.threads is not None else 0
+
+    def _threads(self, batch: int) -> list:
+        """The THREADS input of a request (none when no count is asked)."""
+        n = self._asked()
+        return [to_pb(P.THREADS, torch.full((batch, 1), n, dtype=torch.int64))] if n else []
+
     async def condition(self, latents: torch.Tensor, poses: torch.Tensor) -> Cond:
-        (cond,) = await infer(
-            P.MST_MODEL, [to_pb(P.LATENTS, latents.float()), to_pb(P.POSES, poses.float())], [P.COND], self.model.device
-        )
+        inputs = [to_pb(P.LATENTS, latents.float()), to_pb(P.POSES, poses.float()), *self._threads(latents.shape[0])]
+        (cond,) = await infer(P.MST_MODEL, inputs, [P.COND], self.model.device)
         return {"packed": cond, "keys": new_keys(cond.shape[0], cond.device)}
 
     async def _branch(self, model: str, tensors: dict, cond: Cond) -> torch.Tensor:
         keys = cond["keys"].cpu()  # [n, 2] int64: 16 bytes a sample
         names = key_list(keys)
         tensors = {**tensors, P.COND_KEY: keys}
+        n = self._asked()
+        if n:
+            tensors[P.THREADS] = torch.full((keys.shape[0], 1), n, dtype=torch.int64)
         if self.sent.all_sent(model, names):
             try:
                 (v,) = await infer(model, [to_pb(k, t) for k, t in tensors.items()], [P.VELOCITY], self.model.device)
@@ -167,9 +177,7 @@ class TritonNetworks(Networks):
         ]
         if plan.branch == "vision":
             inputs.append(to_pb(P.POSE, cast(torch.Tensor, pose)))
-        n = self.threads() if self.threads is not None else 0
-        if n:
-            inputs.append(to_pb(P.THREADS, torch.full((b, 1), n, dtype=torch.int64)))
+        inputs += self._threads(b)
         if plan.force is not None:
             inputs.append(pb_utils.Tensor(P.FORCE, plan.force.T.contiguous().numpy().astype(bool).reshape(b, k)))
         model = P.TRAJDIT_MODEL if plan.branch == "trajectory" else P.VISDIT_MODEL
@@ -183,4 +191,11 @@ class TritonNetworks(Networks):
         return await self._branch(P.VISDIT_MODEL, {P.X: x, P.TIME: t.reshape(-1, 1), P.POSE: pose}, cond)
 
     async def decode(self, latents: torch.Tensor) -> torch.Tensor:
-        return self.model.codec.decode(latents)
+        n, own = self._asked(), torch.get_num_threads()
+        if not n or n == own:
+            return self.model.codec.decode(latents)
+        torch.set_num_threads(n)
+        try:
+            return self.model.codec.decode(latents)
+        finally:
+            torch.set_num_threads(own)
