@@ -1,4 +1,4 @@
-"""Triton adapter of TrajDiT (one evaluation per request, dynamic batching): see disk.triton.models."""
+"""Triton adapter of TrajDiT (a branch's sampling or one evaluation per request, dynamic batching): see disk.triton.models."""
 
 from disk.triton.models import NetworkModel
 

@@ -1,4 +1,4 @@
-"""Triton adapter of VisDiT (one evaluation per request, dynamic batching): see disk.triton.models."""
+"""Triton adapter of VisDiT (a branch's sampling or one evaluation per request, dynamic batching): see disk.triton.models."""
 
 from disk.triton.models import NetworkModel
 

@@ -1,7 +1,8 @@
 """The Triton python-backend models, as classes the thin ``model.py`` files subclass.
 
 - :class:`NetworkModel` (``mst``, ``trajdit``, ``visdit``): one network evaluation per request,
-  requests of a dynamic batch concatenated along the batch dimension and evaluated together.
+  requests of a dynamic batch concatenated along the batch dimension and evaluated together; or,
+  for the branch models, a whole branch's sampling per request (see the class).
 - :class:`RolloutModel` (``disk_rollout``): the decoupled BLS orchestrator. It runs the embedded
   engine (:class:`disk.orchestration.RolloutEngine`) with :class:`TritonNetworks`, streams one
   response per rollout step and closes the stream with the final flag.

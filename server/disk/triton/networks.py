@@ -1,10 +1,11 @@
 """The rollout engine's networks reached by BLS requests, inside the ``disk_rollout`` model.
 
 :class:`TritonNetworks` implements :class:`disk.orchestration.Networks` with ``async_exec`` calls to
-the ``mst``, ``trajdit`` and ``visdit`` Triton models; tensors travel by DLPack. A skipped step never
-gets here (the sampler issues no call); a partly skipped step sends only its computing samples,
-which Triton's dynamic batcher may merge with other rollouts' requests. Decoding stays in process
-(the frame codec is a reshape for the tiny model).
+the ``mst``, ``trajdit`` and ``visdit`` Triton models; tensors travel by DLPack. By default
+(``triton_sampling`` ``per_branch``) a branch's whole sampling is one request to its model. Per
+evaluation, a skipped step never gets here (the sampler issues no call); a partly skipped step sends
+only its computing samples, which Triton's dynamic batcher may merge with other rollouts' requests.
+Decoding stays in process.
 """
 
 from __future__ import annotations
