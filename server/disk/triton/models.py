@@ -40,7 +40,7 @@ from .networks import ROLLOUT_REQUEST, TritonNetworks, from_pb, throttled, to_pb
 
 log = get_logger("disk.triton.rollout")
 CANCEL_POLL_S = 0.02  # how often a rollout asks Triton whether its stream was cancelled
-MAX_THREADS = 256  # bound on a sampling request's THREADS (the ``threads`` setting's bound)
+MAX_THREADS = 256  # bound on a request's THREADS and on threads_alone (the ``threads`` setting's bound)
 
 
 class InvalidArgument(ValueError):
