@@ -31,6 +31,7 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 import torch
@@ -108,27 +109,26 @@ class BranchRecord:
     # every flag is 0 or 1, so the round trip is exact)
     PACKED = ("decisions", "safety", "diffs", "forced", *(f"parts.{p}" for p in SIGMA_PARTS), "smooth")
 
+    def _packed_row(self, name: str) -> torch.Tensor:
+        if name.startswith("parts."):
+            return cast(dict, self.parts)[name.removeprefix("parts.")]
+        return getattr(self, name)
+
     def pack(self) -> torch.Tensor:
         if self.parts is None or self.smooth is None:
             raise ValueError("record: only a controller's full record (parts and smooth) can be packed")
-        parts = self.parts
-        rows = [self.decisions, self.safety, self.diffs, self.forced, *(parts[p] for p in SIGMA_PARTS), self.smooth]
-        return torch.stack([r.to(torch.float32) for r in rows]).permute(2, 0, 1).contiguous()
+        rows = [self._packed_row(name).to(torch.float32) for name in self.PACKED]
+        return torch.stack(rows).permute(2, 0, 1).contiguous()
 
     @classmethod
     def unpack(cls, packed: torch.Tensor) -> BranchRecord:
         if packed.dim() != 3 or packed.shape[1] != len(cls.PACKED):
             raise ValueError(f"record: expected shape [B, {len(cls.PACKED)}, K], got {list(packed.shape)}")
         rows = packed.detach().cpu().permute(1, 2, 0)  # [fields, K, B]
-        flag = {name: (rows[i] != 0).contiguous() for i, name in enumerate(cls.PACKED)}
-        return cls(
-            decisions=flag["decisions"],
-            safety=flag["safety"],
-            diffs=rows[cls.PACKED.index("diffs")].contiguous(),
-            forced=flag["forced"],
-            parts={p: flag[f"parts.{p}"] for p in SIGMA_PARTS},
-            smooth=flag["smooth"],
-        )
+        # every row but the float32 diffs is a flag
+        got = {name: (rows[i] if name == "diffs" else rows[i] != 0).contiguous() for i, name in enumerate(cls.PACKED)}
+        parts = {p: got.pop(f"parts.{p}") for p in SIGMA_PARTS}
+        return cls(**got, parts=parts)
 
 
 class BranchController:

@@ -126,23 +126,21 @@ class TritonNetworks(Networks):
     def _asked(self) -> int:
         return self.threads() if self.threads is not None else 0
 
-    def _threads(self, batch: int) -> list:
-        """The THREADS input of a request (none when no count is asked)."""
+    def _threads(self, batch: int) -> dict[str, torch.Tensor]:
+        """The THREADS input of a request, by name (none when no count is asked)."""
         n = self._asked()
-        return [to_pb(P.THREADS, torch.full((batch, 1), n, dtype=torch.int64))] if n else []
+        return {P.THREADS: torch.full((batch, 1), n, dtype=torch.int64)} if n else {}
 
     async def condition(self, latents: torch.Tensor, poses: torch.Tensor) -> Cond:
-        inputs = [to_pb(P.LATENTS, latents.float()), to_pb(P.POSES, poses.float()), *self._threads(latents.shape[0])]
+        tensors = {P.LATENTS: latents.float(), P.POSES: poses.float(), **self._threads(latents.shape[0])}
+        inputs = [to_pb(k, t) for k, t in tensors.items()]
         (cond,) = await infer(P.MST_MODEL, inputs, [P.COND], self.model.device)
         return {"packed": cond, "keys": new_keys(cond.shape[0], cond.device)}
 
     async def _branch(self, model: str, tensors: dict, cond: Cond) -> torch.Tensor:
         keys = cond["keys"].cpu()  # [n, 2] int64: 16 bytes a sample
         names = key_list(keys)
-        tensors = {**tensors, P.COND_KEY: keys}
-        n = self._asked()
-        if n:
-            tensors[P.THREADS] = torch.full((keys.shape[0], 1), n, dtype=torch.int64)
+        tensors = {**tensors, P.COND_KEY: keys, **self._threads(keys.shape[0])}
         if self.sent.all_sent(model, names):
             try:
                 (v,) = await infer(model, [to_pb(k, t) for k, t in tensors.items()], [P.VELOCITY], self.model.device)
@@ -178,7 +176,7 @@ class TritonNetworks(Networks):
         ]
         if plan.branch == "vision":
             inputs.append(to_pb(P.POSE, cast(torch.Tensor, pose)))
-        inputs += self._threads(b)
+        inputs += [to_pb(k, t) for k, t in self._threads(b).items()]
         if plan.force is not None:
             inputs.append(pb_utils.Tensor(P.FORCE, plan.force.T.contiguous().numpy().astype(bool).reshape(b, k)))
         model = P.TRAJDIT_MODEL if plan.branch == "trajectory" else P.VISDIT_MODEL
