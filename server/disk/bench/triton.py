@@ -27,8 +27,10 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
+from ..evaluation.stats import Estimate, bootstrap
 from ..models import load_world_model
 from ..orchestration import RolloutEngine
 from ..schemas import DiskConfig
@@ -89,7 +91,7 @@ def _throughput(fn, concurrency: int, steps: int) -> float:
     return concurrency * steps / (time.perf_counter() - t0)
 
 
-def run(seeds=(0, 1, 2), steps=3, throughput_steps=2, sizing: bool = True, budget_s: float = 45.0) -> dict:
+def run(seeds=tuple(range(6)), steps=3, throughput_steps=2, sizing: bool = True, budget_s: float = 60.0) -> dict:
     from ..triton.launcher import TritonServer
 
     loaded = load_world_model("tiny")
@@ -127,18 +129,19 @@ def run(seeds=(0, 1, 2), steps=3, throughput_steps=2, sizing: bool = True, budge
                     f"embedded ({default_threads} threads)": [],
                     **{path: [] for path in TRITON_PATHS},
                 }
-                started: dict[str, float] = {}
 
-                def emb(path, seed, cfg=cfg, started=started):
-                    started.setdefault(path, time.perf_counter())
-                    return _embedded_steps(engine, model, cfg, [seed], steps, started[path] + budget_s)
+                def emb(path, seed, cfg=cfg, rows=rows):
+                    # the path's own budget: the seconds it has taken so far (not the other paths')
+                    left = budget_s - sum(t for t, _ in rows[path])
+                    return _embedded_steps(engine, model, cfg, [seed], steps, time.perf_counter() + left)
 
                 def tri(seed: int, url: str, settings: dict = settings) -> Any:
                     return _triton_steps(url, settings, seed, steps)
 
+                emb1, emb_default = "embedded (1 thread)", f"embedded ({default_threads} threads)"
                 paths: dict[str, tuple[int, Callable[[int], Any]]] = {
-                    "embedded (1 thread)": (1, lambda seed: emb("1", seed)),
-                    f"embedded ({default_threads} threads)": (default_threads, lambda seed: emb("default", seed)),
+                    emb1: (1, partial(emb, emb1)),
+                    emb_default: (default_threads, partial(emb, emb_default)),
                     **{path: (default_threads, partial(tri, url=url)) for path, url in urls.items()},
                 }
                 for seed in seeds:  # interleaved
@@ -219,6 +222,18 @@ def rollout_sizing(picks: dict[str, str], steps: int, concurrency=(1, 4), repeat
             for server in servers.values():
                 server.stop()
     return out
+
+
+def median_ratio_ci(a: list, b: list) -> Estimate:
+    """The median step time of path ``a`` over path ``b``'s, with a paired bootstrap interval: the
+    paths' steps are paired by position (the same seed and step, run in the same interleaved round;
+    a path cut short by its time budget pairs its first steps only)."""
+    n = min(len(a), len(b))
+    ta, tb = [t for t, _ in a[:n]], [t for t, _ in b[:n]]
+    ratio = bootstrap(lambda x, y: float(np.median(x) / np.median(y)), ta, tb)
+    # the point value is of every step measured (the table's medians), the interval of the pairs
+    value = statistics.median(t for t, _ in a) / statistics.median(t for t, _ in b)
+    return Estimate(value, ratio.lo, ratio.hi, ratio.level, n)
 
 
 def _load() -> str:
@@ -308,18 +323,24 @@ def render(res: dict, k: int = 100) -> str:
         "",
         # the targets' rollouts ran between these two readings (the sizing sweep's own load comes after)
         *(caveat := _load_caveat({k: v for k, v in load.items() if k in ("start", "rollouts")})),
-        "| target | goal | measured | met |",
+        "The ratios are of medians; in brackets their 95% bootstrap interval, resampling the rollout "
+        "steps as pairs (the same seed and step of both paths, run in one interleaved round).",
+        "",
+        "| target | goal | measured [95% CI] | met |",
         "|---|---|---|---|",
     ]
     for policy in POLICIES:
         for path in (f"embedded ({dt} threads)", "embedded (1 thread)"):
-            ratio = med[(policy, "triton")][0] / med[(policy, path)][0]
+            ratio = median_ratio_ci(lat[policy]["triton"], lat[policy][path])
             what = (
                 "at default settings" if path != "embedded (1 thread)" else "held to 1 thread, the stricter comparison"
             )
+            met = "yes" if ratio.value <= TARGET_RATIO else "no"
+            if ratio.lo <= TARGET_RATIO < ratio.hi:
+                met += " (the interval spans the goal)"
             lines.append(
                 f"| Triton / embedded per rollout step, policy `{policy}` (embedded {what}) | <= {TARGET_RATIO:.1f}x "
-                f"| {ratio:.2f}x | {'yes' if ratio <= TARGET_RATIO else 'no'}{' (under load: not evidence)' if caveat else ''} |"
+                f"| {ratio.value:.2f}x [{ratio.lo:.2f}, {ratio.hi:.2f}] | {met}{' (under load: not evidence)' if caveat else ''} |"
             )
     if pe != "triton":
         for policy in POLICIES:

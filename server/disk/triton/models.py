@@ -313,8 +313,8 @@ class RolloutModel:
         def threads() -> int:
             return alone if self.rollouts == 1 else 0
 
-        networks = TritonNetworks(self.model, settings.triton_sampling, threads)
-        self.service = RolloutService(self.model, networks, sessions=sessions)
+        self.networks = TritonNetworks(self.model, settings.triton_sampling, threads)
+        self.service = RolloutService(self.model, self.networks, sessions=sessions)
         from .metrics import RolloutMetrics
 
         self.metrics = RolloutMetrics()
@@ -335,8 +335,7 @@ class RolloutModel:
             raise InvalidArgument(describe_validation_error(e)) from e
         except ValueError as e:
             raise InvalidArgument(str(e)) from e
-        frames, poses = _input(request, P.IN_FRAMES), _input(request, P.IN_POSES)
-        return req, self.service.prepare(req, frames, poses)
+        return req, _input(request, P.IN_FRAMES), _input(request, P.IN_POSES)
 
     # -- one response per rollout step --------------------------------------------------------------
     def _response(self, req: RolloutRequest, result) -> pb_utils.InferenceResponse:
@@ -366,20 +365,32 @@ class RolloutModel:
         t_start = time.perf_counter()
         sender = request.get_response_sender()
         final = pb_utils.TRITONSERVER_RESPONSE_COMPLETE_FINAL
+        self.rollouts += 1  # from here, so that a rollout alone encodes its context with threads_alone
         try:
-            req, state = self._parse(request)
-        except (InvalidArgument, InvalidRequest, ValueError) as e:
-            self.metrics.request("invalid")
-            log.info("rollout invalid", error=str(e)[:300])
-            sender.send(_error(P.INVALID_PREFIX + str(e)[:MAX_ERROR_CHARS]), flags=final)
-            return
-        except Exception as e:  # noqa: BLE001 - the stream must still be closed
-            self.metrics.request("error")
-            log.exception("rollout could not start")
-            sender.send(_error(f"rollout could not start: {e}", pb_utils.TritonError.INTERNAL), flags=final)
-            return
+            try:
+                req, frames, poses = self._parse(request)
+                # a scenario's context is rendered (numpy, 0.1-0.2 s a sample) off the event loop: the
+                # other rollouts' requests go on meanwhile
+                frames, poses = await asyncio.to_thread(self.service.context, req, frames, poses)
+                with self.networks.computing():
+                    state = self.service.start(req, frames, poses)
+            except (InvalidArgument, InvalidRequest, ValueError) as e:
+                self.metrics.request("invalid")
+                log.info("rollout invalid", error=str(e)[:300])
+                sender.send(_error(P.INVALID_PREFIX + str(e)[:MAX_ERROR_CHARS]), flags=final)
+                return
+            except Exception as e:  # noqa: BLE001 - the stream must still be closed
+                self.metrics.request("error")
+                log.exception("rollout could not start")
+                sender.send(_error(f"rollout could not start: {e}", pb_utils.TritonError.INTERNAL), flags=final)
+                return
+            await self._steps(req, state, sender, t_start)
+        finally:
+            self.rollouts -= 1
+
+    async def _steps(self, req: RolloutRequest, state, sender, t_start: float) -> None:
+        final = pb_utils.TRITONSERVER_RESPONSE_COMPLETE_FINAL
         self.metrics.active(+1)
-        self.rollouts += 1
         log.info("rollout started", steps=req.steps, session_id=req.session_id)
         outcome, done = "ok", 0
         try:
@@ -400,7 +411,6 @@ class RolloutModel:
             log.exception("rollout failed")
             sender.send(_error(f"rollout failed: {e}", pb_utils.TritonError.INTERNAL), flags=final)
         finally:
-            self.rollouts -= 1
             self.metrics.active(-1)
             self.metrics.request(outcome)
             log.info(f"rollout {outcome}", steps_done=done, duration_s=round(time.perf_counter() - t_start, 4))

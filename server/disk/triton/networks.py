@@ -11,7 +11,8 @@ Decoding stays in process.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from contextvars import ContextVar
 from typing import cast
 
@@ -189,12 +190,20 @@ class TritonNetworks(Networks):
     async def vision(self, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor) -> torch.Tensor:
         return await self._branch(P.VISDIT_MODEL, {P.X: x, P.TIME: t.reshape(-1, 1), P.POSE: pose}, cond)
 
-    async def decode(self, latents: torch.Tensor) -> torch.Tensor:
+    @contextmanager
+    def computing(self) -> Iterator[None]:
+        """Torch threads as asked (``threads``) for work in this process: the frame decoder and the
+        orchestrator's context encode."""
         n, own = self._asked(), torch.get_num_threads()
         if not n or n == own:
-            return self.model.codec.decode(latents)
+            yield
+            return
         torch.set_num_threads(n)
         try:
-            return self.model.codec.decode(latents)
+            yield
         finally:
             torch.set_num_threads(own)
+
+    async def decode(self, latents: torch.Tensor) -> torch.Tensor:
+        with self.computing():
+            return self.model.codec.decode(latents)
