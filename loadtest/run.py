@@ -197,13 +197,22 @@ def load() -> str:
 BATCHING_TARGETS = {"throughput": 1.4, "p95": 0.6}  # issue 12: batched against serial, 4 users
 
 
-def warm_up(url: str, policy: str, k: int) -> None:
-    """One unmeasured rollout step, so that no cell pays for the gateway's first torch calls (few
-    diffusion steps: the first calls cost the same at any K, and the engine stats stay the cell's)."""
+def warm_up(url: str, policy: str, k: int, users: int = 1) -> None:
+    """Unmeasured rollout steps, so that no cell pays for the gateway's first torch calls: one
+    rollout step alone, then ``users`` at once (the merged calls of a batch of them take other
+    kernels' first calls). Few diffusion steps: the first calls cost the same at any K, and the
+    engine stats stay the cell's."""
+    from concurrent.futures import ThreadPoolExecutor
+
     from disk_client.gateway import GatewayClient
 
-    with GatewayClient(url, timeout=300) as client:
-        client.rollout(steps=1, seed=0, disk={"policy": policy, "diffusion_steps": min(k, 4)})
+    def one(seed: int) -> None:
+        with GatewayClient(url, timeout=300) as client:
+            client.rollout(steps=1, seed=seed, disk={"policy": policy, "diffusion_steps": min(k, 4)})
+
+    one(0)
+    with ThreadPoolExecutor(max_workers=users) as pool:
+        list(pool.map(one, range(1, users + 1)))
 
 
 def engine_stats(log: Path) -> dict | None:
@@ -219,8 +228,8 @@ def engine_stats(log: Path) -> dict | None:
 def bench_batching(args) -> int:
     """The embedded engine serial (``DISK_BATCHING=off``, rollouts take turns step by step) against
     batched (``on``), each policy with ``--users`` concurrent users, in one run; the result goes to
-    its own section of BENCHMARKS.md. Each cell has a gateway of its own, warmed up by one
-    unmeasured rollout step, whose engine reports where its time went (``engine`` in
+    its own section of BENCHMARKS.md. Each cell has a gateway of its own, warmed up by unmeasured
+    rollout steps (:func:`warm_up`), whose engine reports where its time went (``engine`` in
     batching.json: merged batch sizes per network, network, job and idle seconds)."""
     results = []
     args.niceness = os.nice(0)
@@ -231,7 +240,7 @@ def bench_batching(args) -> int:
             out = Path(args.out) / f"batching-{mode}-{threads}t-{policy}"
             out.mkdir(parents=True, exist_ok=True)
             with Stack("embedded", args.model, env=env, log=out / "gateway.log") as stack:
-                warm_up(stack.url, policy, args.k)
+                warm_up(stack.url, policy, args.k, args.users)
                 before = load()
                 r = run_locust(stack.url, args.users, args.seconds, policy, args.steps, out)
                 r.update(mode=mode, threads=threads, load=f"{before} before, {load()} after")
@@ -284,7 +293,7 @@ def write_batching(results: list[dict], args) -> int:
         lines += [
             "",
             "Where the engine thread's time went in each cell (from the gateway's engine stats; the warm-up "
-            "step of K <= 4 included): seconds in network calls, in other engine work (preparing requests, and with "
+            "steps of K <= 4 included): seconds in network calls, in other engine work (preparing requests, and with "
             "batching off the serial engine's steps), idle; mean samples per VisDiT / TrajDiT call.",
             "",
         ]
