@@ -8,7 +8,10 @@ both serve requests through this one class.
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import AsyncGenerator, Callable
+from concurrent.futures import ThreadPoolExecutor
+from typing import TYPE_CHECKING
 
 import torch
 
@@ -17,6 +20,9 @@ from .orchestration import Cancelled, Networks, RolloutEngine, RolloutState, Ste
 from .schemas import RolloutRequest, SeedState, conflicting_scenario_fields
 from .sessions import MemorySessionStore, SessionStore
 from .settings import Settings, get_settings
+
+if TYPE_CHECKING:
+    from .world.worker import RenderWorker
 
 
 class InvalidRequest(ValueError):
@@ -44,6 +50,10 @@ class RolloutService:
     ) -> None:
         self.model = model
         self.engine = RolloutEngine(model, networks)
+        self._renderer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="disk-render")  # see acontext
+        # a child process that renders scenarios (the setting render_process; the gateway's embedded
+        # backend sets it): None renders them on the render thread
+        self.render_worker: RenderWorker | None = None
         self.settings = settings or get_settings()
         self.sessions = (
             sessions
@@ -51,21 +61,33 @@ class RolloutService:
             else MemorySessionStore(self.settings.session_ttl_s, self.settings.max_sessions)
         )
 
+    @staticmethod
+    def scene_seeds(req: RolloutRequest) -> list[int]:
+        """The world scenes' seeds of a request without a client context (sample b: scene base + b)."""
+        base = req.seed if req.scenario_seed is None else req.scenario_seed
+        return [base + b for b in range(req.batch)]
+
     def scenes(self, req: RolloutRequest) -> list:
-        """The world scenes of a request without a client context (sample b: scene base + b)."""
+        """The world scenes of a request without a client context (:meth:`scene_seeds`)."""
         from .world import make_scenes
 
-        base = req.seed if req.scenario_seed is None else req.scenario_seed
         try:
-            return make_scenes([base + b for b in range(req.batch)], self.model.codec.image_size, req.scenario)
+            return make_scenes(self.scene_seeds(req), self.model.codec.image_size, req.scenario)
         except ValueError as e:
             raise InvalidRequest(f"scenario: {e}") from e
 
     def _scenario(self, req: RolloutRequest) -> tuple[torch.Tensor, torch.Tensor]:
-        from .world import stacked_context
+        """A request's scenario context: rendered by :attr:`render_worker` when there is one (the same
+        function on the same arguments), else here."""
+        from .world import scene_contexts
 
-        t = self.model.context_frames
-        frames, poses = stacked_context(self.scenes(req), t - 1, t)
+        render = scene_contexts if self.render_worker is None else self.render_worker.render
+        try:
+            frames, poses = render(
+                self.scene_seeds(req), self.model.codec.image_size, self.model.context_frames, req.scenario
+            )
+        except ValueError as e:
+            raise InvalidRequest(f"scenario: {e}") from e
         return torch.from_numpy(frames), torch.from_numpy(poses)
 
     def prepare(
@@ -104,6 +126,16 @@ class RolloutService:
             raise InvalidRequest(f"seed_states: expected {batch} entries (one per sample), got {len(req.seed_states)}")
         assert poses is not None  # both or neither, checked above; a scenario gives both
         return frames, poses
+
+    async def acontext(
+        self, req: RolloutRequest, frames: torch.Tensor | None = None, poses: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`context` on the service's render thread: off the caller's event loop and engine
+        thread, one request after another. A scenario's render is numpy that holds the GIL most of
+        the time (0.1-0.2 s a sample on tiny), so requests that arrive together would otherwise all
+        finish rendering together, at the end; in turn, the first can start while the next renders."""
+        loop = asyncio.get_running_loop()
+        return await loop.run_in_executor(self._renderer, self.context, req, frames, poses)
 
     def start(self, req: RolloutRequest, frames: torch.Tensor, poses: torch.Tensor) -> RolloutState:
         """The rollout state of a validated request and its :meth:`context` (encodes the

@@ -41,6 +41,12 @@ class Settings(BaseSettings):
         "step for all of them (off: they take turns step by step, and a rollout's outputs are bit for bit "
         "those of it run alone, also under concurrency)",
     )
+    render_process: bool = Field(
+        True,
+        description="embedded backend: render scenario contexts (the synthetic world: numpy that holds the "
+        "GIL) in a child process, so that the engine's torch calls do not wait for the GIL meanwhile (off: "
+        "on a thread of the gateway)",
+    )
     triton_urls: str = Field("", description="comma-separated Triton gRPC addresses (host:port)")
     triton_dns: str = Field(
         "", description="a DNS name and gRPC port (name:port, e.g. a headless Service) resolved to every Triton server"

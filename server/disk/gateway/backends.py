@@ -109,6 +109,10 @@ class EmbeddedBackend(Backend):
         from ..orchestration.batching import Batcher, BatchingNetworks
 
         self.service = service
+        if service.settings.render_process and service.render_worker is None:
+            from ..world.worker import RenderWorker
+
+            service.render_worker = RenderWorker()
         self.batching = service.settings.batching if batching is None else batching
         if self.batching:
             if executor is not None and not isinstance(executor, Batcher):
@@ -146,7 +150,7 @@ class EmbeddedBackend(Backend):
         p = None if poses is None else torch.from_numpy(poses)
         # raises InvalidRequest; a scenario is rendered off the engine's thread (numpy), which
         # would otherwise stall every rollout it serves (a batch stands still meanwhile)
-        ctx_frames, ctx_poses = await asyncio.to_thread(self.service.context, req, f, p)
+        ctx_frames, ctx_poses = await self.service.acontext(req, f, p)
         state = await loop.run_in_executor(self._executor, self.service.start, req, ctx_frames, ctx_poses)
         steps = self._batched(req, state, cancelled) if self.batching else self._serial(req, state, cancelled)
         async for result in steps:
@@ -216,3 +220,5 @@ class EmbeddedBackend(Backend):
         if stats is not None:
             log.info("engine stats", engine=stats)
         self._executor.shutdown(wait=False, cancel_futures=True)
+        if self.service.render_worker is not None:
+            self.service.render_worker.close()

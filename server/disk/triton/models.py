@@ -371,7 +371,7 @@ class RolloutModel:
                 req, frames, poses = self._parse(request)
                 # a scenario's context is rendered (numpy, 0.1-0.2 s a sample) off the event loop: the
                 # other rollouts' requests go on meanwhile
-                frames, poses = await asyncio.to_thread(self.service.context, req, frames, poses)
+                frames, poses = await self.service.acontext(req, frames, poses)
                 with self.networks.computing():
                     state = self.service.start(req, frames, poses)
             except (InvalidArgument, InvalidRequest, ValueError) as e:

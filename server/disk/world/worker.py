@@ -1,0 +1,114 @@
+"""A child process that renders scenario contexts (:func:`~disk.world.contexts.scene_contexts`).
+
+The synthetic world is numpy driven from Python: it holds the GIL most of the time. Rendered in a
+thread of a serving process, it made that process's torch calls wait for the GIL between their
+kernels: measured on the 2-core machine, a batch-4 VisDiT forward took 142 ms against 31 ms alone,
+and a 10-frame encode 321 ms against 62 ms, while a context rendered beside them. In a process of
+its own it takes none of the server's GIL.
+
+:class:`RenderWorker` is the server's side: one child (``python -m disk.world.worker``, which
+imports only the world and numpy), one request at a time over its stdin and stdout (pickles of the
+arguments and of the arrays, between our own two processes). A child that died is started again
+once for the request; if that fails too, the request renders in the caller's process, so a broken
+worker costs speed, never a request.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import subprocess
+import sys
+import threading
+from typing import Any
+
+import numpy as np
+
+from ..logs import get_logger
+
+log = get_logger("disk.world.worker")
+
+
+class RenderWorker:
+    """Renders :func:`scene_contexts` in a child process (see the module)."""
+
+    def __init__(self) -> None:
+        self._proc: subprocess.Popen | None = None
+        self._lock = threading.Lock()  # one request at a time on the pipe
+
+    def _start(self) -> subprocess.Popen:
+        # the child finds the package where this process does (a server may have set sys.path itself)
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
+        return subprocess.Popen(
+            [sys.executable, "-m", "disk.world.worker"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env
+        )
+
+    def _ask(self, args: tuple) -> tuple[bool, Any]:
+        if self._proc is None or self._proc.poll() is not None:
+            self._proc = self._start()
+        assert self._proc.stdin is not None and self._proc.stdout is not None
+        pickle.dump(args, self._proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
+        self._proc.stdin.flush()
+        return pickle.load(self._proc.stdout)
+
+    def render(
+        self, seeds: list[int], image_size: tuple[int, int], frames: int, scenario: str | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``scene_contexts(seeds, image_size, frames, scenario)``, rendered in the child; its
+        ``ValueError`` (an unknown scenario) is raised here."""
+        from .contexts import scene_contexts
+
+        args = ([int(s) for s in seeds], (int(image_size[0]), int(image_size[1])), int(frames), scenario)
+        with self._lock:
+            for attempt in (1, 2):
+                try:
+                    ok, value = self._ask(args)
+                    break
+                except (OSError, EOFError, pickle.UnpicklingError) as e:
+                    self._stop()
+                    log.warning("render worker failed", attempt=attempt, error=repr(e)[:200])
+            else:
+                return scene_contexts(*args)
+        if not ok:
+            raise ValueError(value)
+        return value
+
+    def _stop(self) -> None:
+        proc, self._proc = self._proc, None
+        if proc is None:
+            return
+        for stream in (proc.stdin, proc.stdout):
+            if stream is not None:
+                stream.close()
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+
+    def close(self) -> None:
+        """End the child (it also ends by itself when this process's end of the pipe closes)."""
+        with self._lock:
+            self._stop()
+
+
+def main() -> None:
+    """The child: a request per pickle on stdin, ``(True, (frames, poses))`` or ``(False, message)``
+    per pickle on stdout, until stdin closes."""
+    from .contexts import scene_contexts
+
+    requests, answers = sys.stdin.buffer, sys.stdout.buffer
+    sys.stdout = sys.stderr  # whatever prints goes to the log, not into the answers
+    while True:
+        try:
+            args = pickle.load(requests)
+        except EOFError:
+            return
+        try:
+            answer: tuple[bool, Any] = (True, scene_contexts(*args))
+        except ValueError as e:
+            answer = (False, str(e))
+        pickle.dump(answer, answers, protocol=pickle.HIGHEST_PROTOCOL)
+        answers.flush()
+
+
+if __name__ == "__main__":
+    main()
