@@ -1,10 +1,11 @@
 """A child process that renders scenario contexts (:func:`~disk.world.contexts.scene_contexts`).
 
 The synthetic world is numpy driven from Python: it holds the GIL most of the time. Rendered in a
-thread of a serving process, it made that process's torch calls wait for the GIL between their
-kernels: measured on the 2-core machine, a batch-4 VisDiT forward took 142 ms against 31 ms alone,
-and a 10-frame encode 321 ms against 62 ms, while a context rendered beside them. In a process of
-its own it takes none of the server's GIL.
+thread of a serving process, it makes that process's torch calls wait for the GIL between their
+kernels. Measured on the 2-core machine (tiny model, a batch-4 VisDiT forward, medians): at 1 torch
+thread 75 ms alone, 161 ms beside a render thread, 88 ms beside this child. At 2 torch threads
+the child helps no more than a thread (54 ms alone, 222-225 ms beside either): on 2 cores it takes
+a core from OpenMP's team, whose every parallel region then waits for the thread it displaced.
 
 :class:`RenderWorker` is the server's side: one child (``python -m disk.world.worker``, which
 imports only the world and numpy), one request at a time over its stdin and stdout (pickles of the
