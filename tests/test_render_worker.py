@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import os
 
 import numpy as np
 import pytest
@@ -16,7 +15,7 @@ from disk.schemas import RolloutRequest
 from disk.service import InvalidRequest, RolloutService
 from disk.settings import Settings
 from disk.world import scene_contexts
-from disk.world.worker import NICE, RenderWorker
+from disk.world.worker import RenderWorker
 
 SIZE = (64, 128)
 
@@ -35,8 +34,6 @@ def test_the_child_renders_what_the_process_renders(worker):
         assert frames.dtype == want_frames.dtype and poses.dtype == want_poses.dtype
         assert np.array_equal(frames, want_frames) and np.array_equal(poses, want_poses)
     assert worker._proc is not None and worker._proc.poll() is None  # rendered there, and still up
-    # below the server's priority, so that it does not take a core from the engine's OpenMP team
-    assert os.getpriority(os.PRIO_PROCESS, worker._proc.pid) == min(os.getpriority(os.PRIO_PROCESS, 0) + NICE, 19)
 
 
 def test_an_unknown_scenario_is_the_worlds_error(worker):

@@ -44,8 +44,8 @@ class Settings(BaseSettings):
     render_process: bool = Field(
         True,
         description="embedded backend: render scenario contexts (the synthetic world: numpy that holds the "
-        "GIL) in a child process of lower priority, so that the engine's torch calls neither wait for the GIL "
-        "nor lose a core to it meanwhile (off: on a thread of the gateway)",
+        "GIL) in a child process, so that the engine's torch calls do not wait for the GIL meanwhile (off: "
+        "on a thread of the gateway)",
     )
     triton_urls: str = Field("", description="comma-separated Triton gRPC addresses (host:port)")
     triton_dns: str = Field(

@@ -4,12 +4,8 @@ The synthetic world is numpy driven from Python: it holds the GIL most of the ti
 thread of a serving process, it makes that process's torch calls wait for the GIL between their
 kernels. Measured on the 2-core machine (tiny model, a batch-4 VisDiT forward, medians): at 1 torch
 thread 75 ms alone, 161 ms beside a render thread, 88 ms beside this child. At 2 torch threads
-a child at the server's priority helped no more than a thread (54 ms alone, 222-225 ms beside
-either): on 2 cores it takes a core from OpenMP's team, whose every parallel region then waits for
-the thread it displaced. So the child lowers its priority by :data:`NICE`: at 2 threads the forward
-then took 41 ms beside it (42 ms alone; 144 ms beside the child at the server's priority), and the
-render, while the forward ran back to back, 0.64 s instead of 0.24 s; when the engine waits, the
-render has the cores.
+the child helps no more than a thread (54 ms alone, 222-225 ms beside either): on 2 cores it takes
+a core from OpenMP's team, whose every parallel region then waits for the thread it displaced.
 
 :class:`RenderWorker` is the server's side: one child (``python -m disk.world.worker``, which
 imports only the world and numpy), one request at a time over its stdin and stdout (pickles of the
@@ -32,8 +28,6 @@ import numpy as np
 from ..logs import get_logger
 
 log = get_logger("disk.world.worker")
-
-NICE = 10  # the child's niceness above the server's (see the module)
 
 
 class RenderWorker:
@@ -104,7 +98,6 @@ def main() -> None:
 
     requests, answers = sys.stdin.buffer, sys.stdout.buffer
     sys.stdout = sys.stderr  # whatever prints goes to the log, not into the answers
-    os.nice(NICE)  # the server's engine first (see the module)
     while True:
         try:
             args = pickle.load(requests)
