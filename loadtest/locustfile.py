@@ -3,7 +3,9 @@
 Each task POSTs ``/v1/rollouts`` and reads the Server-Sent Events; it records two entries of its own:
 ``time to first frame`` and ``whole stream`` (request type ``SSE``). Settings come from environment
 variables: ``DISK_LT_STEPS`` (rollout steps, 3), ``DISK_LT_POLICY`` (disk), ``DISK_LT_K`` (100),
-``DISK_LT_API_KEY``.
+``DISK_LT_API_KEY``, and ``DISK_LT_RECORD``: a file that gets one JSON line per stream (its exact
+durations: locust's own percentiles come from a histogram that rounds a time above 10 s to whole
+seconds, above 1 s to tenths).
 """
 
 import json
@@ -17,6 +19,7 @@ STEPS = int(os.environ.get("DISK_LT_STEPS", "3"))
 POLICY = os.environ.get("DISK_LT_POLICY", "disk")
 K = int(os.environ.get("DISK_LT_K", "100"))
 KEY = os.environ.get("DISK_LT_API_KEY")
+RECORD = os.environ.get("DISK_LT_RECORD")
 
 
 def sse_events(lines):
@@ -77,8 +80,12 @@ class RolloutUser(HttpUser):
                     else:
                         r.success()
         except Exception as e:  # noqa: BLE001
-            error = str(e)
+            error = str(e) or type(e).__name__
         total = time.perf_counter() - t0
+        if RECORD:
+            line = {"end": time.time(), "total_s": total, "first_s": first, "frames": frames, "error": error}
+            with open(RECORD, "a") as f:
+                f.write(json.dumps(line) + "\n")
         fire = events.request.fire
         fire(
             request_type="SSE",

@@ -12,13 +12,14 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import csv
 import json
 import os
 import socket
 import subprocess
 import sys
 from pathlib import Path
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT / "server"), str(ROOT / "client")]
@@ -79,7 +80,9 @@ class Stack:
 def run_locust(url: str, users: int, seconds: int, policy: str, steps: int, out: Path) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     prefix = out / "stats"
-    env = dict(os.environ, DISK_LT_POLICY=policy, DISK_LT_STEPS=str(steps))
+    record = out / "streams.jsonl"  # one line per stream, its exact durations (see the locustfile)
+    record.unlink(missing_ok=True)
+    env = dict(os.environ, DISK_LT_POLICY=policy, DISK_LT_STEPS=str(steps), DISK_LT_RECORD=str(record))
     cmd = [
         sys.executable,
         "-m",
@@ -106,35 +109,34 @@ def run_locust(url: str, users: int, seconds: int, policy: str, steps: int, out:
     subprocess.run(
         cmd, env=env, check=False, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=seconds + 300
     )
-    rows = {r["Name"]: r for r in csv.DictReader(open(f"{prefix}_stats.csv"))}
-    if "whole stream" not in rows:  # no stream ended within the time (a starved machine)
-        return {
-            "users": users,
-            "policy": policy,
-            "streams": 0,
-            "failures": 0,
-            "failure_ratio": 1.0,
-            "rollouts_per_s": 0.0,
-            "steps_per_s": 0.0,
-            "p50_s": float("nan"),
-            "p95_s": float("nan"),
-            "ttff_p50_s": float("nan"),
-            "ttff_p95_s": float("nan"),
-        }
-    whole, first = rows["whole stream"], rows["time to first frame"]
-    n, fails = int(whole["Request Count"]), int(whole["Failure Count"])
+    streams = [json.loads(line) for line in record.read_text().splitlines()] if record.exists() else []
+    return {"users": users, "policy": policy, **stream_stats(streams, steps, seconds)}
+
+
+def stream_stats(streams: list[dict], steps: int, seconds: float) -> dict:
+    """A cell's figures from its streams' exact durations (the locustfile's record): counts, completed
+    rollout steps per second over the cell, and percentiles (numpy's linear interpolation; locust's
+    CSV rounds a stream above 10 s to whole seconds). ``stream_s``: every successful stream's time,
+    for intervals."""
+    ok = [s for s in streams if not s["error"]]
+    whole = [s["total_s"] for s in ok]
+    first = [s["first_s"] for s in ok if s["first_s"] is not None]
+
+    def pct(values: list[float], q: float) -> float:
+        return float(np.percentile(values, q)) if values else float("nan")
+
+    n = len(streams)
     return {
-        "users": users,
-        "policy": policy,
         "streams": n,
-        "failures": fails,
-        "failure_ratio": fails / n if n else 1.0,
+        "failures": n - len(ok),
+        "failure_ratio": (n - len(ok)) / n if n else 1.0,
         "rollouts_per_s": n / seconds,
-        "steps_per_s": (n - fails) * steps / seconds,
-        "p50_s": float(whole["50%"]) / 1000,
-        "p95_s": float(whole["95%"]) / 1000,
-        "ttff_p50_s": float(first["50%"]) / 1000,
-        "ttff_p95_s": float(first["95%"]) / 1000,
+        "steps_per_s": len(ok) * steps / seconds,
+        "p50_s": pct(whole, 50),
+        "p95_s": pct(whole, 95),
+        "ttff_p50_s": pct(first, 50),
+        "ttff_p95_s": pct(first, 95),
+        "stream_s": whole,
     }
 
 
@@ -319,15 +321,24 @@ def write_batching(results: list[dict], args) -> int:
         p95 = on["p95_s"] / off["p95_s"] if off["p95_s"] else float("nan")
         met_t, met_p = tput >= BATCHING_TARGETS["throughput"], p95 <= BATCHING_TARGETS["p95"]
         ok &= met_t and met_p
+        interval, spans = "", ""
+        if on.get("stream_s") and off.get("stream_s"):  # results saved before the exact record have none
+            ci = p95_ratio_ci(on["stream_s"], off["stream_s"])
+            interval = f" [{ci.lo:.2f}, {ci.hi:.2f}]"
+            spans = ", the interval spans the goal" if not ci.excludes(BATCHING_TARGETS["p95"]) else ""
         lines.append(
             f"- policy `{policy}`, batched at {on.get('threads', 1)} thread(s) against serial at "
             f"{off.get('threads', 1)}: throughput {tput:.2f}x ({'met' if met_t else 'NOT met'}), "
-            f"p95 stream time {p95:.2f}x ({'met' if met_p else 'NOT met'})"
+            f"p95 stream time {p95:.2f}x{interval} ({'met' if met_p else 'NOT met'}{spans})"
         )
     lines += [
         "",
-        "Throughput is completed rollout steps per second over the cell's time; p95 is of whole streams (with "
-        "a few dozen streams per cell it is close to their maximum). What batching saves: per diffusion step the "
+        "Throughput is completed rollout steps per second over the cell's time (it moves in steps of one stream: "
+        f"{args.steps} rollout steps over the cell's {args.seconds} s); p95 is of whole streams, from their exact "
+        "durations (with a few dozen streams per cell it is close to their maximum). In brackets, the p95 ratio's "
+        "95% bootstrap interval, the two cells' streams resampled each on its own; the streams of a cell are not "
+        "independent (a batched generation's streams end together), so the interval is, if anything, too narrow. "
+        "What batching saves: per diffusion step the "
         "serial engine makes one network call per rollout, the batched one a single call for all rollouts that "
         "compute at that step (the MST and the decoder likewise once per rollout step), which pays where a call's "
         "cost grows less than linearly with its samples. What it does not save: preparing a request (the context "
@@ -346,6 +357,13 @@ def write_batching(results: list[dict], args) -> int:
     write_section(ROOT / "BENCHMARKS.md", "\n".join(lines), "loadtest-batching")
     print("\n".join(lines))
     return 0 if ok else 1
+
+
+def p95_ratio_ci(batched: list[float], serial: list[float]):
+    """The batched cell's p95 stream time over the serial cell's, with its bootstrap interval."""
+    from disk.evaluation.stats import unpaired_bootstrap
+
+    return unpaired_bootstrap(lambda x, y: float(np.percentile(x, 95) / np.percentile(y, 95)), batched, serial)
 
 
 def main(argv=None) -> int:

@@ -65,13 +65,41 @@ def bootstrap(
     value = float(stat(*arrs))
     rng = np.random.default_rng(seed)
     idx = rng.integers(0, n, size=(resamples, n))
-    reps = np.array([stat(*(a[i] for a in arrs)) for i in idx], dtype=np.float64)
+    return _percentile_interval(value, [stat(*(a[i] for a in arrs)) for i in idx], level, n)
+
+
+def _percentile_interval(value: float, replicates: list, level: float, n: int) -> Estimate:
+    """The percentile interval of a statistic's bootstrap replicates (NaN replicates dropped)."""
+    reps = np.asarray(replicates, dtype=np.float64)
     reps = reps[~np.isnan(reps)]
     if reps.size == 0:
         return Estimate(value, math.nan, math.nan, level, n)
-    a = (1 - level) / 2
-    lo, hi = np.quantile(reps, [a, 1 - a])
+    q = (1 - level) / 2
+    lo, hi = np.quantile(reps, [q, 1 - q])
     return Estimate(value, float(lo), float(hi), level, n)
+
+
+def unpaired_bootstrap(
+    stat: Callable[[np.ndarray, np.ndarray], float],
+    a: ArrayLike,
+    b: ArrayLike,
+    level: float = LEVEL,
+    resamples: int = RESAMPLES,
+    seed: int = 0,
+) -> Estimate:
+    """``stat(a, b)`` of two independent samples (units of two runs that share nothing, e.g. the
+    streams of two load-test cells) and its percentile bootstrap interval: each sample resampled
+    with replacement on its own. ``n`` is the smaller sample's size."""
+    x, y = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if len(x) < 1 or len(y) < 1:
+        raise ValueError(f"unpaired_bootstrap needs >= 1 unit in each sample, got {len(x)} and {len(y)}")
+    if not 0 < level < 1:
+        raise ValueError(f"level must be in (0, 1), got {level}")
+    value = float(stat(x, y))
+    rng = np.random.default_rng(seed)
+    ix = rng.integers(0, len(x), size=(resamples, len(x)))
+    iy = rng.integers(0, len(y), size=(resamples, len(y)))
+    return _percentile_interval(value, [stat(x[i], y[j]) for i, j in zip(ix, iy)], level, min(len(x), len(y)))
 
 
 def mean_ci(values: ArrayLike, **kw) -> Estimate:
