@@ -27,7 +27,7 @@ help:
 	@echo "make demo   - a closed-loop DISK rollout on the embedded default model, into $(OUT)/demo (installs torch, CPU, and the package: no Triton)"
 	@echo "make test   - make lint, then the test suite"
 	@echo "make lint   - ruff (lint and format check) over server/, client/ and loadtest/, mypy over server/ and client/"
-	@echo "make bench  - benchmarks into BENCHMARKS.md"
+	@echo "make bench  - benchmarks into BENCHMARKS.md (the engine, Triton against it, batching through the gateway: about 45 min)"
 	@echo "make bench-gpu - Epona at full size (random weights) on one GPU, minutes, into BENCHMARKS.md"
 	@echo "make smoke-epona - one rollout step of Epona at full size on the CPU (K=2), with its peak memory"
 	@echo "make eval   - the evaluation on 16 held-out scenes into BENCHMARKS.md (about 20 min; QUICK=1: about 1 min)"
@@ -85,6 +85,7 @@ test: $(STAMP) system-deps lint
 
 bench: $(STAMP)
 	$(PY) -m disk.bench --out BENCHMARKS.md
+	$(PY) loadtest/run.py --bench-batching
 
 bench-gpu: $(STAMP)
 	$(PY) -m disk.bench.gpu --out BENCHMARKS.md $(if $(SMOKE),--smoke)

@@ -376,3 +376,37 @@ def test_engine_stats_count_serving_not_loading_the_model(model):
         assert all(n == 0 for n in stats["calls"].values())
     finally:
         asyncio.run(backend.close())
+
+
+def test_the_engine_leaves_a_busy_render_a_core(model):
+    """``share_cores``: while ``busy()`` (the gateway: a scenario rendering), submitted work and merged
+    network calls run on one torch thread fewer than the engine thread's own; after it, on its own."""
+    from disk.orchestration.rollout import LocalNetworks
+
+    busy = threading.Event()
+    seen: list[tuple[bool, int]] = []
+
+    class Recording(LocalNetworks):
+        async def vision(self, x, t, cond, pose):
+            seen.append((busy.is_set(), torch.get_num_threads()))
+            if len(seen) == 2:
+                busy.set()  # a render starts: the next calls leave it a core
+            return await super().vision(x, t, cond, pose)
+
+    svc = RolloutService(model, Recording(model), settings=settings())
+    svc.engine.networks = BatchingNetworks(svc.engine.networks)
+    batcher = Batcher(name="disk-engine-test")
+    try:
+        batcher.submit(torch.set_num_threads, 2).result()
+        batcher.share_cores(busy.is_set)
+        assert batcher.submit(torch.get_num_threads).result() == 2
+        busy.set()
+        assert batcher.submit(torch.get_num_threads).result() == 1
+        busy.clear()
+        assert batcher.submit(torch.get_num_threads).result() == 2
+        c = add(batcher, svc, request(0, policy="none", steps=1))
+        wait_all([c])
+        assert c.end == [("end", None)]
+        assert seen[:2] == [(False, 2), (False, 2)] and seen[2:] and all(s == (True, 1) for s in seen[2:])
+    finally:
+        batcher.shutdown()

@@ -9,6 +9,7 @@ both serve requests through this one class.
 from __future__ import annotations
 
 import asyncio
+import threading
 from collections.abc import AsyncGenerator, Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import TYPE_CHECKING
@@ -54,6 +55,9 @@ class RolloutService:
         # a child process that renders scenarios (the setting render_process; the gateway's embedded
         # backend sets it): None renders them on the render thread
         self.render_worker: RenderWorker | None = None
+        # set while a scenario renders (in the child or here): it takes a core from the engine
+        # (see Batcher.share_cores)
+        self.rendering = threading.Event()
         self.settings = settings or get_settings()
         self.sessions = (
             sessions
@@ -82,12 +86,15 @@ class RolloutService:
         from .world import scene_contexts
 
         render = scene_contexts if self.render_worker is None else self.render_worker.render
+        self.rendering.set()
         try:
             frames, poses = render(
                 self.scene_seeds(req), self.model.codec.image_size, self.model.context_frames, req.scenario
             )
         except ValueError as e:
             raise InvalidRequest(f"scenario: {e}") from e
+        finally:
+            self.rendering.clear()
         return torch.from_numpy(frames), torch.from_numpy(poses)
 
     def prepare(

@@ -47,6 +47,11 @@ class Settings(BaseSettings):
         "GIL) in a child process, so that the engine's torch calls do not wait for the GIL meanwhile (off: "
         "on a thread of the gateway)",
     )
+    share_cores: bool = Field(
+        True,
+        description="embedded backend: while a scenario context renders, the engine computes on one torch "
+        "thread fewer than its own (at least one), leaving the render a core (off: its own count throughout)",
+    )
     triton_urls: str = Field("", description="comma-separated Triton gRPC addresses (host:port)")
     triton_dns: str = Field(
         "", description="a DNS name and gRPC port (name:port, e.g. a headless Service) resolved to every Triton server"

@@ -32,6 +32,12 @@ Scheduling:
 - **Other engine work** (:meth:`Batcher.submit`: building the service, preparing a request, which
   encode frames) runs on the same thread between two merged calls: every torch call stays on one
   thread (see :class:`~disk.gateway.backends.EmbeddedBackend` for why).
+- **Sharing the cores** (:meth:`Batcher.share_cores`): while other work of the server is busy on
+  a core (the gateway's world render, in a child process or a thread), the engine computes on one
+  torch thread fewer. On 2 cores an OpenMP team of 2 waits at the end of every parallel region for
+  the thread the render displaced: a batch-4 VisDiT forward took 225 ms at 2 threads beside a render
+  in a child process, 88 ms at 1 thread (54 and 75 ms alone). The count is chosen before each merged
+  call and each submitted job (a serial engine's rollout step is one job).
 - **Flow control**: none; a rollout's results are handed to its ``emit`` callback as they come
   (at most ``steps`` results per rollout).
 
@@ -227,6 +233,8 @@ class Batcher(Executor):
         self._new: deque = deque()
         self._rollouts: list[Rollout] = []
         self._shutdown = False
+        self._busy: Callable[[], bool] | None = None  # see share_cores
+        self._threads = 0
         self.stats = BatchStats()
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
@@ -250,6 +258,24 @@ class Batcher(Executor):
             self._cv.notify()
         if wait and threading.current_thread() is not self._thread:
             self._thread.join()
+
+    def share_cores(self, busy: Callable[[], bool]) -> None:
+        """From now on, compute on one torch thread fewer than the engine thread's own (at least
+        one) whenever ``busy()`` says other work of the server holds a core. The engine thread's
+        own count is the one it has at its next call or job (work submitted before, such as
+        building its service, may set it)."""
+        self._threads, self._busy = 0, busy
+
+    def _pick_threads(self) -> None:
+        if self._busy is None:
+            return
+        if not self._threads:
+            self._threads = torch.get_num_threads()
+        if self._threads <= 1:
+            return
+        want = self._threads - 1 if self._busy() else self._threads
+        if torch.get_num_threads() != want:
+            torch.set_num_threads(want)
 
     # -- rollouts -----------------------------------------------------------------------------
     def add(self, agen: AsyncIterator, emit: Callable[[str, Any], None]) -> Rollout:
@@ -285,6 +311,7 @@ class Batcher(Executor):
                 self._new.clear()
             for fut, fn, args, kwargs in jobs:
                 if fut.set_running_or_notify_cancel():
+                    self._pick_threads()
                     t0 = time.perf_counter()
                     try:
                         fut.set_result(fn(*args, **kwargs))
@@ -325,6 +352,7 @@ class Batcher(Executor):
     def _evaluate(self, group: list[Rollout]) -> None:
         calls = [cast(_Call, r.call) for r in group]  # the group: rollouts waiting on a call
         kind = calls[0].kind
+        self._pick_threads()
         t0 = time.perf_counter()
         try:
             results = _evaluate(calls)
