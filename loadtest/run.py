@@ -250,7 +250,8 @@ def bench_batching(args) -> int:
                     warm_up(stack.url, policy, args.k, args.users)
                     before = load()
                     r = run_locust(stack.url, args.users, args.seconds, policy, args.steps, out)
-                    r.update(load=f"{before} before, {load()} after", engine=engine_stats(out / "gateway.log"))
+                    r["load"] = f"{before} before, {load()} after"
+                r["engine"] = engine_stats(out / "gateway.log")  # logged when the gateway stopped
                 rounds.setdefault((mode, threads, policy), []).append(r)
                 print({k: v for k, v in r.items() if k not in ("stream_s", "records")}, flush=True)
     results = [pooled(rs, mode, threads, args) for (mode, threads, _), rs in rounds.items()]
