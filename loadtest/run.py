@@ -236,6 +236,8 @@ def bench_batching(args) -> int:
     up by unmeasured rollout steps (:func:`warm_up`), whose engine reports where its time went
     (``engine`` of each round in batching.json: merged batch sizes per network, network, job and idle
     seconds)."""
+    from disk.bench.report import cpu_counters, steal_share
+
     args.niceness = os.nice(0)
     args.default_threads = torch_threads()
     os.environ["DISK_LT_K"] = str(args.k)  # the locust users' diffusion steps
@@ -248,9 +250,10 @@ def bench_batching(args) -> int:
                 out.mkdir(parents=True, exist_ok=True)
                 with Stack("embedded", args.model, env=env, log=out / "gateway.log") as stack:
                     warm_up(stack.url, policy, args.k, args.users)
-                    before = load()
+                    before, counters = load(), cpu_counters()
                     r = run_locust(stack.url, args.users, args.seconds, policy, args.steps, out)
                     r["load"] = f"{before} before, {load()} after"
+                    r["steal"] = steal_share(counters, cpu_counters())
                 r["engine"] = engine_stats(out / "gateway.log")  # logged when the gateway stopped
                 rounds.setdefault((mode, threads, policy), []).append(r)
                 print({k: v for k, v in r.items() if k not in ("stream_s", "records")}, flush=True)
@@ -297,6 +300,8 @@ def _cell(r: dict) -> str:
 
 def write_batching(results: list[dict], args) -> int:
     """The section of BENCHMARKS.md from measured results (``--render-batching`` re-renders saved ones)."""
+    from disk.bench.report import STEAL_NOTE, fmt_steal
+
     serial = {r["policy"]: r for r in results if r["mode"] == "off"}
     lines = [
         "<!-- bench:loadtest-batching:start -->",
@@ -311,10 +316,10 @@ def write_batching(results: list[dict], args) -> int:
         f"{args.engine_threads}: today's single-thread engine; torch's default here: "
         f"{args.__dict__.get('default_threads', '?')}), on the project's 2-core CPU machine shared with other "
         "work (load averages 1 / 5 / 15 min before the first round and after the last; locust runs on the same "
-        f"machine; niceness {args.niceness}).",
+        f"machine; niceness {args.niceness}); {STEAL_NOTE}.",
         "",
-        "| batching, engine threads | policy | users | rollouts | rollout steps / s (each round) | p50 stream [s] | p95 stream [s] | p95 first frame [s] | failures | load |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| batching, engine threads | policy | users | rollouts | rollout steps / s (each round) | p50 stream [s] | p95 stream [s] | p95 first frame [s] | failures | load | steal (each round) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         each = ", ".join(f"{x['steps_per_s']:.2f}" for x in r.get("rounds", [r]))
@@ -323,7 +328,7 @@ def write_batching(results: list[dict], args) -> int:
         lines.append(
             f"| {_cell(r)} | {r['policy']} | {r['users']} | {r['streams']} | {r['steps_per_s']:.2f} ({each}) | "
             f"{r['p50_s']:.2f} | {r['p95_s']:.2f} | {r['ttff_p95_s']:.2f} | {r['failures']}/{r['streams']} | "
-            f"{load_text} |"
+            f"{load_text} | {', '.join(fmt_steal(x.get('steal')) for x in r.get('rounds', [r]))} |"
         )
     engine = [(r, i, x["engine"]) for r in results for i, x in enumerate(r.get("rounds", [r])) if x.get("engine")]
     if engine:

@@ -35,6 +35,7 @@ from ..models import load_world_model
 from ..orchestration import RolloutEngine
 from ..schemas import DiskConfig
 from ..world import scene_contexts
+from .report import STEAL_NOTE, cpu_counters, fmt_steal, steal_share
 from .triton_sizing import (
     SHIPPED_VARIANT,
     choose,
@@ -102,6 +103,7 @@ def run(seeds=tuple(range(6)), steps=3, throughput_steps=2, sizing: bool = True,
     weights = "random weights" if loaded.random_weights else loaded.source
     res: dict = {"latency": {}, "throughput": {}, "threads": default_threads, "load": {}, "weights": weights}
     res["load"]["start"] = _load()
+    counters = cpu_counters()
     with tempfile.TemporaryDirectory(prefix="disk-bench-triton-") as tmp:
         repo = floor_repository(Path(tmp) / "repo", model)
         # the default (a branch's whole sampling per request) and per-evaluation BLS, both up at once
@@ -180,6 +182,7 @@ def run(seeds=tuple(range(6)), steps=3, throughput_steps=2, sizing: bool = True,
                 server.stop()
             torch.set_num_threads(default_threads)
     res["load"]["rollouts"] = _load()
+    res["steal"] = steal_share(counters, cpu_counters())
     if sizing:
         res["sizing"] = run_sizing(model)
         res["load"]["sizing"] = _load()
@@ -271,7 +274,8 @@ def render(res: dict, k: int = 100) -> str:
         f"Load averages (1/5/15 min) at the start: {load.get('start', '?')}, after the rollouts: "
         f"{load.get('rollouts', '?')}"
         + (f", after the sizing sweep: {load['sizing']}" if "sizing" in load else "")
-        + " (2 cores shared with other work: read every figure with that load in mind).",
+        + " (2 cores shared with other work: read every figure with that load in mind); "
+        + f"{STEAL_NOTE}, over the rollouts: {fmt_steal(res.get('steal'))}.",
         "",
         "| policy | path | rollout steps measured | median s / rollout step | evaluations / step | server-side components (MST / TrajDiT / VisDiT / controller, ms) |",
         "|---|---|---|---|---|---|",
