@@ -305,7 +305,7 @@ def write_batching(results: list[dict], args) -> int:
     serial = {r["policy"]: r for r in results if r["mode"] == "off"}
     lines = [
         "<!-- bench:loadtest-batching:start -->",
-        "## Continuous batching in the embedded engine (`python loadtest/run.py --bench-batching`)",
+        "## Continuous batching in the embedded engine (`make bench`: `python loadtest/run.py --bench-batching`)",
         "",
         f"The gateway's embedded backend with `DISK_BATCHING=off` (the serial engine: concurrent rollouts take "
         f"turns on the engine thread step by step) and `on` (they advance together, one network call per "
