@@ -5,6 +5,11 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
+import signal
+import sys
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -15,7 +20,7 @@ from disk.schemas import RolloutRequest
 from disk.service import InvalidRequest, RolloutService
 from disk.settings import Settings
 from disk.world import scene_contexts
-from disk.world.worker import RenderWorker
+from disk.world.worker import RenderTimeout, RenderWorker
 
 SIZE = (64, 128)
 
@@ -88,3 +93,55 @@ def test_the_embedded_backend_renders_in_a_child_unless_told_not_to():
     finally:
         for backend in (on, off):
             asyncio.run(backend.close())
+
+
+HANG = [sys.executable, "-c", "import time; time.sleep(600)"]  # a child that never answers
+
+
+def test_a_child_that_hangs_costs_one_request_in_bounded_time():
+    w = RenderWorker(timeout_s=1.0, command=HANG)
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(RenderTimeout, match=r"within 1 s \(render_timeout_s\), twice"):
+            w.render([2], SIZE, 10, None)
+        assert time.monotonic() - t0 < 10  # two children, a second each
+        assert w._proc is None  # the second one killed too
+        w.command = RenderWorker().command  # the next request gets a fresh child
+        frames, _ = w.render([2], SIZE, 10, None)
+        assert np.array_equal(frames, scene_contexts([2], SIZE, 10, None)[0])
+    finally:
+        w.close()
+
+
+def test_a_stopped_child_is_replaced_within_the_request():
+    w = RenderWorker(timeout_s=2.0)
+    try:
+        w.render([3], SIZE, 10, None)
+        stopped = w._proc
+        os.kill(stopped.pid, signal.SIGSTOP)  # alive but answering nothing
+        frames, poses = w.render([3], SIZE, 10, None)
+        want_frames, want_poses = scene_contexts([3], SIZE, 10, None)
+        assert np.array_equal(frames, want_frames) and np.array_equal(poses, want_poses)
+        assert stopped.poll() is not None and w._proc.pid != stopped.pid  # killed, and replaced
+    finally:
+        w.close()
+
+
+def test_the_embedded_backend_answers_a_hung_render_as_unavailable():
+    from disk.gateway.backends import BackendUnavailable
+    from disk.gateway.rollouts import refusal_of
+
+    model = load_world_model("analytic").model
+    backend = EmbeddedBackend(RolloutService(model, settings=Settings(model="analytic", render_timeout_s=0.5)))
+    backend.service.render_worker.command = HANG
+
+    async def first():
+        async for event in backend.stream(RolloutRequest(steps=1), None, None, threading.Event()):
+            return event
+
+    try:
+        with pytest.raises(BackendUnavailable, match="render_timeout_s") as e:
+            asyncio.run(first())
+        assert refusal_of(e.value, midway=False).status == 503
+    finally:
+        asyncio.run(backend.close())

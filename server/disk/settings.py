@@ -47,6 +47,14 @@ class Settings(BaseSettings):
         "GIL) in a child process, so that the engine's torch calls do not wait for the GIL meanwhile (off: "
         "on a thread of the gateway)",
     )
+    render_timeout_s: float = Field(
+        60.0,
+        gt=0,
+        le=3600,
+        description="embedded backend: how long the render process may take to answer one request; one that "
+        "does not answer in time is killed and started again once, and where the second does not either, "
+        "the request is answered 503",
+    )
     share_cores: bool = Field(
         True,
         description="embedded backend: while a scenario context renders, the engine computes on one torch "

@@ -114,13 +114,16 @@ def floor_cases(model) -> tuple[dict, int]:
     cond = {P.COND: [[1, d], "float32", 0.5]}
     traj = {P.X: [[1, *model.trajectory_shape], "float32", 0.1], P.TIME: [[1, 1], "float32", 0.5]}
     vis = {P.X: [[1, n, c], "float32", 0.1], P.TIME: [[1, 1], "float32", 0.5], P.POSE: [[1, 3], "float32", 0.0]}
+    big = {P.COND: [[1, BIG_COND_BYTES // 4], "float32", 0.5]}  # the per-byte cost, above the noise
     cases = {
         ("trajectory", "floor, COND by key"): ("floor_echo_trajectory", {**traj, **key}, {}),
         ("trajectory", "floor, COND sent"): ("floor_echo_trajectory", {**traj, **cond}, {}),
+        ("trajectory", BIG_CASE): ("floor_echo_trajectory", {**traj, **big}, {}),
         ("trajectory", "ours (trajdit), COND by key"): (P.TRAJDIT_MODEL, {**traj, **key}, cond),
         ("trajectory", "ours (trajdit), COND sent"): (P.TRAJDIT_MODEL, {**traj, **cond}, {}),
         ("vision", "floor, COND by key"): ("floor_echo_vision", {**vis, **key}, {}),
         ("vision", "floor, COND sent"): ("floor_echo_vision", {**vis, **cond}, {}),
+        ("vision", BIG_CASE): ("floor_echo_vision", {**vis, **big}, {}),
         ("vision", "ours (visdit), COND by key"): (P.VISDIT_MODEL, {**vis, **key}, cond),
         ("vision", "ours (visdit), COND sent"): (P.VISDIT_MODEL, {**vis, **cond}, {}),
     }
@@ -132,6 +135,8 @@ def floor_cases(model) -> tuple[dict, int]:
 
 
 SYNC = ", sync exec"  # the suffix of a case timed with exec() instead of async_exec()
+BIG_COND_BYTES = 4 * 2**20  # an Epona-sized COND row (4.0 MB a sample), sent to the echo model
+BIG_CASE = "floor, COND of 4 MB sent"
 
 
 def measure_floor(url: str, model, n: int = 150, warmup: int = 15) -> dict:

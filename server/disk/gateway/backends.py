@@ -112,7 +112,7 @@ class EmbeddedBackend(Backend):
         if service.settings.render_process and service.render_worker is None:
             from ..world.worker import RenderWorker
 
-            service.render_worker = RenderWorker()
+            service.render_worker = RenderWorker(service.settings.render_timeout_s)
         self.batching = service.settings.batching if batching is None else batching
         if self.batching:
             if executor is not None and not isinstance(executor, Batcher):
@@ -153,7 +153,12 @@ class EmbeddedBackend(Backend):
         p = None if poses is None else torch.from_numpy(poses)
         # raises InvalidRequest; a scenario is rendered off the engine's thread (numpy), which
         # would otherwise stall every rollout it serves (a batch stands still meanwhile)
-        ctx_frames, ctx_poses = await self.service.acontext(req, f, p)
+        from ..world.worker import RenderTimeout
+
+        try:
+            ctx_frames, ctx_poses = await self.service.acontext(req, f, p)
+        except RenderTimeout as e:  # the render process hung: this request is refused, the next gets a new one
+            raise BackendUnavailable(str(e)) from e
         state = await loop.run_in_executor(self._executor, self.service.start, req, ctx_frames, ctx_poses)
         steps = self._batched(req, state, cancelled) if self.batching else self._serial(req, state, cancelled)
         async for result in steps:

@@ -11,16 +11,24 @@ a core from OpenMP's team, whose every parallel region then waits for the thread
 imports only the world and numpy), one request at a time over its stdin and stdout (pickles of the
 arguments and of the arrays, between our own two processes). A child that died is started again
 once for the request; if that fails too, the request renders in the caller's process, so a broken
-worker costs speed, never a request.
+worker costs speed, never a request. A child that does not answer within ``timeout_s`` (hung,
+stopped) is killed and started again once for the request; if the new one does not answer either,
+the request fails with :class:`RenderTimeout` (the gateway answers 503), and the next request
+starts a fresh child: a hang costs that request, never the requests after it.
+
+The answers are framed (an 8-byte length, then the pickle), so that the server reads them with a
+deadline.
 """
 
 from __future__ import annotations
 
 import os
 import pickle
+import select
 import subprocess
 import sys
 import threading
+import time
 from typing import Any
 
 import numpy as np
@@ -30,19 +38,27 @@ from ..logs import get_logger
 log = get_logger("disk.world.worker")
 
 
-class RenderWorker:
-    """Renders :func:`scene_contexts` in a child process (see the module)."""
+HEADER = 8  # bytes of an answer's length, little-endian
 
-    def __init__(self) -> None:
+
+class RenderTimeout(RuntimeError):
+    """The render child did not answer in time, twice (see the module)."""
+
+
+class RenderWorker:
+    """Renders :func:`scene_contexts` in a child process (see the module); ``timeout_s``: how long
+    one answer may take (the setting ``render_timeout_s``); ``command``: the child's command line."""
+
+    def __init__(self, timeout_s: float = 60.0, command: list[str] | None = None) -> None:
+        self.timeout_s = float(timeout_s)
+        self.command = command or [sys.executable, "-m", "disk.world.worker"]
         self._proc: subprocess.Popen | None = None
         self._lock = threading.Lock()  # one request at a time on the pipe
 
     def _start(self) -> subprocess.Popen:
         # the child finds the package where this process does (a server may have set sys.path itself)
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
-        return subprocess.Popen(
-            [sys.executable, "-m", "disk.world.worker"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env
-        )
+        return subprocess.Popen(self.command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
 
     def _ask(self, args: tuple) -> tuple[bool, Any]:
         if self._proc is None or self._proc.poll() is not None:
@@ -50,7 +66,10 @@ class RenderWorker:
         assert self._proc.stdin is not None and self._proc.stdout is not None
         pickle.dump(args, self._proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
         self._proc.stdin.flush()
-        return pickle.load(self._proc.stdout)
+        deadline = time.monotonic() + self.timeout_s
+        fd = self._proc.stdout.fileno()
+        size = int.from_bytes(_read(fd, HEADER, deadline), "little")
+        return pickle.loads(_read(fd, size, deadline))
 
     def render(
         self, seeds: list[int], image_size: tuple[int, int], frames: int, scenario: str | None
@@ -61,14 +80,20 @@ class RenderWorker:
 
         args = ([int(s) for s in seeds], (int(image_size[0]), int(image_size[1])), int(frames), scenario)
         with self._lock:
+            timeouts = 0
             for attempt in (1, 2):
                 try:
                     ok, value = self._ask(args)
                     break
-                except (OSError, EOFError, pickle.UnpicklingError) as e:
+                except (OSError, EOFError, pickle.UnpicklingError, TimeoutError) as e:
                     self._stop()
+                    timeouts += isinstance(e, TimeoutError)
                     log.warning("render worker failed", attempt=attempt, error=repr(e)[:200])
             else:
+                if timeouts == 2:
+                    raise RenderTimeout(
+                        f"the scenario render did not answer within {self.timeout_s:g} s (render_timeout_s), twice"
+                    )
                 return scene_contexts(*args)
         if not ok:
             raise ValueError(value)
@@ -91,9 +116,25 @@ class RenderWorker:
             self._stop()
 
 
+def _read(fd: int, n: int, deadline: float) -> bytes:
+    """Exactly ``n`` bytes from the pipe ``fd`` before ``deadline`` (``time.monotonic``): TimeoutError
+    after it, EOFError where the pipe closed."""
+    chunks, got = [], 0
+    while got < n:
+        left = deadline - time.monotonic()
+        if left <= 0 or not select.select([fd], [], [], left)[0]:
+            raise TimeoutError(f"no answer from the render child after {n - got} of {n} bytes")
+        chunk = os.read(fd, min(n - got, 1 << 20))
+        if not chunk:
+            raise EOFError("the render child closed its pipe")
+        chunks.append(chunk)
+        got += len(chunk)
+    return b"".join(chunks)
+
+
 def main() -> None:
     """The child: a request per pickle on stdin, ``(True, (frames, poses))`` or ``(False, message)``
-    per pickle on stdout, until stdin closes."""
+    per framed pickle on stdout, until stdin closes."""
     from .contexts import scene_contexts
 
     requests, answers = sys.stdin.buffer, sys.stdout.buffer
@@ -107,7 +148,9 @@ def main() -> None:
             answer: tuple[bool, Any] = (True, scene_contexts(*args))
         except ValueError as e:
             answer = (False, str(e))
-        pickle.dump(answer, answers, protocol=pickle.HIGHEST_PROTOCOL)
+        data = pickle.dumps(answer, protocol=pickle.HIGHEST_PROTOCOL)
+        answers.write(len(data).to_bytes(HEADER, "little"))
+        answers.write(data)
         answers.flush()
 
 
