@@ -410,3 +410,17 @@ def test_the_engine_leaves_a_busy_render_a_core(model):
         assert seen[:2] == [(False, 2), (False, 2)] and seen[2:] and all(s == (True, 1) for s in seen[2:])
     finally:
         batcher.shutdown()
+
+
+@pytest.mark.parametrize("batching", [True, False])
+def test_only_the_batched_backend_leaves_a_render_a_core(model, batching):
+    from disk.gateway.backends import EmbeddedBackend
+
+    backend = EmbeddedBackend.build(
+        lambda: RolloutService(model, settings=settings(batching=batching, render_process=False))
+    )
+    try:
+        busy = backend._executor._busy
+        assert (busy is not None) == batching  # the serial engine's job is a whole rollout step
+    finally:
+        asyncio.run(backend.close())

@@ -57,8 +57,9 @@ class Settings(BaseSettings):
     )
     share_cores: bool = Field(
         True,
-        description="embedded backend: while a scenario context renders, the engine computes on one torch "
-        "thread fewer than its own (at least one), leaving the render a core (off: its own count throughout)",
+        description="embedded backend with batching: while a scenario context renders, the engine computes on "
+        "one torch thread fewer than its own (at least one), leaving the render a core (off: its own count "
+        "throughout)",
     )
     triton_urls: str = Field("", description="comma-separated Triton gRPC addresses (host:port)")
     triton_dns: str = Field(

@@ -122,9 +122,10 @@ class EmbeddedBackend(Backend):
                 service.engine.networks = BatchingNetworks(service.engine.networks)
         else:
             self._executor = executor or ThreadPoolExecutor(max_workers=1, thread_name_prefix="disk-engine")
-        if isinstance(self._executor, Batcher) and service.settings.share_cores:
-            # the render takes a core while it runs: the engine leaves it that one
-            self._executor.share_cores(service.rendering.is_set)
+        if self.batching and service.settings.share_cores:
+            # the render takes a core while it runs: the batched engine leaves it that one (the
+            # serial engine's job is a whole rollout step, far longer than a render)
+            cast("Batcher", self._executor).share_cores(service.rendering.is_set)
 
     @classmethod
     def build(cls, make_service: Callable[[], RolloutService]) -> EmbeddedBackend:

@@ -37,7 +37,8 @@ Scheduling:
   torch thread fewer. On 2 cores an OpenMP team of 2 waits at the end of every parallel region for
   the thread the render displaced: a batch-4 VisDiT forward took 225 ms at 2 threads beside a render
   in a child process, 88 ms at 1 thread (54 and 75 ms alone). The count is chosen before each merged
-  call and each submitted job (a serial engine's rollout step is one job).
+  call and each submitted job; the gateway's embedded backend asks for it with batching on only (a
+  serial engine's rollout step is one job, seconds long, where a render takes a fraction of one).
 - **Flow control**: none; a rollout's results are handed to its ``emit`` callback as they come
   (at most ``steps`` results per rollout).
 
