@@ -140,6 +140,11 @@ def stream_stats(streams: list[dict], steps: int, seconds: float) -> dict:
     }
 
 
+def brief(r: dict) -> dict:
+    """A cell's result without its per-stream lists (for the console)."""
+    return {k: v for k, v in r.items() if k not in ("stream_s", "records")}
+
+
 def bench(args) -> int:
     results = []
     for backend in ("embedded", "triton"):
@@ -156,7 +161,7 @@ def bench(args) -> int:
                     )
                     r["backend"] = backend
                     results.append(r)
-                    print({k: v for k, v in r.items() if k not in ("stream_s", "records")}, flush=True)
+                    print(brief(r), flush=True)
     lines = [
         "<!-- bench:loadtest:start -->",
         "## Load test through the gateway (`python loadtest/run.py --bench`)",
@@ -256,7 +261,7 @@ def bench_batching(args) -> int:
                     r["steal"] = steal_share(counters, cpu_counters())
                 r["engine"] = engine_stats(out / "gateway.log")  # logged when the gateway stopped
                 rounds.setdefault((mode, threads, policy), []).append(r)
-                print({k: v for k, v in r.items() if k not in ("stream_s", "records")}, flush=True)
+                print(brief(r), flush=True)
     results = [pooled(rs, mode, threads, args) for (mode, threads, _), rs in rounds.items()]
     Path(args.out).mkdir(parents=True, exist_ok=True)
     (Path(args.out) / "batching.json").write_text(json.dumps({"args": vars(args), "results": results}, indent=1))

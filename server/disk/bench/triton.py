@@ -446,10 +446,10 @@ def _render_floor(res: dict, per_eval: float, k: int) -> list[str]:
         lines.append(f"| {branch} | {what} | {ms:.2f} | {net:.2f} |")
     call = statistics.fmean(c[(b, "floor, COND by key")] for b in ("trajectory", "vision"))
     # the per-byte cost from the 4 MB COND (a 75 KB one adds about as much as the medians' noise)
-    big = [b for b in ("trajectory", "vision") if (b, BIG_CASE) in c]
-    sent, size = (BIG_CASE, BIG_COND_BYTES) if big else ("floor, COND sent", cb)
-    per_byte = statistics.fmean(c[(b, sent)] - c[(b, "floor, COND by key")] for b in big or ("trajectory", "vision"))
-    per_byte /= size
+    per_byte = (
+        statistics.fmean(c[(b, BIG_CASE)] - c[(b, "floor, COND by key")] for b in ("trajectory", "vision"))
+        / BIG_COND_BYTES
+    )
     per_mb = per_byte * 2**20
     # Epona at batch 1, policy none: 2K evaluations a rollout step
     before = sum(k * (call + (EPONA_COND_BYTES + x) * per_byte) for x in EPONA_X_BYTES.values())
@@ -458,7 +458,8 @@ def _render_floor(res: dict, per_eval: float, k: int) -> list[str]:
     lines += [
         "",
         f"From the floor: a BLS round trip costs **{call:.2f} ms** per call on this machine, and each further byte "
-        f"**{per_mb:.2f} ms per MB** ({sent} minus COND by key, over its size{', the mean of both echo models' if big else ''}). Our requests cost what the floor costs plus the "
+        f"**{per_mb:.2f} ms per MB** ({BIG_CASE} minus COND by key, over its size, the mean of both echo models). "
+        "Our requests cost what the floor costs plus the "
         f"network plus our own validation, cache lookup and DLPack hand-over (the last column); measured over whole "
         f"rollout steps the overhead per evaluation is {1000 * per_eval:.2f} ms (above).",
         "",

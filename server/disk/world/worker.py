@@ -47,9 +47,13 @@ class RenderTimeout(RuntimeError):
 
 class RenderWorker:
     """Renders :func:`scene_contexts` in a child process (see the module); ``timeout_s``: how long
-    one answer may take (the setting ``render_timeout_s``); ``command``: the child's command line."""
+    one answer may take (the setting ``render_timeout_s``, whose default it takes); ``command``: the child's command line."""
 
-    def __init__(self, timeout_s: float = 60.0, command: list[str] | None = None) -> None:
+    def __init__(self, timeout_s: float | None = None, command: list[str] | None = None) -> None:
+        if timeout_s is None:  # the setting's default (imported here: the child does not need settings)
+            from ..settings import Settings
+
+            timeout_s = Settings.model_fields["render_timeout_s"].default
         self.timeout_s = float(timeout_s)
         self.command = command or [sys.executable, "-m", "disk.world.worker"]
         self._proc: subprocess.Popen | None = None
