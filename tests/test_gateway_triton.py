@@ -41,9 +41,9 @@ def strict_events(text):
 class Stream(threading.Thread):
     """A streamed rollout read in a thread of its own; ``started`` is set at its first frame."""
 
-    def __init__(self, url, body, barrier=None):
+    def __init__(self, url, body, barrier=None, hold=None):
         super().__init__(daemon=True)
-        self.url, self.body, self.barrier = url, body, barrier
+        self.url, self.body, self.barrier, self.hold = url, body, barrier, hold
         self.started = threading.Event()
         self.text, self.status, self.failure = None, None, None
 
@@ -54,9 +54,13 @@ class Stream(threading.Thread):
             with httpx.stream("POST", self.url + "/v1/rollouts", json=self.body, timeout=60) as r:
                 self.status, lines = r.status_code, []
                 for line in r.iter_lines():
-                    if line.startswith("data:") and lines and lines[-1] == "event: frame":
-                        self.started.set()
                     lines.append(line)
+                    if line.startswith("data:") and lines[-2:-1] == ["event: frame"] and not self.started.is_set():
+                        self.started.set()
+                        if self.hold is not None:
+                            # the stream stays open until ``hold`` is set, then the client goes away
+                            self.hold.wait(60)
+                            break
                 self.text = "\n".join(lines)
         except Exception as e:  # noqa: BLE001 - reported by events()
             self.failure = e
@@ -145,19 +149,34 @@ def test_triton_backend_spreads_from_the_first_request_and_serves_like_the_engin
     a, b = tritons
     g, backend = triton_gateway(tritons)
     with g:
-        # requests arriving together spread over both servers from the very first one
-        before = served(tritons)
+        # requests arriving together spread over both servers from the very first one; the
+        # rollouts are long and their clients hold them open, so all four are in flight when
+        # counted (short ones could end before the last one's first frame)
+        before, hold = served(tritons), threading.Event()
         barrier = threading.Barrier(4)
-        streams = [Stream(g.url, {"steps": 6, "seed": i}, barrier) for i in range(4)]
+        streams = [Stream(g.url, {"steps": 200, "seed": i}, barrier, hold) for i in range(4)]
         for st in streams:
             st.start()
         for st in streams:
             assert st.started.wait(60)
-        assert sorted(backend.active.values()) == [2, 2], backend.active
-        assert [triton_metric(x, "disk_active_rollouts") for x in tritons] == [2, 2]
+        try:
+            assert sorted(backend.active.values()) == [2, 2], backend.active
+            assert [triton_metric(x, "disk_active_rollouts") for x in tritons] == [2, 2]
+        finally:
+            hold.set()
+        for st in streams:
+            st.join(60)
+            assert st.status == 200 and st.failure is None and st.text.count("event: frame") == 1, (st.status, st.failure)
+        served_since(tritons, before, [2, 2])
+        assert_idle(g, backend, tritons)
+        # streams served side by side arrive whole
+        before = served(tritons)
+        streams = [Stream(g.url, {"steps": 6, "seed": i}) for i in range(4)]
+        for st in streams:
+            st.start()
         for st in streams:
             assert [e for e, _ in st.events()] == ["frame"] * 6 + ["summary"]
-        served_since(tritons, before, [2, 2])
+        wait_for(lambda: sum(served(tritons)) - sum(before) == 4, 10, "rollouts not counted")
         assert gateway_metric(g, "disk_gateway_backend_up", server=a.grpc_url) == 1
         assert gateway_metric(g, "disk_gateway_backend_up", server=b.grpc_url) == 1
         # the same decisions as the embedded engine
