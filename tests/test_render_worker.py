@@ -1,5 +1,6 @@
 """Scenario contexts rendered in a child process (disk.world.worker): the same frames as in process,
-the world's errors as the service's, and a child that dies or cannot start costs no request."""
+the world's errors as the service's, and a child that dies or cannot start costs no request; a pool
+of children renders requests that arrive together side by side."""
 
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ from disk.schemas import RolloutRequest
 from disk.service import InvalidRequest, RolloutService
 from disk.settings import Settings
 from disk.world import scene_contexts
-from disk.world.worker import RenderTimeout, RenderWorker
+from disk.world.worker import RenderPool, RenderTimeout, RenderWorker
 
 SIZE = (64, 128)
 
@@ -88,7 +89,8 @@ def test_the_embedded_backend_renders_in_a_child_unless_told_not_to():
     on = EmbeddedBackend(RolloutService(model, settings=Settings(model="analytic")))
     off = EmbeddedBackend(RolloutService(model, settings=Settings(model="analytic", render_process=False)))
     try:
-        assert isinstance(on.service.render_worker, RenderWorker)
+        assert isinstance(on.service.render_worker, RenderPool)
+        assert on.service.render_worker.size == Settings.model_fields["render_workers"].default
         assert off.service.render_worker is None
     finally:
         for backend in (on, off):
@@ -133,7 +135,8 @@ def test_the_embedded_backend_answers_a_hung_render_as_unavailable():
 
     model = load_world_model("analytic").model
     backend = EmbeddedBackend(RolloutService(model, settings=Settings(model="analytic", render_timeout_s=0.5)))
-    backend.service.render_worker.command = HANG
+    for w in backend.service.render_worker.workers:
+        w.command = HANG
 
     async def first():
         async for event in backend.stream(RolloutRequest(steps=1), None, None, threading.Event()):
@@ -145,3 +148,43 @@ def test_the_embedded_backend_answers_a_hung_render_as_unavailable():
         assert refusal_of(e.value, midway=False).status == 503
     finally:
         asyncio.run(backend.close())
+
+
+def test_a_pool_renders_requests_that_arrive_together_side_by_side(tmp_path):
+    """Each child waits for a file before it serves: the file is made only once both children are
+    up, so the second request must have started its own child while the first was still in its."""
+    go = tmp_path / "go"
+    wait = [sys.executable, "-c", f"import os, time\nwhile not os.path.exists({str(go)!r}): time.sleep(0.01)\n"
+            "from disk.world.worker import main\nmain()"]
+    pool = RenderPool(2, timeout_s=30.0, command=wait)
+    got = {}
+    try:
+        threads = [threading.Thread(target=lambda s=s: got.update({s: pool.render([s], SIZE, 10, None)})) for s in (5, 6)]
+        for t in threads:
+            t.start()
+        deadline = time.monotonic() + 20
+        while not all(w._proc is not None for w in pool.workers):
+            assert time.monotonic() < deadline, "the second request did not get a child of its own"
+            time.sleep(0.01)
+        go.touch()
+        for t in threads:
+            t.join(30)
+        for s in (5, 6):
+            assert all(np.array_equal(g, w) for g, w in zip(got[s], scene_contexts([s], SIZE, 10, None)))
+        assert len({w._proc.pid for w in pool.workers}) == 2
+    finally:
+        pool.close()
+    with pytest.raises(ValueError, match="size: must be >= 1"):
+        RenderPool(0)
+
+
+def test_the_render_count_holds_while_any_render_runs():
+    from disk.service import Rendering
+
+    r = Rendering()
+    assert not r.is_set()
+    with r:
+        with r:
+            assert r.is_set()
+        assert r.is_set()  # the first still runs
+    assert not r.is_set()

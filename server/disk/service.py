@@ -23,7 +23,7 @@ from .sessions import MemorySessionStore, SessionStore
 from .settings import Settings, get_settings
 
 if TYPE_CHECKING:
-    from .world.worker import RenderWorker
+    from .world.worker import RenderPool
 
 
 class InvalidRequest(ValueError):
@@ -41,6 +41,27 @@ def choose_seed_states(req: RolloutRequest, batch: int, stored: list[SeedState] 
     return None
 
 
+class Rendering:
+    """How many scenario renders are in progress (a context manager around each); :meth:`is_set`
+    while any is."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._n = 0
+
+    def __enter__(self) -> Rendering:
+        with self._lock:
+            self._n += 1
+        return self
+
+    def __exit__(self, *exc) -> None:
+        with self._lock:
+            self._n -= 1
+
+    def is_set(self) -> bool:
+        return self._n > 0
+
+
 class RolloutService:
     def __init__(
         self,
@@ -51,14 +72,17 @@ class RolloutService:
     ) -> None:
         self.model = model
         self.engine = RolloutEngine(model, networks)
-        self._renderer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="disk-render")  # see acontext
-        # a child process that renders scenarios (the setting render_process; the gateway's embedded
-        # backend sets it): None renders them on the render thread
-        self.render_worker: RenderWorker | None = None
-        # set while a scenario renders (in the child or here): it takes a core from the engine
-        # (see Batcher.share_cores)
-        self.rendering = threading.Event()
         self.settings = settings or get_settings()
+        # the render threads (see acontext): as many as render processes may serve; renders in
+        # this process take turns (numpy under the GIL: side by side they would all end late)
+        self._renderer = ThreadPoolExecutor(max_workers=self.settings.render_workers, thread_name_prefix="disk-render")
+        self._render_here = threading.Lock()
+        # child processes that render scenarios (the settings render_process and render_workers; the
+        # gateway's embedded backend sets it): None renders them here
+        self.render_worker: RenderPool | None = None
+        # while any scenario renders (in a child or here), it takes a core from the engine (see
+        # Batcher.share_cores)
+        self.rendering = Rendering()
         self.sessions = (
             sessions
             if sessions is not None
@@ -85,16 +109,16 @@ class RolloutService:
         function on the same arguments), else here."""
         from .world import scene_contexts
 
-        render = scene_contexts if self.render_worker is None else self.render_worker.render
-        self.rendering.set()
+        args = (self.scene_seeds(req), self.model.codec.image_size, self.model.context_frames, req.scenario)
         try:
-            frames, poses = render(
-                self.scene_seeds(req), self.model.codec.image_size, self.model.context_frames, req.scenario
-            )
+            with self.rendering:
+                if self.render_worker is not None:
+                    frames, poses = self.render_worker.render(*args)
+                else:
+                    with self._render_here:
+                        frames, poses = scene_contexts(*args)
         except ValueError as e:
             raise InvalidRequest(f"scenario: {e}") from e
-        finally:
-            self.rendering.clear()
         return torch.from_numpy(frames), torch.from_numpy(poses)
 
     def prepare(
@@ -137,10 +161,12 @@ class RolloutService:
     async def acontext(
         self, req: RolloutRequest, frames: torch.Tensor | None = None, poses: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """:meth:`context` on the service's render thread: off the caller's event loop and engine
-        thread, one request after another. A scenario's render is numpy that holds the GIL most of
-        the time (0.1-0.2 s a sample on tiny), so requests that arrive together would otherwise all
-        finish rendering together, at the end; in turn, the first can start while the next renders."""
+        """:meth:`context` on one of the service's render threads, off the caller's event loop and
+        engine thread. A scenario's render is numpy that holds the GIL most of the time (0.05-0.2 s a
+        sample on tiny), so renders in this process take turns: side by side, requests that arrive
+        together would all finish rendering together, at the end, where in turn the first can start
+        while the next renders. With :attr:`render_worker`, up to ``render_workers`` render side by
+        side, each in a child process of its own."""
         loop = asyncio.get_running_loop()
         return await loop.run_in_executor(self._renderer, self.context, req, frames, poses)
 

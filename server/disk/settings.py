@@ -47,6 +47,14 @@ class Settings(BaseSettings):
         "GIL) in a child process, so that the engine's torch calls do not wait for the GIL meanwhile (off: "
         "on a thread of the gateway)",
     )
+    render_workers: int = Field(
+        2,
+        ge=1,
+        le=64,
+        description="embedded backend with render_process: how many render processes, each rendering one "
+        "request at a time, so that requests which arrive together (a batch's rollouts end together, and "
+        "their clients come back together) render side by side and join the batch sooner",
+    )
     render_timeout_s: float = Field(
         60.0,
         gt=0,

@@ -110,9 +110,9 @@ class EmbeddedBackend(Backend):
 
         self.service = service
         if service.settings.render_process and service.render_worker is None:
-            from ..world.worker import RenderWorker
+            from ..world.worker import RenderPool
 
-            service.render_worker = RenderWorker(service.settings.render_timeout_s)
+            service.render_worker = RenderPool(service.settings.render_workers, service.settings.render_timeout_s)
         self.batching = service.settings.batching if batching is None else batching
         if self.batching:
             if executor is not None and not isinstance(executor, Batcher):
