@@ -86,14 +86,15 @@ def test_the_service_renders_through_its_worker(worker):
 
 def test_the_embedded_backend_renders_in_a_child_unless_told_not_to():
     model = load_world_model("analytic").model
-    on = EmbeddedBackend(RolloutService(model, settings=Settings(model="analytic")))
+    on = EmbeddedBackend(RolloutService(model, settings=Settings(model="analytic", render_workers=3)))
+    serial = EmbeddedBackend(RolloutService(model, settings=Settings(model="analytic", render_workers=3, batching=False)))
     off = EmbeddedBackend(RolloutService(model, settings=Settings(model="analytic", render_process=False)))
     try:
-        assert isinstance(on.service.render_worker, RenderPool)
-        assert on.service.render_worker.size == Settings.model_fields["render_workers"].default
+        assert isinstance(on.service.render_worker, RenderPool) and on.service.render_worker.size == 3
+        assert serial.service.render_worker.size == 1  # the serial engine renders one request at a time
         assert off.service.render_worker is None
     finally:
-        for backend in (on, off):
+        for backend in (on, serial, off):
             asyncio.run(backend.close())
 
 

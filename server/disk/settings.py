@@ -51,9 +51,10 @@ class Settings(BaseSettings):
         2,
         ge=1,
         le=64,
-        description="embedded backend with render_process: how many render processes, each rendering one "
-        "request at a time, so that requests which arrive together (a batch's rollouts end together, and "
-        "their clients come back together) render side by side and join the batch sooner",
+        description="embedded backend with render_process and batching: how many render processes, each "
+        "rendering one request at a time, so that requests which arrive together (a batch's rollouts end "
+        "together, and their clients come back together) render side by side and join the batch sooner "
+        "(with batching off: one)",
     )
     render_timeout_s: float = Field(
         60.0,

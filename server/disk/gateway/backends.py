@@ -109,11 +109,14 @@ class EmbeddedBackend(Backend):
         from ..orchestration.batching import Batcher, BatchingNetworks
 
         self.service = service
+        self.batching = service.settings.batching if batching is None else batching
         if service.settings.render_process and service.render_worker is None:
             from ..world.worker import RenderPool
 
-            service.render_worker = RenderPool(service.settings.render_workers, service.settings.render_timeout_s)
-        self.batching = service.settings.batching if batching is None else batching
+            # the serial engine serves one rollout step at a time: renders side by side would only
+            # take its core
+            size = service.settings.render_workers if self.batching else 1
+            service.render_worker = RenderPool(size, service.settings.render_timeout_s)
         if self.batching:
             if executor is not None and not isinstance(executor, Batcher):
                 raise ValueError("executor: the batching engine runs on a Batcher")
