@@ -21,8 +21,9 @@ deadline.
 
 :class:`RenderPool` keeps several such children (the setting ``render_workers``): a batched engine's
 rollouts end together and their clients come back together, and rendered one after another the
-last of them joined the batch a render or three late (in process, 4 users, ``disk``: p95 stream
-time 4.17-4.25 s with two children against 4.39-4.73 s with one, TrajDiT calls 21 % fewer).
+last of them joined the batch a render or three late. Measured (4 users, ``disk``, BENCHMARKS.md):
+with two children 8-33 % fewer TrajDiT calls (more newcomers merged), stream times within the
+machine's swing; with many users one child would cap new requests at its render rate.
 """
 
 from __future__ import annotations
