@@ -211,7 +211,11 @@ def test_one_rollout_step_matches_the_reference_step_eval(ref, converted_with_va
     monkeypatch.setattr(torch, "randn", real_randn)
     assert not noise  # both draws were ours
     torch.testing.assert_close(result.trajectory, traj, rtol=1e-5, atol=1e-5)
-    torch.testing.assert_close(result.latents, lat.reshape(result.latents.shape), rtol=1e-5, atol=1e-5)
+    # the latent within 1e-5 of its largest entry: float32 kernels differ by CPU (oneDNN's GEMM on
+    # AVX-512 sums in another order than on AVX2: measured 5.9e-5 against 5.2e-6 on latents of
+    # magnitude up to 12.4 after the K steps); a wrong operation would be off by orders more
+    want = lat.reshape(result.latents.shape)
+    torch.testing.assert_close(result.latents, want, rtol=1e-5, atol=1e-5 * float(want.abs().max()))
     # the frame is our DC-AE's decode of that latent; the next window holds the latent and the first pose
     torch.testing.assert_close(state.latents[:, -1], result.latents)
     torch.testing.assert_close(state.poses[:, -1], result.trajectory[:, 0])

@@ -42,8 +42,12 @@ def machine() -> str:
                 break
     except OSError:
         pass
+    # the vector ISA torch's kernels use: it changes their speed and their float32 rounding, and the
+    # CPU's name does not tell it (the VM of 2026-12-20 had AVX-512; a test whose bound held on the
+    # earlier ones failed there unless oneDNN was held to AVX2)
+    isa = torch.backends.cpu.get_cpu_capability()
     return (
-        f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__} ({torch.get_num_threads()} threads), "
+        f"{cpu} ({isa}), {os.cpu_count()} cores, torch {torch.__version__} ({torch.get_num_threads()} threads), "
         f"Python {platform.python_version()}, {platform.system()} {platform.release()}"
     )
 
