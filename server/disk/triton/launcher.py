@@ -218,8 +218,13 @@ class TritonServer:
         return self
 
     def ready(self) -> bool:
+        """Triton's health check passes and its metrics answer (the metrics service starts a few
+        tens of ms after the HTTP one: a scrape right after ``ready`` was refused)."""
         try:
             with urllib.request.urlopen(f"http://{self.http_url}/v2/health/ready", timeout=2) as r:
+                if r.status != 200:
+                    return False
+            with urllib.request.urlopen(self.metrics_url, timeout=2) as r:
                 return r.status == 200
         except (urllib.error.URLError, OSError):
             return False
