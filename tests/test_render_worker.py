@@ -92,6 +92,8 @@ def test_the_embedded_backend_renders_in_a_child_unless_told_not_to():
     try:
         assert isinstance(on.service.render_worker, RenderPool) and on.service.render_worker.size == 3
         assert serial.service.render_worker.size == 1  # the serial engine renders one request at a time
+        # the service renders on a thread per child
+        assert [b.service._render_threads for b in (on, serial, off)] == [3, 1, 1]
         assert off.service.render_worker is None
     finally:
         for backend in (on, serial, off):

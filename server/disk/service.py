@@ -73,13 +73,10 @@ class RolloutService:
         self.model = model
         self.engine = RolloutEngine(model, networks)
         self.settings = settings or get_settings()
-        # the render threads (see acontext): as many as render processes may serve; renders in
-        # this process take turns (numpy under the GIL: side by side they would all end late)
-        self._renderer = ThreadPoolExecutor(max_workers=self.settings.render_workers, thread_name_prefix="disk-render")
-        self._render_here = threading.Lock()
-        # child processes that render scenarios (the settings render_process and render_workers; the
-        # gateway's embedded backend sets it): None renders them here
-        self.render_worker: RenderPool | None = None
+        # the render threads (see acontext): one, or one per child of render_worker
+        self._render_threads = 1
+        self._renderer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="disk-render")
+        self._render_worker: RenderPool | None = None
         # while any scenario renders (in a child or here), it takes a core from the engine (see
         # Batcher.share_cores)
         self.rendering = Rendering()
@@ -88,6 +85,25 @@ class RolloutService:
             if sessions is not None
             else MemorySessionStore(self.settings.session_ttl_s, self.settings.max_sessions)
         )
+
+    @property
+    def render_worker(self) -> RenderPool | None:
+        """Child processes that render scenarios (the settings render_process and render_workers;
+        the gateway's embedded backend sets them); None renders them in this process. The service
+        renders on as many threads as the children (``size``; one without): each child one request
+        at a time, and renders in this process in turn (numpy under the GIL: side by side they
+        would all end late)."""
+        return self._render_worker
+
+    @render_worker.setter
+    def render_worker(self, worker: RenderPool | None) -> None:
+        self._render_worker = worker
+        threads = getattr(worker, "size", 1)  # a RenderPool; one thread without (or a single RenderWorker)
+        if threads != self._render_threads:
+            old = self._renderer
+            self._renderer = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="disk-render")
+            self._render_threads = threads
+            old.shutdown(wait=False)
 
     @staticmethod
     def scene_seeds(req: RolloutRequest) -> list[int]:
@@ -112,11 +128,8 @@ class RolloutService:
         args = (self.scene_seeds(req), self.model.codec.image_size, self.model.context_frames, req.scenario)
         try:
             with self.rendering:
-                if self.render_worker is not None:
-                    frames, poses = self.render_worker.render(*args)
-                else:
-                    with self._render_here:
-                        frames, poses = scene_contexts(*args)
+                render = scene_contexts if self.render_worker is None else self.render_worker.render
+                frames, poses = render(*args)
         except ValueError as e:
             raise InvalidRequest(f"scenario: {e}") from e
         return torch.from_numpy(frames), torch.from_numpy(poses)
@@ -165,8 +178,8 @@ class RolloutService:
         engine thread. A scenario's render is numpy that holds the GIL most of the time (0.05-0.2 s a
         sample on tiny), so renders in this process take turns: side by side, requests that arrive
         together would all finish rendering together, at the end, where in turn the first can start
-        while the next renders. With :attr:`render_worker`, up to ``render_workers`` render side by
-        side, each in a child process of its own."""
+        while the next renders. With :attr:`render_worker`, as many render side by side as it has
+        children."""
         loop = asyncio.get_running_loop()
         return await loop.run_in_executor(self._renderer, self.context, req, frames, poses)
 
