@@ -7,6 +7,9 @@ in flight at the kill end with an error (kind ``backend``, counting the frames t
 rollout started after the kill completes; every session continues across gateways and across the
 kill with the seeding of its last streamed step; the restarted server takes rollouts again.
 
+A third gateway knows only the server that is killed: one long rollout streams through it at the
+kill, so a stream certainly in flight there ends with the error event whatever the load's timing.
+
 The gateways use a static ``--triton-url`` list (discovery by DNS is tested in test_gateway); no
 rollout may answer 500 while a server is up."""
 
@@ -25,6 +28,7 @@ from prom import metric, metrics
 
 from disk_client.gateway import GatewayClient
 from redis_server import RedisServer, free_port
+from sse import Stream
 
 ROOT = Path(__file__).resolve().parents[1]
 STEPS, K, USERS = 8, 30, 4
@@ -87,7 +91,8 @@ def test_loopback_cluster_survives_a_triton_server_dying_under_load(tmp_path):
                 s.start(timeout=240)
             urls = [s.grpc_url for s in servers]
             with GatewayProcess(urls, redis.url, tmp_path / "gw0.log") as g0, \
-                    GatewayProcess(urls, redis.url, tmp_path / "gw1.log") as g1:
+                    GatewayProcess(urls, redis.url, tmp_path / "gw1.log") as g1, \
+                    GatewayProcess(urls[:1], redis.url, tmp_path / "gw-pinned.log") as pinned:
                 env = dict(os.environ, DISK_CLUSTER_GATEWAYS=f"{g0.url},{g1.url}", DISK_CLUSTER_LOG=str(log),
                            DISK_CLUSTER_STEPS=str(STEPS), DISK_CLUSTER_K=str(K))
                 locust = subprocess.Popen(
@@ -100,6 +105,11 @@ def test_loopback_cluster_survives_a_triton_server_dying_under_load(tmp_path):
                     wait_for(lambda: all(steps_served(s) >= 3 * STEPS for s in servers), 180, "both servers under load")
                     # at a moment when rollouts are streaming from it
                     wait_for(lambda: streaming(servers[0]), 90, "rollouts streaming from server 0")
+                    # and one of them certainly: a long rollout from the gateway that knows only server 0,
+                    # killed under it once it streams (the load's short rollouts may all be between frames)
+                    probe = Stream(pinned.url, {"steps": 200, "seed": 7, "disk": {"diffusion_steps": K}})
+                    probe.start()
+                    assert probe.started.wait(60) and probe.is_alive(), "the pinned rollout did not stream"
                     killed_at = time.time()
                     servers[0].kill()
                     # the other one carries the load alone for a while
@@ -124,6 +134,11 @@ def test_loopback_cluster_survives_a_triton_server_dying_under_load(tmp_path):
             for s in servers:
                 s.stop()
 
+    # the pinned rollout ends with an error event, counting the frames that came
+    events = probe.events()
+    (kind, error), frames = events[-1], len(events) - 1
+    assert kind == "error" and error["kind"] == "backend" and error["steps_streamed"] == frames, events[-1]
+    assert 1 <= frames < 200, frames
     records = [json.loads(line) for line in log.read_text().splitlines()]
     check(records, killed_at, restarted_at)
     assert sessions_in_redis == USERS
@@ -154,8 +169,6 @@ def check(records, killed_at, restarted_at):
             assert r["error_kind"] == "backend" and r["steps_streamed"] == len(r["steps"]), r
             assert r["steps"] == list(range(len(r["steps"]))), r
             assert r["t_start"] < killed_at < r["t_end"], r  # only streams in flight at the kill
-    cut = [r for r in records if r["end"] == "error"]
-    assert cut, "no stream was in flight on the killed server: the test proved nothing"
     after = [r for r in records if r["t_start"] > killed_at]
     assert after and all(r["end"] == "summary" for r in after), [r for r in after if r["end"] != "summary"]
     assert any(r["t_start"] > restarted_at for r in records)

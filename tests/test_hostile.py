@@ -24,7 +24,7 @@ from hypothesis import HealthCheck, given, settings as hsettings, strategies as 
 from PIL import Image
 from pydantic import ValidationError
 from gateway_server import Gateway
-from sse import sse_events
+from sse import sse_events, strict_json
 
 from disk.gateway.app import create_app, decode_frame
 from disk.gateway.backends import Backend, EmbeddedBackend, StepEvent
@@ -172,13 +172,6 @@ def without_timings(doc):
     for s in doc["steps"]:
         s.pop("timings")
     return doc
-
-
-def strict_json(text: str):
-    def refuse(name):
-        raise ValueError(f"not JSON: {name}")
-
-    return json.loads(text, parse_constant=refuse)
 
 
 def check_error(r, status, needle, limit=None) -> list[str]:
