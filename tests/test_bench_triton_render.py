@@ -7,8 +7,10 @@ parses); no timing is asserted."""
 from __future__ import annotations
 
 import json
+import statistics
 import time
 
+import pytest
 import torch
 
 from disk.bench import triton as bench
@@ -20,6 +22,7 @@ from disk.bench.triton_sizing import (
     floor_cases,
     read_settings,
     rollout_repository,
+    threads_alone,
 )
 from disk.models import load_world_model
 from disk.orchestration import RolloutEngine
@@ -89,6 +92,27 @@ def _measurement() -> dict:
     res["picks"] = picks
     res["load"]["rollouts"] = res["load"]["sizing"] = bench._load()
     return res
+
+
+def test_overheads_are_taken_against_the_embedded_row_of_the_threads_triton_computed_with():
+    """A rollout alone on the orchestrator computes with its ``threads_alone`` (2 as shipped), as every
+    rollout of the latency rows is: the overheads subtract the embedded row of that thread count, and
+    the 1-thread target row no longer calls itself the stricter comparison."""
+    assert threads_alone(DEFAULT_MODEL_REPOSITORY) == 2
+    res = _measurement()
+    n = res["threads"]
+    if n < 2:
+        pytest.skip("torch's default here is 1 thread: the two embedded rows are one")
+    res["threads_alone"] = n
+    text = bench.render(res, k=K)
+    lat = res["latency"]["none"]
+    per_eval = (
+        statistics.median(t for t, _ in lat[bench.PER_EVALUATION])
+        - statistics.median(t for t, _ in lat[f"embedded ({n} threads)"])
+    ) / (2 * K)
+    assert f"Triton minus embedded at {n} threads (as Triton's networks computed: `threads_alone`), over {2 * K} evaluations): **{1000 * per_eval:.2f} ms**" in text
+    assert "the stricter comparison" not in text and f"computed these lone rollouts at {n} (`threads_alone`)" in text
+    assert f"networks and the decoder of a rollout that is the orchestrator's only one" in text
 
 
 def test_the_triton_section_renders_from_a_measurement():

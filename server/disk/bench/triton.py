@@ -3,7 +3,8 @@
 - latency per rollout step (batch 1) for policies ``none`` and ``disk``: embedded engine in this
   process at 1 torch thread (the CPU configuration of each Triton model) and at the default thread
   count (the embedded path's default settings), and Triton (gRPC stream to ``disk_rollout``,
-  networks by BLS);
+  networks by BLS; a rollout alone on the orchestrator computes with its ``threads_alone``, so the
+  overheads are taken against the embedded row of that thread count);
 - Triton's floor: BLS round trips from inside a stub to a trivial python model with our tensor
   sizes, beside the same requests to our ``trajdit`` / ``visdit`` (a bench-only repository: the
   model repository plus three generated models, in a temp dir);
@@ -45,6 +46,7 @@ from .triton_sizing import (
     measure_floor,
     rollout_repository,
     run_sizing,
+    threads_alone,
 )
 
 SECTION = "triton"
@@ -108,6 +110,7 @@ def run(seeds=tuple(range(6)), steps=3, throughput_steps=2, sizing: bool = True,
     counters = cpu_counters()
     with tempfile.TemporaryDirectory(prefix="disk-bench-triton-") as tmp:
         repo = floor_repository(Path(tmp) / "repo", model)
+        res["threads_alone"] = threads_alone(repo)
         # the default (a branch's whole sampling per request) and per-evaluation BLS, both up at once
         servers = {
             path: TritonServer.on_free_ports(
@@ -267,7 +270,7 @@ def render(res: dict, k: int = 100) -> str:
         "",
         f"Tiny model ({res.get('weights', 'random weights')}, the same in every path), batch 1, K = 100, CPU, same seeds and settings; Triton 2.51 from the "
         "nvidia-pytriton wheel, gRPC streaming to `disk_rollout`, networks reached by BLS `async_exec`, one "
-        "torch thread per model process (the CPU configuration). Two Triton servers, both up: `triton` is the "
+        f"torch thread per model process (the CPU configuration){_alone_text(res)}. Two Triton servers, both up: `triton` is the "
         "default (`triton_sampling` `per_branch`: each branch's whole sampling, its K diffusion steps and "
         "the controller with them, is one request to the branch model, so a rollout step makes three BLS "
         "requests: MST, TrajDiT, VisDiT); `triton (per evaluation)` sends one request per computed diffusion "
@@ -295,7 +298,8 @@ def render(res: dict, k: int = 100) -> str:
             )
             lines.append(f"| {policy} | {path} | {len(items)} | {m:.3f} | {ev:.1f} | {comp} |")
     pe = PER_EVALUATION if ("none", PER_EVALUATION) in med else "triton"
-    en, ed = med[("none", "embedded (1 thread)")][0], med[("disk", "embedded (1 thread)")][0]
+    like, n_like = _embedded_like_triton(res, med)
+    en, ed = med[("none", like)][0], med[("disk", like)][0]
     tn, td = med[("none", pe)][0], med[("disk", pe)][0]
     per_eval = (tn - en) / (2 * k)
     ev_d = med[("disk", pe)][1]
@@ -304,16 +308,15 @@ def render(res: dict, k: int = 100) -> str:
     bn, bd = med[("none", "triton")][0], med[("disk", "triton")][0]
     lines += [
         "",
-        f"- `triton` (the default, a branch per request): Triton minus embedded at 1 thread, per rollout step: "
+        f"- `triton` (the default, a branch per request): Triton minus embedded at {_threads_text(n_like)}, per rollout step: "
         f"**{1000 * (bn - en):+.0f} ms** (`none`), **{1000 * (bd - ed):+.0f} ms** (`disk`); three BLS requests a step",
-        f"- `{pe}`: serving overhead per network evaluation (policy `none`, Triton minus embedded at 1 thread, "
+        f"- `{pe}`: serving overhead per network evaluation (policy `none`, Triton minus embedded at {_threads_text(n_like)}, "
         f"over {2 * k} evaluations): **{1000 * per_eval:.2f} ms**",
         f"- `{pe}`: serving overhead per skipped step (policy `disk`: Triton minus embedded, less {ev_d:.0f} "
         f"evaluations at the per-evaluation overhead, over {skipped:.0f} skipped steps): **{1000 * per_skip:.3f} ms** "
         "(a skipped step issues no request, which the tests check on Triton's own request counters; what "
         "remains is the orchestrator's per-step work and the noise of a difference of medians)",
-        f"- DISK speedup per rollout step: `triton` {bn / bd:.2f}x, `{pe}` {tn / td:.2f}x, embedded (1 thread) "
-        f"{en / ed:.2f}x",
+        f"- DISK speedup per rollout step: `triton` {bn / bd:.2f}x, `{pe}` {tn / td:.2f}x, {like} {en / ed:.2f}x",
     ]
     lines += _render_floor(res, per_eval, k)
     lines += ["", "| path | policy | concurrent rollouts | rollout steps / s |", "|---|---|---|---|"]
@@ -338,9 +341,7 @@ def render(res: dict, k: int = 100) -> str:
     for policy in POLICIES:
         for path in (f"embedded ({dt} threads)", "embedded (1 thread)"):
             ratio = median_ratio_ci(lat[policy]["triton"], lat[policy][path])
-            what = (
-                "at default settings" if path != "embedded (1 thread)" else "held to 1 thread, the stricter comparison"
-            )
+            what = "at default settings" if path != "embedded (1 thread)" else _one_thread_text(res)
             met = "yes" if ratio.value <= TARGET_RATIO else "no"
             if ratio.lo <= TARGET_RATIO < ratio.hi:
                 met += " (the interval spans the goal)"
@@ -367,6 +368,36 @@ def render(res: dict, k: int = 100) -> str:
             )
     lines += ["", f"<!-- bench:{SECTION}:end -->", ""]
     return "\n".join(lines)
+
+
+def _embedded_like_triton(res: dict, med: dict) -> tuple[str, int]:
+    """The embedded row that computes with the torch threads Triton's networks used here: each
+    rollout of the latency rows is the orchestrator's only one, so they computed with its
+    ``threads_alone`` (0 or unset: each model's own count, 1 in the CPU configuration)."""
+    n = int(res.get("threads_alone") or 1)
+    path = "embedded (1 thread)" if n == 1 else f"embedded ({n} threads)"
+    return (path, n) if ("none", path) in med else ("embedded (1 thread)", 1)
+
+
+def _threads_text(n: int) -> str:
+    return "1 thread" if n == 1 else f"{n} threads (as Triton's networks computed: `threads_alone`)"
+
+
+def _alone_text(res: dict) -> str:
+    n = int(res.get("threads_alone") or 0)
+    if n <= 1:
+        return ""
+    return (
+        f", and {n} (`threads_alone`) for the networks and the decoder of a rollout that is the "
+        "orchestrator's only one, as every rollout of the latency rows is"
+    )
+
+
+def _one_thread_text(res: dict) -> str:
+    n = int(res.get("threads_alone") or 0)
+    if n <= 1:
+        return "held to 1 thread, the stricter comparison"
+    return f"held to 1 thread, where Triton's networks computed these lone rollouts at {n} (`threads_alone`)"
 
 
 def _load_caveat(load: dict) -> list[str]:

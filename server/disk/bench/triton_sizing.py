@@ -199,6 +199,15 @@ SETTING_PATTERNS = {
 }
 
 
+def threads_alone(repo: Path) -> int:
+    """The orchestrator's ``threads_alone`` in ``repo`` (0 where it is not set): the torch threads
+    its networks compute a rollout with while it is the orchestrator's only one."""
+    m = re.search(
+        r'key: "threads_alone" value: \{ string_value: "(\d+)"', (repo / "disk_rollout" / "config.pbtxt").read_text()
+    )
+    return int(m.group(1)) if m else 0
+
+
 def read_settings(cfg: Path) -> dict[str, list[int]]:
     """Every value of each sizing setting in ``cfg`` (one each in a network model's configuration)."""
     text = cfg.read_text()
