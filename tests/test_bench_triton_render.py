@@ -10,7 +10,6 @@ import json
 import statistics
 import time
 
-import pytest
 import torch
 
 from disk.bench import triton as bench
@@ -41,10 +40,21 @@ def _wire(result) -> Step:
     return Step(result.frames.numpy(), result.trajectory.numpy(), event)
 
 
-def _measurement() -> dict:
+def _at_threads(n: int, fn, *args):
+    own = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        return fn(*args)
+    finally:
+        torch.set_num_threads(own)
+
+
+def _measurement(threads: int | None = None) -> dict:
+    """``threads``: the count of the embedded row at default settings (torch's own here by default)."""
     model = load_world_model("analytic").model
     engine = RolloutEngine(model)
-    threads = torch.get_num_threads()
+    own = torch.get_num_threads()
+    threads = threads or own
     res: dict = {"latency": {}, "throughput": {}, "threads": threads, "weights": "analytic", "load": {}}
     res["load"]["start"] = bench._load()
     for name, settings in bench.POLICIES.items():
@@ -52,7 +62,7 @@ def _measurement() -> dict:
         emb = bench._embedded_steps(engine, model, cfg, [0], 2)
         res["latency"][name] = {
             "embedded (1 thread)": emb,
-            f"embedded ({threads} threads)": bench._embedded_steps(engine, model, cfg, [1], 2),
+            f"embedded ({threads} threads)": _at_threads(threads, bench._embedded_steps, engine, model, cfg, [1], 2),
             "triton": [(t, _wire(r)) for t, r in emb],
             bench.PER_EVALUATION: [(t, _wire(r)) for t, r in emb],
         }
@@ -99,11 +109,8 @@ def test_overheads_are_taken_against_the_embedded_row_of_the_threads_triton_comp
     rollout of the latency rows is: the overheads subtract the embedded row of that thread count, and
     the 1-thread target row no longer calls itself the stricter comparison."""
     assert threads_alone(DEFAULT_MODEL_REPOSITORY) == 2
-    res = _measurement()
-    n = res["threads"]
-    if n < 2:
-        pytest.skip("torch's default here is 1 thread: the two embedded rows are one")
-    res["threads_alone"] = n
+    res = _measurement(threads=2)  # the CPU configuration's threads_alone, whatever the suite's own count
+    n = res["threads_alone"] = 2
     text = bench.render(res, k=K)
     lat = res["latency"]["none"]
     per_eval = (

@@ -297,18 +297,34 @@ def test_splits():
 # sha256 of a few scenes' frames, poses and traffic, computed before the world was split into modules:
 # the scenes (and with them the training data and the evaluation) must stay bit-for-bit the same.
 # A change of numpy's build may move a last bit of the float math; then re-pin on purpose, not casually.
+# The float math also depends on the CPU numpy runs on: with AVX512_SKX numpy (1.26) evaluates its
+# float64 transcendental functions with its own SIMD kernels, elsewhere with the C library, and some
+# scenes come out a last bit apart (first seen on an AVX2 host, 2026-12-22). So each scene is pinned
+# for both paths (``None`` where both give the same bytes).
 PINNED = [
-    (None, 0, "fb9701ed1c290f1816d6e9bd93495c6c19a71e4e776a770fe6de54a7a557efff"),
-    (None, 1000001, "9c37ffc2127a1471a2c3f148554bd97641162aa4d844f6b5a4eed70a91c2dbc5"),
-    ("traffic", 3, "214f608965dbddb07a1ed3549a69350a7f0704d5aa43ddfbfe1183cd4db63518"),
-    ("lane_change", 2, "fa6e07fc78a8667416eee762ee2568232700ab68929b351bbd205533f76c6e19"),
-    ("braking", 1, "894002fdb459367a4e42d75ab56ed839137f52d1acbd81a8b59f76a8b9ceb787"),
-    ("s_curve", 4, "a5ddc430efc3064d8ec503cef2f6be209b4bd4f8c530ec8a51510ce35d9fb404"),
+    (None, 0, "fb9701ed1c290f1816d6e9bd93495c6c19a71e4e776a770fe6de54a7a557efff",
+     "4a0da1cf237f4d7783ba59c66408ac73136033c3079f4d9a04d00e0c8e943f9a"),
+    (None, 1000001, "9c37ffc2127a1471a2c3f148554bd97641162aa4d844f6b5a4eed70a91c2dbc5", None),
+    ("traffic", 3, "214f608965dbddb07a1ed3549a69350a7f0704d5aa43ddfbfe1183cd4db63518", None),
+    ("lane_change", 2, "fa6e07fc78a8667416eee762ee2568232700ab68929b351bbd205533f76c6e19",
+     "cd94d5523146cda9802accb6b67463a9b32e6c21cc9c9cb07a8f03c7215d12f8"),
+    ("braking", 1, "894002fdb459367a4e42d75ab56ed839137f52d1acbd81a8b59f76a8b9ceb787",
+     "c1878ae2f4b34c74449d6380406fe895ba73ffd35049a53952fedeb11e7324ea"),
+    ("s_curve", 4, "a5ddc430efc3064d8ec503cef2f6be209b4bd4f8c530ec8a51510ce35d9fb404", None),
 ]
 
 
-@pytest.mark.parametrize("scenario,seed,expected", PINNED)
-def test_scenes_are_pinned(scenario, seed, expected):
+def numpy_simd_math() -> bool:
+    """Whether numpy evaluates float64 transcendental functions with its AVX512_SKX kernels here."""
+    try:
+        from numpy._core._multiarray_umath import __cpu_features__ as features  # numpy 2
+    except ImportError:
+        from numpy.core._multiarray_umath import __cpu_features__ as features  # numpy 1
+    return bool(features.get("AVX512_SKX"))
+
+
+@pytest.mark.parametrize("scenario,seed,with_avx512,without", PINNED)
+def test_scenes_are_pinned(scenario, seed, with_avx512, without):
     import hashlib
 
     scene = Scene(seed) if scenario is None else Scene.from_scenario(scenario, seed, num_frames=120)
@@ -317,4 +333,5 @@ def test_scenes_are_pinned(scenario, seed, expected):
     h.update(scene.world_poses(0, scene.num_frames).tobytes())
     h.update(scene.delta_poses(1, 40).tobytes())
     h.update(scene.vehicle_states(6).tobytes())
-    assert h.hexdigest() == expected
+    expected = with_avx512 if numpy_simd_math() or without is None else without
+    assert h.hexdigest() == expected, f"numpy's AVX512_SKX math: {numpy_simd_math()}"
