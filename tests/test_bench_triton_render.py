@@ -53,8 +53,7 @@ def _measurement(threads: int | None = None) -> dict:
     """``threads``: the count of the embedded row at default settings (torch's own here by default)."""
     model = load_world_model("analytic").model
     engine = RolloutEngine(model)
-    own = torch.get_num_threads()
-    threads = threads or own
+    threads = threads or torch.get_num_threads()
     res: dict = {"latency": {}, "throughput": {}, "threads": threads, "weights": "analytic", "load": {}}
     res["load"]["start"] = bench._load()
     for name, settings in bench.POLICIES.items():

@@ -263,6 +263,7 @@ def _evals(item) -> float:
 def render(res: dict, k: int = 100) -> str:
     lat = res["latency"]
     dt = res["threads"]
+    alone = int(res.get("threads_alone") or 0)  # 0: not recorded (results of before), or not set
     load = res.get("load", {})
     lines = [
         f"<!-- bench:{SECTION}:start -->",
@@ -270,7 +271,7 @@ def render(res: dict, k: int = 100) -> str:
         "",
         f"Tiny model ({res.get('weights', 'random weights')}, the same in every path), batch 1, K = 100, CPU, same seeds and settings; Triton 2.51 from the "
         "nvidia-pytriton wheel, gRPC streaming to `disk_rollout`, networks reached by BLS `async_exec`, one "
-        f"torch thread per model process (the CPU configuration){_alone_text(res)}. Two Triton servers, both up: `triton` is the "
+        f"torch thread per model process (the CPU configuration){_alone_text(alone)}. Two Triton servers, both up: `triton` is the "
         "default (`triton_sampling` `per_branch`: each branch's whole sampling, its K diffusion steps and "
         "the controller with them, is one request to the branch model, so a rollout step makes three BLS "
         "requests: MST, TrajDiT, VisDiT); `triton (per evaluation)` sends one request per computed diffusion "
@@ -298,7 +299,7 @@ def render(res: dict, k: int = 100) -> str:
             )
             lines.append(f"| {policy} | {path} | {len(items)} | {m:.3f} | {ev:.1f} | {comp} |")
     pe = PER_EVALUATION if ("none", PER_EVALUATION) in med else "triton"
-    like, n_like = _embedded_like_triton(res, med)
+    like, n_like = _embedded_like_triton(alone, med)
     en, ed = med[("none", like)][0], med[("disk", like)][0]
     tn, td = med[("none", pe)][0], med[("disk", pe)][0]
     per_eval = (tn - en) / (2 * k)
@@ -341,7 +342,7 @@ def render(res: dict, k: int = 100) -> str:
     for policy in POLICIES:
         for path in (f"embedded ({dt} threads)", "embedded (1 thread)"):
             ratio = median_ratio_ci(lat[policy]["triton"], lat[policy][path])
-            what = "at default settings" if path != "embedded (1 thread)" else _one_thread_text(res)
+            what = "at default settings" if path != "embedded (1 thread)" else _one_thread_text(alone)
             met = "yes" if ratio.value <= TARGET_RATIO else "no"
             if ratio.lo <= TARGET_RATIO < ratio.hi:
                 met += " (the interval spans the goal)"
@@ -370,11 +371,11 @@ def render(res: dict, k: int = 100) -> str:
     return "\n".join(lines)
 
 
-def _embedded_like_triton(res: dict, med: dict) -> tuple[str, int]:
+def _embedded_like_triton(alone: int, med: dict) -> tuple[str, int]:
     """The embedded row that computes with the torch threads Triton's networks used here: each
     rollout of the latency rows is the orchestrator's only one, so they computed with its
-    ``threads_alone`` (0 or unset: each model's own count, 1 in the CPU configuration)."""
-    n = int(res.get("threads_alone") or 1)
+    ``threads_alone`` (0: each model's own count, 1 in the CPU configuration)."""
+    n = max(alone, 1)
     path = "embedded (1 thread)" if n == 1 else f"embedded ({n} threads)"
     return (path, n) if ("none", path) in med else ("embedded (1 thread)", 1)
 
@@ -383,8 +384,7 @@ def _threads_text(n: int) -> str:
     return "1 thread" if n == 1 else f"{n} threads (as Triton's networks computed: `threads_alone`)"
 
 
-def _alone_text(res: dict) -> str:
-    n = int(res.get("threads_alone") or 0)
+def _alone_text(n: int) -> str:
     if n <= 1:
         return ""
     return (
@@ -393,8 +393,7 @@ def _alone_text(res: dict) -> str:
     )
 
 
-def _one_thread_text(res: dict) -> str:
-    n = int(res.get("threads_alone") or 0)
+def _one_thread_text(n: int) -> str:
     if n <= 1:
         return "held to 1 thread, the stricter comparison"
     return f"held to 1 thread, where Triton's networks computed these lone rollouts at {n} (`threads_alone`)"
