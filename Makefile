@@ -31,6 +31,7 @@ help:
 	@echo "make bench-gpu - Epona at full size (random weights) on one GPU, minutes, into BENCHMARKS.md"
 	@echo "make smoke-epona - one rollout step of Epona at full size on the CPU (K=2), with its peak memory"
 	@echo "make eval   - the evaluation on 16 held-out scenes into BENCHMARKS.md (about 20 min; QUICK=1: about 1 min)"
+	@echo "make eval-policies - the step policies against full compute and DISK on 32 held-out scenes into BENCHMARKS.md (about 75 min; QUICK=1: about 1 min)"
 	@echo "make train  - train the frame codec, then the tiny model, on the synthetic world (about 1 h 40 min; RESUME=1 continues)"
 	@echo "make train-finetune - the fine-tune of make train's checkpoint (about 1 h; RESUME=1 continues)"
 	@echo "make train-traj - then TrajDiT alone on frozen MST features: the shipped checkpoint (about 1 h; RESUME=1 continues)"
@@ -97,6 +98,9 @@ smoke-epona: $(STAMP)
 
 eval: $(STAMP)
 	$(DISK) eval $(if $(QUICK),--quick) $(if $(SCENES),--scenes $(SCENES)) --json $(OUT)/eval.json --out BENCHMARKS.md
+
+eval-policies: $(STAMP)
+	$(DISK) eval-policies $(if $(QUICK),--quick) --json $(OUT)/policies.json --out BENCHMARKS.md
 
 # the shipped tiny checkpoint: the codec (14 min), then the world model (50 min) in the codec's latent,
 # then a decoder fine-tune (22 min; in the shipped run it ran beside the world model's last 20 min);

@@ -4,17 +4,26 @@ rule_files: [prometheus-rules.yml]
 evaluation_interval: 1m
 
 tests:
-  # the trajectory branch skips 70% of its steps (healthy), the vision branch 10% (collapsed)
+  # the trajectory branch skips 70% of its steps (healthy), the vision branch 10% (collapsed), summed
+  # over the step policies of the traffic (policy disk's and uniform's; disk's and none's, which skips none)
   - interval: 1m
     input_series:
-      - series: 'disk_network_evaluations_total{job="triton", instance="t:8002", branch="trajectory", decision="skipped"}'
-        values: '0+7x40'
-      - series: 'disk_network_evaluations_total{job="triton", instance="t:8002", branch="trajectory", decision="computed"}'
-        values: '0+3x40'
-      - series: 'disk_network_evaluations_total{job="triton", instance="t:8002", branch="vision", decision="skipped"}'
+      - series: 'disk_network_evaluations_total{job="triton", instance="t:8002", branch="trajectory", decision="skipped", policy="disk"}'
+        values: '0+6x40'
+      - series: 'disk_network_evaluations_total{job="triton", instance="t:8002", branch="trajectory", decision="computed", policy="disk"}'
+        values: '0+2x40'
+      - series: 'disk_network_evaluations_total{job="triton", instance="t:8002", branch="trajectory", decision="skipped", policy="uniform"}'
         values: '0+1x40'
-      - series: 'disk_network_evaluations_total{job="triton", instance="t:8002", branch="vision", decision="computed"}'
-        values: '0+9x40'
+      - series: 'disk_network_evaluations_total{job="triton", instance="t:8002", branch="trajectory", decision="computed", policy="uniform"}'
+        values: '0+1x40'
+      - series: 'disk_network_evaluations_total{job="triton", instance="t:8002", branch="vision", decision="skipped", policy="disk"}'
+        values: '0+1x40'
+      - series: 'disk_network_evaluations_total{job="triton", instance="t:8002", branch="vision", decision="computed", policy="disk"}'
+        values: '0+4x40'
+      - series: 'disk_network_evaluations_total{job="triton", instance="t:8002", branch="vision", decision="skipped", policy="none"}'
+        values: '0x40'
+      - series: 'disk_network_evaluations_total{job="triton", instance="t:8002", branch="vision", decision="computed", policy="none"}'
+        values: '0+5x40'
     promql_expr_test:
       - expr: round(disk:skip_ratio:rate5m, 0.0001)
         eval_time: 20m

@@ -3,13 +3,17 @@ Triton after a few rollouts: every panel's queries (with Grafana's variables fil
 would) return data, the template variables find the jobs and instances, the recording rules record and
 the alerting rules load without an evaluation error."""
 
+import importlib
 import json
 import re
 import shutil
 import subprocess
+import sys
 import time
+import types
 import urllib.parse
 from pathlib import Path
+from typing import get_args
 
 import httpx
 import pytest
@@ -78,6 +82,103 @@ def test_dashboard_variables_panels_and_descriptions():
     for needed in ("nv_inference_pending_request_count", "disk_gateway_backend_up", "nv_gpu_utilization",
                    "nv_gpu_memory_used_bytes", "nv_gpu_power_usage"):
         assert needed in names, needed
+
+
+def gateway_series() -> dict:
+    """The gateway's exported series at start: sample name -> the label sets (every label value is
+    pre-created, so the label values are all there)."""
+    from disk.gateway.metrics import GatewayMetrics
+
+    out: dict = {}
+    for family in GatewayMetrics(lambda: {"127.0.0.1:8001": True}).registry.collect():  # one backend server
+        for sample in family.samples:
+            out.setdefault(sample.name, []).append(dict(sample.labels))
+    return out
+
+
+def triton_series() -> dict:
+    """The same for the DISK metrics on Triton's endpoint: disk.triton.metrics over a stub of the Triton
+    python backend's module that records each metric's family and labels (and a histogram's le)."""
+    out: dict = {}
+
+    class MetricFamily:
+        COUNTER, GAUGE, HISTOGRAM = "counter", "gauge", "histogram"
+
+        def __init__(self, name, description, kind):
+            self.name, self.kind = name, kind
+            assert description
+
+        def Metric(self, labels, buckets=None):  # noqa: N802 - the Triton API's name
+            if self.kind == self.HISTOGRAM:
+                assert buckets
+                out.setdefault(self.name + "_bucket", []).append({**labels, "le": "+Inf"})
+                for suffix in ("_count", "_sum"):
+                    out.setdefault(self.name + suffix, []).append(dict(labels))
+            else:
+                out.setdefault(self.name, []).append(dict(labels))
+            return types.SimpleNamespace(increment=lambda v: None, observe=lambda v: None)
+
+    before = set(sys.modules)
+    had = sys.modules.get("triton_python_backend_utils")
+    sys.modules["triton_python_backend_utils"] = types.SimpleNamespace(MetricFamily=MetricFamily)
+    try:
+        importlib.import_module("disk.triton.metrics").RolloutMetrics()
+    finally:
+        for name in set(sys.modules) - before:  # the modules imported over the stub go with it
+            sys.modules.pop(name, None)
+        if had is None:
+            sys.modules.pop("triton_python_backend_utils", None)
+        else:
+            sys.modules["triton_python_backend_utils"] = had
+        import disk.triton as pkg
+
+        if "disk.triton.metrics" not in sys.modules and hasattr(pkg, "metrics"):
+            delattr(pkg, "metrics")
+    return out
+
+
+def test_panel_queries_name_exported_metrics_labels_and_values():
+    """Without a Prometheus: every DISK metric a panel queries is exported (by the gateway or Triton's
+    orchestrator), every label it matches, groups by or shows in the legend is one of that metric's, and
+    every value it matches exactly is exported; the policy panels cover the policies exactly."""
+    from disk.schemas import Policy
+
+    exported = {**gateway_series(), **triton_series()}
+    scrape = {"job", "instance"}  # Prometheus adds them to every series
+    for p in dashboard()["panels"]:
+        for t in p["targets"]:
+            e = t["expr"]
+            names = metric_names(e)
+            labels = set(scrape)
+            for name, matchers in re.findall(r"\b((?:nv|disk)_[a-z_]+)\{([^}]*)\}", e):
+                if name.startswith("nv_"):
+                    continue
+                assert name in exported, (p["title"], name)
+                own = set().union(*exported[name])
+                labels |= own
+                for label, op, value in re.findall(r'(\w+)\s*(=~|!~|!=|=)\s*"([^"]*)"', matchers):
+                    if label in scrape:
+                        continue
+                    assert label in own, (p["title"], name, label)
+                    if op == "=":
+                        assert value in {s.get(label) for s in exported[name]}, (p["title"], name, label, value)
+            if any(n.startswith("nv_") for n in names):
+                continue  # Triton's own metrics: their labels are Triton's
+            grouped = {x.strip() for by in re.findall(r"\bby \(([^)]*)\)", e) for x in by.split(",")}
+            assert grouped <= labels, (p["title"], grouped - labels)
+            shown = set(re.findall(r"\{\{(\w+)\}\}", t.get("legendFormat", "")))
+            assert shown <= grouped - {"le"}, (p["title"], shown)
+    panels = {p["title"]: p for p in dashboard()["panels"]}
+    for title, metric in (("Skip ratio by policy", "disk_network_evaluations_total"),
+                          ("Probes per second by policy", "disk_network_probes_total")):
+        (target,) = panels[title]["targets"]
+        assert metric in target["expr"] and "by (branch, policy)" in target["expr"], title
+        assert {s["policy"] for s in exported[metric]} == set(get_args(Policy)), metric
+    skipped = panels["Skip ratio by policy"]["targets"][0]["expr"]
+    assert 'decision="skipped"' in skipped and skipped.count("disk_network_evaluations_total") == 2
+    for name in ("disk_gateway_network_evaluations_total", "disk_gateway_network_probes_total",
+                 "disk_gateway_skip_ratio_bucket"):
+        assert {s["policy"] for s in exported[name]} == set(get_args(Policy)), name
 
 
 def test_gpu_panel_metrics_are_tritons_own():

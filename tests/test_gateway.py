@@ -5,6 +5,7 @@ import io
 import json
 import threading
 import time
+from typing import get_args
 
 import httpx
 import numpy as np
@@ -14,9 +15,11 @@ from PIL import Image
 from disk.gateway.app import create_app
 from disk.gateway.backends import EmbeddedBackend
 from disk.models import load_world_model
+from disk.schemas import Policy
 from disk.service import RolloutService
 from disk.world import Scene
 from gateway_server import Gateway, decisions_of, embedded_backend, embedded_run, settings
+from prom import metric
 from sse import sse_blocks, sse_events
 
 
@@ -138,7 +141,9 @@ def test_health_ready_metrics_docs(gw):
     text = httpx.get(gw.url + "/metrics").text
     for name in ("disk_gateway_request_duration_seconds_count", "disk_gateway_time_to_first_frame_seconds_count",
                  "disk_gateway_frames_streamed_total", "disk_gateway_active_rollouts",
-                 'disk_gateway_skip_ratio_count{branch="vision"}', 'disk_gateway_network_evaluations_total{branch="trajectory",decision="computed"}',
+                 'disk_gateway_skip_ratio_count{branch="vision",policy="disk"}',
+                 'disk_gateway_network_evaluations_total{branch="trajectory",decision="computed",policy="disk"}',
+                 'disk_gateway_network_probes_total{branch="vision",policy="disk"}',
                  'disk_gateway_errors_total{kind="invalid"}'):
         assert name in text, name
     api = httpx.get(gw.url + "/openapi.json").json()
@@ -156,6 +161,49 @@ def test_health_ready_metrics_docs(gw):
     for name in listed["scenarios"]:  # every listed preset is accepted
         assert httpx.post(gw.url + "/v1/rollouts", json={"steps": 1, "scenario": name, "stream": False,
                                                          "disk": {"diffusion_steps": 4}}, timeout=60).status_code == 200
+
+
+def test_metrics_by_step_policy(gw):
+    """Each rollout's steps land under its own step policy (``policy``: the request's disk.policy, the
+    Literal's values exactly), non-streamed and streamed; the probes counter is exported at 0 for every
+    policy and branch from the start, and neither policy here probes."""
+    from disk.gateway.metrics import POLICIES
+
+    assert POLICIES == get_args(Policy)
+    before = httpx.get(gw.url + "/metrics").text
+    for policy in POLICIES:
+        for b in ("trajectory", "vision"):
+            assert f'disk_gateway_network_probes_total{{branch="{b}",policy="{policy}"}} 0.0' in before, (b, policy)
+            assert f'disk_gateway_skip_ratio_count{{branch="{b}",policy="{policy}"}}' in before, (b, policy)
+            for d in ("computed", "skipped"):
+                assert f'disk_gateway_network_evaluations_total{{branch="{b}",decision="{d}",policy="{policy}"}}' in before
+    k, steps, batch = 8, 2, 2
+    for policy, extra, stream in (("uniform", {"uniform_steps": 3}, False), ("disk", {}, True)):
+        body = {"steps": steps, "batch": batch, "seed": 5, "stream": stream,
+                "disk": {"policy": policy, "diffusion_steps": k, **extra}}
+        r = httpx.post(gw.url + "/v1/rollouts", json=body, timeout=60)
+        assert r.status_code == 200, r.text
+        events = [e for kind, e in sse_events(r.text) if kind == "frame"] if stream else r.json()["steps"]
+        assert len(events) == steps and all("probes" not in e for e in events)
+        after = httpx.get(gw.url + "/metrics").text
+
+        def delta(name, **labels):
+            return metric(after, name, **labels) - metric(before, name, **labels)
+
+        for b in ("trajectory", "vision"):
+            computed = sum(sum(e["evaluations"][b]) for e in events)
+            if policy == "uniform" and b == "trajectory":
+                assert computed == 3 * batch * steps  # N evenly spaced steps per sample and rollout step
+            evaluations = "disk_gateway_network_evaluations_total"
+            assert delta(evaluations, branch=b, decision="computed", policy=policy) == computed
+            assert delta(evaluations, branch=b, decision="skipped", policy=policy) == k * batch * steps - computed
+            assert delta("disk_gateway_skip_ratio_count", branch=b, policy=policy) == batch * steps
+            for other in set(POLICIES) - {policy}:  # nothing under the other policies
+                assert delta(evaluations, branch=b, policy=other) == 0, (policy, other)
+                assert delta("disk_gateway_skip_ratio_count", branch=b, policy=other) == 0, (policy, other)
+            for any_policy in POLICIES:
+                assert metric(after, "disk_gateway_network_probes_total", branch=b, policy=any_policy) == 0
+        before = after
 
 
 def test_api_keys():

@@ -17,6 +17,7 @@ from disk.schemas import DiskConfig, RolloutRequest
 from disk.settings import Settings
 from disk_client.cli import build_parser as client_parser
 from disk_client.flags import field_name, flag_of
+from disk_client.protocol import POLICY_SETTINGS
 
 
 def sub(parser, name) -> argparse.ArgumentParser:
@@ -52,6 +53,8 @@ def test_every_disk_setting_is_in_the_openapi_document_and_a_triton_parameter():
         # Triton's flat parameters: each setting by its wire name (floats as decimal strings)
         value = f.default if f.default is not None else 2
         flat = {field_name(DiskConfig, name): repr(value) if isinstance(value, float) else value}
+        if name in POLICY_SETTINGS:  # a setting of some policies only: with the first that takes it
+            flat["policy"] = POLICY_SETTINGS[name][0]
         assert getattr(RolloutRequest.from_flat(flat).disk, name) == value, name
 
 

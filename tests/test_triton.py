@@ -3,6 +3,7 @@
 import json
 import re
 import time
+from typing import get_args
 
 import numpy as np
 import pytest
@@ -13,7 +14,7 @@ pytest.importorskip("tritonclient.grpc")
 
 from disk.models import load_world_model  # noqa: E402
 from disk.orchestration import RolloutEngine, replay_trace  # noqa: E402
-from disk.schemas import DiskConfig  # noqa: E402
+from disk.schemas import DiskConfig, Policy  # noqa: E402
 from disk.triton.launcher import TritonServer  # noqa: E402
 from disk.world import Scene, scene_contexts  # noqa: E402
 from disk_client.triton import RolloutError, assemble_trace, stream_rollout  # noqa: E402
@@ -248,6 +249,13 @@ def test_metrics_move_and_skipped_steps_issue_no_network_request(analytic_server
         skipped = metric(after, "disk_network_evaluations_total", branch=b, decision="skipped") - metric(
             before, "disk_network_evaluations_total", branch=b, decision="skipped")
         assert skipped == 2 * 2 * 100 - computed[b]
+        # under the request's step policy (disk, the default) only; every policy's probes exported, none made
+        for policy in get_args(Policy):
+            for d in ("computed", "skipped"):
+                moved = metric(after, "disk_network_evaluations_total", branch=b, decision=d, policy=policy) - metric(
+                    before, "disk_network_evaluations_total", branch=b, decision=d, policy=policy)
+                assert moved == (computed[b] if d == "computed" else 2 * 2 * 100 - computed[b]) * (policy == "disk")
+            assert f'disk_network_probes_total{{branch="{b}",policy="{policy}"}} 0' in after, (b, policy)
     # Triton's own counters: per evaluation, one request per call the sampler made, fewer than K per
     # step; per branch, one request per rollout step (both samples in it), whatever the calls inside
     for model, b in (("trajdit", "trajectory"), ("visdit", "vision")):

@@ -57,7 +57,7 @@ FORCE = "FORCE"  # bool [K]: visdit: the computes the gate forces (absent: no ga
 # the model's own ``threads``; a dynamic batch takes the largest asked)
 THREADS = "THREADS"
 SAMPLE = "SAMPLE"  # branch output, fp32 [..]: the clean sample
-RECORD = "RECORD"  # branch output, fp32 [8, K]: what the controller did (BranchRecord.pack)
+RECORD = "RECORD"  # branch output, fp32 [12, K]: what the controller did (BranchRecord.pack)
 CONTROLLER_S = "CONTROLLER_S"  # branch output, fp64 [1]: the controller's own seconds (the request's)
 
 # disk_rollout (decoupled; one response per rollout step)
@@ -77,8 +77,28 @@ NDJSON = "application/x-ndjson"
 SSE = "text/event-stream"
 
 BRANCHES = ("trajectory", "vision")
-Policy = Literal["disk", "none", "uniform"]
-Reuse = Literal["hold", "linear"]
+# the step policies (disk.orchestration.policies): the paper's DISK, full compute, the baselines and the
+# field's caches, and error_control (ours); ``fixed``, ``teacache`` and ``magcache`` read a calibration
+Policy = Literal["disk", "none", "uniform", "fixed", "teacache", "magcache", "first_block", "error_control"]
+CALIBRATED_POLICIES = ("fixed", "teacache", "magcache")
+# the policies that measure something before they decide (a probe: a fraction of an evaluation)
+PROBING_POLICIES = ("teacache", "first_block")
+# the policies beside DISK that take threshold, max_run, keep_first and keep_last
+ADAPTIVE_POLICIES = ("teacache", "magcache", "first_block", "error_control")
+BUDGET_POLICIES = ("fixed", "error_control")
+# how a skipped step forms its velocity: a forecast in t of order 0 (hold), 1 (linear) or 2 (taylor2)
+# from the sample's last computed velocities
+Reuse = Literal["hold", "linear", "taylor2"]
+REUSE_ORDER = {"hold": 0, "linear": 1, "taylor2": 2}
+# the settings only some policies read (any other policy refuses them), and which
+POLICY_SETTINGS: dict[str, tuple[str, ...]] = {
+    "uniform_steps": ("uniform",),
+    "budget": BUDGET_POLICIES,
+    "threshold": ADAPTIVE_POLICIES,
+    "max_run": ADAPTIVE_POLICIES,
+    "keep_first": ("fixed", *ADAPTIVE_POLICIES),
+    "keep_last": ("fixed", *ADAPTIVE_POLICIES),
+}
 # trajectory_to_vision: the paper's gate (the trajectory's sigma_i forces vision compute); the
 # others forward only some parts of that sigma (see disk.orchestration.controller.GATE_FLAGS)
 Gate = Literal["trajectory_to_vision", "none", "trajectory_to_vision_warmup_stall", "trajectory_to_vision_cap"]
@@ -146,12 +166,14 @@ class DiskConfig(WireModel):
 
     policy: Policy = Field(
         "disk",
-        description="disk: the DISK controller; none: every step computed; uniform: N evenly spaced computed steps",
+        description="disk: the DISK controller (the paper's); none: every step computed; uniform: N evenly "
+        "spaced computed steps; fixed: a calibrated schedule of budget steps; teacache, magcache, first_block: "
+        "the field's caches; error_control: skip runs set by a step-size controller on the reuse rule's error",
     )
     reuse: Reuse = Field(
         "hold",
-        description="how a skipped step forms its velocity: the cached one (hold) or "
-        "extrapolated from the last two (linear)",
+        description="how a skipped step forms its velocity: the cached one (hold), extrapolated in t from "
+        "the last two (linear) or the last three (taylor2) computed velocities",
     )
     diffusion_steps: int = Field(100, ge=1, le=MAX_DIFFUSION_STEPS, description="K, diffusion steps per branch")
     theta: float = Field(
@@ -176,6 +198,44 @@ class DiskConfig(WireModel):
         description="policy uniform: computed steps per branch (<= K; default K // 2)",
     )
 
+    budget: int | None = Field(
+        None,
+        ge=1,
+        le=MAX_DIFFUSION_STEPS,
+        description="policies fixed and error_control: network evaluations per branch and rollout step (<= K; "
+        "fixed computes exactly this many, error_control at most this many); default: the policy's own",
+    )
+    threshold: float | None = Field(
+        None,
+        ge=0.0,
+        le=100.0,
+        allow_inf_nan=False,
+        description="teacache: bound on the accumulated rescaled input change; magcache: on the accumulated "
+        "magnitude-ratio error; first_block: on the relative change of the first block's residual; "
+        "error_control: the local error tolerance; default: the policy's own",
+    )
+    max_run: int | None = Field(
+        None,
+        ge=0,
+        le=MAX_DIFFUSION_STEPS,
+        description="teacache, magcache, first_block, error_control: the longest run of skipped steps; "
+        "default: the policy's own",
+    )
+    keep_first: int | None = Field(
+        None,
+        ge=1,
+        le=MAX_DIFFUSION_STEPS,
+        description="fixed, teacache, magcache, first_block, error_control: the first steps always computed "
+        "(<= K); default: the policy's own",
+    )
+    keep_last: int | None = Field(
+        None,
+        ge=0,
+        le=MAX_DIFFUSION_STEPS,
+        description="fixed, teacache, magcache, first_block, error_control: the last steps always computed "
+        "(<= K); default: the policy's own",
+    )
+
     @model_validator(mode="before")
     @classmethod
     def _default_warmup(cls, data: Any) -> Any:
@@ -186,13 +246,31 @@ class DiskConfig(WireModel):
                 data = {**data, "warmup": k}
         return data
 
-    @field_validator("warmup", "uniform_steps")
+    @field_validator("warmup", "uniform_steps", "budget", "keep_first", "keep_last")
     @classmethod
     def _at_most_k(cls, v: int | None, info: ValidationInfo) -> int | None:
         k = info.data.get("diffusion_steps")
         if v is not None and k is not None and v > k:
             raise ValueError(f"must be <= diffusion_steps ({k})")
         return v
+
+    @model_validator(mode="after")
+    def _settings_of_the_policy(self) -> DiskConfig:
+        # a setting the chosen policy does not read is refused, never silently ignored
+        for name, policies in POLICY_SETTINGS.items():
+            if getattr(self, name) is not None and self.policy not in policies:
+                raise located(name, f"policy {self.policy} does not take it (policies: {', '.join(policies)})")
+        first, last = self.keep_first or 0, self.keep_last or 0
+        if first + last > self.diffusion_steps:
+            raise located("keep_last", f"keep_first + keep_last must be <= diffusion_steps ({self.diffusion_steps})")
+        if self.budget is not None and first + last > self.budget:
+            raise located("budget", f"must be >= keep_first + keep_last ({first + last})")
+        return self
+
+    @property
+    def reuse_order(self) -> int:
+        """The order q of the reuse rule's forecast (hold 0, linear 1, taylor2 2)."""
+        return REUSE_ORDER[self.reuse]
 
     @property
     def uniform_count(self) -> int:
@@ -215,6 +293,9 @@ class DiskConfig(WireModel):
         }
         if self.policy == "uniform":
             out["uniform_steps"] = self.uniform_count
+        for name in ("budget", "threshold", "max_run", "keep_first", "keep_last"):
+            if getattr(self, name) is not None:
+                out[name] = getattr(self, name)
         return out
 
     @classmethod
@@ -229,6 +310,13 @@ class BranchSummary(WireModel):
     skip: Count
     compute_ratio: Ratio
     safety_ratio: Ratio
+    tolerance: float | None = Field(
+        None,
+        gt=0.0,
+        le=1e6,
+        allow_inf_nan=False,
+        description="policy error_control: the seeded tolerance of the next rollout step (absent otherwise)",
+    )
 
 
 class SeedState(WireModel):
@@ -249,7 +337,7 @@ class SeedState(WireModel):
 # a float on Triton's flat transport travels as a decimal string (request parameters hold only
 # integers, booleans and strings): this is the only spelling parsed, for float fields only
 _DECIMAL = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?|[+-]?(inf|infinity|nan)", re.IGNORECASE)
-_FLAT_FLOATS = {"theta", "eps", "gamma", "lambda", "lambda_"}
+_FLAT_FLOATS = {"theta", "eps", "gamma", "lambda", "lambda_", "threshold"}
 
 
 class RolloutRequest(WireModel):
@@ -468,6 +556,11 @@ class StepEvent(BaseModel):
         ..., description="per sample the summaries of this step: pass them back as seed_states"
     )
     evaluations: BranchCounts = Field(..., description="network evaluations per sample")
+    probes: BranchCounts | None = Field(
+        None,
+        description="policies teacache and first_block: partial network calls per sample (a probe costs a "
+        "fraction of an evaluation: teacache's the first block's input modulation, first_block's the first block)",
+    )
     decisions: BranchDecisions
     gate_triggers: list[int] = Field(..., description="per sample the vision steps the gate forced")
     network_calls: dict[str, int] = Field(default_factory=dict, description="network calls of the batch")

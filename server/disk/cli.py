@@ -20,7 +20,7 @@ from pydantic import ValidationError
 from disk_client.flags import add_model_flags, given, namer
 
 from .models.registry import ROLLOUT_MODELS
-from .schemas import DiskConfig, RolloutRequest, describe_validation_error
+from .schemas import CALIBRATED_POLICIES, DiskConfig, RolloutRequest, describe_validation_error
 from .settings import Settings, get_settings
 
 # the request fields and service settings ``disk rollout`` takes (its DISK settings: every field)
@@ -42,7 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="DISK-Serve: dynamic inference skipping for driving world models",
         epilog="also: disk train-codec ... (train the frame codec), disk train ... (train the tiny model on the world), "
         "disk train-traj ... (fine-tune TrajDiT alone on frozen MST features), "
-        "disk eval ... (the evaluation), disk convert-epona ... (Epona's released weights into a checkpoint); "
+        "disk eval ... (the evaluation), disk eval-policies ... (the step policies compared), disk calibrate ... "
+        "(the calibration of the calibrated step policies), disk convert-epona ... (Epona's released weights into a checkpoint); "
         "see --help of each",
     )
     from . import __version__
@@ -63,8 +64,18 @@ def build_parser() -> argparse.ArgumentParser:
     disk = add_model_flags(r.add_argument_group("DISK settings"), DiskConfig)
     r.set_defaults(handler=cmd_rollout, subparser=r, flags=(request, service, disk))
 
-    rp = sub.add_parser("replay", help="replay a trace: re-derive every decision from its diffs")
+    rp = sub.add_parser(
+        "replay", help="replay a trace: re-derive every decision from its diffs (and its policy's signals)"
+    )
     rp.add_argument("trace", metavar="FILE")
+    rp.add_argument(
+        "--calibration",
+        metavar="FILE",
+        default=None,
+        help="policies fixed, teacache, magcache: the calibration the trace was made with (default: the one "
+        "shipped for --model)",
+    )
+    rp.add_argument("--model", default="tiny", help="the model whose shipped calibration is meant (default: tiny)")
     rp.set_defaults(handler=cmd_replay, subparser=rp)
 
     w = sub.add_parser("world", help="render a scene of the synthetic world")
@@ -264,11 +275,15 @@ def human_summary(s: dict) -> str:
 # -- disk replay / disk world ------------------------------------------------------------------
 def cmd_replay(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     from .orchestration import replay_trace
+    from .orchestration.calibration import load_calibration
 
     try:
         trace = json.loads(Path(args.trace).read_text())
-        report = replay_trace(trace)
-    except (OSError, ValueError, KeyError, TypeError) as e:
+        calibration = None
+        if trace.get("config", {}).get("policy") in CALIBRATED_POLICIES:
+            calibration = load_calibration(args.model, args.calibration)
+        report = replay_trace(trace, calibration)
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
         print(f"disk replay: cannot read trace {args.trace}: {e}", file=sys.stderr)
         return 2
     if report.ok:
@@ -334,6 +349,8 @@ def cmd_triton(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int
 # subcommands with their own argument parsers
 DELEGATED = {
     "eval": "disk.evaluation.runner",
+    "calibrate": "disk.evaluation.calibrate",
+    "eval-policies": "disk.evaluation.policies",
     "train": "disk.training.train",
     "convert-epona": "disk.models.epona.convert",
     "train-codec": "disk.training.codec",

@@ -14,7 +14,10 @@ from disk_client.errors import (
     located,
 )
 from disk_client.protocol import (
+    ADAPTIVE_POLICIES,
     BRANCHES,
+    BUDGET_POLICIES,
+    CALIBRATED_POLICIES,
     MAX_BATCH,
     MAX_CONTEXT_FRAMES,
     MAX_DIFFUSION_STEPS,
@@ -24,6 +27,8 @@ from disk_client.protocol import (
     MAX_ROLLOUT_STEPS,
     MAX_SEED,
     MAX_START_STEP,
+    PROBING_POLICIES,
+    REUSE_ORDER,
     SCENARIO_FIELDS,
     STRICT,
     BranchSummary,
@@ -55,6 +60,11 @@ from disk_client.protocol import (
 )
 
 __all__ = [
+    "ADAPTIVE_POLICIES",
+    "BUDGET_POLICIES",
+    "CALIBRATED_POLICIES",
+    "PROBING_POLICIES",
+    "REUSE_ORDER",
     "MAX_ERROR_CHARS",
     "MAX_INPUT_CHARS",
     "MAX_PROBLEMS",

@@ -169,6 +169,9 @@ class RolloutService:
         if req.seed_states is not None and len(req.seed_states) != batch:
             raise InvalidRequest(f"seed_states: expected {batch} entries (one per sample), got {len(req.seed_states)}")
         assert poses is not None  # both or neither, checked above; a scenario gives both
+        problem = self.engine.networks.policy_problem(req.disk)
+        if problem is not None:
+            raise InvalidRequest(f"disk.policy: {problem}")
         return frames, poses
 
     async def acontext(

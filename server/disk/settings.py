@@ -30,6 +30,11 @@ class Settings(BaseSettings):
         "auto", description="Epona weights' dtype (auto: bfloat16 on CUDA, float32 on the CPU)"
     )
     compile: bool = Field(False, description="Epona: torch.compile the TrajDiT and VisDiT evaluations")
+    calibration: str | None = Field(
+        None,
+        description="a calibration file of the calibrated step policies (fixed, teacache, magcache), made by "
+        "disk calibrate (default: the one shipped for the model, where there is one)",
+    )
 
     # -- the HTTP gateway
     backend: Literal["auto", "embedded", "triton"] = Field(

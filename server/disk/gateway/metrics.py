@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import get_args
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from prometheus_client.core import GaugeMetricFamily
 
-from ..schemas import BRANCHES
+from ..schemas import BRANCHES, Policy
 
 LATENCY = (0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120)
 # the kinds of disk_gateway_errors_total: answered before the stream (invalid_header 400: a malformed
@@ -27,6 +28,8 @@ ERROR_KINDS = (
     "disconnected",
 )
 RATIO = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
+# the values of the ``policy`` label: the request's step policies (DiskConfig.policy), a bounded set
+POLICIES: tuple[str, ...] = get_args(Policy)
 
 
 class BackendUp:
@@ -72,15 +75,24 @@ class GatewayMetrics:
         self.active = Gauge("disk_gateway_active_rollouts", "Rollouts in flight", registry=r)
         self.skip_ratio = Histogram(
             "disk_gateway_skip_ratio",
-            "Skipped share of the diffusion steps per sample and rollout step",
-            ["branch"],
+            "Skipped share of the diffusion steps per sample and rollout step, by branch and step policy",
+            ["branch", "policy"],
             buckets=RATIO,
             registry=r,
         )
+        # the name predates the probes: decision="skipped" counts steps that made no evaluation
         self.evaluations = Counter(
             "disk_gateway_network_evaluations_total",
-            "Diffusion steps by branch and decision",
-            ["branch", "decision"],
+            "Diffusion steps by branch, decision and step policy (computed: a network evaluation; "
+            "skipped: a skipped diffusion step, no evaluation)",
+            ["branch", "decision", "policy"],
+            registry=r,
+        )
+        self.probes = Counter(
+            "disk_gateway_network_probes_total",
+            "Probes by branch and step policy (partial network calls of policies teacache and first_block, "
+            "each a fraction of an evaluation)",
+            ["branch", "policy"],
             registry=r,
         )
         self.errors = Counter("disk_gateway_errors_total", "Errors by kind", ["kind"], registry=r)
@@ -107,19 +119,28 @@ class GatewayMetrics:
         for kind in ERROR_KINDS:
             self.errors.labels(kind=kind)
         for b in BRANCHES:
-            self.skip_ratio.labels(branch=b)
-            for d in ("computed", "skipped"):
-                self.evaluations.labels(branch=b, decision=d)
+            for p in POLICIES:
+                self.skip_ratio.labels(branch=b, policy=p)
+                self.probes.labels(branch=b, policy=p)
+                for d in ("computed", "skipped"):
+                    self.evaluations.labels(branch=b, decision=d, policy=p)
 
-    def observe_step(self, ev) -> None:
+    def observe_step(self, ev, policy: Policy) -> None:
+        """One rollout step of a request whose step policy is ``policy`` (its ``disk.policy``)."""
         batch = len(ev.frames)
         self.frames.inc(batch)
+        probes = ev.info.get("probes")  # only from the policies that probe
         for b in BRANCHES:
+            computed = self.evaluations.labels(branch=b, decision="computed", policy=policy)
+            skipped = self.evaluations.labels(branch=b, decision="skipped", policy=policy)
+            ratio = self.skip_ratio.labels(branch=b, policy=policy)
             for s, dec in zip(ev.info["evaluations"][b], ev.info["decisions"][b]):
                 k = len(dec)
-                self.evaluations.labels(branch=b, decision="computed").inc(s)
-                self.evaluations.labels(branch=b, decision="skipped").inc(k - s)
-                self.skip_ratio.labels(branch=b).observe((k - s) / k)
+                computed.inc(s)
+                skipped.inc(k - s)
+                ratio.observe((k - s) / k)
+            if probes is not None:
+                self.probes.labels(branch=b, policy=policy).inc(sum(probes[b]))
 
     # -- the backend's events (disk.gateway.backends.BackendEvents)
     def failover(self, server: str, reason: str) -> None:

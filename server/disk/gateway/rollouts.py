@@ -30,6 +30,7 @@ from disk_client.protocol import NDJSON, summarize
 from ..schemas import (
     MAX_ERROR_CHARS,
     ErrorEvent,
+    Policy,
     RolloutBody,
     RolloutResult,
     StepEvent,
@@ -323,9 +324,9 @@ class RolloutServing:
             if first is not None:
                 self.metrics.first_frame.observe(time.perf_counter() - t_start)
             if not body.stream:
-                return await self.whole(events, first, cancelled), False
+                return await self.whole(events, first, cancelled, body.disk.policy), False
             ndjson = NDJSON in request.headers.get("accept", "")
-            stream = self.events(events, first, cancelled, slot, ndjson)
+            stream = self.events(events, first, cancelled, slot, ndjson, body.disk.policy)
             handed_off = True  # the stream watches the connection, and closes the backend's stream
         finally:
             watcher.cancel()
@@ -343,15 +344,17 @@ class RolloutServing:
             headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
         ), True
 
-    async def whole(self, events: AsyncGenerator[BackendStep, None], first, cancelled: threading.Event) -> Response:
+    async def whole(
+        self, events: AsyncGenerator[BackendStep, None], first, cancelled: threading.Event, policy: Policy
+    ) -> Response:
         """A non-streamed rollout: one JSON document (the slot stays with the handler)."""
         steps = []
         try:
             for ev in [first] if first is not None else []:
-                self.metrics.observe_step(ev)
+                self.metrics.observe_step(ev, policy)
                 steps.append(wire_step(ev))
             async for ev in events:
-                self.metrics.observe_step(ev)
+                self.metrics.observe_step(ev, policy)
                 steps.append(wire_step(ev))
         except Exception as e:  # noqa: BLE001
             if cancelled.is_set():
@@ -364,7 +367,13 @@ class RolloutServing:
         return Response(text, media_type="application/json")
 
     async def events(
-        self, events: AsyncGenerator[BackendStep, None], first, cancelled: threading.Event, slot: Slot, ndjson: bool
+        self,
+        events: AsyncGenerator[BackendStep, None],
+        first,
+        cancelled: threading.Event,
+        slot: Slot,
+        ndjson: bool,
+        policy: Policy,
     ):
         """The stream's events as (kind, text, id): a ``frame`` per step, then ``summary`` or ``error``;
         the text is the SSE data, or with ``ndjson`` a whole NDJSON line. It holds the slot and
@@ -381,7 +390,7 @@ class RolloutServing:
                 ev = pending.pop() if pending else await anext(events, None)
                 if ev is None:
                     break
-                self.metrics.observe_step(ev)
+                self.metrics.observe_step(ev, policy)
                 event = wire_step(ev)
                 out = text("frame", event)
                 steps.append(event.model_copy(update={"frames": None}))

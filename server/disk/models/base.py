@@ -3,7 +3,9 @@
 The rollout engine and the sampler only ever talk to a :class:`WorldModel`. Two kinds fill it:
 the neural Epona-style model (MST + TrajDiT + VisDiT + a frame codec) and the analytic backend
 (a velocity field with a closed-form solution). A later transport (Triton) fills the same three
-network calls with remote requests.
+network calls with remote requests. Models made of transformer blocks also offer partial calls of a
+branch network (:meth:`WorldModel.probe`, ``head``, ``rest``, ``finish``: ``supports_probes``),
+which the caching step policies (teacache, first_block) need.
 
 Conventions (Epona's):
 - rectified flow, ``x_t = t * data + (1 - t) * noise``, the networks predict ``data - noise``;
@@ -23,7 +25,20 @@ from abc import ABC, abstractmethod
 
 import torch
 
+from disk_client.protocol import BRANCHES, PROBING_POLICIES
+
 Cond = dict[str, torch.Tensor]
+# the state of a partial network call (see WorldModel.head): batch-first tensors by name
+State = dict[str, torch.Tensor]
+
+
+def probes_unsupported(model: str, policy: str) -> ValueError:
+    """The error of a policy that needs partial network calls (``PROBING_POLICIES``: teacache
+    probes, first_block runs the head, the rest or the finish) on a model without them."""
+    return ValueError(
+        f"policy {policy}: model {model} has no transformer blocks to probe "
+        f"(policies that need probes: {', '.join(PROBING_POLICIES)})"
+    )
 
 
 class FrameCodec(ABC):
@@ -105,6 +120,68 @@ class WorldModel(ABC):
     def vision_velocity(self, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor) -> torch.Tensor:
         """VisDiT: one evaluation, ``x [b, tokens, C]``, ``pose [b, 3]`` (the first predicted pose,
         normalised) -> velocity."""
+
+    # -- partial network calls (the step policies that cache: teacache, first_block) -------------
+    # ``branch``: "trajectory" or "vision"; ``pose``: the vision's (None for the trajectory). A
+    # model made of transformer blocks overrides ``supports_probes`` and the ``_probe``, ``_head``,
+    # ``_rest`` and ``_finish`` hooks; the others raise :func:`probes_unsupported`.
+    @property
+    def supports_probes(self) -> bool:
+        """Whether :meth:`probe`, :meth:`head`, :meth:`rest` and :meth:`finish` are available."""
+        return False
+
+    def _partial(self, branch: str, policy: str, pose: torch.Tensor | None = None, with_pose: bool = False) -> None:
+        if not self.supports_probes:
+            raise probes_unsupported(self.name, policy)
+        if branch not in BRANCHES:
+            raise ValueError(f"branch: one of {', '.join(BRANCHES)}, got {branch!r}")
+        if with_pose and branch == "vision" and pose is None:
+            raise ValueError("pose: the vision branch needs the first predicted pose")
+
+    def probe(
+        self, branch: str, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """TeaCache's indicator ``[b, L, w]`` float32: the first transformer block's
+        timestep-modulated input on the ``x`` stream; no attention, no further block runs."""
+        self._partial(branch, "teacache", pose, with_pose=True)
+        return self._probe(branch, x, t, cond, pose)
+
+    def head(
+        self, branch: str, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor | None = None
+    ) -> State:
+        """The input embeddings and the first double-stream block: the state :meth:`rest` and
+        :meth:`finish` go on from (batch-first tensors), with at least ``x`` and ``ctx`` (the two
+        streams after the block), ``vec`` (the adaLN vector) and ``residual`` (float32: the block's
+        output minus its input on the ``x`` stream, FirstBlockCache's indicator)."""
+        self._partial(branch, "first_block", pose, with_pose=True)
+        return self._head(branch, x, t, cond, pose)
+
+    def rest(self, branch: str, state: State) -> State:
+        """The blocks after the first, the final layer and the velocity's post-processing on a
+        :meth:`head` state: ``velocity`` (float32, the velocity call's) and ``rest`` (float32: the
+        ``x`` tokens the final layer reads minus ``state["x"]``)."""
+        self._partial(branch, "first_block")
+        return self._rest(branch, state)
+
+    def finish(self, branch: str, state: State, rest: torch.Tensor) -> torch.Tensor:
+        """The velocity (float32) from a :meth:`head` state and a (cached) ``rest`` residual: the
+        final layer and the post-processing only."""
+        self._partial(branch, "first_block")
+        return self._finish(branch, state, rest)
+
+    def _probe(
+        self, branch: str, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor | None
+    ) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _head(self, branch: str, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor | None) -> State:
+        raise NotImplementedError
+
+    def _rest(self, branch: str, state: State) -> State:
+        raise NotImplementedError
+
+    def _finish(self, branch: str, state: State, rest: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
 
 
 class TorchNetworks:

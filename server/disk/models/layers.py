@@ -10,7 +10,9 @@ Everything here is plain PyTorch written for this project:
 - :func:`attention`: multi-head attention through ``F.scaled_dot_product_attention``;
 - :class:`Modulation` / :func:`modulate`: adaLN shift/scale/gate from a conditioning vector;
 - :class:`DoubleStreamBlock` and :class:`SingleStreamBlock`: Flux-style MM-DiT blocks;
-- :class:`FinalLayer`: adaLN-modulated output projection.
+- :class:`FinalLayer`: adaLN-modulated output projection;
+- :func:`mmdit_trunk` and its pieces :func:`trunk_probe`, :func:`trunk_head`, :func:`trunk_rest`,
+  :func:`trunk_finish` (the partial calls of the caching step policies), :class:`TrunkNetwork`.
 
 Initialisation is PyTorch's default (small uniform, fan-in scaled) everywhere; nothing is
 zero-initialised, so a network with random weights gives a non-trivial output.
@@ -247,10 +249,19 @@ class DoubleStreamBlock(nn.Module):
         self.img = _Stream(width, heads, mlp_ratio, cond_dim, qkv_bias)
         self.ctx = _Stream(width, heads, mlp_ratio, cond_dim, qkv_bias)
 
-    def _qkv(self, s: _Stream, x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor):
-        q, k, v = split_heads(s.qkv(modulate(s.norm1(x), shift, scale)), self.heads)
+    @staticmethod
+    def _modulated(s: _Stream, x: torch.Tensor, mod: Sequence[torch.Tensor]) -> torch.Tensor:
+        return modulate(s.norm1(x), mod[0], mod[1])
+
+    def _qkv(self, s: _Stream, h: torch.Tensor):
+        q, k, v = split_heads(s.qkv(h), self.heads)
         q, k = s.qk_norm(q, k)
         return q, k, v
+
+    def modulated_input(self, img: torch.Tensor, vec: torch.Tensor) -> torch.Tensor:
+        """The ``img`` stream's timestep-modulated input ``modulate(norm1(img), shift, scale)``, what
+        its attention's qkv projection reads (no attention computed): TeaCache's indicator."""
+        return self._modulated(self.img, img, self.img.mod(vec))
 
     @staticmethod
     def _finish(s: _Stream, x: torch.Tensor, attn: torch.Tensor, mod: Sequence[torch.Tensor]):
@@ -264,8 +275,8 @@ class DoubleStreamBlock(nn.Module):
         """``img [B, Li, w]``, ``ctx [B, Lc, w]``, ``vec [B, cond_dim]``; ``rope`` covers
         ``cat(ctx, img)``. Returns the updated ``(img, ctx)``."""
         im, cm = self.img.mod(vec), self.ctx.mod(vec)
-        iq, ik, iv = self._qkv(self.img, img, im[0], im[1])
-        cq, ck, cv = self._qkv(self.ctx, ctx, cm[0], cm[1])
+        iq, ik, iv = self._qkv(self.img, self._modulated(self.img, img, im))
+        cq, ck, cv = self._qkv(self.ctx, self._modulated(self.ctx, ctx, cm))
         q, k, v = (torch.cat(p, dim=2) for p in ((cq, iq), (ck, ik), (cv, iv)))
         a = attention(q, k, v, rope)
         lc = ctx.shape[1]
@@ -316,8 +327,86 @@ class FinalLayer(nn.Module):
         return self.linear(modulate(self.norm(x), shift, scale))
 
 
+# -- the MM-DiT trunk, whole or in pieces -----------------------------------------------------------
+# The trunk shared by VisDiT and TrajDiT (ours and Epona's): double-stream blocks over (x, ctx), then
+# single-stream blocks over ``cat(ctx, x)``, then the final adaLN layer on the ``x`` tokens. The
+# blocks and ``final`` are any modules with the call signatures of :class:`DoubleStreamBlock`
+# (and its ``modulated_input``), :class:`SingleStreamBlock` and :class:`FinalLayer` (Epona's own
+# layers among them). Step policies that cache need it in pieces, and the whole trunk is those
+# pieces in a row, so that a pieced evaluation is the whole one by construction:
+#
+# - :func:`trunk_probe`: the first double block's modulated ``x`` input (TeaCache's indicator);
+# - :func:`trunk_head`: the first double block; its state carries the ``x`` stream's residual
+#   (FirstBlockCache's indicator);
+# - :func:`trunk_rest`: the other blocks and the final layer; also the residual of those blocks;
+# - :func:`trunk_finish`: the final layer on ``x`` + a (cached) residual of the other blocks.
+#
+# A trunk state is a dict of batch-first tensors: ``x`` and ``ctx`` (the streams after the first
+# double block), ``vec`` (the adaLN vector) and ``residual`` (float32: the first block's output
+# minus its input on the ``x`` stream). The RoPE table is not in it (it is the same for every
+# sample): the caller passes it again. :class:`TrunkNetwork` gives a network these as methods.
+
+
+def trunk_probe(double_blocks: nn.ModuleList, x: torch.Tensor, vec: torch.Tensor) -> torch.Tensor:
+    """The first double-stream block's timestep-modulated ``x`` input ``[B, L, w]``, float32 (its
+    ``modulated_input``); nothing else of the trunk runs (no attention)."""
+    if len(double_blocks) == 0:
+        raise ValueError("the trunk has no double-stream block to probe")
+    modulated_input = getattr(double_blocks[0], "modulated_input", None)
+    if modulated_input is None:
+        raise ValueError(f"{type(double_blocks[0]).__name__} has no modulated_input to probe")
+    return modulated_input(x, vec).float()
+
+
+def trunk_head(
+    double_blocks: nn.ModuleList, x: torch.Tensor, ctx: torch.Tensor, vec: torch.Tensor, rope: Rope
+) -> dict[str, torch.Tensor]:
+    """The first double-stream block on the embedded inputs ``x [B, Lx, w]``, ``ctx [B, Lc, w]``,
+    ``vec [B, cond_dim]``: the trunk state (see above; with no double block the inputs as they are,
+    residual zero)."""
+    x1, ctx1 = double_blocks[0](x, ctx, vec, rope) if len(double_blocks) else (x, ctx)
+    return {"x": x1, "ctx": ctx1, "vec": vec, "residual": x1.float() - x.float()}
+
+
+def state_tensor(state: dict[str, torch.Tensor], key: str) -> torch.Tensor:
+    """``state[key]``, or a ValueError naming the key the state lacks."""
+    if key not in state:
+        raise ValueError(f"state: no {key!r} (pass the state the head call returned; it has {sorted(state)})")
+    return state[key]
+
+
+def trunk_rest(
+    double_blocks: nn.ModuleList,
+    single_blocks: Iterable[nn.Module],
+    final: nn.Module,
+    state: dict[str, torch.Tensor],
+    rope: Rope,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The blocks after the first and the final layer on a :func:`trunk_head` state: ``(output,
+    rest)``, ``rest`` (float32) being the ``x`` tokens read by the final layer minus ``state["x"]``."""
+    x0, ctx, vec = (state_tensor(state, k) for k in ("x", "ctx", "vec"))
+    x = x0
+    for blk in list(double_blocks)[1:]:
+        x, ctx = blk(x, ctx, vec, rope)
+    lc = ctx.shape[1]
+    h = torch.cat((ctx, x), dim=1)
+    for blk in single_blocks:
+        h = blk(h, vec, rope)
+    hx = h[:, lc:]
+    return final(hx, vec), hx.float() - x0.float()
+
+
+def trunk_finish(final: nn.Module, state: dict[str, torch.Tensor], rest: torch.Tensor) -> torch.Tensor:
+    """The final layer on ``state["x"] + rest`` (``rest``: a residual of the blocks after the first,
+    as :func:`trunk_rest` returns it): the output without running those blocks."""
+    x, vec = state_tensor(state, "x"), state_tensor(state, "vec")
+    if tuple(rest.shape) != tuple(x.shape):
+        raise ValueError(f"rest must be {list(x.shape)} (the shape of state['x']), got {list(rest.shape)}")
+    return final((x.float() + rest.to(x.device, torch.float32)).to(x.dtype), vec)
+
+
 def mmdit_trunk(
-    double_blocks: Iterable[nn.Module],
+    double_blocks: nn.ModuleList,
     single_blocks: Iterable[nn.Module],
     final: nn.Module,
     x: torch.Tensor,
@@ -325,14 +414,45 @@ def mmdit_trunk(
     vec: torch.Tensor,
     rope: Rope,
 ) -> torch.Tensor:
-    """The Flux-style trunk shared by VisDiT and TrajDiT: double-stream blocks over (x, ctx), then
-    single-stream blocks over ``[ctx, x]``, then the final adaLN layer on the ``x`` tokens. The blocks
-    and ``final`` are any modules with the call signatures of :class:`DoubleStreamBlock`,
-    :class:`SingleStreamBlock` and :class:`FinalLayer` (Epona's own layers among them)."""
-    for blk in double_blocks:
-        x, ctx = blk(x, ctx, vec, rope)
-    lc = ctx.shape[1]
-    h = torch.cat((ctx, x), dim=1)
-    for blk in single_blocks:
-        h = blk(h, vec, rope)
-    return final(h[:, lc:], vec)
+    """The whole trunk: :func:`trunk_rest` of :func:`trunk_head`."""
+    return trunk_rest(double_blocks, single_blocks, final, trunk_head(double_blocks, x, ctx, vec, rope), rope)[0]
+
+
+class TrunkNetwork(nn.Module):
+    """A network built around the trunk (VisDiT and TrajDiT, ours and Epona's): the trunk's pieces
+    as methods over its ``double_blocks``, ``single_blocks``, :meth:`final_layer_module` and
+    :meth:`rope`. A subclass embeds its inputs, calls :meth:`_trunk_head` (its ``head``) and may
+    post-process the final layer's output in :meth:`_output` (reading what its head put into the
+    state); its forward is ``rest(head(...))["out"]``."""
+
+    double_blocks: nn.ModuleList
+    single_blocks: nn.ModuleList
+
+    def final_layer_module(self) -> nn.Module:
+        raise NotImplementedError
+
+    def rope(self, device: torch.device) -> Rope:
+        raise NotImplementedError
+
+    def _output(self, out: torch.Tensor, state: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The final layer's output -> the network's output (default: as it is)."""
+        return out
+
+    def _trunk_probe(self, x: torch.Tensor, vec: torch.Tensor) -> torch.Tensor:
+        return trunk_probe(self.double_blocks, x, vec)
+
+    def _trunk_head(self, x: torch.Tensor, ctx: torch.Tensor, vec: torch.Tensor) -> dict[str, torch.Tensor]:
+        return trunk_head(self.double_blocks, x, ctx, vec, self.rope(x.device))
+
+    def rest(self, state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """The blocks after the first, the final layer and the output on a head state: ``out``
+        (what the network's forward returns) and ``rest`` (float32: the residual of those blocks on
+        the ``x`` tokens)."""
+        rope = self.rope(state_tensor(state, "x").device)
+        out, rest = trunk_rest(self.double_blocks, self.single_blocks, self.final_layer_module(), state, rope)
+        return {"out": self._output(out, state), "rest": rest}
+
+    def finish(self, state: dict[str, torch.Tensor], rest: torch.Tensor) -> torch.Tensor:
+        """The network's output from a head state and a (cached) ``rest`` residual: the final layer
+        only."""
+        return self._output(trunk_finish(self.final_layer_module(), state, rest), state)

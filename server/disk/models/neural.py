@@ -13,17 +13,19 @@ shapes only (parameter counts of the full ``epona`` sizes without allocating the
 from __future__ import annotations
 
 import contextlib
+from typing import cast
 
 import torch
 from torch import nn
 
-from .base import Cond, FrameCodec, TorchNetworks, WorldModel
+from .base import Cond, FrameCodec, State, TorchNetworks, WorldModel
 from .codec import ConvCodec, PatchCodec
 from .config import ModelConfig, get_config
+from .layers import state_tensor
 from .mst import MST
 from .poses import constant_velocity_poses, motion_features, normalize_poses
 from .trajdit import TrajDiT
-from .visdit import VisDiT
+from .visdit import VisDiT, check_t
 
 
 def make_codec(cfg: ModelConfig, device: str | torch.device | None = None) -> FrameCodec:
@@ -99,31 +101,71 @@ class NeuralWorldModel(TorchNetworks, WorldModel):
         cond.update(extra_cond(self.config, latents, poses))
         return cond
 
-    def trajectory_velocity(self, x: torch.Tensor, t: torch.Tensor, cond: Cond) -> torch.Tensor:
+    def _net(self, branch: str) -> TrajDiT | VisDiT:
+        return self.traj if branch == "trajectory" else self.vis
+
+    def _inputs(self, branch: str, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor | None) -> tuple:
+        """The branch network's inputs (on the device, float32) of one evaluation."""
+        ins = (self._in(x), self._in(t), self._in(cond["ctx"]))
+        if branch == "trajectory":
+            extra = [self._in(cond[k]) if k in cond else None for k in ("prior", "motion")]
+            return (*ins, *extra)
+        last = self._in(cond["last"]) if "last" in cond else None
+        return (*ins, self._in(cast(torch.Tensor, pose)), last)
+
+    def _data_target(self, branch: str) -> bool:
+        """Whether the branch network predicts the data (turned into the velocity here)."""
+        if branch == "trajectory":
+            return self.config.traj_target == "cv_residual"
+        return self.config.vis_target == "data"
+
+    def _velocity(self, branch: str, out: torch.Tensor, state: State) -> torch.Tensor:
+        """The network's output (float32) -> the velocity; a data target reads the noisy input
+        ``x_t`` and the time ``t`` from ``state``."""
+        if not self._data_target(branch):
+            return out
+        return data_to_velocity(out, state_tensor(state, "x_t"), state_tensor(state, "t"))
+
+    def _branch_velocity(self, branch: str, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor | None):
         with torch.inference_mode(), self._ctx():
-            out = self.traj(
-                self._in(x),
-                self._in(t),
-                self._in(cond["ctx"]),
-                self._in(cond["prior"]) if "prior" in cond else None,
-                self._in(cond["motion"]) if "motion" in cond else None,
-            ).float()
-        if self.config.traj_target == "cv_residual":
-            return data_to_velocity(out, self._in(x), self._in(t))
-        return out
+            out = self._net(branch)(*self._inputs(branch, x, t, cond, pose)).float()
+        return self._velocity(branch, out, {"x_t": self._in(x), "t": self._in(t)})
+
+    def trajectory_velocity(self, x: torch.Tensor, t: torch.Tensor, cond: Cond) -> torch.Tensor:
+        return self._branch_velocity("trajectory", x, t, cond, None)
 
     def vision_velocity(self, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor) -> torch.Tensor:
+        return self._branch_velocity("vision", x, t, cond, pose)
+
+    # -- partial calls (WorldModel.probe / head / rest / finish) ----------------------------------
+    @property
+    def supports_probes(self) -> bool:
+        return True
+
+    def _probe(self, branch: str, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor | None):
         with torch.inference_mode(), self._ctx():
-            out = self.vis(
-                self._in(x),
-                self._in(t),
-                self._in(cond["ctx"]),
-                self._in(pose),
-                self._in(cond["last"]) if "last" in cond else None,
-            ).float()
-        if self.config.vis_target == "data":
-            return data_to_velocity(out, self._in(x), self._in(t))
-        return out
+            return self._net(branch).probe(*self._inputs(branch, x, t, cond, pose)).float()
+
+    def _head(self, branch: str, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor | None) -> State:
+        """The trunk state (``x``, ``ctx``, ``vec``, ``residual``), the network's ``prior`` /
+        ``last`` (residual targets) and, for a data target, ``x_t`` and ``t`` ``[b]``."""
+        with torch.inference_mode(), self._ctx():
+            state = self._net(branch).head(*self._inputs(branch, x, t, cond, pose))
+        if self._data_target(branch):
+            xt = self._in(x)
+            state.update(x_t=xt, t=check_t(self._in(t), xt.shape[0]))
+        return state
+
+    def _rest(self, branch: str, state: State) -> State:
+        with torch.inference_mode(), self._ctx():
+            r = self._net(branch).rest(state)
+            out = r["out"].float()
+        return {"velocity": self._velocity(branch, out, state), "rest": r["rest"]}
+
+    def _finish(self, branch: str, state: State, rest: torch.Tensor) -> torch.Tensor:
+        with torch.inference_mode(), self._ctx():
+            out = self._net(branch).finish(state, self._in(rest)).float()
+        return self._velocity(branch, out, state)
 
 
 def extra_cond(cfg: ModelConfig, latents: torch.Tensor, poses: torch.Tensor) -> Cond:

@@ -30,13 +30,22 @@ import torch
 from torch import nn
 
 from .config import ModelConfig
-from .layers import DoubleStreamBlock, FinalLayer, Rope, SingleStreamBlock, TimestepEmbedder, cached_rope, mmdit_trunk
+from .layers import (
+    DoubleStreamBlock,
+    FinalLayer,
+    Rope,
+    SingleStreamBlock,
+    TimestepEmbedder,
+    TrunkNetwork,
+    cached_rope,
+    state_tensor,
+)
 from .mst import POSE_TOKENS
 from .poses import X_RANGE, Y_SCALE, YAW_SCALE
 from .visdit import check_t
 
 
-class TrajDiT(nn.Module):
+class TrajDiT(TrunkNetwork):
     """The trajectory branch (see the module docstring)."""
 
     def __init__(self, cfg: ModelConfig):
@@ -73,14 +82,16 @@ class TrajDiT(nn.Module):
             )
         return self._rope
 
-    def forward(
+    def _embed(
         self,
         x: torch.Tensor,
         t: torch.Tensor,
         ctx: torch.Tensor,
-        prior: torch.Tensor | None = None,
-        motion: torch.Tensor | None = None,
-    ) -> torch.Tensor:
+        prior: torch.Tensor | None,
+        motion: torch.Tensor | None,
+    ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        """Checked inputs -> the trajectory tokens, the adaLN vector and what the output needs besides
+        the trunk (``prior`` with ``cv_residual``)."""
         cfg = self.cfg
         b = x.shape[0]
         if tuple(x.shape[1:]) != (cfg.traj_len, 3):
@@ -98,23 +109,65 @@ class TrajDiT(nn.Module):
                 )
             vec = vec + self.motion_in(motion.to(dtype).reshape(b, -1))
         tr = self.traj_in(x.to(dtype)) + self.pos_embed.to(dtype)
-        residual = cfg.traj_target == "cv_residual"
-        if residual:
+        extra: dict[str, torch.Tensor] = {}
+        if cfg.traj_target == "cv_residual":
             if prior is None or tuple(prior.shape) != tuple(x.shape):
                 raise ValueError(
                     f"prior must be [{b}, {cfg.traj_len}, 3] with cv_residual, got "
                     f"{None if prior is None else tuple(prior.shape)}"
                 )
             tr = tr + self.prior_in(prior.to(dtype))
-        c = self.ctx_in(ctx.to(dtype))
-        rope = self.rope(x.device)
-        out = mmdit_trunk(self.double_blocks, self.single_blocks, self.final, tr, c, vec, rope)
-        if residual:
-            assert prior is not None  # checked above
-            if self._scale is None or self._scale.device != out.device:
-                self._scale = residual_scale(cfg).to(out.device)
-            return prior.to(out.dtype) + self._scale.to(out.dtype) * out
-        return out
+            extra["prior"] = prior
+        return tr, vec, extra
+
+    def probe(
+        self,
+        x: torch.Tensor,
+        t: torch.Tensor,
+        ctx: torch.Tensor,
+        prior: torch.Tensor | None = None,
+        motion: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """The first double block's modulated trajectory tokens ``[b, traj_len, traj_width]``, float32
+        (TeaCache's indicator; no attention runs)."""
+        tr, vec, _ = self._embed(x, t, ctx, prior, motion)
+        return self._trunk_probe(tr, vec)
+
+    def head(
+        self,
+        x: torch.Tensor,
+        t: torch.Tensor,
+        ctx: torch.Tensor,
+        prior: torch.Tensor | None = None,
+        motion: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """The inputs and the first double-stream block: the trunk state
+        (:mod:`disk.models.layers`), with ``prior`` under ``cv_residual``."""
+        tr, vec, extra = self._embed(x, t, ctx, prior, motion)
+        c = self.ctx_in(ctx.to(self.traj_in.weight.dtype))
+        return {**self._trunk_head(tr, c, vec), **extra}
+
+    def final_layer_module(self) -> nn.Module:
+        return self.final
+
+    def _output(self, out: torch.Tensor, state: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The final layer's output -> the head's output (with ``cv_residual``: prior + scale * out)."""
+        if self.cfg.traj_target != "cv_residual":
+            return out
+        prior = state_tensor(state, "prior")
+        if self._scale is None or self._scale.device != out.device:
+            self._scale = residual_scale(self.cfg).to(out.device)
+        return prior.to(out.dtype) + self._scale.to(out.dtype) * out
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        t: torch.Tensor,
+        ctx: torch.Tensor,
+        prior: torch.Tensor | None = None,
+        motion: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        return self.rest(self.head(x, t, ctx, prior, motion))["out"]
 
 
 def residual_scale(cfg: ModelConfig) -> torch.Tensor:

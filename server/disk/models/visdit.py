@@ -30,9 +30,10 @@ from .layers import (
     Rope,
     SingleStreamBlock,
     TimestepEmbedder,
+    TrunkNetwork,
     cached_rope,
-    mmdit_trunk,
     sinusoidal_embedding,
+    state_tensor,
 )
 from .mst import POSE_TOKENS
 
@@ -50,7 +51,7 @@ def check_t(t: torch.Tensor, b: int) -> torch.Tensor:
     return t
 
 
-class VisDiT(nn.Module):
+class VisDiT(TrunkNetwork):
     """The vision branch (see the module docstring)."""
 
     def __init__(self, cfg: ModelConfig):
@@ -80,9 +81,11 @@ class VisDiT(nn.Module):
             self._rope = cached_rope([POSE_TOKENS, g, g], self.head_dim, self.cfg.rope_theta, device)
         return self._rope
 
-    def forward(
-        self, x: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor, pose: torch.Tensor, last: torch.Tensor | None = None
-    ) -> torch.Tensor:
+    def _embed(
+        self, x: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor, pose: torch.Tensor, last: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        """Checked inputs -> the image tokens, the adaLN vector and what the output needs besides
+        the trunk (``last`` with ``vis_residual``)."""
         cfg = self.cfg
         b = x.shape[0]
         if tuple(x.shape[1:]) != (cfg.tokens, cfg.latent_channels):
@@ -96,6 +99,7 @@ class VisDiT(nn.Module):
         pose_feat = sinusoidal_embedding(pose, POSE_FREQ_DIM, scale=POSE_FREQ_SCALE).reshape(b, -1)
         vec = self.time_in(t) + self.pose_in(pose_feat.to(dtype))
         img = self.img_in(x.to(dtype))
+        extra: dict[str, torch.Tensor] = {}
         if cfg.vis_residual:
             if last is None or tuple(last.shape) != tuple(x.shape):
                 raise ValueError(
@@ -103,10 +107,36 @@ class VisDiT(nn.Module):
                     f"vis_residual, got {None if last is None else tuple(last.shape)}"
                 )
             img = img + self.last_in(last.to(dtype))
-        c = self.ctx_in(ctx.to(dtype))
-        rope = self.rope(x.device)
-        out = mmdit_trunk(self.double_blocks, self.single_blocks, self.final, img, c, vec, rope)
-        if cfg.vis_residual:
-            assert last is not None  # checked above
-            return last.to(out.dtype) + out
-        return out
+            extra["last"] = last
+        return img, vec, extra
+
+    def probe(
+        self, x: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor, pose: torch.Tensor, last: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """The first double block's modulated image tokens ``[b, tokens, vis_width]``, float32
+        (TeaCache's indicator; no attention runs)."""
+        img, vec, _ = self._embed(x, t, ctx, pose, last)
+        return self._trunk_probe(img, vec)
+
+    def head(
+        self, x: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor, pose: torch.Tensor, last: torch.Tensor | None = None
+    ) -> dict[str, torch.Tensor]:
+        """The inputs and the first double-stream block: the trunk state
+        (:mod:`disk.models.layers`), with ``last`` under ``vis_residual``."""
+        img, vec, extra = self._embed(x, t, ctx, pose, last)
+        c = self.ctx_in(ctx.to(self.img_in.weight.dtype))
+        return {**self._trunk_head(img, c, vec), **extra}
+
+    def final_layer_module(self) -> nn.Module:
+        return self.final
+
+    def _output(self, out: torch.Tensor, state: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The final layer's output -> the head's output (with ``vis_residual``: last + out)."""
+        if not self.cfg.vis_residual:
+            return out
+        return state_tensor(state, "last").to(out.dtype) + out
+
+    def forward(
+        self, x: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor, pose: torch.Tensor, last: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        return self.rest(self.head(x, t, ctx, pose, last))["out"]

@@ -15,8 +15,10 @@ Scheduling:
 
 - **Joining.** A new rollout joins at the next round, at the start of its first rollout step, and
   a rollout that ends a step starts its next one at once. Of the networks that have calls waiting,
-  the earliest in a step's order (MST, TrajDiT, VisDiT, decoder) runs, and the calls of the later
-  ones wait: a newcomer's MST and TrajDiT calls run while the others' VisDiT calls wait, and then
+  the earliest in a step's order (MST, TrajDiT, VisDiT, decoder; :data:`PHASES`) runs, and the calls
+  of the later ones wait (a branch's partial calls, which the caching policies make: probe, head,
+  rest, finish, come just before its whole evaluations, and merge only with the same call of the
+  same branch): a newcomer's MST and TrajDiT calls run while the others' VisDiT calls wait, and then
   its VisDiT calls merge with theirs; a rollout whose DISK decisions skipped ahead waits for the
   others and its later calls merge with theirs. So rollouts that start together stay in step (a
   step of the batch costs ``1 + max_r traj_calls_r + max_r vis_calls_r + 1`` network calls), and
@@ -67,27 +69,59 @@ from typing import Any, cast
 
 import torch
 
-from ..models.base import Cond
+from ..models.base import Cond, State
+from ..schemas import BRANCHES
 from .rollout import Networks, run_sync
 
 log = logging.getLogger("disk.orchestration.batching")
 
-# the order of the networks within a rollout step; of the calls waiting, the earliest runs first
-PHASES = ("condition", "trajectory", "vision", "decode")
+# the partial calls of a branch network (the step policies that cache), in a diffusion step's order
+PARTIAL_CALLS = ("probe", "head", "rest", "finish")
+# the order of the networks within a rollout step; of the calls waiting, the earliest runs first. A
+# branch's partial calls ("<branch>.<call>") come with the branch, before its whole evaluations.
+PHASES = (
+    "condition",
+    *(f"trajectory.{c}" for c in PARTIAL_CALLS),
+    "trajectory",
+    *(f"vision.{c}" for c in PARTIAL_CALLS),
+    "vision",
+    "decode",
+)
+
+
+def _batch_size(args: tuple) -> int:
+    """The batch of a call: the first dimension of its first tensor argument (a dict's first value)."""
+    for a in args:
+        if isinstance(a, dict):
+            a = next(iter(a.values()), None)
+        if isinstance(a, torch.Tensor):
+            return int(a.shape[0])
+    raise ValueError("a network call needs a batch-first tensor argument")
 
 
 class _Call:
     """One rollout's call of one network, waiting to be merged. Awaiting it suspends the rollout's
-    coroutine up to the batcher, which resumes it with the result (or throws the error into it)."""
+    coroutine up to the batcher, which resumes it with the result (or throws the error into it).
+    ``kind`` is what merges (a phase of :data:`PHASES`), ``method`` the :class:`Networks` method
+    that evaluates it (default: ``kind``)."""
 
-    __slots__ = ("networks", "kind", "args", "n")
+    __slots__ = ("networks", "kind", "method", "args", "n")
 
-    def __init__(self, networks: Networks, kind: str, args: tuple) -> None:
+    def __init__(self, networks: Networks, kind: str, args: tuple, method: str | None = None) -> None:
         self.networks, self.kind, self.args = networks, kind, args
-        self.n = int(args[0].shape[0])
+        self.method = method or kind
+        self.n = _batch_size(args)
 
     def __await__(self):
         return (yield self)
+
+
+def _partial(networks: Networks, branch: str, call: str, args: tuple) -> _Call:
+    """A partial call of a branch network: kind ``"<branch>.<call>"``, so that only calls of the same
+    branch merge; ``args`` start with the branch, passed on as it is."""
+    if branch not in BRANCHES:
+        raise ValueError(f"branch: one of {', '.join(BRANCHES)}, got {branch!r}")
+    return _Call(networks, f"{branch}.{call}", (branch, *args), method=call)
 
 
 class BatchingNetworks(Networks):
@@ -96,6 +130,13 @@ class BatchingNetworks(Networks):
 
     def __init__(self, inner: Networks) -> None:
         self.inner = inner
+
+    @property
+    def can_probe(self) -> bool:
+        return self.inner.can_probe
+
+    def calibration(self, branch: str):
+        return self.inner.calibration(branch)
 
     async def condition(self, latents: torch.Tensor, poses: torch.Tensor) -> Cond:
         return await _Call(self.inner, "condition", (latents, poses))
@@ -109,12 +150,35 @@ class BatchingNetworks(Networks):
     async def decode(self, latents: torch.Tensor) -> torch.Tensor:
         return await _Call(self.inner, "decode", (latents,))
 
+    async def probe(
+        self, branch: str, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        return await _partial(self.inner, branch, "probe", (x, t, cond, pose))
+
+    async def head(
+        self, branch: str, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor | None = None
+    ) -> State:
+        return await _partial(self.inner, branch, "head", (x, t, cond, pose))
+
+    async def rest(self, branch: str, state: State) -> State:
+        return await _partial(self.inner, branch, "rest", (state,))
+
+    async def finish(self, branch: str, state: State, rest: torch.Tensor) -> torch.Tensor:
+        return await _partial(self.inner, branch, "finish", (state, rest))
+
 
 def _cat(parts: list) -> Any:
-    """Concatenate the same argument of several calls along the batch dimension."""
-    if isinstance(parts[0], dict):
-        return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
-    return torch.cat(parts)
+    """Concatenate the same argument of several calls along the batch dimension (a dict key by key);
+    an argument that is not a tensor (the branch of a partial call, a trajectory's ``pose`` None) is
+    the same in every merged call and passed on as it is."""
+    first = parts[0]
+    if isinstance(first, dict):
+        return {k: torch.cat([p[k] for p in parts]) for k in first}
+    if isinstance(first, torch.Tensor):
+        return torch.cat(parts)
+    if any(p != first for p in parts):
+        raise ValueError(f"merged calls disagree on a non-tensor argument: {sorted(set(map(repr, parts)))}")
+    return first
 
 
 def _split(value: Any, sizes: list[int]) -> list:
@@ -127,7 +191,7 @@ def _split(value: Any, sizes: list[int]) -> list:
 def _evaluate(calls: list[_Call]) -> list:
     """Evaluate calls of one network as one call; each call's part of the result, in order."""
     first = calls[0]
-    fn = getattr(first.networks, first.kind)
+    fn = getattr(first.networks, first.method)
     if len(calls) == 1:
         return [run_sync(fn(*first.args))]
     args = [_cat([c.args[j] for c in calls]) for j in range(len(first.args))]
@@ -384,4 +448,4 @@ class Batcher(Executor):
                 r._advance(send=alone[0])
 
 
-__all__ = ["PHASES", "BatchStats", "Batcher", "BatchingNetworks", "Rollout"]
+__all__ = ["PARTIAL_CALLS", "PHASES", "BatchStats", "Batcher", "BatchingNetworks", "Rollout"]

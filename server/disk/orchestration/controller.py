@@ -15,9 +15,14 @@ Diffs are kept in float32 (as measured); the tests on them are made in float64 f
 values, so that a reader of a trace (whose floats are written with ``repr``) replays every decision
 exactly with plain Python floats.
 
-Policies: ``disk`` (the above), ``none`` (every step computed), ``uniform`` (a fixed set of N evenly
-spaced computed steps). The local flags sigma, the diffs and the summaries are recorded for every
-policy; only ``disk`` lets them drive the decisions.
+The decisions come from the step policy's rule (:mod:`.policies`: ``disk``, the above; ``none``,
+``uniform``, ``fixed``, ``teacache``, ``magcache``, ``first_block``, ``error_control``); this class
+keeps the state every rule shares and the policy's own state (:attr:`BranchController.state`). The
+local flags sigma, the diffs and the summaries are recorded for every policy; only ``disk`` lets
+them drive the decisions, and only ``disk`` takes the gate. A skipped step's velocity is the reuse
+rule's forecast in t from the sample's last computed velocities (``hold``: order 0, ``linear``: 1,
+``taylor2``: 2; :meth:`BranchController.forecast`), except under ``first_block``, whose skipped
+steps are the network's cheap path (the first block and the cached residual of the others).
 
 Beside sigma, the controller records its three parts (warm-up, cap, stall) and the outcome of the
 second-order test without the cap clause (``smooth``), so that an evaluation can say which rule made
@@ -37,6 +42,20 @@ import numpy as np
 import torch
 
 from ..schemas import BranchSummary, DiskConfig, Gate, SeedState
+from .calibration import BranchCalibration
+from .policies import make_policy, uniform_compute_steps
+
+__all__ = [
+    "GATE_FLAGS",
+    "SIGMA_PARTS",
+    "BranchController",
+    "BranchRecord",
+    "beta_from_seeds",
+    "cross_modal_beta",
+    "gate_force",
+    "seed_parameters",
+    "uniform_compute_steps",
+]
 
 # The parts of the trajectory's sigma_i that each gate forwards to the vision branch. The paper's
 # gate (``trajectory_to_vision``, the default) forwards sigma_i itself, i.e. all three.
@@ -47,14 +66,6 @@ GATE_FLAGS: dict[str, tuple[str, ...]] = {
     "trajectory_to_vision_cap": ("cap",),
     "none": (),
 }
-
-
-def uniform_compute_steps(k: int, n: int) -> list[int]:
-    """The N evenly spaced computed steps out of K: ``floor(j * K / N)`` for j = 0..N-1
-    (always including step 0)."""
-    if not 1 <= n <= k:
-        raise ValueError(f"uniform_steps must be in [1, {k}], got {n}")
-    return [(j * k) // n for j in range(n)]
 
 
 def seed_parameters(config: DiskConfig, beta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -88,47 +99,87 @@ class BranchRecord:
     # (``Delta_i <= theta_s d_{i-1}``, the cap clause left out); it sets the pending decision of i + 1
     parts: dict[str, torch.Tensor] | None = None
     smooth: torch.Tensor | None = None
+    # [K, B] bool: steps where the policy probed (a partial call: teacache's modulated input,
+    # first_block's first block); [K, B] float32: the signal its rule read (NaN: none)
+    probes: torch.Tensor | None = None
+    signals: torch.Tensor | None = None
+    # [B] float64: error_control's seeded tolerance of the next rollout step (None: other policies)
+    tolerance: torch.Tensor | None = None
 
     @property
     def compute(self) -> torch.Tensor:
         return self.decisions.sum(0)
 
+    @property
+    def probe_count(self) -> torch.Tensor:
+        """Per sample: the partial calls (probes) of this rollout step."""
+        if self.probes is None:
+            return torch.zeros(self.decisions.shape[1], dtype=torch.int64)
+        return self.probes.sum(0)
+
     def summaries(self) -> list[BranchSummary]:
         k = self.decisions.shape[0]
         comp = self.decisions.sum(0).tolist()
         safe = self.safety.sum(0).tolist()
+        tol = [None] * len(comp) if self.tolerance is None else [float(v) for v in self.tolerance.tolist()]
         return [
-            BranchSummary(compute=c, skip=k - c, compute_ratio=c / k, safety_ratio=r / k) for c, r in zip(comp, safe)
+            BranchSummary(compute=c, skip=k - c, compute_ratio=c / k, safety_ratio=r / k, tolerance=t)
+            for c, r, t in zip(comp, safe, tol)
         ]
 
     def safety_ratio(self) -> torch.Tensor:
         k = self.decisions.shape[0]
         return self.safety.sum(0).to(torch.float64) / k
 
-    # the record as one float32 tensor [B, len(PACKED), K] (for transports; d_i are float32 and
-    # every flag is 0 or 1, so the round trip is exact)
-    PACKED = ("decisions", "safety", "diffs", "forced", *(f"parts.{p}" for p in SIGMA_PARTS), "smooth")
+    # the record as one float32 tensor [B, len(PACKED), K] (for transports; d_i and the signals are
+    # float32, every flag is 0 or 1, and error_control's tolerance is rounded to float32 where it is
+    # made, so the round trip is exact); the tolerance row holds it at every step (NaN: none)
+    PACKED = (
+        "decisions",
+        "safety",
+        "diffs",
+        "forced",
+        *(f"parts.{p}" for p in SIGMA_PARTS),
+        "smooth",
+        "probes",
+        "signals",
+        "tolerance",
+    )
 
     def _packed_row(self, name: str) -> torch.Tensor:
         if name.startswith("parts."):
             return cast(dict, self.parts)[name.removeprefix("parts.")]
+        if name == "tolerance":
+            k, b = self.decisions.shape
+            tol = torch.full((b,), float("nan")) if self.tolerance is None else self.tolerance.to(torch.float32)
+            return tol.reshape(1, b).expand(k, b)
         return getattr(self, name)
 
     def pack(self) -> torch.Tensor:
-        if self.parts is None or self.smooth is None:
-            raise ValueError("record: only a controller's full record (parts and smooth) can be packed")
+        if self.parts is None or self.smooth is None or self.probes is None or self.signals is None:
+            raise ValueError("record: only a controller's full record (parts, smooth, probes, signals) can be packed")
         rows = [self._packed_row(name).to(torch.float32) for name in self.PACKED]
         return torch.stack(rows).permute(2, 0, 1).contiguous()
 
     @classmethod
     def unpack(cls, packed: torch.Tensor) -> BranchRecord:
-        if packed.dim() != 3 or packed.shape[1] != len(cls.PACKED):
+        if packed.dim() != 3 or packed.shape[1] != len(cls.PACKED) or packed.shape[2] < 1:
             raise ValueError(f"record: expected shape [B, {len(cls.PACKED)}, K], got {list(packed.shape)}")
         rows = packed.detach().cpu().permute(1, 2, 0)  # [fields, K, B]
-        # every row but the float32 diffs is a flag
-        got = {name: (rows[i] if name == "diffs" else rows[i] != 0).contiguous() for i, name in enumerate(cls.PACKED)}
+        floats = ("diffs", "signals", "tolerance")  # every other row is a flag
+        got = {name: (rows[i] if name in floats else rows[i] != 0).contiguous() for i, name in enumerate(cls.PACKED)}
         parts = {p: got.pop(f"parts.{p}") for p in SIGMA_PARTS}
-        return cls(**got, parts=parts)
+        tol = got.pop("tolerance")[0].to(torch.float64)
+        return cls(**got, parts=parts, tolerance=None if bool(torch.isnan(tol).any()) else tol)
+
+
+def _rel_l1(a: torch.Tensor, b: torch.Tensor) -> np.ndarray:
+    """Per sample ``mean |a - b| / mean |b|``, as float32 values (a trace's precision) in float64."""
+    n = a.shape[0]
+    num = torch.sub(a, b).abs_().reshape(n, -1).to(torch.float64).mean(1)
+    den = b.abs().reshape(n, -1).to(torch.float64).mean(1)
+    rel = torch.where(den > 0, num / den.clamp_min(1e-300), torch.where(num > 0, torch.inf, 0.0))
+    return rel.to(torch.float32).cpu().numpy().astype(np.float64)
 
 
 class BranchController:
@@ -138,6 +189,10 @@ class BranchController:
     lives on the CPU in numpy arrays of shape [B] / [K, B], vectorised over the samples (a small
     numpy operation costs a fraction of a small torch one, which keeps the controller's share of
     a rollout step low). The cached velocities stay torch tensors on the model's device.
+
+    ``grid`` [K + 1]: the branch's time grid (the policies that read t: ``fixed``, ``magcache``,
+    ``error_control``); ``calibration``: the branch's (``fixed``, ``teacache``, ``magcache``).
+    Under ``error_control`` ``theta`` [B] is each sample's seeded tolerance.
     """
 
     def __init__(
@@ -147,10 +202,12 @@ class BranchController:
         theta: torch.Tensor,
         batch: int,
         device: torch.device | str = "cpu",
+        grid: torch.Tensor | None = None,
+        calibration: BranchCalibration | None = None,
     ) -> None:
         self.config = config
-        self.policy = config.policy
         self.reuse = config.reuse
+        self.order = config.reuse_order
         self.k = config.diffusion_steps
         self.max_skips = config.max_skips
         self.eps = config.eps
@@ -160,6 +217,7 @@ class BranchController:
         self.theta = np.asarray(torch.as_tensor(theta).reshape(batch), dtype=np.float64)
         self.consecutive_skips = np.zeros(batch, dtype=np.int64)
         self.pending_skip = np.zeros(batch, dtype=bool)
+        self.sigma = np.zeros(batch, dtype=bool)  # sigma_i of the step being decided
         self._stall = np.zeros(batch, dtype=bool)  # d_{i-1} <= eps, for the next decision
         self.decisions = np.zeros((self.k, batch), dtype=bool)
         self.safety = np.zeros((self.k, batch), dtype=bool)
@@ -167,41 +225,52 @@ class BranchController:
         self.parts = {name: np.zeros((self.k, batch), dtype=bool) for name in SIGMA_PARTS}
         self.smooth = np.zeros((self.k, batch), dtype=bool)
         self.diffs = np.zeros((self.k, batch), dtype=np.float32)
-        self._all = np.ones(batch, dtype=bool)
-        self._uniform: np.ndarray | None = None
-        if self.policy == "uniform":
-            self._uniform = np.zeros(self.k, dtype=bool)
-            self._uniform[uniform_compute_steps(self.k, config.uniform_count)] = True
-        # velocity cache: the last computed evaluation per sample (and, for reuse "linear", the one
-        # before, with their times)
-        self._cache: torch.Tensor | None = None
-        self._prev: torch.Tensor | None = None
-        self._t_last = np.zeros(batch, dtype=np.float64)
-        self._t_prev = np.zeros(batch, dtype=np.float64)
-        self._evals = np.zeros(batch, dtype=np.int64)
+        self.probes = np.zeros((self.k, batch), dtype=bool)
+        self.signals = np.full((self.k, batch), np.nan, dtype=np.float32)
+        self.everyone = np.ones(batch, dtype=bool)
+        grid_np = None if grid is None else np.asarray(torch.as_tensor(grid, dtype=torch.float64).cpu().numpy())
+        if grid_np is not None and len(grid_np) != self.k + 1:
+            raise ValueError(f"grid: expected {self.k + 1} times, got {len(grid_np)}")
+        self.times = None if grid_np is None else grid_np[:-1]
+        self.policy = make_policy(
+            config, self.times, 1.0 if grid_np is None else float(grid_np[-1]), calibration=calibration
+        )
+        self.probe = self.policy.probe
+        # velocity history per sample, newest first: the last q + 1 computed evaluations and their
+        # times (q the reuse rule's order; error_control forecasts at computed steps as well)
+        self._hist: list[torch.Tensor] = []
+        self._t = np.zeros((max(1, self.order + 1), batch), dtype=np.float64)
+        self.evaluations = np.zeros(batch, dtype=np.int64)
+        self.last_span = np.zeros(batch, dtype=np.float64)  # t_i - t of the computed step before
+        # probes: the previous step's (teacache) or the last computed step's (first_block) indicator,
+        # and the cached residual of the blocks after the first (first_block)
+        self._indicator: torch.Tensor | None = None
+        self._indicator_now: torch.Tensor | None = None
+        self._rest: torch.Tensor | None = None
         self.overhead_s = 0.0  # time spent in the controller itself
+        self._step = 0  # the step being decided
+        self.state = self.policy.start(self)
 
     # -- steps 1-3: flags and decision ---------------------------------------------------------
-    def decide(self, i: int, force=None) -> np.ndarray:
+    def decide(self, i: int, force=None, signal: np.ndarray | None = None) -> np.ndarray:
         """The decision of diffusion step ``i`` for every sample: a [B] bool array, True = compute.
 
-        ``force`` [B] bool: the gate (the trajectory's sigma_i); it forces compute but does not
-        change this branch's own sigma_i."""
+        ``force`` [B] bool: the gate (the trajectory's sigma_i); it forces compute (policy ``disk``
+        only) but does not change this branch's own sigma_i. ``signal`` [B]: what the policy's probe
+        measured at this step (:meth:`measure`)."""
         t0 = time.perf_counter()
         warm = i < self.warmup
         cap = self.consecutive_skips == self.max_skips
         stall = self._stall if i >= 1 else np.zeros(self.batch, dtype=bool)
         sigma = warm | cap | stall
+        self.sigma = sigma
+        self._step = i
         self.parts["warmup"][i], self.parts["cap"][i], self.parts["stall"][i] = warm, cap, stall
-        if self.policy == "disk":
-            own = sigma | ~self.pending_skip
-        elif self.policy == "none":
-            own = self._all
-        else:  # uniform
-            assert self._uniform is not None
-            own = np.full(self.batch, self._uniform[i])
+        own = self.policy.own(self, i, signal)
+        if i == 0 and not own.all():
+            raise RuntimeError(f"policy {self.policy.name}: step 0 must compute (nothing to reuse before it)")
         m = own
-        if force is not None and self.policy == "disk":
+        if force is not None and self.policy.name == "disk":
             force = np.asarray(force, dtype=bool).reshape(self.batch)
             m = own | force
             self.forced[i] = force & ~own
@@ -211,73 +280,178 @@ class BranchController:
         self.overhead_s += time.perf_counter() - t0
         return m
 
+    def measure(self, i: int, indicator: torch.Tensor) -> np.ndarray:
+        """The signal of step ``i`` from the policy's probe (every sample probed): teacache the
+        relative L1 change of the modulated input since step i - 1, first_block that of the first
+        block's residual since the sample's last computed step; NaN at step 0."""
+        t0 = time.perf_counter()
+        self.probes[i] = True
+        if self._indicator is None:
+            sig = np.full(self.batch, np.nan)
+        else:
+            sig = _rel_l1(indicator, self._indicator)
+        self.signals[i] = sig
+        if self.probe == "probe":
+            self._indicator = indicator
+        else:  # first_block: the reference moves at computed steps only (see velocity)
+            self._indicator_now = indicator
+        self.overhead_s += time.perf_counter() - t0
+        return self.signals[i].astype(np.float64)
+
     # -- step 4: caching and reuse --------------------------------------------------------------
+    def forecast(self, t_i: float, rows: np.ndarray | None = None) -> torch.Tensor:
+        """The reuse rule's velocity at ``t_i`` for the samples ``rows`` (None: all): a forecast in
+        t of order ``min(q, evaluations - 1)`` from each sample's last computed velocities (Newton's
+        divided differences; order 1 is the contract's ``linear``, order 0 ``hold``)."""
+        assert self._hist, "a forecast before any computed step"
+        ev = self.evaluations if rows is None else self.evaluations[rows]
+        order = np.minimum(self.order, ev - 1)
+        sel = (lambda a: a) if rows is None else (lambda a: a.index_select(0, torch.from_numpy(rows).to(a.device)))
+        ua = sel(self._hist[0])
+        top = int(order.max()) if len(order) else 0
+        if top == 0:
+            return ua
+        ta = self._t[0] if rows is None else self._t[0][rows]
+        tb = self._t[1] if rows is None else self._t[1][rows]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            c1 = np.where(order >= 1, (t_i - ta) / (ta - tb), 0.0)
+        shape = (-1, *([1] * (ua.dim() - 1)))
+
+        def coef(c: np.ndarray) -> torch.Tensor:
+            return torch.from_numpy(c).to(device=ua.device, dtype=ua.dtype).reshape(shape)
+
+        ub = sel(self._hist[1])
+        if top == 1:
+            return ua + coef(c1) * (ua - ub)
+        tc = self._t[2] if rows is None else self._t[2][rows]
+        uc = sel(self._hist[2]) if len(self._hist) > 2 else ub
+        with np.errstate(divide="ignore", invalid="ignore"):
+            w = (t_i - ta) * (t_i - tb) / (ta - tc)
+            c1b = np.where(order >= 2, c1 + w / (ta - tb), c1)
+            c2 = np.where(order >= 2, -w / (tb - tc), 0.0)
+        return ua + coef(c1b) * (ua - ub) + coef(c2) * (ub - uc)
+
+    def _push(self, t_i: float, rows: np.ndarray, computed: torch.Tensor) -> None:
+        """Add the fresh velocities of ``rows`` to their history (out of place: a tensor handed out
+        before is never written)."""
+        depth = self._t.shape[0]
+        n = len(rows)
+        if n == self.batch and not self._hist:
+            self._hist = [computed]
+        elif n == self.batch:
+            self._hist = [computed, *self._hist][:depth]
+        else:
+            idx = torch.from_numpy(rows).to(computed.device)
+            if not self._hist:
+                raise RuntimeError("a skip before any computed step: step 0 must compute")
+            old = self._hist
+            new = []
+            for level in range(min(depth, len(old) + 1)):
+                base = old[level] if level < len(old) else old[-1]
+                src = computed if level == 0 else old[level - 1]
+                fresh = base.clone()
+                fresh.index_copy_(0, idx, src if level == 0 else src.index_select(0, idx))
+                new.append(fresh)
+            self._hist = new
+        self._t[1:, rows] = self._t[:-1, rows]
+        self.last_span[rows] = np.where(self.evaluations[rows] > 0, t_i - self._t[0, rows], 0.0)
+        self._t[0, rows] = t_i
+        self.evaluations[rows] += 1
+
     def velocity(
         self,
         t_i: float,
         mask: np.ndarray,
         idx: torch.Tensor,
         computed: torch.Tensor | None,
+        skipped: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """The velocity of every sample at step ``i`` (time ``t_i``): ``computed`` [n, ...] are the
         fresh evaluations of the samples ``idx`` (the True entries of ``mask``); the others are
-        formed from their cache."""
+        the reuse rule's forecast, or ``skipped`` [B - n, ...] where the network gave them (first_block)."""
         t0 = time.perf_counter()
         n = int(idx.numel())
-        linear = self.reuse == "linear"
+        rows = idx.cpu().numpy() if n else np.zeros(0, dtype=np.int64)
+        err = None
+        if n and self.policy.wants_error and self._hist:
+            assert computed is not None
+            had = self.evaluations[rows] > 0
+            err = np.full(n, np.nan)
+            if had.any():
+                j = np.flatnonzero(had)
+                err[j] = _rel_l1(
+                    self.forecast(t_i, rows[j]), computed.index_select(0, torch.from_numpy(j).to(computed.device))
+                )
         if n == self.batch:
             assert computed is not None
-            if linear:
-                self._prev = self._cache
-                self._t_prev = self._t_last.copy()
-            self._cache = computed
-            self._t_last[:] = t_i
-            self._evals += 1
+            self._push(t_i, rows, computed)
+            self._computed(rows, err)
             self.overhead_s += time.perf_counter() - t0
             return computed
-        if self._cache is None:
+        if not self._hist:
             raise RuntimeError("a skip before any computed step: step 0 must compute")
-        if n == 0 and not (linear and self._prev is not None):
-            # every sample holds its cached velocity (the sampler never writes into it)
-            self.overhead_s += time.perf_counter() - t0
-            return self._cache
-        if n == 0 and bool((self._evals >= 2).all()):
-            # every sample extrapolates from its last two evaluations
-            assert self._prev is not None  # n == 0 here only past the return above: linear with a _prev
-            coef = (t_i - self._t_last) / (self._t_last - self._t_prev)
-            coef_t = torch.from_numpy(coef).to(device=self._cache.device, dtype=self._cache.dtype)
-            coef_t = coef_t.reshape(-1, *([1] * (self._cache.dim() - 1)))
-            u = self._cache + coef_t * (self._cache - self._prev)
-            self.overhead_s += time.perf_counter() - t0
-            return u
-        u = self._cache.clone()
-        if linear and self._prev is not None:
-            two = ~mask & (self._evals >= 2)
-            if two.any():
-                j = np.flatnonzero(two)
-                coef = (t_i - self._t_last[j]) / (self._t_last[j] - self._t_prev[j])
-                coef_t = torch.from_numpy(coef).to(device=u.device, dtype=u.dtype)
-                coef_t = coef_t.reshape(-1, *([1] * (u.dim() - 1)))
-                jd = torch.from_numpy(j).to(u.device)
-                ua, ub = self._cache.index_select(0, jd), self._prev.index_select(0, jd)
-                u.index_copy_(0, jd, ua + coef_t * (ua - ub))
+        if skipped is not None:
+            u = torch.empty_like(self._hist[0])
+            others = torch.from_numpy(np.flatnonzero(~mask)).to(u.device)
+            u.index_copy_(0, others, skipped.to(u.dtype))
+        elif self.order == 0 or bool((self.evaluations < 2).all()):
+            u = self._hist[0]  # hold (the sampler never writes into it)
+        else:
+            u = self.forecast(t_i)
         if n:
             assert computed is not None
-            idx_d = idx.to(u.device)
-            ic = idx.cpu().numpy()
-            if linear:
-                prev = self._cache.clone() if self._prev is None else self._prev.clone()
-                prev.index_copy_(0, idx_d, self._cache.index_select(0, idx_d))
-                self._prev = prev
-                self._t_prev[ic] = self._t_last[ic]
-            cache = self._cache.clone()
-            cache.index_copy_(0, idx_d, computed)
-            self._cache = cache
-            self._t_last[ic] = t_i
-            self._evals[ic] += 1
-            u.index_copy_(0, idx_d, computed)
+            u = u.clone() if u is self._hist[0] else u
+            u.index_copy_(0, idx.to(u.device), computed)
+            self._push(t_i, rows, computed)
+            self._computed(rows, err)
         self.overhead_s += time.perf_counter() - t0
         return u
+
+    def _computed(self, rows: np.ndarray, err: np.ndarray | None) -> None:
+        i = self._step
+        if err is not None:
+            self.signals[i, rows] = err
+            err = self.signals[i, rows].astype(np.float64)  # the rule reads what the trace records
+        if self.probe == "head" and self._indicator_now is not None:
+            now = self._indicator_now
+            sub = now if len(rows) == self.batch else now.index_select(0, torch.from_numpy(rows).to(now.device))
+            self._indicator = _with_rows(self._indicator, rows, sub, self.batch)
+        self.policy.computed(self, i, rows, err)
+
+    def cache_rest(self, rows: np.ndarray, rest: torch.Tensor) -> None:
+        """first_block: the residual of the blocks after the first, of the samples ``rows`` that
+        just ran them."""
+        self._rest = _with_rows(self._rest, rows, rest, self.batch)
+
+    def cached_rest(self, rows: np.ndarray) -> torch.Tensor:
+        if self._rest is None:
+            raise RuntimeError("first_block: a skip before the rest of the network ever ran")
+        return self._rest.index_select(0, torch.from_numpy(rows).to(self._rest.device))
+
+    def replay(self, i: int, diff: float, signal: float | None, force=None) -> bool:
+        """Step ``i`` of a trace's sample (batch 1) from what it recorded: the probe's or the
+        reuse rule's signal (NaN or None: none), the gate's force, the diff. The bookkeeping of a
+        computed step (evaluation count, times) is kept as in a run; returns the decision."""
+        sig = np.array([np.nan if signal is None else signal], dtype=np.float32)
+        probed = self.probe is not None
+        if probed:
+            self.probes[i] = True
+            self.signals[i] = sig
+        m = self.decide(i, force, sig.astype(np.float64) if probed else None)
+        if m[0]:
+            rows = np.zeros(1, dtype=np.int64)
+            t_i = float(self.times[i]) if self.times is not None else 0.0
+            self.last_span[0] = t_i - self._t[0, 0] if self.evaluations[0] > 0 else 0.0
+            self._t[1:, 0] = self._t[:-1, 0]
+            self._t[0, 0] = t_i
+            self.evaluations[0] += 1
+            err = None
+            if self.policy.wants_error:
+                self.signals[i] = sig
+                err = sig.astype(np.float64)
+            self.policy.computed(self, i, rows, err)
+        self.observe_diff(i, np.array([diff], dtype=np.float32))
+        return bool(m[0])
 
     # -- steps 5-6: diff and next pending decision ----------------------------------------------
     def observe(self, i: int, x: torch.Tensor, x_next: torch.Tensor) -> np.ndarray:
@@ -305,6 +479,7 @@ class BranchController:
         self.overhead_s += time.perf_counter() - t0
 
     def record(self) -> BranchRecord:
+        tol = self.policy.tolerance(self)
         return BranchRecord(
             decisions=torch.from_numpy(self.decisions.copy()),
             safety=torch.from_numpy(self.safety.copy()),
@@ -312,7 +487,21 @@ class BranchController:
             forced=torch.from_numpy(self.forced.copy()),
             parts={name: torch.from_numpy(a.copy()) for name, a in self.parts.items()},
             smooth=torch.from_numpy(self.smooth.copy()),
+            probes=torch.from_numpy(self.probes.copy()),
+            signals=torch.from_numpy(self.signals.copy()),
+            # rounded to float32, so that every transport carries the same value (see PACKED)
+            tolerance=None if tol is None else torch.from_numpy(np.asarray(tol, dtype=np.float32).astype(np.float64)),
         )
+
+
+def _with_rows(old: torch.Tensor | None, rows: np.ndarray, sub: torch.Tensor, batch: int) -> torch.Tensor:
+    """A [batch, ...] tensor: ``old`` (zeros where None) with the rows ``rows`` replaced by ``sub``
+    [len(rows), ...]; out of place."""
+    if len(rows) == batch:
+        return sub
+    out = torch.zeros((batch, *sub.shape[1:]), dtype=sub.dtype, device=sub.device) if old is None else old.clone()
+    out.index_copy_(0, torch.from_numpy(rows).to(out.device), sub)
+    return out
 
 
 def gate_force(gate: Gate, trajectory: BranchRecord) -> torch.Tensor | None:

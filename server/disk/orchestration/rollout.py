@@ -20,10 +20,12 @@ from typing import TypeVar, cast
 
 import torch
 
-from ..models.base import Cond, WorldModel, gather_cond
-from ..schemas import BRANCHES, MAX_POSE_ABS, DiskConfig, Gate, SeedState
+from ..models.base import Cond, State, WorldModel, gather_cond
+from ..schemas import BRANCHES, CALIBRATED_POLICIES, MAX_POSE_ABS, PROBING_POLICIES, DiskConfig, Gate, SeedState
+from .calibration import BranchCalibration, calibration_of
 from .controller import BranchController, BranchRecord, beta_from_seeds, cross_modal_beta, gate_force, seed_parameters
-from .sampler import sample_branch
+from .policies import resolve
+from .sampler import Partial, sample_branch
 
 T = TypeVar("T")
 BRANCH_ID = {"trajectory": 0, "vision": 1}
@@ -81,6 +83,11 @@ class Sampled:
         """Network calls the sampler made: one per diffusion step that computes any sample."""
         return int(self.record.decisions.any(dim=1).sum())
 
+    @property
+    def probe_calls(self) -> int:
+        """Partial calls (probes) the sampler made: one per diffusion step that probes any sample."""
+        return 0 if self.record.probes is None else int(self.record.probes.any(dim=1).sum())
+
 
 class Networks:
     """The network calls of a rollout step. The embedded implementation calls the model in
@@ -105,18 +112,75 @@ class Networks:
         if plan.branch == "vision" and pose is None:
             raise ValueError("pose: the vision branch needs the first predicted pose")
         b, dev = x.shape[0], x.device
-        ctrl = BranchController(plan.config, plan.warmup, plan.theta, b, dev)
+        cal = self.calibration(plan.branch) if plan.config.policy in CALIBRATED_POLICIES else None
+        ctrl = BranchController(plan.config, plan.warmup, plan.theta, b, dev, grid=plan.grid, calibration=cal)
+        branch = plan.branch
+
+        def inputs(idx: torch.Tensor | None) -> tuple[Cond, torch.Tensor | None]:
+            i = None if idx is None else idx.to(dev)
+            p = None if pose is None or i is None else pose.index_select(0, i)
+            return gather_cond(cond, i), (pose if i is None else p)
 
         async def evaluate(xs: torch.Tensor, t: torch.Tensor, idx: torch.Tensor | None) -> torch.Tensor:
-            i = None if idx is None else idx.to(dev)
-            c = gather_cond(cond, i)
-            if plan.branch == "trajectory":
+            c, p = inputs(idx)
+            if branch == "trajectory":
                 return await self.trajectory(xs, t, c)
-            p = cast(torch.Tensor, pose)
-            return await self.vision(xs, t, c, p if i is None else p.index_select(0, i))
+            return await self.vision(xs, t, c, cast(torch.Tensor, p))
 
-        out = await sample_branch(ctrl, evaluate, x, plan.grid, force=plan.force, cancelled=cancelled)
+        networks = self
+
+        class Calls(Partial):
+            async def probe(self, xs, t, idx):
+                return await networks.probe(branch, xs, t, *inputs(idx))
+
+            async def head(self, xs, t, idx):
+                return await networks.head(branch, xs, t, *inputs(idx))
+
+            async def rest(self, state, idx):
+                return await networks.rest(branch, state)
+
+            async def finish(self, state, rest, idx):
+                return await networks.finish(branch, state, rest)
+
+        out = await sample_branch(ctrl, evaluate, x, plan.grid, force=plan.force, cancelled=cancelled, partial=Calls())
         return Sampled(out, ctrl.record(), ctrl.overhead_s)
+
+    @property
+    def can_probe(self) -> bool:
+        """Whether these networks offer the partial calls (probe, head, rest, finish) that the
+        probing policies (teacache, first_block) need."""
+        model = getattr(self, "model", None)
+        return bool(getattr(model, "supports_probes", False))
+
+    def policy_problem(self, config: DiskConfig) -> str | None:
+        """Why ``config.policy`` cannot run on these networks (None: it can): a probing policy on
+        networks without partial calls, a calibrated policy without a calibration."""
+        name = config.policy
+        if name in PROBING_POLICIES and not self.can_probe:
+            return (
+                f"{name} needs probes (partial network calls), which this model or transport does not offer "
+                f"(models with transformer blocks do, through triton_sampling per_branch on Triton)"
+            )
+        if name in CALIBRATED_POLICIES:
+            try:
+                missing = [b for b in BRANCHES if self.calibration(b) is None]
+            except ValueError as e:
+                return f"{name}: {e}"
+            if missing:
+                return (
+                    f"{name} needs a calibration and this model has none (make one with `disk calibrate --policy "
+                    f"{name}` and name it in the calibration setting, DISK_CALIBRATION)"
+                )
+        return None
+
+    def calibration(self, branch: str) -> BranchCalibration | None:
+        """The branch's calibration for the calibrated policies: that of the networks' model (the
+        ``calibration`` setting, else the one shipped for it), or None."""
+        model = getattr(self, "model", None)
+        if model is None:
+            return None
+        cal = calibration_of(model)
+        return None if cal is None else cal.branches[branch]
 
     async def condition(self, latents: torch.Tensor, poses: torch.Tensor) -> Cond:
         raise NotImplementedError
@@ -128,6 +192,31 @@ class Networks:
         raise NotImplementedError
 
     async def decode(self, latents: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    # partial calls of a branch network, for the step policies that cache (see WorldModel.probe,
+    # head, rest, finish): ``branch`` "trajectory" or "vision", ``pose`` the vision's (None for the
+    # trajectory); a state is a dict of batch-first tensors
+    async def probe(
+        self, branch: str, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """TeaCache's indicator [b, L, w] (float32): the first block's modulated ``x`` input."""
+        raise NotImplementedError
+
+    async def head(
+        self, branch: str, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor | None = None
+    ) -> State:
+        """The input embeddings and the first double-stream block: the state (``x``, ``ctx``,
+        ``vec``, ``residual`` and what the output needs)."""
+        raise NotImplementedError
+
+    async def rest(self, branch: str, state: State) -> State:
+        """The rest of the network on a head state: ``velocity`` and ``rest`` (the residual of the
+        blocks after the first)."""
+        raise NotImplementedError
+
+    async def finish(self, branch: str, state: State, rest: torch.Tensor) -> torch.Tensor:
+        """The velocity from a head state and a (cached) ``rest`` residual: the final layer only."""
         raise NotImplementedError
 
 
@@ -149,6 +238,26 @@ class LocalNetworks(Networks):
     async def decode(self, latents: torch.Tensor) -> torch.Tensor:
         return self.model.codec.decode(latents)
 
+    async def probe(
+        self, branch: str, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        with torch.inference_mode():
+            return self.model.probe(branch, x, t, cond, pose)
+
+    async def head(
+        self, branch: str, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor | None = None
+    ) -> State:
+        with torch.inference_mode():
+            return self.model.head(branch, x, t, cond, pose)
+
+    async def rest(self, branch: str, state: State) -> State:
+        with torch.inference_mode():
+            return self.model.rest(branch, state)
+
+    async def finish(self, branch: str, state: State, rest: torch.Tensor) -> torch.Tensor:
+        with torch.inference_mode():
+            return self.model.finish(branch, state, rest)
+
 
 @dataclass
 class RolloutState:
@@ -159,6 +268,8 @@ class RolloutState:
     beta: torch.Tensor  # [B] float64: the previous step's beta_s (0: a fresh rollout)
     seeds: list[int]  # per-sample noise seeds
     step: int = 0
+    # error_control: per branch [B] float64, the seeded tolerance of the next step (NaN: none yet)
+    tolerance: dict[str, torch.Tensor] = field(default_factory=dict)
 
     @property
     def batch(self) -> int:
@@ -180,6 +291,9 @@ class StepResult:
     gate: Gate
     timings: dict[str, float] = field(default_factory=dict)
     network_calls: dict[str, int] = field(default_factory=dict)
+    # error_control: per branch [B] the tolerance this step used (its own ``theta_s``)
+    tolerance: dict[str, torch.Tensor] = field(default_factory=dict)
+    grids: dict[str, torch.Tensor] = field(default_factory=dict)  # per branch the time grid [K + 1]
 
     @property
     def batch(self) -> int:
@@ -188,6 +302,15 @@ class StepResult:
     def evaluations(self, branch: str) -> torch.Tensor:
         """Network evaluations (computed steps) per sample of one branch."""
         return self.records[branch].compute
+
+    @property
+    def probed(self) -> bool:
+        """Whether either branch made partial calls (probes) this step."""
+        return any(bool(self.probes(b).any()) for b in self.records)
+
+    def probes(self, branch: str) -> torch.Tensor:
+        """Partial calls (probes: a fraction of an evaluation each) per sample of one branch."""
+        return self.records[branch].probe_count
 
     def gate_triggers(self) -> torch.Tensor:
         """Per sample: steps where the gate fired (the trajectory's flags that the gate forwards)."""
@@ -200,6 +323,36 @@ class StepResult:
         t = self.records["trajectory"].summaries()
         v = self.records["vision"].summaries()
         return [SeedState(trajectory=a, vision=b) for a, b in zip(t, v)]
+
+
+def tolerance_from_seeds(seeds: Sequence[SeedState | None]) -> dict[str, torch.Tensor]:
+    """error_control's seeded tolerance per branch [B] (NaN where a sample has none)."""
+    if all(s is None or s.trajectory.tolerance is None for s in seeds):
+        return {}
+    out = {}
+    for b in BRANCHES:
+        vals = [
+            float("nan") if s is None or getattr(s, b).tolerance is None else getattr(s, b).tolerance for s in seeds
+        ]
+        out[b] = torch.tensor(vals, dtype=torch.float64)
+    return out
+
+
+def seeded_tolerance(config: DiskConfig, seeded: dict[str, torch.Tensor], batch: int) -> dict[str, torch.Tensor]:
+    """error_control: each branch's tolerance of this step per sample, the seeded one where there is
+    one, else ``threshold`` (or the policy's default); empty for the other policies."""
+    if config.policy != "error_control":
+        return {}
+    base = resolve(config).threshold
+    assert base is not None
+    out = {}
+    for b in BRANCHES:
+        t = torch.full((batch,), float(base), dtype=torch.float64)
+        got = seeded.get(b)
+        if got is not None and got.shape[0] == batch:
+            t = torch.where(torch.isnan(got), t, got)
+        out[b] = t
+    return out
 
 
 class RolloutEngine:
@@ -255,6 +408,7 @@ class RolloutEngine:
             beta=beta_from_seeds(seed_states),
             seeds=[int(s) for s in seeds],
             step=start_step,
+            tolerance=tolerance_from_seeds(seed_states),
         )
 
     def _check_context(self, frames: torch.Tensor, poses: torch.Tensor, seeds: Sequence[int]) -> int:
@@ -291,6 +445,8 @@ class RolloutEngine:
         dev = self.device
         k = config.diffusion_steps
         warmup, theta = seed_parameters(config, state.beta)
+        # error_control's tolerance stands where DISK's theta_s stands, seeded per branch
+        tol = seeded_tolerance(config, state.tolerance, state.batch)
         timings: dict[str, float] = {}
         t_start = time.perf_counter()
 
@@ -304,7 +460,9 @@ class RolloutEngine:
         x_traj = torch.stack(
             [initial_noise(s, state.step, "trajectory", self.model.trajectory_shape) for s in state.seeds]
         ).to(dev)
-        plan = BranchSampling("trajectory", config, warmup, theta, self.grid(k, self.model.traj_len))
+        plan = BranchSampling(
+            "trajectory", config, warmup, tol.get("trajectory", theta), self.grid(k, self.model.traj_len)
+        )
         t0 = time.perf_counter()
         traj_out = await net.sample(plan, x_traj, cond, cancelled=cancelled)
         _sync(dev)
@@ -317,7 +475,9 @@ class RolloutEngine:
             dev
         )
         force = gate_force(config.gate, traj_rec) if config.policy == "disk" else None
-        plan = BranchSampling("vision", config, warmup, theta, self.grid(k, self.model.codec.tokens), force)
+        plan = BranchSampling(
+            "vision", config, warmup, tol.get("vision", theta), self.grid(k, self.model.codec.tokens), force
+        )
         t0 = time.perf_counter()
         vis_out = await net.sample(plan, x_vis, cond, pose, cancelled=cancelled)
         _sync(dev)
@@ -338,6 +498,13 @@ class RolloutEngine:
         state.latents = torch.cat((state.latents[:, 1:], vis.unsqueeze(1)), dim=1)
         state.poses = torch.cat((state.poses[:, 1:], motion.unsqueeze(1).to(state.poses.dtype)), dim=1)
         state.beta = beta
+        state.tolerance = {
+            b: r.tolerance for b, r in (("trajectory", traj_rec), ("vision", vis_rec)) if r.tolerance is not None
+        }
+        calls = {"trajectory": traj_out.calls, "vision": vis_out.calls}
+        for b, o in (("trajectory", traj_out), ("vision", vis_out)):
+            if o.probe_calls:
+                calls[f"{b}_probe"] = o.probe_calls
         result = StepResult(
             step=state.step,
             frames=frames,
@@ -348,7 +515,9 @@ class RolloutEngine:
             beta=beta,
             records={"trajectory": traj_rec, "vision": vis_rec},
             gate=config.gate if config.policy == "disk" else "none",
-            network_calls={"trajectory": traj_out.calls, "vision": vis_out.calls},
+            network_calls=calls,
+            tolerance=tol,
+            grids={"trajectory": self.grid(k, self.model.traj_len), "vision": self.grid(k, self.model.codec.tokens)},
         )
         state.step += 1
         timings["total_s"] = time.perf_counter() - t_start

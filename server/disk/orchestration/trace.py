@@ -10,39 +10,67 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 
-from ..schemas import BRANCHES, DiskConfig, StepEvent
+from ..schemas import BRANCHES, CALIBRATED_POLICIES, DiskConfig, StepEvent
+from .calibration import BranchCalibration, Calibration
 from .controller import BranchController, BranchRecord, gate_force
 from .rollout import StepResult
 
 COMPUTE, SKIP = "compute", "skip"
 
 
-def branch_entry(record: BranchRecord, sample: int) -> dict:
-    k = record.decisions.shape[0]
+# the policies whose trace entries carry more than the contract's keys: what their rules read
+SIGNAL_POLICIES = ("teacache", "first_block", "error_control")
+GRID_POLICIES = ("fixed", "magcache", "error_control")
+
+
+def _float_or_none(v: float) -> float | None:
+    return None if math.isnan(v) else float(v)
+
+
+def branch_entry(
+    record: BranchRecord, sample: int, config: DiskConfig | None = None, extra: dict | None = None
+) -> dict:
+    """One branch of a trace step: the contract's keys, and for the policies beside DISK what
+    their rules read (``signals``; ``grid`` and ``tolerance`` where the rule reads t or a tolerance;
+    ``probes``: the partial calls)."""
     dec = record.decisions[:, sample].tolist()
     safe = record.safety[:, sample].tolist()
-    c = sum(dec)
-    return {
+    out = {
         "decisions": [COMPUTE if m else SKIP for m in dec],
         "diffs": [float(d) for d in record.diffs[:, sample].tolist()],
         "safety": [bool(s) for s in safe],
-        "summary": {"compute": c, "skip": k - c, "compute_ratio": c / k, "safety_ratio": sum(safe) / k},
+        "summary": record.summaries()[sample].model_dump(exclude_none=True),
     }
+    policy = None if config is None else config.policy
+    if policy in SIGNAL_POLICIES and record.signals is not None:
+        out["signals"] = [_float_or_none(v) for v in record.signals[:, sample].tolist()]
+    if record.probes is not None and bool(record.probes[:, sample].any()):
+        out["probes"] = int(record.probes[:, sample].sum())
+    out.update(extra or {})
+    return out
 
 
-def step_entry(result: StepResult, sample: int) -> dict:
+def step_entry(result: StepResult, sample: int, config: DiskConfig | None = None) -> dict:
+    branches = {}
+    for b in BRANCHES:
+        extra: dict = {}
+        if config is not None and config.policy in GRID_POLICIES and b in result.grids:
+            extra["grid"] = [float(v) for v in result.grids[b].tolist()]
+        if b in result.tolerance:
+            extra["tolerance"] = float(result.tolerance[b][sample])
+        branches[b] = branch_entry(result.records[b], sample, config, extra)
     return {
         "step": result.step,
         "warmup": int(result.warmup[sample]),
         "theta": float(result.theta[sample]),
         "beta": float(result.beta[sample]),
-        "branches": {b: branch_entry(result.records[b], sample) for b in BRANCHES},
+        "branches": branches,
     }
 
 
@@ -51,7 +79,7 @@ def build_trace(config: DiskConfig, steps: Iterable[StepResult], sample: int = 0
     steps = list(steps)
     if steps and not 0 <= sample < steps[0].batch:
         raise ValueError(f"sample must be in [0, {steps[0].batch - 1}], got {sample}")
-    return {"config": config.trace_config(), "steps": [step_entry(r, sample) for r in steps]}
+    return {"config": config.trace_config(), "steps": [step_entry(r, sample, config) for r in steps]}
 
 
 def write_trace(trace: dict, path: str | Path) -> Path:
@@ -73,23 +101,42 @@ class ReplayReport:
 
 
 def _replay_branch(
-    config: DiskConfig, warmup: int, theta: float, diffs: Sequence[float], force: torch.Tensor | None
+    config: DiskConfig,
+    warmup: int,
+    theta: float,
+    entry: dict,
+    force: torch.Tensor | None,
+    calibration: BranchCalibration | None,
 ) -> BranchRecord:
-    ctrl = BranchController(config, torch.tensor([warmup]), torch.tensor([theta], dtype=torch.float64), batch=1)
-    for i, d in enumerate(diffs):
-        ctrl.decide(i, None if force is None else force[i])
-        ctrl.observe_diff(i, torch.tensor([d], dtype=torch.float32))
+    grid = entry.get("grid")
+    ctrl = BranchController(
+        config,
+        torch.tensor([warmup]),
+        torch.tensor([theta], dtype=torch.float64),
+        batch=1,
+        grid=None if grid is None else torch.tensor(grid, dtype=torch.float64),
+        calibration=calibration,
+    )
+    signals = entry.get("signals") or [None] * len(entry["diffs"])
+    for i, (d, sig) in enumerate(zip(entry["diffs"], signals)):
+        ctrl.replay(i, d, sig, None if force is None else force[i])
     return ctrl.record()
 
 
-def replay_trace(trace: dict) -> ReplayReport:
+def replay_trace(trace: dict, calibration: Calibration | None = None) -> ReplayReport:
     """Replay a trace: decisions, safety flags, summaries, beta and the seeding of every step from
-    the diffs and the configuration. The first step's seeding (W_s, theta_s) is taken as recorded
-    (it may continue a session); every later one must follow from the previous step's beta."""
+    the diffs and the configuration (and, for the policies beside DISK, the signals their rules
+    read, the grid and the calibration: ``fixed``, ``teacache`` and ``magcache`` need
+    ``calibration``). The first step's seeding (W_s, theta_s, a tolerance) is taken as recorded
+    (it may continue a session); every later one must follow from the previous step."""
     config = DiskConfig.from_trace_config(trace["config"])
     k = config.diffusion_steps
     report = ReplayReport()
+    if config.policy in CALIBRATED_POLICIES and calibration is None:
+        report.mismatches.append(f"policy {config.policy}: its decisions need the calibration they were made with")
+        return report
     prev_beta: float | None = None
+    prev_tol: dict[str, float] = {}
     for entry in trace["steps"]:
         s = entry["step"]
         report.steps += 1
@@ -109,7 +156,14 @@ def replay_trace(trace: dict) -> ReplayReport:
             if len(br["diffs"]) != k or len(br["decisions"]) != k:
                 report.mismatches.append(f"step {s} {b}: expected {k} diffs and decisions")
                 continue
-            rec = _replay_branch(config, warmup, theta, br["diffs"], force if b == "vision" else None)
+            own_theta = theta
+            if config.policy == "error_control":
+                own_theta = br.get("tolerance", theta)
+                if b in prev_tol and own_theta != prev_tol[b]:
+                    report.mismatches.append(f"step {s} {b}: tolerance {own_theta!r} != seeded {prev_tol[b]!r}")
+                    own_theta = prev_tol[b]
+            cal = None if calibration is None else calibration.branches[b]
+            rec = _replay_branch(config, warmup, own_theta, br, force if b == "vision" else None, cal)
             records[b] = rec
             if b == "trajectory" and config.policy == "disk":
                 force = gate_force(config.gate, rec)
@@ -121,9 +175,11 @@ def replay_trace(trace: dict) -> ReplayReport:
             safe = [bool(x) for x in rec.safety[:, 0].tolist()]
             if safe != br["safety"]:
                 report.mismatches.append(f"step {s} {b}: safety flags differ")
-            summ = rec.summaries()[0].model_dump()
+            summ = rec.summaries()[0].model_dump(exclude_none=True)
             if summ != br["summary"]:
                 report.mismatches.append(f"step {s} {b}: summary {br['summary']} != replay {summ}")
+            if summ.get("tolerance") is not None:
+                prev_tol[b] = summ["tolerance"]
         if len(records) == 2:
             beta = max(records["vision"].summaries()[0].safety_ratio, records["trajectory"].summaries()[0].safety_ratio)
             if beta != entry["beta"]:
@@ -135,7 +191,7 @@ def replay_trace(trace: dict) -> ReplayReport:
 def step_trace(config: DiskConfig, result: StepResult, sample: int) -> dict:
     """The trace of one streamed rollout step (:class:`~disk_client.protocol.StepTrace` as JSON): the
     config and the step entry of ``sample`` (a client assembles a whole trace from these)."""
-    return {"config": config.trace_config(), "step": step_entry(result, sample)}
+    return {"config": config.trace_config(), "step": step_entry(result, sample, config)}
 
 
 def step_event(result: StepResult, session_id: str | None = None) -> StepEvent:
@@ -152,6 +208,7 @@ def step_event(result: StepResult, session_id: str | None = None) -> StepEvent:
         beta=result.beta.tolist(),
         seed_states=result.seed_states(),
         evaluations={b: result.evaluations(b).tolist() for b in BRANCHES},
+        probes={b: result.probes(b).tolist() for b in BRANCHES} if result.probed else None,
         decisions={
             b: ["".join("C" if m else "S" for m in col) for col in result.records[b].decisions.T.tolist()]
             for b in BRANCHES

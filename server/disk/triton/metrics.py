@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, get_args
 
 import triton_python_backend_utils as pb_utils  # only inside the Triton python backend
 
-from ..schemas import BRANCHES
+from ..schemas import BRANCHES, Policy
 
 STEP_BUCKETS = [0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0]
 COMPONENTS = ("mst", "trajectory", "vision", "decode", "controller")
+# the values of the ``policy`` label: the request's step policies (DiskConfig.policy), a bounded set
+POLICIES: tuple[str, ...] = get_args(Policy)
 
 
 class RolloutMetrics:
@@ -27,14 +29,26 @@ class RolloutMetrics:
             pb_utils.MetricFamily.GAUGE,
             pb_utils.MetricFamily.HISTOGRAM,
         )
+        # the name predates the probes: decision="skipped" counts steps that made no evaluation
         evals = F(
             "disk_network_evaluations_total",
-            "Diffusion steps by branch and decision (computed: a network evaluation; skipped: reused)",
+            "Diffusion steps by branch, decision and step policy (computed: a network evaluation; "
+            "skipped: a skipped diffusion step, no evaluation)",
             COUNTER,
         )
         self.evals = {
-            (b, d): evals.Metric(labels={"branch": b, "decision": d}) for b in BRANCHES for d in ("computed", "skipped")
+            (b, d, p): evals.Metric(labels={"branch": b, "decision": d, "policy": p})
+            for b in BRANCHES
+            for d in ("computed", "skipped")
+            for p in POLICIES
         }
+        probes = F(
+            "disk_network_probes_total",
+            "Probes by branch and step policy (partial network calls of policies teacache and first_block, "
+            "each a fraction of an evaluation)",
+            COUNTER,
+        )
+        self.probes = {(b, p): probes.Metric(labels={"branch": b, "policy": p}) for b in BRANCHES for p in POLICIES}
         self.gate = F(
             "disk_gate_triggers_total",
             "Diffusion steps where the trajectory's safety flag forced vision compute",
@@ -50,12 +64,16 @@ class RolloutMetrics:
         self.requests = {o: req.Metric(labels={"outcome": o}) for o in ("ok", "invalid", "cancelled", "error")}
         self.steps = F("disk_rollout_steps_total", "Rollout steps completed", COUNTER).Metric(labels={})
 
-    def step(self, result, seconds: float) -> None:
+    def step(self, result, seconds: float, policy: Policy) -> None:
+        """One rollout step of a request whose step policy is ``policy`` (its ``disk.policy``)."""
         k = result.records["trajectory"].decisions.shape[0]
         for b in BRANCHES:
             computed = int(result.evaluations(b).sum())
-            self.evals[(b, "computed")].increment(computed)
-            self.evals[(b, "skipped")].increment(k * result.batch - computed)
+            self.evals[(b, "computed", policy)].increment(computed)
+            self.evals[(b, "skipped", policy)].increment(k * result.batch - computed)
+            probes = int(result.probes(b).sum())
+            if probes:
+                self.probes[(b, policy)].increment(probes)
         self.gate.increment(int(result.gate_triggers().sum()))
         self.step_hist.observe(seconds)
         for c in COMPONENTS:

@@ -397,7 +397,7 @@ class RolloutModel:
             t0 = time.perf_counter()
             cancelled = throttled(sender.is_cancelled, CANCEL_POLL_S)
             async for result in self.service.astream(req, state, cancelled=cancelled):
-                self.metrics.step(result, time.perf_counter() - t0)
+                self.metrics.step(result, time.perf_counter() - t0, req.disk.policy)
                 done += 1
                 # the last step's response closes the stream itself (clients that do not ask for an
                 # empty final response, such as tritonclient's asyncio client, still see the end)

@@ -21,7 +21,7 @@ import torch
 import triton_python_backend_utils as pb_utils  # only inside the Triton python backend
 from torch.utils.dlpack import from_dlpack, to_dlpack
 
-from ..models.base import Cond, WorldModel
+from ..models.base import Cond, State, WorldModel
 from ..orchestration.controller import BranchRecord
 from ..orchestration.rollout import BranchSampling, Networks, Sampled
 from ..orchestration.sampler import Cancelled
@@ -62,6 +62,17 @@ def throttled(poll: Callable[[], bool], interval_s: float) -> Callable[[], bool]
         return cancelled
 
     return check
+
+
+class PartialCallsUnavailable(BackendError, ValueError):
+    """A partial network call (a caching policy's probe, head, rest or finish) asked of per-evaluation
+    BLS requests, which carry whole evaluations only."""
+
+    def __init__(self, call: str) -> None:
+        super().__init__(
+            f"{call}: policies teacache and first_block need triton_sampling per_branch (the branch model "
+            "samples in process); per_evaluation requests carry whole evaluations only"
+        )
 
 
 class CondMissError(BackendError):
@@ -123,6 +134,11 @@ class TritonNetworks(Networks):
         self.sampling = sampling
         self.threads = threads  # the torch threads to ask for (0: the model's own)
         self.sent = SentKeys()
+
+    @property
+    def can_probe(self) -> bool:
+        """Per branch only: the branch models sample in process, with the partial calls there."""
+        return self.sampling == "per_branch" and bool(getattr(self.model, "supports_probes", False))
 
     def _asked(self) -> int:
         return self.threads() if self.threads is not None else 0
@@ -189,6 +205,24 @@ class TritonNetworks(Networks):
 
     async def vision(self, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor) -> torch.Tensor:
         return await self._branch(P.VISDIT_MODEL, {P.X: x, P.TIME: t.reshape(-1, 1), P.POSE: pose}, cond)
+
+    # the partial calls never go over BLS: per branch, the branch model runs them in process
+    # (LocalNetworks inside its sample); per evaluation they are refused
+    async def probe(
+        self, branch: str, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        raise PartialCallsUnavailable("probe")
+
+    async def head(
+        self, branch: str, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor | None = None
+    ) -> State:
+        raise PartialCallsUnavailable("head")
+
+    async def rest(self, branch: str, state: State) -> State:
+        raise PartialCallsUnavailable("rest")
+
+    async def finish(self, branch: str, state: State, rest: torch.Tensor) -> torch.Tensor:
+        raise PartialCallsUnavailable("finish")
 
     @contextmanager
     def computing(self) -> Iterator[None]:

@@ -31,6 +31,10 @@ One evaluation (``velocity``; ``forward`` is the same call):
   ``a`` turns ``axes_dim[a] / 2`` consecutive pairs of every head. The ids are the same for every
   sample, so the rotation table is built once per device and broadcast over the batch.
 
+Partial calls (the caching step policies, :class:`~disk.models.layers.TrunkNetwork`): ``probe``
+(the first double block's modulated ``x`` tokens), ``head`` (the inputs and the first double
+block), ``rest`` and ``finish``; ``velocity`` is ``rest(head(...))``.
+
 Time and velocity (Epona's rectified flow, which is also ours): ``x_t = t * data + (1 - t) * noise``,
 ``t = 0`` noise, ``t = 1`` data, and the networks predict ``data - noise``. Epona's ``sample`` loop
 over its grid ``t_0 = 0 .. t_K = 1`` (:func:`~disk.models.epona.schedule.epona_schedule`) passes
@@ -57,8 +61,8 @@ from ..layers import (
     Modulation,
     RMSNorm,
     Rope,
+    TrunkNetwork,
     attention,
-    mmdit_trunk,
     modulate,
     sinusoidal_embedding,
     split_heads,
@@ -160,10 +164,17 @@ class _DoubleStreamBlock(nn.Module):
             setattr(self, f"{stream}_norm2", _layer_norm(width))
             setattr(self, f"{stream}_mlp", MLP(width, mlp_ratio))
 
+    def _modulated(self, stream: str, x: torch.Tensor, mod: tuple[torch.Tensor, ...]) -> torch.Tensor:
+        return modulate(getattr(self, f"{stream}_norm1")(x), mod[0], mod[1])
+
+    def modulated_input(self, img: torch.Tensor, vec: torch.Tensor) -> torch.Tensor:
+        """The ``img`` stream's timestep-modulated input ``modulate(img_norm1(img), shift, scale)``,
+        what its qkv projection reads (no attention computed): TeaCache's indicator."""
+        return self._modulated("img", img, self.img_mod(vec))
+
     def _qkv(self, stream: str, x: torch.Tensor, mod: tuple[torch.Tensor, ...]):
         attn: _StreamAttention = getattr(self, f"{stream}_attn")
-        h = modulate(getattr(self, f"{stream}_norm1")(x), mod[0], mod[1])
-        q, k, v = split_heads(attn.qkv(h), self.heads)
+        q, k, v = split_heads(attn.qkv(self._modulated(stream, x, mod)), self.heads)
         q, k = attn.norm(q, k, v)
         return q, k, v
 
@@ -228,7 +239,7 @@ class _LastLayer(nn.Module):
 
 
 # -- the two networks ------------------------------------------------------------------------------
-class _EponaDiT(nn.Module):
+class _EponaDiT(TrunkNetwork):
     """What VisDiT and TrajDiT share: shape checks, the adaLN time vector, the trunk, the RoPE cache.
 
     Subclasses register their input layer(s) first, then call :meth:`_build_trunk`, so that the
@@ -289,9 +300,13 @@ class _EponaDiT(nn.Module):
         t = check_t(t, b).to(device)
         return self.time_in(sinusoidal_embedding(t, TIME_FREQ_DIM).to(dtype))
 
-    def _trunk(self, x: torch.Tensor, cond: torch.Tensor, vec: torch.Tensor) -> torch.Tensor:
-        c = self.cond_in(cond)
-        return mmdit_trunk(self.double_blocks, self.single_blocks, self.final_layer, x, c, vec, self.rope(x.device))
+    def final_layer_module(self) -> nn.Module:
+        return self.final_layer
+
+    def _head(self, x: torch.Tensor, cond: torch.Tensor, vec: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The embedded ``x`` tokens, the context (in the weights' dtype) and the adaLN vector ->
+        the trunk state after the first double-stream block (Epona's output needs nothing more)."""
+        return self._trunk_head(x, self.cond_in(cond), vec)
 
 
 class EponaFluxDiT(_EponaDiT):
@@ -323,13 +338,28 @@ class EponaFluxDiT(_EponaDiT):
     def x_ids(self) -> torch.Tensor:
         return image_ids(*self.cfg.latent_hw)
 
-    def velocity(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    def _embed(
+        self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor, y: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Checked inputs -> the image tokens, the context in the weights' dtype, the adaLN vector."""
         b = self._check(x, cond)
         if tuple(y.shape) != (b, self.vec_in_dim):
             raise ValueError(f"y must be [{b}, {self.vec_in_dim}], got {tuple(y.shape)}")
         dtype = self.img_in.weight.dtype
         vec = self._time_vec(t, b, x.device, dtype) + self.vector_in(y.to(dtype))
-        return self._trunk(self.img_in(x.to(dtype)), cond.to(dtype), vec)
+        return self.img_in(x.to(dtype)), cond.to(dtype), vec
+
+    def probe(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """The first double block's modulated image tokens ``[b, img_token_size, n_embd_dit]``, float32."""
+        img, _, vec = self._embed(x, t, cond, y)
+        return self._trunk_probe(img, vec)
+
+    def head(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor, y: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The inputs and the first double-stream block: the trunk state (:meth:`rest` goes on)."""
+        return self._head(*self._embed(x, t, cond, y))
+
+    def velocity(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        return self.rest(self.head(x, t, cond, y))["out"]
 
     forward = velocity
 
@@ -366,10 +396,24 @@ class EponaTrajDiT(_EponaDiT):
     def x_ids(self) -> torch.Tensor:
         return trajectory_ids(self.cfg.traj_len)
 
-    def velocity(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+    def _embed(
+        self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Checked inputs -> the trajectory tokens, the context in the weights' dtype, the adaLN vector."""
         b = self._check(x, cond)
         dtype = self.traj_in.weight.dtype
-        vec = self._time_vec(t, b, x.device, dtype)
-        return self._trunk(self.traj_in(x.to(dtype)), cond.to(dtype), vec)
+        return self.traj_in(x.to(dtype)), cond.to(dtype), self._time_vec(t, b, x.device, dtype)
+
+    def probe(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """The first double block's modulated trajectory tokens ``[b, traj_len, n_embd_dit_traj]``, float32."""
+        tr, _, vec = self._embed(x, t, cond)
+        return self._trunk_probe(tr, vec)
+
+    def head(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The inputs and the first double-stream block: the trunk state (:meth:`rest` goes on)."""
+        return self._head(*self._embed(x, t, cond))
+
+    def velocity(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        return self.rest(self.head(x, t, cond))["out"]
 
     forward = velocity

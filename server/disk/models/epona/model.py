@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING, cast
 import torch
 from torch import nn
 
-from ..base import Cond, FrameCodec, TorchNetworks, WorldModel
+from ..base import Cond, FrameCodec, State, TorchNetworks, WorldModel
 from .config import EponaConfig
 from .dit import EponaFluxDiT, EponaTrajDiT
 from .schedule import epona_schedule
@@ -200,11 +200,6 @@ class EponaWorldModel(TorchNetworks, WorldModel):
             feats, _ = self.stt.evaluate(self._in(latents), pose_idx, yaw_idx, sample_last=True)
         return {"ctx": feats.float()}
 
-    def trajectory_velocity(self, x: torch.Tensor, t: torch.Tensor, cond: Cond) -> torch.Tensor:
-        with torch.inference_mode(), self._ctx():
-            v = self._traj_forward(self._in(x), self._in(t), self._in(cond["ctx"]))
-        return v.float()
-
     def pose_embedding(self, pose: torch.Tensor) -> torch.Tensor:
         """The MST's embedding ``[b, 3 * n_embd]`` of the first predicted pose ``[b, 3]`` (normalised)."""
         physical = self.denormalize_trajectory(pose.to(self.device, torch.float32))
@@ -212,11 +207,52 @@ class EponaWorldModel(TorchNetworks, WorldModel):
         with torch.inference_mode(), self._ctx():
             return self.stt.get_pose_emb(pose_idx, yaw_idx)
 
-    def vision_velocity(self, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor) -> torch.Tensor:
-        y = self.pose_embedding(pose)
+    def _inputs(self, branch: str, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor | None) -> tuple:
+        """The branch network's inputs of one evaluation (the vision's with the pose embedding)."""
+        ins = (self._in(x), self._in(t), self._in(cond["ctx"]))
+        if branch == "trajectory":
+            return ins
+        return (*ins, self._in(self.pose_embedding(cast(torch.Tensor, pose))))
+
+    def _net(self, branch: str) -> EponaTrajDiT | EponaFluxDiT:
+        return self.traj_dit if branch == "trajectory" else self.dit
+
+    def trajectory_velocity(self, x: torch.Tensor, t: torch.Tensor, cond: Cond) -> torch.Tensor:
+        args = self._inputs("trajectory", x, t, cond, None)
         with torch.inference_mode(), self._ctx():
-            v = self._dit_forward(self._in(x), self._in(t), self._in(cond["ctx"]), self._in(y))
+            v = self._traj_forward(*args)
         return v.float()
+
+    def vision_velocity(self, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor) -> torch.Tensor:
+        args = self._inputs("vision", x, t, cond, pose)
+        with torch.inference_mode(), self._ctx():
+            v = self._dit_forward(*args)
+        return v.float()
+
+    # -- partial calls (WorldModel.probe / head / rest / finish; never compiled) -------------------
+    @property
+    def supports_probes(self) -> bool:
+        return True
+
+    def _probe(self, branch: str, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor | None):
+        args = self._inputs(branch, x, t, cond, pose)
+        with torch.inference_mode(), self._ctx():
+            return self._net(branch).probe(*args).float()
+
+    def _head(self, branch: str, x: torch.Tensor, t: torch.Tensor, cond: Cond, pose: torch.Tensor | None) -> State:
+        """The trunk state: ``x``, ``ctx``, ``vec``, ``residual`` (Epona's output needs nothing more)."""
+        args = self._inputs(branch, x, t, cond, pose)
+        with torch.inference_mode(), self._ctx():
+            return self._net(branch).head(*args)
+
+    def _rest(self, branch: str, state: State) -> State:
+        with torch.inference_mode(), self._ctx():
+            r = self._net(branch).rest(state)
+        return {"velocity": r["out"].float(), "rest": r["rest"]}
+
+    def _finish(self, branch: str, state: State, rest: torch.Tensor) -> torch.Tensor:
+        with torch.inference_mode(), self._ctx():
+            return self._net(branch).finish(state, self._in(rest)).float()
 
 
 def build_epona_model(
