@@ -106,12 +106,32 @@ def test_client_context(gw):
         ({"context": {"frames": [["x"] * 10], "poses": [[[1, 0, 0]] * 10] * 2}}, 422, "context.poses: expected 1 samples"),
         ({"context": {"frames": [["x"] * 10], "poses": [[[1, 0]] * 10]}}, 422, "context.poses"),
         ({"context": {"frames": [], "poses": []}}, 422, "context.frames"),
+        ({"disk": {"budget": 10}}, 422, "disk.budget: policy disk does not take it"),
+        ({"disk": {"policy": "fixed", "budget": 101}}, 422, "disk.budget"),
+        ({"disk": {"policy": "teacache"}}, 422, "disk.policy: teacache needs probes"),
+        ({"disk": {"policy": "first_block"}}, 422, "disk.policy: first_block needs probes"),
+        ({"disk": {"policy": "error_control", "threshold": -1}}, 422, "disk.threshold"),
+        ({"disk": {"reuse": "taylor3"}}, 422, "disk.reuse"),
     ],
 )
 def test_bad_input_is_answered_4xx_naming_the_field(gw, body, status, needle):
     r = httpx.post(gw.url + "/v1/rollouts", json={"steps": 1, **body} if "steps" not in body else body, timeout=30)
     assert r.status_code == status, r.text
     assert needle in r.json()["error"]["message"], r.text
+
+
+def test_the_step_policies_beside_disk_serve_through_the_gateway(gw):
+    # the analytic backend: no probes (teacache, first_block refused above), a shipped calibration
+    for disk, want in (({"policy": "fixed", "budget": 7, "diffusion_steps": 20}, 7), ({"policy": "error_control", "budget": 6, "diffusion_steps": 20}, None)):
+        r = httpx.post(gw.url + "/v1/rollouts", json={"steps": 2, "batch": 2, "stream": False, "disk": disk}, timeout=60)
+        assert r.status_code == 200, r.text
+        steps = r.json()["steps"]
+        for st in steps:
+            for b in ("trajectory", "vision"):
+                ev = st["evaluations"][b]
+                assert all(e == want for e in ev) if want else all(1 <= e <= 6 for e in ev), (disk, ev)
+        if disk["policy"] == "error_control":  # its seeded tolerance travels in the summaries
+            assert all(s["vision"]["tolerance"] > 0 for s in steps[-1]["seed_states"])
 
 
 def test_wrong_frame_size_broken_json_and_oversized_body(gw):

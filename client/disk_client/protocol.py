@@ -90,6 +90,9 @@ BUDGET_POLICIES = ("fixed", "error_control")
 # from the sample's last computed velocities
 Reuse = Literal["hold", "linear", "taylor2"]
 REUSE_ORDER = {"hold": 0, "linear": 1, "taylor2": 2}
+# the reuse rule of a policy whose request leaves it out (the others: hold): each policy's best at
+# about DISK's cost on the tiny model (docs/policies.md)
+POLICY_REUSE: dict[str, str] = {"fixed": "taylor2", "teacache": "linear", "magcache": "linear", "error_control": "taylor2"}
 # the settings only some policies read (any other policy refuses them), and which
 POLICY_SETTINGS: dict[str, tuple[str, ...]] = {
     "uniform_steps": ("uniform",),
@@ -173,7 +176,9 @@ class DiskConfig(WireModel):
     reuse: Reuse = Field(
         "hold",
         description="how a skipped step forms its velocity: the cached one (hold), extrapolated in t from "
-        "the last two (linear) or the last three (taylor2) computed velocities",
+        "the last two (linear) or the last three (taylor2) computed velocities; default: hold for disk, none, "
+        "uniform and first_block, the policy's own for the others (fixed and error_control taylor2; teacache and "
+        "magcache linear)",
     )
     diffusion_steps: int = Field(100, ge=1, le=MAX_DIFFUSION_STEPS, description="K, diffusion steps per branch")
     theta: float = Field(
@@ -244,6 +249,9 @@ class DiskConfig(WireModel):
             k = data.get("diffusion_steps")
             if type(k) is int and 1 <= k < 3:
                 data = {**data, "warmup": k}
+        # the default reuse rule is the policy's own (hold, the paper's, for disk, none and uniform)
+        if isinstance(data, dict) and "reuse" not in data and data.get("policy") in POLICY_REUSE:
+            data = {**data, "reuse": POLICY_REUSE[data["policy"]]}
         return data
 
     @field_validator("warmup", "uniform_steps", "budget", "keep_first", "keep_last")

@@ -82,17 +82,19 @@ class PolicyEvalConfig:
     batch: int = 16  # samples per engine batch
     resamples: int = stats.RESAMPLES
     # DISK beside its defaults: (theta, C_max, reuse)
-    disk_variants: tuple = ((0.03, 4, "hold"), (0.01, 8, "hold"), (0.01, 4, "linear"))
-    uniform_fractions: tuple = (0.1, 0.2, 0.3, 0.5)  # uniform N = fraction x K
-    budget_fractions: tuple = (0.1, 0.15, 0.2, 0.3)  # fixed and error_control: budget = fraction x K
+    disk_variants: tuple = ((0.01, 4, "linear"),)
+    uniform_fractions: tuple = (0.1, 0.3)  # uniform N = fraction x K
+    budget_fractions: tuple = (0.1, 0.2, 0.3)  # fixed and error_control: budget = fraction x K
     budget_reuses: tuple = ("linear", "taylor2")
-    # the threshold sweep of each adaptive policy beside its default (each reads its own scale of threshold)
+    # the threshold sweep of each adaptive policy beside its default (each reads its own scale of
+    # threshold; the defaults, docs/policies.md: teacache 0.05, magcache 0.06, first_block 0.08,
+    # error_control 0.03)
     thresholds: dict = field(
         default_factory=lambda: {
-            "teacache": (0.05, 0.2, 0.4),
-            "magcache": (0.03, 0.12, 0.24),
-            "first_block": (0.1, 0.2, 0.4),
-            "error_control": (0.001, 0.01, 0.03),
+            "teacache": (0.03, 0.1),
+            "magcache": (0.03, 0.12),
+            "first_block": (0.05, 0.12),
+            "error_control": (0.01, 0.1),
         }
     )
     scaling_ks: tuple = (50, 100, 200, 400)

@@ -47,8 +47,11 @@ class BranchCalibration:
     teacache: list[float] | None = None  # polynomial coefficients, highest power first
 
     def density(self, order: int, times: np.ndarray) -> np.ndarray:
-        """The computed steps a unit of t deserves at ``times``, for a reuse rule of ``order``."""
-        c = np.asarray(self.roughness[order], dtype=np.float64)
+        """The computed steps a unit of t deserves at ``times``, for a reuse rule of ``order``: the
+        forecast's error in absolute terms (the relative roughness times the velocity's magnitude
+        there, over its mean), since what a skipped step costs the sample is ``dt |u - forecast|``."""
+        lg = np.asarray(self.log_norm, dtype=np.float64)
+        c = np.asarray(self.roughness[order], dtype=np.float64) * np.exp(lg - lg.mean())
         d = np.maximum(c, 1e-12) ** (1.0 / (order + 1))
         return np.interp(np.asarray(times, dtype=np.float64), np.asarray(self.times), d)
 

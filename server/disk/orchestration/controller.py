@@ -173,6 +173,12 @@ class BranchRecord:
         return cls(**got, parts=parts, tolerance=None if bool(torch.isnan(tol).any()) else tol)
 
 
+def _l1(a: torch.Tensor, b: torch.Tensor | None = None) -> np.ndarray:
+    """Per sample ``mean |a - b|`` (``mean |a|`` without ``b``), float64."""
+    d = a if b is None else torch.sub(a, b)
+    return d.abs().reshape(a.shape[0], -1).to(torch.float64).mean(1).cpu().numpy()
+
+
 def _rel_l1(a: torch.Tensor, b: torch.Tensor) -> np.ndarray:
     """Per sample ``mean |a - b| / mean |b|``, as float32 values (a trace's precision) in float64."""
     n = a.shape[0]
@@ -242,6 +248,7 @@ class BranchController:
         self._t = np.zeros((max(1, self.order + 1), batch), dtype=np.float64)
         self.evaluations = np.zeros(batch, dtype=np.int64)
         self.last_span = np.zeros(batch, dtype=np.float64)  # t_i - t of the computed step before
+        self._scale = np.ones(batch, dtype=np.float64)  # error_control: mean |u| of the first computed velocity
         # probes: the previous step's (teacache) or the last computed step's (first_block) indicator,
         # and the cached residual of the blocks after the first (first_block)
         self._indicator: torch.Tensor | None = None
@@ -353,6 +360,12 @@ class BranchController:
                 fresh.index_copy_(0, idx, src if level == 0 else src.index_select(0, idx))
                 new.append(fresh)
             self._hist = new
+        if self.policy.wants_error:
+            first = self.evaluations[rows] == 0
+            if first.any():
+                sel = np.flatnonzero(first)
+                mag = _l1(computed)[sel]
+                self._scale[rows[sel]] = np.where(mag > 0, mag, 1.0)
         self._t[1:, rows] = self._t[:-1, rows]
         self.last_span[rows] = np.where(self.evaluations[rows] > 0, t_i - self._t[0, rows], 0.0)
         self._t[0, rows] = t_i
@@ -378,10 +391,11 @@ class BranchController:
             had = self.evaluations[rows] > 0
             err = np.full(n, np.nan)
             if had.any():
+                # the forecast's absolute error, in units of the sample's velocity scale (its first
+                # computed velocity's mean |u|): what a skipped step costs is dt |u - forecast|
                 j = np.flatnonzero(had)
-                err[j] = _rel_l1(
-                    self.forecast(t_i, rows[j]), computed.index_select(0, torch.from_numpy(j).to(computed.device))
-                )
+                fresh = computed.index_select(0, torch.from_numpy(j).to(computed.device))
+                err[j] = _l1(self.forecast(t_i, rows[j]), fresh) / self._scale[rows[j]]
         if n == self.batch:
             assert computed is not None
             self._push(t_i, rows, computed)

@@ -52,10 +52,10 @@ class PolicyDefaults:
 
 DEFAULTS: dict[str, PolicyDefaults] = {
     "fixed": PolicyDefaults(keep_first=2, keep_last=3, budget=30),
-    "teacache": PolicyDefaults(threshold=0.1, max_run=8, keep_first=2, keep_last=1),
+    "teacache": PolicyDefaults(threshold=0.05, max_run=8, keep_first=2, keep_last=1),
     "magcache": PolicyDefaults(threshold=0.06, max_run=4, keep_first=2, keep_last=1),
-    "first_block": PolicyDefaults(threshold=0.05, max_run=8, keep_first=2, keep_last=1),
-    "error_control": PolicyDefaults(threshold=0.003, max_run=24, keep_first=2, keep_last=3),
+    "first_block": PolicyDefaults(threshold=0.08, max_run=8, keep_first=2, keep_last=1),
+    "error_control": PolicyDefaults(threshold=0.03, max_run=24, keep_first=2, keep_last=3),
 }
 
 
@@ -322,7 +322,8 @@ class ErrorControlState:
 
 # the step-size controller's safety factor and its clamps of one run's growth (Hairer-Norsett-Wanner)
 EC_SAFETY, EC_MIN_FACTOR, EC_MAX_FACTOR = 0.9, 0.2, 4.0
-# budget mode: the shortest run, as a fraction of the even spacing of the budget left
+# budget mode: the shortest run, as a fraction of the even spacing of the budget left (the longest:
+# its inverse), so that the budget is neither spent early nor left over
 EC_PACE = 0.5
 # budget mode: how far the next rollout step's tolerance may move from this one's
 EC_SEED_CLAMP = (1 / 16, 16.0)
@@ -339,8 +340,8 @@ class ErrorControlPolicy(StepPolicy):
     first ``keep_first`` and last ``keep_last`` steps are always computed.
 
     Budget mode (``budget`` N): at most N evaluations per branch and rollout step, the last steps
-    reserved, and no run shorter than half the even spacing of what is left (so that a tolerance
-    too tight for the budget cannot spend it all early). The tolerance is seeded across rollout
+    reserved, and every run between half and twice the even spacing of what is left (so that a
+    tolerance too tight for the budget cannot spend it all early, nor a loose one leave it unspent). The tolerance is seeded across rollout
     steps (as DISK seeds theta): a run of error ``e`` would take ``(e / tol)^(1 / (q + 1))`` runs at
     tolerance ``tol``, so the tolerance that spends the free budget F on what this step measured is
     ``(sum e^(1 / (q + 1)) / F)^(q + 1)`` (clamped to [1/16, 16] times this step's): the next step
@@ -390,8 +391,9 @@ class ErrorControlPolicy(StepPolicy):
             tol = st.tol[j]
             factor = EC_MAX_FACTOR if e <= 0 else EC_SAFETY * (tol / e) ** (1.0 / (order + 1))
             new_span = span * min(EC_MAX_FACTOR, max(EC_MIN_FACTOR, factor))
-            if s.budget is not None:  # pace: never spend the budget at more than twice the even rate
-                new_span = max(new_span, EC_PACE * self._even_span(ctrl, i, j))
+            if s.budget is not None:  # pace: spend the budget at half to twice the even rate
+                even = self._even_span(ctrl, i, j)
+                new_span = min(max(new_span, EC_PACE * even), even / EC_PACE)
             target = times[i] + new_span
             nxt = int(np.searchsorted(times, target, side="left"))
             st.next_at[j] = min(max(nxt, i + 1), i + 1 + s.max_run, k)
