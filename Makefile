@@ -21,7 +21,7 @@ DEMO_STEPS ?= 20
 # a validation scene of the world (seeds from 1 000 000 on were never trained on)
 DEMO_SEED ?= 1000001
 
-.PHONY: help venv system-deps demo lint test bench bench-gpu smoke-epona eval train train-finetune train-traj serve serve-triton loadtest clean
+.PHONY: help venv system-deps demo lint test bench bench-gpu smoke-epona eval eval-policies train train-finetune train-traj serve serve-triton loadtest clean
 
 help:
 	@echo "make demo   - a closed-loop DISK rollout on the embedded default model, into $(OUT)/demo (installs torch, CPU, and the package: no Triton)"
@@ -31,7 +31,7 @@ help:
 	@echo "make bench-gpu - Epona at full size (random weights) on one GPU, minutes, into BENCHMARKS.md"
 	@echo "make smoke-epona - one rollout step of Epona at full size on the CPU (K=2), with its peak memory"
 	@echo "make eval   - the evaluation on 16 held-out scenes into BENCHMARKS.md (about 20 min; QUICK=1: about 1 min)"
-	@echo "make eval-policies - the step policies against full compute and DISK on 32 held-out scenes into BENCHMARKS.md (about 75 min; QUICK=1: about 1 min)"
+	@echo "make eval-policies - the step policies against full compute and DISK on 32 held-out scenes into BENCHMARKS.md (about 50 min; QUICK=1: about 1 min)"
 	@echo "make train  - train the frame codec, then the tiny model, on the synthetic world (about 1 h 40 min; RESUME=1 continues)"
 	@echo "make train-finetune - the fine-tune of make train's checkpoint (about 1 h; RESUME=1 continues)"
 	@echo "make train-traj - then TrajDiT alone on frozen MST features: the shipped checkpoint (about 1 h; RESUME=1 continues)"

@@ -424,3 +424,24 @@ def test_only_the_batched_backend_leaves_a_render_a_core(model, batching):
         assert (busy is not None) == batching  # the serial engine's job is a whole rollout step
     finally:
         asyncio.run(backend.close())
+
+
+def test_the_step_policies_beside_disk_batch_together_and_each_equals_it_alone(model):
+    # every policy in one batch: the probing ones' partial calls merge per branch and kind, the others'
+    # evaluations with theirs; each rollout's decisions equal its run alone
+    reqs = [
+        request(5, "fixed", budget=3),
+        request(6, "teacache", threshold=0.05),
+        request(7, "first_block", threshold=0.08),
+        request(8, "error_control", threshold=0.03),
+        request(9, "magcache"),
+        request(10, "teacache", threshold=0.2),
+    ]
+    cs, st = together_equal_each_alone(model, reqs)
+    for c, r in zip(cs, reqs):
+        for s in c.items:
+            probes = s.probes("vision").tolist()
+            assert probes == ([K] if r.disk.policy in ("teacache", "first_block") else [0]), r.disk.policy
+    # the two teacache rollouts' probes merged: one call per diffusion step and rollout step for both
+    assert st.calls["vision.probe"] == 2 * K and st.merged["vision.probe"] == 2 * 2 * K
+    assert st.calls["vision.head"] == 2 * K and st.merged["vision.head"] == 2 * K

@@ -316,3 +316,19 @@ def test_the_shipped_calibration_is_the_tiny_models_and_another_models_file_is_r
     bad.write_text("{}")
     with pytest.raises(ValueError, match="not a calibration file"):
         load_calibration("tiny", str(bad))
+
+
+def test_disk_calibrate_writes_a_calibration_the_policies_read(tmp_path, capsys):
+    from disk.cli import main
+
+    out = tmp_path / "analytic.calibration.json"
+    assert main(["calibrate", "--model", "analytic", "--policy", "magcache", "--scenes", "1", "--steps", "1",
+                 "--diffusion-steps", "6", "--out", str(out)]) == 0
+    cal = load_calibration("analytic", str(out))
+    assert cal is not None and len(cal.branches["vision"].times) == 6
+    assert cal.branches["vision"].teacache is None  # the analytic model has no probes
+    assert cal.meta["scenes"] == [1_900_000]
+    # teacache needs probes: refused on the analytic model, naming why
+    with pytest.raises(SystemExit):
+        main(["calibrate", "--model", "analytic", "--policy", "teacache", "--out", str(tmp_path / "x.json")])
+    assert "has no probes" in capsys.readouterr().err

@@ -83,7 +83,10 @@ def test_stream_equals_the_embedded_engine_and_its_trace_replays(analytic_server
 
 
 @pytest.mark.parametrize("settings", [{"policy": "none", "diffusion_steps": 20}, {"reuse": "linear", "theta": 0.05},
-                                      {"policy": "uniform", "uniform_steps": 10, "gate": "none"}])
+                                      {"policy": "uniform", "uniform_steps": 10, "gate": "none"},
+                                      {"policy": "fixed", "budget": 9, "diffusion_steps": 30},
+                                      {"policy": "magcache", "diffusion_steps": 30, "reuse": "taylor2"},
+                                      {"policy": "error_control", "budget": 8, "diffusion_steps": 30, "threshold": 0.001}])
 def test_settings_reach_the_orchestrator(analytic_server, settings):
     steps = list(stream_rollout(analytic_server.grpc_url, {"steps": 2, "seed": 1, **settings}))
     local = embedded("analytic", 1, 1, 2, DiskConfig(**settings))
@@ -95,6 +98,19 @@ def test_tiny_model_through_triton_equals_embedded(tiny_server):
     steps = list(stream_rollout(tiny_server.grpc_url, {"steps": 2, "seed": 2, **cfg}))
     local = embedded("tiny", 2, 1, 2, DiskConfig(**cfg))
     assert_same(steps, local, atol=1e-5)
+
+
+@pytest.mark.parametrize("settings", [{"policy": "teacache", "threshold": 0.1}, {"policy": "first_block"}])
+def test_the_probing_policies_through_triton_equal_embedded_and_count_their_probes(tiny_server, settings):
+    # the branch models sample in process (per_branch), where the partial network calls are
+    cfg = {"diffusion_steps": 20, **settings}
+    steps = list(stream_rollout(tiny_server.grpc_url, {"steps": 2, "seed": 3, "trace": True, **cfg}))
+    local = embedded("tiny", 3, 1, 2, DiskConfig(**cfg))
+    assert_same(steps, local, atol=1e-5)
+    for r in steps:
+        assert r.event.probes is not None and r.event.probes["vision"] == [20]
+    report = replay_trace(assemble_trace(steps))
+    assert report.ok, report.mismatches[:3]
 
 
 def cond_cache(text, model):
@@ -208,6 +224,11 @@ def test_a_sessions_second_request_is_seeded_from_the_first(analytic_server):
         ({"seed_states": "[]"}, "seed_states: expected 1"),
         ({"trace_sample": 3}, "trace_sample"),
         ({"uniform_steps": 101, "policy": "uniform"}, "uniform_steps"),
+        ({"budget": 10}, "budget: policy disk does not take it"),
+        ({"policy": "fixed", "threshold": "0.1"}, "threshold: policy fixed does not take it"),
+        ({"policy": "error_control", "threshold": "nan"}, "threshold"),
+        ({"policy": "teacache"}, "disk.policy: teacache needs probes"),
+        ({"reuse": "taylor3"}, "reuse"),
     ],
 )
 def test_bad_settings_get_invalid_arg_naming_the_field(analytic_server, settings, needle):

@@ -92,7 +92,12 @@ Reuse = Literal["hold", "linear", "taylor2"]
 REUSE_ORDER = {"hold": 0, "linear": 1, "taylor2": 2}
 # the reuse rule of a policy whose request leaves it out (the others: hold): each policy's best at
 # about DISK's cost on the tiny model (docs/policies.md)
-POLICY_REUSE: dict[str, str] = {"fixed": "taylor2", "teacache": "linear", "magcache": "linear", "error_control": "taylor2"}
+POLICY_REUSE: dict[str, str] = {
+    "fixed": "taylor2",
+    "teacache": "linear",
+    "magcache": "linear",
+    "error_control": "taylor2",
+}
 # the settings only some policies read (any other policy refuses them), and which
 POLICY_SETTINGS: dict[str, tuple[str, ...]] = {
     "uniform_steps": ("uniform",),

@@ -248,3 +248,14 @@ def build_plan(cfg: EvalConfig, specs: Sequence[Spec]) -> Plan:
         e = expected_evals(sp.config)
         runs.append((sp.label, cfg.scenes, cfg.pareto_steps, e, e))
     return Plan(runs)
+
+
+def print_estimate(report: dict) -> None:
+    """What ``--estimate`` prints of an evaluation's plan: each run and the estimated total."""
+    for r in report["plan"]:
+        print(f"  {r['label']}: {r['samples']} samples x {r['steps']} rollout steps, ~{r['estimate_s']:.0f} s")
+    print(
+        f"estimated running time: {report['estimate_s'] / 60:.1f} min ({len(report['plan'])} runs) at "
+        f"{report['machine']['torch_threads']} torch thread(s) and the machine's load now; "
+        f"about {report['estimate_idle_s'] / 60:.1f} min on an idle machine"
+    )

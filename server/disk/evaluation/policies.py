@@ -45,7 +45,7 @@ from ..schemas import BRANCHES, DiskConfig, Policy, SeedState
 from ..world import make_scenes, stacked_context
 from . import stats
 from .loops import deviation, summarize_deviation
-from .plan import Costs, EvalConfig, Plan, disk_label, expected_evals, measure_costs, val_seeds
+from .plan import Costs, EvalConfig, Plan, disk_label, expected_evals, measure_costs, print_estimate, val_seeds
 from .running import Run, Runner
 
 SECTION = "policies"
@@ -765,13 +765,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     report = evaluate(cfg, estimate_only=a.estimate)
     if a.estimate:
-        for r in report["plan"]:
-            print(f"  {r['label']}: {r['samples']} samples x {r['steps']} rollout steps, ~{r['estimate_s']:.0f} s")
-        print(
-            f"estimated running time: {report['estimate_s'] / 60:.1f} min ({len(report['plan'])} runs) at "
-            f"{report['machine']['torch_threads']} torch thread(s) and the machine's load now; "
-            f"about {report['estimate_idle_s'] / 60:.1f} min on an idle machine"
-        )
+        print_estimate(report)
         return 0
     if cfg.figure:
         figure(report, Path(cfg.figure))

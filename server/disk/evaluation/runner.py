@@ -44,7 +44,7 @@ from ..orchestration import RolloutEngine
 from ..world import make_scenes
 from .loops import closed_loop, open_loop
 from .pareto import gate_analysis, pareto
-from .plan import QUICK, SECTION, EvalConfig, build_plan, measure_costs, pareto_specs, val_seeds
+from .plan import QUICK, SECTION, EvalConfig, build_plan, measure_costs, pareto_specs, print_estimate, val_seeds
 from .report import figure, render
 from .running import Runner
 
@@ -224,13 +224,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     report = evaluate(cfg, estimate_only=a.estimate)
     if a.estimate:
-        for r in report["plan"]:
-            print(f"  {r['label']}: {r['samples']} samples x {r['steps']} rollout steps, ~{r['estimate_s']:.0f} s")
-        print(
-            f"estimated running time: {report['estimate_s'] / 60:.1f} min ({len(report['plan'])} runs) at "
-            f"{report['machine']['torch_threads']} torch thread(s) and the machine's load now; "
-            f"about {report['estimate_idle_s'] / 60:.1f} min on an idle machine"
-        )
+        print_estimate(report)
         return 0
     if cfg.figure:
         figure(report, Path(cfg.figure))

@@ -220,6 +220,10 @@ class FixedPolicy(MaskPolicy):
         self.mask = place_steps(times, dens, s.budget, s.keep_first, s.keep_last)
 
 
+# teacache: a relative input change above this always computes (see TeaCachePolicy.own)
+TEACACHE_REL_MAX = 0.5
+
+
 @dataclass
 class AccumulatorState:
     """TeaCache / MagCache per sample: the accumulated indicator and the run of skips."""
@@ -250,10 +254,14 @@ class TeaCachePolicy(StepPolicy):
         if self.kept(i) or signal is None:
             st.acc[:] = 0.0
             return ctrl.everyone
-        rel = np.nan_to_num(signal.astype(np.float64), nan=np.inf)
+        rel = signal.astype(np.float64)
+        # an input that changed by more than TEACACHE_REL_MAX (or not measurably) is never "the same":
+        # the calibrated polynomial is only trusted on the small changes it was fitted on
+        wild = ~np.isfinite(rel) | (rel > TEACACHE_REL_MAX)
+        rel = np.where(wild, 0.0, rel)
         st.acc = st.acc + np.maximum(np.polyval(self.poly, rel), 0.0)
         threshold = s.threshold if s.threshold is not None else 0.0
-        m = (st.acc >= threshold) | (ctrl.consecutive_skips >= s.max_run)
+        m = wild | (st.acc >= threshold) | (ctrl.consecutive_skips >= s.max_run)
         st.acc = np.where(m, 0.0, st.acc)
         return m
 
