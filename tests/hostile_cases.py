@@ -117,9 +117,9 @@ def cases() -> list[Case]:
         ({"scenario": "moon"}, "scenario: "),
         ({"scenario": "x" * 65}, "scenario: String should have at most 64 characters"),
         ({"scenario": 7}, "scenario: Input should be a valid string"),
-        ({"disk": {"policy": "fast"}}, "disk.policy: Input should be 'disk', 'none' or 'uniform'"),
-        ({"disk": {"policy": 1}}, "disk.policy: Input should be 'disk', 'none' or 'uniform'"),
-        ({"disk": {"reuse": "cubic"}}, "disk.reuse: Input should be 'hold' or 'linear'"),
+        ({"disk": {"policy": "fast"}}, "disk.policy: Input should be 'disk', 'none', 'uniform', 'fixed', 'teacache', 'magcache', 'first_block' or 'error_control'"),
+        ({"disk": {"policy": 1}}, "disk.policy: Input should be 'disk', 'none', 'uniform', 'fixed', 'teacache', 'magcache', 'first_block' or 'error_control'"),
+        ({"disk": {"reuse": "cubic"}}, "disk.reuse: Input should be 'hold', 'linear' or 'taylor2'"),
         ({"disk": {"gate": "both"}}, "disk.gate: Input should be 'trajectory_to_vision', 'none', "),
     ]:
         add(Case(b, n))

@@ -121,7 +121,7 @@ def test_spec_list_holds_the_grid():
     fam = {s.family for s in specs}
     assert {"reference", "disk", "uniform", *OTHER_POLICIES} <= fam
     budgets = sorted({s.settings["budget"] for s in specs if s.family == "fixed" and "budget" in s.settings})
-    assert budgets == [10, 15, 20, 30]
+    assert budgets == cfg.of_k(cfg.budget_fractions) == [10, 20, 30]
     assert {s.settings.get("reuse") for s in specs if "budget" in s.settings} == {"linear", "taylor2"}
     assert np.all([s.config(cfg.diffusion_steps).diffusion_steps == 100 for s in specs[:4]])
 

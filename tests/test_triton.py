@@ -102,6 +102,8 @@ def test_tiny_model_through_triton_equals_embedded(tiny_server):
 
 @pytest.mark.parametrize("settings", [{"policy": "teacache", "threshold": 0.1}, {"policy": "first_block"}])
 def test_the_probing_policies_through_triton_equal_embedded_and_count_their_probes(tiny_server, settings):
+    from disk.orchestration.calibration import load_calibration
+
     # the branch models sample in process (per_branch), where the partial network calls are
     cfg = {"diffusion_steps": 20, **settings}
     steps = list(stream_rollout(tiny_server.grpc_url, {"steps": 2, "seed": 3, "trace": True, **cfg}))
@@ -109,7 +111,8 @@ def test_the_probing_policies_through_triton_equal_embedded_and_count_their_prob
     assert_same(steps, local, atol=1e-5)
     for r in steps:
         assert r.event.probes is not None and r.event.probes["vision"] == [20]
-    report = replay_trace(assemble_trace(steps))
+    calibration = load_calibration("tiny") if cfg["policy"] == "teacache" else None
+    report = replay_trace(assemble_trace(steps), calibration)
     assert report.ok, report.mismatches[:3]
 
 
