@@ -151,11 +151,10 @@ def calibration_of(model) -> Calibration | None:
 
 # -- making one ---------------------------------------------------------------------------------
 def _rel_l1(a: torch.Tensor, b: torch.Tensor) -> np.ndarray:
-    """Per sample ``mean |a - b| / mean |b|`` (float64)."""
-    n = a.shape[0]
-    num = (a - b).abs().reshape(n, -1).double().mean(1)
-    den = b.abs().reshape(n, -1).double().mean(1).clamp_min(1e-30)
-    return (num / den).cpu().numpy()
+    """Per sample ``mean |a - b| / mean |b|`` (float64, unrounded: a fit's input)."""
+    from .controller import _l1
+
+    return _l1(a, b) / np.maximum(_l1(b), 1e-30)
 
 
 def branch_calibration(
