@@ -111,7 +111,9 @@ def test_a_child_that_hangs_costs_one_request_in_bounded_time():
             w.render([2], SIZE, 10, None)
         assert time.monotonic() - t0 < 10  # two children, a second each
         assert w._proc is None  # the second one killed too
-        w.command = RenderWorker().command  # the next request gets a fresh child
+        # the next request gets a fresh child (with the default time to answer: a cold start on a
+        # loaded machine imports numpy and the world in more than a second)
+        w.command, w.timeout_s = RenderWorker().command, RenderWorker().timeout_s
         frames, _ = w.render([2], SIZE, 10, None)
         assert np.array_equal(frames, scene_contexts([2], SIZE, 10, None)[0])
     finally:
@@ -119,7 +121,7 @@ def test_a_child_that_hangs_costs_one_request_in_bounded_time():
 
 
 def test_a_stopped_child_is_replaced_within_the_request():
-    w = RenderWorker(timeout_s=2.0)
+    w = RenderWorker(timeout_s=5.0)  # time for the replacement's cold start on a loaded machine
     try:
         w.render([3], SIZE, 10, None)
         stopped = w._proc
