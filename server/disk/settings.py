@@ -94,6 +94,43 @@ class Settings(BaseSettings):
     max_concurrency: int = Field(4, ge=1, le=1024, description="rollouts in flight before 429")
     max_body_bytes: int = Field(16 * 2**20, ge=1024, le=2**30, description="largest accepted request body")
     sse_ping_s: float = Field(15.0, gt=0, le=3600, description="seconds between keep-alive comments of an SSE stream")
+    # -- slow and hostile clients (the gateway): backpressure and connection limits
+    stream_buffer_steps: int = Field(
+        2,
+        ge=1,
+        le=64,
+        description="rollout steps the embedded engine may run ahead of a client that reads its stream "
+        "slower than they come; past it the rollout pauses (its batch goes on without it)",
+    )
+    send_timeout_s: float = Field(
+        30.0,
+        gt=0,
+        le=3600,
+        description="a stream whose client takes none of its bytes for this long is closed, its rollout "
+        "cancelled and its slot freed (counted as errors of kind stalled)",
+    )
+    body_timeout_s: float = Field(
+        30.0, gt=0, le=3600, description="seconds a client may take to send a request body (408 past it)"
+    )
+    max_body_bytes_in_flight: int = Field(
+        64 * 2**20,
+        ge=1024,
+        le=2**34,
+        description="request body bytes all clients together may have in the gateway's memory while "
+        "bodies are read; a body that would pass it is answered 503 with Retry-After",
+    )
+    header_timeout_s: float = Field(
+        10.0, gt=0, le=3600, description="seconds a client may take to send a request's headers (408 past it)"
+    )
+    max_header_bytes: int = Field(
+        32 * 1024, ge=1024, le=2**24, description="largest request line and headers, in bytes (431 past it)"
+    )
+    max_connections: int = Field(
+        1000, ge=1, le=1_000_000, description="connections the gateway keeps open at once (503 past it)"
+    )
+    keep_alive_s: float = Field(
+        5.0, gt=0, le=3600, description="seconds an idle keep-alive connection is kept open between requests"
+    )
     step_timeout_s: float = Field(
         300.0,
         gt=0,
@@ -111,6 +148,31 @@ class Settings(BaseSettings):
         600.0, gt=0, le=30 * 86400, description="a session expires this long after its last step"
     )
     max_sessions: int = Field(1024, ge=1, le=10_000_000, description="sessions kept (the least recently used go first)")
+    session_timeout_s: float = Field(
+        0.5,
+        gt=0,
+        le=60,
+        description="how long one call of the session store (Redis) may take; one that does not answer "
+        "opens the circuit breaker (session requests answered 503 at once for session_breaker_s)",
+    )
+    session_breaker_s: float = Field(
+        5.0,
+        gt=0,
+        le=3600,
+        description="seconds session requests are answered 503 without trying the store after it failed",
+    )
+    # -- tenants (with api_keys)
+    max_sessions_per_key: int = Field(
+        256, ge=1, le=10_000_000, description="sessions one API key keeps (its least recently used go first)"
+    )
+    max_concurrency_per_key: int = Field(
+        0, ge=0, le=1024, description="rollouts one API key may have in flight before 429 (0: max_concurrency)"
+    )
+    metrics_key: str = Field(
+        "",
+        description="an API key that /metrics then requires (Authorization: Bearer KEY); empty: /metrics is public",
+        json_schema_extra={"secret": True},
+    )
     cors_origins: str = Field(
         "",
         description="comma-separated origins whose web pages may call the gateway (CORS); empty: none (no CORS headers); *: any",
@@ -186,6 +248,9 @@ class Settings(BaseSettings):
     @field_validator("api_keys")
     @classmethod
     def _check_digests(cls, v: str) -> str:
+        if v and not any(k.strip() for k in v.split(",")):
+            # "," or a blank would otherwise switch authentication off without a word
+            raise ValueError(f"api_keys: {v!r} holds no key (leave it empty to run without authentication)")
         for k in (k.strip() for k in v.split(",")):
             if k.startswith("sha256:") and not re.fullmatch(r"[0-9a-fA-F]{64}", k[7:]):
                 raise ValueError("api_keys: a sha256: entry needs 64 hex digits")
