@@ -30,6 +30,7 @@ from disk_client.protocol import EVENTS, NDJSON, SSE
 from ..schemas import CameraInfo, ErrorBody, Health, Readiness, RolloutBody, RolloutResult, ScenarioInfo
 from ..settings import Settings, get_settings
 from .backends import Backend
+from .flow import SendTimeout
 from .metrics import GatewayMetrics
 from .observe import install as install_observability
 from .rollouts import RolloutServing, decode_context, decode_frame, dumps, png_b64  # noqa: F401 - the gateway's API
@@ -194,6 +195,10 @@ def create_app(
             max_age=600,
         )
     metrics = GatewayMetrics(backend.server_states)
+    # a client that takes no bytes of its stream for send_timeout_s loses it (disk.gateway.flow)
+    app.add_middleware(
+        SendTimeout, timeout_s=settings.send_timeout_s, on_stall=metrics.errors.labels(kind="stalled").inc
+    )
     app.state.backend = backend
     app.state.metrics = metrics
     app.state.rollouts = RolloutServing(backend, settings, metrics, image_size, context_frames)

@@ -206,7 +206,11 @@ class EmbeddedBackend(Backend):
             return cancelled.is_set() or gone.is_set()
 
         batcher = cast("Batcher", self._executor)  # batching runs on a Batcher
-        batcher.add(self.service.astream(req, state, cancelled=stop), emit)
+        # at most stream_buffer_steps steps wait for a client that reads slower than they come;
+        # then the rollout pauses in the batcher (the batch goes on without it)
+        rollout = batcher.add(
+            self.service.astream(req, state, cancelled=stop), emit, window=self.service.settings.stream_buffer_steps
+        )
         try:
             while True:
                 kind, value = await queue.get()
@@ -214,9 +218,11 @@ class EmbeddedBackend(Backend):
                     return
                 if kind == "error":
                     raise value
+                batcher.taken(rollout)
                 yield value
         finally:
             gone.set()
+            batcher.drop(rollout)
 
     def engine_stats(self) -> dict | None:
         """Where the engine thread's time went (``BatchStats.summary``): merged batch sizes per

@@ -26,6 +26,8 @@ ERROR_KINDS = (
     "midway",
     "backend",
     "disconnected",
+    "stalled",
+    "body_timeout",
 )
 RATIO = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
 # the values of the ``policy`` label: the request's step policies (DiskConfig.policy), a bounded set

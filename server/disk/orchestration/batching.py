@@ -41,8 +41,13 @@ Scheduling:
   in a child process, 88 ms at 1 thread (54 and 75 ms alone). The count is chosen before each merged
   call and each submitted job; the gateway's embedded backend asks for it with batching on only (a
   serial engine's rollout step is one job, seconds long, where a render takes a fraction of one).
-- **Flow control**: none; a rollout's results are handed to its ``emit`` callback as they come
-  (at most ``steps`` results per rollout).
+- **Flow control**: a rollout added with a ``window`` has at most that many results handed to its
+  ``emit`` and not yet taken (:meth:`Batcher.taken`, called by its reader): past it the rollout
+  pauses at its next rollout-step boundary, holding only its state, and the batch goes on without
+  it; it resumes at the next round after its reader took a result. A reader that goes away calls
+  :meth:`Batcher.drop`, which ends a paused rollout at once (it polls no ``cancelled`` while it does
+  not run). Without a window a client that does not read would make the gateway buffer every step
+  of its rollout (issue 29: 4 such clients took its memory from 0.5 to 4.2 GB).
 
 Equality with a rollout run alone: the merged call evaluates the same per-sample inputs, but the
 CPU's matrix kernels are not batch-invariant: a 2-D ``linear`` of one or two rows (the timestep
@@ -247,12 +252,22 @@ class Rollout:
     result goes to ``emit("item", value)``; the end to ``emit("end", None)``; a failure to
     ``emit("error", exc)``. ``emit`` is called on the engine thread."""
 
-    def __init__(self, agen: AsyncIterator, emit: Callable[[str, Any], None]) -> None:
+    def __init__(self, agen: AsyncIterator, emit: Callable[[str, Any], None], window: int | None = None) -> None:
+        if window is not None and window < 1:
+            raise ValueError(f"window: must be >= 1 (got {window})")
         self.agen = agen
         self.emit = emit
         self.step: Any = None  # the awaitable of the rollout step in progress; None at a boundary
         self.call: _Call | None = None  # the network call it waits on
         self.done = False
+        self.window = window  # results handed to emit and not yet taken, at most (None: no bound)
+        self.unread = 0  # guarded by the batcher's lock
+        self.dropped = False  # its reader went away (the batcher's lock)
+
+    @property
+    def paused(self) -> bool:
+        """At a boundary with its window full: it waits for its reader (read under the batcher's lock)."""
+        return self.step is None and not self.dropped and self.window is not None and self.unread >= self.window
 
     def _advance(self, send=None, throw: BaseException | None = None) -> None:
         """Run the rollout's coroutine until it waits on a network call, ends its step or ends."""
@@ -284,6 +299,15 @@ class Rollout:
     def _finish(self, kind: str, value: Any) -> None:
         self.done, self.step, self.call = True, None, None
         self.emit(kind, value)
+
+    def close(self) -> None:
+        """End the rollout at a boundary: its generator closed (nothing in it awaits a network call
+        when it closes at a ``yield``), its reader told ``end``."""
+        aclose = getattr(self.agen, "aclose", None)
+        with contextlib.suppress(Exception):  # a generator that fails to close still ends here
+            if aclose is not None:
+                run_sync(aclose())
+        self._finish("end", None)
 
 
 class Batcher(Executor):
@@ -343,16 +367,36 @@ class Batcher(Executor):
             torch.set_num_threads(want)
 
     # -- rollouts -----------------------------------------------------------------------------
-    def add(self, agen: AsyncIterator, emit: Callable[[str, Any], None]) -> Rollout:
+    def add(self, agen: AsyncIterator, emit: Callable[[str, Any], None], window: int | None = None) -> Rollout:
         """Drive ``agen`` (e.g. :meth:`RolloutService.astream` of a service whose engine has
-        :class:`BatchingNetworks`): it joins the batch at the next round."""
-        r = Rollout(agen, emit)
+        :class:`BatchingNetworks`): it joins the batch at the next round. With ``window``, at most
+        that many of its results wait for :meth:`taken` (see the module's flow control)."""
+
+        def counted(kind: str, value: Any) -> None:
+            if kind == "item":
+                with self._cv:
+                    r.unread += 1
+            emit(kind, value)
+
+        r = Rollout(agen, counted, window)
         with self._cv:
             if self._shutdown:
                 raise RuntimeError("the batcher is shut down")
             self._new.append(r)
             self._cv.notify()
         return r
+
+    def taken(self, r: Rollout) -> None:
+        """The reader of ``r`` took one of its results (any thread): a paused ``r`` runs again."""
+        with self._cv:
+            r.unread -= 1
+            self._cv.notify()
+
+    def drop(self, r: Rollout) -> None:
+        """The reader of ``r`` went away (any thread): ``r`` ends at its next boundary, at once if paused."""
+        with self._cv:
+            r.dropped = True
+            self._cv.notify()
 
     @property
     def active(self) -> int:
@@ -363,7 +407,8 @@ class Batcher(Executor):
         while True:
             with self._cv:
                 t0 = time.perf_counter()
-                while not (self._jobs or self._new or self._rollouts or self._shutdown):
+                # a paused rollout is no work: the thread sleeps until its reader takes a result
+                while not (self._jobs or self._new or self._shutdown or any(not r.paused for r in self._rollouts)):
                     self._cv.wait()
                 self.stats.idle_s += time.perf_counter() - t0
                 if self._shutdown and not self._jobs:
@@ -403,7 +448,12 @@ class Batcher(Executor):
         calls of the earliest network, merged."""
         for r in self._rollouts:
             if r.step is None:
-                r.begin_step()
+                with self._cv:
+                    dropped, paused = r.dropped, r.paused
+                if dropped:
+                    r.close()
+                elif not paused:
+                    r.begin_step()
         self._rollouts = [r for r in self._rollouts if not r.done]
         waiting = [r for r in self._rollouts if r.call is not None]
         if not waiting:
