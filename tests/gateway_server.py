@@ -10,6 +10,7 @@ import httpx
 import uvicorn
 
 from disk.gateway.backends import EmbeddedBackend
+from disk.gateway.server import uvicorn_config
 from disk.models import load_world_model
 from disk.service import RolloutService
 from disk.settings import Settings
@@ -23,12 +24,15 @@ def free_port():
 
 
 class Gateway:
-    """A gateway app served by uvicorn on a free port for the duration of a ``with`` block."""
+    """A gateway app served by uvicorn on a free port for the duration of a ``with`` block, as
+    ``disk serve`` serves it (:func:`disk.gateway.server.uvicorn_config`, with the connection limits
+    of ``settings``: by default those of the analytic model's settings)."""
 
-    def __init__(self, app):
+    def __init__(self, app, settings: Settings | None = None):
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
-        self.server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning"))
+        s = settings if settings is not None else Settings(model="analytic")
+        self.server = uvicorn.Server(uvicorn_config(app, s, host="127.0.0.1", port=self.port, log_level="warning"))
         self.thread = threading.Thread(target=self.server.run, daemon=True)
 
     def __enter__(self):
@@ -68,8 +72,13 @@ def gateway_metric(g, name, **labels):
 
 def decisions_of(results):
     """Per rollout step and branch, each sample's C (computed) / S (skipped) string."""
-    return [{b: ["".join("C" if m else "S" for m in col) for col in r.records[b].decisions.T.tolist()]
-             for b in ("trajectory", "vision")} for r in results]
+    return [
+        {
+            b: ["".join("C" if m else "S" for m in col) for col in r.records[b].decisions.T.tolist()]
+            for b in ("trajectory", "vision")
+        }
+        for r in results
+    ]
 
 
 def embedded_run(seed, batch, steps, config=None):

@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
-from ..sessions import open_session_store
+from typing import TYPE_CHECKING, Any
+
+from ..sessions import sessions_of
 from ..settings import Settings, get_settings
 from .app import create_app
 from .backends import Backend, EmbeddedBackend
 from .triton_backend import TritonBackend, dns_resolver
+
+if TYPE_CHECKING:
+    import uvicorn
 
 
 def build_backend(settings: Settings) -> tuple[Backend, tuple[int, int], int]:
@@ -16,7 +21,7 @@ def build_backend(settings: Settings) -> tuple[Backend, tuple[int, int], int]:
     ``DISK_CHECKPOINT``, which should name the model the Triton servers run."""
     from ..models.registry import ROLLOUT_MODELS, frame_spec, load_world_model
 
-    sessions = open_session_store(settings.session_url, settings.session_ttl_s, settings.max_sessions)
+    sessions = sessions_of(settings)
     if settings.resolved_backend == "triton":
         size, t = frame_spec(settings.model, settings.checkpoint)
         backend = TritonBackend(
@@ -58,8 +63,43 @@ def build_app(settings: Settings | None = None):
     return create_app(backend, settings, image_size=size, context_frames=t)
 
 
-def run(app, settings: Settings) -> None:
+def uvicorn_config(app, settings: Settings, **overrides: Any) -> uvicorn.Config:
+    """How ``disk serve`` runs ``app``: on ``settings.host:port``, with the connection limits of
+    :mod:`disk.gateway.connections` (``header_timeout_s``, ``max_header_bytes``, ``max_connections``,
+    ``keep_alive_s``); ``overrides`` are further ``uvicorn.Config`` options, or replace these."""
     import uvicorn
 
-    # uvicorn's own lines through the structured logs (log_config None); the gateway logs each request
-    uvicorn.run(app, host=settings.host, port=settings.port, log_config=None, access_log=False)
+    from .connections import ConnectionLimits, limited_protocol
+
+    options: dict[str, Any] = {
+        "host": settings.host,
+        "port": settings.port,
+        # uvicorn's own lines through the structured logs (log_config None); the gateway logs each request
+        "log_config": None,
+        "access_log": False,
+        # the h11 protocol with the limits (uvicorn would pick httptools, which has none of them)
+        "http": limited_protocol(ConnectionLimits.from_settings(settings)),
+        "h11_max_incomplete_event_size": settings.max_header_bytes,
+        # the gateway serves no WebSocket: an upgraded connection would leave the connection count
+        "ws": "none",
+    }
+    options.update(overrides)
+    return uvicorn.Config(app, **options)
+
+
+def run(app, settings: Settings) -> None:
+    import sys
+
+    import uvicorn
+    from uvicorn.config import STARTUP_FAILURE
+
+    from .connections import ensure_descriptors
+
+    ensure_descriptors(settings.max_connections)
+    server = uvicorn.Server(uvicorn_config(app, settings))
+    try:
+        server.run()
+    except KeyboardInterrupt:  # uvicorn raises the captured SIGINT again once it has shut down
+        pass
+    if not server.started:
+        sys.exit(STARTUP_FAILURE)  # as uvicorn.run: the server could not start (the port taken, ...)
