@@ -5,7 +5,8 @@
   for the branch models, a whole branch's sampling per request (see the class).
 - :class:`RolloutModel` (``disk_rollout``): the decoupled BLS orchestrator. It runs the embedded
   engine (:class:`disk.orchestration.RolloutEngine`) with :class:`TritonNetworks`, streams one
-  response per rollout step and closes the stream with the final flag.
+  response per rollout step and closes the stream with the final flag (a cancelled rollout: with a
+  CANCELLED error saying after how many steps it stopped).
 
 Weights and model choice come from the model's ``parameters`` (``model``, ``checkpoint``,
 ``threads``), falling back to the ``DISK_*`` settings.
@@ -70,6 +71,19 @@ def _load(args: dict, role: str):
         name, checkpoint or None, _device(args, params), settings.weight_seed, parts=P.PARTS[role]
     )
     return loaded.model, params
+
+
+def _cancelled_code():
+    """The code of a cancelled rollout's final error: CANCELLED (Triton 2.51's Python backend has
+    it; one without it gets UNKNOWN, and the message still says it was cancelled). Looked up when
+    needed: ``pb_utils`` has no ``TritonError`` yet while the model module is being imported."""
+    return getattr(pb_utils.TritonError, "CANCELLED", pb_utils.TritonError.UNKNOWN)
+
+
+def _code_name(code) -> str:
+    """The name of a ``TritonError`` code, for the log line (what was sent, read back from it)."""
+    names = [n for n in dir(pb_utils.TritonError) if n.isupper() and getattr(pb_utils.TritonError, n) == code]
+    return names[0] if names else str(code)
 
 
 def _error(message: str, code=None) -> pb_utils.InferenceResponse:
@@ -393,6 +407,7 @@ class RolloutModel:
         self.metrics.active(+1)
         log.info("rollout started", steps=req.steps, session_id=req.session_id)
         outcome, done = "ok", 0
+        fields: dict[str, Any] = {}  # for the last log line
         try:
             t0 = time.perf_counter()
             cancelled = throttled(sender.is_cancelled, CANCEL_POLL_S)
@@ -404,8 +419,14 @@ class RolloutModel:
                 sender.send(self._response(req, result), flags=final if done == req.steps else 0)
                 t0 = time.perf_counter()
         except Cancelled:
+            # the final response says so (a CANCELLED error, not an empty response that reads as
+            # a rollout that finished); Triton drops it when the client's gRPC stream is gone, but
+            # a caller whose request Triton cancelled otherwise sees why and when it stopped
             outcome = "cancelled"
-            sender.send(flags=final)
+            message = f"{P.CANCELLED_PREFIX}the request was cancelled after {done} of {req.steps} rollout steps"
+            error = pb_utils.TritonError(message, _cancelled_code())
+            sender.send(pb_utils.InferenceResponse(error=error), flags=final)
+            fields.update(final_error=_code_name(error.code()), error=message)
         except Exception as e:  # noqa: BLE001 - reported to the client, the server keeps serving
             outcome = "error"
             log.exception("rollout failed")
@@ -413,7 +434,9 @@ class RolloutModel:
         finally:
             self.metrics.active(-1)
             self.metrics.request(outcome)
-            log.info(f"rollout {outcome}", steps_done=done, duration_s=round(time.perf_counter() - t_start, 4))
+            log.info(
+                f"rollout {outcome}", steps_done=done, duration_s=round(time.perf_counter() - t_start, 4), **fields
+            )
 
     async def execute(self, requests):
         await asyncio.gather(*(self._run(r) for r in requests))

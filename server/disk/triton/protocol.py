@@ -64,7 +64,12 @@ __all__ = [
     "WARMUP",
     "X",
     "PARTS",
+    "CANCELLED_PREFIX",
 ]
+
+# how the orchestrator's final response to a cancelled rollout begins (its code is CANCELLED, but
+# Triton's gRPC stream carries only an error's message, so the gateway tells it by this prefix)
+CANCELLED_PREFIX = "rollout cancelled: "
 
 # the weights of an Epona checkpoint each Triton model holds (the rest stays shapes only): VisDiT's
 # process also holds the MST's pose projectors, whose embedding of the first pose conditions it
