@@ -1,10 +1,23 @@
 # Triton (GPU), the gateway, Prometheus and Grafana.  docker compose -f docker/compose.yaml up --build
 # gateway :8080, Triton :8000 (HTTP) :8001 (gRPC) :8002 (metrics), Prometheus :9090, Grafana :3000
+# Triton serves Epona (the GPU configuration's warm-up has its shapes) from the checkpoint you converted
+# (README: Running Epona): `disk convert-epona ... --out ckpt/epona-nuplan` at the repository root, or
+# EPONA_CHECKPOINT=/path/to/folder docker compose -f docker/compose.yaml up --build
 services:
   triton:
     build: {context: .., dockerfile: docker/triton.Dockerfile}
     image: disk-triton
     shm_size: 1gb
+    environment:
+      DISK_MODEL: epona
+      DISK_CHECKPOINT: /checkpoints/epona
+    volumes:
+      # the long syntax creates no missing host folder: without the checkpoint, `up` fails at once
+      # (the files must be readable by the image's uid 10001)
+      - type: bind
+        source: ${EPONA_CHECKPOINT:-../ckpt/epona-nuplan}
+        target: /checkpoints/epona
+        read_only: true
     ports: ["8000:8000", "8001:8001", "8002:8002"]
     deploy:
       resources:
@@ -15,12 +28,15 @@ services:
       interval: 10s
       timeout: 3s
       retries: 30
-      start_period: 120s
+      start_period: 600s  # Epona's four model processes load their weights from the checkpoint
   gateway:
     build: {context: .., dockerfile: docker/gateway.Dockerfile}
     image: disk-gateway
     environment:
       DISK_TRITON_URLS: "triton:8001"
+      # the model Triton runs: the gateway checks client frames against its frame size (Epona's
+      # configuration, the shapes configs/gpu.pbtxt warms up)
+      DISK_MODEL: epona
       DISK_MAX_CONCURRENCY: "16"
     ports: ["8080:8080"]
     depends_on:

@@ -1,5 +1,6 @@
 # promtool test rules docker/prometheus-rules.test.yml: each alert of prometheus-rules.yml firing on
-# the series that should raise it, and staying silent on healthy ones.
+# the series that should raise it, and staying silent on healthy ones (its runbook_url among its
+# annotations: tests/test_prometheus_rules.py checks that each names a section of docs/runbooks.md).
 rule_files: [prometheus-rules.yml]
 evaluation_interval: 1m
 
@@ -41,6 +42,7 @@ tests:
         exp_alerts:
           - exp_labels: {severity: warning, branch: vision}
             exp_annotations:
+              runbook_url: "docs/runbooks.md#diskskipratiocollapsed"
               summary: "DISK skips only 10% of the vision steps"
               description: "The vision branch has skipped under 20% of its diffusion steps for 10 minutes: rollouts cost nearly the full K network evaluations. Either the traffic asks for policy none, or the skip test refuses (a new checkpoint, changed thresholds)."
 
@@ -84,6 +86,7 @@ tests:
         exp_alerts:
           - exp_labels: {severity: critical}
             exp_annotations:
+              runbook_url: "docs/runbooks.md#diskgatewayerrorratiohigh"
               summary: "23.33% of the rollout requests fail on the server side"
               description: "Over 5% of the gateway's rollout requests ended in internal, unavailable, sessions, backend or midway errors for 5 minutes (disk_gateway_errors_total by kind on the dashboard)."
 
@@ -113,6 +116,7 @@ tests:
         exp_alerts:
           - exp_labels: {severity: warning}
             exp_annotations:
+              runbook_url: "docs/runbooks.md#disktimetofirstframeslow"
               summary: "Time to first frame p95 is 29s"
               description: "The 95th percentile of the time from a rollout request to its first frame has been over 10 s for 5 minutes: Triton's queues (pending requests) or too few instances."
 
@@ -136,5 +140,43 @@ tests:
         exp_alerts:
           - exp_labels: {severity: critical, job: gateway, instance: "a:8080"}
             exp_annotations:
+              runbook_url: "docs/runbooks.md#disknotritonup"
               summary: "Gateway a:8080 has no Triton server up"
               description: "None of the Triton servers of gateway a:8080 passes its health probe (disk_gateway_backend_up): its rollout requests are answered 503."
+
+  # 98 finished streams a minute and 2 requests refused busy (429): 2 / 100 = 2%, no alert; then 25
+  # refused a minute from minute 15: 25 / 123 = 20%, the alert fires 5 minutes later
+  - interval: 1m
+    input_series:
+      - series: 'disk_gateway_request_duration_seconds_count{job="gateway", instance="g:8080"}'
+        values: '0+98x40'
+      - series: 'disk_gateway_errors_total{job="gateway", instance="g:8080", kind="busy"}'
+        values: '0+2x15 55+25x24'
+      - series: 'disk_gateway_errors_total{job="gateway", instance="g:8080", kind="internal"}'
+        values: '0x40'
+    promql_expr_test:
+      - expr: round(disk_gateway:busy_ratio:rate5m, 0.0001)
+        eval_time: 14m
+        exp_samples:
+          - labels: '{}'
+            value: 0.02
+      - expr: round(disk_gateway:busy_ratio:rate5m, 0.0001)
+        eval_time: 30m
+        exp_samples:
+          - labels: '{}'
+            value: 0.2033
+    alert_rule_test:
+      - alertname: DiskGatewaySaturated
+        eval_time: 14m
+        exp_alerts: []
+      - alertname: DiskGatewaySaturated
+        eval_time: 18m  # over 5% since minute 16: still pending
+        exp_alerts: []
+      - alertname: DiskGatewaySaturated
+        eval_time: 30m
+        exp_alerts:
+          - exp_labels: {severity: warning}
+            exp_annotations:
+              runbook_url: "docs/runbooks.md#diskgatewaysaturated"
+              summary: "20.33% of the rollout requests are refused busy (429)"
+              description: "Over 5% of the gateway's rollout requests have been answered 429 busy for 5 minutes: the gateways hold DISK_MAX_CONCURRENCY rollouts each, and clients are told to retry later. Add gateway replicas or raise DISK_MAX_CONCURRENCY, within what the Triton servers carry."

@@ -274,7 +274,8 @@ def test_every_panel_variable_and_rule_against_a_real_prometheus(tmp_path):
                 doc = yaml.safe_load(RULES.read_text())
                 records = [r["record"] for grp in doc["groups"] for r in grp["rules"] if "record" in r]
                 alerts = {r["alert"] for grp in doc["groups"] for r in grp["rules"] if "alert" in r}
-                assert alerts == {"DiskSkipRatioCollapsed", "DiskGatewayErrorRatioHigh", "DiskTimeToFirstFrameSlow", "DiskNoTritonUp"}
+                assert alerts == {"DiskSkipRatioCollapsed", "DiskGatewayErrorRatioHigh", "DiskTimeToFirstFrameSlow", "DiskNoTritonUp",
+                                  "DiskGatewaySaturated"}
                 for record in records:
                     assert query(base, record), record
                 loaded = httpx.get(base + "/api/v1/rules", timeout=10).json()["data"]["groups"]

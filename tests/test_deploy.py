@@ -2,6 +2,7 @@
 (the dashboard's queries against a real Prometheus: test_dashboard.py)."""
 
 import json
+import re
 import shutil
 import subprocess
 from pathlib import Path
@@ -117,3 +118,133 @@ def test_the_wheel_the_images_install_holds_the_weights_and_the_viewer(tmp_path)
                    "disk_client/gateway.py", "disk_client/triton.py"):
         assert needed in names, needed
     assert not any(n.startswith(("tests/", "loadtest/")) for n in names)
+
+
+# -- what the images serve, as whom, and with which versions ---------------------------------------
+
+IMAGES = {"triton.Dockerfile": "disk-triton", "gateway.Dockerfile": "disk-gateway"}
+
+
+def test_every_compose_service_and_image_serves_the_model_its_warmup_is_shaped_for():
+    """The Triton image as built (its CMD and ENV) and as the compose file runs it: the model named
+    is the one its configuration's warm-up is shaped for (the GPU configuration: Epona), from a
+    checkpoint that is mounted (no random weights served); the gateway names a model of the same
+    frame size and context, which it checks client contexts against."""
+    pytest.importorskip("tritonclient.grpc")
+    from disk.models.registry import frame_spec
+    from served_models import dockerfile, served_model
+
+    image = dockerfile("triton.Dockerfile")
+    assert served_model("triton.Dockerfile", image["cmd"], image["env"]) == "epona"
+    doc = yaml.safe_load((DOCKER / "compose.yaml").read_text())
+    triton, gateway = doc["services"]["triton"], doc["services"]["gateway"]
+    args = triton.get("command", image["cmd"])
+    env = {**image["env"], **{k: str(v) for k, v in triton.get("environment", {}).items()}}
+    name = served_model("compose.yaml triton", args, env)
+    if name == "epona":
+        ckpt = env.get("DISK_CHECKPOINT")
+        assert ckpt, "compose.yaml: Epona without DISK_CHECKPOINT serves random weights"
+        mounts = [v for v in triton.get("volumes", []) if isinstance(v, dict)]
+        assert any(v["type"] == "bind" and v.get("read_only") and (ckpt + "/").startswith(v["target"].rstrip("/") + "/")
+                   for v in mounts), f"compose.yaml: no read-only volume holds {ckpt}"
+        for v in mounts:  # the long syntax: a missing host folder fails `up` instead of an empty mount
+            assert "bind" not in v or not v["bind"].get("create_host_path"), v
+    gw_env = {**dockerfile("gateway.Dockerfile")["env"], **{k: str(v) for k, v in gateway["environment"].items()}}
+    assert "DISK_TRITON_URLS" in gw_env
+    assert frame_spec(gw_env.get("DISK_MODEL", "tiny"), gw_env.get("DISK_CHECKPOINT")) == frame_spec(name), (
+        f"compose.yaml: the gateway checks frames of {gw_env.get('DISK_MODEL', 'tiny')}, Triton serves {name}")
+
+
+def dockerfile_runs(name: str) -> list[str]:
+    """The shell commands of a Dockerfile's RUN instructions, split at &&, continuation lines joined."""
+    text = re.sub(r"\\\n", " ", (DOCKER / name).read_text())
+    runs = [line.strip()[4:] for line in text.splitlines() if line.strip().startswith("RUN ")]
+    return [part.strip() for run in runs for part in run.split("&&")]
+
+
+@pytest.mark.parametrize("name", sorted(IMAGES))
+def test_images_run_as_a_fixed_non_root_user_that_can_read_them(name):
+    """Each image ends on USER uid:gid, numbers (so that runAsNonRoot can check them without a
+    runAsUser), not root, created with that uid and gid; what the image copied to /opt/disk is made
+    readable by it whatever the build machine's umask."""
+    from served_models import dockerfile
+
+    user = dockerfile(name)["user"]
+    assert user and re.fullmatch(r"\d+:\d+", user), f"{name}: USER {user!r} is not uid:gid"
+    uid, gid = user.split(":")
+    assert uid != "0" and gid != "0", name
+    runs = dockerfile_runs(name)
+    assert any(re.match(rf"useradd .*--uid {uid} .*--gid {gid}\b", r) for r in runs), f"{name}: no user {uid}"
+    assert any(re.match(rf"groupadd .*--gid {gid}\b", r) for r in runs), f"{name}: no group {gid}"
+    assert "chmod -R a+rX /opt/disk" in runs, name
+    text = (DOCKER / name).read_text()
+    assert text.rindex("USER ") > text.rindex("COPY "), f"{name}: files copied after the USER"
+
+
+def image_installs(name: str) -> tuple[str, list[str], str]:
+    """(the image's Python version, the extras its package install names, its TORCH_VERSION),
+    checking that every pip install of the image goes through the constraints file it copied."""
+    text = (DOCKER / name).read_text()
+    copied = re.search(r"^COPY docker/constraints\.txt (\S+)$", text, flags=re.M)
+    assert copied, f"{name}: does not copy docker/constraints.txt"
+    installs = [r for r in dockerfile_runs(name) if re.search(r"\bpip install\b", r)]
+    assert installs, name
+    for cmd in installs:
+        assert f"-c {copied[1].removeprefix('./')}" in cmd or f"-c {copied[1]}" in cmd, f"{name}: {cmd}"
+    targets = [re.search(r"""(?:^|\s)"?\.(\[[\w,]+\])?"?(?:\s|$)""", c) for c in installs]
+    (package,) = [t for t in targets if t]
+    extras = package[1].strip("[]").split(",") if package[1] else []
+    base = next(line for line in text.splitlines() if line.startswith("FROM "))
+    python = re.match(r"FROM python:(\d+\.\d+)", base)
+    # the NGC Triton image's Python: 24.10 is Ubuntu 22.04's 3.10 (its header says so)
+    version = python[1] if python else re.search(r"its Python is (\d+\.\d+)", text)[1]
+    torch = re.search(r"^ARG TORCH_VERSION=(\S+)$", text, flags=re.M)
+    assert torch and '"torch==${TORCH_VERSION}"' in text, f"{name}: torch is not pinned"
+    return version, extras, torch[1]
+
+
+@pytest.mark.parametrize("name", sorted(IMAGES))
+def test_the_images_install_pinned_versions_of_every_dependency(name):
+    """docker/constraints.txt (docker/constraints.py writes it) pins every dependency of pyproject.toml
+    that the image installs (the package's, its extras'), once for the image's Python, at a version
+    within the range pyproject.toml declares; torch, pinned by the Dockerfile, at the Makefile's
+    version (the one the tests run)."""
+    import tomllib
+    from packaging.requirements import Requirement
+    from packaging.utils import canonicalize_name
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    python, extras, torch = image_installs(name)
+    env = {"python_version": python, "python_full_version": f"{python}.0", "sys_platform": "linux",
+           "platform_system": "Linux", "platform_machine": "x86_64", "os_name": "posix",
+           "implementation_name": "cpython", "platform_python_implementation": "CPython"}
+    pins: dict[str, list[str]] = {}
+    lines = (DOCKER / "constraints.txt").read_text().splitlines()
+    assert "docker/constraints.py" in "\n".join(lines[:8])  # the header says how to regenerate it
+    for line in lines:
+        if line.strip() and not line.startswith("#"):
+            req = Requirement(line)
+            (spec,) = req.specifier
+            assert spec.operator == "==", line
+            if req.marker is None or req.marker.evaluate({**env, "extra": ""}):
+                pins.setdefault(canonicalize_name(req.name), []).append(spec.version)
+    assert all(len(v) == 1 for v in pins.values()), {k: v for k, v in pins.items() if len(v) > 1}
+    wanted = [Requirement(r) for r in project["dependencies"]]
+    wanted += [Requirement(r) for e in extras for r in project["optional-dependencies"][e]]
+    assert extras == [] or set(extras) <= set(project["optional-dependencies"]), extras
+    missing = []
+    for req in wanted:
+        if req.marker is not None and not req.marker.evaluate({**env, "extra": ""}):
+            continue
+        key = canonicalize_name(req.name)
+        if key == "torch":
+            assert req.specifier.contains(torch), f"{name}: TORCH_VERSION {torch} is outside {req}"
+            assert key not in pins, "torch is the Dockerfiles' (its CPU or CUDA build from its own index)"
+            continue
+        if key not in pins:
+            missing.append(str(req))
+        else:
+            assert req.specifier.contains(pins[key][0], prereleases=True), f"{key}=={pins[key][0]} is outside {req}"
+    assert not missing, f"{name}: constraints.txt pins none of {missing} for Python {python}"
+    make = re.search(r"^TORCH_VERSION \?= (\S+)$", (ROOT / "Makefile").read_text(), flags=re.M)
+    assert make and make[1] == torch, f"{name}: TORCH_VERSION {torch}, the tests run {make and make[1]}"

@@ -66,7 +66,8 @@ def test_every_overlay_renders_objects_valid_against_the_kubernetes_schemas(rend
     kinds = sorted(d["kind"] for d in docs)
     assert kinds == sorted(["Namespace", "Secret", "Deployment", "Deployment", "Deployment", "Service", "Service",
                             "Service", "PodDisruptionBudget", "PodDisruptionBudget", "HorizontalPodAutoscaler"]
-                           + ["NetworkPolicy"] * 4), kinds
+                           + ["NetworkPolicy"] * 4
+                           + (["PersistentVolumeClaim"] if overlay == "gpu" else [])), kinds  # gpu: Epona's checkpoint
     for d in docs + [kserve_pod()]:
         kubernetes_validate.validate(d, KUBE_VERSION, strict=True)  # raises, naming the field
         if d["kind"] != "Namespace":
@@ -100,7 +101,19 @@ def test_policies_no_root_resources_probes_pinned_images(rendered):
             assert tag != "latest", where
             if image.split("/")[-1].startswith("disk-"):
                 assert tag == VERSION, f"{where}: {image}, but the package is {VERSION}"
+                # the image's own user (its Dockerfile's USER uid:gid)
+                uid, gid = image_user(image.split("/")[-1].split(":")[0])
+                assert (sc.get("runAsUser"), sc.get("runAsGroup")) == (uid, gid), where
             assert c.get("imagePullPolicy") in (None, "IfNotPresent"), where
+
+
+def image_user(image: str) -> tuple[int, int]:
+    """The uid and gid an image of this project runs as (the USER of its Dockerfile)."""
+    from served_models import dockerfile
+
+    dockerfiles = {"disk-triton": "triton.Dockerfile", "disk-gateway": "gateway.Dockerfile"}
+    uid, gid = dockerfile(dockerfiles[image])["user"].split(":")
+    return int(uid), int(gid)
 
 
 def containers(docs, name):
@@ -202,7 +215,21 @@ def test_selectors_ports_pdbs_and_the_hpa_are_wired(rendered):
     assert deployments["disk-gateway"]["spec"]["replicas"] > pdbs["disk-gateway"]["spec"]["minAvailable"] >= 1
     (hpa,) = by_kind(docs, "HorizontalPodAutoscaler").values()
     assert hpa["spec"]["scaleTargetRef"] == {"apiVersion": "apps/v1", "kind": "Deployment", "name": "disk-triton"}
-    assert 1 <= hpa["spec"]["minReplicas"] < hpa["spec"]["maxReplicas"]
+    assert 2 <= hpa["spec"]["minReplicas"] < hpa["spec"]["maxReplicas"]
+    # where a PodDisruptionBudget stands, a node drain must leave a pod serving: at least 2 replicas,
+    # the HPA's floor included, and the budget lets one go at a time while one stays
+    hpas = {h["spec"]["scaleTargetRef"]["name"]: h for h in by_kind(docs, "HorizontalPodAutoscaler").values()}
+    for name, pdb in pdbs.items():
+        counts = [deployments[name]["spec"].get("replicas", 1)]
+        if name in hpas:
+            counts.append(hpas[name]["spec"].get("minReplicas", 1))
+        for n in counts:
+            assert n >= 2, f"{overlay}/{name}: {n} replica(s) beside a PodDisruptionBudget: a drain cuts every stream"
+            spec = pdb["spec"]
+            if "maxUnavailable" in spec:
+                assert 1 <= spec["maxUnavailable"] < n, (name, spec)
+            else:
+                assert 1 <= spec["minAvailable"] < n, (name, spec)
     (metric,) = hpa["spec"]["metrics"]
     assert metric["type"] == "Pods"
     # the metric the HPA reads is one that the adapter's rules serve, from a series the
@@ -309,3 +336,57 @@ def test_only_the_gateway_reaches_triton_and_redis(rendered):
     assert not wrong, wrong
     # the evaluator itself: without the policies everything is allowed
     assert allowed([], stranger, triton, 8001)
+
+
+# -- the model each deployment serves, against its configuration's warm-up ------------------------
+
+def env_of(container) -> dict[str, str]:
+    return {e["name"]: e["value"] for e in container.get("env", []) if "value" in e}
+
+
+def checkpoint_volume(where, spec, container, env) -> dict | None:
+    """The volume that holds the container's DISK_CHECKPOINT (mounted read-only), or None without one."""
+    ckpt = env.get("DISK_CHECKPOINT")
+    if not ckpt:
+        return None
+    mounts = [m for m in container.get("volumeMounts", []) if (ckpt + "/").startswith(m["mountPath"].rstrip("/") + "/")]
+    assert mounts, f"{where}: no volume is mounted at DISK_CHECKPOINT={ckpt}"
+    (mount,) = mounts
+    assert mount.get("readOnly") is True, f"{where}: the checkpoint is mounted writable"
+    (volume,) = [v for v in spec.get("volumes", []) if v["name"] == mount["name"]]
+    return volume
+
+
+def test_each_overlay_and_kserve_serve_the_model_their_warmup_is_shaped_for(rendered):
+    """Triton in each overlay, and the KServe predictor, names the model that its configuration's
+    warm-up is shaped for (cpu: tiny, packaged; gpu: Epona, whose shapes the package computes), an
+    Epona from a checkpoint on a mounted claim that the overlay renders (no random weights served);
+    the gateways name a model of the same frame size and context (disk.models.registry.frame_spec),
+    which they check client contexts against."""
+    pytest.importorskip("tritonclient.grpc")
+    from disk.models.registry import frame_spec
+    from served_models import served_model
+
+    overlay, docs = rendered
+    claims = by_kind(docs, "PersistentVolumeClaim")
+    triton = containers(docs, "disk-triton")
+    spec = by_kind(docs, "Deployment")["disk-triton"]["spec"]["template"]["spec"]
+    served = {}
+    pred = kserve()["spec"]["predictor"]
+    for where, c, pod in ((f"{overlay}/disk-triton", triton, spec), ("kserve", pred["containers"][0], pred)):
+        env = env_of(c)
+        name = served[where] = served_model(where, c["args"], env)
+        volume = checkpoint_volume(where, pod, c, env)
+        if name == "epona":
+            assert volume is not None, f"{where}: Epona without DISK_CHECKPOINT serves random weights"
+            claim = volume["persistentVolumeClaim"]
+            assert claim.get("readOnly") is True, where
+            # the claim is the gpu overlay's (KServe's header applies the same file)
+            gpu_claims = claims if overlay == "gpu" else by_kind(render("gpu"), "PersistentVolumeClaim")
+            assert claim["claimName"] in gpu_claims, f"{where}: claim {claim['claimName']} is not rendered"
+            assert "ReadOnlyMany" in gpu_claims[claim["claimName"]]["spec"]["accessModes"], "several pods, several nodes"
+    assert served[f"{overlay}/disk-triton"] == {"cpu": "tiny", "gpu": "epona"}[overlay]
+    gateway = env_of(containers(docs, "disk-gateway"))
+    assert frame_spec(gateway["DISK_MODEL"], gateway.get("DISK_CHECKPOINT")) == frame_spec(served[f"{overlay}/disk-triton"])
+    if overlay == "gpu":  # the gateway in front of KServe too (base/gateway.yaml, the gpu overlay's)
+        assert frame_spec(gateway["DISK_MODEL"]) == frame_spec(served["kserve"])

@@ -3,46 +3,16 @@ has the shapes its model declares, and the variant that can run on this CPU (con
 tiny model) is started in a real Triton, whose log shows each network's warm-up."""
 
 import re
-from pathlib import Path
 
-import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-REPO = ROOT / "model_repository"
-MODELS = ["disk_rollout", "mst", "trajdit", "visdit"]
-NETWORKS = {"mst": "mst", "trajdit": "trajectory", "visdit": "vision"}
-
-
-def variants():
-    """(model, variant) for every configuration file: ``default`` is config.pbtxt."""
-    out = [(m, "default") for m in MODELS]
-    out += [(p.parent.parent.name, p.stem) for p in sorted(REPO.glob("*/configs/*.pbtxt"))]
-    return out
-
-
-def parse(model: str, variant: str):
-    from google.protobuf import text_format
-    from tritonclient.grpc import model_config_pb2
-
-    path = REPO / model / ("config.pbtxt" if variant == "default" else f"configs/{variant}.pbtxt")
-    return text_format.Parse(path.read_text(), model_config_pb2.ModelConfig())
+from served_models import MODELS, NETWORKS, network_shapes, parse, variants
 
 
 def tiny_shapes(branch: str) -> dict:
     """The per-request input shapes of one network of the tiny model, as the Triton adapter checks them
     (disk.triton.models.NetworkModel), computed from the model itself."""
-    from disk.models import load_world_model
-    from disk.models.base import cond_spec
-
-    model = load_world_model("tiny", None, "cpu", 0).model
-    t, (n, c) = model.context_frames, model.vision_shape
-    d = sum(int(np.prod(s)) for s in cond_spec(model).values())
-    return {
-        "mst": {"LATENTS": [t, n, c], "POSES": [t, 3]},
-        "trajectory": {"X": list(model.trajectory_shape), "T": [1], "COND": [d]},
-        "vision": {"X": [n, c], "T": [1], "COND": [d], "POSE": [3]},
-    }[branch]
+    return network_shapes("tiny")[branch]
 
 
 def test_every_model_has_the_same_variants():
@@ -90,6 +60,24 @@ def test_the_cpu_warmup_has_the_tiny_models_shapes(model):
     (sample,) = parse(model, "cpu").model_warmup
     assert sample.name == "tiny"
     assert {k: list(v.dims) for k, v in sample.inputs.items()} == tiny_shapes(NETWORKS[model])
+
+
+@pytest.mark.parametrize("model,variant", [v for v in variants() if v[0] in NETWORKS and v[1] != "default"])
+def test_every_warmup_has_the_shapes_of_the_model_it_names(model, variant):
+    """Each model-specific variant (configs/*.pbtxt: cpu, gpu and any other) warms its network up as
+    one model of the registry, named by the sample, with that model's shapes as the package computes
+    them (Epona's at full size: configs/gpu.pbtxt); the deployments that start a variant must serve
+    that model (test_deploy.py, test_kubernetes.py)."""
+    pytest.importorskip("tritonclient.grpc")
+    from disk.models.registry import MODEL_NAMES
+
+    (sample,) = parse(model, variant).model_warmup
+    assert sample.name in MODEL_NAMES, f"{variant}.pbtxt: warm-up {sample.name!r} is no model"
+    assert {k: list(v.dims) for k, v in sample.inputs.items()} == network_shapes(sample.name)[NETWORKS[model]]
+    # the three networks of a variant are one model's
+    assert {parse(m, variant).model_warmup[0].name for m in NETWORKS} == {sample.name}
+    if variant == "gpu":
+        assert sample.name == "epona"
 
 
 def test_triton_loads_the_cpu_variant_and_warms_each_network_up(tmp_path):

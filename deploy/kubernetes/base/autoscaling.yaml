@@ -11,7 +11,9 @@ spec:
     apiVersion: apps/v1
     kind: Deployment
     name: disk-triton
-  minReplicas: 1
+  # two at least: the PodDisruptionBudget (triton.yaml) then lets a drain take one pod while the other
+  # serves; with one, a drain evicts it and every stream in flight is cut
+  minReplicas: 2
   maxReplicas: 4
   metrics:
     - type: Pods

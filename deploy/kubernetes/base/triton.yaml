@@ -1,12 +1,16 @@
 # Triton with the DISK models from the image (model_repository/ at /opt/disk/model_repository).
-# The overlays choose the model configuration (--model-config-name=cpu|gpu) and the resources.
+# The overlays choose the model configuration (--model-config-name=cpu|gpu), the model it is shaped
+# for (cpu: the tiny model, packaged; gpu: Epona from a checkpoint volume) and the resources.
 apiVersion: apps/v1
 kind: Deployment
 metadata:
   name: disk-triton
   labels: {app.kubernetes.io/name: disk-triton, app.kubernetes.io/component: inference}
 spec:
-  replicas: 1  # the HPA owns the count (autoscaling.yaml)
+  # the HPA owns the count (autoscaling.yaml, minReplicas 2 too): with the PodDisruptionBudget below,
+  # a node drain evicts one pod at a time and the other keeps serving (one pod alone would be evicted,
+  # cutting every stream)
+  replicas: 2
   selector:
     matchLabels: {app.kubernetes.io/name: disk-triton}
   strategy:
@@ -27,9 +31,10 @@ spec:
       terminationGracePeriodSeconds: 330
       securityContext:
         runAsNonRoot: true
-        runAsUser: 1000  # triton-server, the NGC image's own user
-        runAsGroup: 1000
-        fsGroup: 1000
+        runAsUser: 10001  # the image's user `disk` (docker/triton.Dockerfile)
+        runAsGroup: 10001
+        fsGroup: 10001
+        fsGroupChangePolicy: OnRootMismatch  # no recursive chown of a large volume at every start
         seccompProfile: {type: RuntimeDefault}
       containers:
         - name: triton
@@ -42,7 +47,7 @@ spec:
             - --metrics-port=8002
             - --exit-timeout-secs=300
           env:
-            - {name: DISK_MODEL, value: tiny}
+            - {name: DISK_MODEL, value: tiny}  # the overlays' model (gpu: epona, with DISK_CHECKPOINT)
             - {name: HOME, value: /tmp}
           ports:
             - {name: http, containerPort: 8000, protocol: TCP}

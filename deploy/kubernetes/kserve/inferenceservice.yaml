@@ -4,7 +4,10 @@
 # disk_rollout streams one response per rollout step (decoupled), which needs gRPC.
 #   kubectl apply -n disk-serve -f deploy/kubernetes/kserve/inferenceservice.yaml
 # KServe scales it on concurrency (requests in flight per pod: one per rollout), the same signal as
-# the HPA of the Kubernetes base. The gateway (base/gateway.yaml) can sit in front of it.
+# the HPA of the Kubernetes base. The gateway (base/gateway.yaml, DISK_MODEL=epona) can sit in front of it.
+# It serves Epona on the GPU configuration from the checkpoint volume of the gpu overlay (a claim on a
+# volume holding the folder `disk convert-epona --out` wrote; README: Running Epona):
+#   kubectl apply -n disk-serve -f deploy/kubernetes/overlays/gpu/epona-checkpoint.yaml
 apiVersion: serving.kserve.io/v1beta1
 kind: InferenceService
 metadata:
@@ -19,8 +22,10 @@ spec:
     scaleTarget: 4
     securityContext:
       runAsNonRoot: true
-      runAsUser: 1000
-      runAsGroup: 1000
+      runAsUser: 10001  # the image's user `disk` (docker/triton.Dockerfile)
+      runAsGroup: 10001
+      fsGroup: 10001
+      fsGroupChangePolicy: OnRootMismatch
       seccompProfile: {type: RuntimeDefault}
     containers:
       - name: kserve-container
@@ -35,7 +40,9 @@ spec:
           - --metrics-port=8002
           - --exit-timeout-secs=300
         env:
-          - {name: DISK_MODEL, value: tiny}
+          # the model configs/gpu.pbtxt's warm-up is shaped for, from the mounted checkpoint
+          - {name: DISK_MODEL, value: epona}
+          - {name: DISK_CHECKPOINT, value: /checkpoints/epona}
           - {name: HOME, value: /tmp}
         ports:
           - {name: h2c, containerPort: 8001, protocol: TCP}
@@ -58,6 +65,9 @@ spec:
           capabilities: {drop: [ALL]}
         volumeMounts:
           - {name: shm, mountPath: /dev/shm}
+          - {name: checkpoint, mountPath: /checkpoints/epona, readOnly: true}
     volumes:
       - name: shm
         emptyDir: {medium: Memory, sizeLimit: 4Gi}
+      - name: checkpoint
+        persistentVolumeClaim: {claimName: disk-epona-checkpoint, readOnly: true}
