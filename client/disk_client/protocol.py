@@ -255,7 +255,9 @@ class DiskConfig(WireModel):
             if type(k) is int and 1 <= k < 3:
                 data = {**data, "warmup": k}
         # the default reuse rule is the policy's own (hold, the paper's, for disk, none and uniform)
-        if isinstance(data, dict) and "reuse" not in data and data.get("policy") in POLICY_REUSE:
+        # (a policy that is not a string is the field's own error below, not a lookup here)
+        policy = data.get("policy") if isinstance(data, dict) else None
+        if isinstance(data, dict) and "reuse" not in data and isinstance(policy, str) and policy in POLICY_REUSE:
             data = {**data, "reuse": POLICY_REUSE[data["policy"]]}
         return data
 
