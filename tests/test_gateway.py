@@ -259,7 +259,8 @@ def test_concurrency_limit_answers_429_and_disconnect_cancels():
             while not next(it).startswith("data:"):
                 pass
             busy = httpx.post(g.url + "/v1/rollouts", json={"steps": 1})
-            assert busy.status_code == 429 and busy.headers["retry-after"] == "1"
+            # Retry-After: when the rollout in flight is likely to end, from its pace (1 to 60 s)
+            assert busy.status_code == 429 and 1 <= int(busy.headers["retry-after"]) <= 60
         # the client went away after the first frame: the rollout stops within a step or two
         deadline = time.time() + 10
         while time.time() < deadline and "disk_gateway_active_rollouts 1.0" in httpx.get(g.url + "/metrics").text:

@@ -323,7 +323,7 @@ class NaNBackend(Backend):
     async def ready(self):
         return True
 
-    async def stream(self, req, frames, poses, cancelled):
+    async def stream(self, req, frames, poses, cancelled, tenant=""):
         z = [0]
         info = {"step": 0, "batch": 1, "seed_states": [], "evaluations": {"trajectory": z, "vision": z}, "gate_triggers": z,
                 "decisions": {"trajectory": ["S"], "vision": ["S"]},

@@ -31,6 +31,23 @@ def test_ttl_and_bound():
         MemorySessionStore(ttl_s=0)
 
 
+def test_tenants_are_apart_and_bounded_each():
+    store = MemorySessionStore(ttl_s=100, max_sessions=10, max_per_tenant=2)
+    store.put("a", state(0.1), tenant="ka")
+    assert store.get("a", tenant="kb") is None and store.get("a") is None  # another key, no key: not there
+    store.put("a", state(0.2), tenant="kb")
+    assert store.get("a", tenant="ka")[0].beta == 0.1 and store.get("a", tenant="kb")[0].beta == 0.2
+    store.put("b", state(0.3), tenant="ka")
+    store.put("c", state(0.4), tenant="ka")  # ka's third: its least recently used ("a") goes
+    assert store.get("a", tenant="ka") is None and store.get("a", tenant="kb") is not None
+    for i in range(5):  # without a tenant only max_sessions bounds them
+        store.put(f"n{i}", state(0.5))
+    assert all(store.get(f"n{i}") is not None for i in range(5)) and len(store) == 8
+    for i in range(5, 12):
+        store.put(f"n{i}", state(0.5))
+    assert len(store) == 10 and store.get("a", tenant="kb") is None  # the global bound, LRU first
+
+
 def test_session_url_setting():
     assert isinstance(open_session_store(""), MemorySessionStore)
     assert isinstance(open_session_store("redis://127.0.0.1:6379/0"), RedisSessionStore)  # opening does not connect
@@ -72,6 +89,86 @@ def test_redis_store_ttl_bound_and_wire_model(redis_server):
     assert one.get("junk") is None
     one.close()
     two.close()
+
+
+def test_redis_store_keeps_tenants_apart_and_bounds_each(redis_server):
+    one = RedisSessionStore(redis_server.url, ttl_s=30, max_sessions=10, namespace="t2", max_per_tenant=2)
+    one.put("a", state(0.1), tenant="ka")
+    assert one.get("a", tenant="kb") is None and one.get("a") is None
+    one.put("a", state(0.2), tenant="kb")
+    assert one.get("a", tenant="ka")[0].beta == 0.1 and one.get("a", tenant="kb")[0].beta == 0.2
+    time.sleep(0.01)
+    one.put("b", state(0.3), tenant="ka")
+    time.sleep(0.01)
+    one.put("c", state(0.4), tenant="ka")
+    assert one.get("a", tenant="ka") is None and one.get("b", tenant="ka") is not None
+    assert one.get("a", tenant="kb") is not None and len(one) == 3
+    for i in range(12):  # the global bound: the least recently used of all go, from their tenant too
+        one.put(f"n{i}", state(0.5))
+        time.sleep(0.002)
+    assert len(one) == 10 and one.get("a", tenant="kb") is None
+    import redis
+
+    assert redis.Redis.from_url(redis_server.url).zcard("t2:{sessions}:t:kb") == 0
+    one.close()
+
+
+def test_a_hung_redis_costs_session_requests_a_short_wait_and_the_others_nothing():
+    """Redis stopped (SIGSTOP: connections open, nothing answers). Before: the store was called on
+    the engine thread with a 2 s timeout and a retry, and a rollout without a session waited
+    behind every session request (223 s instead of 5.4 s for 200 steps)."""
+    import signal
+    import threading
+
+    from gateway_server import Gateway, embedded_backend, settings
+
+    from disk.gateway.app import create_app
+
+    with RedisServer() as r:
+        s = settings(session_url=r.url, session_timeout_s=0.5, session_breaker_s=2.0)
+        from disk.gateway.server import build_backend
+
+        backend, _, _ = build_backend(s)
+        with Gateway(create_app(backend, s)) as g:
+            session = {"steps": 2, "session_id": "drive", "stream": False}
+            assert httpx.post(g.url + "/v1/rollouts", json=session, timeout=60).status_code == 200
+            alone = time.monotonic()
+            run(g, steps=20, seed=1)
+            alone = time.monotonic() - alone
+            r.process.send_signal(signal.SIGSTOP)
+            try:
+                answers, stop = [], threading.Event()
+
+                def loop():
+                    while not stop.is_set():
+                        t0 = time.monotonic()
+                        got = httpx.post(g.url + "/v1/rollouts", json=session, timeout=60)
+                        answers.append((got.status_code, got.headers.get("retry-after"), time.monotonic() - t0))
+                        time.sleep(0.05)
+
+                threads = [threading.Thread(target=loop) for _ in range(2)]
+                for t in threads:
+                    t.start()
+                time.sleep(0.3)
+                beside = time.monotonic()
+                run(g, steps=20, seed=1)  # no session: served as before
+                beside = time.monotonic() - beside
+                time.sleep(1.0)
+                stop.set()
+                for t in threads:
+                    t.join(30)
+            finally:
+                r.process.send_signal(signal.SIGCONT)
+        assert answers and all(status == 503 for status, _, _ in answers), answers
+        # each waits session_timeout_s at most (then the breaker answers at once); before, two such
+        # loops took 4 s a request each, one after the other
+        assert max(sec for _, _, sec in answers) < 0.5 + 2.0, answers
+        assert all(1 <= int(after) <= 2 for _, after, _ in answers)
+        print(f"alone {alone:.2f} s, beside a hung store {beside:.2f} s, {len(answers)} session requests")
+        # before: each session request held the engine thread 4 s (a 2 s timeout, one retry), so the
+        # rollout beside waited 4 s for each of the dozens made meanwhile; now only the loops' own
+        # CPU (on 2 cores) slows it
+        assert beside < 3 * alone + 2.0, (alone, beside)
 
 
 def test_redis_unavailable_is_a_clear_error():
@@ -126,7 +223,8 @@ def test_two_gateways_share_sessions_in_redis_and_redis_down_is_503_for_sessions
         first_ref, second_ref = run(ref, **body), run(ref, **body)
     with RedisServer() as r:
         s = settings(session_url=r.url)
-        with gateway(s, open_session_store(r.url)) as a, gateway(s, open_session_store(r.url)) as b:
+        stores = [open_session_store(r.url, breaker_s=1.0) for _ in range(2)]
+        with gateway(s, stores[0]) as a, gateway(s, stores[1]) as b:
             first = run(a, **body)
             second = run(b, **body)  # the session continues on the other gateway
             assert first == first_ref and second == second_ref
@@ -139,7 +237,7 @@ def test_two_gateways_share_sessions_in_redis_and_redis_down_is_503_for_sessions
             # Redis goes away: session requests get a clear 503, the others are served as before
             r.stop()
             down = httpx.post(a.url + "/v1/rollouts", json={**body, "stream": False}, timeout=60)
-            assert down.status_code == 503 and down.headers["retry-after"] == "5", down.text
+            assert down.status_code == 503 and down.headers["retry-after"] == "1", down.text  # the breaker's
             err = down.json()["error"]
             assert err["kind"] == "sessions" and "cannot be reached" in err["message"] and r.url in err["message"]
             streamed = httpx.post(b.url + "/v1/rollouts", json=body, timeout=60)
@@ -150,6 +248,7 @@ def test_two_gateways_share_sessions_in_redis_and_redis_down_is_503_for_sessions
             assert 'disk_gateway_errors_total{kind="sessions"} 1.0' in httpx.get(a.url + "/metrics").text
             # Redis is back (empty: nothing persisted): sessions work again without a restart
             r.start()
+            time.sleep(1.1)  # the breaker closes (session_breaker_s)
             assert run(a, **body) == first_ref
             assert run(b, **body) == second_ref
 

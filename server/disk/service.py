@@ -12,7 +12,7 @@ import asyncio
 import threading
 from collections.abc import AsyncGenerator, Callable
 from concurrent.futures import ThreadPoolExecutor
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 import torch
 
@@ -83,7 +83,11 @@ class RolloutService:
         self.sessions = (
             sessions
             if sessions is not None
-            else MemorySessionStore(self.settings.session_ttl_s, self.settings.max_sessions)
+            else MemorySessionStore(
+                self.settings.session_ttl_s,
+                self.settings.max_sessions,
+                max_per_tenant=self.settings.max_sessions_per_key,
+            )
         )
 
     @property
@@ -186,11 +190,22 @@ class RolloutService:
         loop = asyncio.get_running_loop()
         return await loop.run_in_executor(self._renderer, self.context, req, frames, poses)
 
-    def start(self, req: RolloutRequest, frames: torch.Tensor, poses: torch.Tensor) -> RolloutState:
+    def start(
+        self,
+        req: RolloutRequest,
+        frames: torch.Tensor,
+        poses: torch.Tensor,
+        stored: list[SeedState] | None | Literal["ask"] = "ask",
+    ) -> RolloutState:
         """The rollout state of a validated request and its :meth:`context` (encodes the
-        context: the engine's work)."""
+        context: the engine's work). ``stored``: the session's summaries, fetched by the caller
+        (the gateway does so off the engine thread, with :meth:`SessionStore.aget`); ``"ask"``: this
+        method reads them from :attr:`sessions` itself."""
         batch = frames.shape[0] if frames.dim() else 0
-        stored = self.sessions.get(req.session_id) if req.seed_states is None and req.session_id is not None else None
+        if stored == "ask":
+            stored = None
+            if req.seed_states is None and req.session_id is not None:
+                stored = self.sessions.get(req.session_id)
         seed_states = choose_seed_states(req, batch, stored)
         seeds = [req.seed + b for b in range(batch)]
         try:
@@ -199,13 +214,19 @@ class RolloutService:
             raise InvalidRequest(str(e)) from e
 
     async def astream(
-        self, req: RolloutRequest, state: RolloutState, cancelled: Callable[[], bool] | None = None
+        self,
+        req: RolloutRequest,
+        state: RolloutState,
+        cancelled: Callable[[], bool] | None = None,
+        keep_session: bool = True,
     ) -> AsyncGenerator[StepResult, None]:
-        """The rollout steps of ``req``; raises :class:`Cancelled` when ``cancelled()`` turns true."""
+        """The rollout steps of ``req``; raises :class:`Cancelled` when ``cancelled()`` turns true.
+        With ``keep_session`` each step's summaries go to :attr:`sessions` here (off: the caller
+        keeps them, as the gateway does off the engine thread)."""
         for _ in range(req.steps):
             if cancelled is not None and cancelled():
                 raise Cancelled("cancelled between rollout steps")
             result = await self.engine.astep(state, req.disk, cancelled=cancelled)
-            if req.session_id is not None:
+            if keep_session and req.session_id is not None:
                 self.sessions.put(req.session_id, result.seed_states())
             yield result

@@ -77,7 +77,11 @@ class Backend:
     async def ready(self) -> bool:
         raise NotImplementedError
 
-    def stream(self, req: RolloutRequest, frames, poses, cancelled: threading.Event) -> AsyncGenerator[StepEvent, None]:
+    def stream(
+        self, req: RolloutRequest, frames, poses, cancelled: threading.Event, tenant: str = ""
+    ) -> AsyncGenerator[StepEvent, None]:
+        """The rollout's steps; a session's summaries are kept in ``tenant``'s namespace of
+        :attr:`sessions` (the gateway's caller: the digest of its API key)."""
         raise NotImplementedError
 
     async def start(self) -> None:
@@ -149,12 +153,21 @@ class EmbeddedBackend(Backend):
     async def ready(self) -> bool:
         return True
 
-    async def stream(self, req, frames, poses, cancelled: threading.Event) -> AsyncGenerator[StepEvent, None]:
+    async def stream(
+        self, req, frames, poses, cancelled: threading.Event, tenant: str = ""
+    ) -> AsyncGenerator[StepEvent, None]:
         import torch
 
         loop = asyncio.get_running_loop()
         f = None if frames is None else torch.from_numpy(frames)
         p = None if poses is None else torch.from_numpy(poses)
+        # the session store is called here, on its own threads with its timeout and breaker, never
+        # on the engine thread that every rollout shares (a hung Redis would stall them all); first,
+        # as the Triton backend does, so that a store that is down costs no render
+        sessions, session = self.service.sessions, req.session_id
+        stored = None
+        if req.seed_states is None and session is not None:
+            stored = await sessions.aget(session, tenant)  # SessionsUnavailable: 503
         # raises InvalidRequest; a scenario is rendered off the engine's thread (numpy), which
         # would otherwise stall every rollout it serves (a batch stands still meanwhile)
         from ..world.worker import RenderTimeout
@@ -163,9 +176,11 @@ class EmbeddedBackend(Backend):
             ctx_frames, ctx_poses = await self.service.acontext(req, f, p)
         except RenderTimeout as e:  # the render process hung: this request is refused, the next gets a new one
             raise BackendUnavailable(str(e)) from e
-        state = await loop.run_in_executor(self._executor, self.service.start, req, ctx_frames, ctx_poses)
+        state = await loop.run_in_executor(self._executor, self.service.start, req, ctx_frames, ctx_poses, stored)
         steps = self._batched(req, state, cancelled) if self.batching else self._serial(req, state, cancelled)
         async for result in steps:
+            if session is not None:
+                await sessions.aput(session, result.seed_states(), tenant)
             yield StepEvent(
                 step=result.step,
                 frames=result.frames.numpy(),
@@ -177,7 +192,7 @@ class EmbeddedBackend(Backend):
     async def _serial(self, req, state, cancelled: threading.Event):
         """Each rollout step on the engine thread when the stream asks for it."""
         loop = asyncio.get_running_loop()
-        agen = self.service.astream(req, state, cancelled=cancelled.is_set)
+        agen = self.service.astream(req, state, cancelled=cancelled.is_set, keep_session=False)
 
         def next_step():
             try:
@@ -209,7 +224,9 @@ class EmbeddedBackend(Backend):
         # at most stream_buffer_steps steps wait for a client that reads slower than they come;
         # then the rollout pauses in the batcher (the batch goes on without it)
         rollout = batcher.add(
-            self.service.astream(req, state, cancelled=stop), emit, window=self.service.settings.stream_buffer_steps
+            self.service.astream(req, state, cancelled=stop, keep_session=False),
+            emit,
+            window=self.service.settings.stream_buffer_steps,
         )
         try:
             while True:

@@ -53,7 +53,7 @@ class SendTimeout:
                 return
             try:
                 await asyncio.wait_for(send(message), self.timeout_s)
-            except TimeoutError:
+            except asyncio.TimeoutError:
                 stalled = True
                 self.on_stall()
                 log.warning(

@@ -111,12 +111,12 @@ def _trace_attribute(request_id: str) -> str | None:
 def observed_stream(stream, events):
     """``backend.stream`` with a log line at the start and the end of every rollout."""
 
-    async def observed(req, frames, poses, cancelled):
+    async def observed(req, frames, poses, cancelled, tenant=""):
         batch = req.batch if frames is None else int(frames.shape[0])
         log.info("rollout started", steps=req.steps, batch=batch, session_id=req.session_id)
         t0, done, outcome, error = time.perf_counter(), 0, "failed", None
         try:
-            async for ev in stream(req, frames, poses, cancelled):
+            async for ev in stream(req, frames, poses, cancelled, tenant):
                 done += 1
                 yield ev
             outcome = "completed"

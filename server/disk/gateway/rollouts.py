@@ -14,6 +14,7 @@ import hmac
 import io
 import json
 import logging
+import math
 import threading
 import time
 from collections.abc import AsyncGenerator, Sequence
@@ -179,26 +180,44 @@ def refusal_of(e: BaseException, midway: bool) -> Refused:
     if isinstance(e, BackendUnavailable):
         return Refused(503, "unavailable", str(e))
     if isinstance(e, SessionsUnavailable):
-        return Refused(503, "sessions", f"{when}: {e}" if midway else str(e), {"Retry-After": "5"})
+        wait = str(max(1, math.ceil(e.retry_after)))
+        return Refused(503, "sessions", f"{when}: {e}" if midway else str(e), {"Retry-After": wait})
     if isinstance(e, BackendFailure):
         return Refused(502, "backend", f"{when}: {e}")
     return Refused(500, "internal", f"{when}: {e}")
 
 
 class Slot:
-    """One of ``max_concurrency`` rollouts in flight; :meth:`release` is the one way out (idempotent)."""
+    """One of ``max_concurrency`` rollouts in flight (of its key's ``max_concurrency_per_key``);
+    :meth:`release` is the one way out (idempotent). It counts its streamed steps, for the
+    ``Retry-After`` of the requests refused meanwhile."""
 
-    def __init__(self, serving: RolloutServing, t_start: float) -> None:
+    def __init__(self, serving: RolloutServing, t_start: float, key: str, steps: int) -> None:
         self.serving, self.t_start, self.held = serving, t_start, True
-        serving.active += 1
+        self.key, self.steps, self.done = key, steps, 0
+        serving.slots.add(self)
         serving.metrics.active.inc()
+
+    def step_done(self) -> None:
+        self.done += 1
+
+    def seconds_left(self, now: float, step_s: float) -> float:
+        """When this rollout is likely to end: its own pace once it has streamed a step, else
+        ``step_s`` (the recent pace of the gateway's rollouts) per step."""
+        if self.done:
+            step_s = (now - self.t_start) / self.done
+        return step_s * max(self.steps - self.done, 0)
 
     def release(self) -> None:
         if self.held:
             self.held = False
-            self.serving.active -= 1
+            self.serving.slots.discard(self)
             self.serving.metrics.active.dec()
-            self.serving.metrics.duration.observe(time.perf_counter() - self.t_start)
+            seconds = time.perf_counter() - self.t_start
+            self.serving.metrics.duration.observe(seconds)
+            if self.done:  # the pace of rollouts, for the next Retry-After (a moving average)
+                pace = seconds / self.done
+                self.serving.step_s += 0.2 * (pace - self.serving.step_s)
 
 
 class RolloutServing:
@@ -210,7 +229,33 @@ class RolloutServing:
         self.digests = settings.api_key_digests
         self.value_bound = json_value_bound(settings.max_batch, context_frames)
         self.limits = settings.request_limits(context_frames)
-        self.active = 0
+        self.slots: set[Slot] = set()
+        self.step_s = 1.0  # seconds per rollout step, a moving average of the rollouts served
+        self.body_bytes = 0  # request body bytes being read or parsed now (max_body_bytes_in_flight)
+        self.per_key = settings.max_concurrency_per_key or settings.max_concurrency
+
+    @property
+    def active(self) -> int:
+        return len(self.slots)
+
+    def retry_after(self, key: str | None = None) -> str:
+        """``Retry-After`` of a 429: seconds until the soonest rollout in flight (of ``key``, where
+        its own cap refused the request) is likely to end, from the pace of each; 1 to 60."""
+        now = time.perf_counter()
+        left = [s.seconds_left(now, self.step_s) for s in self.slots if key is None or s.key == key]
+        return str(min(60, max(1, math.ceil(min(left, default=1.0)))))
+
+    def busy(self, key: str) -> Refused | None:
+        """The 429 for a request of ``key`` when every slot, or every slot of its key, is taken."""
+        s = self.settings
+        if self.active >= s.max_concurrency:
+            message = f"{self.active} rollouts in flight (max_concurrency {s.max_concurrency})"
+            return Refused(429, "busy", message, {"Retry-After": self.retry_after()})
+        mine = sum(slot.key == key for slot in self.slots)
+        if self.digests and mine >= self.per_key:
+            message = f"{mine} rollouts of this API key in flight (max_concurrency_per_key {self.per_key})"
+            return Refused(429, "busy", message, {"Retry-After": self.retry_after(key)})
+        return None
 
     def error(self, status: int, kind: str, message: str, headers=None) -> JSONResponse:
         self.metrics.errors.labels(kind=kind).inc()
@@ -218,48 +263,88 @@ class RolloutServing:
             {"error": {"kind": kind, "message": message[:MAX_ERROR_CHARS]}}, status_code=status, headers=headers
         )
 
-    def authorized(self, request: Request) -> bool:
+    def tenant(self, request: Request) -> str | None:
+        """The caller as a tenant (``""`` without authentication), ``None`` for a missing or wrong
+        key. A tenant is named by a digest of its key's digest, so that neither the key nor the
+        digest a configuration may hold appears in the session store's keys or in logs."""
         if not self.digests:
-            return True
+            return ""
         auth = request.headers.get("authorization", "")
         key = auth[7:] if auth.lower().startswith("bearer ") else request.headers.get("x-api-key", "")
         # digests compared in constant time with every configured one (keys may be stored as digests)
         got = key_digest(key)
-        return any(hmac.compare_digest(got, d) for d in self.digests)
+        if not any(hmac.compare_digest(got, d) for d in self.digests):
+            return None
+        return key_digest(f"disk-tenant:{got}")[:24]
 
-    async def read_body(self, request: Request) -> bytes:
-        """The body, within the byte limit (read in chunks: a chunked body names no length)."""
+    async def read_body(self, request: Request, key: str) -> tuple[bytes, int]:
+        """The body, within the byte limits (read in chunks: a chunked body names no length), in
+        ``body_timeout_s``. The checks that need no body come first, so that a request refused anyway
+        costs no read: the media type, the slots (429), the declared length (413), the memory of the
+        bodies being read now (503, ``max_body_bytes_in_flight``). The bytes stay counted until
+        :meth:`__call__` has parsed them (:meth:`release_body`)."""
         s = self.settings
-        if not self.authorized(request):
-            raise Refused(401, "unauthorized", "missing or wrong API key (Authorization: Bearer KEY or X-API-Key)")
         media = request.headers.get("content-type", "").split(";")[0].strip().lower()
         if media != "application/json":
             # a web page may send text/plain, a form or no type cross-site without a CORS preflight
             raise Refused(
                 415, "unsupported_media_type", f"Content-Type: must be application/json, got {media[:60] or 'none'}"
             )
+        busy = self.busy(key)
+        if busy is not None:
+            raise busy
         length = request.headers.get("content-length")
         if length is not None and length.isdigit() and int(length) > s.max_body_bytes:
             raise Refused(413, "too_large", f"body: must be <= {s.max_body_bytes} bytes, got {length[:20]}")
         chunks, size = [], 0
-        try:
+
+        def count(n: int) -> None:
+            nonlocal size
+            if self.body_bytes + n > s.max_body_bytes_in_flight:
+                raise Refused(
+                    503,
+                    "busy",
+                    f"request bodies in the gateway's memory would pass max_body_bytes_in_flight "
+                    f"({s.max_body_bytes_in_flight} bytes)",
+                    {"Retry-After": "1"},
+                )
+            self.body_bytes += n
+            size += n
+
+        async def read() -> None:
             async for chunk in request.stream():
-                size += len(chunk)
-                if size > s.max_body_bytes:
+                if size + len(chunk) > s.max_body_bytes:
                     raise Refused(413, "too_large", f"body: must be <= {s.max_body_bytes} bytes, got more")
+                count(len(chunk))
                 chunks.append(chunk)
+
+        try:
+            await asyncio.wait_for(read(), s.body_timeout_s)
         except ClientDisconnect:
+            self.release_body(size)
             log.info("client disconnected mid-body after %d bytes (%s)", size, length and f"of {length}" or "chunked")
             raise Refused(499, "disconnected", "") from None
+        except asyncio.TimeoutError:
+            self.release_body(size)
+            raise Refused(
+                408, "body_timeout", f"body: not received within {s.body_timeout_s:g} s (body_timeout_s), {size} bytes"
+            ) from None
+        except Refused:
+            self.release_body(size)
+            raise
         raw = b"".join(chunks) or b"{}"
         values = raw.count(b",")
         if values > self.value_bound:
+            self.release_body(size)
             raise Refused(
                 413,
                 "too_large",
                 f"body: must hold <= {self.value_bound} JSON values (max_batch {s.max_batch}), got {values}",
             )
-        return raw
+        return raw, size
+
+    def release_body(self, size: int) -> None:
+        self.body_bytes -= size
 
     def parse_body(self, raw: bytes) -> RolloutBody:
         """The body as the request model, or InvalidRequest naming the fields (run in a thread)."""
@@ -272,17 +357,20 @@ class RolloutServing:
         t_start = time.perf_counter()
         slot: Slot | None = None
         try:
-            raw = await self.read_body(request)
-            body = await asyncio.to_thread(self.parse_body, raw)  # off the event loop: large bodies take a while
-            if self.active >= self.settings.max_concurrency:
-                raise Refused(
-                    429,
-                    "busy",
-                    f"{self.active} rollouts in flight (max_concurrency {self.settings.max_concurrency})",
-                    {"Retry-After": "1"},
-                )
+            key = self.tenant(request)
+            if key is None:
+                raise Refused(401, "unauthorized", "missing or wrong API key (Authorization: Bearer KEY or X-API-Key)")
+            raw, size = await self.read_body(request, key)
+            try:
+                body = await asyncio.to_thread(self.parse_body, raw)  # off the event loop: large bodies take a while
+            finally:
+                self.release_body(size)
+                del raw
+            busy = self.busy(key)  # again: others may have taken the slots while this body was read
+            if busy is not None:
+                raise busy
             # the slot is taken before anything is awaited, so no more than max_concurrency get past here
-            slot = Slot(self, t_start)
+            slot = Slot(self, t_start, key, body.steps)
             # decoding a client's PNG frames is real work: off the event loop
             frames, poses = await asyncio.to_thread(decode_context, body, self.image_size, self.context_frames)
             response, streamed = await self.start(request, body, frames, poses, slot, t_start)
@@ -307,7 +395,7 @@ class RolloutServing:
         no backend is answered before any byte of the stream). Returns the answer and whether it
         is a stream (which then holds ``slot``)."""
         cancelled = threading.Event()
-        events = self.backend.stream(body, frames, poses, cancelled)
+        events = self.backend.stream(body, frames, poses, cancelled, tenant=slot.key)
         # until the stream starts (and for the whole of a non-streamed rollout) nothing else reads
         # the connection: a watcher notices a client that went away and cancels the rollout
         watcher = asyncio.create_task(watch_disconnect(request, cancelled))
@@ -324,7 +412,7 @@ class RolloutServing:
             if first is not None:
                 self.metrics.first_frame.observe(time.perf_counter() - t_start)
             if not body.stream:
-                return await self.whole(events, first, cancelled, body.disk.policy), False
+                return await self.whole(events, first, cancelled, slot, body.disk.policy), False
             ndjson = NDJSON in request.headers.get("accept", "")
             stream = self.events(events, first, cancelled, slot, ndjson, body.disk.policy)
             handed_off = True  # the stream watches the connection, and closes the backend's stream
@@ -345,7 +433,7 @@ class RolloutServing:
         ), True
 
     async def whole(
-        self, events: AsyncGenerator[BackendStep, None], first, cancelled: threading.Event, policy: Policy
+        self, events: AsyncGenerator[BackendStep, None], first, cancelled: threading.Event, slot: Slot, policy: Policy
     ) -> Response:
         """A non-streamed rollout: one JSON document (the slot stays with the handler)."""
         steps = []
@@ -353,9 +441,11 @@ class RolloutServing:
             for ev in [first] if first is not None else []:
                 self.metrics.observe_step(ev, policy)
                 steps.append(wire_step(ev))
+                slot.step_done()
             async for ev in events:
                 self.metrics.observe_step(ev, policy)
                 steps.append(wire_step(ev))
+                slot.step_done()
         except Exception as e:  # noqa: BLE001
             if cancelled.is_set():
                 raise Refused(499, "disconnected", f"the client went away after {len(steps)} steps") from None
@@ -394,6 +484,7 @@ class RolloutServing:
                 event = wire_step(ev)
                 out = text("frame", event)
                 steps.append(event.model_copy(update={"frames": None}))
+                slot.step_done()
                 yield "frame", out, str(event.step)
             yield "summary", text("summary", summarize(steps)), None
         except asyncio.CancelledError:

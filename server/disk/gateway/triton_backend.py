@@ -127,6 +127,9 @@ class TritonBackend(Backend):
     - **Failures**: a rollout that fails before its first frame is retried on another server; no
       server left: :class:`BackendUnavailable` (503). A stream that fails midway raises
       :class:`BackendFailure` naming the server (an ``error`` event; 502 for a non-streamed rollout).
+    - **Cancellation**: a rollout the server cancelled (the orchestrator's final response is a
+      CANCELLED error, :data:`disk.triton.protocol.CANCELLED_PREFIX`) raises
+      :class:`~disk.orchestration.Cancelled`: no failover, the server is not marked down.
     - **Discovery**: ``resolver`` (a callable returning ``host:port`` addresses, or a coroutine
       function; :func:`dns_resolver` for a headless Service) is asked every ``resolve_interval_s``;
       servers it adds join the pool, servers it no longer lists leave it (their streams in flight
@@ -337,13 +340,18 @@ class TritonBackend(Backend):
         servers[best].active += 1
         return servers[best]
 
-    async def stream(self, req, frames, poses, cancelled: threading.Event) -> AsyncGenerator[StepEvent, None]:
+    async def stream(
+        self, req, frames, poses, cancelled: threading.Event, tenant: str = ""
+    ) -> AsyncGenerator[StepEvent, None]:
         self._bind_loop()
         stored = None
         if req.seed_states is None and req.session_id is not None:
-            stored = await self.sessions.aget(req.session_id)  # SessionsUnavailable: 503
+            stored = await self.sessions.aget(req.session_id, tenant)  # SessionsUnavailable: 503
         seed_states = choose_seed_states(req, req.batch if frames is None else frames.shape[0], stored)
-        flat = _flat_settings(req, seed_states)
+        # the gateway owns its sessions (kept per tenant above): the orchestrator is sent none, so it
+        # neither reads nor writes its own store for this request (an id of one API key must not
+        # reach another's state through it); the id goes back on every step
+        flat = _flat_settings(req.model_copy(update={"session_id": None}), seed_states)
         tried: list[str] = []
         notes: list[str] = []
         probed = False
@@ -368,7 +376,9 @@ class TritonBackend(Backend):
                 async for event in self._stream_one(server, channel, flat, frames, poses, cancelled):
                     got_frame = True
                     if req.session_id is not None:
-                        await self.sessions.aput(req.session_id, [SeedState(**s) for s in event.info["seed_states"]])
+                        states = [SeedState(**s) for s in event.info["seed_states"]]
+                        await self.sessions.aput(req.session_id, states, tenant)
+                        event.info["session_id"] = req.session_id
                     yield event
                 return
             except BackendFailure as e:  # failover only before the first frame
@@ -390,7 +400,8 @@ class TritonBackend(Backend):
     async def _stream_one(self, server, channel, flat, frames, poses, cancelled) -> AsyncGenerator[StepEvent, None]:
         """One rollout on one server. Every failure of the server comes out as
         :class:`BackendFailure` naming it (and new streams to it get a fresh channel); refused input
-        as :class:`InvalidRequest`."""
+        as :class:`InvalidRequest`; a rollout the server cancelled (its final response a CANCELLED
+        error) as :class:`Cancelled`, as the embedded backend reports a cancelled rollout."""
         from disk_client.triton import RolloutError, astream_rollout
 
         url = server.url
@@ -415,6 +426,11 @@ class TritonBackend(Backend):
                 except RolloutError as e:
                     if e.invalid:
                         raise InvalidRequest(str(e).removeprefix(P.INVALID_PREFIX)) from e
+                    if str(e).startswith(P.CANCELLED_PREFIX):
+                        # Triton cancelled the request and the orchestrator stopped it: nothing is
+                        # wrong with the server (it stays up, its channel is kept, no failover)
+                        log.info("rollout cancelled on the Triton server", server=url, error=_first_line(e))
+                        raise Cancelled(f"Triton at {url}: {e}") from e
                     if e.status:  # the stream broke (a gRPC status), not the rollout on the server
                         self._retire_channel(server, channel)
                     if e.status == "UNAVAILABLE":
