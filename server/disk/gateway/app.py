@@ -19,15 +19,26 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import hmac
 from pathlib import Path
 
 from fastapi import APIRouter, FastAPI, Request
 from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse
 from pydantic import BaseModel
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from disk_client.protocol import EVENTS, NDJSON, SSE
 
-from ..schemas import CameraInfo, ErrorBody, Health, Readiness, RolloutBody, RolloutResult, ScenarioInfo
+from ..schemas import (
+    MAX_ERROR_CHARS,
+    CameraInfo,
+    ErrorBody,
+    Health,
+    Readiness,
+    RolloutBody,
+    RolloutResult,
+    ScenarioInfo,
+)
 from ..settings import Settings, get_settings
 from .backends import Backend
 from .flow import SendTimeout
@@ -142,11 +153,32 @@ async def readyz(request: Request):
     "/metrics",
     response_class=PlainTextResponse,
     responses={
-        200: {"description": "Prometheus text format 0.0.4", "content": {"text/plain": {"schema": {"type": "string"}}}}
+        200: {"description": "Prometheus text format 0.0.4", "content": {"text/plain": {"schema": {"type": "string"}}}},
+        401: {"model": ErrorBody, "description": "metrics_key is set and the request does not carry it"},
     },
 )
 async def metrics_endpoint(request: Request):
+    """The gateway's metrics; public unless ``metrics_key`` is set (then ``Authorization: Bearer KEY``)."""
+    want = request.app.state.metrics_key
+    if want:
+        auth = request.headers.get("authorization", "")
+        got = auth[7:] if auth.lower().startswith("bearer ") else ""
+        if not hmac.compare_digest(got.encode(), want.encode()):
+            return error_response(
+                401, "unauthorized", "/metrics: missing or wrong metrics_key (Authorization: Bearer KEY)"
+            )
     return PlainTextResponse(request.app.state.metrics.render(), media_type="text/plain; version=0.0.4")
+
+
+def error_response(status: int, kind: str, message: str, headers: dict | None = None) -> JSONResponse:
+    """The one error shape of every answer that is not a success: ``{"error": {"kind", "message"}}``."""
+    return JSONResponse(
+        {"error": {"kind": kind, "message": message[:MAX_ERROR_CHARS]}}, status_code=status, headers=headers
+    )
+
+
+# what each status means to a client, for the routes' own HTTP errors (an unknown path, a method)
+HTTP_KINDS = {404: "not_found", 405: "method_not_allowed"}
 
 
 @router.post(
@@ -201,6 +233,15 @@ def create_app(
     )
     app.state.backend = backend
     app.state.metrics = metrics
+    app.state.metrics_key = settings.metrics_key
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException):
+        # 404 / 405 and the like in our error shape (FastAPI's own is {"detail": ...})
+        kind = HTTP_KINDS.get(exc.status_code, "http")
+        message = f"{request.method} {request.url.path[:200]}: {exc.detail}"
+        return error_response(exc.status_code, kind, message, getattr(exc, "headers", None))
+
     app.state.rollouts = RolloutServing(backend, settings, metrics, image_size, context_frames)
     app.router.routes.extend(router.routes)  # flat, so that app.routes lists each path
     install_openapi(app, settings, context_frames)
@@ -246,7 +287,62 @@ def install_openapi(app: FastAPI, settings: Settings, context_frames: int) -> No
         for key in ("frames", "poses"):
             _bound(ctx[key], maxItems=most)
             _bound(ctx[key]["items"], minItems=context_frames, maxItems=context_frames)
+        document_contract(doc, settings)
         app.openapi_schema = doc
         return doc
 
     app.openapi = openapi  # type: ignore[method-assign]  # FastAPI's documented way to extend the schema
+
+
+# what only POST /v1/rollouts requires when api_keys is set: every other route is public (with
+# metrics_key, /metrics requires that key instead)
+PUBLIC_ROUTES = ("/", "/healthz", "/readyz", "/metrics", "/v1/camera", "/v1/scenarios", "/docs", "/openapi.json")
+
+EXAMPLES = {
+    "scenario": {
+        "summary": "a preset scenario, four rollout steps, DISK",
+        "value": {"steps": 4, "scenario": "left_curve", "seed": 7, "disk": {"policy": "disk"}},
+    },
+    "session": {
+        "summary": "the next request of a session (seeded from its last summaries)",
+        "value": {"steps": 8, "session_id": "drive-42", "disk": {"policy": "error_control", "budget": 30}},
+    },
+    "whole": {"summary": "one JSON document instead of a stream", "value": {"steps": 2, "stream": False}},
+}
+
+
+def document_contract(doc: dict, settings: Settings) -> None:
+    """The parts of the contract FastAPI does not write itself: the API key schemes (required by
+    ``POST /v1/rollouts`` only, where keys are configured), the headers of every answer
+    (``X-Request-ID``; ``Retry-After`` on 429 and 503), and request examples."""
+    doc["components"]["securitySchemes"] = {
+        "bearer": {"type": "http", "scheme": "bearer", "description": "an API key of api_keys"},
+        "apiKey": {"type": "apiKey", "in": "header", "name": "X-API-Key", "description": "an API key of api_keys"},
+    }
+    request_id = {
+        "description": "the request's id (the client's X-Request-ID when it sent a valid one), in the logs too",
+        "schema": {"type": "string"},
+    }
+    retry = {"description": "seconds to wait before trying again", "schema": {"type": "integer", "minimum": 1}}
+    post = doc["paths"]["/v1/rollouts"]["post"]
+    if settings.api_key_digests:
+        post["security"] = [{"bearer": []}, {"apiKey": []}]
+    if settings.metrics_key:
+        doc["paths"]["/metrics"]["get"]["security"] = [{"bearer": []}]
+    post["requestBody"]["content"]["application/json"]["examples"] = EXAMPLES
+    post.setdefault("parameters", []).append(
+        {
+            "name": "X-Request-ID",
+            "in": "header",
+            "required": False,
+            "description": "an id of the client's own for this request (1-128 characters: letters, digits, -_.:)",
+            "schema": {"type": "string", "maxLength": 128},
+        }
+    )
+    for path in doc["paths"].values():
+        for op in path.values():
+            for status, answer in op.get("responses", {}).items():
+                headers = answer.setdefault("headers", {})
+                headers["X-Request-ID"] = request_id
+                if status in ("429", "503"):
+                    headers["Retry-After"] = retry

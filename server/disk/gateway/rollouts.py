@@ -28,6 +28,7 @@ from starlette.requests import ClientDisconnect
 
 from disk_client.protocol import NDJSON, summarize
 
+from ..orchestration import Cancelled
 from ..schemas import (
     MAX_ERROR_CHARS,
     ErrorEvent,
@@ -179,6 +180,10 @@ def refusal_of(e: BaseException, midway: bool) -> Refused:
         return Refused(422, "invalid", str(e))
     if isinstance(e, BackendUnavailable):
         return Refused(503, "unavailable", str(e))
+    if isinstance(e, Cancelled):  # the server cancelled it (its client is still here): try again
+        if midway:
+            return Refused(502, "backend", f"{when}: the server cancelled it ({e})")
+        return Refused(503, "unavailable", f"{when}: the server cancelled it ({e})", {"Retry-After": "1"})
     if isinstance(e, SessionsUnavailable):
         wait = str(max(1, math.ceil(e.retry_after)))
         return Refused(503, "sessions", f"{when}: {e}" if midway else str(e), {"Retry-After": wait})
