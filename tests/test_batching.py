@@ -445,3 +445,31 @@ def test_the_step_policies_beside_disk_batch_together_and_each_equals_it_alone(m
     # the two teacache rollouts' probes merged: one call per diffusion step and rollout step for both
     assert st.calls["vision.probe"] == 2 * K and st.merged["vision.probe"] == 2 * 2 * K
     assert st.calls["vision.head"] == 2 * K and st.merged["vision.head"] == 2 * K
+
+
+def test_a_heavy_rollout_holds_a_small_ones_calls_a_bounded_number_of_rounds():
+    """Issue 29: a 2-step K = 4 rollout beside a batch-16 K = 1000 ``none`` rollout waited for all
+    1000 of the big one's TrajDiT calls before its own VisDiT call ran. Each call now waits at most
+    MAX_WAIT_ROUNDS rounds, so the small one ends within a few hundred of the big one's calls."""
+    from disk.orchestration.batching import MAX_WAIT_ROUNDS
+
+    analytic = load_world_model("analytic").model
+    svc, batcher = batched_service(analytic)
+    big = RolloutRequest(steps=1, seed=2, batch=16, disk=DiskConfig(policy="none", diffusion_steps=1000))
+    small = RolloutRequest(steps=2, seed=1, disk=DiskConfig(diffusion_steps=4, warmup=2))
+    try:
+        c_big = add(batcher, svc, big)
+        while batcher.stats.calls["trajectory"] < 10:  # the big one is into its TrajDiT phase
+            time.sleep(0.001)
+        at_start = batcher.stats.calls["trajectory"]
+        c_small = add(batcher, svc, small)
+        wait_all([c_small])
+        big_calls = batcher.stats.calls["trajectory"] - at_start  # TrajDiT calls meanwhile (merged or not)
+        wait_all([c_big])
+    finally:
+        batcher.shutdown()
+    assert c_small.end == c_big.end == [("end", None)]
+    # per rollout step of the small one: MST, <= 4 TrajDiT, <= 4 VisDiT, decode, each waiting
+    # MAX_WAIT_ROUNDS rounds at most
+    assert big_calls <= 2 * 10 * (MAX_WAIT_ROUNDS + 1), big_calls
+    assert big_calls < 900  # before: it waited for all of them (about 990)

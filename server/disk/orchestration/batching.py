@@ -23,6 +23,13 @@ Scheduling:
   others and its later calls merge with theirs. So rollouts that start together stay in step (a
   step of the batch costs ``1 + max_r traj_calls_r + max_r vis_calls_r + 1`` network calls), and
   a newcomer catches up within its first step.
+- **Fairness.** The phase order lets a newcomer catch up, but it would also let a heavy rollout
+  hold the others' calls for as long as it stays in one phase (issue 29: a 2-step K = 4 rollout
+  beside one batch-16 K = 1000 ``none`` rollout waited for all 1000 of its TrajDiT calls, 6.5 s
+  against 0.03 s alone). So a call that has waited :data:`MAX_WAIT_ROUNDS` rounds runs next,
+  whatever its phase (the longest-waiting first): each call of a rollout waits at most that many
+  merged calls of the others. A newcomer's catch-up (about 30 TrajDiT calls at K = 100 under DISK)
+  fits in the bound, so rollouts that start at different times still fall into step.
 - **Mixed settings.** Each rollout keeps its own controllers and its own per-sample times ``t``, so
   rollouts with different policies, theta, C_max, gates or diffusion steps K share a batch; nothing
   needs to match but the networks (calls merge only when they go to the same wrapped
@@ -82,6 +89,8 @@ log = logging.getLogger("disk.orchestration.batching")
 
 # the partial calls of a branch network (the step policies that cache), in a diffusion step's order
 PARTIAL_CALLS = ("probe", "head", "rest", "finish")
+# the most rounds a waiting call lets calls of earlier phases go first (see Fairness)
+MAX_WAIT_ROUNDS = 32
 # the order of the networks within a rollout step; of the calls waiting, the earliest runs first. A
 # branch's partial calls ("<branch>.<call>") come with the branch, before its whole evaluations.
 PHASES = (
@@ -260,6 +269,7 @@ class Rollout:
         self.step: Any = None  # the awaitable of the rollout step in progress; None at a boundary
         self.call: _Call | None = None  # the network call it waits on
         self.done = False
+        self.waited = 0  # rounds its call has waited (see Fairness)
         self.window = window  # results handed to emit and not yet taken, at most (None: no bound)
         self.unread = 0  # guarded by the batcher's lock
         self.dropped = False  # its reader went away (the batcher's lock)
@@ -272,7 +282,7 @@ class Rollout:
     def _advance(self, send=None, throw: BaseException | None = None) -> None:
         """Run the rollout's coroutine until it waits on a network call, ends its step or ends."""
         assert self.step is not None
-        self.call = None
+        self.call, self.waited = None, 0
         try:
             got = self.step.throw(throw) if throw is not None else self.step.send(send)
         except StopIteration as stop:
@@ -458,8 +468,15 @@ class Batcher(Executor):
         waiting = [r for r in self._rollouts if r.call is not None]
         if not waiting:
             return
-        kind = min((cast(_Call, r.call).kind for r in waiting), key=PHASES.index)
+        starved = [r for r in waiting if r.waited >= MAX_WAIT_ROUNDS]
+        if starved:  # a call that waited long enough runs now, whatever its phase
+            kind = cast(_Call, max(starved, key=lambda r: r.waited).call).kind
+        else:
+            kind = min((cast(_Call, r.call).kind for r in waiting), key=PHASES.index)
         group = [r for r in waiting if cast(_Call, r.call).kind == kind]
+        for r in waiting:
+            if r.call is not None and r.call.kind != kind:
+                r.waited += 1
         for nets in dict.fromkeys(id(cast(_Call, r.call).networks) for r in group):
             self._evaluate([r for r in group if id(cast(_Call, r.call).networks) == nets])
         self._rollouts = [r for r in self._rollouts if not r.done]
@@ -498,4 +515,4 @@ class Batcher(Executor):
                 r._advance(send=alone[0])
 
 
-__all__ = ["PARTIAL_CALLS", "PHASES", "BatchStats", "Batcher", "BatchingNetworks", "Rollout"]
+__all__ = ["MAX_WAIT_ROUNDS", "PARTIAL_CALLS", "PHASES", "BatchStats", "Batcher", "BatchingNetworks", "Rollout"]
