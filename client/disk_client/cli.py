@@ -1,6 +1,7 @@
 """``disk-client rollout --url URL ... --out DIR``: a rollout through the HTTP gateway (or straight
 from Triton with ``--triton``), writing the same files as ``disk rollout``. Its request flags and
-DISK settings are derived from the wire models (:mod:`disk_client.flags`)."""
+DISK settings are derived from the wire models (:mod:`disk_client.flags`), its retry flags (through
+the gateway: ``--attempts``, ``--deadline``) from :class:`~disk_client.gateway.RetryPolicy`."""
 
 from __future__ import annotations
 
@@ -24,6 +25,7 @@ REQUEST = ("steps", "seed", "batch", "scenario_seed", "scenario", "session_id", 
 
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
+    from .gateway import RetryPolicy
 
     p = argparse.ArgumentParser(prog="disk-client")
     p.add_argument("--version", action="version", version=f"disk-client {__version__}")
@@ -36,7 +38,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-video", action="store_true", help="skip the video and the per-step figures")
     request = add_model_flags(r, RolloutRequest, REQUEST, required=("steps",), flags={"trace_sample": "--sample"})
     disk = add_model_flags(r.add_argument_group("DISK settings"), DiskConfig)
-    r.set_defaults(flags=(request, disk))
+    retries = r.add_argument_group(
+        "retries after a busy (429) or unavailable (503) answer or a failed connection (not --triton)"
+    )
+    retry = add_model_flags(retries, RetryPolicy, ("attempts", "deadline_s"), flags={"deadline_s": "--deadline"})
+    r.set_defaults(flags=(request, disk, retry))
     return p
 
 
@@ -72,14 +78,22 @@ def record(steps: Iterable[Step], sample: int) -> dict:
 def main(argv=None) -> int:
     p = build_parser()
     a = p.parse_args(argv)
-    request_flags, disk_flags = a.flags
+    request_flags, disk_flags, retry_flags = a.flags
     fields = given(a, request_flags)
     disk = given(a, disk_flags, DiskConfig)
     body = {**fields, "trace": True, "disk": disk}
+    from .gateway import GatewayClient, GatewayError, RetryPolicy
+
     try:  # the wire's own validation, before anything is sent (the server checks its tighter limits)
         RolloutRequest.model_validate(body)
+        retry = RetryPolicy(**given(a, retry_flags))
     except ValidationError as e:
-        p.error(describe_validation_error(e, flat=True, name=namer(request_flags, disk_flags, model=DiskConfig)))
+        to_flag = namer(request_flags, disk_flags, retry_flags, model=DiskConfig)
+        p.error(describe_validation_error(e, flat=True, name=to_flag))
+
+    def retrying(err: GatewayError, pause: float) -> None:
+        print(f"disk-client: {err}; attempt {err.attempts + 1} of {retry.attempts} in {pause:.1f} s", file=sys.stderr)
+
     sample = body.get("trace_sample", 0)
     try:
         if a.triton:
@@ -87,9 +101,7 @@ def main(argv=None) -> int:
 
             rec = record(stream_rollout(a.url, {**fields, "trace": True, **disk}), sample)
         else:
-            from .gateway import GatewayClient
-
-            with GatewayClient(a.url, api_key=a.api_key) as c:
+            with GatewayClient(a.url, api_key=a.api_key, retry=retry, on_retry=retrying) as c:
                 rec = record(c.stream_rollout(**body), sample)
     except Exception as e:  # noqa: BLE001 - one clear line for the user
         print(f"disk-client: {e}", file=sys.stderr)

@@ -1,6 +1,11 @@
 """The one formatter of validation errors: a pydantic ``ValidationError`` as one bounded line that
 names each field (as the body, the flat transports or a command line spell it), its limit and the
-value given. The gateway (422), Triton (INVALID_ARG) and both command lines (exit 2) use it."""
+value given. The gateway (422), Triton (INVALID_ARG) and both command lines (exit 2) use it.
+
+Also the errors the HTTP gateway's client raises (:class:`GatewayError`, and
+:class:`GatewayConnectionError` where no answer came at all): each carries what a caller needs to
+decide what to do next and what an operator needs to find the request in the gateway's logs (the
+status, the gateway's error kind, its request id, its Retry-After and how many attempts were made)."""
 
 from __future__ import annotations
 
@@ -88,3 +93,56 @@ def describe_validation_error(
         else:
             parts.append(msg)
     return bounded_message(parts, total)
+
+
+# the statuses a request may be sent again after: the gateway refused it before any rollout ran
+# (429 busy: too many rollouts in flight; 503: no backend, or the session store, could take it)
+RETRY_STATUSES = frozenset({429, 503})
+
+
+class GatewayError(RuntimeError):
+    """The gateway refused a request (``status`` >= 400, the body's error ``kind`` and ``message``),
+    or a streamed rollout ended with an ``error`` event (``status`` 200: the stream had started).
+
+    ``request_id``: the gateway's ``X-Request-ID`` answer header (every log line of the request
+    carries it); ``retry_after``: its ``Retry-After`` header in seconds (None when it named none);
+    ``attempts``: how many times the request was sent before this error was raised (the client
+    retries busy and unavailable answers, see :class:`~disk_client.gateway.RetryPolicy`)."""
+
+    def __init__(
+        self,
+        status: int | None,
+        kind: str,
+        message: str,
+        *,
+        request_id: str | None = None,
+        retry_after: float | None = None,
+        attempts: int = 1,
+    ):
+        super().__init__(status, kind, message)
+        self.status, self.kind, self.message = status, kind, message
+        self.request_id, self.retry_after, self.attempts = request_id, retry_after, attempts
+
+    @property
+    def retryable(self) -> bool:
+        """Whether sending the same request again may succeed: the gateway said it was busy or
+        unavailable before any rollout ran (an error event of a started stream never is)."""
+        return self.status in RETRY_STATUSES
+
+    def __str__(self) -> str:  # ``attempts`` is set once the retries are over, so built when shown
+        head = f"{self.status} {self.kind}" if self.status is not None else self.kind
+        notes = [f"request id {self.request_id}"] if self.request_id else []
+        if self.attempts > 1:
+            notes.append(f"after {self.attempts} attempts")
+        return f"{head}: {self.message}" + (f" ({', '.join(notes)})" if notes else "")
+
+
+class GatewayConnectionError(GatewayError):
+    """No answer from the gateway: the connection was refused, timed out while connecting, or was
+    reset before any event of the rollout arrived (``status`` None, ``kind`` ``"connection"``; the
+    transport's own exception is the ``__cause__``). Retryable: nothing of the rollout reached the
+    client, so nothing is lost by starting it again."""
+
+    @property
+    def retryable(self) -> bool:
+        return True

@@ -3,7 +3,8 @@
 a settings class with an ``env_prefix``). ``disk rollout``, ``disk serve`` and ``disk-client
 rollout`` declare no setting of their own: they derive them from :class:`~disk_client.protocol.DiskConfig`,
 the request model and the service settings, and the models validate what was given (errors through
-:func:`~disk_client.errors.describe_validation_error`, naming the flag)."""
+:func:`~disk_client.errors.describe_validation_error`, naming the flag). A model is a pydantic model
+or a pydantic dataclass (the client's :class:`~disk_client.gateway.RetryPolicy`)."""
 
 from __future__ import annotations
 
@@ -15,7 +16,11 @@ from typing import Any, Union
 
 import annotated_types as at
 from pydantic import BaseModel
+from pydantic.fields import FieldInfo
 from pydantic_core import PydanticUndefined
+
+# a pydantic model or a pydantic dataclass (both declare their fields as FieldInfo)
+Model = type[Any]
 
 
 def _unwrap(annotation: Any) -> Any:
@@ -27,9 +32,15 @@ def _unwrap(annotation: Any) -> Any:
     return annotation
 
 
-def field_name(model: type[BaseModel], name: str) -> str:
+def fields_of(model: Model) -> dict[str, FieldInfo]:
+    """The fields of a pydantic model, or of a pydantic dataclass (which has no ``model_fields``)."""
+    fields = getattr(model, "model_fields", None)
+    return fields if fields is not None else model.__pydantic_fields__
+
+
+def field_name(model: Model, name: str) -> str:
     """The name a field has on the wire (its alias: ``lambda_`` -> ``lambda``)."""
-    return model.model_fields[name].alias or name
+    return fields_of(model)[name].alias or name
 
 
 def flag_of(name: str) -> str:
@@ -50,7 +61,7 @@ def limits_text(metadata: Iterable[Any]) -> str:
 
 
 def field_kwargs(
-    model: type[BaseModel],
+    model: Model,
     name: str,
     default: Any = PydanticUndefined,
     env_prefix: str | None = None,
@@ -58,7 +69,7 @@ def field_kwargs(
 ) -> dict:
     """The ``add_argument`` keywords of one field (``default`` shown in the help: the field's own
     unless given, e.g. the value the environment set)."""
-    f = model.model_fields[name]
+    f = fields_of(model)[name]
     ann = _unwrap(f.annotation)
     kw: dict = {"dest": name, "default": argparse.SUPPRESS}
     if typing.get_origin(ann) is typing.Literal:
@@ -88,7 +99,7 @@ def field_kwargs(
 
 def add_model_flags(
     parser,
-    model: type[BaseModel],
+    model: Model,
     names: Iterable[str] | None = None,
     *,
     defaults: BaseModel | None = None,
@@ -100,9 +111,10 @@ def add_model_flags(
     or an argument group). ``defaults``: an instance whose values the help shows; ``flags``: a flag
     other than ``--field-name`` for some fields; ``extra``: per field more ``add_argument`` keywords.
     Returns ``{flag: field}`` for :func:`given` and for naming fields in errors."""
-    env_prefix = typing.cast("str | None", model.model_config.get("env_prefix"))
+    config = getattr(model, "model_config", None) or getattr(model, "__pydantic_config__", {})
+    env_prefix = typing.cast("str | None", config.get("env_prefix"))
     out = {}
-    for name in names if names is not None else model.model_fields:
+    for name in names if names is not None else fields_of(model):
         flag = (flags or {}).get(name) or flag_of(field_name(model, name))
         default = getattr(defaults, name) if defaults is not None else PydanticUndefined
         kw = field_kwargs(model, name, default, env_prefix, required=name in required)
@@ -117,7 +129,7 @@ def add_model_flags(
     return out
 
 
-def given(args: argparse.Namespace, flags: Mapping[str, str], model: type[BaseModel] | None = None) -> dict:
+def given(args: argparse.Namespace, flags: Mapping[str, str], model: Model | None = None) -> dict:
     """The fields set on the command line (by wire name when ``model`` is given: ``lambda``)."""
     out = {}
     for name in flags.values():
@@ -126,12 +138,12 @@ def given(args: argparse.Namespace, flags: Mapping[str, str], model: type[BaseMo
     return out
 
 
-def namer(*flag_maps: Mapping[str, str], model: type[BaseModel] | None = None):
+def namer(*flag_maps: Mapping[str, str], model: Model | None = None):
     """A path -> flag function for :func:`~disk_client.errors.describe_validation_error`."""
     by_field = {}
     for m in flag_maps:
         for flag, name in m.items():
             by_field[name] = flag
-            if model is not None and name in model.model_fields:
+            if model is not None and name in fields_of(model):
                 by_field[field_name(model, name)] = flag
     return lambda path: by_field.get(path, path)
