@@ -334,7 +334,7 @@ class RolloutServing:
             raise Refused(
                 408, "body_timeout", f"body: not received within {s.body_timeout_s:g} s (body_timeout_s), {size} bytes"
             ) from None
-        except Refused:
+        except BaseException:  # Refused, or the request cancelled: its bytes leave the budget
             self.release_body(size)
             raise
         raw = b"".join(chunks) or b"{}"
