@@ -9,21 +9,21 @@ tests:
   # over the step policies of the traffic (policy disk's and uniform's; disk's and none's, which skips none)
   - interval: 1m
     input_series:
-      - series: 'disk_network_evaluations_total{job="triton", instance="t:8002", branch="trajectory", decision="skipped", policy="disk"}'
+      - series: 'disk_diffusion_steps_total{job="triton", instance="t:8002", branch="trajectory", decision="skipped", policy="disk"}'
         values: '0+6x40'
-      - series: 'disk_network_evaluations_total{job="triton", instance="t:8002", branch="trajectory", decision="computed", policy="disk"}'
+      - series: 'disk_diffusion_steps_total{job="triton", instance="t:8002", branch="trajectory", decision="computed", policy="disk"}'
         values: '0+2x40'
-      - series: 'disk_network_evaluations_total{job="triton", instance="t:8002", branch="trajectory", decision="skipped", policy="uniform"}'
+      - series: 'disk_diffusion_steps_total{job="triton", instance="t:8002", branch="trajectory", decision="skipped", policy="uniform"}'
         values: '0+1x40'
-      - series: 'disk_network_evaluations_total{job="triton", instance="t:8002", branch="trajectory", decision="computed", policy="uniform"}'
+      - series: 'disk_diffusion_steps_total{job="triton", instance="t:8002", branch="trajectory", decision="computed", policy="uniform"}'
         values: '0+1x40'
-      - series: 'disk_network_evaluations_total{job="triton", instance="t:8002", branch="vision", decision="skipped", policy="disk"}'
+      - series: 'disk_diffusion_steps_total{job="triton", instance="t:8002", branch="vision", decision="skipped", policy="disk"}'
         values: '0+1x40'
-      - series: 'disk_network_evaluations_total{job="triton", instance="t:8002", branch="vision", decision="computed", policy="disk"}'
+      - series: 'disk_diffusion_steps_total{job="triton", instance="t:8002", branch="vision", decision="computed", policy="disk"}'
         values: '0+4x40'
-      - series: 'disk_network_evaluations_total{job="triton", instance="t:8002", branch="vision", decision="skipped", policy="none"}'
+      - series: 'disk_diffusion_steps_total{job="triton", instance="t:8002", branch="vision", decision="skipped", policy="none"}'
         values: '0x40'
-      - series: 'disk_network_evaluations_total{job="triton", instance="t:8002", branch="vision", decision="computed", policy="none"}'
+      - series: 'disk_diffusion_steps_total{job="triton", instance="t:8002", branch="vision", decision="computed", policy="none"}'
         values: '0+5x40'
     promql_expr_test:
       - expr: round(disk:skip_ratio:rate5m, 0.0001)
@@ -49,9 +49,9 @@ tests:
   # no traffic: the ratio is undefined (0 / 0), no alert
   - interval: 1m
     input_series:
-      - series: 'disk_network_evaluations_total{branch="vision", decision="skipped"}'
+      - series: 'disk_diffusion_steps_total{branch="vision", decision="skipped"}'
         values: '0x40'
-      - series: 'disk_network_evaluations_total{branch="vision", decision="computed"}'
+      - series: 'disk_diffusion_steps_total{branch="vision", decision="computed"}'
         values: '0x40'
     alert_rule_test:
       - alertname: DiskSkipRatioCollapsed

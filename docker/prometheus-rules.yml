@@ -9,8 +9,8 @@ groups:
       # the skipped share of the diffusion steps per branch (Triton's orchestrator counts them)
       - record: disk:skip_ratio:rate5m
         expr: |
-          sum by (branch) (rate(disk_network_evaluations_total{decision="skipped"}[5m]))
-            / sum by (branch) (rate(disk_network_evaluations_total[5m]))
+          sum by (branch) (rate(disk_diffusion_steps_total{decision="skipped"}[5m]))
+            / sum by (branch) (rate(disk_diffusion_steps_total[5m]))
       # server-side failures (internal 500, unavailable 503, sessions 503, backend 502, a stream broken
       # off midway) per rollout request. The requests: the finished ones (request_duration_seconds)
       # plus the ones answered before a stream started (client mistakes and busy 429 count as

@@ -169,16 +169,19 @@ def test_panel_queries_name_exported_metrics_labels_and_values():
             shown = set(re.findall(r"\{\{(\w+)\}\}", t.get("legendFormat", "")))
             assert shown <= grouped - {"le"}, (p["title"], shown)
     panels = {p["title"]: p for p in dashboard()["panels"]}
-    for title, metric in (("Skip ratio by policy", "disk_network_evaluations_total"),
+    for title, metric in (("Skip ratio by policy", "disk_diffusion_steps_total"),
                           ("Probes per second by policy", "disk_network_probes_total")):
         (target,) = panels[title]["targets"]
         assert metric in target["expr"] and "by (branch, policy)" in target["expr"], title
         assert {s["policy"] for s in exported[metric]} == set(get_args(Policy)), metric
     skipped = panels["Skip ratio by policy"]["targets"][0]["expr"]
-    assert 'decision="skipped"' in skipped and skipped.count("disk_network_evaluations_total") == 2
-    for name in ("disk_gateway_network_evaluations_total", "disk_gateway_network_probes_total",
+    assert 'decision="skipped"' in skipped and skipped.count("disk_diffusion_steps_total") == 2
+    for name in ("disk_gateway_diffusion_steps_total", "disk_gateway_network_probes_total",
                  "disk_gateway_skip_ratio_bucket"):
         assert {s["policy"] for s in exported[name]} == set(get_args(Policy)), name
+    # the deprecated names (issue 29) are still exported, and no panel or rule queries them
+    for old in ("disk_network_evaluations_total", "disk_gateway_network_evaluations_total"):
+        assert old in exported and old not in DASHBOARD.read_text() and old not in RULES.read_text(), old
 
 
 def test_gpu_panel_metrics_are_tritons_own():

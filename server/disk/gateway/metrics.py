@@ -32,6 +32,8 @@ ERROR_KINDS = (
 RATIO = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
 # the values of the ``policy`` label: the request's step policies (DiskConfig.policy), a bounded set
 POLICIES: tuple[str, ...] = get_args(Policy)
+# the values of the ``decision`` label of disk_gateway_diffusion_steps_total
+DECISIONS = ("computed", "skipped")
 
 
 class BackendUp:
@@ -82,11 +84,25 @@ class GatewayMetrics:
             buckets=RATIO,
             registry=r,
         )
-        # the name predates the probes: decision="skipped" counts steps that made no evaluation
-        self.evaluations = Counter(
+        # Diffusion steps by decision: computed (the step ran the branch network: one network
+        # evaluation) or skipped (the step policy skipped it: no evaluation). One counter whose two
+        # decisions partition the K steps of every sample and rollout step, so the skip ratio is one
+        # metric (skipped / all) and the network evaluations are its decision="computed" series,
+        # exactly: no second counter of the same fact to drift from it or to double the series. The
+        # probes (partial calls of teacache and first_block) are disk_gateway_network_probes_total.
+        self.diffusion_steps = Counter(
+            "disk_gateway_diffusion_steps_total",
+            "Diffusion steps by branch, decision and step policy (computed: the step made one network "
+            "evaluation; skipped: the step policy skipped it, no evaluation)",
+            ["branch", "decision", "policy"],
+            registry=r,
+        )
+        # DEPRECATED (issue 29): the old name of disk_gateway_diffusion_steps_total, whose
+        # decision="skipped" counted steps that were no network evaluation. Exported one more release
+        # with the same labels and values, then removed; its name is not reused for another meaning.
+        self.deprecated_evaluations = Counter(
             "disk_gateway_network_evaluations_total",
-            "Diffusion steps by branch, decision and step policy (computed: a network evaluation; "
-            "skipped: a skipped diffusion step, no evaluation)",
+            "DEPRECATED: use disk_gateway_diffusion_steps_total; removed in the next release",
             ["branch", "decision", "policy"],
             registry=r,
         )
@@ -124,8 +140,9 @@ class GatewayMetrics:
             for p in POLICIES:
                 self.skip_ratio.labels(branch=b, policy=p)
                 self.probes.labels(branch=b, policy=p)
-                for d in ("computed", "skipped"):
-                    self.evaluations.labels(branch=b, decision=d, policy=p)
+                for d in DECISIONS:
+                    self.diffusion_steps.labels(branch=b, decision=d, policy=p)
+                    self.deprecated_evaluations.labels(branch=b, decision=d, policy=p)
 
     def observe_step(self, ev, policy: Policy) -> None:
         """One rollout step of a request whose step policy is ``policy`` (its ``disk.policy``)."""
@@ -133,13 +150,16 @@ class GatewayMetrics:
         self.frames.inc(batch)
         probes = ev.info.get("probes")  # only from the policies that probe
         for b in BRANCHES:
-            computed = self.evaluations.labels(branch=b, decision="computed", policy=policy)
-            skipped = self.evaluations.labels(branch=b, decision="skipped", policy=policy)
+            counters = (self.diffusion_steps, self.deprecated_evaluations)  # the same values in both
+            computed = [c.labels(branch=b, decision="computed", policy=policy) for c in counters]
+            skipped = [c.labels(branch=b, decision="skipped", policy=policy) for c in counters]
             ratio = self.skip_ratio.labels(branch=b, policy=policy)
             for s, dec in zip(ev.info["evaluations"][b], ev.info["decisions"][b]):
                 k = len(dec)
-                computed.inc(s)
-                skipped.inc(k - s)
+                for c in computed:
+                    c.inc(s)
+                for c in skipped:
+                    c.inc(k - s)
                 ratio.observe((k - s) / k)
             if probes is not None:
                 self.probes.labels(branch=b, policy=policy).inc(sum(probes[b]))

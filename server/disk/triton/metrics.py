@@ -12,6 +12,8 @@ STEP_BUCKETS = [0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 3
 COMPONENTS = ("mst", "trajectory", "vision", "decode", "controller")
 # the values of the ``policy`` label: the request's step policies (DiskConfig.policy), a bounded set
 POLICIES: tuple[str, ...] = get_args(Policy)
+# the values of the ``decision`` label of disk_diffusion_steps_total
+DECISIONS = ("computed", "skipped")
 
 
 class RolloutMetrics:
@@ -29,18 +31,31 @@ class RolloutMetrics:
             pb_utils.MetricFamily.GAUGE,
             pb_utils.MetricFamily.HISTOGRAM,
         )
-        # the name predates the probes: decision="skipped" counts steps that made no evaluation
-        evals = F(
-            "disk_network_evaluations_total",
-            "Diffusion steps by branch, decision and step policy (computed: a network evaluation; "
-            "skipped: a skipped diffusion step, no evaluation)",
+        # Diffusion steps by decision: computed (the step ran the branch network: one network
+        # evaluation) or skipped (the step policy skipped it: no evaluation). The two decisions
+        # partition the K steps of every sample and rollout step, so the skip ratio is one metric and
+        # the network evaluations are its decision="computed" series (the gateway's
+        # disk_gateway_diffusion_steps_total is the same scheme; probes: disk_network_probes_total).
+        steps = F(
+            "disk_diffusion_steps_total",
+            "Diffusion steps by branch, decision and step policy (computed: the step made one network "
+            "evaluation; skipped: the step policy skipped it, no evaluation)",
             COUNTER,
         )
-        self.evals = {
-            (b, d, p): evals.Metric(labels={"branch": b, "decision": d, "policy": p})
-            for b in BRANCHES
-            for d in ("computed", "skipped")
-            for p in POLICIES
+        # DEPRECATED (issue 29): the old name of disk_diffusion_steps_total (its decision="skipped"
+        # counted steps that were no network evaluation): the same labels and values one more
+        # release, then removed; the name is not reused for another meaning
+        deprecated = F(
+            "disk_network_evaluations_total",
+            "DEPRECATED: use disk_diffusion_steps_total; removed in the next release",
+            COUNTER,
+        )
+        keys = [(b, d, p) for b in BRANCHES for d in DECISIONS for p in POLICIES]
+        self.diffusion_steps = {
+            (b, d, p): steps.Metric(labels={"branch": b, "decision": d, "policy": p}) for b, d, p in keys
+        }
+        self.deprecated_evals = {
+            (b, d, p): deprecated.Metric(labels={"branch": b, "decision": d, "policy": p}) for b, d, p in keys
         }
         probes = F(
             "disk_network_probes_total",
@@ -69,8 +84,9 @@ class RolloutMetrics:
         k = result.records["trajectory"].decisions.shape[0]
         for b in BRANCHES:
             computed = int(result.evaluations(b).sum())
-            self.evals[(b, "computed", policy)].increment(computed)
-            self.evals[(b, "skipped", policy)].increment(k * result.batch - computed)
+            for counter in (self.diffusion_steps, self.deprecated_evals):  # the same values in both
+                counter[(b, "computed", policy)].increment(computed)
+                counter[(b, "skipped", policy)].increment(k * result.batch - computed)
             probes = int(result.probes(b).sum())
             if probes:
                 self.probes[(b, policy)].increment(probes)
