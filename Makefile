@@ -27,6 +27,7 @@ help:
 	@echo "make demo   - a closed-loop DISK rollout on the embedded default model, into $(OUT)/demo (installs torch, CPU, and the package: no Triton)"
 	@echo "make test   - make lint, then the test suite"
 	@echo "make lint   - ruff (lint and format check) over server/, client/ and loadtest/, mypy over server/ and client/"
+	@echo "make docs   - the documentation site (mkdocs, docs/) into $(OUT)/site, --strict (make lint builds it too)"
 	@echo "make bench  - benchmarks into BENCHMARKS.md (the engine, Triton against it, batching through the gateway: about 45 min)"
 	@echo "make bench-gpu - Epona at full size (random weights) on one GPU, minutes, into BENCHMARKS.md"
 	@echo "make smoke-epona - one rollout step of Epona at full size on the CPU (K=2), with its peak memory"
@@ -80,6 +81,12 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check server client loadtest
 	$(VENV)/bin/ruff format --check server client loadtest
 	$(VENV)/bin/mypy
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --site-dir $(OUT)/site
+
+# the documentation site (mkdocs.yml: docs/), strict: a broken link or a page missing from nav fails it
+.PHONY: docs
+docs: $(STAMP)
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --site-dir $(OUT)/site
 
 test: $(STAMP) system-deps lint
 	$(PY) -m pytest -q

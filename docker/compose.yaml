@@ -1,7 +1,7 @@
 # Triton (GPU), the gateway, Prometheus and Grafana.  docker compose -f docker/compose.yaml up --build
 # gateway :8080, Triton :8000 (HTTP) :8001 (gRPC) :8002 (metrics), Prometheus :9090, Grafana :3000
 # Triton serves Epona (the GPU configuration's warm-up has its shapes) from the checkpoint you converted
-# (README: Running Epona): `disk convert-epona ... --out ckpt/epona-nuplan` at the repository root, or
+# (docs/epona.md: Running Epona): `disk convert-epona ... --out ckpt/epona-nuplan` at the repository root, or
 # EPONA_CHECKPOINT=/path/to/folder docker compose -f docker/compose.yaml up --build
 services:
   triton:

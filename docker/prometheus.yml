@@ -1,7 +1,7 @@
 global:
   scrape_interval: 5s
   evaluation_interval: 5s
-# the recording and alerting rules (mounted beside this file; README: Operations)
+# the recording and alerting rules (mounted beside this file; docs/operations.md)
 rule_files: [prometheus-rules.yml]
 scrape_configs:
   - job_name: triton

@@ -1,6 +1,6 @@
 # Triton with the DISK models: NVIDIA's Triton image, torch and the disk package, serving Epona on the
 # GPU configuration (configs/gpu.pbtxt: Epona's shapes in its warm-up). Epona's weights are not in the
-# image: download them (README: Running Epona), convert them with `disk convert-epona --out DIR`, and
+# image: download them (docs/epona.md: Running Epona), convert them with `disk convert-epona --out DIR`, and
 # mount DIR at /checkpoints/epona (read-only is enough; readable by uid 10001):
 #   docker run --gpus 1 --shm-size 1g -v "$PWD/ckpt/epona-nuplan:/checkpoints/epona:ro" -p 8001:8001 disk-triton
 # Build from the repository root:  docker build -f docker/triton.Dockerfile -t disk-triton .

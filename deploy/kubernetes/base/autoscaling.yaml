@@ -22,7 +22,7 @@ spec:
           name: disk_active_rollouts
         target:
           type: AverageValue
-          averageValue: "4"  # size it from `make bench` (README: Scaling out)
+          averageValue: "4"  # size it from `make bench` (docs/scaling.md)
   behavior:
     scaleUp:
       stabilizationWindowSeconds: 30

@@ -6,7 +6,7 @@
 # KServe scales it on concurrency (requests in flight per pod: one per rollout), the same signal as
 # the HPA of the Kubernetes base. The gateway (base/gateway.yaml, DISK_MODEL=epona) can sit in front of it.
 # It serves Epona on the GPU configuration from the checkpoint volume of the gpu overlay (a claim on a
-# volume holding the folder `disk convert-epona --out` wrote; README: Running Epona):
+# volume holding the folder `disk convert-epona --out` wrote; docs/epona.md: Running Epona):
 #   kubectl apply -n disk-serve -f deploy/kubernetes/overlays/gpu/epona-checkpoint.yaml
 apiVersion: serving.kserve.io/v1beta1
 kind: InferenceService

@@ -9,7 +9,7 @@ Random weights at Epona's full size (nothing is downloaded), bf16 on CUDA:
 - one rollout step under policy ``none`` against ``disk`` on the embedded engine (K = 100);
 - the same rollout steps through Triton (the ``gpu`` model configuration), when Triton starts;
 - the activation memory of each evaluation computed on the meta device (the live tensors' bytes at
-  their peak, in float32: an upper bound of bf16's), which gives the README's memory table for
+  their peak, in float32: an upper bound of bf16's), which gives the memory table of docs/epona.md for
   cards we do not have.
 
 ``--smoke`` runs the same code at a reduced size on the CPU in well under a minute (a test does).
@@ -288,7 +288,7 @@ def render(res: dict, section: str = SECTION) -> str:
 
 
 def memory_table(cfg: EponaConfig = EponaConfig(), batches=BATCHES) -> str:
-    """The README's memory table: bf16 weights and the peak activations of one evaluation (meta
+    """The memory table of docs/epona.md: bf16 weights and the peak activations of one evaluation (meta
     device), against the memory of an L40S and an H100."""
     c = count(cfg, batches)
     weights = sum(c["params"].values()) * 2
@@ -328,7 +328,7 @@ def main(argv=None) -> int:
         "when less than 150 s are left",
     )
     p.add_argument("--compile", action="store_true", help="torch.compile the TrajDiT and VisDiT evaluations")
-    p.add_argument("--memory-table", action="store_true", help="print the README's memory table and exit")
+    p.add_argument("--memory-table", action="store_true", help="print the memory table of docs/epona.md and exit")
     args = p.parse_args(argv)
     if args.memory_table:
         print(memory_table())
