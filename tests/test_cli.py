@@ -114,3 +114,18 @@ def test_python_m_and_version(module, prog):
     p = subprocess.run([sys.executable, "-m", module, "--version"], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
     assert p.stdout.strip() == f"{prog} {__version__}"
+
+
+def test_every_command_is_listed_and_names_itself_in_its_help(capsys):
+    """Issue 30: five of the commands were named only in the help's epilog, and ``disk train --help``
+    called itself ``python -m disk.training.train``."""
+    from disk.cli import DELEGATED, build_parser, main
+
+    listed = build_parser().format_help()
+    for name in ("rollout", "replay", "world", "triton", "serve", *DELEGATED):
+        assert f"\n    {name} " in listed, name
+    for name in DELEGATED:
+        with pytest.raises(SystemExit) as e:
+            main([name, "--help"])
+        assert e.value.code == 0
+        assert capsys.readouterr().out.startswith(f"usage: disk {name} "), name

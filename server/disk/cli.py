@@ -40,11 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="disk",
         description="DISK-Serve: dynamic inference skipping for driving world models",
-        epilog="also: disk train-codec ... (train the frame codec), disk train ... (train the tiny model on the world), "
-        "disk train-traj ... (fine-tune TrajDiT alone on frozen MST features), "
-        "disk eval ... (the evaluation), disk eval-policies ... (the step policies compared), disk calibrate ... "
-        "(the calibration of the calibrated step policies), disk convert-epona ... (Epona's released weights into a checkpoint); "
-        "see --help of each",
+        epilog="each command has its own --help",
     )
     from . import __version__
 
@@ -100,7 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--log-verbose", type=int, default=0)
     t.set_defaults(handler=cmd_triton, subparser=t)
 
-    g = sub.add_parser("serve", help="run the HTTP gateway (embedded engine, or Triton with --triton-urls)")
+    g = sub.add_parser("serve", help="run the HTTP gateway (embedded engine, or Triton with --triton-url)")
     service = add_model_flags(
         g,
         Settings,
@@ -110,6 +106,10 @@ def build_parser() -> argparse.ArgumentParser:
         api_keys={"action": "append"},
     )
     g.set_defaults(handler=cmd_serve, subparser=g, flags=(service,))
+    # the commands with parsers of their own (main hands them their arguments before this parser
+    # runs): listed here with their help, so that disk --help shows every command
+    for name, (_, what) in DELEGATED.items():
+        sub.add_parser(name, help=what, add_help=False)
     return parser
 
 
@@ -346,15 +346,16 @@ def cmd_triton(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int
     return serve_forever(server)
 
 
-# subcommands with their own argument parsers
+# subcommands with their own argument parsers: the module whose main takes their arguments, and
+# their line in disk --help
 DELEGATED = {
-    "eval": "disk.evaluation.runner",
-    "calibrate": "disk.evaluation.calibrate",
-    "eval-policies": "disk.evaluation.policies",
-    "train": "disk.training.train",
-    "convert-epona": "disk.models.epona.convert",
-    "train-codec": "disk.training.codec",
-    "train-traj": "disk.training.traj_finetune",
+    "eval": ("disk.evaluation.runner", "the evaluation: step policies against full compute on held-out scenes"),
+    "calibrate": ("disk.evaluation.calibrate", "the calibration of the calibrated step policies"),
+    "eval-policies": ("disk.evaluation.policies", "the step policies compared on held-out scenes"),
+    "train": ("disk.training.train", "train the tiny model on the synthetic world"),
+    "convert-epona": ("disk.models.epona.convert", "Epona's released weights into a checkpoint"),
+    "train-codec": ("disk.training.codec", "train the frame codec on world frames"),
+    "train-traj": ("disk.training.traj_finetune", "fine-tune TrajDiT alone on frozen MST features"),
 }
 
 
@@ -387,7 +388,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if argv and argv[0] in DELEGATED:
         import importlib
 
-        return importlib.import_module(DELEGATED[argv[0]]).main(argv[1:])
+        return importlib.import_module(DELEGATED[argv[0]][0]).main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     return args.handler(args.subparser, args)

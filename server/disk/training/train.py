@@ -490,9 +490,7 @@ def train(config: TrainConfig, bank: SceneBank | None = None, val_bank: SceneBan
 # -- command line ---------------------------------------------------------------------------------
 def _parser() -> argparse.ArgumentParser:
     d = TrainConfig()
-    p = argparse.ArgumentParser(
-        prog="python -m disk.training.train", description="Train the tiny neural world model on the CPU."
-    )
+    p = argparse.ArgumentParser(prog="disk train", description="Train the tiny neural world model on the CPU.")
     p.add_argument("--out", default=d.out, help=f"checkpoint path (default {d.out})")
     p.add_argument("--codec", default=d.codec, help="trained frame codec (python -m disk.training.codec) to embed")
     p.add_argument("--draws", type=int, default=d.draws, help="TrajDiT noise draws per context window")
