@@ -14,7 +14,7 @@ import threading
 import time
 from collections.abc import AsyncGenerator, Awaitable, Callable, Iterable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from ..logs import clear_context, current_request_id, get_logger
 from ..orchestration import Cancelled
@@ -23,11 +23,6 @@ from ..service import InvalidRequest, choose_seed_states
 from ..sessions import MemorySessionStore, SessionStore
 from ..tracing import trace_parameters
 from ..triton import protocol as P
-
-if TYPE_CHECKING:
-    pass
-
-
 from .backends import Backend, BackendFailure, BackendUnavailable, StepEvent
 
 

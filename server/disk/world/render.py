@@ -203,9 +203,6 @@ class Renderer:
             else:
                 self._draw_vehicle(img, data[0], data[1])
 
-    def _props(self, img: np.ndarray, ego_pose: np.ndarray, props: PropSet, s_ego: float) -> None:
-        self._objects(img, ego_pose, props, s_ego)
-
     def _draw_vehicle(self, img: np.ndarray, row: np.ndarray, loc: np.ndarray) -> None:
         """A vehicle as a solid box: a soft ground shadow, back-face-culled faces (top lighter, sides
         darker than the body colour), a dark rear window and red tail lights; faces are clipped

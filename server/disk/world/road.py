@@ -170,9 +170,6 @@ class Road:
         p = self.points(s, offset)
         return np.concatenate((p, np.rad2deg(c[..., 2:3])), axis=-1)
 
-    def curvature_at(self, s: np.ndarray) -> np.ndarray:
-        return self.curvature(s)
-
     def project(
         self, x: np.ndarray, y: np.ndarray, s_guess: np.ndarray | None = None, iterations: int = 3
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
