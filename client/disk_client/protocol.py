@@ -27,38 +27,9 @@ from pydantic_core import PydanticCustomError
 
 from .errors import MAX_ERROR_CHARS, MAX_INPUT_CHARS, MAX_PROBLEMS, located, short
 
-# -- wire names: the Triton models and tensors -------------------------------------------------
-MST_MODEL = "mst"
-TRAJDIT_MODEL = "trajdit"
-VISDIT_MODEL = "visdit"
+# -- wire names: the Triton orchestrator a client calls (the network models' tensors, which only
+# the orchestrator and the branch models exchange, are the server's: disk.triton.protocol)
 ROLLOUT_MODEL = "disk_rollout"
-
-# network models (batched: the first dimension is the batch)
-LATENTS = "LATENTS"  # mst input, fp32 [T, tokens, C]
-POSES = "POSES"  # mst input, fp32 [T, 3]
-COND = "COND"  # mst output / branch input, fp32 [D]: the packed conditioning
-X = "X"  # branch input, fp32 [..] the noisy latent
-TIME = "T"  # branch input, fp32 [1]
-POSE = "POSE"  # visdit input, fp32 [3] the first predicted pose (normalised)
-VELOCITY = "V"  # branch output
-# branch input, int64 [2] per sample: [conditioning id, sample] naming a COND row the model process
-# keeps (disk.triton.condcache); sent with COND the row is stored, sent alone it is looked up
-COND_KEY = "CKEY"
-# the error a branch model answers when it does not hold a named COND row: resend with COND
-COND_MISS = "COND cache miss"
-# a branch model also samples its whole branch in one request (the orchestrator's ``triton_sampling``
-# ``per_branch``): X is then the initial noise, with COND (no CKEY), POSE (visdit) and these; T absent
-SAMPLER = "SAMPLER"  # BYTES [1]: JSON of the request's DISK settings (DiskConfig)
-GRID = "GRID"  # fp64 [K + 1]: the time grid
-WARMUP = "WARMUP"  # int64 [1]: the sample's seeded W_s
-THETA = "THETA"  # fp64 [1]: the sample's seeded theta_s
-FORCE = "FORCE"  # bool [K]: visdit: the computes the gate forces (absent: no gate)
-# any network model, optional int64 [1]: the torch threads to compute this request with (absent or 0:
-# the model's own ``threads``; a dynamic batch takes the largest asked)
-THREADS = "THREADS"
-SAMPLE = "SAMPLE"  # branch output, fp32 [..]: the clean sample
-RECORD = "RECORD"  # branch output, fp32 [12, K]: what the controller did (BranchRecord.pack)
-CONTROLLER_S = "CONTROLLER_S"  # branch output, fp64 [1]: the controller's own seconds (the request's)
 
 # disk_rollout (decoupled; one response per rollout step)
 IN_FRAMES = "FRAMES"  # optional uint8 [B, T, H, W, 3]: the client's own context frames

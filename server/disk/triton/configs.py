@@ -127,7 +127,7 @@ _BRANCH_SAMPLING = (
 )
 _BRANCH_IO = (
     "an evaluation: X, T and COND or CKEY (V out), THREADS optional; a whole branch's sampling: X (the noise), "
-    "COND, SAMPLER, GRID,\nWARMUP, THETA{force} (SAMPLE, RECORD, CONTROLLER_S out): disk_client.protocol"
+    "COND, SAMPLER, GRID,\nWARMUP, THETA{force} (SAMPLE, RECORD, CONTROLLER_S out): disk.triton.protocol"
 )
 
 

@@ -1,37 +1,51 @@
-"""The wire names of the Triton models (declared once, in :mod:`disk_client.protocol`), and which
-weights of an Epona checkpoint each Triton model holds (the server's own business)."""
+"""The wire names of the Triton models: those of ``disk_rollout``, which clients call, come from
+:mod:`disk_client.protocol`; those of the network models, which only the orchestrator and the branch
+models exchange, are declared here, with which weights of an Epona checkpoint each model holds."""
 
 from disk_client.protocol import (
-    COND,
-    COND_KEY,
-    COND_MISS,
-    CONTROLLER_S,
-    FORCE,
-    GRID,
     IN_FRAMES,
     IN_POSES,
     INVALID_PREFIX,
-    LATENTS,
-    MST_MODEL,
     OUT_FRAMES,
     OUT_STEP,
     OUT_TRACE,
     OUT_TRAJECTORY,
-    POSE,
-    POSES,
-    RECORD,
     ROLLOUT_MODEL,
-    SAMPLE,
-    SAMPLER,
-    THETA,
-    THREADS,
-    TIME,
-    TRAJDIT_MODEL,
-    VELOCITY,
-    VISDIT_MODEL,
-    WARMUP,
-    X,
 )
+
+# -- the network models and the tensors the orchestrator and they exchange (server-internal: a
+# client calls only disk_rollout, whose tensors are the client protocol's)
+MST_MODEL = "mst"
+TRAJDIT_MODEL = "trajdit"
+VISDIT_MODEL = "visdit"
+
+# network models (batched: the first dimension is the batch)
+LATENTS = "LATENTS"  # mst input, fp32 [T, tokens, C]
+POSES = "POSES"  # mst input, fp32 [T, 3]
+COND = "COND"  # mst output / branch input, fp32 [D]: the packed conditioning
+X = "X"  # branch input, fp32 [..] the noisy latent
+TIME = "T"  # branch input, fp32 [1]
+POSE = "POSE"  # visdit input, fp32 [3] the first predicted pose (normalised)
+VELOCITY = "V"  # branch output
+# branch input, int64 [2] per sample: [conditioning id, sample] naming a COND row the model process
+# keeps (disk.triton.condcache); sent with COND the row is stored, sent alone it is looked up
+COND_KEY = "CKEY"
+# the error a branch model answers when it does not hold a named COND row: resend with COND
+COND_MISS = "COND cache miss"
+# a branch model also samples its whole branch in one request (the orchestrator's ``triton_sampling``
+# ``per_branch``): X is then the initial noise, with COND (no CKEY), POSE (visdit) and these; T absent
+SAMPLER = "SAMPLER"  # BYTES [1]: JSON of the request's DISK settings (DiskConfig)
+GRID = "GRID"  # fp64 [K + 1]: the time grid
+WARMUP = "WARMUP"  # int64 [1]: the sample's seeded W_s
+THETA = "THETA"  # fp64 [1]: the sample's seeded theta_s
+FORCE = "FORCE"  # bool [K]: visdit: the computes the gate forces (absent: no gate)
+# any network model, optional int64 [1]: the torch threads to compute this request with (absent or 0:
+# the model's own ``threads``; a dynamic batch takes the largest asked)
+THREADS = "THREADS"
+SAMPLE = "SAMPLE"  # branch output, fp32 [..]: the clean sample
+RECORD = "RECORD"  # branch output, fp32 [12, K]: what the controller did (BranchRecord.pack)
+CONTROLLER_S = "CONTROLLER_S"  # branch output, fp64 [1]: the controller's own seconds (the request's)
+
 
 __all__ = [
     "COND",
