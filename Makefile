@@ -21,11 +21,12 @@ DEMO_STEPS ?= 20
 # a validation scene of the world (seeds from 1 000 000 on were never trained on)
 DEMO_SEED ?= 1000001
 
-.PHONY: help venv system-deps demo lint test bench bench-gpu smoke-epona eval eval-policies train train-finetune train-traj serve serve-triton loadtest clean
+.PHONY: help venv system-deps demo lint test test-fast bench bench-gpu smoke-epona eval eval-policies train train-finetune train-traj serve serve-triton loadtest clean
 
 help:
 	@echo "make demo   - a closed-loop DISK rollout on the embedded default model, into $(OUT)/demo (installs torch, CPU, and the package: no Triton)"
 	@echo "make test   - make lint, then the test suite"
+	@echo "make test-fast - the tests not marked slow, triton, browser, redis or gpu (no lint; a few minutes)"
 	@echo "make lint   - ruff (lint and format check) over server/, client/ and loadtest/, mypy over server/ and client/"
 	@echo "make docs   - the documentation site (mkdocs, docs/) into $(OUT)/site, --strict (make lint builds it too)"
 	@echo "make bench  - benchmarks into BENCHMARKS.md (the engine, Triton against it, batching through the gateway: about 45 min)"
@@ -90,6 +91,10 @@ docs: $(STAMP)
 
 test: $(STAMP) system-deps lint
 	$(PY) -m pytest -q
+
+# the quick check while working (not what CI runs: make test): markers in pyproject.toml
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not slow and not triton and not browser and not redis and not gpu"
 
 bench: $(STAMP)
 	$(PY) -m disk.bench --out BENCHMARKS.md

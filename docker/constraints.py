@@ -119,7 +119,7 @@ def main() -> None:
 
     out = [
         "# The versions the image builds install: pip install -c constraints.txt in docker/gateway.Dockerfile and",
-        "# docker/triton.Dockerfile (tests/test_deploy.py checks that both use it and that it pins every",
+        "# docker/triton.Dockerfile (tests/ops/test_deploy.py checks that both use it and that it pins every",
         "# dependency of pyproject.toml they install). Generated, do not edit; regenerate with the test",
         "# environment's Python (make test's .venv, with `.[dev]` installed):",
         "#   .venv/bin/python docker/constraints.py > docker/constraints.txt",

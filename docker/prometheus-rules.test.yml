@@ -1,6 +1,6 @@
 # promtool test rules docker/prometheus-rules.test.yml: each alert of prometheus-rules.yml firing on
 # the series that should raise it, and staying silent on healthy ones (its runbook_url among its
-# annotations: tests/test_prometheus_rules.py checks that each names a section of docs/runbooks.md).
+# annotations: tests/ops/test_prometheus_rules.py checks that each names a section of docs/runbooks.md).
 rule_files: [prometheus-rules.yml]
 evaluation_interval: 1m
 

@@ -1,7 +1,7 @@
 # DISK-Serve recording and alerting rules (docker/prometheus.yml loads them; on Kubernetes, add this
 # file to your Prometheus' rule_files beside deploy/kubernetes/prometheus-adapter/prometheus-scrape.yaml).
 # They use no job names, so they hold for either scrape configuration. Unit tests:
-# promtool test rules docker/prometheus-rules.test.yml (tests/test_prometheus_rules.py runs it).
+# promtool test rules docker/prometheus-rules.test.yml (tests/ops/test_prometheus_rules.py runs it).
 # Every alert's runbook_url names its section of docs/runbooks.md (what it means, first checks, fixes).
 groups:
   - name: disk-serve.recording

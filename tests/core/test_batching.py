@@ -147,6 +147,7 @@ def together_equal_each_alone(model, reqs):
     return cs, batcher.stats
 
 
+@pytest.mark.slow
 def test_concurrent_rollouts_batched_equal_each_alone_and_share_each_network_call(model):
     reqs = [request(1, "disk"), request(2, "none"), request(3, "uniform"), request(4, "disk", theta=0.05, max_skips=2)]
     cs, st = together_equal_each_alone(model, reqs)
@@ -169,12 +170,14 @@ def test_concurrent_rollouts_batched_equal_each_alone_and_share_each_network_cal
     assert summary["sizes"]["condition"] == {"4": 2} and summary["jobs"] >= 1
 
 
+@pytest.mark.slow
 def test_rollouts_with_different_diffusion_steps_and_batches_share_a_batch(model):
     reqs = [request(5, "disk", k=4), request(6, "none", k=8), request(7, "disk", k=6).model_copy(update={"batch": 2})]
     _, st = together_equal_each_alone(model, reqs)
     assert st.calls["vision"] == 2 * 8  # the longest branch sets the pace
 
 
+@pytest.mark.slow
 def test_a_rollout_joins_midway_and_catches_up_within_its_first_step(model):
     first, late = request(11, "disk", steps=3), request(12, "none", steps=2)
     refs = [alone(model, first), alone(model, late)]
@@ -196,6 +199,7 @@ def test_a_rollout_joins_midway_and_catches_up_within_its_first_step(model):
     assert st.merged["vision"] > st.calls["vision"] and st.merged["condition"] > st.calls["condition"]
 
 
+@pytest.mark.slow
 def test_a_cancelled_rollout_leaves_and_the_others_go_on(model):
     reqs = [request(21, "disk", steps=3), request(22, "disk", steps=3), request(23, "none", steps=3)]
     refs = [alone(model, reqs[0]), alone(model, reqs[2])]
@@ -235,6 +239,7 @@ class FailingNetworks:
         return await self.inner.vision(x, t, cond, pose)
 
 
+@pytest.mark.slow
 def test_a_failing_rollout_does_not_break_the_others(model):
     reqs = [request(31, "disk"), request(32, "none"), request(33, "disk")]
     refs = [alone(model, reqs[0]), alone(model, reqs[2])]
@@ -329,6 +334,7 @@ def test_a_failing_round_fails_its_rollouts_and_the_engine_thread_goes_on(model)
         batcher.shutdown()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("batching", [True, False])
 def test_gateway_embedded_backend_serves_concurrent_streams(model, batching):
     from disk.gateway.app import create_app
@@ -426,6 +432,7 @@ def test_only_the_batched_backend_leaves_a_render_a_core(model, batching):
         asyncio.run(backend.close())
 
 
+@pytest.mark.slow
 def test_the_step_policies_beside_disk_batch_together_and_each_equals_it_alone(model):
     # every policy in one batch: the probing ones' partial calls merge per branch and kind, the others'
     # evaluations with theirs; each rollout's decisions equal its run alone
@@ -447,6 +454,7 @@ def test_the_step_policies_beside_disk_batch_together_and_each_equals_it_alone(m
     assert st.calls["vision.head"] == 2 * K and st.merged["vision.head"] == 2 * K
 
 
+@pytest.mark.slow
 def test_a_heavy_rollout_holds_a_small_ones_calls_a_bounded_number_of_rounds():
     """Issue 29: a 2-step K = 4 rollout beside a batch-16 K = 1000 ``none`` rollout waited for all
     1000 of the big one's TrajDiT calls before its own VisDiT call ran. Each call now waits at most

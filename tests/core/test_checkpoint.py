@@ -25,6 +25,7 @@ def test_packaged_checkpoint_loads_with_its_training_record():
     assert record["steps_done"] > 0
 
 
+@pytest.mark.slow
 def test_closed_loop_rollout_keeps_the_road_on_screen():
     model = load_world_model("tiny").model
     engine = RolloutEngine(model)

@@ -194,6 +194,7 @@ def _calibration_for(model, k: int) -> Calibration:
     return Calibration(model=calibration_key(model), branches=branches)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "settings",
     [
@@ -242,6 +243,7 @@ def test_each_policy_runs_on_the_tiny_model_counts_its_probes_and_its_trace_repl
         assert not replay_trace(tampered, cal).ok
 
 
+@pytest.mark.slow
 def test_first_block_skips_run_the_networks_cheap_path_not_the_reuse_rule(tiny):
     model, frames, poses, seeds = tiny
     k = 8

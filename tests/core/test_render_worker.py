@@ -120,6 +120,7 @@ def test_a_child_that_hangs_costs_one_request_in_bounded_time():
         w.close()
 
 
+@pytest.mark.slow
 def test_a_stopped_child_is_replaced_within_the_request():
     w = RenderWorker(timeout_s=5.0)  # time for the replacement's cold start on a loaded machine
     try:

@@ -173,6 +173,7 @@ def _tiny_cond(tiny, batch):
     return tiny.condition(x.reshape(batch, tiny.context_frames, *tiny.vision_shape), poses)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["trajectory", "vision"])
 def test_policy_none_is_plain_euler_bit_for_bit_on_the_tiny_model(tiny, kind):
     cond = _tiny_cond(tiny, 2)
@@ -186,6 +187,7 @@ def test_policy_none_is_plain_euler_bit_for_bit_on_the_tiny_model(tiny, kind):
     assert torch.equal(out, ref)
 
 
+@pytest.mark.slow
 def test_sub_batch_equals_per_sample_runs_on_the_tiny_model(tiny):
     cond = _tiny_cond(tiny, 3)
     pose = torch.tensor([[0.1, 0.0, 0.05], [-0.2, 0.1, 0.0], [0.0, -0.1, 0.1]])

@@ -152,6 +152,7 @@ def test_frame_with_trajectory_behind_camera_is_clipped(scene):
     assert out.shape == (128, 256, 3)
 
 
+@pytest.mark.slow
 def test_demo_trajectory_figure_draws_the_true_path_once(tmp_path, monkeypatch):
     """``disk rollout`` (what ``make demo`` runs) draws the world's own path in trajectory.png: its
     length is the distance the ego drives in those frames (speed x time), not an integral of it."""

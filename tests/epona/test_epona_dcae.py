@@ -409,6 +409,7 @@ def test_codec_from_config(pair, caplog):
         EponaDCAECodec.from_config(EponaConfig(vae_embed_dim=16))
 
 
+@pytest.mark.slow
 def test_body_matches_diffusers_autoencoder_dc():
     """A second oracle for the encoder and decoder (and for the RMS norm, which the reference only
     has as a CUDA kernel): diffusers' AutoencoderDC in the f32c32-mix-1.0 configuration, loaded by
@@ -456,6 +457,7 @@ needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a C
 
 @needs_cuda
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.gpu
 def test_rms_norm_equals_eponas_triton_kernel(dtype):
     """Where Triton is at hand, Epona's fused kernel itself against our RMS norm."""
     pytest.importorskip("triton", reason="Epona's RMS-norm kernel needs triton")
@@ -477,6 +479,7 @@ def test_rms_norm_equals_eponas_triton_kernel(dtype):
 
 
 @needs_cuda
+@pytest.mark.gpu
 def test_codec_runs_in_bfloat16_on_cuda():
     ours = build_ours()
     _randomise(ours, 17)

@@ -40,6 +40,7 @@ def embedded(ckpt, seed, steps, config):
     return engine.run(state, config, steps)
 
 
+@pytest.mark.slow
 def test_disk_rollout_takes_the_checkpoint_folder(ckpt, tmp_path):
     out = tmp_path / "run"
     p = subprocess.run([sys.executable, "-m", "disk.cli", "rollout", "--checkpoint", str(ckpt), "--steps", "2",
@@ -52,6 +53,8 @@ def test_disk_rollout_takes_the_checkpoint_folder(ckpt, tmp_path):
     assert len(list((out / "frames").glob("*.png"))) == 2
 
 
+@pytest.mark.triton
+@pytest.mark.slow
 def test_triton_streams_equal_the_embedded_engine(ckpt, tmp_path):
     pytest.importorskip("pytriton", reason="the Triton server comes from the nvidia-pytriton wheel (.[triton])")
     from disk.triton.launcher import TritonServer
@@ -115,7 +118,7 @@ def test_model_configs_parse_and_the_gpu_warmup_has_epona_shapes():
         "trajdit": {"X": [e.traj_len, 3], "T": [1], "COND": [cond]},
         "visdit": {"X": [e.img_token_size, e.vae_emb_dim], "T": [1], "COND": [cond], "POSE": [3]},
     }
-    repo = Path(__file__).resolve().parent.parent / "model_repository"
+    repo = Path(__file__).resolve().parents[2] / "model_repository"
     for path in sorted(repo.glob("*/config.pbtxt")) + sorted(repo.glob("*/configs/*.pbtxt")):
         cfg = text_format.Parse(path.read_text(), model_config_pb2.ModelConfig())
         assert cfg.name == path.parts[len(repo.parts)], path

@@ -9,7 +9,7 @@ import pytest
 
 tomllib = pytest.importorskip("tomllib")  # Python 3.11+
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 BLOCKED = r'''
 import importlib, importlib.abc, json, pkgutil, sys, tempfile
@@ -61,6 +61,7 @@ print(json.dumps(sorted(names)))
 '''
 
 
+@pytest.mark.slow
 def test_every_client_module_works_without_the_server_and_torch():
     p = subprocess.run([sys.executable, "-c", BLOCKED], capture_output=True, text=True, timeout=300,
                        env={"PYTHONPATH": str(ROOT / "client"), "PATH": "/usr/bin:/bin", "MPLBACKEND": "Agg"})

@@ -83,6 +83,7 @@ def held(gw, steps=200, frames=1):
         wait_free(gw)
 
 
+@pytest.mark.slow
 def test_default_client_waits_out_a_busy_gateway(gw):
     """The gateway's Retry-After says when to come back (1 s, or its estimate of when the rollout in
     flight ends); the client waits at least that long, and its stream starts once the slot is free."""
@@ -100,6 +101,7 @@ def test_default_client_waits_out_a_busy_gateway(gw):
     assert all(ids) and len(set(ids)) == len(ids)  # the gateway names each attempt
 
 
+@pytest.mark.slow
 def test_async_client_retries_a_whole_rollout(gw):
     seen: list[GatewayError] = []
 

@@ -201,6 +201,7 @@ def test_past_max_connections_a_new_connection_gets_503(gw):
             assert client.get("/healthz").status_code == 200
 
 
+@pytest.mark.slow
 def test_requests_and_streams_still_work(gw):
     r = httpx.post(gw.url + "/v1/rollouts", json={"steps": 3, "seed": 2, "batch": 2}, timeout=60)
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/event-stream")

@@ -30,6 +30,7 @@ def gw():
         yield g
 
 
+@pytest.mark.slow
 def test_sse_stream_frames_poses_summaries(gw):
     r = httpx.post(gw.url + "/v1/rollouts", json={"steps": 3, "seed": 4, "batch": 2, "trace": True}, timeout=60)
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/event-stream")
@@ -240,6 +241,7 @@ def test_api_keys():
         assert httpx.post(g.url + "/v1/rollouts", json={"steps": 1, "stream": False}, headers={"X-API-Key": "k1"}, timeout=60).status_code == 200
 
 
+@pytest.mark.slow
 def test_concurrency_limit_answers_429_and_disconnect_cancels():
     s = settings(max_concurrency=1)
     backend = embedded_backend(s)
@@ -308,6 +310,7 @@ def test_sync_and_async_clients(gw):
     assert got[0].event.decisions.vision[0] == steps[0].event.decisions.vision[0]
 
 
+@pytest.mark.slow
 def test_disk_client_cli_writes_the_same_files_as_disk_rollout(gw, tmp_path):
     from disk_client.cli import main
 

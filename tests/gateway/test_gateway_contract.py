@@ -44,6 +44,7 @@ def test_public_routes_answer_without_a_key_and_metrics_wants_its_own(keyed):
     assert ok.status_code == 200 and "disk_gateway_active_rollouts" in ok.text
 
 
+@pytest.mark.slow
 def test_one_keys_session_never_reaches_another_keys_state(keyed):
     def run(key, **body):
         r = httpx.post(

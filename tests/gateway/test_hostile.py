@@ -195,6 +195,7 @@ def check_error(r, status, needle, limit=None) -> list[str]:
     return problems
 
 
+@pytest.mark.slow
 def test_battery_of_bad_requests_over_http(gw):
     before = post(gw.url, GOOD)
     assert before.status_code == 200, before.text
@@ -380,6 +381,7 @@ def test_a_client_that_disconnects_mid_body_is_logged_as_such(gw, caplog):
 
 
 # -- schemathesis against the OpenAPI document -------------------------------------------------
+@pytest.mark.slow
 def test_schemathesis_finds_nothing_against_the_openapi_document(tmp_path):
     exe = Path(sys.executable).parent / "schemathesis"
     if not exe.exists():
@@ -437,6 +439,7 @@ def check_valid(req: RolloutRequest) -> None:
     json.dumps(req.model_dump(by_alias=True), allow_nan=False)
 
 
+@pytest.mark.slow
 @hsettings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(bodies)
 def test_the_request_model_accepts_only_bounded_strict_requests(body):

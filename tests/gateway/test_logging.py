@@ -140,6 +140,8 @@ class FlakyTriton:
         self.server.stop(0)
 
 
+@pytest.mark.triton
+@pytest.mark.slow
 def test_failover_is_logged_and_counted_and_the_request_id_reaches_the_orchestrators_log(tmp_path, lines):
     pytest.importorskip("pytriton")
     from disk.gateway.triton_backend import TritonBackend
@@ -181,6 +183,8 @@ def test_failover_is_logged_and_counted_and_the_request_id_reaches_the_orchestra
     assert "over-1" in text.replace(json.dumps(rollout[0]), "")  # Triton's own verbose lines name it too
 
 
+@pytest.mark.triton
+@pytest.mark.slow
 def test_a_stubs_traceback_is_forwarded_to_stderr(tmp_path, capfd):
     pytest.importorskip("pytriton")
     from disk.triton.launcher import TritonServer

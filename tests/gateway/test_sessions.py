@@ -66,6 +66,7 @@ def redis_server():
         yield r
 
 
+@pytest.mark.redis
 def test_redis_store_ttl_bound_and_wire_model(redis_server):
     import redis
 
@@ -91,6 +92,7 @@ def test_redis_store_ttl_bound_and_wire_model(redis_server):
     two.close()
 
 
+@pytest.mark.redis
 def test_redis_store_keeps_tenants_apart_and_bounds_each(redis_server):
     one = RedisSessionStore(redis_server.url, ttl_s=30, max_sessions=10, namespace="t2", max_per_tenant=2)
     one.put("a", state(0.1), tenant="ka")
@@ -113,6 +115,7 @@ def test_redis_store_keeps_tenants_apart_and_bounds_each(redis_server):
     one.close()
 
 
+@pytest.mark.redis
 def test_a_hung_redis_costs_session_requests_a_short_wait_and_the_others_nothing():
     """Redis stopped (SIGSTOP: connections open, nothing answers). Before: the store was called on
     the engine thread with a 2 s timeout and a retry, and a rollout without a session waited
@@ -171,6 +174,7 @@ def test_a_hung_redis_costs_session_requests_a_short_wait_and_the_others_nothing
         assert beside < 3 * alone + 2.0, (alone, beside)
 
 
+@pytest.mark.redis
 def test_redis_unavailable_is_a_clear_error():
     gone = RedisServer()  # a free port with nothing on it
     store = RedisSessionStore(gone.url)
@@ -194,7 +198,7 @@ def installed_elsewhere():
     if not info.get("dir_info", {}).get("editable"):
         return None
     where = Path(urlparse(info["url"]).path).resolve()
-    return None if where == Path(__file__).resolve().parents[1] else where
+    return None if where == Path(__file__).resolve().parents[2] else where
 
 
 def run(gw, **body):
@@ -204,6 +208,7 @@ def run(gw, **body):
     return [{k: v for k, v in step.items() if k != "timings"} for step in r.json()["steps"]]
 
 
+@pytest.mark.redis
 def test_two_gateways_share_sessions_in_redis_and_redis_down_is_503_for_sessions_only():
     from gateway_server import Gateway, embedded_backend, settings
 
@@ -253,6 +258,9 @@ def test_two_gateways_share_sessions_in_redis_and_redis_down_is_503_for_sessions
             assert run(b, **body) == second_ref
 
 
+@pytest.mark.redis
+@pytest.mark.triton
+@pytest.mark.slow
 def test_the_triton_orchestrator_keeps_its_sessions_in_redis(tmp_path):
     """``DISK_SESSION_URL`` reaches the ``disk_rollout`` model too: two Triton servers sharing Redis
     continue each other's sessions (requests that name a session and pass no summaries)."""
@@ -289,13 +297,14 @@ def test_the_triton_orchestrator_keeps_its_sessions_in_redis(tmp_path):
             b.stop()
 
 
+@pytest.mark.slow
 def test_disk_serve_refuses_a_session_url_it_cannot_use():
     import os
     import subprocess
     import sys
     from pathlib import Path
 
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     out = subprocess.run([sys.executable, "-m", "disk.cli", "serve", "--session-url", "mysql://u:secret@db/1"],
                          capture_output=True, text=True, timeout=120,
                          env=dict(os.environ, PYTHONPATH=f"{root / 'server'}:{root / 'client'}"))

@@ -8,6 +8,7 @@ import threading
 import time
 
 import httpx
+import pytest
 from gateway_server import Gateway, embedded_backend, gateway_metric, settings
 
 from disk.gateway.app import create_app
@@ -39,6 +40,7 @@ def wait_for(check, timeout_s: float, every_s: float = 0.1):
     return check()
 
 
+@pytest.mark.slow
 def test_a_client_that_never_reads_pauses_its_rollout_then_loses_its_slot():
     s = settings(max_concurrency=1, send_timeout_s=2.0, stream_buffer_steps=2)
     backend = embedded_backend(s)
@@ -72,6 +74,7 @@ def test_a_client_that_never_reads_pauses_its_rollout_then_loses_its_slot():
             client.close()
 
 
+@pytest.mark.slow
 def test_a_paused_rollout_holds_back_neither_the_batch_nor_its_own_steps():
     """Backpressure is not a timeout: a client that stops reading for a while gets every step once
     it reads again (its rollout paused, then resumed), and a rollout beside it runs to its end while
@@ -125,6 +128,7 @@ def post_head(url: str, length: int) -> str:
     return f"POST /v1/rollouts HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/json\r\nContent-Length: {length}\r\n\r\n"
 
 
+@pytest.mark.slow
 def test_bodies_are_refused_before_they_are_read_and_read_within_bounds():
     s = settings(
         max_concurrency=1, body_timeout_s=1.0, max_body_bytes=1 << 20, max_body_bytes_in_flight=1 << 20,

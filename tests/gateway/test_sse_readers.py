@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from sse import sse_events
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 STREAM = ": ping\r\n\r\nid: 0\r\nevent: frame\r\ndata: {\"step\": 0}\r\n\r\n: ping\n\nevent: summary\ndata: {\"steps\":\ndata: 1}\n\n"
 WANT = [("frame", {"step": 0}), ("summary", {"steps": 1})]
 

@@ -24,6 +24,8 @@ from gateway_server import Gateway, settings  # noqa: E402
 from log_lines import Lines  # noqa: E402
 from otlp_receiver import OtlpReceiver  # noqa: E402
 
+pytestmark = [pytest.mark.triton, pytest.mark.slow]
+
 STREAM = "/inference.GRPCInferenceService/ModelStreamInfer"
 
 

@@ -30,7 +30,9 @@ from disk_client.gateway import GatewayClient
 from redis_server import RedisServer, free_port
 from sse import Stream
 
-ROOT = Path(__file__).resolve().parents[1]
+pytestmark = [pytest.mark.triton, pytest.mark.redis, pytest.mark.slow]
+
+ROOT = Path(__file__).resolve().parents[2]
 STEPS, K, USERS = 8, 30, 4
 
 

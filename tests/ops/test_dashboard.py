@@ -21,7 +21,7 @@ import yaml
 
 from gateway_server import Gateway, free_port, settings
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DOCKER = ROOT / "docker"
 DASHBOARD = DOCKER / "grafana" / "dashboards" / "disk.json"
 RULES = DOCKER / "prometheus-rules.yml"
@@ -218,6 +218,8 @@ def query(base: str, expr: str) -> list:
 
 
 @pytest.mark.skipif(shutil.which("prometheus") is None, reason="Debian's prometheus is not installed (make test installs it)")
+@pytest.mark.triton
+@pytest.mark.slow
 def test_every_panel_variable_and_rule_against_a_real_prometheus(tmp_path):
     pytest.importorskip("pytriton")
     from disk.gateway.app import create_app

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DOCKER = ROOT / "docker"
 
 
@@ -104,6 +104,7 @@ def test_prometheus_config_passes_promtool():
     assert r.returncode == 0 and "SUCCESS" in r.stdout, r.stdout + r.stderr
 
 
+@pytest.mark.slow
 def test_the_wheel_the_images_install_holds_the_weights_and_the_viewer(tmp_path):
     """The images install the package without -e: what `disk serve` reads at run time must be in the wheel."""
     import sys

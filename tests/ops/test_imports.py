@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PACKAGES = {"disk": ROOT / "server" / "disk", "disk_client": ROOT / "client" / "disk_client"}
 
 
@@ -132,7 +132,7 @@ def test_no_test_module_imports_another():
     """Shared test helpers live in the tests' utility modules (``gateway_server``, ``prom``, ...), not in a
     test module that others import (which would run its fixtures' imports and hide where a helper lives)."""
     offenders = []
-    for path in sorted((ROOT / "tests").glob("*.py")):
+    for path in sorted((ROOT / "tests").rglob("*.py")):
         for node in ast.walk(ast.parse(path.read_text(), str(path))):
             names = []
             if isinstance(node, ast.Import):

@@ -16,7 +16,7 @@ import yaml
 
 from disk.settings import Settings
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 K8S = ROOT / "deploy" / "kubernetes"
 OVERLAYS = ("cpu", "gpu")
 NAMESPACE = "disk-serve"

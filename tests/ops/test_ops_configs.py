@@ -80,6 +80,8 @@ def test_every_warmup_has_the_shapes_of_the_model_it_names(model, variant):
         assert sample.name == "epona"
 
 
+@pytest.mark.triton
+@pytest.mark.slow
 def test_triton_loads_the_cpu_variant_and_warms_each_network_up(tmp_path):
     """configs/cpu.pbtxt in a real Triton (the default config.pbtxt is what every other Triton test
     starts; gpu.pbtxt needs a GPU and is only parsed above): every model ready, each network's

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 # what the demo must not need: the Triton server and client, the gateway, sessions, the test tools
 NOT_FOR_THE_DEMO = ("pytriton", "tritonclient", "fastapi", "uvicorn", "prometheus_client", "redis", "httpx", "locust", "pytest")
 
@@ -88,6 +88,7 @@ sys.exit(main(sys.argv[1:]))
 """
 
 
+@pytest.mark.slow
 def test_the_demo_commands_need_nothing_beyond_the_demo_extra(tmp_path):
     pytest.importorskip("av")
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "server"), str(ROOT / "client")]), "OMP_NUM_THREADS": "1"}

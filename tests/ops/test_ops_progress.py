@@ -10,7 +10,9 @@ import sys
 import termios
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def rollout(tmp_path: Path, tty: bool) -> tuple[str, str]:
@@ -41,6 +43,7 @@ def rollout(tmp_path: Path, tty: bool) -> tuple[str, str]:
     return out, b"".join(chunks).decode(errors="replace")
 
 
+@pytest.mark.slow
 def test_rollout_progress_on_a_terminal_only(tmp_path):
     out, err = rollout(tmp_path, tty=True)
     assert "rollout: 100%" in err and "3/3" in err, err

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DOCKER = ROOT / "docker"
 RULES = DOCKER / "prometheus-rules.yml"
 TESTS = DOCKER / "prometheus-rules.test.yml"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from disk.bench.gpu import LiveBytes, card_peak, count, main
@@ -19,6 +20,7 @@ def test_live_bytes_is_the_peak_of_the_tensors_alive():
     assert lb.peak == 8000 and lb.now == 0
 
 
+@pytest.mark.slow
 def test_flops_of_a_known_network():
     c = count(SMALL, batches=(1, 2))
     # FLOPs scale with the batch (no batch-independent work in an evaluation)
@@ -34,6 +36,8 @@ def test_card_peaks():
     assert card_peak("Some CPU") is None
 
 
+@pytest.mark.triton
+@pytest.mark.slow
 def test_smoke_run_writes_its_section(tmp_path):
     out = tmp_path / "B.md"
     assert main(["--smoke", "--out", str(out), "--reps", "1", "--steps", "1"]) == 0

@@ -18,7 +18,7 @@ from disk.evaluation.running import decision_counts, seam_ratio
 from disk.orchestration.controller import BranchController
 from disk.schemas import DiskConfig
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 SMALL = dict(
     model="analytic",
@@ -42,6 +42,7 @@ def report():
     return evaluate(EvalConfig(**SMALL), progress=False)
 
 
+@pytest.mark.slow
 def test_report_targets_baselines_and_intervals(report):
     json.dumps(report, default=float)
     ol, cl = report["open_loop"], report["closed_loop"]
@@ -64,6 +65,7 @@ def test_report_targets_baselines_and_intervals(report):
     assert cl["targets"]["no_collision"]["baseline"]["value"] == 1.0
 
 
+@pytest.mark.slow
 def test_pareto_rows_fronts_and_gate(report):
     rows = report["pareto"]["rows"]
     fam = {r["family"] for r in rows.values()}
@@ -102,6 +104,7 @@ def test_pareto_rows_fronts_and_gate(report):
         assert needle in text
 
 
+@pytest.mark.slow
 def test_figure(report, tmp_path):
     figure(report, tmp_path / "p.png")
     assert (tmp_path / "p.png").stat().st_size > 10_000
@@ -148,6 +151,7 @@ def test_seam_ratio_sees_a_patch_grid():
     assert (seam_ratio(blocks, 8) > 10).all()
 
 
+@pytest.mark.slow
 def test_progress_bar_only_when_asked(capsys):
     cfg = EvalConfig(**{**SMALL, "scenes": 1, "windows": 1, "steps": 1, "pareto_steps": 1})
     evaluate(cfg, progress=True)
@@ -157,6 +161,7 @@ def test_progress_bar_only_when_asked(capsys):
     assert "est. s" not in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_disk_eval_quick_as_a_user_runs_it(tmp_path):
     """``disk eval --quick`` on the default model: the section lands in the benchmarks file with its
     command, and no progress bar is written to a stderr that is not a terminal."""
@@ -207,6 +212,7 @@ def test_bad_eval_arguments_exit_2_naming_the_flag(capsys, args, needle):
     assert e.value.code == 2 and needle in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_render_from_a_saved_report(report, tmp_path):
     saved = tmp_path / "eval.json"
     saved.write_text(json.dumps(report, default=float))

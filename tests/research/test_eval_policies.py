@@ -37,6 +37,7 @@ def quick(tmp_path_factory):
     return json.loads((tmp / "p.json").read_text()), bench.read_text(), tmp
 
 
+@pytest.mark.slow
 def test_json_rows_reference_exact_and_disk_paired(quick):
     rep, _, _ = quick
     comp = rep["comparison"]
@@ -66,6 +67,7 @@ def test_json_rows_reference_exact_and_disk_paired(quick):
     assert any(r.get("front_vision") for r in rows.values()) and any(r.get("front_trajectory") for r in rows.values())
 
 
+@pytest.mark.slow
 def test_scaling_and_targets(quick):
     rep, _, _ = quick
     sc = rep["scaling"]
@@ -81,6 +83,7 @@ def test_scaling_and_targets(quick):
     assert set(t["d"]["met_by"]) | set(t["d"]["not_met_by"]) == set(t["d"]["share"])
 
 
+@pytest.mark.slow
 def test_markdown_section_and_figure(quick):
     rep, text, tmp = quick
     assert "kept" in text and "<!-- bench:policies:start -->" in text and "<!-- bench:policies:end -->" in text

@@ -15,6 +15,8 @@ from disk.training.objective import chain_of_forward, compute_loss, encode_frame
 from disk.training.train import TrainConfig, lr_at, side_paths, train
 from disk.world import Scene
 
+pytestmark = [pytest.mark.slow]
+
 FRAMES = 24
 
 

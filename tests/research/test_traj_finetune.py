@@ -65,6 +65,7 @@ def test_no_correction_is_constant_velocity(shipped):
         assert r[k] == pytest.approx(1.0, abs=1e-4)
 
 
+@pytest.mark.slow
 def test_finetune_changes_only_trajdit_and_resumes(shipped, bank_path, tmp_path):
     out = tmp_path / "ft.safetensors"
     cfg = TrajFinetuneConfig(init=str(shipped), out=str(out), bank=str(bank_path), steps=4, eval_every=2, **SMALL)
@@ -142,6 +143,7 @@ def test_motion_features_known_answer():
         dataclasses.replace(tiny, traj_motion=tiny.context_frames + 1)
 
 
+@pytest.mark.slow
 def test_motion_noise_is_measured_and_recorded(shipped, bank_path, tmp_path):
     """``motion_noise``: the context motions get noise of the size of init's own first-pose error,
     measured on the selection windows, in training and in the selection; the record says its std."""
@@ -154,6 +156,7 @@ def test_motion_noise_is_measured_and_recorded(shipped, bank_path, tmp_path):
     assert load_checkpoint(out).config.traj_motion == 4
 
 
+@pytest.mark.slow
 def test_uniform_motion_noise_scores_clean_and_noisy_motions(shipped, bank_path, tmp_path):
     """``noise_uniform``: the selection scores the clean and the noisy motions, and its score is the
     mean of the two (both recorded at every evaluation); it needs ``motion_noise``."""

@@ -10,6 +10,7 @@ import json
 import statistics
 import time
 
+import pytest
 import torch
 
 from disk.bench import triton as bench
@@ -103,6 +104,7 @@ def _measurement(threads: int | None = None) -> dict:
     return res
 
 
+@pytest.mark.slow
 def test_overheads_are_taken_against_the_embedded_row_of_the_threads_triton_computed_with():
     """A rollout alone on the orchestrator computes with its ``threads_alone`` (2 as shipped), as every
     rollout of the latency rows is: the overheads subtract the embedded row of that thread count, and
@@ -121,6 +123,7 @@ def test_overheads_are_taken_against_the_embedded_row_of_the_threads_triton_comp
     assert f"networks and the decoder of a rollout that is the orchestrator's only one" in text
 
 
+@pytest.mark.slow
 def test_the_triton_section_renders_from_a_measurement():
     res = _measurement()
     text = bench.render(res, k=K)

@@ -16,6 +16,8 @@ from gateway_server import Gateway, decisions_of, embedded_run, free_port, gatew
 from prom import metric, metrics
 from sse import Stream, strict_events
 
+pytestmark = [pytest.mark.triton, pytest.mark.slow]
+
 
 def triton_metric(server, name, **labels):
     return metric(metrics(server), name, **labels)

@@ -20,6 +20,8 @@ from disk.world import Scene, scene_contexts  # noqa: E402
 from disk_client.triton import RolloutError, assemble_trace, stream_rollout  # noqa: E402
 from prom import metric, metrics  # noqa: E402
 
+pytestmark = [pytest.mark.triton, pytest.mark.slow]
+
 
 def start(model, tmp_path_factory, sampling="per_branch"):
     log = tmp_path_factory.mktemp("triton") / f"{model}-{sampling}.log"

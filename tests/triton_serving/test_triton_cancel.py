@@ -48,6 +48,8 @@ def orchestrator_lines(server, request_id):
     return out
 
 
+@pytest.mark.triton
+@pytest.mark.slow
 def test_a_cancelled_rollout_ends_with_a_cancelled_error_and_the_server_keeps_serving(server):
     import tritonclient.grpc as grpcclient
 

@@ -37,6 +37,7 @@ def test_the_declaration_covers_every_configuration_file():
     assert all(text.startswith(C.HEADER + "\n") for text in C.render().values())
 
 
+@pytest.mark.slow
 def test_check_exits_1_listing_the_files_that_differ_and_write_fixes_them(tmp_path):
     repo = tmp_path / "model_repository"
     shutil.copytree(REPO, repo, ignore=shutil.ignore_patterns("__pycache__"))

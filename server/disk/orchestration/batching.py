@@ -62,7 +62,7 @@ embedding and the adaLN modulation, ``[B, C]`` inputs) takes another kernel path
 rows, and its float32 sums come out in another order. On the tiny model the first difference is in
 TrajDiT's ``time_in.mlp.in_layer`` (~7e-7), and a velocity differs from the one evaluated alone by
 up to ~2e-6. A rollout's decisions come out the same in the tests; its latents, trajectories and
-frames agree within the tolerance stated in ``tests/test_batching.py``. (DISK's own sub-batch
+frames agree within the tolerance stated in ``tests/core/test_batching.py``. (DISK's own sub-batch
 evaluation has the same property: a sub-batch of the computing samples is not bit-identical to
 evaluating the whole batch.)
 """

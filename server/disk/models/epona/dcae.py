@@ -20,7 +20,7 @@ loader rejects them, saying so.
 
 Why not diffusers' ``AutoencoderDC``: it expresses the DC-AE body, and with diffusers' own key
 conversion (renames, the ``qkv`` convolution split into ``to_q`` / ``to_k`` / ``to_v``) it gives the
-same encoder and decoder outputs (``tests/test_epona_dcae.py`` checks it), but it has no temporal
+same encoder and decoder outputs (``tests/epona/test_epona_dcae.py`` checks it), but it has no temporal
 blocks, and loading through it would put diffusers' names, not the checkpoint's, in every load
 error and in our own checkpoints, and make diffusers a runtime dependency of the server. The body
 here keeps Epona's names end to end; diffusers serves as a second, independent oracle in the tests.
