@@ -14,16 +14,14 @@ vision, whose data target divides by 1 - t); ``MERGED`` for a merged batch again
 from __future__ import annotations
 
 import dataclasses
-import importlib
-import sys
 import threading
-import types
 
 import pytest
 import torch
 import torch.nn.functional as F
 from torch.testing import assert_close
 
+from backend_stub import over_stub
 from disk.models.analytic import AnalyticWorldModel
 from disk.models.config import get_config
 from disk.models.epona.config import EponaConfig
@@ -310,12 +308,7 @@ def test_a_bad_branch_fails_only_its_own_rollout(tiny):
 
 
 def test_triton_per_evaluation_networks_refuse_the_partial_calls(tiny):
-    before = set(sys.modules)
-    stub = types.ModuleType("triton_python_backend_utils")  # the Triton python backend's module
-    had = sys.modules.get("triton_python_backend_utils")
-    sys.modules["triton_python_backend_utils"] = stub
-    try:
-        networks = importlib.import_module("disk.triton.networks")
+    with over_stub("disk.triton.networks") as networks:
         nets = networks.TritonNetworks(tiny, "per_evaluation")
         x, t, cond, pose = inputs(tiny, "vision", b=1)
         calls = {
@@ -329,14 +322,3 @@ def test_triton_per_evaluation_networks_refuse_the_partial_calls(tiny):
                                r"per_branch \(the branch model samples in process\)") as e:
                 run_sync(coro)
             assert isinstance(e.value, networks.BackendError)
-    finally:
-        for name in set(sys.modules) - before:  # the modules imported over the stub go with it
-            sys.modules.pop(name, None)
-        if had is None:
-            sys.modules.pop("triton_python_backend_utils", None)
-        else:
-            sys.modules["triton_python_backend_utils"] = had
-        import disk.triton as pkg
-
-        if "disk.triton.networks" not in sys.modules and hasattr(pkg, "networks"):
-            delattr(pkg, "networks")

@@ -3,12 +3,10 @@ Triton after a few rollouts: every panel's queries (with Grafana's variables fil
 would) return data, the template variables find the jobs and instances, the recording rules record and
 the alerting rules load without an evaluation error."""
 
-import importlib
 import json
 import re
 import shutil
 import subprocess
-import sys
 import time
 import types
 import urllib.parse
@@ -19,6 +17,7 @@ import httpx
 import pytest
 import yaml
 
+from backend_stub import over_stub
 from gateway_server import Gateway, free_port, settings
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -118,22 +117,8 @@ def triton_series() -> dict:
                 out.setdefault(self.name, []).append(dict(labels))
             return types.SimpleNamespace(increment=lambda v: None, observe=lambda v: None)
 
-    before = set(sys.modules)
-    had = sys.modules.get("triton_python_backend_utils")
-    sys.modules["triton_python_backend_utils"] = types.SimpleNamespace(MetricFamily=MetricFamily)
-    try:
-        importlib.import_module("disk.triton.metrics").RolloutMetrics()
-    finally:
-        for name in set(sys.modules) - before:  # the modules imported over the stub go with it
-            sys.modules.pop(name, None)
-        if had is None:
-            sys.modules.pop("triton_python_backend_utils", None)
-        else:
-            sys.modules["triton_python_backend_utils"] = had
-        import disk.triton as pkg
-
-        if "disk.triton.metrics" not in sys.modules and hasattr(pkg, "metrics"):
-            delattr(pkg, "metrics")
+    with over_stub("disk.triton.metrics", MetricFamily=MetricFamily) as metrics:
+        metrics.RolloutMetrics()
     return out
 
 

@@ -126,13 +126,12 @@ def test_triton_diffusion_steps_by_decision_and_the_deprecated_evaluations():
     module that keeps each counter's value) after a real rollout of the analytic model:
     disk_diffusion_steps_total's computed + skipped are K x branches x steps x batch, computed the
     evaluations of the step results; the deprecated disk_network_evaluations_total counts the same."""
-    import importlib
-    import sys
     import types
     from typing import get_args
 
     import torch
 
+    from backend_stub import over_stub
     from disk.models import load_world_model
     from disk.orchestration import RolloutEngine
     from disk.schemas import BRANCHES, DiskConfig, Policy
@@ -158,22 +157,8 @@ def test_triton_diffusion_steps_by_decision_and_the_deprecated_evaluations():
 
             return types.SimpleNamespace(increment=increment, observe=lambda v: None)
 
-    before = set(sys.modules)
-    had = sys.modules.get("triton_python_backend_utils")
-    sys.modules["triton_python_backend_utils"] = types.SimpleNamespace(MetricFamily=MetricFamily)
-    try:
-        rm = importlib.import_module("disk.triton.metrics").RolloutMetrics()
-    finally:
-        for name in set(sys.modules) - before:  # the modules imported over the stub go with it
-            sys.modules.pop(name, None)
-        if had is None:
-            sys.modules.pop("triton_python_backend_utils", None)
-        else:
-            sys.modules["triton_python_backend_utils"] = had
-        import disk.triton as pkg
-
-        if "disk.triton.metrics" not in sys.modules and hasattr(pkg, "metrics"):
-            delattr(pkg, "metrics")
+    with over_stub("disk.triton.metrics", MetricFamily=MetricFamily) as metrics:
+        rm = metrics.RolloutMetrics()
 
     new, old = "disk_diffusion_steps_total", "disk_network_evaluations_total"
     assert helps[old] == f"DEPRECATED: use {new}; removed in the next release"
