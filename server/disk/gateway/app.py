@@ -30,7 +30,6 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from disk_client.protocol import EVENTS, NDJSON, SSE
 
 from ..schemas import (
-    MAX_ERROR_CHARS,
     CameraInfo,
     ErrorBody,
     Health,
@@ -44,7 +43,15 @@ from .backends import Backend
 from .flow import SendTimeout
 from .metrics import GatewayMetrics
 from .observe import install as install_observability
-from .rollouts import RolloutServing, decode_context, decode_frame, dumps, png_b64  # noqa: F401 - the gateway's API
+from .rollouts import (  # noqa: F401 - the gateway's API
+    RolloutServing,
+    bearer_token,
+    decode_context,
+    decode_frame,
+    dumps,
+    error_response,
+    png_b64,
+)
 
 STATIC = Path(__file__).resolve().parent / "static"
 router = APIRouter()
@@ -161,20 +168,11 @@ async def metrics_endpoint(request: Request):
     """The gateway's metrics; public unless ``metrics_key`` is set (then ``Authorization: Bearer KEY``)."""
     want = request.app.state.metrics_key
     if want:
-        auth = request.headers.get("authorization", "")
-        got = auth[7:] if auth.lower().startswith("bearer ") else ""
-        if not hmac.compare_digest(got.encode(), want.encode()):
+        if not hmac.compare_digest(bearer_token(request).encode(), want.encode()):
             return error_response(
                 401, "unauthorized", "/metrics: missing or wrong metrics_key (Authorization: Bearer KEY)"
             )
     return PlainTextResponse(request.app.state.metrics.render(), media_type="text/plain; version=0.0.4")
-
-
-def error_response(status: int, kind: str, message: str, headers: dict | None = None) -> JSONResponse:
-    """The one error shape of every answer that is not a success: ``{"error": {"kind", "message"}}``."""
-    return JSONResponse(
-        {"error": {"kind": kind, "message": message[:MAX_ERROR_CHARS]}}, status_code=status, headers=headers
-    )
 
 
 # what each status means to a client, for the routes' own HTTP errors (an unknown path, a method)

@@ -163,6 +163,19 @@ def as_json(model) -> str:
     return dumps(model.model_dump(mode="json", exclude_none=True))
 
 
+def error_response(status: int, kind: str, message: str, headers: dict | None = None) -> JSONResponse:
+    """The one error shape of every answer that is not a success: ``{"error": {"kind", "message"}}``."""
+    return JSONResponse(
+        {"error": {"kind": kind, "message": message[:MAX_ERROR_CHARS]}}, status_code=status, headers=headers
+    )
+
+
+def bearer_token(request: Request) -> str:
+    """The key of an ``Authorization: Bearer KEY`` header (empty without one)."""
+    auth = request.headers.get("authorization", "")
+    return auth[7:] if auth.lower().startswith("bearer ") else ""
+
+
 class Refused(Exception):
     """An answer before any rollout runs: status, error kind, message and headers."""
 
@@ -264,9 +277,7 @@ class RolloutServing:
 
     def error(self, status: int, kind: str, message: str, headers=None) -> JSONResponse:
         self.metrics.errors.labels(kind=kind).inc()
-        return JSONResponse(
-            {"error": {"kind": kind, "message": message[:MAX_ERROR_CHARS]}}, status_code=status, headers=headers
-        )
+        return error_response(status, kind, message, headers)
 
     def tenant(self, request: Request) -> str | None:
         """The caller as a tenant (``""`` without authentication), ``None`` for a missing or wrong
@@ -274,8 +285,7 @@ class RolloutServing:
         digest a configuration may hold appears in the session store's keys or in logs."""
         if not self.digests:
             return ""
-        auth = request.headers.get("authorization", "")
-        key = auth[7:] if auth.lower().startswith("bearer ") else request.headers.get("x-api-key", "")
+        key = bearer_token(request) or request.headers.get("x-api-key", "")
         # digests compared in constant time with every configured one (keys may be stored as digests)
         got = key_digest(key)
         if not any(hmac.compare_digest(got, d) for d in self.digests):
