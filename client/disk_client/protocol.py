@@ -73,7 +73,7 @@ REUSE_ORDER = {"hold": 0, "linear": 1, "taylor2": 2}
 # the reuse rule of a policy whose request leaves it out (the others: hold): each policy's best at
 # about DISK's cost on the tiny model (docs/policies.md)
 POLICY_REUSE: dict[str, str] = {
-    "fixed": "taylor2",
+    "fixed": "linear",
     "teacache": "linear",
     "magcache": "linear",
     "error_control": "taylor2",
@@ -162,7 +162,7 @@ class DiskConfig(WireModel):
         "hold",
         description="how a skipped step forms its velocity: the cached one (hold), extrapolated in t from "
         "the last two (linear) or the last three (taylor2) computed velocities; default: hold for disk, none, "
-        "uniform and first_block, the policy's own for the others (fixed and error_control taylor2; teacache and "
+        "uniform and first_block, the policy's own for the others (error_control taylor2; fixed, teacache and "
         "magcache linear)",
     )
     diffusion_steps: int = Field(100, ge=1, le=MAX_DIFFUSION_STEPS, description="K, diffusion steps per branch")

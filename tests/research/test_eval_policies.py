@@ -127,6 +127,10 @@ def test_spec_list_holds_the_grid():
     assert budgets == cfg.of_k(cfg.budget_fractions) == [10, 20, 30]
     assert {s.settings.get("reuse") for s in specs if "budget" in s.settings} == {"linear", "taylor2"}
     assert np.all([s.config(cfg.diffusion_steps).diffusion_steps == 100 for s in specs[:4]])
+    # beside each searched mask, the same budget placed by the density (the request names the keeps)
+    density = [s for s in specs if "density" in s.label]
+    assert [s.settings["budget"] for s in density] == [10, 20, 30]
+    assert all(s.settings["keep_first"] == 2 and s.settings["keep_last"] == 3 for s in density)
 
 
 @pytest.mark.parametrize("args, needle", [(["--scenes", "0"], "--scenes"), (["--threads", "0"], "--threads")])

@@ -8,15 +8,23 @@ model with probes, the first block's modulated input beside it. One file holds w
 policies read::
 
     disk calibrate --policy fixed --scenes 8 --out tiny.calibration.json
+
+With ``--search-budgets`` (policy ``fixed``), each branch's mask of each budget is then searched on
+the same scenes (:func:`search_schedule`): starting from the density's placement, one computed step
+at a time moves by 8, 4, 2, then 1 steps while that brings the branch's sample closer to full
+compute (mean squared deviation, each candidate run through the engine's own sampler and ``fixed``
+policy). ``--from FILE`` keeps an earlier calibration's measurements and only searches.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -26,10 +34,14 @@ from ..models.base import Cond
 from ..orchestration import LocalNetworks, RolloutEngine
 from ..orchestration.calibration import (
     CALIBRATION_OFFSET,
+    BranchCalibration,
     Calibration,
+    Schedule,
     branch_calibration,
     calibration_key,
 )
+from ..orchestration.policies import place_steps
+from ..orchestration.rollout import BranchSampling, initial_noise, run_sync
 from ..schemas import BRANCHES, CALIBRATED_POLICIES, DiskConfig
 from ..world import make_scenes, split_seeds, stacked_context
 
@@ -42,6 +54,13 @@ class RecordingNetworks(LocalNetworks):
         super().__init__(model)
         self.probes = probes
         self.calls: dict[str, list[tuple[torch.Tensor, torch.Tensor | None]]] = {b: [] for b in BRANCHES}
+        self.conds: list[Cond] = []  # per rollout step the conditioning
+        self.poses: list[torch.Tensor] = []  # per vision evaluation the pose it was conditioned on
+
+    async def condition(self, latents: torch.Tensor, poses: torch.Tensor) -> Cond:
+        cond = await super().condition(latents, poses)
+        self.conds.append({k: v.detach().cpu() for k, v in cond.items()})
+        return cond
 
     async def trajectory(self, x: torch.Tensor, t: torch.Tensor, cond: Cond) -> torch.Tensor:
         u = await super().trajectory(x, t, cond)
@@ -53,7 +72,158 @@ class RecordingNetworks(LocalNetworks):
         u = await super().vision(x, t, cond, pose)
         p = await self.probe("vision", x, t, cond, pose) if self.probes else None
         self.calls["vision"].append((u.detach().cpu(), None if p is None else p.detach().cpu()))
+        self.poses.append(pose.detach().cpu())
         return u
+
+
+@dataclass
+class Case:
+    """One branch's sampling problem on the calibration scenes, all rollout steps stacked: the
+    initial noise, the conditioning (and the vision's pose), the grid and full compute's sample."""
+
+    branch: str
+    x: torch.Tensor
+    cond: Cond
+    pose: torch.Tensor | None
+    grid: torch.Tensor
+    reference: torch.Tensor | None = None
+
+
+class ScheduleNetworks(LocalNetworks):
+    """The in-process networks with the calibration under search in place of the model's."""
+
+    def __init__(self, model, calibration: Calibration) -> None:
+        super().__init__(model)
+        self.candidate = calibration
+
+    def calibration(self, branch: str) -> BranchCalibration | None:
+        return self.candidate.branches[branch]
+
+
+def sample_case(nets: LocalNetworks, case: Case, config: DiskConfig) -> torch.Tensor:
+    """The branch's sample of ``case`` under ``config``, through the engine's own sampling loop."""
+    b = case.x.shape[0]
+    plan = BranchSampling(
+        case.branch,
+        config,
+        torch.full((b,), config.warmup, dtype=torch.int64),
+        torch.full((b,), config.theta, dtype=torch.float64),
+        case.grid,
+    )
+    return run_sync(nets.sample(plan, case.x, case.cond, case.pose)).x
+
+
+def search_schedule(
+    deviation: Callable[[list[int]], float],
+    k: int,
+    starts: Sequence[Sequence[int]],
+    seconds: float = math.inf,
+    moves: Sequence[int] = (8, 4, 2, 1),
+) -> tuple[list[int], float, list[int], float, int]:
+    """Coordinate descent over masks of a fixed size: from the best of ``starts`` (ascending step
+    lists, step 0 first), move one computed step (never step 0) by each of ``moves`` in turn, keep
+    the first move that lowers ``deviation``, and go on until no move of that size does (or
+    ``seconds`` have passed). Returns (steps, deviation, start steps, start deviation, candidates)."""
+    t_end = time.perf_counter() + seconds
+    tried = [(deviation(list(s)), list(s)) for s in starts]
+    start_dev, start = min(tried, key=lambda v: v[0])
+    best, pos, n = start_dev, list(start), len(tried)
+    for d in moves:
+        improved = True
+        while improved and time.perf_counter() < t_end:
+            improved = False
+            for j in range(1, len(pos)):
+                hi = pos[j + 1] if j + 1 < len(pos) else k
+                for q in (pos[j] - d, pos[j] + d):
+                    if not pos[j - 1] < q < hi:
+                        continue
+                    cand = [*pos[:j], q, *pos[j + 1 :]]
+                    e = deviation(cand)
+                    n += 1
+                    if e < best:
+                        best, pos, improved = e, cand, True
+                        break
+                if time.perf_counter() >= t_end:
+                    break
+    return pos, best, start, start_dev, n
+
+
+def density_starts(cal: BranchCalibration, times: np.ndarray, n: int, order: int = 1) -> list[list[int]]:
+    """The density's placements of ``n`` steps, keeping 2 / 3, 1 / 1 and 1 / 0 of the first / last."""
+    dens = cal.density(order, times)
+    out = {
+        tuple(np.flatnonzero(place_steps(times, dens, n, f, last)).tolist())
+        for f, last in ((2, 3), (1, 1), (1, 0))
+        if f + last <= n
+    }
+    return [list(v) for v in sorted(out)]
+
+
+def schedule_starts(cal: BranchCalibration, times: np.ndarray, k: int, order: int, n: int) -> list[list[int]]:
+    """Where the search of a mask of ``n`` steps starts from (the best of these): the density's
+    placements (:func:`density_starts`), the calibration's own mask of ``n`` where it has one (a
+    search goes on from it), and its mask of ``n + 1`` less each step but step 0 (a larger mask's
+    choice, one step fewer)."""
+    starts = {tuple(v) for v in density_starts(cal, times, n, order)}
+    own = cal.schedule(k, order, n)
+    if own is not None:
+        starts.add(tuple(own.steps))
+    larger = cal.schedule(k, order, n + 1)
+    if larger is not None:
+        starts |= {tuple(larger.steps[:j] + larger.steps[j + 1 :]) for j in range(1, len(larger.steps))}
+    return [list(v) for v in sorted(starts)]
+
+
+def search_schedules(
+    model,
+    calibration: Calibration,
+    cases: dict[str, Case],
+    budgets: Sequence[int],
+    reuse: str = "linear",
+    seconds: float = 300.0,
+    log: Callable[[str], None] = lambda s: None,
+) -> Calibration:
+    """``calibration`` with ``fixed``'s searched masks of ``budgets`` for each branch (K: the cases'
+    grid), reuse rule ``reuse``."""
+    nets = ScheduleNetworks(model, Calibration(calibration.model, dict(calibration.branches), calibration.meta))
+    for b, case in cases.items():
+        k = len(case.grid) - 1
+        full = DiskConfig(policy="none", diffusion_steps=k)
+        if case.reference is None:
+            case.reference = sample_case(nets, case, full)
+        times = np.asarray(case.grid.tolist()[:-1])
+        for n in sorted(budgets, reverse=True):  # the larger masks first: each seeds the next smaller
+            config = DiskConfig(policy="fixed", diffusion_steps=k, budget=n, reuse=reuse)  # type: ignore[arg-type]
+            order = config.reuse_order
+            base = calibration.branches[b]
+            starts = schedule_starts(base, times, k, order, n)
+
+            seen: dict[tuple[int, ...], float] = {}
+
+            def deviation(
+                steps: list[int], b=b, case=case, config=config, order=order, k=k, base=base, seen=seen
+            ) -> float:
+                key = tuple(steps)
+                if key not in seen:
+                    nets.candidate.branches[b] = base.with_schedule(Schedule(k, order, steps))
+                    x = sample_case(nets, case, config)
+                    assert case.reference is not None
+                    seen[key] = float(((x.double() - case.reference.double()) ** 2).mean())
+                return seen[key]
+
+            t0 = time.perf_counter()
+            dens = density_starts(base, times, n, order)
+            steps, dev, _, _, tried = search_schedule(deviation, k, starts, seconds)
+            dens_dev, dens_steps = min((deviation(v), v) for v in dens)
+            found = Schedule(k, order, steps, density_steps=dens_steps, density_deviation=dens_dev, deviation=dev)
+            calibration.branches[b] = calibration.branches[b].with_schedule(found)
+            nets.candidate.branches[b] = calibration.branches[b]
+            log(
+                f"{b} budget {n} ({reuse}): deviation {dens_dev:.3g} (density) -> {dev:.3g} "
+                f"({10 * math.log10(dens_dev / max(dev, 1e-300)):+.1f} dB), {tried} candidates, "
+                f"{time.perf_counter() - t0:.0f} s: {steps}"
+            )
+    return calibration
 
 
 def calibrate(
@@ -65,14 +235,29 @@ def calibrate(
     policy: str = "fixed",
     device: str = "cpu",
     command: str = "disk calibrate",
+    base: Calibration | None = None,
+    search_budgets: Sequence[int] = (),
+    search_reuse: str = "linear",
+    search_seconds: float = 300.0,
+    search_samples: int = 8,
+    log: Callable[[str], None] = lambda s: None,
 ) -> Calibration:
-    """The calibration of a model from ``scenes`` calibration scenes x ``steps`` rollout steps."""
+    """The calibration of a model from ``scenes`` calibration scenes x ``steps`` rollout steps
+    (``base``: an earlier one whose measurements are kept), then ``fixed``'s masks of
+    ``search_budgets`` searched on ``search_samples`` of those scenes' samples."""
     if policy not in CALIBRATED_POLICIES:
         raise ValueError(f"policy: one of {', '.join(CALIBRATED_POLICIES)}, got {policy!r}")
+    if search_budgets and policy != "fixed":
+        raise ValueError(f"search_budgets: only policy fixed has searched masks, got policy {policy!r}")
+    for n in search_budgets:
+        if not 1 <= n <= diffusion_steps:
+            raise ValueError(f"search_budgets: each must be in [1, {diffusion_steps}] (diffusion_steps), got {n}")
     model = load_world_model(model_name, checkpoint, device).model
-    probes = bool(getattr(model, "supports_probes", False))
-    if policy == "teacache" and not probes:
+    probes = bool(getattr(model, "supports_probes", False)) and base is None
+    if policy == "teacache" and not getattr(model, "supports_probes", False):
         raise ValueError(f"policy teacache: model {model_name} has no probes (no transformer blocks)")
+    if base is not None and base.model != calibration_key(model):
+        raise ValueError(f"from: the calibration was made for model {base.model!r}, not {calibration_key(model)!r}")
     nets = RecordingNetworks(model, probes)
     engine = RolloutEngine(model, nets)
     seeds = split_seeds("val", scenes, offset=CALIBRATION_OFFSET)
@@ -83,33 +268,73 @@ def calibrate(
     state = engine.start(torch.from_numpy(frames), torch.from_numpy(poses), seeds)
     t0 = time.perf_counter()
     per_step: dict[str, list[list]] = {b: [[] for _ in range(diffusion_steps)] for b in BRANCHES}
+    noise: dict[str, list[torch.Tensor]] = {b: [] for b in BRANCHES}
+    lead: list[torch.Tensor] = []
     for _ in range(steps):
         for b in BRANCHES:
             nets.calls[b].clear()
+        shapes = {"trajectory": model.trajectory_shape, "vision": model.vision_shape}
+        for b in BRANCHES:
+            noise[b].append(torch.stack([initial_noise(s, state.step, b, shapes[b]) for s in state.seeds]))
+        first_pose = len(nets.poses)
         engine.step(state, config)
+        lead.append(nets.poses[first_pose])
         for b in BRANCHES:
             calls = nets.calls[b]
             if len(calls) != diffusion_steps:
                 raise RuntimeError(f"{b}: expected {diffusion_steps} evaluations a rollout step, got {len(calls)}")
             for i, call in enumerate(calls):
                 per_step[b][i].append(call)
-    branches = {}
-    for b in BRANCHES:
-        k_grid = engine.grid(diffusion_steps, model.traj_len if b == "trajectory" else model.codec.tokens)
-        times = np.asarray(k_grid.tolist()[:-1])
-        vel = [torch.cat([u for u, _ in step]) for step in per_step[b]]
-        pr = [torch.cat([p for _, p in step]) for step in per_step[b]] if probes else None  # type: ignore[misc]
-        branches[b] = branch_calibration(times, vel, pr)
-    meta = {
+    grids = {
+        b: engine.grid(diffusion_steps, model.traj_len if b == "trajectory" else model.codec.tokens) for b in BRANCHES
+    }
+    if base is None:
+        branches = {}
+        for b in BRANCHES:
+            times = np.asarray(grids[b].tolist()[:-1])
+            vel = [torch.cat([u for u, _ in step]) for step in per_step[b]]
+            pr = [torch.cat([p for _, p in step]) for step in per_step[b]] if probes else None  # type: ignore[misc]
+            branches[b] = branch_calibration(times, vel, pr)
+        meta = {
+            "command": command,
+            "scenes": seeds,
+            "rollout_steps": steps,
+            "diffusion_steps": diffusion_steps,
+            "checkpoint": checkpoint or "packaged",
+            "seconds": round(time.perf_counter() - t0, 1),
+            "probes": probes,
+        }
+        cal = Calibration(model=calibration_key(model), branches=branches, meta=meta)
+    else:
+        cal = Calibration(base.model, dict(base.branches), dict(base.meta))
+    if not search_budgets:
+        return cal
+    total = scenes * steps
+    rows = torch.from_numpy(np.unique(np.linspace(0, total - 1, min(search_samples, total)).round().astype(np.int64)))
+    cond = {k: torch.cat([c[k] for c in nets.conds]).index_select(0, rows) for k in nets.conds[0]}
+    cases = {
+        b: Case(
+            b,
+            torch.cat(noise[b]).index_select(0, rows),
+            cond,
+            torch.cat(lead).index_select(0, rows) if b == "vision" else None,
+            grids[b],
+        )
+        for b in BRANCHES
+    }
+    t1 = time.perf_counter()
+    cal = search_schedules(model, cal, cases, search_budgets, search_reuse, search_seconds, log)
+    cal.meta["search"] = {
         "command": command,
         "scenes": seeds,
         "rollout_steps": steps,
-        "diffusion_steps": diffusion_steps,
-        "checkpoint": checkpoint or "packaged",
-        "seconds": round(time.perf_counter() - t0, 1),
-        "probes": probes,
+        "samples": int(len(rows)),
+        "reuse": search_reuse,
+        "budgets": list(search_budgets),
+        "seconds_each": search_seconds,
+        "seconds": round(time.perf_counter() - t1, 1),
     }
-    return Calibration(model=calibration_key(model), branches=branches, meta=meta)
+    return cal
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -128,10 +353,42 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--checkpoint", default=None, help="its checkpoint (default: the packaged weights)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--out", required=True, help="the calibration file to write (JSON)")
+    p.add_argument(
+        "--from",
+        dest="base",
+        default=None,
+        help="keep the measurements of this calibration file and only search fixed's masks (default: measure)",
+    )
+    p.add_argument(
+        "--search-budgets",
+        default="",
+        help="policy fixed: comma-separated budgets whose masks are searched per branch (default: none)",
+    )
+    p.add_argument(
+        "--search-reuse",
+        choices=("hold", "linear", "taylor2"),
+        default="linear",
+        help="the reuse rule the masks are searched for (default: linear)",
+    )
+    p.add_argument("--search-seconds", type=float, default=300.0, help="at most this long per branch and budget")
+    p.add_argument("--search-samples", type=int, default=8, help="samples of the calibration scenes searched on")
     args = p.parse_args(argv)
-    for name in ("scenes", "steps", "diffusion_steps"):
+    for name in ("scenes", "steps", "diffusion_steps", "search_samples"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')}: must be >= 1, got {getattr(args, name)}")
+    if not args.search_seconds > 0:
+        p.error(f"--search-seconds: must be > 0, got {args.search_seconds}")
+    try:
+        budgets = [int(v) for v in args.search_budgets.split(",") if v.strip()]
+    except ValueError:
+        p.error(f"--search-budgets: comma-separated integers, got {args.search_budgets!r}")
+    base = None
+    if args.base is not None:
+        try:
+            with open(args.base) as f:
+                base = Calibration.from_json(f.read(), source=args.base)
+        except (OSError, ValueError) as e:
+            p.error(f"--from: {e}")
     command = "disk calibrate " + " ".join(sys.argv[1:] if argv is None else argv)
     try:
         cal = calibrate(
@@ -143,6 +400,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             args.policy,
             args.device,
             command,
+            base=base,
+            search_budgets=budgets,
+            search_reuse=args.search_reuse,
+            search_seconds=args.search_seconds,
+            search_samples=args.search_samples,
+            log=lambda line: print(line, file=sys.stderr, flush=True),
         )
     except ValueError as e:
         p.error(str(e))

@@ -86,6 +86,9 @@ class PolicyEvalConfig:
     uniform_fractions: tuple = (0.1, 0.3)  # uniform N = fraction x K
     budget_fractions: tuple = (0.1, 0.2, 0.3)  # fixed and error_control: budget = fraction x K
     budget_reuses: tuple = ("linear", "taylor2")
+    # fixed: the same budgets with these reuse rules placed by the calibrated density (keeping the
+    # policy's first / last steps) beside the searched masks the calibration holds for them
+    density_reuses: tuple = ("linear",)
     # the threshold sweep of each adaptive policy beside its default (each reads its own scale of
     # threshold; the defaults, docs/policies.md: teacache 0.05, magcache 0.06, first_block 0.08,
     # error_control 0.03)
@@ -126,6 +129,7 @@ QUICK: dict[str, Any] = dict(
     uniform_fractions=(0.25,),
     budget_fractions=(0.3,),
     budget_reuses=("linear",),
+    density_reuses=(),
     thresholds={"teacache": (0.2,), "magcache": (0.12,), "error_control": (0.03,)},
     scaling_ks=(10, 20),
     scaling_scenes=2,
@@ -161,6 +165,8 @@ def policy_specs(cfg: PolicyEvalConfig) -> list[PolicySpec]:
             for n in cfg.of_k(cfg.budget_fractions):
                 for reuse in cfg.budget_reuses:
                     specs.append(budget_spec(p, n, reuse))
+                if p == "fixed":
+                    specs += [density_spec(n, reuse, cfg.diffusion_steps) for reuse in cfg.density_reuses]
         if p in ADAPTIVE_POLICIES:
             for v in cfg.thresholds.get(p, ()):
                 specs.append(PolicySpec(f"{p} threshold={v:g}", p, dict(policy=p, threshold=float(v))))
@@ -169,6 +175,17 @@ def policy_specs(cfg: PolicyEvalConfig) -> list[PolicySpec]:
 
 def budget_spec(policy: str, n: int, reuse: str, note: str = "") -> PolicySpec:
     return PolicySpec(f"{policy} budget={n}{note}, {reuse}", policy, dict(policy=policy, budget=n, reuse=reuse))
+
+
+def density_spec(n: int, reuse: str, k: int) -> PolicySpec:
+    """``fixed`` with ``n`` steps placed by the calibrated density, not a searched mask: the
+    request names the policy's own keeps (which a searched mask does not take)."""
+    from ..orchestration.policies import resolve
+
+    s = resolve(DiskConfig(policy="fixed", diffusion_steps=k, budget=n))
+    keeps = dict(keep_first=s.keep_first, keep_last=s.keep_last)
+    label = f"fixed budget={n}, {reuse}, density (keep {s.keep_first} / {s.keep_last})"
+    return PolicySpec(label, "fixed", dict(policy="fixed", budget=n, reuse=reuse, **keeps))
 
 
 def third_budget(disk_evals: dict) -> int:

@@ -10,7 +10,11 @@ a function of the time t, so one calibration serves every K:
   t, the constant ``C`` of a forecast of order q erring like ``C tau^(q+1)``; ``fixed`` places its
   steps with the density ``C^(1 / (q + 1))``, the optimal mesh of that error;
 - ``teacache`` (models with probes): the degree-4 polynomial that maps the relative L1 change of the
-  first block's modulated input between consecutive steps to the relative L1 change of the velocity.
+  first block's modulated input between consecutive steps to the relative L1 change of the velocity;
+- ``schedules`` (optional): ``fixed``'s searched masks, each for one K, reuse rule and budget: the
+  computed steps that a search on the calibration scenes found closest to full compute (see
+  :class:`Schedule`). Where one matches a request, ``fixed`` computes those steps; elsewhere it places
+  its steps by the density above.
 
 The tiny model's calibration ships with the package (``weights/tiny.calibration.json``, made by
 ``disk calibrate``); another file is named with the ``calibration`` setting (``DISK_CALIBRATION``).
@@ -20,7 +24,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from importlib import resources
 from pathlib import Path
@@ -38,6 +42,50 @@ CALIBRATION_OFFSET = 900_000
 
 
 @dataclass
+class Schedule:
+    """A searched mask of ``fixed``: the computed steps of one (K, reuse order, budget), with the mean
+    squared deviation from full compute of the branch's sample on the calibration scenes of the one
+    it found and of the best of the density's placements (what ``fixed`` computes without it)."""
+
+    diffusion_steps: int
+    reuse_order: int
+    steps: list[int]
+    density_steps: list[int] = field(default_factory=list)
+    density_deviation: float | None = None
+    deviation: float | None = None
+
+    @property
+    def budget(self) -> int:
+        return len(self.steps)
+
+    def as_dict(self) -> dict:
+        return {
+            "diffusion_steps": self.diffusion_steps,
+            "reuse_order": self.reuse_order,
+            "steps": self.steps,
+            "density_steps": self.density_steps,
+            "density_deviation": self.density_deviation,
+            "deviation": self.deviation,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Schedule:
+        k, steps = int(d["diffusion_steps"]), [int(v) for v in d["steps"]]
+        if not steps or steps[0] != 0 or sorted(set(steps)) != steps or steps[-1] >= k:
+            raise ValueError(f"schedule: steps must be distinct, ascending, start at 0 and stay < {k}")
+        dev = d.get("deviation")
+        dens = d.get("density_deviation")
+        return cls(
+            diffusion_steps=k,
+            reuse_order=int(d["reuse_order"]),
+            steps=steps,
+            density_steps=[int(v) for v in d.get("density_steps", [])],
+            density_deviation=None if dens is None else float(dens),
+            deviation=None if dev is None else float(dev),
+        )
+
+
+@dataclass
 class BranchCalibration:
     """One branch's calibration (see the module docstring)."""
 
@@ -45,6 +93,21 @@ class BranchCalibration:
     log_norm: list[float]
     roughness: dict[int, list[float]]
     teacache: list[float] | None = None  # polynomial coefficients, highest power first
+    schedules: list[Schedule] = field(default_factory=list)
+
+    def schedule(self, k: int, order: int, budget: int) -> Schedule | None:
+        """The searched mask of ``fixed`` for K = ``k``, a reuse rule of ``order`` and ``budget``
+        computed steps, or None where the search did not make one."""
+        for s in self.schedules:
+            if (s.diffusion_steps, s.reuse_order, s.budget) == (k, order, budget):
+                return s
+        return None
+
+    def with_schedule(self, schedule: Schedule) -> BranchCalibration:
+        """A copy with ``schedule`` in place of any for the same (K, order, budget)."""
+        key = (schedule.diffusion_steps, schedule.reuse_order, schedule.budget)
+        kept = [s for s in self.schedules if (s.diffusion_steps, s.reuse_order, s.budget) != key]
+        return replace(self, schedules=[*kept, schedule])
 
     def density(self, order: int, times: np.ndarray) -> np.ndarray:
         """The computed steps a unit of t deserves at ``times``, for a reuse rule of ``order``: the
@@ -69,6 +132,8 @@ class BranchCalibration:
         }
         if self.teacache is not None:
             out["teacache"] = self.teacache
+        if self.schedules:
+            out["schedules"] = [s.as_dict() for s in self.schedules]
         return out
 
     @classmethod
@@ -78,6 +143,7 @@ class BranchCalibration:
             log_norm=[float(v) for v in d["log_norm"]],
             roughness={int(q): [float(x) for x in v] for q, v in d["roughness"].items()},
             teacache=None if d.get("teacache") is None else [float(v) for v in d["teacache"]],
+            schedules=[Schedule.from_dict(v) for v in d.get("schedules", [])],
         )
 
 

@@ -207,8 +207,11 @@ def place_steps(times: np.ndarray, density: np.ndarray, n: int, keep_first: int,
 
 
 class FixedPolicy(MaskPolicy):
-    """A schedule calibrated offline (SCM-style): ``budget`` computed steps placed by the calibrated
-    error density of the reuse rule (:func:`place_steps`), the same for every sample and scene."""
+    """A schedule calibrated offline (SCM-style), the same for every sample and scene: the searched
+    mask of the calibration for this K, reuse rule and ``budget`` where it has one and the request
+    names neither ``keep_first`` nor ``keep_last`` (:class:`~disk.orchestration.calibration.Schedule`),
+    else ``budget`` computed steps placed by the calibrated error density of the reuse rule
+    (:func:`place_steps`)."""
 
     name = "fixed"
 
@@ -216,8 +219,16 @@ class FixedPolicy(MaskPolicy):
         super().__init__(config)
         s = self.settings
         assert s.budget is not None
-        dens = calibration.density(config.reuse_order, times)
-        self.mask = place_steps(times, dens, s.budget, s.keep_first, s.keep_last)
+        searched = None
+        if config.keep_first is None and config.keep_last is None:
+            searched = calibration.schedule(self.k, config.reuse_order, s.budget)
+        if searched is not None:
+            self.mask = np.zeros(self.k, dtype=bool)
+            self.mask[searched.steps] = True
+        else:
+            dens = calibration.density(config.reuse_order, times)
+            self.mask = place_steps(times, dens, s.budget, s.keep_first, s.keep_last)
+        self.searched = searched is not None
 
 
 # teacache: a relative input change above this always computes (see TeaCachePolicy.own)
