@@ -138,3 +138,15 @@ def test_bad_arguments_exit_2(capsys, args, needle):
     with pytest.raises(SystemExit) as e:
         policies.main(args)
     assert e.value.code == 2 and needle in capsys.readouterr().err
+
+
+def test_the_budget_rows_at_disks_cost_and_at_a_third_of_it():
+    from disk.evaluation.policies import disk_budget, third_budget_specs
+
+    disk = {"trajectory": 28.2, "vision": 30.5}
+    assert disk_budget(disk) == 29  # <= DISK's evaluations + 1 on both branches
+    labels = [s.label for s in third_budget_specs(PolicyEvalConfig(), disk)]
+    assert "fixed budget=29 (DISK's), linear" in labels and "error_control budget=29 (DISK's), linear" in labels
+    assert "fixed budget=9 (DISK / 3), linear" in labels
+    # a budget the grid runs already is not run twice
+    assert not any("budget=30" in v.label for v in third_budget_specs(PolicyEvalConfig(), {"trajectory": 29.5, "vision": 31}))

@@ -103,7 +103,7 @@ def test_disk_calibrate_searches_the_masks_and_fixed_then_computes_them(tmp_path
                  "--search-seconds", "20", "--out", str(out)]) == 0
     cal = load_calibration("analytic", str(out))
     assert cal is not None
-    assert cal.meta["search"]["budgets"] == [3, 4] and cal.meta["search"]["samples"] == 2
+    assert cal.meta["searches"][-1]["budgets"] == [3, 4] and cal.meta["searches"][-1]["samples"] == 2
     assert cal.meta["scenes"] == [1_900_000]  # the measurements kept from --from
     for b in ("trajectory", "vision"):
         for n in (3, 4):

@@ -324,16 +324,20 @@ def calibrate(
     }
     t1 = time.perf_counter()
     cal = search_schedules(model, cal, cases, search_budgets, search_reuse, search_seconds, log)
-    cal.meta["search"] = {
-        "command": command,
-        "scenes": seeds,
-        "rollout_steps": steps,
-        "samples": int(len(rows)),
-        "reuse": search_reuse,
-        "budgets": list(search_budgets),
-        "seconds_each": search_seconds,
-        "seconds": round(time.perf_counter() - t1, 1),
-    }
+    # every search that made or moved the masks, oldest first
+    cal.meta["searches"] = [
+        *cal.meta.get("searches", []),
+        {
+            "command": command,
+            "scenes": seeds,
+            "rollout_steps": steps,
+            "samples": int(len(rows)),
+            "reuse": search_reuse,
+            "budgets": list(search_budgets),
+            "seconds_each": search_seconds,
+            "seconds": round(time.perf_counter() - t1, 1),
+        },
+    ]
     return cal
 
 

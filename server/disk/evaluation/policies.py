@@ -89,6 +89,8 @@ class PolicyEvalConfig:
     # fixed: the same budgets with these reuse rules placed by the calibrated density (keeping the
     # policy's first / last steps) beside the searched masks the calibration holds for them
     density_reuses: tuple = ("linear",)
+    # fixed and error_control at DISK's measured cost (+ target a's slack), with these reuse rules
+    disk_cost_reuses: tuple = ("linear",)
     # the threshold sweep of each adaptive policy beside its default (each reads its own scale of
     # threshold; the defaults, docs/policies.md: teacache 0.05, magcache 0.06, first_block 0.08,
     # error_control 0.03)
@@ -130,6 +132,7 @@ QUICK: dict[str, Any] = dict(
     budget_fractions=(0.3,),
     budget_reuses=("linear",),
     density_reuses=(),
+    disk_cost_reuses=(),
     thresholds={"teacache": (0.2,), "magcache": (0.12,), "error_control": (0.03,)},
     scaling_ks=(10, 20),
     scaling_scenes=2,
@@ -194,14 +197,33 @@ def third_budget(disk_evals: dict) -> int:
     return max(1, math.floor(min(disk_evals.values()) * TARGET_B_SHARE))
 
 
+def disk_budget(disk_evals: dict) -> int:
+    """The largest budget within target (a)'s cost: DISK's evaluations + the slack, on its cheaper branch."""
+    return max(1, math.floor(min(disk_evals.values()) + TARGET_A_SLACK))
+
+
 def third_budget_specs(cfg: PolicyEvalConfig, disk_evals: dict) -> list[PolicySpec]:
-    """The budget policies at a third of DISK's measured evaluations (target b), unless the grid has it."""
+    """The budget policies at a third of DISK's measured evaluations (target b) and at DISK's own
+    (target a, the reuse rules of ``disk_cost_reuses``), each unless the grid has it."""
+    grid = cfg.of_k(cfg.budget_fractions)
     n = third_budget(disk_evals)
-    if n in cfg.of_k(cfg.budget_fractions):
-        return []
-    return [
-        budget_spec(p, n, r, " (DISK / 3)") for p in OTHER_POLICIES if p in BUDGET_POLICIES for r in cfg.budget_reuses
-    ]
+    out = []
+    if n not in grid:
+        out += [
+            budget_spec(p, n, r, " (DISK / 3)")
+            for p in OTHER_POLICIES
+            if p in BUDGET_POLICIES
+            for r in cfg.budget_reuses
+        ]
+    m = min(disk_budget(disk_evals), cfg.diffusion_steps)
+    if m not in grid and m != n:
+        out += [
+            budget_spec(p, m, r, " (DISK's)")
+            for p in OTHER_POLICIES
+            if p in BUDGET_POLICIES
+            for r in cfg.disk_cost_reuses
+        ]
+    return out
 
 
 def scaling_specs() -> list[PolicySpec]:
@@ -404,7 +426,7 @@ def compare(
         if key not in done:  # the same configuration under two labels runs once
             done[key] = attempt(runner, engine, context, sp, k, s)
         o = outcomes[sp.label] = done[key]
-        if sp.label == BASELINE and isinstance(o, Outcome):  # target (b): the budget at a third of DISK's
+        if sp.label == BASELINE and isinstance(o, Outcome):  # targets (a), (b): budgets at DISK's cost and a third
             b = o
             extra = third_budget_specs(cfg, {br: float(b.run.evals[br].mean()) for br in BRANCHES})
             queue += [e for e in extra if e.label not in families]
