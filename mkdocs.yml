@@ -40,3 +40,4 @@ nav:
       - "2026-12-21/22: an AVX2 host, three runs": notes/2026-12-21-avx2-host-runs.md
       - "2026-12-23: step policies' defaults": notes/2026-12-23-step-policies.md
       - "2026-12-24: continuous batching in Triton": notes/2026-12-24-triton-batching.md
+      - "2026-12-24: fixed's searched masks": notes/2026-12-24-searched-masks.md
