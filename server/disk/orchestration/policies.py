@@ -228,7 +228,6 @@ class FixedPolicy(MaskPolicy):
         else:
             dens = calibration.density(config.reuse_order, times)
             self.mask = place_steps(times, dens, s.budget, s.keep_first, s.keep_last)
-        self.searched = searched is not None
 
 
 # teacache: a relative input change above this always computes (see TeaCachePolicy.own)
