@@ -390,6 +390,7 @@ def cost_table(cost_res: dict) -> list[str]:
 
 
 def render(res: dict, meta: dict) -> str:
+    from ..reporting import provenance
     from .report import fmt_steal
 
     cost_res = res["cost"]
@@ -397,10 +398,7 @@ def render(res: dict, meta: dict) -> str:
         f"<!-- bench:{SECTION}:start -->",
         "## Closed-loop driving over WebSocket (`make bench`: `python -m disk.bench.drive`)",
         "",
-        f"- machine: {meta['machine']}",
-        f"- command: `{meta['command']}`",
-        f"- date: {meta['date']}",
-        f"- commit: {meta['commit']}",
+        *provenance(meta["command"], meta),
         f"- steal: {fmt_steal(res.get('steal'))}",
         "",
         f"One gateway (`disk serve`, embedded batched engine at its default threads, model {res['model']}) in a "

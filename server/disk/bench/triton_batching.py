@@ -227,6 +227,7 @@ def run(
 
 
 def render(res: dict, meta: dict) -> str:
+    from ..reporting import provenance
     from .report import fmt_steal
 
     cells = res["cells"]
@@ -235,10 +236,7 @@ def render(res: dict, meta: dict) -> str:
         f"<!-- bench:{SECTION}:start -->",
         "## Continuous batching through Triton (`make bench`: `python -m disk.bench.triton_batching`)",
         "",
-        f"- machine: {meta['machine']}",
-        f"- command: `{meta['command']}`",
-        f"- date: {meta['date']}",
-        f"- commit: {meta['commit']}",
+        *provenance(meta["command"], meta),
         f"- steal: {fmt_steal(res.get('steal'))}",
         "",
         f"Tiny model, K = 100, one Triton server at the shipped default configuration (each network model one "
