@@ -86,8 +86,8 @@ def embedded_run(seed, batch, steps, config=None):
     import torch
 
     from disk.orchestration import RolloutEngine
-    from disk.schemas import DiskConfig
     from disk.world import scene_contexts
+    from disk_client.protocol import DiskConfig
 
     model = load_world_model("analytic").model
     config = config if config is not None else DiskConfig()

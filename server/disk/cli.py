@@ -17,10 +17,11 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
+from disk_client.errors import describe_validation_error
 from disk_client.flags import add_model_flags, given, namer
+from disk_client.protocol import CALIBRATED_POLICIES, DiskConfig, RolloutRequest
 
 from .models.registry import ROLLOUT_MODELS
-from .schemas import CALIBRATED_POLICIES, DiskConfig, RolloutRequest, describe_validation_error
 from .settings import Settings, get_settings
 
 # the request fields and service settings ``disk rollout`` takes (its DISK settings: every field)
@@ -149,7 +150,8 @@ def cmd_rollout(parser: argparse.ArgumentParser, args: argparse.Namespace) -> in
 
     from .models import load_world_model
     from .orchestration import build_trace, write_trace
-    from .service import InvalidRequest, RolloutService
+    from .service import RolloutService
+    from .service_rules import InvalidRequest
 
     if settings.threads:
         torch.set_num_threads(settings.threads)

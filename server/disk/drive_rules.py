@@ -10,10 +10,10 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import ValidationError
 
+from disk_client.errors import describe_validation_error
 from disk_client.protocol import DRIVE_MESSAGES
 
 from .drive_store import SessionRefused
-from .schemas import describe_validation_error
 from .service_rules import InvalidRequest
 from .sessions import SessionsUnavailable
 

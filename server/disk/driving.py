@@ -25,13 +25,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from disk_client.protocol import DriveClosed, DriveOpen, DriveOpened, DriveScore
+from disk_client.protocol import BRANCHES, DiskConfig, DriveClosed, DriveOpen, DriveOpened, DriveScore, RolloutRequest
 
 from .drive_rules import Stepped
 from .drive_store import DriveStore, SessionRefused, holding, no_session
 from .orchestration import RolloutState, StepResult
 from .orchestration.trace import step_info
-from .schemas import BRANCHES, DiskConfig, RolloutRequest
 from .service import RolloutService
 from .service_rules import InvalidRequest
 from .sessions import SessionsUnavailable
@@ -109,7 +108,7 @@ class Drive:
 
     def path(self) -> np.ndarray:
         """The driven path ``[T, 3]``: poses relative to the start frame (the motions integrated)."""
-        from .world.geometry import integrate_deltas
+        from disk_client.geometry import integrate_deltas
 
         if not self.motions:
             return np.zeros((0, 3))

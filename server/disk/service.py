@@ -16,10 +16,11 @@ from typing import TYPE_CHECKING, Literal
 
 import torch
 
+from disk_client.protocol import RolloutRequest, SeedState, conflicting_scenario_fields
+
 from .models.base import WorldModel
 from .orchestration import Cancelled, Networks, RolloutEngine, RolloutState, StepResult
-from .schemas import RolloutRequest, SeedState, conflicting_scenario_fields
-from .service_rules import InvalidRequest, choose_seed_states  # and re-exported: disk.service.InvalidRequest
+from .service_rules import InvalidRequest, choose_seed_states
 from .sessions import MemorySessionStore, SessionStore
 from .settings import Settings, get_settings
 

@@ -1,10 +1,10 @@
 """The rollout service's rules that need no engine (no torch): what a refused or a cancelled request
-raises, and what seeds a request's first step. :mod:`disk.service` uses and re-exports them; the gateway in front of
-Triton imports them from here, so that it loads no torch."""
+raises, and what seeds a request's first step. :mod:`disk.service` and the gateway in front of
+Triton use them from here (the gateway so that it loads no torch)."""
 
 from __future__ import annotations
 
-from .schemas import RolloutRequest, SeedState
+from disk_client.protocol import RolloutRequest, SeedState
 
 
 class Cancelled(Exception):

@@ -10,7 +10,7 @@ Two stores behind one interface, :class:`SessionStore`:
 - :class:`MemorySessionStore`: in the process (the default; one gateway or one Triton server).
 - :class:`RedisSessionStore`: in Redis (``session_url = redis://host:port/db``), shared by every
   gateway replica, so a session begun on one continues on another. The summaries are stored as the
-  wire model (:class:`~disk.schemas.SeedState` as JSON). When Redis cannot be reached a session
+  wire model (:class:`~disk_client.protocol.SeedState` as JSON). When Redis cannot be reached a session
   request fails with :class:`SessionsUnavailable` (the gateway answers 503); requests without a
   session never touch the store.
 
@@ -44,7 +44,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 from pydantic import ValidationError
 
-from .schemas import SeedState
+from disk_client.protocol import SeedState
 
 log = logging.getLogger(__name__)
 

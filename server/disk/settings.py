@@ -13,7 +13,7 @@ from typing import Literal, cast
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from .schemas import MAX_BATCH, MAX_ROLLOUT_STEPS
+from disk_client.protocol import MAX_BATCH, MAX_ROLLOUT_STEPS
 
 
 class Settings(BaseSettings):
@@ -261,7 +261,7 @@ class Settings(BaseSettings):
         return v
 
     def request_limits(self, context_frames: int | None = None) -> dict:
-        """The validation context of a rollout request (``disk.schemas``): this server's limits."""
+        """The validation context of a rollout request (``disk_client.protocol``): this server's limits."""
         out = {"max_rollout_steps": self.max_rollout_steps, "max_batch": self.max_batch}
         if context_frames is not None:
             out["context_frames"] = context_frames

@@ -1,38 +1,16 @@
-"""The output writers (frames, videos, skip-pattern figures, trajectory plots, overlays) live in the
-client's distribution, :mod:`disk_client.viz`, so that ``disk-client rollout`` writes the same
-files as ``disk rollout`` without the server; re-exported here for the server's modules, beside the
-one writer that needs the world (:func:`render_scene`)."""
+"""A world scene written to files (:func:`render_scene`: its frames as PNGs and an animated GIF).
+The other output writers (frames, videos, skip-pattern figures, trajectory plots, overlays) are the
+client's, :mod:`disk_client.viz`, so that ``disk-client rollout`` writes the same files as
+``disk rollout`` without the server."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from disk_client.viz import (
-    frame_with_trajectory,
-    plot_skip_pattern,
-    plot_trajectory,
-    save_frames_png,
-    save_gif,
-    save_video,
-    to_uint8,
-    upscale,
-)
+from disk_client.viz import save_frames_png, save_gif
 
 from .world import Scene
-
-__all__ = [
-    "to_uint8",
-    "upscale",
-    "save_frames_png",
-    "save_gif",
-    "save_video",
-    "plot_skip_pattern",
-    "plot_trajectory",
-    "frame_with_trajectory",
-    "RenderedScene",
-    "render_scene",
-]
 
 
 # -- a world scene to files -----------------------------------------------------------------------

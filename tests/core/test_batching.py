@@ -26,9 +26,9 @@ import torch
 from disk.models.registry import load_world_model
 from disk.orchestration import Cancelled
 from disk.orchestration.batching import Batcher, BatchingNetworks
-from disk.schemas import DiskConfig, RolloutRequest
 from disk.service import RolloutService
 from disk.settings import Settings
+from disk_client.protocol import DiskConfig, RolloutRequest
 
 ATOL = 1e-4  # latents, batched vs alone (float32, batch-dependent CPU kernels)
 TRAJ_ATOL = 2e-3  # trajectories [m, deg], batched vs alone (the motion input amplifies last-bit differences)

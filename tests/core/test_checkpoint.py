@@ -10,8 +10,8 @@ import torch
 from disk.models import load_world_model
 from disk.models.registry import packaged_checkpoint
 from disk.orchestration import RolloutEngine
-from disk.schemas import DiskConfig
 from disk.world import make_scenes, split_seeds, stacked_context
+from disk_client.protocol import DiskConfig
 
 CKPT = packaged_checkpoint("tiny")
 pytestmark = pytest.mark.skipif(CKPT is None, reason="no trained tiny checkpoint in disk/weights/")

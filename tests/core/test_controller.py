@@ -17,7 +17,7 @@ from disk.orchestration.controller import (
     seed_parameters,
     uniform_compute_steps,
 )
-from disk.schemas import DiskConfig
+from disk_client.protocol import DiskConfig
 
 
 def reference(diffs, W, theta, C, eps, force=None):
@@ -265,4 +265,4 @@ def test_gate_force_forwards_only_the_named_parts():
     assert gate_force("trajectory_to_vision", rec) is rec.safety  # the paper's gate: sigma as it is
     assert torch.equal(gate_force("trajectory_to_vision_cap", rec), rec.parts["cap"])
     assert torch.equal(gate_force("trajectory_to_vision_warmup_stall", rec), rec.parts["warmup"] | rec.parts["stall"])
-    assert set(GATE_FLAGS) == set(__import__("typing").get_args(__import__("disk.schemas", fromlist=["Gate"]).Gate))
+    assert set(GATE_FLAGS) == set(__import__("typing").get_args(__import__("disk_client.protocol", fromlist=["Gate"]).Gate))

@@ -18,8 +18,8 @@ from disk.orchestration.calibration import BranchCalibration, Calibration, load_
 from disk.orchestration.controller import BranchRecord
 from disk.orchestration.policies import place_steps, resolve
 from disk.orchestration.trace import build_trace, replay_trace
-from disk.schemas import DiskConfig, RolloutRequest, SeedState
 from disk.world import make_scenes, split_seeds, stacked_context
+from disk_client.protocol import DiskConfig, RolloutRequest, SeedState
 
 
 def _ctrl(config: DiskConfig, batch: int = 1, grid=None, calibration=None, theta: float = 0.01):

@@ -17,11 +17,11 @@ import pytest
 
 from disk.gateway.backends import EmbeddedBackend
 from disk.models import load_world_model
-from disk.schemas import RolloutRequest
 from disk.service import InvalidRequest, RolloutService
 from disk.settings import Settings
 from disk.world import scene_contexts
 from disk.world.worker import RenderPool, RenderTimeout, RenderWorker
+from disk_client.protocol import RolloutRequest
 
 SIZE = (64, 128)
 

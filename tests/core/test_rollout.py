@@ -6,10 +6,9 @@ import math
 import pytest
 import torch
 
-from disk.orchestration import RolloutEngine, build_trace, replay_trace
-from disk.schemas import DiskConfig
-
 from conftest import synthetic_context
+from disk.orchestration import RolloutEngine, build_trace, replay_trace
+from disk_client.protocol import DiskConfig
 
 
 def rollout(model, config, steps=4, batch=3, seeds=None, seed_states=None, ctx_seed=0):

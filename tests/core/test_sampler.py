@@ -6,15 +6,14 @@ import math
 import pytest
 import torch
 
+from conftest import synthetic_context
 from disk.models.base import gather_cond
 from disk.models.schedule import shift_mu, time_grid
 from disk.orchestration import BranchController, euler_sample, run_sync, sample_branch
 from disk.orchestration.controller import uniform_compute_steps
 from disk.orchestration.rollout import initial_noise
 from disk.orchestration.sampler import Cancelled
-from disk.schemas import DiskConfig
-
-from conftest import synthetic_context
+from disk_client.protocol import DiskConfig
 
 
 def test_time_grid_endpoints_and_shift():

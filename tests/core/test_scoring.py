@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
-from disk.world import Scene, relative
+from disk.world import Scene
 from disk.world.scoring import score_path
+from disk_client.geometry import relative
 
 
 @pytest.fixture(scope="module")

@@ -13,11 +13,10 @@ from disk.cli import build_parser as disk_parser
 from disk.cli import main as disk_main
 from disk.gateway.app import create_app
 from disk.gateway.backends import Backend
-from disk.schemas import DiskConfig, RolloutRequest
 from disk.settings import Settings
 from disk_client.cli import build_parser as client_parser
 from disk_client.flags import field_name, flag_of
-from disk_client.protocol import POLICY_SETTINGS
+from disk_client.protocol import POLICY_SETTINGS, DiskConfig, RolloutRequest
 
 
 def sub(parser, name) -> argparse.ArgumentParser:

@@ -6,8 +6,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from disk.world import Camera, Scene, integrate_deltas
+from disk.world import Camera, Scene
 from disk_client import viz
+from disk_client.geometry import integrate_deltas
 
 PNG = b"\x89PNG\r\n\x1a\n"
 GIF = (b"GIF89a", b"GIF87a")

@@ -4,17 +4,13 @@ import numpy as np
 import pytest
 
 from disk.viz import render_scene
+from disk_client.geometry import compose, deltas_from_relative, integrate_deltas, inverse, relative
 from disk.world import (
     PALETTES,
     SCENARIOS,
     SPLITS,
     Camera,
     Scene,
-    compose,
-    deltas_from_relative,
-    integrate_deltas,
-    inverse,
-    relative,
     split_of,
     split_seeds,
 )
@@ -251,7 +247,7 @@ def test_vehicles_are_rendered_where_projected():
 
 
 def test_ground_truth_never_hits_vehicles():
-    from disk.world import boxes_overlap
+    from disk_client.geometry import boxes_overlap
 
     for seed in range(6):
         scene = Scene.from_scenario("traffic", seed, num_frames=200)

@@ -18,7 +18,7 @@ from disk.models.epona.convert import main as convert_main
 from disk.models.epona.model import EponaWorldModel
 from disk.orchestration import RolloutEngine
 from disk.orchestration.rollout import initial_noise
-from disk.schemas import DiskConfig
+from disk_client.protocol import DiskConfig
 from epona_ref import no_cuda, reference
 
 K = 6  # diffusion steps of the rollout-step test (the reference's num_sampling_steps)

@@ -17,9 +17,9 @@ from disk.models.epona.checkpoint import save_epona_checkpoint
 from disk.models.epona.config import SMALL
 from disk.models.epona.model import EponaWorldModel, build_epona_model
 from disk.orchestration import RolloutEngine
-from disk.schemas import DiskConfig
 from disk.settings import Settings
 from disk.world import Scene
+from disk_client.protocol import DiskConfig
 
 SETTINGS = {"diffusion_steps": 10}
 
@@ -80,9 +80,9 @@ def test_triton_streams_equal_the_embedded_engine(ckpt, tmp_path):
 def test_the_gateway_serves_the_checkpoint(ckpt):
     pytest.importorskip("fastapi")
     import httpx
-    from gateway_server import Gateway
 
     from disk.gateway.server import build_app
+    from gateway_server import Gateway
 
     app = build_app(Settings(model="epona", checkpoint=str(ckpt), backend="embedded"))
     with Gateway(app) as g:

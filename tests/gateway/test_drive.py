@@ -13,17 +13,16 @@ import torch
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
-from disk.drive_store import SessionRefused, MemoryDriveStore, RedisDriveStore
+from disk.drive_store import MemoryDriveStore, RedisDriveStore, SessionRefused
 from disk.driving import Drive, DriveService
 from disk.gateway.app import create_app
 from disk.gateway.backends import EmbeddedBackend
 from disk.models import load_world_model
 from disk.orchestration import RolloutEngine, run_sync
 from disk.orchestration.trace import build_trace, replay_trace, step_event
-from disk.schemas import DiskConfig
 from disk.service import RolloutService
 from disk.world import scene_contexts
-from disk_client.protocol import DriveOpen
+from disk_client.protocol import DiskConfig, DriveOpen
 from gateway_server import Gateway, gateway_metric, settings
 from redis_server import RedisServer
 

@@ -15,9 +15,9 @@ from PIL import Image
 from disk.gateway.app import create_app
 from disk.gateway.backends import EmbeddedBackend
 from disk.models import load_world_model
-from disk.schemas import Policy
 from disk.service import RolloutService
 from disk.world import Scene
+from disk_client.protocol import Policy
 from gateway_server import Gateway, decisions_of, embedded_backend, embedded_run, settings
 from prom import metric
 from sse import sse_blocks, sse_events

@@ -4,10 +4,10 @@ OpenAPI document with its security schemes, headers and examples."""
 
 import httpx
 import pytest
-from gateway_server import Gateway, embedded_backend, settings
 
 from disk.gateway.app import PUBLIC_ROUTES, create_app
-from disk.schemas import RolloutBody
+from disk_client.protocol import RolloutBody
+from gateway_server import Gateway, embedded_backend, settings
 
 
 @pytest.fixture(scope="module")

@@ -20,22 +20,33 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings as hsettings, strategies as st
+from hypothesis import HealthCheck, given
+from hypothesis import settings as hsettings
+from hypothesis import strategies as st
 from PIL import Image
 from pydantic import ValidationError
-from gateway_server import Gateway
-from sse import sse_events, strict_json
 
 from disk.gateway.app import create_app, decode_frame
 from disk.gateway.backends import Backend, EmbeddedBackend, StepEvent
 from disk.models import load_world_model
-from disk.schemas import (MAX_BATCH, MAX_DIFFUSION_STEPS, MAX_ERROR_CHARS, MAX_POSE_ABS, MAX_PROBLEMS, DiskConfig,
-                          RolloutBody, RolloutRequest, describe_validation_error, json_value_bound)
-from disk.service import InvalidRequest, RolloutService
+from disk.service import RolloutService
+from disk.service_rules import InvalidRequest
 from disk.settings import Settings
 from disk.world import Scene
+from disk_client.errors import MAX_ERROR_CHARS, MAX_PROBLEMS, describe_validation_error
+from disk_client.protocol import (
+    MAX_BATCH,
+    MAX_DIFFUSION_STEPS,
+    MAX_POSE_ABS,
+    DiskConfig,
+    RolloutBody,
+    RolloutRequest,
+    json_value_bound,
+)
 from disk_client.triton import parameters
+from gateway_server import Gateway
 from hostile_cases import NAN, cases
+from sse import sse_events, strict_json
 
 ROLLOUTS = "/v1/rollouts"
 

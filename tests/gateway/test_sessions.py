@@ -5,11 +5,11 @@ import time
 
 import httpx
 import pytest
-from redis_server import RedisServer
 
-from disk.schemas import BranchSummary, SeedState
 from disk.sessions import MemorySessionStore, RedisSessionStore, SessionsUnavailable, open_session_store
 from disk.settings import Settings
+from disk_client.protocol import BranchSummary, SeedState
+from redis_server import RedisServer
 
 
 def state(rho):
@@ -123,9 +123,8 @@ def test_a_hung_redis_costs_session_requests_a_short_wait_and_the_others_nothing
     import signal
     import threading
 
-    from gateway_server import Gateway, embedded_backend, settings
-
     from disk.gateway.app import create_app
+    from gateway_server import Gateway, settings
 
     with RedisServer() as r:
         s = settings(session_url=r.url, session_timeout_s=0.5, session_breaker_s=2.0)
@@ -210,12 +209,11 @@ def run(gw, **body):
 
 @pytest.mark.redis
 def test_two_gateways_share_sessions_in_redis_and_redis_down_is_503_for_sessions_only():
-    from gateway_server import Gateway, embedded_backend, settings
-
     from disk.gateway.app import create_app
     from disk.gateway.backends import EmbeddedBackend
     from disk.models import load_world_model
     from disk.service import RolloutService
+    from gateway_server import Gateway, embedded_backend, settings
 
     def gateway(s, store):
         svc = RolloutService(load_world_model("analytic").model, settings=s, sessions=store)

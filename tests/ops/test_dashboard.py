@@ -128,7 +128,7 @@ def test_panel_queries_name_exported_metrics_labels_and_values():
     """Without a Prometheus: every DISK metric a panel queries is exported (by the gateway or Triton's
     orchestrator), every label it matches, groups by or shows in the legend is one of that metric's, and
     every value it matches exactly is exported; the policy panels cover the policies exactly."""
-    from disk.schemas import Policy
+    from disk_client.protocol import Policy
 
     exported = {**gateway_series(), **triton_series()}
     scrape = {"job", "instance"}  # Prometheus adds them to every series

@@ -16,7 +16,7 @@ from disk.evaluation.report import figure, render, result_command
 from disk.evaluation.runner import evaluate, main
 from disk.evaluation.running import decision_counts, seam_ratio
 from disk.orchestration.controller import BranchController
-from disk.schemas import DiskConfig
+from disk_client.protocol import DiskConfig
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -81,7 +81,7 @@ def test_gateway_diffusion_steps_by_decision_and_the_deprecated_evaluations():
 
     from disk.gateway.app import create_app
     from disk.gateway.metrics import DECISIONS, POLICIES
-    from disk.schemas import BRANCHES
+    from disk_client.protocol import BRANCHES
     from gateway_server import Gateway, embedded_backend, settings
 
     new, old = "disk_gateway_diffusion_steps_total", "disk_gateway_network_evaluations_total"
@@ -134,8 +134,8 @@ def test_triton_diffusion_steps_by_decision_and_the_deprecated_evaluations():
     from backend_stub import over_stub
     from disk.models import load_world_model
     from disk.orchestration import RolloutEngine
-    from disk.schemas import BRANCHES, DiskConfig, Policy
     from disk.world import scene_contexts
+    from disk_client.protocol import BRANCHES, DiskConfig, Policy
 
     helps: dict = {}
     counters: dict = {}

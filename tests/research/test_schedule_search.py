@@ -12,7 +12,7 @@ import torch
 from disk.models.schedule import time_grid
 from disk.orchestration import BranchController
 from disk.orchestration.calibration import BranchCalibration, Calibration, Schedule, load_calibration
-from disk.schemas import DiskConfig
+from disk_client.protocol import DiskConfig
 
 
 def _cal(k: int, schedules=()) -> BranchCalibration:

@@ -27,9 +27,9 @@ from disk.bench.triton_sizing import (
 from disk.models import load_world_model
 from disk.orchestration import RolloutEngine
 from disk.orchestration.trace import step_info
-from disk.schemas import DiskConfig
 from disk.triton.launcher import DEFAULT_MODEL_REPOSITORY
 from disk_client import protocol as P
+from disk_client.protocol import DiskConfig
 from disk_client.step import Step
 
 K = 8
@@ -120,7 +120,7 @@ def test_overheads_are_taken_against_the_embedded_row_of_the_threads_triton_comp
     ) / (2 * K)
     assert f"Triton minus embedded at {n} threads (as Triton's networks computed: `threads_alone`), over {2 * K} evaluations): **{1000 * per_eval:.2f} ms**" in text
     assert "the stricter comparison" not in text and f"computed these lone rollouts at {n} (`threads_alone`)" in text
-    assert f"networks and the decoder of a rollout that is the orchestrator's only one" in text
+    assert "networks and the decoder of a rollout that is the orchestrator's only one" in text
 
 
 @pytest.mark.slow

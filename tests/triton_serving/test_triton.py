@@ -14,9 +14,9 @@ pytest.importorskip("tritonclient.grpc")
 
 from disk.models import load_world_model  # noqa: E402
 from disk.orchestration import RolloutEngine, replay_trace  # noqa: E402
-from disk.schemas import DiskConfig, Policy  # noqa: E402
 from disk.triton.launcher import TritonServer  # noqa: E402
 from disk.world import Scene, scene_contexts  # noqa: E402
+from disk_client.protocol import DiskConfig, Policy  # noqa: E402
 from disk_client.triton import RolloutError, assemble_trace, stream_rollout  # noqa: E402
 from prom import metric, metrics  # noqa: E402
 

@@ -18,9 +18,10 @@ from disk.models import load_world_model  # noqa: E402
 from disk.orchestration import LocalNetworks, run_sync  # noqa: E402
 from disk.orchestration.controller import BranchRecord, seed_parameters  # noqa: E402
 from disk.orchestration.rollout import BranchSampling  # noqa: E402
-from disk.schemas import DiskConfig  # noqa: E402
 from disk.triton import protocol as P  # noqa: E402
 from disk.triton.launcher import TritonServer  # noqa: E402
+from disk_client import protocol as wire  # noqa: E402
+from disk_client.protocol import DiskConfig  # noqa: E402
 from disk_client.triton import stream_rollout  # noqa: E402
 from prom import metric, metrics  # noqa: E402
 
@@ -221,7 +222,7 @@ def test_a_rollout_cancelled_within_a_branch_stops_there_and_the_other_goes_on(s
     client.start_stream(callback=lambda result, error: None)
     try:
         client.async_stream_infer(
-            P.ROLLOUT_MODEL,
+            wire.ROLLOUT_MODEL,
             [],
             parameters=parameters({"steps": 3, "seed": 6, "diffusion_steps": 1000, "policy": "none"}),
             request_id="cancel-in-branch",

@@ -21,6 +21,7 @@ pytest.importorskip("tritonclient.grpc")
 from disk.orchestration import Cancelled  # noqa: E402
 from disk.triton import protocol as P  # noqa: E402
 from disk.triton.launcher import TritonServer  # noqa: E402
+from disk_client import protocol as wire  # noqa: E402
 from disk_client.triton import parameters, stream_rollout  # noqa: E402
 from prom import metric, metrics  # noqa: E402
 
@@ -59,7 +60,7 @@ def test_a_cancelled_rollout_ends_with_a_cancelled_error_and_the_server_keeps_se
     client.start_stream(callback=lambda result, error: results.put((result, error)))
     try:
         client.async_stream_infer(
-            P.ROLLOUT_MODEL,
+            wire.ROLLOUT_MODEL,
             [],
             parameters=parameters({"steps": STEPS, "batch": 4, "seed": 0}),
             enable_empty_final_response=True,
@@ -68,7 +69,7 @@ def test_a_cancelled_rollout_ends_with_a_cancelled_error_and_the_server_keeps_se
         for _ in range(2):  # two rollout steps, then the client cancels
             result, error = results.get(timeout=120)
             assert error is None, error
-            assert result.as_numpy(P.OUT_STEP) is not None
+            assert result.as_numpy(wire.OUT_STEP) is not None
         client.stop_stream(cancel_requests=True)
         after: list = []
         while not results.empty():
@@ -142,7 +143,7 @@ def run_backend(monkeypatch, message):
     many servers it was sent to, the backend's events, the first server and its channel then."""
     import disk_client.triton
     from disk.gateway.triton_backend import TritonBackend
-    from disk.schemas import RolloutRequest
+    from disk_client.protocol import RolloutRequest
 
     calls: list = []
     monkeypatch.setattr(disk_client.triton, "astream_rollout", fake_stream(message, calls))

@@ -17,13 +17,14 @@ from pathlib import Path
 
 import torch
 
+from disk_client.protocol import DiskConfig
+
 from ..models import load_world_model
 from ..models.analytic import AnalyticWorldModel
 from ..models.poses import normalize_poses
 from ..orchestration import RolloutEngine
 from ..orchestration.rollout import initial_noise
 from ..reporting import machine, write_section
-from ..schemas import DiskConfig
 from ..world import scene_contexts
 from . import triton as triton_bench
 

@@ -167,8 +167,9 @@ def time_networks(model: EponaWorldModel, batches, reps: int, deadline: float) -
 
 
 def rollout_steps(model: EponaWorldModel, k: int, steps: int) -> dict:
+    from disk_client.protocol import DiskConfig
+
     from ..orchestration import RolloutEngine
-    from ..schemas import DiskConfig
 
     engine = RolloutEngine(model)
     cfg = model.config

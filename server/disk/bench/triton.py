@@ -31,10 +31,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from disk_client.protocol import DiskConfig
+
 from ..evaluation.stats import Estimate, bootstrap
 from ..models import load_world_model
 from ..orchestration import RolloutEngine
-from ..schemas import DiskConfig
 from ..world import scene_contexts
 from .report import STEAL_NOTE, cpu_counters, fmt_steal, steal_share
 from .triton_sizing import (

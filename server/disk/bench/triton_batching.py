@@ -104,10 +104,11 @@ def closed_loop(run_one: Callable[[int], int], users: int, rollouts: int, serial
 def _embedded(steps: int) -> tuple[Callable[..., int], Callable[[], None]]:
     """``run_one(seed, settings)`` over one embedded batched backend (its own event loop thread), and
     its close; ``settings``: the rollout's DISK settings."""
+    from disk_client.protocol import RolloutRequest
+
     from ..gateway.backends import EmbeddedBackend
     from ..models import load_world_model
     from ..orchestration.rollout import LocalNetworks
-    from ..schemas import RolloutRequest
     from ..service import RolloutService
 
     def make():

@@ -29,6 +29,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from disk_client.protocol import BRANCHES, CALIBRATED_POLICIES, DiskConfig
+
 from ..models import load_world_model
 from ..models.base import Cond
 from ..orchestration import LocalNetworks, RolloutEngine
@@ -42,7 +44,6 @@ from ..orchestration.calibration import (
 )
 from ..orchestration.policies import place_steps
 from ..orchestration.rollout import BranchSampling, initial_noise, run_sync
-from ..schemas import BRANCHES, CALIBRATED_POLICIES, DiskConfig
 from ..world import make_scenes, split_seeds, stacked_context
 
 

@@ -7,9 +7,10 @@ from typing import Any
 
 import numpy as np
 
-from ..schemas import BRANCHES, DiskConfig
+from disk_client.geometry import integrate_deltas
+from disk_client.protocol import BRANCHES, DiskConfig
+
 from ..world import stacked_context
-from ..world.geometry import integrate_deltas
 from . import stats
 from .metrics import l2_at_horizons
 from .plan import SEAM_MARGIN, TARGET_L2_1S_RATIO, TARGET_PSNR_GAIN_DB, TARGET_SCORES, EvalConfig

@@ -7,7 +7,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ..schemas import BRANCHES, DiskConfig
+from disk_client.protocol import BRANCHES, DiskConfig
+
 from ..world import stacked_context
 from . import stats
 from .loops import deviation, summarize_deviation

@@ -10,9 +10,10 @@ from typing import Any
 
 import torch
 
+from disk_client.protocol import DiskConfig
+
 from ..orchestration import RolloutEngine
 from ..orchestration.controller import BranchController
-from ..schemas import DiskConfig
 from ..world import split_seeds
 from . import stats
 

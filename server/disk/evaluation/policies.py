@@ -3,7 +3,7 @@
 Every policy runs closed loop on the same validation scenes (seeds from 1 000 000 on) with the same
 noise; the reference is policy ``none`` (every diffusion step computed) and every paired interval is
 taken against DISK's defaults. What runs is :func:`policy_specs` (one :class:`PolicySpec` per row:
-label, family, the :class:`~disk.schemas.DiskConfig` settings) on the grid of
+label, family, the :class:`~disk_client.protocol.DiskConfig` settings) on the grid of
 :class:`PolicyEvalConfig`; a policy the protocol names but the engine does not run yet (its settings
 do not validate, or its rollout raises ``NotImplementedError``, ``ValueError`` or, from today's
 controller, ``AssertionError``) is reported ``unavailable: <why>`` and the rest still runs.
@@ -35,13 +35,12 @@ from typing import Any, get_args
 import numpy as np
 import torch
 
-from disk_client.protocol import ADAPTIVE_POLICIES, BUDGET_POLICIES
+from disk_client.protocol import ADAPTIVE_POLICIES, BRANCHES, BUDGET_POLICIES, DiskConfig, Policy, SeedState
 
 from ..models import load_world_model
 from ..orchestration import RolloutEngine
 from ..orchestration.rollout import RolloutState, StepResult
 from ..reporting import stamp, write_section
-from ..schemas import BRANCHES, DiskConfig, Policy, SeedState
 from ..world import make_scenes, stacked_context
 from . import stats
 from .loops import deviation, summarize_deviation

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..schemas import BRANCHES
+from disk_client.protocol import BRANCHES
+
 from .policies import BASELINE, PSNR_CAP_DB, REFERENCE, SECTION, PolicyEvalConfig
 from .report import _e, _yes, result_command
 

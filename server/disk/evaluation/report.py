@@ -6,7 +6,8 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from ..schemas import DiskConfig
+from disk_client.protocol import DiskConfig
+
 from . import stats
 from .plan import SECTION, TARGET_SCORES, EvalConfig, disk_label, gate_label
 from .running import CA_DAMPING

@@ -10,11 +10,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from disk_client.geometry import integrate_deltas
+from disk_client.protocol import BRANCHES, DiskConfig
+
 from ..models.poses import constant_velocity_poses
 from ..orchestration import RolloutEngine
 from ..orchestration.controller import BranchRecord
-from ..schemas import BRANCHES, DiskConfig
-from ..world.geometry import integrate_deltas
 from ..world.scoring import score_path
 from .plan import Costs, EvalConfig, expected_evals
 

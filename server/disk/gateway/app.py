@@ -27,9 +27,10 @@ from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse
 from pydantic import BaseModel
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from disk_client.protocol import EVENTS, NDJSON, SSE
-
-from ..schemas import (
+from disk_client.protocol import (
+    EVENTS,
+    NDJSON,
+    SSE,
     CameraInfo,
     ErrorBody,
     Health,
@@ -38,6 +39,7 @@ from ..schemas import (
     RolloutResult,
     ScenarioInfo,
 )
+
 from ..settings import Settings, get_settings
 from .backends import Backend
 from .drive import DriveServing

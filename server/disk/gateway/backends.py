@@ -23,8 +23,9 @@ from typing import TYPE_CHECKING, cast
 
 import numpy as np
 
+from disk_client.protocol import RolloutRequest
+
 from ..logs import get_logger
-from ..schemas import RolloutRequest
 from ..sessions import SessionStore
 
 # the engine's modules (disk.service, disk.orchestration) import torch: the embedded backend imports

@@ -24,11 +24,11 @@ import uuid
 
 from fastapi import WebSocket, WebSocketDisconnect
 
+from disk_client.errors import MAX_ERROR_CHARS
 from disk_client.protocol import DRIVE_MESSAGES, DriveAttach, DriveClose, DriveError, DriveEvent, DriveOpen, DriveStep
 
 from ..drive_rules import parse_message, refusal_of
 from ..drive_store import SessionRefused
-from ..schemas import MAX_ERROR_CHARS
 from ..sessions import SessionsUnavailable
 from ..settings import Settings
 from .backends import Backend, BackendFailure, BackendUnavailable

@@ -8,7 +8,7 @@ from typing import get_args
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from prometheus_client.core import GaugeMetricFamily
 
-from ..schemas import BRANCHES, Policy
+from disk_client.protocol import BRANCHES, Policy
 
 LATENCY = (0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120)
 # the kinds of disk_gateway_errors_total: answered before the stream (invalid_header 400: a malformed

@@ -26,18 +26,19 @@ from pydantic import ValidationError
 from sse_starlette.sse import EventSourceResponse, ServerSentEvent
 from starlette.requests import ClientDisconnect
 
-from disk_client.protocol import NDJSON, DriveOpen, summarize
-
-from ..schemas import (
-    MAX_ERROR_CHARS,
+from disk_client.errors import MAX_ERROR_CHARS, describe_validation_error
+from disk_client.protocol import (
+    NDJSON,
+    DriveOpen,
     ErrorEvent,
     Policy,
     RolloutBody,
     RolloutResult,
     StepEvent,
-    describe_validation_error,
     json_value_bound,
+    summarize,
 )
+
 from ..service_rules import Cancelled, InvalidRequest
 from ..sessions import SessionsUnavailable
 from ..settings import Settings, key_digest

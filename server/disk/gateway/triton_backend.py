@@ -16,8 +16,10 @@ from collections.abc import AsyncGenerator, Awaitable, Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
+from disk_client import protocol as wire
+from disk_client.protocol import RolloutRequest, SeedState
+
 from ..logs import clear_context, current_request_id, get_logger
-from ..schemas import RolloutRequest, SeedState
 from ..service_rules import Cancelled, InvalidRequest, choose_seed_states
 from ..sessions import MemorySessionStore, SessionStore
 from ..tracing import trace_parameters
@@ -250,8 +252,8 @@ class TritonBackend(Backend):
         async def check() -> str | None:
             if not await client.is_server_ready():
                 return "server not ready"
-            if not await client.is_model_ready(P.ROLLOUT_MODEL):  # its rollout model must be loaded too
-                return f"model {P.ROLLOUT_MODEL} not ready"
+            if not await client.is_model_ready(wire.ROLLOUT_MODEL):  # its rollout model must be loaded too
+                return f"model {wire.ROLLOUT_MODEL} not ready"
             return None
 
         try:
@@ -420,7 +422,7 @@ class TritonBackend(Backend):
                     raise BackendFailure(f"Triton at {url}: the stream was cut off (its channel closed)") from None
                 except RolloutError as e:
                     if e.invalid:
-                        raise InvalidRequest(str(e).removeprefix(P.INVALID_PREFIX)) from e
+                        raise InvalidRequest(str(e).removeprefix(wire.INVALID_PREFIX)) from e
                     if str(e).startswith(P.CANCELLED_PREFIX):
                         # Triton cancelled the request and the orchestrator stopped it: nothing is
                         # wrong with the server (it stays up, its channel is kept, no failover)

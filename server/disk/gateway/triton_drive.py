@@ -21,11 +21,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from disk_client import protocol as wire
 from disk_client.protocol import DriveClosed, DriveOpen, DriveOpened
 
 from ..drive_rules import Stepped
 from ..drive_store import SessionRefused, holding, no_session
-from ..triton import protocol as P
 from .backends import BackendFailure, BackendUnavailable
 
 if TYPE_CHECKING:
@@ -87,17 +87,17 @@ class TritonDriveSession:
         if self.queue is None:
             raise no_session()
         inputs = []
-        x = InferInput(P.IN_MESSAGE, [1, 1], "BYTES")
+        x = InferInput(wire.IN_MESSAGE, [1, 1], "BYTES")
         x.set_data_from_numpy(np.array([[json.dumps(msg).encode()]], dtype=np.object_))
         inputs.append(x)
-        for name, arr, dtype in ((P.IN_FRAMES, frames, "UINT8"), (P.IN_POSES, poses, "FP32")):
+        for name, arr, dtype in ((wire.IN_FRAMES, frames, "UINT8"), (wire.IN_POSES, poses, "FP32")):
             if arr is not None:
                 t = InferInput(name, list(arr.shape), dtype)
                 t.set_data_from_numpy(arr)
                 inputs.append(t)
         self.queue.put_nowait(
             {
-                "model_name": P.DRIVE_MODEL,
+                "model_name": wire.DRIVE_MODEL,
                 "inputs": inputs,
                 "sequence_id": self.corr,
                 "sequence_start": start,
@@ -116,11 +116,11 @@ class TritonDriveSession:
             self.drive = None
             await self._disconnect()
             raise BackendFailure(f"Triton at {url}: {error}")
-        answer = json.loads(result.as_numpy(P.OUT_ANSWER).reshape(-1)[0])
+        answer = json.loads(result.as_numpy(wire.OUT_ANSWER).reshape(-1)[0])
         if answer.get("type") == "error":
             err = answer["error"]
             raise SessionRefused(int(answer["status"]), err["kind"], err["message"])
-        return answer, result.as_numpy(P.OUT_FRAMES), result.as_numpy(P.OUT_TRAJECTORY)
+        return answer, result.as_numpy(wire.OUT_FRAMES), result.as_numpy(wire.OUT_TRAJECTORY)
 
     # -- DriveSession's methods ------------------------------------------------------------------
     def _free(self) -> None:

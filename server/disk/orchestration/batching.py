@@ -84,8 +84,9 @@ from typing import Any, TypeVar, cast
 
 import torch
 
+from disk_client.protocol import BRANCHES
+
 from ..models.base import Cond, State
-from ..schemas import BRANCHES
 from .rollout import Networks, run_sync
 
 log = logging.getLogger("disk.orchestration.batching")

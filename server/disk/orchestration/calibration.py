@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..schemas import BRANCHES
+from disk_client.protocol import BRANCHES
 
 FORMAT = 1
 ORDERS = (0, 1, 2)

@@ -41,7 +41,8 @@ from typing import cast
 import numpy as np
 import torch
 
-from ..schemas import BranchSummary, DiskConfig, Gate, SeedState
+from disk_client.protocol import BranchSummary, DiskConfig, Gate, SeedState
+
 from .calibration import BranchCalibration
 from .policies import make_policy, uniform_compute_steps
 

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..schemas import DiskConfig
+from disk_client.protocol import DiskConfig
 
 if TYPE_CHECKING:
     from .calibration import BranchCalibration

@@ -20,8 +20,17 @@ from typing import TypeVar, cast
 
 import torch
 
+from disk_client.protocol import (
+    BRANCHES,
+    CALIBRATED_POLICIES,
+    MAX_POSE_ABS,
+    PROBING_POLICIES,
+    DiskConfig,
+    Gate,
+    SeedState,
+)
+
 from ..models.base import Cond, State, WorldModel, gather_cond
-from ..schemas import BRANCHES, CALIBRATED_POLICIES, MAX_POSE_ABS, PROBING_POLICIES, DiskConfig, Gate, SeedState
 from .calibration import BranchCalibration, calibration_of
 from .controller import BranchController, BranchRecord, beta_from_seeds, cross_modal_beta, gate_force, seed_parameters
 from .policies import resolve

@@ -16,7 +16,8 @@ from pathlib import Path
 
 import torch
 
-from ..schemas import BRANCHES, CALIBRATED_POLICIES, DiskConfig, StepEvent
+from disk_client.protocol import BRANCHES, CALIBRATED_POLICIES, DiskConfig, StepEvent
+
 from .calibration import BranchCalibration, Calibration
 from .controller import BranchController, BranchRecord, gate_force
 from .rollout import StepResult

@@ -46,8 +46,9 @@ def evaluate_one_step(
 ) -> dict[str, float]:
     """One sampled rollout step on every window ``(scene, index)`` of ``scenes x indices``
     (``scenes``: ``Scene`` objects or seeds). Returns mean metrics (see the module docstring)."""
+    from disk_client.protocol import DiskConfig
+
     from ..orchestration import RolloutEngine
-    from ..schemas import DiskConfig
 
     image_size = model.codec.image_size
     ctx_frames, horizon = model.context_frames, model.traj_len

@@ -25,6 +25,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from disk_client import protocol as wire
+
 from . import protocol as P
 from .launcher import DEFAULT_MODEL_REPOSITORY
 
@@ -148,21 +150,21 @@ def _branch_outputs(*x: int) -> tuple[Tensor, ...]:
 
 MODELS: tuple[Model, ...] = (
     Model(
-        P.ROLLOUT_MODEL,
+        wire.ROLLOUT_MODEL,
         "rollout",
         max_batch_size=0,
         decoupled=True,
         dynamic_batching=False,
         count=1,
         inputs=(
-            _t(P.IN_FRAMES, UINT8, -1, -1, -1, -1, 3, optional=True),
-            _t(P.IN_POSES, FP32, -1, -1, 3, optional=True),
+            _t(wire.IN_FRAMES, UINT8, -1, -1, -1, -1, 3, optional=True),
+            _t(wire.IN_POSES, FP32, -1, -1, 3, optional=True),
         ),
         outputs=(
-            _t(P.OUT_FRAMES, UINT8, -1, -1, -1, 3),
-            _t(P.OUT_TRAJECTORY, FP32, -1, -1, 3),
-            _t(P.OUT_STEP, STRING, 1),
-            _t(P.OUT_TRACE, STRING, 1),
+            _t(wire.OUT_FRAMES, UINT8, -1, -1, -1, 3),
+            _t(wire.OUT_TRAJECTORY, FP32, -1, -1, 3),
+            _t(wire.OUT_STEP, STRING, 1),
+            _t(wire.OUT_TRACE, STRING, 1),
         ),
         parameters=_WEIGHTS,
         instance_comment="the orchestrator runs on the CPU in every configuration: it holds controllers, not networks",
@@ -172,7 +174,7 @@ MODELS: tuple[Model, ...] = (
         ),
     ),
     Model(
-        P.DRIVE_MODEL,
+        wire.DRIVE_MODEL,
         "drive",
         max_batch_size=64,
         decoupled=True,
@@ -183,14 +185,14 @@ MODELS: tuple[Model, ...] = (
             "its END request closes or leaves; MESSAGE the drive message as JSON, ANSWER the answer's"
         ),
         inputs=(
-            _t(P.IN_MESSAGE, STRING, 1),
-            _t(P.IN_FRAMES, UINT8, -1, -1, -1, 3, optional=True),
-            _t(P.IN_POSES, FP32, -1, 3, optional=True),
+            _t(wire.IN_MESSAGE, STRING, 1),
+            _t(wire.IN_FRAMES, UINT8, -1, -1, -1, 3, optional=True),
+            _t(wire.IN_POSES, FP32, -1, 3, optional=True),
         ),
         outputs=(
-            _t(P.OUT_ANSWER, STRING, 1),
-            _t(P.OUT_FRAMES, UINT8, -1, -1, 3),
-            _t(P.OUT_TRAJECTORY, FP32, -1, 3),
+            _t(wire.OUT_ANSWER, STRING, 1),
+            _t(wire.OUT_FRAMES, UINT8, -1, -1, 3),
+            _t(wire.OUT_TRAJECTORY, FP32, -1, 3),
         ),
         parameters=_WEIGHTS,
         sequence_batching=(

@@ -27,6 +27,8 @@ import numpy as np
 import torch
 import triton_python_backend_utils as pb_utils  # only inside the Triton python backend
 
+from disk_client import protocol as wire
+from disk_client.errors import MAX_ERROR_CHARS
 from disk_client.protocol import DriveError, DriveOpen, DriveStep
 
 from ..drive_rules import parse_message, refusal_of
@@ -34,10 +36,8 @@ from ..drive_store import SessionRefused, drive_store_of
 from ..driving import DriveHost, DriveService, DriveSession
 from ..logs import configure as configure_logs
 from ..logs import get_logger
-from ..schemas import MAX_ERROR_CHARS
 from ..service import RolloutService
 from ..settings import get_settings
-from . import protocol as P
 from .common import load
 from .networks import TritonNetworks, wait_on_bls_threads
 
@@ -49,10 +49,10 @@ def _answer(doc: dict, frames: np.ndarray | None = None, trajectory: np.ndarray 
     """The response: ANSWER (JSON), and a step's FRAMES and TRAJECTORY (empty otherwise)."""
     h, w = shape
     out = [
-        pb_utils.Tensor(P.OUT_ANSWER, np.array([[json.dumps(doc, allow_nan=False).encode()]], dtype=np.object_)),
-        pb_utils.Tensor(P.OUT_FRAMES, frames if frames is not None else np.zeros((1, h, w, 3), np.uint8)),
+        pb_utils.Tensor(wire.OUT_ANSWER, np.array([[json.dumps(doc, allow_nan=False).encode()]], dtype=np.object_)),
+        pb_utils.Tensor(wire.OUT_FRAMES, frames if frames is not None else np.zeros((1, h, w, 3), np.uint8)),
         pb_utils.Tensor(
-            P.OUT_TRAJECTORY, (trajectory if trajectory is not None else np.zeros((1, 0, 3))).astype(np.float32)
+            wire.OUT_TRAJECTORY, (trajectory if trajectory is not None else np.zeros((1, 0, 3))).astype(np.float32)
         ),
     ]
     return pb_utils.InferenceResponse(output_tensors=out)
@@ -92,12 +92,12 @@ class DriveModel:
             del self.sequences[corr]
 
     def _message(self, request):
-        raw = pb_utils.get_input_tensor_by_name(request, P.IN_MESSAGE)
+        raw = pb_utils.get_input_tensor_by_name(request, wire.IN_MESSAGE)
         if raw is None:
-            raise SessionRefused(400, "invalid", f"{P.IN_MESSAGE}: required (a drive message as JSON)")
+            raise SessionRefused(400, "invalid", f"{wire.IN_MESSAGE}: required (a drive message as JSON)")
         value = raw.as_numpy().reshape(-1)
         if value.size != 1:
-            raise SessionRefused(400, "invalid", f"{P.IN_MESSAGE}: one message a request, got {value.size}")
+            raise SessionRefused(400, "invalid", f"{wire.IN_MESSAGE}: one message a request, got {value.size}")
         text = value[0].decode() if isinstance(value[0], bytes) else str(value[0])
         return parse_message(text, self.limits, INTERNAL_TYPES)
 
@@ -159,8 +159,8 @@ class DriveModel:
             await session.leave()
             return _answer({"type": "left"}, shape=self.image_size)
         if isinstance(msg, DriveOpen):
-            frames = pb_utils.get_input_tensor_by_name(request, P.IN_FRAMES)
-            poses = pb_utils.get_input_tensor_by_name(request, P.IN_POSES)
+            frames = pb_utils.get_input_tensor_by_name(request, wire.IN_FRAMES)
+            poses = pb_utils.get_input_tensor_by_name(request, wire.IN_POSES)
             f = None if frames is None else torch.from_numpy(frames.as_numpy().copy())
             p = None if poses is None else torch.from_numpy(poses.as_numpy().copy())
             return _answer(dump(await session.open(msg, f, p)), shape=self.image_size)

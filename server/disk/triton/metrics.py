@@ -8,7 +8,7 @@ from typing import Any, get_args
 
 import triton_python_backend_utils as pb_utils  # only inside the Triton python backend
 
-from ..schemas import BRANCHES, Policy
+from disk_client.protocol import BRANCHES, Policy
 
 STEP_BUCKETS = [0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0]
 COMPONENTS = ("mst", "trajectory", "vision", "decode", "controller")

@@ -36,12 +36,14 @@ import torch
 import triton_python_backend_utils as pb_utils  # only inside the Triton python backend
 from pydantic import ValidationError
 
+from disk_client.errors import MAX_ERROR_CHARS, describe_validation_error
+from disk_client.protocol import DiskConfig
+
 from ..logs import get_logger
 from ..models.base import cond_spec, pack_cond, unpack_cond
 from ..orchestration import Cancelled
 from ..orchestration.batching import Batcher, BatchingNetworks, once
 from ..orchestration.rollout import BranchSampling, LocalNetworks
-from ..schemas import MAX_ERROR_CHARS, DiskConfig, describe_validation_error
 from ..settings import get_settings
 from . import protocol as P
 from .common import MAX_THREADS, WIRE, InvalidArgument, code, error, input_tensor, load, model_name

@@ -1,20 +1,6 @@
-"""The wire names of the Triton models: those of ``disk_rollout``, which clients call, come from
-:mod:`disk_client.protocol`; those of the network models, which only the orchestrator and the branch
-models exchange, are declared here, with which weights of an Epona checkpoint each model holds."""
-
-from disk_client.protocol import (
-    DRIVE_MODEL,
-    IN_FRAMES,
-    IN_MESSAGE,
-    IN_POSES,
-    INVALID_PREFIX,
-    OUT_ANSWER,
-    OUT_FRAMES,
-    OUT_STEP,
-    OUT_TRACE,
-    OUT_TRAJECTORY,
-    ROLLOUT_MODEL,
-)
+"""The wire names of the network models, which only the orchestrator and the branch models exchange
+(server-internal), and which weights of an Epona checkpoint each model holds. Those of
+``disk_rollout``, which clients call, are the client's: :mod:`disk_client.protocol`."""
 
 # -- the network models and the tensors the orchestrator and they exchange (server-internal: a
 # client calls only disk_rollout, whose tensors are the client protocol's)
@@ -68,22 +54,11 @@ __all__ = [
     "CONTROLLER_S",
     "FORCE",
     "GRID",
-    "IN_FRAMES",
-    "IN_POSES",
-    "INVALID_PREFIX",
     "LATENTS",
     "MST_MODEL",
-    "OUT_FRAMES",
-    "OUT_STEP",
-    "OUT_TRACE",
-    "OUT_TRAJECTORY",
     "POSE",
     "POSES",
     "RECORD",
-    "ROLLOUT_MODEL",
-    "DRIVE_MODEL",
-    "IN_MESSAGE",
-    "OUT_ANSWER",
     "SAMPLE",
     "SAMPLER",
     "SAMPLING_CANCELLED",

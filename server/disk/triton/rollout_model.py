@@ -18,11 +18,15 @@ import numpy as np
 import triton_python_backend_utils as pb_utils  # only inside the Triton python backend
 from pydantic import ValidationError
 
+from disk_client import protocol as wire
+from disk_client.errors import MAX_ERROR_CHARS, describe_validation_error
+from disk_client.protocol import RolloutRequest
+
 from ..logs import bind_request_id, get_logger
 from ..logs import configure as configure_logs
 from ..orchestration import Cancelled
-from ..schemas import MAX_ERROR_CHARS, RolloutRequest, describe_validation_error
-from ..service import InvalidRequest, RolloutService
+from ..service import RolloutService
+from ..service_rules import InvalidRequest
 from ..sessions import open_session_store
 from ..settings import get_settings
 from ..tracing import TRACE_PARAMETER, rollout_span
@@ -84,7 +88,7 @@ class RolloutModel:
             raise InvalidArgument(describe_validation_error(e)) from e
         except ValueError as e:
             raise InvalidArgument(str(e)) from e
-        return req, input_tensor(request, P.IN_FRAMES), input_tensor(request, P.IN_POSES)
+        return req, input_tensor(request, wire.IN_FRAMES), input_tensor(request, wire.IN_POSES)
 
     # -- one response per rollout step --------------------------------------------------------------
     def _response(self, req: RolloutRequest, result) -> pb_utils.InferenceResponse:
@@ -94,10 +98,10 @@ class RolloutModel:
         trace = step_trace(req.disk, result, req.trace_sample) if req.trace else None
         return pb_utils.InferenceResponse(
             output_tensors=[
-                pb_utils.Tensor(P.OUT_FRAMES, result.frames.numpy()),
-                pb_utils.Tensor(P.OUT_TRAJECTORY, result.trajectory.numpy().astype(np.float32)),
-                _json_tensor(P.OUT_STEP, doc),
-                _json_tensor(P.OUT_TRACE, trace),
+                pb_utils.Tensor(wire.OUT_FRAMES, result.frames.numpy()),
+                pb_utils.Tensor(wire.OUT_TRAJECTORY, result.trajectory.numpy().astype(np.float32)),
+                _json_tensor(wire.OUT_STEP, doc),
+                _json_tensor(wire.OUT_TRACE, trace),
             ]
         )
 
@@ -126,7 +130,7 @@ class RolloutModel:
             except (InvalidArgument, InvalidRequest, ValueError) as e:
                 self.metrics.request("invalid")
                 log.info("rollout invalid", error=str(e)[:300])
-                sender.send(error(P.INVALID_PREFIX + str(e)[:MAX_ERROR_CHARS]), flags=final)
+                sender.send(error(wire.INVALID_PREFIX + str(e)[:MAX_ERROR_CHARS]), flags=final)
                 return
             except Exception as e:  # noqa: BLE001 - the stream must still be closed
                 self.metrics.request("error")

@@ -2,7 +2,7 @@
 on it (:mod:`.motion`), other vehicles (:mod:`.traffic`), a pinhole front camera and its palettes
 (:mod:`.camera`), a vectorised renderer (:mod:`.render`), the scene generator and its presets
 (:mod:`.config`, :mod:`.scene`), the seed splits (:mod:`.splits`), model contexts from scenes
-(:mod:`.contexts`) and SE(2) pose helpers in Epona's convention (:mod:`.geometry`).
+(:mod:`.contexts`); its SE(2) pose algebra, in Epona's convention, is :mod:`disk_client.geometry`.
 
 Everything is deterministic by an integer seed. The seed is split (``numpy.random.SeedSequence``)
 into independent named streams, one per component (road, speed, props, sky, ...), so that a
@@ -17,17 +17,6 @@ is :func:`disk.viz.render_scene` (the world itself writes no files).
 from .camera import LIGHTING_WEIGHTS, PALETTES, Camera, Palette, SkyParams, make_palette
 from .config import SCENARIOS, SceneConfig, scenario_config
 from .contexts import make_scenes, scene_contexts, stacked_context
-from .geometry import (
-    box_corners,
-    boxes_overlap,
-    compose,
-    deltas_from_relative,
-    integrate_deltas,
-    inverse,
-    relative,
-    transform_points,
-    wrap_degrees,
-)
 from .motion import LaneChange, SpeedProfile, SpeedTransition, Trajectory
 from .render import Renderer
 from .road import CurvatureProfile, CurveSegment, LaneMarking, PropSet, Road
@@ -59,20 +48,11 @@ __all__ = [
     "Traffic",
     "Trajectory",
     "Vehicle",
-    "box_corners",
-    "boxes_overlap",
-    "compose",
-    "deltas_from_relative",
-    "integrate_deltas",
-    "inverse",
     "make_palette",
     "make_scenes",
-    "relative",
     "scenario_config",
     "scene_contexts",
     "split_of",
     "split_seeds",
     "stacked_context",
-    "transform_points",
-    "wrap_degrees",
 ]

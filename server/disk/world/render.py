@@ -8,8 +8,9 @@ from typing import Any
 
 import numpy as np
 
+from disk_client.geometry import relative
+
 from .camera import Camera, Palette, SkyParams
-from .geometry import relative
 from .road import POST, PropSet, Road, smoothstep
 
 # world-anchored grass texture: (kx, ky [rad/m], phase, amplitude)

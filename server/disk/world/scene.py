@@ -8,9 +8,10 @@ from typing import Any
 
 import numpy as np
 
+from disk_client.geometry import relative
+
 from .camera import Camera, SkyParams, make_palette
 from .config import SceneConfig, sample_range, scenario_config
-from .geometry import relative
 from .motion import SpeedProfile, SpeedTransition, Trajectory
 from .render import Renderer
 from .road import POST, TREE, CurvatureProfile, CurveSegment, PropSet, Road

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import box_corners, boxes_overlap, compose, relative
+from disk_client.geometry import box_corners, boxes_overlap, compose, relative
 
 __all__ = ["score_path", "EGO_LENGTH", "EGO_WIDTH", "COMFORT_LIMITS", "TTC_MIN"]
 
