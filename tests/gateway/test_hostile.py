@@ -27,7 +27,7 @@ from PIL import Image
 from pydantic import ValidationError
 
 from disk.gateway.app import create_app, decode_frame
-from disk.gateway.backends import Backend, EmbeddedBackend, StepEvent
+from disk.gateway.backends import Backend, EmbeddedBackend
 from disk.models import load_world_model
 from disk.service import RolloutService
 from disk.service_rules import InvalidRequest
@@ -41,8 +41,10 @@ from disk_client.protocol import (
     DiskConfig,
     RolloutBody,
     RolloutRequest,
+    StepEvent,
     json_value_bound,
 )
+from disk_client.step import Step
 from disk_client.triton import parameters
 from gateway_server import Gateway
 from hostile_cases import NAN, cases
@@ -340,7 +342,8 @@ class NaNBackend(Backend):
         info = {"step": 0, "batch": 1, "seed_states": [], "evaluations": {"trajectory": z, "vision": z}, "gate_triggers": z,
                 "decisions": {"trajectory": ["S"], "vision": ["S"]},
                 "warmup": [3], "theta": [0.01], "beta": [0.0], "timings": {}}
-        yield StepEvent(step=0, frames=np.zeros((1, 64, 128, 3), np.uint8), trajectory=np.full((1, 15, 3), np.nan), info=info)
+        yield Step(np.zeros((1, 64, 128, 3), np.uint8), np.full((1, 15, 3), np.nan, np.float32),
+                   StepEvent.model_validate(info))
 
 
 def test_a_value_that_is_not_finite_never_reaches_an_answer():

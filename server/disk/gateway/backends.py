@@ -18,12 +18,10 @@ import contextlib
 import threading
 from collections.abc import AsyncGenerator, Callable
 from concurrent.futures import Executor, ThreadPoolExecutor
-from dataclasses import dataclass
 from typing import TYPE_CHECKING, cast
 
-import numpy as np
-
 from disk_client.protocol import RolloutRequest
+from disk_client.step import Step
 
 from ..logs import get_logger
 from ..sessions import SessionStore
@@ -36,15 +34,6 @@ if TYPE_CHECKING:
     from ..service import RolloutService
 
 log = get_logger("disk.gateway.backends")  # the Triton backend logs under the same name
-
-
-@dataclass
-class StepEvent:
-    step: int
-    frames: np.ndarray  # uint8 [B, H, W, 3]
-    trajectory: np.ndarray  # float32 [B, T, 3]
-    info: dict
-    trace: dict | None = None
 
 
 class BackendUnavailable(RuntimeError):
@@ -81,9 +70,12 @@ class Backend:
 
     def stream(
         self, req: RolloutRequest, frames, poses, cancelled: threading.Event, tenant: str = ""
-    ) -> AsyncGenerator[StepEvent, None]:
-        """The rollout's steps; a session's summaries are kept in ``tenant``'s namespace of
-        :attr:`sessions` (the gateway's caller: the digest of its API key)."""
+    ) -> AsyncGenerator[Step, None]:
+        """The rollout's steps, each a :class:`~disk_client.step.Step`: the typed wire event (its
+        ``frames`` and ``trajectory`` None) with the frames and the trajectory as arrays beside it, as
+        Triton's ``STEP`` output carries them; the gateway serialises it once, in its answer. A
+        session's summaries are kept in ``tenant``'s namespace of :attr:`sessions` (the gateway's
+        caller: the digest of its API key)."""
         raise NotImplementedError
 
     async def start(self) -> None:
@@ -209,10 +201,12 @@ class EmbeddedBackend(Backend):
 
     async def stream(
         self, req, frames, poses, cancelled: threading.Event, tenant: str = ""
-    ) -> AsyncGenerator[StepEvent, None]:
+    ) -> AsyncGenerator[Step, None]:
         import torch
 
-        from ..orchestration.trace import step_info, step_trace
+        from disk_client.protocol import StepTrace
+
+        from ..orchestration.trace import step_event, step_trace
 
         loop = asyncio.get_running_loop()
         f = None if frames is None else torch.from_numpy(frames)
@@ -240,13 +234,10 @@ class EmbeddedBackend(Backend):
         async for result in self._steps(rollout, cancelled):
             if session is not None:
                 await sessions.aput(session, result.seed_states(), tenant)
-            yield StepEvent(
-                step=result.step,
-                frames=result.frames.numpy(),
-                trajectory=result.trajectory.numpy(),
-                info=step_info(result, req.session_id),
-                trace=step_trace(req.disk, result, req.trace_sample) if req.trace else None,
-            )
+            event = step_event(result, req.session_id)
+            if req.trace:
+                event.trace = StepTrace.model_validate(step_trace(req.disk, result, req.trace_sample))
+            yield Step(result.frames.numpy(), result.trajectory.numpy(), event)
 
     def _steps(self, make: Callable[[Callable[[], bool]], AsyncGenerator], cancelled: threading.Event):
         """The results of the rollout steps of ``make(stop)`` (an async generator of the engine's,

@@ -32,7 +32,6 @@ from ..drive_store import SessionRefused
 from ..sessions import SessionsUnavailable
 from ..settings import Settings
 from .backends import Backend, BackendFailure, BackendUnavailable
-from .backends import StepEvent as BackendStep
 from .metrics import GatewayMetrics
 from .rollouts import decode_context, dumps, png_b64
 
@@ -169,8 +168,8 @@ class Connection:
         t0 = time.perf_counter()
         s = self.serving
         out = await self.session.step(msg.plan)
-        s.metrics.observe_step(BackendStep(out.info["step"], out.frames, out.frames[:0], out.info), out.policy)
         event = await asyncio.to_thread(self.event, out)
+        s.metrics.observe_step(event, out.policy)
         s.metrics.drive_step.observe(time.perf_counter() - t0)
         return event
 

@@ -8,7 +8,7 @@ from typing import get_args
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from prometheus_client.core import GaugeMetricFamily
 
-from disk_client.protocol import BRANCHES, Policy
+from disk_client.protocol import BRANCHES, Policy, StepEvent
 
 LATENCY = (0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120)
 # the kinds of disk_gateway_errors_total: answered before the stream (invalid_header 400: a malformed
@@ -67,10 +67,24 @@ class BackendUp:
 
 
 class GatewayMetrics:
+    """The gateway's metrics, in one registry: requests, rollout steps, the backend's events and the
+    driving sessions (one helper per family)."""
+
     def __init__(self, backend_states: Callable[[], dict] | None = None) -> None:
-        r = self.registry = CollectorRegistry()
+        self.registry = CollectorRegistry()
         if backend_states is not None:
-            r.register(BackendUp(backend_states))
+            self.registry.register(BackendUp(backend_states))
+        # each family exports its label values from the start (at 0), so rates and alerts see them
+        # before the first event; registered in this order (the order of /metrics)
+        self._request_metrics()
+        self._step_metrics()
+        self._error_metrics()
+        self._backend_metrics()
+        self._drive_metrics()
+
+    def _request_metrics(self) -> None:
+        """Rollout requests: duration, time to the first frame, frames sent, rollouts in flight."""
+        r = self.registry
         self.duration = Histogram(
             "disk_gateway_request_duration_seconds", "Whole rollout request duration", buckets=LATENCY, registry=r
         )
@@ -84,6 +98,10 @@ class GatewayMetrics:
             "disk_gateway_frames_streamed_total", "Frames sent to clients (one per sample and step)", registry=r
         )
         self.active = Gauge("disk_gateway_active_rollouts", "Rollouts in flight", registry=r)
+
+    def _step_metrics(self) -> None:
+        """What the rollout steps did, by branch and step policy: skip ratio, diffusion steps, probes."""
+        r = self.registry
         self.skip_ratio = Histogram(
             "disk_gateway_skip_ratio",
             "Skipped share of the diffusion steps per sample and rollout step, by branch and step policy",
@@ -120,8 +138,23 @@ class GatewayMetrics:
             ["branch", "policy"],
             registry=r,
         )
-        self.errors = Counter("disk_gateway_errors_total", "Errors by kind", ["kind"], registry=r)
-        # what the backend reports (it calls failover / server_state / cancelled: see Backend.events)
+        for b in BRANCHES:
+            for p in POLICIES:
+                self.skip_ratio.labels(branch=b, policy=p)
+                self.probes.labels(branch=b, policy=p)
+                for d in DECISIONS:
+                    self.diffusion_steps.labels(branch=b, decision=d, policy=p)
+                    self.deprecated_evaluations.labels(branch=b, decision=d, policy=p)
+
+    def _error_metrics(self) -> None:
+        """Errors by kind (:data:`ERROR_KINDS`)."""
+        self.errors = Counter("disk_gateway_errors_total", "Errors by kind", ["kind"], registry=self.registry)
+        for kind in ERROR_KINDS:
+            self.errors.labels(kind=kind)
+
+    def _backend_metrics(self) -> None:
+        """What the backend reports (it calls failover / server_state / cancelled: see Backend.events)."""
+        r = self.registry
         self.failovers = Counter(
             "disk_gateway_failovers_total",
             "Rollouts that failed on this server before their first frame (another server takes them if one is left)",
@@ -139,7 +172,10 @@ class GatewayMetrics:
             "Rollouts cancelled in the backend because their client went away",
             registry=r,
         )
-        # driving sessions (WebSocket /v1/drive)
+
+    def _drive_metrics(self) -> None:
+        """Driving sessions (WebSocket /v1/drive)."""
+        r = self.registry
         self.drive_connections = Gauge(
             "disk_gateway_drive_connections", "WebSocket connections open on /v1/drive", registry=r
         )
@@ -158,32 +194,21 @@ class GatewayMetrics:
             ["type", "outcome"],
             registry=r,
         )
-
-        # every label value exported from the start (at 0), so rates and alerts see them before the first event
-        for kind in ERROR_KINDS:
-            self.errors.labels(kind=kind)
         for t in ("open", "attach", "step", "close"):
             for outcome in ("ok", "refused"):
                 self.drive_messages.labels(type=t, outcome=outcome)
-        for b in BRANCHES:
-            for p in POLICIES:
-                self.skip_ratio.labels(branch=b, policy=p)
-                self.probes.labels(branch=b, policy=p)
-                for d in DECISIONS:
-                    self.diffusion_steps.labels(branch=b, decision=d, policy=p)
-                    self.deprecated_evaluations.labels(branch=b, decision=d, policy=p)
 
-    def observe_step(self, ev, policy: Policy) -> None:
-        """One rollout step of a request whose step policy is ``policy`` (its ``disk.policy``)."""
-        batch = len(ev.frames)
-        self.frames.inc(batch)
-        probes = ev.info.get("probes")  # only from the policies that probe
+    def observe_step(self, event: StepEvent, policy: Policy) -> None:
+        """One rollout step (its wire event: a rollout's or a driven step's) of a request whose step
+        policy is ``policy`` (its ``disk.policy``): one frame per sample."""
+        self.frames.inc(event.batch)
+        probes = event.probes  # only from the policies that probe
         for b in BRANCHES:
             counters = (self.diffusion_steps, self.deprecated_evaluations)  # the same values in both
             computed = [c.labels(branch=b, decision="computed", policy=policy) for c in counters]
             skipped = [c.labels(branch=b, decision="skipped", policy=policy) for c in counters]
             ratio = self.skip_ratio.labels(branch=b, policy=policy)
-            for s, dec in zip(ev.info["evaluations"][b], ev.info["decisions"][b]):
+            for s, dec in zip(event.evaluations[b], event.decisions[b]):
                 k = len(dec)
                 if not k:  # the branch did not run (a driven step without TrajDiT)
                     continue

@@ -38,12 +38,12 @@ from disk_client.protocol import (
     json_value_bound,
     summarize,
 )
+from disk_client.step import Step
 
 from ..service_rules import Cancelled, InvalidRequest
 from ..sessions import SessionsUnavailable
 from ..settings import Settings, key_digest
 from .backends import Backend, BackendFailure, BackendUnavailable
-from .backends import StepEvent as BackendStep
 from .metrics import GatewayMetrics
 
 log = logging.getLogger("disk.gateway")
@@ -146,16 +146,11 @@ async def watch_disconnect(request: Request, cancelled: threading.Event, every_s
         await asyncio.sleep(every_s)
 
 
-def wire_step(ev: BackendStep, with_frames: bool = True) -> StepEvent:
-    """A backend's step as the wire's event (frames as base64 PNG)."""
-    return StepEvent.model_validate(
-        {
-            **ev.info,
-            "trajectory": ev.trajectory.tolist(),
-            "frames": [png_b64(f) for f in ev.frames] if with_frames else None,
-            "trace": ev.trace,
-        }
-    )
+def wire_step(step: Step, with_frames: bool = True) -> StepEvent:
+    """A backend's step as the wire's event: its typed event with the frames as base64 PNG and the
+    trajectory as lists (a copy; the backend's event is left as it is)."""
+    frames = [png_b64(f) for f in step.frames] if with_frames else None
+    return step.event.model_copy(update={"frames": frames, "trajectory": step.trajectory.tolist()})
 
 
 def as_json(model) -> str:
@@ -448,17 +443,17 @@ class RolloutServing:
         ), True
 
     async def whole(
-        self, events: AsyncGenerator[BackendStep, None], first, cancelled: threading.Event, slot: Slot, policy: Policy
+        self, events: AsyncGenerator[Step, None], first, cancelled: threading.Event, slot: Slot, policy: Policy
     ) -> Response:
         """A non-streamed rollout: one JSON document (the slot stays with the handler)."""
         steps = []
         try:
             for ev in [first] if first is not None else []:
-                self.metrics.observe_step(ev, policy)
+                self.metrics.observe_step(ev.event, policy)
                 steps.append(wire_step(ev))
                 slot.step_done()
             async for ev in events:
-                self.metrics.observe_step(ev, policy)
+                self.metrics.observe_step(ev.event, policy)
                 steps.append(wire_step(ev))
                 slot.step_done()
         except Exception as e:  # noqa: BLE001
@@ -473,7 +468,7 @@ class RolloutServing:
 
     async def events(
         self,
-        events: AsyncGenerator[BackendStep, None],
+        events: AsyncGenerator[Step, None],
         first,
         cancelled: threading.Event,
         slot: Slot,
@@ -495,7 +490,7 @@ class RolloutServing:
                 ev = pending.pop() if pending else await anext(events, None)
                 if ev is None:
                     break
-                self.metrics.observe_step(ev, policy)
+                self.metrics.observe_step(ev.event, policy)
                 event = wire_step(ev)
                 out = text("frame", event)
                 steps.append(event.model_copy(update={"frames": None}))

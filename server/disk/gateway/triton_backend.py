@@ -18,13 +18,14 @@ from typing import Any
 
 from disk_client import protocol as wire
 from disk_client.protocol import RolloutRequest, SeedState
+from disk_client.step import Step
 
 from ..logs import clear_context, current_request_id, get_logger
 from ..service_rules import Cancelled, InvalidRequest, choose_seed_states
 from ..sessions import MemorySessionStore, SessionStore
 from ..tracing import trace_parameters
 from ..triton import protocol as P
-from .backends import Backend, BackendFailure, BackendUnavailable, StepEvent
+from .backends import Backend, BackendFailure, BackendUnavailable
 
 
 def _flat_settings(req: RolloutRequest, seed_states: list[SeedState] | None) -> dict:
@@ -339,7 +340,7 @@ class TritonBackend(Backend):
 
     async def stream(
         self, req, frames, poses, cancelled: threading.Event, tenant: str = ""
-    ) -> AsyncGenerator[StepEvent, None]:
+    ) -> AsyncGenerator[Step, None]:
         self._bind_loop()
         stored = None
         if req.seed_states is None and req.session_id is not None:
@@ -370,13 +371,12 @@ class TritonBackend(Backend):
             channel = None
             try:
                 channel = self._open(server)
-                async for event in self._stream_one(server, channel, flat, frames, poses, cancelled):
+                async for step in self._stream_one(server, channel, flat, frames, poses, cancelled):
                     got_frame = True
                     if req.session_id is not None:
-                        states = [SeedState(**s) for s in event.info["seed_states"]]
-                        await self.sessions.aput(req.session_id, states, tenant)
-                        event.info["session_id"] = req.session_id
-                    yield event
+                        await self.sessions.aput(req.session_id, step.event.seed_states, tenant)
+                        step.event.session_id = req.session_id
+                    yield step
                 return
             except BackendFailure as e:  # failover only before the first frame
                 if got_frame:
@@ -394,7 +394,7 @@ class TritonBackend(Backend):
                     self._release(channel)
         raise BackendUnavailable(f"no Triton server could run the rollout: {'; '.join(notes) or 'no server known'}")
 
-    async def _stream_one(self, server, channel, flat, frames, poses, cancelled) -> AsyncGenerator[StepEvent, None]:
+    async def _stream_one(self, server, channel, flat, frames, poses, cancelled) -> AsyncGenerator[Step, None]:
         """One rollout on one server. Every failure of the server comes out as
         :class:`BackendFailure` naming it (and new streams to it get a fresh channel); refused input
         as :class:`InvalidRequest`; a rollout the server cancelled (its final response a CANCELLED
@@ -436,13 +436,7 @@ class TritonBackend(Backend):
                 except Exception as e:  # noqa: BLE001 - whatever broke, it broke on this server
                     self._retire_channel(server, channel)
                     raise BackendFailure(f"Triton at {url}: {type(e).__name__}: {_first_line(e)}") from e
-                yield StepEvent(
-                    step=step.step,
-                    frames=step.frames,
-                    trajectory=step.trajectory,
-                    info=step.event.model_dump(mode="json", exclude_none=True, exclude={"trace"}),
-                    trace=step.trace.model_dump() if step.trace is not None else None,
-                )
+                yield step  # the client library's typed event (its trace on it) and the tensors
                 if cancelled.is_set():
                     raise Cancelled("the client went away")
         finally:

@@ -223,5 +223,6 @@ def step_event(result: StepResult, session_id: str | None = None) -> StepEvent:
 
 
 def step_info(result: StepResult, session_id: str | None = None) -> dict:
-    """:func:`step_event` as JSON (Triton's ``STEP`` output, the gateway backends' record)."""
+    """:func:`step_event` as a JSON document (unset fields left out), for the transports that send
+    JSON: Triton's ``STEP`` output and a driven step's answer (:mod:`disk.driving`)."""
     return step_event(result, session_id).model_dump(mode="json", exclude_none=True)
