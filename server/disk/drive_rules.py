@@ -11,7 +11,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from disk_client.errors import describe_validation_error
-from disk_client.protocol import DRIVE_MESSAGES
+from disk_client.protocol import DRIVE_MESSAGES, DriveEvent
 
 from .drive_store import SessionRefused
 from .service_rules import InvalidRequest
@@ -20,11 +20,12 @@ from .sessions import SessionsUnavailable
 
 @dataclass
 class Stepped:
-    """A driven step as a transport sends it: the event without its frames (``info``, a
-    :class:`~disk_client.protocol.DriveEvent` as JSON less ``frames`` and ``trajectory``), the frame
-    [1, H, W, 3] uint8 and TrajDiT's prediction [1, traj_len, 3] (None without it)."""
+    """A driven step as a transport sends it: ``event``, the step's typed wire event without its
+    frames and trajectory (each transport sends those in its own encoding: base64 PNG and lists at
+    the gateway, tensors beside the JSON answer on Triton), the frame [1, H, W, 3] uint8 and
+    TrajDiT's prediction [1, traj_len, 3] (None without it)."""
 
-    info: dict
+    event: DriveEvent
     frames: np.ndarray
     trajectory: np.ndarray | None
     policy: str

@@ -25,12 +25,21 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from disk_client.protocol import BRANCHES, DiskConfig, DriveClosed, DriveOpen, DriveOpened, DriveScore, RolloutRequest
+from disk_client.protocol import (
+    BRANCHES,
+    DiskConfig,
+    DriveClosed,
+    DriveEvent,
+    DriveOpen,
+    DriveOpened,
+    DriveScore,
+    RolloutRequest,
+)
 
 from .drive_rules import Stepped
 from .drive_store import DriveStore, SessionRefused, holding, no_session
 from .orchestration import RolloutState, StepResult
-from .orchestration.trace import step_info
+from .orchestration.trace import step_event
 from .service import RolloutService
 from .service_rules import InvalidRequest
 from .sessions import SessionsUnavailable
@@ -308,9 +317,10 @@ class DriveSession:
         except SessionRefused as e:
             self.drive = None
             raise SessionRefused(e.status, e.kind, f"{e}; this step was not kept") from None
-        info = {**step_info(result, drive.session_id), "type": "frame", "plan": plan}
+        # the rollout step's typed event with the plan executed (its fields as they are: no JSON between)
+        event = DriveEvent(**dict(step_event(result, drive.session_id)), plan=plan)
         trajectory = result.trajectory.numpy() if result.trajectory.shape[1] else None
-        return Stepped(info, result.frames.numpy(), trajectory, drive.config.policy)
+        return Stepped(event, result.frames.numpy(), trajectory, drive.config.policy)
 
     async def close(self):
         drive = self._held()

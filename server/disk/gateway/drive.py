@@ -27,7 +27,7 @@ from fastapi import WebSocket, WebSocketDisconnect
 from disk_client.errors import MAX_ERROR_CHARS
 from disk_client.protocol import DRIVE_MESSAGES, DriveAttach, DriveClose, DriveError, DriveEvent, DriveOpen, DriveStep
 
-from ..drive_rules import parse_message, refusal_of
+from ..drive_rules import Stepped, parse_message, refusal_of
 from ..drive_store import SessionRefused
 from ..sessions import SessionsUnavailable
 from ..settings import Settings
@@ -174,13 +174,11 @@ class Connection:
         return event
 
     @staticmethod
-    def event(out) -> DriveEvent:
-        """The step's answer: the step event, its frame as base64 PNG, TrajDiT's prediction where it
-        ran."""
+    def event(out: Stepped) -> DriveEvent:
+        """The step's answer: its typed event with the frame as base64 PNG and TrajDiT's prediction,
+        where it ran, as lists (a copy; the session's event is left as it is)."""
         trajectory = None if out.trajectory is None else out.trajectory.tolist()
-        return DriveEvent.model_validate(
-            {**out.info, "frames": [png_b64(f) for f in out.frames], "trajectory": trajectory}
-        )
+        return out.event.model_copy(update={"frames": [png_b64(f) for f in out.frames], "trajectory": trajectory})
 
     def held(self, now: bool) -> None:
         """Count the session held, and keep its lease while the connection idles."""

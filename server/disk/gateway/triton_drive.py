@@ -20,9 +20,11 @@ import secrets
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from pydantic import ValidationError
 
 from disk_client import protocol as wire
-from disk_client.protocol import DriveClosed, DriveOpen, DriveOpened
+from disk_client.errors import describe_validation_error
+from disk_client.protocol import DriveClosed, DriveEvent, DriveOpen, DriveOpened
 
 from ..drive_rules import Stepped
 from ..drive_store import SessionRefused, holding, no_session
@@ -148,12 +150,19 @@ class TritonDriveSession:
         if self.drive is None:
             raise no_session()
         try:
-            info, frames, trajectory = await self._ask({"type": "step", "plan": plan})
+            answer, frames, trajectory = await self._ask({"type": "step", "plan": plan})
         except SessionRefused as e:
             if e.status in (404, 409):  # the lease or the session is gone: this connection holds nothing
                 self.drive = None
             raise
-        return Stepped(info, frames, trajectory if trajectory.shape[1] else None, self.policy)
+        try:  # the step's typed event, parsed here once (the frame and the prediction came as tensors)
+            event = DriveEvent.model_validate(answer)
+        except ValidationError as e:
+            url = self.server.url if self.server is not None else "?"
+            raise BackendFailure(
+                f"Triton at {url}: a step's answer that is no drive event ({describe_validation_error(e)})"
+            ) from None
+        return Stepped(event, frames, trajectory if trajectory.shape[1] else None, self.policy)
 
     async def close(self) -> DriveClosed:
         if self.drive is None:

@@ -223,6 +223,5 @@ def step_event(result: StepResult, session_id: str | None = None) -> StepEvent:
 
 
 def step_info(result: StepResult, session_id: str | None = None) -> dict:
-    """:func:`step_event` as a JSON document (unset fields left out), for the transports that send
-    JSON: Triton's ``STEP`` output and a driven step's answer (:mod:`disk.driving`)."""
+    """:func:`step_event` as a JSON document (unset fields left out): Triton's ``STEP`` output."""
     return step_event(result, session_id).model_dump(mode="json", exclude_none=True)

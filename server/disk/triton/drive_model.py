@@ -168,7 +168,7 @@ class DriveModel:
             return _answer(dump(await session.attach(msg.session_id)), shape=self.image_size)
         if isinstance(msg, DriveStep):
             out = await session.step(msg.plan)
-            return _answer(out.info, out.frames, out.trajectory, shape=self.image_size)
+            return _answer(dump(out.event), out.frames, out.trajectory, shape=self.image_size)
         return _answer(dump(await session.close()), shape=self.image_size)
 
     async def _run(self, request) -> None:
