@@ -50,9 +50,9 @@ def test_every_command_writes_a_section_the_file_holds_or_appends():
     # the sections the commands write (their SECTION names): a placeholder or an earlier run is
     # replaced in place by the next run, never duplicated beside it
     from disk.bench import core, drive, gpu, triton, triton_batching
-    from disk.evaluation import plan, policies
+    from disk.evaluation import plan, policy_plan
 
-    names = {core.SECTION, triton.SECTION, gpu.SECTION, gpu.SECTION + "-smoke", plan.SECTION, policies.SECTION}
+    names = {core.SECTION, triton.SECTION, gpu.SECTION, gpu.SECTION + "-smoke", plan.SECTION, policy_plan.SECTION}
     names |= {triton_batching.SECTION, drive.SECTION}
     names |= {"loadtest", "loadtest-batching"}  # loadtest/run.py's
     assert names == set(sections(BENCHMARKS.read_text()))

@@ -10,16 +10,18 @@ import pytest
 import torch
 
 from disk.evaluation import policies
-from disk.evaluation.policies import (
+from disk.evaluation.policy_plan import (
     BASELINE,
     OTHER_POLICIES,
     QUICK,
     REFERENCE,
     PolicyEvalConfig,
     PolicySpec,
+    disk_budget,
     policy_specs,
-    probe_counts,
+    third_budget_specs,
 )
+from disk.evaluation.policy_runs import PSNR_CAP_DB, probe_counts
 
 BROKEN = PolicySpec("uniform N=1000000", "uniform", {"policy": "uniform", "uniform_steps": 10**6})
 
@@ -47,7 +49,7 @@ def test_json_rows_reference_exact_and_disk_paired(quick):
     ref = rows[REFERENCE]
     assert ref["status"] == "ok" and ref["exact"] and ref["family"] == "reference"
     assert ref["traj_l2_m"]["value"] == 0.0 and ref["traj_l2_m"]["hi"] == 0.0
-    assert ref["psnr_db"]["value"] == pytest.approx(policies.PSNR_CAP_DB)  # capped, not infinite
+    assert ref["psnr_db"]["value"] == pytest.approx(PSNR_CAP_DB)  # capped, not infinite
     k = QUICK["diffusion_steps"]
     assert all(ref["evals"][b]["value"] == k for b in ("trajectory", "vision"))
     disk = rows[BASELINE]
@@ -141,8 +143,6 @@ def test_bad_arguments_exit_2(capsys, args, needle):
 
 
 def test_the_budget_rows_at_disks_cost_and_at_a_third_of_it():
-    from disk.evaluation.policies import disk_budget, third_budget_specs
-
     disk = {"trajectory": 28.2, "vision": 30.5}
     assert disk_budget(disk) == 29  # <= DISK's evaluations + 1 on both branches
     labels = [s.label for s in third_budget_specs(PolicyEvalConfig(), disk)]

@@ -43,7 +43,7 @@ from ..orchestration.calibration import (
     calibration_key,
 )
 from ..orchestration.policies import place_steps
-from ..orchestration.rollout import BranchSampling, initial_noise, run_sync
+from ..orchestration.rollout import BranchSampling, RolloutState, initial_noise, run_sync
 from ..world import make_scenes, split_seeds, stacked_context
 
 
@@ -246,13 +246,7 @@ def calibrate(
     """The calibration of a model from ``scenes`` calibration scenes x ``steps`` rollout steps
     (``base``: an earlier one whose measurements are kept), then ``fixed``'s masks of
     ``search_budgets`` searched on ``search_samples`` of those scenes' samples."""
-    if policy not in CALIBRATED_POLICIES:
-        raise ValueError(f"policy: one of {', '.join(CALIBRATED_POLICIES)}, got {policy!r}")
-    if search_budgets and policy != "fixed":
-        raise ValueError(f"search_budgets: only policy fixed has searched masks, got policy {policy!r}")
-    for n in search_budgets:
-        if not 1 <= n <= diffusion_steps:
-            raise ValueError(f"search_budgets: each must be in [1, {diffusion_steps}] (diffusion_steps), got {n}")
+    check_settings(policy, search_budgets, diffusion_steps)
     model = load_world_model(model_name, checkpoint, device).model
     probes = bool(getattr(model, "supports_probes", False)) and base is None
     if policy == "teacache" and not getattr(model, "supports_probes", False):
@@ -265,9 +259,72 @@ def calibrate(
     world = make_scenes(seeds, model.codec.image_size)
     t = model.context_frames
     frames, poses = stacked_context(world, t - 1, t)
-    config = DiskConfig(policy="none", diffusion_steps=diffusion_steps)
     state = engine.start(torch.from_numpy(frames), torch.from_numpy(poses), seeds)
     t0 = time.perf_counter()
+    rec = record_full_compute(engine, nets, state, steps, diffusion_steps)
+    if base is None:
+        meta = {
+            "command": command,
+            "scenes": seeds,
+            "rollout_steps": steps,
+            "diffusion_steps": diffusion_steps,
+            "checkpoint": checkpoint or "packaged",
+        }
+        cal = measured_calibration(model, rec, probes, meta, t0)
+    else:
+        cal = Calibration(base.model, dict(base.branches), dict(base.meta))
+    if not search_budgets:
+        return cal
+    total = scenes * steps
+    rows = torch.from_numpy(np.unique(np.linspace(0, total - 1, min(search_samples, total)).round().astype(np.int64)))
+    t1 = time.perf_counter()
+    cal = search_schedules(model, cal, search_cases(nets, rec, rows), search_budgets, search_reuse, search_seconds, log)
+    # every search that made or moved the masks, oldest first
+    cal.meta["searches"] = [
+        *cal.meta.get("searches", []),
+        {
+            "command": command,
+            "scenes": seeds,
+            "rollout_steps": steps,
+            "samples": int(len(rows)),
+            "reuse": search_reuse,
+            "budgets": list(search_budgets),
+            "seconds_each": search_seconds,
+            "seconds": round(time.perf_counter() - t1, 1),
+        },
+    ]
+    return cal
+
+
+def check_settings(policy: str, search_budgets: Sequence[int], diffusion_steps: int) -> None:
+    """Refuse a policy without a calibration, and a search other than ``fixed``'s or of a budget beyond K."""
+    if policy not in CALIBRATED_POLICIES:
+        raise ValueError(f"policy: one of {', '.join(CALIBRATED_POLICIES)}, got {policy!r}")
+    if search_budgets and policy != "fixed":
+        raise ValueError(f"search_budgets: only policy fixed has searched masks, got policy {policy!r}")
+    for n in search_budgets:
+        if not 1 <= n <= diffusion_steps:
+            raise ValueError(f"search_budgets: each must be in [1, {diffusion_steps}] (diffusion_steps), got {n}")
+
+
+@dataclass
+class Recording:
+    """What the full-compute rollouts left, per branch: every diffusion step's calls (velocity, probe) over
+    the rollout steps, each rollout step's initial noise and the grid; per rollout step the pose of the
+    first vision evaluation."""
+
+    per_step: dict[str, list[list]]
+    noise: dict[str, list[torch.Tensor]]
+    lead: list[torch.Tensor]
+    grids: dict[str, torch.Tensor]
+
+
+def record_full_compute(
+    engine: RolloutEngine, nets: RecordingNetworks, state: RolloutState, steps: int, diffusion_steps: int
+) -> Recording:
+    """``steps`` closed-loop rollout steps of ``state`` under full compute (policy ``none``), recorded."""
+    model = engine.model
+    config = DiskConfig(policy="none", diffusion_steps=diffusion_steps)
     per_step: dict[str, list[list]] = {b: [[] for _ in range(diffusion_steps)] for b in BRANCHES}
     noise: dict[str, list[torch.Tensor]] = {b: [] for b in BRANCHES}
     lead: list[torch.Tensor] = []
@@ -289,57 +346,35 @@ def calibrate(
     grids = {
         b: engine.grid(diffusion_steps, model.traj_len if b == "trajectory" else model.codec.tokens) for b in BRANCHES
     }
-    if base is None:
-        branches = {}
-        for b in BRANCHES:
-            times = np.asarray(grids[b].tolist()[:-1])
-            vel = [torch.cat([u for u, _ in step]) for step in per_step[b]]
-            pr = [torch.cat([p for _, p in step]) for step in per_step[b]] if probes else None  # type: ignore[misc]
-            branches[b] = branch_calibration(times, vel, pr)
-        meta = {
-            "command": command,
-            "scenes": seeds,
-            "rollout_steps": steps,
-            "diffusion_steps": diffusion_steps,
-            "checkpoint": checkpoint or "packaged",
-            "seconds": round(time.perf_counter() - t0, 1),
-            "probes": probes,
-        }
-        cal = Calibration(model=calibration_key(model), branches=branches, meta=meta)
-    else:
-        cal = Calibration(base.model, dict(base.branches), dict(base.meta))
-    if not search_budgets:
-        return cal
-    total = scenes * steps
-    rows = torch.from_numpy(np.unique(np.linspace(0, total - 1, min(search_samples, total)).round().astype(np.int64)))
+    return Recording(per_step, noise, lead, grids)
+
+
+def measured_calibration(model, rec: Recording, probes: bool, meta: dict, t0: float) -> Calibration:
+    """The calibration of each branch from the recorded velocities (and probes); its ``meta`` is
+    ``meta``, the seconds since ``t0`` and whether it holds probes."""
+    branches = {}
+    for b in BRANCHES:
+        times = np.asarray(rec.grids[b].tolist()[:-1])
+        vel = [torch.cat([u for u, _ in step]) for step in rec.per_step[b]]
+        pr = [torch.cat([p for _, p in step]) for step in rec.per_step[b]] if probes else None  # type: ignore[misc]
+        branches[b] = branch_calibration(times, vel, pr)
+    meta = {**meta, "seconds": round(time.perf_counter() - t0, 1), "probes": probes}
+    return Calibration(model=calibration_key(model), branches=branches, meta=meta)
+
+
+def search_cases(nets: RecordingNetworks, rec: Recording, rows: torch.Tensor) -> dict[str, Case]:
+    """Each branch's sampling problem on the recorded samples ``rows`` (over scenes x rollout steps)."""
     cond = {k: torch.cat([c[k] for c in nets.conds]).index_select(0, rows) for k in nets.conds[0]}
-    cases = {
+    return {
         b: Case(
             b,
-            torch.cat(noise[b]).index_select(0, rows),
+            torch.cat(rec.noise[b]).index_select(0, rows),
             cond,
-            torch.cat(lead).index_select(0, rows) if b == "vision" else None,
-            grids[b],
+            torch.cat(rec.lead).index_select(0, rows) if b == "vision" else None,
+            rec.grids[b],
         )
         for b in BRANCHES
     }
-    t1 = time.perf_counter()
-    cal = search_schedules(model, cal, cases, search_budgets, search_reuse, search_seconds, log)
-    # every search that made or moved the masks, oldest first
-    cal.meta["searches"] = [
-        *cal.meta.get("searches", []),
-        {
-            "command": command,
-            "scenes": seeds,
-            "rollout_steps": steps,
-            "samples": int(len(rows)),
-            "reuse": search_reuse,
-            "budgets": list(search_budgets),
-            "seconds_each": search_seconds,
-            "seconds": round(time.perf_counter() - t1, 1),
-        },
-    ]
-    return cal
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -43,35 +43,8 @@ def open_loop(cfg: EvalConfig, run: Runner, model, scenes) -> dict:
         u["evals_trajectory"], u["evals_vision"] = r.evals["trajectory"][:, 0], r.evals["vision"][:, 0]
         units[label] = u
     rs = cfg.resamples
-    n, cl, cvu = units["none"], units["copy-last"], units["constant velocity"]
-    targets = {}
-    gain = stats.psnr_diff_ci(n["mse"], cl["mse"], resamples=rs)
-    targets["next-frame PSNR"] = {
-        "value": stats.psnr_ci(n["mse"], resamples=rs).as_dict(),
-        "baseline": stats.psnr_ci(cl["mse"], resamples=rs).as_dict(),
-        "baseline_name": "copy last frame",
-        "diff": gain.as_dict(),
-        "target": f"model - copy-last >= {TARGET_PSNR_GAIN_DB} dB",
-        "met": gain.value >= TARGET_PSNR_GAIN_DB,
-        "met_with_ci": gain.lo >= TARGET_PSNR_GAIN_DB,
-    }
-    for hz in ("1s", "2s", "3s"):
-        key = f"l2_{hz}"
-        if key not in n:
-            continue
-        ratio = stats.ratio_ci(n[key], cvu[key], resamples=rs)
-        limit = TARGET_L2_1S_RATIO if hz == "1s" else 1.0
-        targets[f"trajectory L2 at {hz}"] = {
-            "value": stats.mean_ci(n[key], resamples=rs).as_dict(),
-            "baseline": stats.mean_ci(cvu[key], resamples=rs).as_dict(),
-            "baseline_name": "constant velocity",
-            "diff": stats.paired_diff_ci(n[key], cvu[key], resamples=rs).as_dict(),
-            "ratio": ratio.as_dict(),
-            "target": f"model / constant velocity {'<=' if hz == '1s' else '<'} {limit:g}",
-            "met": ratio.value <= limit if hz == "1s" else ratio.value < limit,
-            "met_with_ci": ratio.hi <= limit if hz == "1s" else ratio.hi < limit,
-        }
-    out["targets"] = targets
+    n = units["none"]
+    out["targets"] = open_loop_targets(units, rs)
     cau = units["constant acceleration"]
     out["constant_acceleration"] = {
         hz: {
@@ -100,6 +73,40 @@ def open_loop(cfg: EvalConfig, run: Runner, model, scenes) -> dict:
     }
     out["units"] = {label: {key: np.asarray(v).tolist() for key, v in u.items()} for label, u in units.items()}
     return out
+
+
+def open_loop_targets(units: dict[str, dict], rs: int) -> dict:
+    """The open-loop targets: next-frame PSNR against copy-last, trajectory L2 at each horizon against
+    constant velocity (each where the model's trajectory reaches it)."""
+    n, cl, cvu = units["none"], units["copy-last"], units["constant velocity"]
+    targets = {}
+    gain = stats.psnr_diff_ci(n["mse"], cl["mse"], resamples=rs)
+    targets["next-frame PSNR"] = {
+        "value": stats.psnr_ci(n["mse"], resamples=rs).as_dict(),
+        "baseline": stats.psnr_ci(cl["mse"], resamples=rs).as_dict(),
+        "baseline_name": "copy last frame",
+        "diff": gain.as_dict(),
+        "target": f"model - copy-last >= {TARGET_PSNR_GAIN_DB} dB",
+        "met": gain.value >= TARGET_PSNR_GAIN_DB,
+        "met_with_ci": gain.lo >= TARGET_PSNR_GAIN_DB,
+    }
+    for hz in ("1s", "2s", "3s"):
+        key = f"l2_{hz}"
+        if key not in n:
+            continue
+        ratio = stats.ratio_ci(n[key], cvu[key], resamples=rs)
+        limit = TARGET_L2_1S_RATIO if hz == "1s" else 1.0
+        targets[f"trajectory L2 at {hz}"] = {
+            "value": stats.mean_ci(n[key], resamples=rs).as_dict(),
+            "baseline": stats.mean_ci(cvu[key], resamples=rs).as_dict(),
+            "baseline_name": "constant velocity",
+            "diff": stats.paired_diff_ci(n[key], cvu[key], resamples=rs).as_dict(),
+            "ratio": ratio.as_dict(),
+            "target": f"model / constant velocity {'<=' if hz == '1s' else '<'} {limit:g}",
+            "met": ratio.value <= limit if hz == "1s" else ratio.value < limit,
+            "met_with_ci": ratio.hi <= limit if hz == "1s" else ratio.hi < limit,
+        }
+    return targets
 
 
 def closed_loop(cfg: EvalConfig, run: Runner, model, scenes):

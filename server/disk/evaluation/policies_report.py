@@ -7,7 +7,8 @@ from pathlib import Path
 
 from disk_client.protocol import BRANCHES
 
-from .policies import BASELINE, PSNR_CAP_DB, REFERENCE, SECTION, PolicyEvalConfig
+from .policy_plan import BASELINE, REFERENCE, SECTION, PolicyEvalConfig
+from .policy_runs import PSNR_CAP_DB
 from .report import _e, _yes, result_command
 
 # one marker (and colour) per family; a family not named here gets the last one
@@ -95,14 +96,21 @@ def _x(v: float) -> str:
 
 
 def render(report: dict, cfg: PolicyEvalConfig) -> str:
-    comp, sc, tg = report["comparison"], report["scaling"], report["targets"]
-    rows = comp["rows"]
+    lines = [f"<!-- bench:{SECTION}:start -->", *_head(report, cfg), *_settings(report), *_fronts(report, cfg)]
+    lines += _scaling(report["scaling"])
+    lines += _targets(report["targets"])
+    lines += ["", f"<!-- bench:{SECTION}:end -->", ""]
+    return "\n".join(lines)
+
+
+def _head(report: dict, cfg: PolicyEvalConfig) -> list[str]:
+    """The heading and what the run was: command, model, machine, running time, what the figures are."""
+    comp, rows = report["comparison"], report["comparison"]["rows"]
     m = report["machine"]
     weights = "random weights" if report["random_weights"] else report["weights"]
     n_sc = len(report["scenes"])
     ok = [r for r in rows.values() if r["status"] == "ok"]
-    lines = [
-        f"<!-- bench:{SECTION}:start -->",
+    return [
         "## Step policies against full compute (`make eval-policies`)",
         "",
         f"- command: `{result_command(cfg.command)}`; model {report['model']} ({weights}); K = {comp['diffusion_steps']}; "
@@ -117,8 +125,15 @@ def render(report: dict, cfg: PolicyEvalConfig) -> str:
         f"at that of {PSNR_CAP_DB:g} dB, which caps the intervals); trajectory L2 is the mean (x, y) distance of the "
         "predicted poses to full compute's; evaluations and probes per branch and rollout step",
         f"- {len(ok)} of {len(rows)} settings ran; the others are marked *unavailable* with the reason",
+    ]
+
+
+def _settings(report: dict) -> list[str]:
+    """The table of every setting against full compute."""
+    comp = report["comparison"]
+    lines = [
         "",
-        f"### Per setting ({n_sc} scenes x {comp['steps']} rollout steps)",
+        f"### Per setting ({len(report['scenes'])} scenes x {comp['steps']} rollout steps)",
         "",
         "Speedup: wall time of the branch under full compute over the setting's, beside the evaluation reduction "
         "(full compute's evaluations over the setting's), per branch (T: TrajDiT, V: VisDiT).",
@@ -127,7 +142,7 @@ def render(report: dict, cfg: PolicyEvalConfig) -> str:
         "speedup vs evaluation reduction | frame PSNR vs full [dB] | ΔPSNR vs DISK [dB] | traj L2 [m] | L2 / DISK's |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for lab, r in rows.items():
+    for lab, r in comp["rows"].items():
         if r["status"] != "ok":
             lines.append(f"| {lab} | {r['family']} | {r['status']} | | | | | | | | |")
             continue
@@ -143,9 +158,15 @@ def render(report: dict, cfg: PolicyEvalConfig) -> str:
             f"({ms['trajectory']:.0f} / {ms['vision']:.0f}) | {speed} | {_psnr(r)} | {diff} | "
             f"{_e(r['traj_l2_m'], 3)} | {ratio} |"
         )
+    return lines
+
+
+def _fronts(report: dict, cfg: PolicyEvalConfig) -> list[str]:
+    """The settings on each branch's Pareto front, and the figure."""
+    rows = report["comparison"]["rows"]
     fv = [a for a, r in rows.items() if r.get("front_vision")]
     ft = [a for a, r in rows.items() if r.get("front_trajectory")]
-    lines += [
+    lines = [
         "",
         f"Pareto front, vision (PSNR against VisDiT evaluations): {', '.join(fv) or 'none'}.",
         "",
@@ -153,7 +174,12 @@ def render(report: dict, cfg: PolicyEvalConfig) -> str:
     ]
     if cfg.figure:
         lines += ["", f"![Step policies, Pareto fronts]({cfg.figure})"]
-    lines += [
+    return lines
+
+
+def _scaling(sc: dict) -> list[str]:
+    """The K-scaling table: each K's settings against full compute at that K."""
+    lines = [
         "",
         f"### K scaling ({len(sc['scenes'])} scenes x {sc['steps']} rollout step(s), each against full compute at its K)",
         "",
@@ -179,7 +205,12 @@ def render(report: dict, cfg: PolicyEvalConfig) -> str:
                 f"| {k} | {lab} | {_e(r['evals']['trajectory'], 1)} | {_e(r['evals']['vision'], 1)} | "
                 f"{share['trajectory']:.3f} / {share['vision']:.3f} | {_psnr(r)} | {_e(r['traj_l2_m'], 3)} |"
             )
-    lines += [
+    return lines
+
+
+def _targets(tg: dict) -> list[str]:
+    """The targets table, (a) to (d)."""
+    lines = [
         "",
         "### Targets",
         "",
@@ -218,5 +249,4 @@ def render(report: dict, cfg: PolicyEvalConfig) -> str:
         f"| (d) | {d['target']} | all {len(d['share'])} | met by {len(d['met_by'])} of {len(d['share'])}; not met by: "
         f"{missed} | {_yes(d['met'])} | - (one timing per setting) |"
     )
-    lines += ["", f"<!-- bench:{SECTION}:end -->", ""]
-    return "\n".join(lines)
+    return lines

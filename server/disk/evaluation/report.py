@@ -12,8 +12,10 @@ from . import stats
 from .plan import SECTION, TARGET_SCORES, EvalConfig, disk_label, gate_label
 from .running import CA_DAMPING
 
-
 # -- reporting ---------------------------------------------------------------------------------
+COLOURS = {"uniform": "#1f77b4", "disk": "#d62728", "ancestor": "#2ca02c", "gate": "#9467bd", "ablation": "#7f7f7f"}
+
+
 def figure(report: dict, path: Path) -> None:
     import matplotlib
 
@@ -21,55 +23,65 @@ def figure(report: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     rows = report["pareto"]["rows"]
-    colours = {"uniform": "#1f77b4", "disk": "#d62728", "ancestor": "#2ca02c", "gate": "#9467bd", "ablation": "#7f7f7f"}
     fig, axes = plt.subplots(1, 3, figsize=(17, 5.2), dpi=110)
-    for ax, branch, key, front, ylabel in (
-        (axes[0], "vision", "psnr_db", "front_vision", "frame PSNR against full compute [dB] (higher is closer)"),
-        (
-            axes[1],
-            "trajectory",
-            "traj_l2_m",
-            "front_trajectory",
-            "trajectory L2 against full compute [m] (lower is closer)",
-        ),
-    ):
-        for lab, r in rows.items():
-            if r["family"] == "ablation":
-                continue
-            x, y = r["evals"][branch]["value"], r[key]["value"]
-            linear = r["config"]["reuse"] == "linear"
-            ax.errorbar(
-                [x],
-                [y],
-                yerr=[[max(0, y - r[key]["lo"])], [max(0, r[key]["hi"] - y)]],
-                fmt="s" if linear else "o",
-                mfc="none" if linear else colours[r["family"]],
-                color=colours[r["family"]],
-                ms=5,
-                lw=0.8,
-                capsize=2,
-            )
-            if r.get(front):
-                ax.annotate(
-                    lab.replace("disk ", "").replace(", ", "\n"),
-                    (x, y),
-                    fontsize=5,
-                    xytext=(3, 3),
-                    textcoords="offset points",
-                )
-        pts = sorted((r["evals"][branch]["value"], r[key]["value"]) for r in rows.values() if r.get(front))
-        if pts:
-            ax.plot(*zip(*pts), "k--", lw=0.8, alpha=0.6)
-        ax.set_xlabel(
-            f"{'VisDiT' if branch == 'vision' else 'TrajDiT'} evaluations per rollout step (K = {report['settings']['diffusion_steps']})"
-        )
-        ax.set_ylabel(ylabel, fontsize=8)
-        ax.grid(alpha=0.3)
-    for fam, c in colours.items():
+    k = report["settings"]["diffusion_steps"]
+    _front_panel(axes[0], rows, k, "vision", "psnr_db", "frame PSNR against full compute [dB] (higher is closer)")
+    _front_panel(
+        axes[1], rows, k, "trajectory", "traj_l2_m", "trajectory L2 against full compute [m] (lower is closer)"
+    )
+    for fam, c in COLOURS.items():
         axes[0].plot([], [], "o", color=c, label=fam)
     axes[0].plot([], [], "s", mfc="none", color="k", label="reuse linear (open)")
     axes[0].legend(fontsize=7)
-    ax = axes[2]
+    _per_step_panel(axes[2], rows)
+    fig.suptitle(
+        f"Deviation from full compute, same noise: {len(report['scenes'])} validation scenes x "
+        f"{report['pareto']['steps']} closed-loop rollout steps (bars: 95% bootstrap CI); dashed: the front",
+        fontsize=9,
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def _front_panel(ax, rows: dict, k: int, branch: str, key: str, ylabel: str) -> None:
+    """One branch's panel: every setting but the ablations (open: reuse linear), its front dashed."""
+    front = f"front_{branch}"
+    for lab, r in rows.items():
+        if r["family"] == "ablation":
+            continue
+        x, y = r["evals"][branch]["value"], r[key]["value"]
+        linear = r["config"]["reuse"] == "linear"
+        ax.errorbar(
+            [x],
+            [y],
+            yerr=[[max(0, y - r[key]["lo"])], [max(0, r[key]["hi"] - y)]],
+            fmt="s" if linear else "o",
+            mfc="none" if linear else COLOURS[r["family"]],
+            color=COLOURS[r["family"]],
+            ms=5,
+            lw=0.8,
+            capsize=2,
+        )
+        if r.get(front):
+            ax.annotate(
+                lab.replace("disk ", "").replace(", ", "\n"),
+                (x, y),
+                fontsize=5,
+                xytext=(3, 3),
+                textcoords="offset points",
+            )
+    pts = sorted((r["evals"][branch]["value"], r[key]["value"]) for r in rows.values() if r.get(front))
+    if pts:
+        ax.plot(*zip(*pts), "k--", lw=0.8, alpha=0.6)
+    ax.set_xlabel(f"{'VisDiT' if branch == 'vision' else 'TrajDiT'} evaluations per rollout step (K = {k})")
+    ax.set_ylabel(ylabel, fontsize=8)
+    ax.grid(alpha=0.3)
+
+
+def _per_step_panel(ax, rows: dict) -> None:
+    """Frame PSNR per rollout step of DISK's defaults and its ancestor (hold and linear), two uniform settings."""
     d = DiskConfig()
     picks = [
         disk_label(d.theta, d.max_skips, "hold"),
@@ -87,15 +99,6 @@ def figure(report: dict, path: Path) -> None:
     ax.set_ylabel("frame PSNR against full compute [dB]", fontsize=8)
     ax.legend(fontsize=6)
     ax.grid(alpha=0.3)
-    fig.suptitle(
-        f"Deviation from full compute, same noise: {len(report['scenes'])} validation scenes x "
-        f"{report['pareto']['steps']} closed-loop rollout steps (bars: 95% bootstrap CI); dashed: the front",
-        fontsize=9,
-    )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
 
 
 def result_command(command: str) -> str:
@@ -125,31 +128,50 @@ def _yes(b: bool) -> str:
 
 
 def render(report: dict, cfg: EvalConfig) -> str:
-    k = cfg.diffusion_steps
+    lines = [f"<!-- bench:{SECTION}:start -->", *_head(report, cfg), *_targets(report), *_closed_loop(report)]
+    lines += _pareto(report)
+    lines += front_statements(report["pareto"])
+    if cfg.figure:
+        lines += ["", f"![Pareto comparison]({cfg.figure})"]
+    lines += gate_section(report, cfg)
+    lines += ["", f"<!-- bench:{SECTION}:end -->", ""]
+    return "\n".join(lines)
+
+
+def _head(report: dict, cfg: EvalConfig) -> list[str]:
+    """The heading and what the run was: command, model, machine, running time, what the figures are."""
     weights = "random weights" if report["random_weights"] else report["weights"]
     m = report["machine"]
-    ol, cl, par = report["open_loop"], report["closed_loop"], report["pareto"]
+    ol = report["open_loop"]
     n_sc = len(report["scenes"])
-    lines = [
-        f"<!-- bench:{SECTION}:start -->",
+    return [
         "## Evaluation on held-out scenes (`make eval`)",
         "",
-        f"- command: `{result_command(cfg.command)}`; model {report['model']} ({weights}); K = {k}; validation scenes "
-        f"{report['scenes'][0]} .. {report['scenes'][-1]} ({n_sc}); open loop {ol['windows']} windows; every policy with the same noise",
+        f"- command: `{result_command(cfg.command)}`; model {report['model']} ({weights}); K = {cfg.diffusion_steps}; "
+        f"validation scenes {report['scenes'][0]} .. {report['scenes'][-1]} ({n_sc}); open loop {ol['windows']} "
+        "windows; every policy with the same noise",
         f"- machine: {m['cpus']}-core CPU ({m['processor']}), {m['torch_threads']} torch thread(s), torch {m['torch']}, "
-        f"device {cfg.device}; running time {report['seconds'] / 60:.1f} min (estimated beforehand: {report['estimate_s'] / 60:.1f} min "
-        f"at the load then, {report.get('estimate_idle_s', report['estimate_s']) / 60:.1f} min on an idle machine)",
+        f"device {cfg.device}; running time {report['seconds'] / 60:.1f} min (estimated beforehand: "
+        f"{report['estimate_s'] / 60:.1f} min at the load then, "
+        f"{report.get('estimate_idle_s', report['estimate_s']) / 60:.1f} min on an idle machine)",
         "- every figure: value [95% percentile bootstrap CI over scenes or windows, "
         f"{cfg.resamples} resamples]; differences between policies are paired (same scenes, same noise)",
         *(
             [
-                f"- a reduced run: {n_sc} scenes and {ol['windows']} open-loop windows, fewer than the full evaluation's 16 and 64 "
-                "(`make eval`): its intervals are wider, and what they do not separate is not resolved here",
+                f"- a reduced run: {n_sc} scenes and {ol['windows']} open-loop windows, fewer than the full evaluation's "
+                "16 and 64 (`make eval`): its intervals are wider, and what they do not separate is not resolved here",
                 "",
             ]
             if n_sc < 16 or ol["windows"] < 64
             else [""]
         ),
+    ]
+
+
+def _targets(report: dict) -> list[str]:
+    """The targets table, the stronger kinematic baseline and how many targets are met."""
+    ol, cl = report["open_loop"], report["closed_loop"]
+    lines = [
         "### Targets (issue 10, item 2), each with its baseline",
         "",
         "| target | model | baseline | model - baseline (paired) | model / baseline | target | met | met at the CI's edge |",
@@ -176,13 +198,20 @@ def render(report: dict, cfg: EvalConfig) -> str:
             + ", ".join(f"{_e(v['ratio'])} at {hz}" for hz, v in ca.items())
             + ".",
         ]
-    lines += [
+    return lines + [
         "",
         f"{met} of {total} targets met (point estimates). Open loop: one rollout step, policy `none`, from the true "
         f"context at frames {ol['indices']} of each scene; PSNR in dB, L2 in m. Closed loop: {cl['steps']} rollout steps "
         f"under `none`; the PDMS-like terms are means over scenes (no-collision and comfort are 0/1 per scene); the seam ratio "
         f"is the mean pixel step across the codec's {cl['patch']} x {cl['patch']} patch boundaries over the step elsewhere "
         "(about 1 where no grid shows).",
+    ]
+
+
+def _closed_loop(report: dict) -> list[str]:
+    """The closed-loop table (none, DISK and the baselines) and DISK's deviation from full compute."""
+    ol, cl = report["open_loop"], report["closed_loop"]
+    lines = [
         "",
         f"### Closed loop, {cl['steps']} rollout steps",
         "",
@@ -198,11 +227,19 @@ def render(report: dict, cfg: EvalConfig) -> str:
             f"{_e(sc['drivable_area'])} | {_e(sc['progress'])} | {_e(sc['comfort'])} |"
         )
     dd = cl["rows"]["disk"]["deviation"]
-    lines += [
+    return lines + [
         "",
         f"DISK (defaults) against full compute over the {cl['steps']} steps, same noise: frame PSNR {_e(dd['psnr_db'])} dB, "
         f"trajectory L2 {_e(dd['traj_l2_m'], 3)} m; open loop, one step: frame PSNR difference to `none` "
         f"{_e(ol['disk_vs_none']['frame_psnr_diff_db'])} dB.",
+    ]
+
+
+def _pareto(report: dict) -> list[str]:
+    """The Pareto table (every setting's deviation from full compute) and the two fronts."""
+    par = report["pareto"]
+    n_sc = len(report["scenes"])
+    lines = [
         "",
         f"### Pareto comparison: deviation from full compute ({n_sc} scenes x {par['steps']} closed-loop rollout steps, same noise)",
         "",
@@ -221,18 +258,12 @@ def render(report: dict, cfg: EvalConfig) -> str:
         )
     fv = [lab for lab, r in par["rows"].items() if r.get("front_vision")]
     ft = [lab for lab, r in par["rows"].items() if r.get("front_trajectory")]
-    lines += [
+    return lines + [
         "",
         f"On the vision front: {', '.join(fv) or 'none'}.",
         "",
         f"On the trajectory front: {', '.join(ft) or 'none'}.",
     ]
-    lines += front_statements(par)
-    if cfg.figure:
-        lines += ["", f"![Pareto comparison]({cfg.figure})"]
-    lines += gate_section(report, cfg)
-    lines += ["", f"<!-- bench:{SECTION}:end -->", ""]
-    return "\n".join(lines)
 
 
 def front_statements(par: dict) -> list[str]:
@@ -333,37 +364,48 @@ def gate_section(report: dict, cfg: EvalConfig) -> list[str]:
         )
     eq = gate.get("equal_cost")
     if eq:
-        if eq["none_psnr_at_paper_cost_db"] is not None:
-            diff = eq["paper_psnr_db"] - eq["none_psnr_at_paper_cost_db"]
-            lines += [
-                "",
-                f"- Equal cost (hold): the paper's gate reaches {eq['paper_psnr_db']:.2f} dB at {eq['paper_evals_vision']:.1f} VisDiT "
-                f"evaluations; gate `none`, its theta swept, reaches {eq['none_psnr_at_paper_cost_db']:.2f} dB at that cost "
-                f"(interpolated): the gate {'gains' if diff > 0 else 'loses'} {abs(diff):.2f} dB at equal cost"
-                f"{' (against the paper)' if diff <= 0 else ''}.",
-            ]
-        else:
-            lines += [
-                "",
-                f"- Equal cost (hold): the paper's gate's cost ({eq['paper_evals_vision']:.1f} VisDiT evaluations) lies outside "
-                "gate `none`'s theta sweep; no interpolation.",
-            ]
-        if "nearest" in eq:
-            dp, de = eq["nearest_psnr_diff_db"], eq["nearest_evals_diff"]
-            against = dp["hi"] < 0 or (not (dp["lo"] > 0) and de["lo"] > 0)
-            lines.append(
-                f"- Nearest cost (hold): the paper's gate against `{eq['nearest']}`, paired: frame PSNR {_e(dp)} dB at "
-                f"{_e(de, 1)} VisDiT evaluations per step: the paper's gate is "
-                + (
-                    "closer to full compute"
-                    if dp["lo"] > 0
-                    else "further from full compute"
-                    if dp["hi"] < 0
-                    else "not distinguishably closer"
-                )
-                + (" (against the paper)." if against else ".")
+        lines += _equal_cost(eq)
+    return lines + _skip_run_ends(gate, d.max_skips)
+
+
+def _equal_cost(eq: dict) -> list[str]:
+    """The paper's gate against gate ``none`` at equal cost (interpolated over its theta sweep) and at the nearest."""
+    if eq["none_psnr_at_paper_cost_db"] is not None:
+        diff = eq["paper_psnr_db"] - eq["none_psnr_at_paper_cost_db"]
+        lines = [
+            "",
+            f"- Equal cost (hold): the paper's gate reaches {eq['paper_psnr_db']:.2f} dB at {eq['paper_evals_vision']:.1f} VisDiT "
+            f"evaluations; gate `none`, its theta swept, reaches {eq['none_psnr_at_paper_cost_db']:.2f} dB at that cost "
+            f"(interpolated): the gate {'gains' if diff > 0 else 'loses'} {abs(diff):.2f} dB at equal cost"
+            f"{' (against the paper)' if diff <= 0 else ''}.",
+        ]
+    else:
+        lines = [
+            "",
+            f"- Equal cost (hold): the paper's gate's cost ({eq['paper_evals_vision']:.1f} VisDiT evaluations) lies outside "
+            "gate `none`'s theta sweep; no interpolation.",
+        ]
+    if "nearest" in eq:
+        dp, de = eq["nearest_psnr_diff_db"], eq["nearest_evals_diff"]
+        against = dp["hi"] < 0 or (not (dp["lo"] > 0) and de["lo"] > 0)
+        lines.append(
+            f"- Nearest cost (hold): the paper's gate against `{eq['nearest']}`, paired: frame PSNR {_e(dp)} dB at "
+            f"{_e(de, 1)} VisDiT evaluations per step: the paper's gate is "
+            + (
+                "closer to full compute"
+                if dp["lo"] > 0
+                else "further from full compute"
+                if dp["hi"] < 0
+                else "not distinguishably closer"
             )
-    lines += [
+            + (" (against the paper)." if against else ".")
+        )
+    return lines
+
+
+def _skip_run_ends(gate: dict, cmax: int) -> list[str]:
+    """Which rule ends the skip runs, per reuse rule and branch, and what the cap's share means."""
+    lines = [
         "",
         "#### Which rule ends the skip runs",
         "",
@@ -388,8 +430,7 @@ def gate_section(report: dict, cfg: EvalConfig) -> list[str]:
             notes.append(
                 (reuse, b, c["ended_by_cap"] / ended, c["cap_while_test_passes"] / max(1, c["ended_by_cap"]), others)
             )
-    lines += ["", *cap_meaning(notes, d.max_skips)]
-    return lines
+    return lines + ["", *cap_meaning(notes, cmax)]
 
 
 def gate_verdict(reuse: str, name: str, c: dict) -> str:

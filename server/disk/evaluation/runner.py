@@ -123,8 +123,18 @@ def machine() -> dict:
     }
 
 
-def main(argv=None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
+LIMITS = (
+    ("scenes", 1, 1000),
+    ("windows", 1, 16),
+    ("steps", 1, 200),
+    ("pareto_steps", 1, 200),
+    ("diffusion_steps", 2, 1000),
+    ("batch", 1, 1024),
+)
+
+
+def make_parser() -> argparse.ArgumentParser:
+    """The flags of ``disk eval``."""
     p = argparse.ArgumentParser(
         prog="disk eval", description="policies against full compute on held-out scenes, with confidence intervals"
     )
@@ -164,26 +174,31 @@ def main(argv=None) -> int:
         metavar="FILE",
         help="only re-render the section and figure from a report saved with --json",
     )
-    a = p.parse_args(argv)
-    if a.render:
-        try:
-            report = json.loads(Path(a.render).read_text())
-            saved: dict[str, Any] = {
-                k_: (tuple(v) if isinstance(v, list) else v) for k_, v in report["settings"].items()
-            }
-            cfg = EvalConfig(**saved)
-        except (OSError, ValueError, KeyError, TypeError) as e:
-            p.error(f"--render: cannot read the report {a.render}: {e}")
-        cfg = replace(cfg, out=a.out or None, figure=a.figure or None)
-        if cfg.figure:
-            figure(report, Path(cfg.figure))
-        text = render(report, cfg)
-        if cfg.out:
-            # a report saved before reports carried their provenance: its date and commit are unknown
-            taken = report.get("provenance", {})
-            write_section(Path(cfg.out), text, SECTION, command=result_command(cfg.command), taken=taken)
-        print(text)
-        return 0
+    return p
+
+
+def rerender(p: argparse.ArgumentParser, a: argparse.Namespace) -> int:
+    """``--render FILE``: the section and figure again from a saved report, nothing run."""
+    try:
+        report = json.loads(Path(a.render).read_text())
+        saved: dict[str, Any] = {k_: (tuple(v) if isinstance(v, list) else v) for k_, v in report["settings"].items()}
+        cfg = EvalConfig(**saved)
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        p.error(f"--render: cannot read the report {a.render}: {e}")
+    cfg = replace(cfg, out=a.out or None, figure=a.figure or None)
+    if cfg.figure:
+        figure(report, Path(cfg.figure))
+    text = render(report, cfg)
+    if cfg.out:
+        # a report saved before reports carried their provenance: its date and commit are unknown
+        taken = report.get("provenance", {})
+        write_section(Path(cfg.out), text, SECTION, command=result_command(cfg.command), taken=taken)
+    print(text)
+    return 0
+
+
+def config_from(p: argparse.ArgumentParser, a: argparse.Namespace, argv: list[str]) -> EvalConfig:
+    """The run's settings from the flags (QUICK's under ``--quick``), each checked against its limits."""
     base = EvalConfig(**QUICK) if a.quick else EvalConfig()
     over = {
         n: getattr(a, n)
@@ -191,14 +206,7 @@ def main(argv=None) -> int:
         if getattr(a, n) is not None
     }
     cfg = replace(base, **over)
-    for name, lo, hi in (
-        ("scenes", 1, 1000),
-        ("windows", 1, 16),
-        ("steps", 1, 200),
-        ("pareto_steps", 1, 200),
-        ("diffusion_steps", 2, 1000),
-        ("batch", 1, 1024),
-    ):
+    for name, lo, hi in LIMITS:
         v = getattr(cfg, name) if name != "batch" else a.batch
         if not lo <= v <= hi:
             p.error(f"--{name.replace('_', '-')} must be in [{lo}, {hi}], got {v}")
@@ -210,7 +218,7 @@ def main(argv=None) -> int:
         p.error(f"--threads must be in [1, 256], got {a.threads}")
     if a.checkpoint is not None and not Path(a.checkpoint).is_file():
         p.error(f"--checkpoint: no such file: {a.checkpoint}")
-    cfg = replace(
+    return replace(
         cfg,
         ablations=a.ablations,
         batch=a.batch,
@@ -224,6 +232,15 @@ def main(argv=None) -> int:
         quick=a.quick,
         command=" ".join(["disk eval", *argv]),
     )
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    p = make_parser()
+    a = p.parse_args(argv)
+    if a.render:
+        return rerender(p, a)
+    cfg = config_from(p, a, argv)
     t0 = time.perf_counter()
     report = evaluate(cfg, estimate_only=a.estimate)
     if a.estimate:
