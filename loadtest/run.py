@@ -351,13 +351,11 @@ def _cell(r: dict) -> str:
     return f"{r['mode']}, {r.get('threads', 1)} thread(s)"
 
 
-def write_batching(results: list[dict], args, taken: dict[str, str], rendered: bool = False) -> int:
-    """The section of BENCHMARKS.md from measured results (``--render-batching`` re-renders saved ones,
-    ``rendered``); ``taken``: the machine, date and commit of the measurement (:func:`disk.reporting.stamp`)."""
-    from disk.bench.report import STEAL_NOTE, fmt_steal
+def _batching_intro(args) -> list[str]:
+    """The section's heading, what was run, and the header of its table."""
+    from disk.bench.report import STEAL_NOTE
 
-    serial = {r["policy"]: r for r in results if r["mode"] == "off"}
-    lines = [
+    return [
         "<!-- bench:loadtest-batching:start -->",
         "## Continuous batching in the embedded engine (`make bench`: `python loadtest/run.py --bench-batching`)",
         "",
@@ -375,6 +373,13 @@ def write_batching(results: list[dict], args, taken: dict[str, str], rendered: b
         "| batching, engine threads | policy | users | rollouts | rollout steps / s (each round) | p50 stream [s] | p95 stream [s] | p95 first frame [s] | failures | load | steal (each round) |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+
+
+def _batching_rows(results: list[dict]) -> list[str]:
+    """A row of the table per cell (its rounds' throughputs, loads and steal shares in it)."""
+    from disk.bench.report import fmt_steal
+
+    lines = []
     for r in results:
         each = ", ".join(f"{x['steps_per_s']:.2f}" for x in r.get("rounds", [r]))
         loads = [x["load"] for x in r.get("rounds", [r])]
@@ -384,23 +389,35 @@ def write_batching(results: list[dict], args, taken: dict[str, str], rendered: b
             f"{r['p50_s']:.2f} | {r['p95_s']:.2f} | {r['ttff_p95_s']:.2f} | {r['failures']}/{r['streams']} | "
             f"{load_text} | {', '.join(fmt_steal(x.get('steal')) for x in r.get('rounds', [r]))} |"
         )
+    return lines
+
+
+def _engine_time(results: list[dict]) -> list[str]:
+    """Where the engine thread's time went in each cell and round (none without the engine's stats)."""
     engine = [(r, i, x["engine"]) for r in results for i, x in enumerate(r.get("rounds", [r])) if x.get("engine")]
-    if engine:
-        lines += [
-            "",
-            "Where the engine thread's time went in each cell and round (from the gateway's engine stats; the "
-            "warm-up steps of K <= 4 included): seconds in network calls, in other engine work (preparing requests, "
-            "and with batching off the serial engine's steps), idle; mean samples per VisDiT / TrajDiT call.",
-            "",
-        ]
-        for r, i, e in engine:
-            mean = {k: e["samples"][k] / e["calls"][k] if e["calls"][k] else 0.0 for k in ("vision", "trajectory")}
-            lines.append(
-                f"- {_cell(r)} / {r['policy']}, round {i + 1}: network {e['network_s']:.1f} s, jobs "
-                f"{e['jobs_s']:.1f} s ({e['jobs']}), idle {e['idle_s']:.1f} s; samples per call: VisDiT "
-                f"{mean['vision']:.2f}, TrajDiT {mean['trajectory']:.2f}"
-            )
-    lines += [
+    if not engine:
+        return []
+    lines = [
+        "",
+        "Where the engine thread's time went in each cell and round (from the gateway's engine stats; the "
+        "warm-up steps of K <= 4 included): seconds in network calls, in other engine work (preparing requests, "
+        "and with batching off the serial engine's steps), idle; mean samples per VisDiT / TrajDiT call.",
+        "",
+    ]
+    for r, i, e in engine:
+        mean = {k: e["samples"][k] / e["calls"][k] if e["calls"][k] else 0.0 for k in ("vision", "trajectory")}
+        lines.append(
+            f"- {_cell(r)} / {r['policy']}, round {i + 1}: network {e['network_s']:.1f} s, jobs "
+            f"{e['jobs_s']:.1f} s ({e['jobs']}), idle {e['idle_s']:.1f} s; samples per call: VisDiT "
+            f"{mean['vision']:.2f}, TrajDiT {mean['trajectory']:.2f}"
+        )
+    return lines
+
+
+def _batching_targets(results: list[dict], args) -> list[str]:
+    """Each batched cell against the serial one of its policy, and the verdict on the targets."""
+    serial = {r["policy"]: r for r in results if r["mode"] == "off"}
+    lines = [
         "",
         "Batched against serial (targets of issue 12: throughput >= "
         f"{BATCHING_TARGETS['throughput']}x, p95 stream time <= {BATCHING_TARGETS['p95']}x):",
@@ -427,8 +444,12 @@ def write_batching(results: list[dict], args, taken: dict[str, str], rendered: b
             f"p95 stream time {p95:.2f}x{interval} ({'met' if met_p else 'NOT met'}{spans})"
             + ("" if judged else " (for the record: not the engine's default thread count, which the targets judge)")
         )
-    lines += ["", f"Targets at the batched engine's default settings: {'met' if ok else 'NOT met'}."]
-    lines += [
+    return lines + ["", f"Targets at the batched engine's default settings: {'met' if ok else 'NOT met'}."]
+
+
+def _batching_notes(args) -> list[str]:
+    """How to read the figures (what batching saves and what it does not), and the section's end."""
+    return [
         "",
         "Throughput is completed rollout steps per second over the cell's time (it moves in steps of one stream: "
         f"{args.steps} rollout steps over the cell's {args.seconds * rounds_of(args)} s in all); p95 is of whole streams, from their exact "
@@ -449,8 +470,15 @@ def write_batching(results: list[dict], args, taken: dict[str, str], rendered: b
         "<!-- bench:loadtest-batching:end -->",
         "",
     ]
+
+
+def write_batching(results: list[dict], args, taken: dict[str, str], rendered: bool = False) -> int:
+    """The section of BENCHMARKS.md from measured results (``--render-batching`` re-renders saved ones,
+    ``rendered``); ``taken``: the machine, date and commit of the measurement (:func:`disk.reporting.stamp`)."""
     from disk.reporting import write_section
 
+    lines = _batching_intro(args) + _batching_rows(results) + _engine_time(results)
+    lines += _batching_targets(results, args) + _batching_notes(args)
     command = (
         f"python loadtest/run.py --bench-batching --users {args.users} --seconds {args.seconds} "
         f"--rounds {rounds_of(args)} --steps {args.steps} --k {args.k}"

@@ -36,18 +36,8 @@ def fail(parser: argparse.ArgumentParser, err: ValidationError, *flag_maps, mode
     )
 
 
-def build_parser() -> argparse.ArgumentParser:
-    settings = get_settings()
-    parser = argparse.ArgumentParser(
-        prog="disk",
-        description="DISK-Serve: dynamic inference skipping for driving world models",
-        epilog="each command has its own --help",
-    )
-    from . import __version__
-
-    parser.add_argument("--version", action="version", version=f"disk {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True)
-
+def _add_rollout(sub, settings: Settings) -> None:
+    """``disk rollout``: its own flags, the request's and the service settings' (from their models)."""
     r = sub.add_parser("rollout", help="a closed-loop rollout on the embedded engine")
     r.add_argument("--out", required=True, metavar="DIR")
     r.add_argument(
@@ -61,6 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
     disk = add_model_flags(r.add_argument_group("DISK settings"), DiskConfig)
     r.set_defaults(handler=cmd_rollout, subparser=r, flags=(request, service, disk))
 
+
+def _add_replay(sub) -> None:
+    """``disk replay``: a trace and the calibration it was made with."""
     rp = sub.add_parser(
         "replay", help="replay a trace: re-derive every decision from its diffs (and its policy's signals)"
     )
@@ -75,12 +68,18 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--model", default="tiny", help="the model whose shipped calibration is meant (default: tiny)")
     rp.set_defaults(handler=cmd_replay, subparser=rp)
 
+
+def _add_world(sub) -> None:
+    """``disk world``: a scene of the synthetic world."""
     w = sub.add_parser("world", help="render a scene of the synthetic world")
     w.add_argument("--seed", type=int, required=True)
     w.add_argument("--out", required=True, metavar="DIR")
     w.add_argument("--frames", type=int, default=30)
     w.set_defaults(handler=cmd_world, subparser=w)
 
+
+def _add_triton(sub) -> None:
+    """``disk triton``: the bundled Triton server's addresses, models and logging."""
     t = sub.add_parser("triton", help="run the bundled Triton Inference Server on the model repository (CPU)")
     t.add_argument(
         "--model-repository",
@@ -100,6 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--log-verbose", type=int, default=0)
     t.set_defaults(handler=cmd_triton, subparser=t)
 
+
+def _add_serve(sub, settings: Settings) -> None:
+    """``disk serve``: a flag per service setting."""
     g = sub.add_parser("serve", help="run the HTTP gateway (embedded engine, or Triton with --triton-url)")
     service = add_model_flags(
         g,
@@ -110,12 +112,35 @@ def build_parser() -> argparse.ArgumentParser:
         api_keys={"action": "append"},
     )
     g.set_defaults(handler=cmd_serve, subparser=g, flags=(service,))
-    # the commands with parsers of their own (main hands them their arguments before this parser
-    # runs): listed here with their help, so that disk --help shows every command
+
+
+def _add_delegated(sub) -> None:
+    """The commands with parsers of their own (main hands them their arguments before this parser
+    runs): listed here with their help, so that disk --help shows every command."""
     for name, (module, what) in DELEGATED.items():
         if not installed(module):
             what += f" (needs {RESEARCH_DISTRIBUTION}, not installed)"
         sub.add_parser(name, help=what, add_help=False)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The parser of ``disk``: a subparser per command."""
+    settings = get_settings()
+    parser = argparse.ArgumentParser(
+        prog="disk",
+        description="DISK-Serve: dynamic inference skipping for driving world models",
+        epilog="each command has its own --help",
+    )
+    from . import __version__
+
+    parser.add_argument("--version", action="version", version=f"disk {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_rollout(sub, settings)
+    _add_replay(sub)
+    _add_world(sub)
+    _add_triton(sub)
+    _add_serve(sub, settings)
+    _add_delegated(sub)
     return parser
 
 

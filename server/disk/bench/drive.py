@@ -389,12 +389,12 @@ def cost_table(cost_res: dict) -> list[str]:
     return lines
 
 
-def render(res: dict, meta: dict) -> str:
+def _cost_part(res: dict, meta: dict) -> list[str]:
+    """The section's heading, provenance and cost-of-a-step part on the embedded engine."""
     from ..reporting import provenance
     from .report import fmt_steal
 
-    cost_res = res["cost"]
-    lines = [
+    return [
         f"<!-- bench:{SECTION}:start -->",
         "## Closed-loop driving over WebSocket (`make bench`: `python -m disk.bench.drive`)",
         "",
@@ -412,18 +412,20 @@ def render(res: dict, meta: dict) -> str:
         "median over the streamed median, with its 95% bootstrap interval over the rounds (paired: a replicate "
         "resamples rounds and pools their steps on both sides).",
         "",
-        *cost_table(cost_res),
+        *cost_table(res["cost"]),
     ]
-    cap = res["max_drive_connections"]
-    c = concurrency_figures(res["concurrent"], cap)
-    errors = ", ".join(f"{status}: {n}" for status, n in c["errors"].items()) or "none"
-    lines += [
+
+
+def _concurrency_part(res: dict, c: dict, errors: str) -> list[str]:
+    """The concurrent-sessions part: what was run and its table."""
+    return [
         "",
         f"Concurrent sessions: {res['sessions']} asyncio WebSocket clients on one gateway (max_drive_connections "
-        f"{cap}), released at once; each opens a session (predict_trajectory on), drives {res['session_steps']} "
-        "steps with a constant-velocity plan and closes it. Throughput: completed steps over the wall time from the "
-        "first connect to the last close (the opens included); latency: a step's plan sent to its frame received; "
-        "errors by status (`transport`: the connection failed without an answer; `protocol`: an answer of another type).",
+        f"{res['max_drive_connections']}), released at once; each opens a session (predict_trajectory on), drives "
+        f"{res['session_steps']} steps with a constant-velocity plan and closes it. Throughput: completed steps over "
+        "the wall time from the first connect to the last close (the opens included); latency: a step's plan sent to "
+        "its frame received; errors by status (`transport`: the connection failed without an answer; `protocol`: an "
+        "answer of another type).",
         "",
         "| sessions | steps per session | completed steps | sessions completed | errors by status | steps / s | "
         "p50 s / step | p95 s / step | p50 open s | wall s |",
@@ -433,25 +435,28 @@ def render(res: dict, meta: dict) -> str:
         f"{c['wall_s']:.1f} |",
         "",
     ]
-    triton = res.get("triton_cost")
-    if triton is not None:
-        lines += [
-            "Through Triton: the cost of a step again, with a second gateway (`disk serve`, backend triton) in front "
-            f"of one Triton server ({'configs/cpu.pbtxt' if res['model'] == 'tiny' else 'config.pbtxt'}, model "
-            f"{res['model']}) on the same machine, after the parts above: driven steps are sequences of `disk_drive`, "
-            "the streamed rollout `disk_rollout`'s stream. Ratio: over the streamed rollout through Triton (paired "
-            "over rounds, as above).",
-            "",
-            *cost_table(triton),
-            "",
-        ]
-    took = " and ".join(f"{t:.0f} s" for t in res["parts_s"])
-    lines += [
-        f"The parts took {took} (the warm-up and, through Triton, the server's start included).",
+
+
+def _triton_part(res: dict, triton: dict) -> list[str]:
+    """The cost-of-a-step part through Triton."""
+    return [
+        "Through Triton: the cost of a step again, with a second gateway (`disk serve`, backend triton) in front "
+        f"of one Triton server ({'configs/cpu.pbtxt' if res['model'] == 'tiny' else 'config.pbtxt'}, model "
+        f"{res['model']}) on the same machine, after the parts above: driven steps are sequences of `disk_drive`, "
+        "the streamed rollout `disk_rollout`'s stream. Ratio: over the streamed rollout through Triton (paired "
+        "over rounds, as above).",
         "",
-        "Targets:",
+        *cost_table(triton),
         "",
     ]
+
+
+def _targets(res: dict, c: dict, errors: str) -> list[str]:
+    """The targets, each met or not, and the section's end."""
+    cost_res, triton, cap = res["cost"], res.get("triton_cost"), res["max_drive_connections"]
+    took = " and ".join(f"{t:.0f} s" for t in res["parts_s"])
+    lines = [f"The parts took {took} (the warm-up and, through Triton, the server's start included).", ""]
+    lines += ["Targets:", ""]
     for path in PATHS[:2]:
         est = ratio(cost_res, path)
         spans = "" if np.isnan(est.lo) or not (est.lo <= TARGET_RATIO <= est.hi) else ", the interval spans it"
@@ -476,7 +481,18 @@ def render(res: dict, meta: dict) -> str:
         f"<!-- bench:{SECTION}:end -->",
         "",
     ]
-    return "\n".join(lines)
+    return lines
+
+
+def render(res: dict, meta: dict) -> str:
+    """The section of BENCHMARKS.md of a run's results ``res`` (``meta``: its command and provenance)."""
+    c = concurrency_figures(res["concurrent"], res["max_drive_connections"])
+    errors = ", ".join(f"{status}: {n}" for status, n in c["errors"].items()) or "none"
+    lines = _cost_part(res, meta) + _concurrency_part(res, c, errors)
+    triton = res.get("triton_cost")
+    if triton is not None:
+        lines += _triton_part(res, triton)
+    return "\n".join(lines + _targets(res, c, errors))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -23,7 +23,8 @@ import statistics
 import tempfile
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -97,20 +98,102 @@ def _throughput(fn, concurrency: int, steps: int) -> float:
     return concurrency * steps / (time.perf_counter() - t0)
 
 
-def run(seeds=tuple(range(6)), steps=3, throughput_steps=2, sizing: bool = True, budget_s: float = 60.0) -> dict:
+@dataclass
+class _Paths:
+    """The paths a run measures: the embedded engine (its model and default torch threads) and the
+    Triton servers' gRPC addresses, by path (once they are up)."""
+
+    model: Any
+    engine: RolloutEngine
+    default_threads: int
+    urls: dict[str, str] = field(default_factory=dict)
+
+
+@dataclass
+class _Sizes:
+    """How much a run measures: the latency rows' seeds, steps and time budget per path, and the
+    steps per rollout of the throughput cells."""
+
+    seeds: Iterable[int]
+    steps: int
+    throughput_steps: int
+    budget_s: float
+
+
+def _warm_up(p: _Paths) -> None:
+    """One rollout step of every path under every policy (the embedded one at 1 thread)."""
+    torch.set_num_threads(1)
+    for settings in POLICIES.values():
+        for url in p.urls.values():
+            _triton_steps(url, settings, 0, 1)
+        _embedded_steps(p.engine, p.model, DiskConfig(**settings), [0], 1)
+    torch.set_num_threads(p.default_threads)
+
+
+def _latency_rows(p: _Paths, settings: dict, sizes: _Sizes) -> dict[str, list[Any]]:
+    """Every path's timed steps under the policy of ``settings``, the seeds interleaved over the
+    paths, each path within its own time budget."""
+    cfg = DiskConfig(**settings)
+    emb1, emb_default = "embedded (1 thread)", f"embedded ({p.default_threads} threads)"
+    rows: dict[str, list[Any]] = {emb1: [], emb_default: [], **{path: [] for path in TRITON_PATHS}}
+
+    def emb(path: str, seed: int) -> Any:
+        # the path's own budget: the seconds it has taken so far (not the other paths')
+        left = sizes.budget_s - sum(t for t, _ in rows[path])
+        return _embedded_steps(p.engine, p.model, cfg, [seed], sizes.steps, time.perf_counter() + left)
+
+    def tri(seed: int, url: str) -> Any:
+        return _triton_steps(url, settings, seed, sizes.steps)
+
+    paths: dict[str, tuple[int, Callable[[int], Any]]] = {
+        emb1: (1, partial(emb, emb1)),
+        emb_default: (p.default_threads, partial(emb, emb_default)),
+        **{path: (p.default_threads, partial(tri, url=url)) for path, url in p.urls.items()},
+    }
+    for seed in sizes.seeds:  # interleaved
+        for path, (threads, fn) in paths.items():
+            # a path past its time budget takes no more seeds (a loaded machine can make
+            # OpenMP's spinning threads 100x slower); the table says how many it took
+            if rows[path] and sum(t for t, _ in rows[path]) > sizes.budget_s:
+                continue
+            torch.set_num_threads(threads)
+            rows[path] += fn(seed)
+        torch.set_num_threads(p.default_threads)
+    return rows
+
+
+def _throughputs(p: _Paths, steps: int) -> dict:
+    """Rollout steps per second of every path under every policy, with 1 and 4 rollouts at a time."""
+    out = {}
+    for name, settings in POLICIES.items():
+        cfg = DiskConfig(**settings)
+        for path, url in p.urls.items():
+
+            def remote(i, settings=settings, url=url):
+                _triton_steps(url, settings, 100 + i, steps)
+
+            out[(path, name, 1)] = _throughput(remote, 1, steps)
+            out[(path, name, 4)] = _throughput(remote, 4, steps)
+        # embedded at 1 thread (as each Triton model process): one rollout at a time, and four
+        # rollouts as one batch of 4 in one engine
+        torch.set_num_threads(1)
+        t0 = time.perf_counter()
+        _embedded_steps(p.engine, p.model, cfg, [100], steps)
+        out[("embedded (1 thread)", name, 1)] = steps / (time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        _embedded_steps(p.engine, p.model, cfg, [100, 101, 102, 103], steps)
+        out[("embedded (1 thread, batch 4)", name, 4)] = 4 * steps / (time.perf_counter() - t0)
+        torch.set_num_threads(p.default_threads)
+    return out
+
+
+def _measure_on_triton(res: dict, p: _Paths, sizes: _Sizes) -> None:
+    """Up two Triton servers (one per Triton path) on the bench repository, and into ``res``:
+    ``threads_alone``, Triton's floor, the latency rows and the throughputs."""
     from ..triton.launcher import TritonServer
 
-    loaded = load_world_model("tiny")
-    model = loaded.model
-    engine = RolloutEngine(model)
-    default_threads = torch.get_num_threads()
-    # the Triton models load the tiny model the same way (the packaged checkpoint, or random weights without it)
-    weights = "random weights" if loaded.random_weights else loaded.source
-    res: dict = {"latency": {}, "throughput": {}, "threads": default_threads, "load": {}, "weights": weights}
-    res["load"]["start"] = _load()
-    counters = cpu_counters()
     with tempfile.TemporaryDirectory(prefix="disk-bench-triton-") as tmp:
-        repo = floor_repository(Path(tmp) / "repo", model)
+        repo = floor_repository(Path(tmp) / "repo", p.model)
         res["threads_alone"] = threads_alone(repo)
         # the default (a branch's whole sampling per request) and per-evaluation BLS, both up at once
         servers = {
@@ -122,80 +205,47 @@ def run(seeds=tuple(range(6)), steps=3, throughput_steps=2, sizing: bool = True,
         try:
             for server in servers.values():
                 server.start(timeout=900)
-            urls = {path: server.grpc_url for path, server in servers.items()}
-            torch.set_num_threads(1)
-            for settings in POLICIES.values():  # warm-up of every path
-                for url in urls.values():
-                    _triton_steps(url, settings, 0, 1)
-                _embedded_steps(engine, model, DiskConfig(**settings), [0], 1)
-            torch.set_num_threads(default_threads)
-            res["floor"] = measure_floor(urls["triton"], model)
+            p.urls = {path: server.grpc_url for path, server in servers.items()}
+            _warm_up(p)
+            res["floor"] = measure_floor(p.urls["triton"], p.model)
             for name, settings in POLICIES.items():
-                cfg = DiskConfig(**settings)
-                rows: dict[str, list[Any]] = {
-                    "embedded (1 thread)": [],
-                    f"embedded ({default_threads} threads)": [],
-                    **{path: [] for path in TRITON_PATHS},
-                }
-
-                def emb(path, seed, cfg=cfg, rows=rows):
-                    # the path's own budget: the seconds it has taken so far (not the other paths')
-                    left = budget_s - sum(t for t, _ in rows[path])
-                    return _embedded_steps(engine, model, cfg, [seed], steps, time.perf_counter() + left)
-
-                def tri(seed: int, url: str, settings: dict = settings) -> Any:
-                    return _triton_steps(url, settings, seed, steps)
-
-                emb1, emb_default = "embedded (1 thread)", f"embedded ({default_threads} threads)"
-                paths: dict[str, tuple[int, Callable[[int], Any]]] = {
-                    emb1: (1, partial(emb, emb1)),
-                    emb_default: (default_threads, partial(emb, emb_default)),
-                    **{path: (default_threads, partial(tri, url=url)) for path, url in urls.items()},
-                }
-                for seed in seeds:  # interleaved
-                    for path, (threads, fn) in paths.items():
-                        # a path past its time budget takes no more seeds (a loaded machine can make
-                        # OpenMP's spinning threads 100x slower); the table says how many it took
-                        if rows[path] and sum(t for t, _ in rows[path]) > budget_s:
-                            continue
-                        torch.set_num_threads(threads)
-                        rows[path] += fn(seed)
-                    torch.set_num_threads(default_threads)
-                res["latency"][name] = rows
-            for name, settings in POLICIES.items():
-                cfg = DiskConfig(**settings)
-                for path, url in urls.items():
-
-                    def remote(i, settings=settings, url=url):
-                        _triton_steps(url, settings, 100 + i, throughput_steps)
-
-                    res["throughput"][(path, name, 1)] = _throughput(remote, 1, throughput_steps)
-                    res["throughput"][(path, name, 4)] = _throughput(remote, 4, throughput_steps)
-                # embedded at 1 thread (as each Triton model process): one rollout at a time, and four
-                # rollouts as one batch of 4 in one engine
-                torch.set_num_threads(1)
-                t0 = time.perf_counter()
-                _embedded_steps(engine, model, cfg, [100], throughput_steps)
-                res["throughput"][("embedded (1 thread)", name, 1)] = throughput_steps / (time.perf_counter() - t0)
-                t0 = time.perf_counter()
-                _embedded_steps(engine, model, cfg, [100, 101, 102, 103], throughput_steps)
-                res["throughput"][("embedded (1 thread, batch 4)", name, 4)] = (
-                    4 * throughput_steps / (time.perf_counter() - t0)
-                )
-                torch.set_num_threads(default_threads)
+                res["latency"][name] = _latency_rows(p, settings, sizes)
+            res["throughput"].update(_throughputs(p, sizes.throughput_steps))
         finally:
             for server in servers.values():
                 server.stop()
-            torch.set_num_threads(default_threads)
+            torch.set_num_threads(p.default_threads)
+
+
+def _size(res: dict, model, steps: int) -> None:
+    """The sizing sweep and, where it chooses other than the shipped configuration, whole rollouts
+    under both, into ``res``."""
+    res["sizing"] = run_sizing(model)
+    res["load"]["sizing"] = _load()
+    picks = choose(res["sizing"])
+    if any(v != SHIPPED_VARIANT for v in picks.values()):
+        res["sizing_rollouts"] = rollout_sizing(picks, steps)
+        res["load"]["sizing_rollouts"] = _load()
+
+
+def run(seeds=tuple(range(6)), steps=3, throughput_steps=2, sizing: bool = True, budget_s: float = 60.0) -> dict:
+    """The section's measurement: latency and throughput of the embedded and the Triton paths,
+    Triton's floor and (with ``sizing``) the sizing sweep, with the load they ran under."""
+    loaded = load_world_model("tiny")
+    model = loaded.model
+    engine = RolloutEngine(model)
+    default_threads = torch.get_num_threads()
+    # the Triton models load the tiny model the same way (the packaged checkpoint, or random weights without it)
+    weights = "random weights" if loaded.random_weights else loaded.source
+    res: dict = {"latency": {}, "throughput": {}, "threads": default_threads, "load": {}, "weights": weights}
+    res["load"]["start"] = _load()
+    counters = cpu_counters()
+    sizes = _Sizes(seeds, steps, throughput_steps, budget_s)
+    _measure_on_triton(res, _Paths(model, engine, default_threads), sizes)
     res["load"]["rollouts"] = _load()
     res["steal"] = steal_share(counters, cpu_counters())
     if sizing:
-        res["sizing"] = run_sizing(model)
-        res["load"]["sizing"] = _load()
-        picks = choose(res["sizing"])
-        if any(v != SHIPPED_VARIANT for v in picks.values()):
-            res["sizing_rollouts"] = rollout_sizing(picks, throughput_steps + 1)
-            res["load"]["sizing_rollouts"] = _load()
+        _size(res, model, throughput_steps + 1)
     return res
 
 
@@ -261,12 +311,11 @@ def _evals(item) -> float:
     return float(ev.trajectory[0] + ev.vision[0])
 
 
-def render(res: dict, k: int = 100) -> str:
-    lat = res["latency"]
-    dt = res["threads"]
-    alone = int(res.get("threads_alone") or 0)  # 0: not recorded (results of before), or not set
+def _render_intro(res: dict) -> list[str]:
+    """The section's heading, what was measured, under which load, and the latency table's header."""
+    alone = int(res.get("threads_alone") or 0)
     load = res.get("load", {})
-    lines = [
+    return [
         f"<!-- bench:{SECTION}:start -->",
         "## Triton path against the embedded path (`make bench`)",
         "",
@@ -287,7 +336,11 @@ def render(res: dict, k: int = 100) -> str:
         "| policy | path | rollout steps measured | median s / rollout step | evaluations / step | server-side components (MST / TrajDiT / VisDiT / controller, ms) |",
         "|---|---|---|---|---|---|",
     ]
-    med = {}
+
+
+def _latency_table(lat: dict) -> tuple[list[str], dict]:
+    """The latency table's rows, and the median step time and evaluations per step by (policy, path)."""
+    lines, med = [], {}
     for policy, rows in lat.items():
         for path, items in rows.items():
             m = statistics.median(t for t, _ in items)
@@ -299,6 +352,12 @@ def render(res: dict, k: int = 100) -> str:
                 for c in ("mst_s", "trajectory_s", "vision_s", "controller_s")
             )
             lines.append(f"| {policy} | {path} | {len(items)} | {m:.3f} | {ev:.1f} | {comp} |")
+    return lines, med
+
+
+def _overheads(med: dict, alone: int, k: int) -> tuple[list[str], float, str]:
+    """The serving overheads (per rollout step, per evaluation, per skipped step) and DISK's speedups;
+    returns their lines, the overhead per evaluation and the per-evaluation path measured."""
     pe = PER_EVALUATION if ("none", PER_EVALUATION) in med else "triton"
     like, n_like = _embedded_like_triton(alone, med)
     en, ed = med[("none", like)][0], med[("disk", like)][0]
@@ -308,7 +367,7 @@ def render(res: dict, k: int = 100) -> str:
     skipped = 2 * k - ev_d
     per_skip = ((td - ed) - per_eval * ev_d) / skipped if skipped else float("nan")
     bn, bd = med[("none", "triton")][0], med[("disk", "triton")][0]
-    lines += [
+    lines = [
         "",
         f"- `triton` (the default, a branch per request): Triton minus embedded at {_threads_text(n_like)}, per rollout step: "
         f"**{1000 * (bn - en):+.0f} ms** (`none`), **{1000 * (bd - ed):+.0f} ms** (`disk`); three BLS requests a step",
@@ -320,15 +379,15 @@ def render(res: dict, k: int = 100) -> str:
         "remains is the orchestrator's per-step work and the noise of a difference of medians)",
         f"- DISK speedup per rollout step: `triton` {bn / bd:.2f}x, `{pe}` {tn / td:.2f}x, {like} {en / ed:.2f}x",
     ]
-    lines += _render_floor(res, per_eval, k)
-    lines += ["", "| path | policy | concurrent rollouts | rollout steps / s |", "|---|---|---|---|"]
-    for (path, policy, n), v in res["throughput"].items():
-        lines.append(f"| {path} | {policy} | {n} | {v:.2f} |")
-    lines += _render_where(res, per_eval)
-    if res.get("sizing"):
-        lines += _render_sizing(res["sizing"], res.get("sizing_rollouts"))
-    # -- the targets of issue 12 this section measures
-    lines += [
+    return lines, per_eval, pe
+
+
+def _render_targets(res: dict, med: dict, pe: str) -> list[str]:
+    """The targets of issue 12 this section measures, each against its goal."""
+    lat, dt = res["latency"], res["threads"]
+    alone = int(res.get("threads_alone") or 0)
+    load = res.get("load", {})
+    lines = [
         "",
         "### Targets (issue 12) against their goals",
         "",
@@ -353,11 +412,11 @@ def render(res: dict, k: int = 100) -> str:
             )
     if pe != "triton":
         for policy in POLICIES:
-            ratio = med[(policy, pe)][0] / med[(policy, f"embedded ({dt} threads)")][0]
+            r = med[(policy, pe)][0] / med[(policy, f"embedded ({dt} threads)")][0]
             lines.append(
                 f"| the same with `triton_sampling` `per_evaluation` (not the default), policy `{policy}` "
-                f"(embedded at default settings) | <= {TARGET_RATIO:.1f}x | {ratio:.2f}x | "
-                f"{'yes' if ratio <= TARGET_RATIO else 'no'} (for the record: not the target's path) |"
+                f"(embedded at default settings) | <= {TARGET_RATIO:.1f}x | {r:.2f}x | "
+                f"{'yes' if r <= TARGET_RATIO else 'no'} (for the record: not the target's path) |"
             )
     if res.get("floor"):
         f = res["floor"]
@@ -368,6 +427,23 @@ def render(res: dict, k: int = 100) -> str:
                 f"| our cost per {branch} call beyond Triton's floor and the network itself | as near 0 as measurable "
                 f"| {added:+.2f} ms | (no fixed goal) |"
             )
+    return lines
+
+
+def render(res: dict, k: int = 100) -> str:
+    """The section of BENCHMARKS.md of a measurement ``res`` (:func:`run`) with ``k`` diffusion steps."""
+    alone = int(res.get("threads_alone") or 0)  # 0: not recorded (results of before), or not set
+    rows, med = _latency_table(res["latency"])
+    overheads, per_eval, pe = _overheads(med, alone, k)
+    lines = _render_intro(res) + rows + overheads
+    lines += _render_floor(res, per_eval, k)
+    lines += ["", "| path | policy | concurrent rollouts | rollout steps / s |", "|---|---|---|---|"]
+    for (path, policy, n), v in res["throughput"].items():
+        lines.append(f"| {path} | {policy} | {n} | {v:.2f} |")
+    lines += _render_where(res, per_eval)
+    if res.get("sizing"):
+        lines += _render_sizing(res["sizing"], res.get("sizing_rollouts"))
+    lines += _render_targets(res, med, pe)
     lines += ["", f"<!-- bench:{SECTION}:end -->", ""]
     return "\n".join(lines)
 

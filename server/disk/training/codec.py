@@ -23,8 +23,8 @@ import json
 import math
 import os
 import time
-from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -166,12 +166,8 @@ def set_latent_stats(codec: ConvCodec, frames_u8: np.ndarray, batch: int = 64) -
     codec.net.std.copy_(z.std(1).clamp_min(1e-3))
 
 
-def train_codec(cfg: CodecConfig, bank: SceneBank | None = None, val_frames: np.ndarray | None = None) -> ConvCodec:
-    t_start = time.perf_counter()
-    torch.set_num_threads(max(1, int(cfg.threads)))
-    log = (lambda *a: print(*a, flush=True)) if cfg.progress else (lambda *a: None)
-    out = Path(cfg.out)
-    state_path = out.with_name(out.name + ".state.pt")
+def _codec_frames(cfg: CodecConfig, bank: SceneBank | None, val_frames: np.ndarray | None):
+    """The training frames (of ``bank``, or of scenes rendered now) and the validation frames."""
     if bank is None:
         bank = SceneBank(
             training_seeds("train", cfg.num_scenes),
@@ -190,12 +186,12 @@ def train_codec(cfg: CodecConfig, bank: SceneBank | None = None, val_frames: np.
             offset_seed=cfg.seed + 8,
         )
         val_frames = vb.frames[:, : cfg.val_frames].reshape(-1, *vb.frames.shape[2:])
-    frames = bank.frames.reshape(-1, *bank.frames.shape[2:])
-    log(
-        f"codec data: {len(frames)} training frames, {len(val_frames)} validation frames "
-        f"({time.perf_counter() - t_start:.0f} s)"
-    )
+    return bank.frames.reshape(-1, *bank.frames.shape[2:]), val_frames
 
+
+def _codec_to_train(cfg: CodecConfig) -> ConvCodec:
+    """The codec to train (fresh, from ``seed``, or that of ``init``), its network set to train
+    (the encoder frozen with ``decoder_only``)."""
     torch.manual_seed(cfg.seed)
     if cfg.init:
         codec = init_codec(cfg.init)
@@ -211,110 +207,184 @@ def train_codec(cfg: CodecConfig, bank: SceneBank | None = None, val_frames: np.
     if cfg.decoder_only:
         net.encoder.eval()
         net.encoder.requires_grad_(False)
-    params = [p for p in net.parameters() if p.requires_grad]
-    opt = torch.optim.Adam(params, lr=cfg.lr, betas=(0.9, 0.99))
-    rng = np.random.default_rng(cfg.seed)
-    step, used_s, history, val_history = 0, 0.0, [], []
-    if cfg.resume and state_path.exists():
-        st = torch.load(state_path, weights_only=False)
-        net.load_state_dict(st["net"])
-        opt.load_state_dict(st["opt"])
-        rng.bit_generator.state = st["rng"]
+    return codec
+
+
+@dataclass
+class _CodecRun:
+    """What the sections of one :func:`train_codec` run share (the resumable state among it)."""
+
+    cfg: CodecConfig
+    codec: ConvCodec
+    frames: np.ndarray
+    val_frames: np.ndarray
+    log: Callable[..., None]
+    params: list = field(init=False)
+    opt: torch.optim.Optimizer = field(init=False)
+    rng: np.random.Generator = field(init=False)
+    step: int = 0
+    used_s: float = 0.0
+    history: list[dict] = field(default_factory=list)
+    val_history: list[dict] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.params = [p for p in self.codec.net.parameters() if p.requires_grad]
+        self.opt = torch.optim.Adam(self.params, lr=self.cfg.lr, betas=(0.9, 0.99))
+        self.rng = np.random.default_rng(self.cfg.seed)
+
+    @property
+    def state_path(self) -> Path:
+        out = Path(self.cfg.out)
+        return out.with_name(out.name + ".state.pt")
+
+
+def _resume_codec(run: _CodecRun) -> None:
+    """With ``resume``, loads the saved state (weights, optimizer, RNGs, counters, histories)."""
+    if run.cfg.resume and run.state_path.exists():
+        st = torch.load(run.state_path, weights_only=False)
+        run.codec.net.load_state_dict(st["net"])
+        run.opt.load_state_dict(st["opt"])
+        run.rng.bit_generator.state = st["rng"]
         torch.set_rng_state(st["torch_rng"])
-        step, used_s, history, val_history = st["step"], st["used_s"], st["history"], st["val_history"]
-        log(f"resumed codec training at step {step} ({used_s / 60:.1f} min used)")
-    budget = cfg.minutes * 60.0 if cfg.minutes else None
+        run.step, run.used_s, run.history, run.val_history = st["step"], st["used_s"], st["history"], st["val_history"]
+        run.log(f"resumed codec training at step {run.step} ({run.used_s / 60:.1f} min used)")
 
-    def save_state():
-        tmp = state_path.with_name(state_path.name + ".tmp")
-        torch.save(
-            {
-                "net": net.state_dict(),
-                "opt": opt.state_dict(),
-                "rng": rng.bit_generator.state,
-                "torch_rng": torch.get_rng_state(),
-                "step": step,
-                "used_s": used_s,
-                "history": history,
-                "val_history": val_history,
-                "config": cfg.to_dict(),
-            },
-            tmp,
-        )
-        os.replace(tmp, state_path)
 
+def _save_codec_state(run: _CodecRun) -> None:
+    """Writes the resumable state next to the output."""
+    tmp = run.state_path.with_name(run.state_path.name + ".tmp")
+    torch.save(
+        {
+            "net": run.codec.net.state_dict(),
+            "opt": run.opt.state_dict(),
+            "rng": run.rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+            "step": run.step,
+            "used_s": run.used_s,
+            "history": run.history,
+            "val_history": run.val_history,
+            "config": run.cfg.to_dict(),
+        },
+        tmp,
+    )
+    os.replace(tmp, run.state_path)
+
+
+def _codec_step(run: _CodecRun, prog: float) -> tuple[float, float]:
+    """One optimizer step on a batch of random (flipped) crops at the run's ``prog``ress; returns
+    the learning rate and the loss."""
+    cfg, net, rng, frames = run.cfg, run.codec.net, run.rng, run.frames
     ch, cw = cfg.crop
     h, w = cfg.image_size
+    lr = (
+        cfg.lr
+        * min(1.0, (run.step + 1) / cfg.warmup_steps)
+        * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(1.0, prog))))
+    )
+    for g in run.opt.param_groups:
+        g["lr"] = lr
+    idx = rng.integers(0, len(frames), cfg.batch_size)
+    # crops aligned to the downsampling, so a crop's latent grid is a piece of the frame's
+    r0 = rng.integers(0, (h - ch) // cfg.downsample + 1, cfg.batch_size) * cfg.downsample
+    c0 = rng.integers(0, (w - cw) // cfg.downsample + 1, cfg.batch_size) * cfg.downsample
+    crops = np.stack([frames[i, r : r + ch, c : c + cw] for i, r, c in zip(idx, r0, c0)])
+    x = _to_float(crops)
+    if rng.random() < 0.5:
+        x = x.flip(-1)
+    if cfg.decoder_only:
+        with torch.no_grad():
+            z = net.encode_raw(x)
+        y = net.decode_raw(z)
+    else:
+        y = net.decode_raw(net.encode_raw(x))
+    loss = F.mse_loss(y, x) + cfg.l1_weight * (y - x).abs().mean()
+    run.opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(run.params, 1.0)
+    run.opt.step()
+    run.step += 1
+    return lr, float(loss.detach())
+
+
+def _codec_loop(run: _CodecRun) -> None:
+    """The training loop, up to ``steps`` or the time budget, with its log, validation and states."""
+    cfg = run.cfg
+    budget = cfg.minutes * 60.0 if cfg.minutes else None
     t_seg = time.perf_counter()
     last_ckpt = t_seg
     acc, n_acc = 0.0, 0
-    while step < cfg.steps and (budget is None or used_s + time.perf_counter() - t_seg < budget):
-        prog = max(step / cfg.steps, (used_s + time.perf_counter() - t_seg) / budget if budget else 0.0)
-        lr = (
-            cfg.lr
-            * min(1.0, (step + 1) / cfg.warmup_steps)
-            * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(1.0, prog))))
-        )
-        for g in opt.param_groups:
-            g["lr"] = lr
-        idx = rng.integers(0, len(frames), cfg.batch_size)
-        # crops aligned to the downsampling, so a crop's latent grid is a piece of the frame's
-        r0 = rng.integers(0, (h - ch) // cfg.downsample + 1, cfg.batch_size) * cfg.downsample
-        c0 = rng.integers(0, (w - cw) // cfg.downsample + 1, cfg.batch_size) * cfg.downsample
-        crops = np.stack([frames[i, r : r + ch, c : c + cw] for i, r, c in zip(idx, r0, c0)])
-        x = _to_float(crops)
-        if rng.random() < 0.5:
-            x = x.flip(-1)
-        if cfg.decoder_only:
-            with torch.no_grad():
-                z = net.encode_raw(x)
-            y = net.decode_raw(z)
-        else:
-            y = net.decode_raw(net.encode_raw(x))
-        loss = F.mse_loss(y, x) + cfg.l1_weight * (y - x).abs().mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, 1.0)
-        opt.step()
-        step += 1
-        acc += float(loss.detach())
+    while run.step < cfg.steps and (budget is None or run.used_s + time.perf_counter() - t_seg < budget):
+        prog = max(run.step / cfg.steps, (run.used_s + time.perf_counter() - t_seg) / budget if budget else 0.0)
+        lr, loss = _codec_step(run, prog)
+        step = run.step
+        acc += loss
         n_acc += 1
         if step % cfg.log_every == 0:
-            history.append(
-                {"step": step, "loss": acc / n_acc, "lr": lr, "time_s": round(used_s + time.perf_counter() - t_seg, 1)}
+            run.history.append(
+                {
+                    "step": step,
+                    "loss": acc / n_acc,
+                    "lr": lr,
+                    "time_s": round(run.used_s + time.perf_counter() - t_seg, 1),
+                }
             )
             acc, n_acc = 0.0, 0
-            log(f"codec step {step} loss {history[-1]['loss']:.5f} lr {lr:.1e} ({history[-1]['time_s']:.0f} s)")
+            h = run.history[-1]
+            run.log(f"codec step {step} loss {h['loss']:.5f} lr {lr:.1e} ({h['time_s']:.0f} s)")
         if cfg.val_every and step % cfg.val_every == 0:
-            val_history.append({"step": step, "psnr": psnr_of(codec, val_frames)})
-            log(f"codec step {step} validation PSNR {val_history[-1]['psnr']:.2f} dB")
+            run.val_history.append({"step": step, "psnr": psnr_of(run.codec, run.val_frames)})
+            run.log(f"codec step {step} validation PSNR {run.val_history[-1]['psnr']:.2f} dB")
         if time.perf_counter() - last_ckpt > 60.0 * cfg.checkpoint_minutes:
-            used_s += time.perf_counter() - t_seg
+            run.used_s += time.perf_counter() - t_seg
             t_seg = time.perf_counter()
-            save_state()
+            _save_codec_state(run)
             last_ckpt = t_seg
-    used_s += time.perf_counter() - t_seg
-    save_state()
-    net.eval()
-    net.requires_grad_(False)
+    run.used_s += time.perf_counter() - t_seg
+
+
+def _finish_codec(run: _CodecRun) -> None:
+    """The latent statistics, the PSNRs and the saved codec with its record."""
+    cfg, codec, frames = run.cfg, run.codec, run.frames
+    out = Path(cfg.out)
+    codec.net.eval()
+    codec.net.requires_grad_(False)
     stat_idx = np.random.default_rng(cfg.seed + 1).choice(len(frames), min(1024, len(frames)), replace=False)
     if not cfg.decoder_only:
         set_latent_stats(codec, frames[np.sort(stat_idx)])
-    val_psnr = psnr_of(codec, val_frames)
+    val_psnr = psnr_of(codec, run.val_frames)
     record = {
         "config": cfg.to_dict(),
-        "steps_done": step,
-        "train_s": round(used_s, 1),
+        "steps_done": run.step,
+        "train_s": round(run.used_s, 1),
         "val_psnr_db": val_psnr,
-        "val_frames": int(len(val_frames)),
+        "val_frames": int(len(run.val_frames)),
         "train_psnr_db": psnr_of(codec, frames[np.sort(stat_idx)][:256]),
-        "history": history,
-        "val_history": val_history,
+        "history": run.history,
+        "val_history": run.val_history,
     }
     save_codec(codec, out, record)
     out.with_suffix(".json").write_text(json.dumps(record, indent=1, default=float))
-    log(f"codec saved to {out}: validation PSNR {val_psnr:.2f} dB after {step} steps ({used_s / 60:.1f} min)")
-    return codec
+    run.log(
+        f"codec saved to {out}: validation PSNR {val_psnr:.2f} dB after {run.step} steps ({run.used_s / 60:.1f} min)"
+    )
+
+
+def train_codec(cfg: CodecConfig, bank: SceneBank | None = None, val_frames: np.ndarray | None = None) -> ConvCodec:
+    """Trains the codec (or resumes its run) and saves it to ``cfg.out``; returns it."""
+    t_start = time.perf_counter()
+    torch.set_num_threads(max(1, int(cfg.threads)))
+    log = (lambda *a: print(*a, flush=True)) if cfg.progress else (lambda *a: None)
+    frames, val_frames = _codec_frames(cfg, bank, val_frames)
+    log(
+        f"codec data: {len(frames)} training frames, {len(val_frames)} validation frames "
+        f"({time.perf_counter() - t_start:.0f} s)"
+    )
+    run = _CodecRun(cfg, _codec_to_train(cfg), frames, val_frames, log)
+    _resume_codec(run)
+    _codec_loop(run)
+    _save_codec_state(run)
+    _finish_codec(run)
+    return run.codec
 
 
 def swap_decoder(checkpoint, codec_path, out) -> None:

@@ -38,8 +38,8 @@ import math
 import os
 import sys
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -48,7 +48,7 @@ import torch
 from ..models.checkpoint import save_checkpoint
 from ..models.codec import ConvCodec
 from ..models.neural import NeuralWorldModel, build_neural_model
-from .data import SceneBank, bank_summary, training_seeds
+from .data import Batch, SceneBank, bank_summary, training_seeds
 from .objective import (
     EMA,
     compute_loss,
@@ -245,15 +245,8 @@ def _banks(cfg: TrainConfig, out: Path, bank, val_bank, log):
     return bank, val_bank
 
 
-def train(config: TrainConfig, bank: SceneBank | None = None, val_bank: SceneBank | None = None) -> Path:
-    """Train and save; returns the checkpoint path (EMA weights if ``ema_decay`` > 0)."""
-    cfg = config
-    t_start = time.perf_counter()
-    torch.set_num_threads(max(1, int(cfg.threads)))
-    out = Path(cfg.out)
-    log = (lambda *a: print(*a, flush=True)) if cfg.progress else (lambda *a: None)
-    state_path = _state_path(cfg, out)
-
+def _model(cfg: TrainConfig, log: Callable[..., None]) -> NeuralWorldModel:
+    """The model to train: the checkpoint of ``init`` or a fresh one, with the trained codec embedded."""
     if cfg.init:
         from ..models.checkpoint import load_checkpoint
 
@@ -263,20 +256,25 @@ def train(config: TrainConfig, bank: SceneBank | None = None, val_bank: SceneBan
         model = build_neural_model(cfg.model, "cpu", cfg.init_seed)
     if cfg.codec:
         embed_codec(model, cfg.codec)
-    bank, val_bank = _banks(cfg, out, bank, val_bank, log)
-    if isinstance(model.codec, ConvCodec):  # encode every frame once: the codec is frozen
-        for b in (bank, val_bank):
-            if b is not None and b.latents is None:
-                t0 = time.perf_counter()
-                b.attach_latents(model.codec)
-                log(f"data: {b.num_scenes} scenes encoded in {time.perf_counter() - t0:.1f} s")
-                cache = _bank_cache_path(cfg, out, "train" if b is bank else "val")
-                if cache is not None:
-                    b.save(cache)
-    render_s = time.perf_counter() - t_start
-    log(f"data: {bank.memory_report()} (ready in {render_s:.1f} s)")
-    val_batch = (val_bank or bank).fixed_windows(cfg.val_windows, seed=cfg.seed + 99)
+    return model
 
+
+def _encode_banks(cfg: TrainConfig, out: Path, model: NeuralWorldModel, bank, val_bank, log) -> None:
+    """Encodes every frame of the banks once (the codec is frozen), caching them in the state directory."""
+    if not isinstance(model.codec, ConvCodec):
+        return
+    for b in (bank, val_bank):
+        if b is not None and b.latents is None:
+            t0 = time.perf_counter()
+            b.attach_latents(model.codec)
+            log(f"data: {b.num_scenes} scenes encoded in {time.perf_counter() - t0:.1f} s")
+            cache = _bank_cache_path(cfg, out, "train" if b is bank else "val")
+            if cache is not None:
+                b.save(cache)
+
+
+def _optimizer(cfg: TrainConfig, model: NeuralWorldModel) -> tuple[list, torch.optim.Optimizer, EMA | None]:
+    """The trained parameters, their AdamW (no weight decay on vectors) and the EMA of the weights."""
     if cfg.zero_init_out and not cfg.init:
         zero_init_outputs(model)
     set_train(model, True)
@@ -289,201 +287,308 @@ def train(config: TrainConfig, bank: SceneBank | None = None, val_bank: SceneBan
         betas=tuple(cfg.betas),
     )
     ema = EMA(model, cfg.ema_decay) if cfg.ema_decay > 0 else None
-    save_model = (lambda: ema.model) if ema is not None else (lambda: model)
+    return params, opt, ema
 
-    torch.manual_seed(cfg.seed)
-    gen = torch.Generator().manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
-    history: list[dict] = []
-    val_history: list[dict] = []
-    budget_s = cfg.minutes * 60.0 if cfg.minutes else None
-    acc = {"loss": 0.0, "vis": 0.0, "traj": 0.0, "n": 0, "cof": 0}
-    running = None
-    step = 0
-    used_s = 0.0  # training-loop seconds of earlier segments (a resumed run)
-    segments: list[dict] = []
-    step_times: list[float] = []
-    if cfg.resume and state_path.exists():
-        st = torch.load(state_path, weights_only=False)
-        for name, net in (("mst", model.mst), ("traj", model.traj), ("vis", model.vis)):
-            net.load_state_dict(st["model"][name])
-            if ema is not None:
-                getattr(ema.model, name).load_state_dict(st["ema"][name])
-        opt.load_state_dict(st["opt"])
-        rng.bit_generator.state = st["rng"]
-        gen.set_state(st["gen"])
-        torch.set_rng_state(st["torch_rng"])
-        step, used_s = int(st["step"]), float(st["used_s"])
-        history, val_history, segments = st["history"], st["val_history"], st.get("segments", [])
-        log(f"resumed from {state_path} at step {step} ({used_s / 60:.1f} min of training used)")
-    elif cfg.resume:
-        log(f"no state at {state_path}: starting afresh")
-    t_loop = time.perf_counter()
-    last_ckpt = t_loop
-    segments.append(
-        {"start_step": step, "threads": int(cfg.threads), "minutes": cfg.minutes, "start_loop_s": round(used_s, 1)}
-    )
 
-    def loop_s() -> float:
-        return used_s + time.perf_counter() - t_loop
+def _new_accumulator() -> dict:
+    """Zeroed sums of the losses (and chain-of-forward samples) between two logged history points."""
+    return {"loss": 0.0, "vis": 0.0, "traj": 0.0, "n": 0, "cof": 0}
 
-    def record(done: bool, evaluation: dict | None = None) -> dict:
+
+@dataclass
+class _Run:
+    """What the sections of one :func:`train` run share: the set-up, the RNGs, the counters and the
+    histories (those that go into the resumable state)."""
+
+    cfg: TrainConfig
+    out: Path
+    log: Callable[..., None]
+    t_start: float
+    model: NeuralWorldModel
+    bank: SceneBank
+    render_s: float
+    val_batch: Batch
+    params: list
+    opt: torch.optim.Optimizer
+    ema: EMA | None
+    gen: torch.Generator
+    rng: np.random.Generator
+    history: list[dict] = field(default_factory=list)
+    val_history: list[dict] = field(default_factory=list)
+    segments: list[dict] = field(default_factory=list)
+    step_times: list[float] = field(default_factory=list)
+    step: int = 0
+    used_s: float = 0.0  # training-loop seconds of earlier segments (a resumed run)
+    t_loop: float = 0.0
+    last_ckpt: float = 0.0
+    acc: dict = field(default_factory=_new_accumulator)
+    running: float | None = None
+
+    @property
+    def state_path(self) -> Path:
+        return _state_path(self.cfg, self.out)
+
+    @property
+    def budget_s(self) -> float | None:
+        return self.cfg.minutes * 60.0 if self.cfg.minutes else None
+
+    def save_model(self) -> NeuralWorldModel:
+        """The weights that are saved and validated: the EMA's, or the raw ones without an EMA."""
+        return self.ema.model if self.ema is not None else self.model
+
+    def loop_s(self) -> float:
+        return self.used_s + time.perf_counter() - self.t_loop
+
+    def progress(self) -> float:
+        p = self.step / max(1, self.cfg.steps)
+        if self.budget_s:
+            p = max(p, self.loop_s() / self.budget_s)
+        return p
+
+    def validate(self, step: int) -> dict:
+        """The validation losses of the saved weights on the fixed held-out batch, appended to the
+        history at ``step``."""
+        v = fixed_batch_loss(self.save_model(), self.val_batch, traj_weight=self.cfg.traj_weight)
+        self.val_history.append({"step": step, **v})
+        return v
+
+    def record(self, done: bool, evaluation: dict | None = None) -> dict:
         return {
-            "config": cfg.to_dict(),
-            "model_config": model.config.to_dict(),
-            "data": bank_summary(bank),
-            "steps_done": step,
+            "config": self.cfg.to_dict(),
+            "model_config": self.model.config.to_dict(),
+            "data": bank_summary(self.bank),
+            "steps_done": self.step,
             "finished": done,
-            "render_s": round(render_s, 2),
-            "train_s": round(loop_s(), 2),
-            "total_s": round(time.perf_counter() - t_start + used_s, 2),
-            "segments": segments,
-            "mean_step_s": float(np.mean(step_times[-200:])) if step_times else None,
-            "saved_weights": "ema" if ema is not None else "raw",
-            "history": history,
-            "val_history": val_history,
+            "render_s": round(self.render_s, 2),
+            "train_s": round(self.loop_s(), 2),
+            "total_s": round(time.perf_counter() - self.t_start + self.used_s, 2),
+            "segments": self.segments,
+            "mean_step_s": float(np.mean(self.step_times[-200:])) if self.step_times else None,
+            "saved_weights": "ema" if self.ema is not None else "raw",
+            "history": self.history,
+            "val_history": self.val_history,
             "evaluation": evaluation,
         }
 
-    def save_state() -> None:
-        if not cfg.state_dir:
-            return
-        state_path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = state_path.with_name(state_path.name + ".tmp")
-        nets = ("mst", "traj", "vis")
-        torch.save(
+
+def _save_state(run: _Run) -> None:
+    """Writes the resumable state (weights, EMA, optimizer, RNGs, histories) into the state directory."""
+    if not run.cfg.state_dir:
+        return
+    state_path = run.state_path
+    state_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = state_path.with_name(state_path.name + ".tmp")
+    nets = ("mst", "traj", "vis")
+    torch.save(
+        {
+            "model": {n: getattr(run.model, n).state_dict() for n in nets},
+            "ema": {n: getattr(run.ema.model, n).state_dict() for n in nets} if run.ema is not None else None,
+            "opt": run.opt.state_dict(),
+            "rng": run.rng.bit_generator.state,
+            "gen": run.gen.get_state(),
+            "torch_rng": torch.get_rng_state(),
+            "step": run.step,
+            "used_s": run.loop_s(),
+            "history": run.history,
+            "val_history": run.val_history,
+            "segments": run.segments,
+            "config": run.cfg.to_dict(),
+        },
+        tmp,
+    )
+    os.replace(tmp, state_path)
+
+
+def _resume(run: _Run) -> None:
+    """With ``resume``, loads the saved state (weights, EMA, optimizer, RNGs, counters, histories)."""
+    cfg, state_path = run.cfg, run.state_path
+    if cfg.resume and state_path.exists():
+        st = torch.load(state_path, weights_only=False)
+        for name, net in (("mst", run.model.mst), ("traj", run.model.traj), ("vis", run.model.vis)):
+            net.load_state_dict(st["model"][name])
+            if run.ema is not None:
+                getattr(run.ema.model, name).load_state_dict(st["ema"][name])
+        run.opt.load_state_dict(st["opt"])
+        run.rng.bit_generator.state = st["rng"]
+        run.gen.set_state(st["gen"])
+        torch.set_rng_state(st["torch_rng"])
+        run.step, run.used_s = int(st["step"]), float(st["used_s"])
+        run.history, run.val_history, run.segments = st["history"], st["val_history"], st.get("segments", [])
+        run.log(f"resumed from {state_path} at step {run.step} ({run.used_s / 60:.1f} min of training used)")
+    elif cfg.resume:
+        run.log(f"no state at {state_path}: starting afresh")
+
+
+def _progress_bar(run: _Run):
+    """The tqdm bar of the loop (``None`` without ``progress``; tqdm turns it off off a terminal)."""
+    if not run.cfg.progress:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(
+        total=run.cfg.steps if run.budget_s is None else None,
+        initial=run.step,
+        desc="train",
+        file=sys.stderr,
+        disable=None,
+        unit="step",
+        dynamic_ncols=True,
+        mininterval=10.0,
+    )  # off when not a terminal
+
+
+def _train_step(run: _Run) -> tuple[float, dict[str, float], torch.Tensor | None]:
+    """One optimizer step (learning rate, batch, chain-of-forward mask, loss, EMA); returns the
+    learning rate, the losses and the mask."""
+    cfg = run.cfg
+    t0 = time.perf_counter()
+    p = run.progress()
+    lr = lr_at(cfg, run.step, p)
+    for g in run.opt.param_groups:
+        g["lr"] = lr
+    batch = run.bank.sample(run.rng, cfg.batch_size)
+    cof_mask = None
+    if cfg.cof_prob > 0 and p >= cfg.cof_start:
+        cof_mask = torch.from_numpy(run.rng.random(cfg.batch_size) < cfg.cof_prob)
+    losses = compute_loss(
+        run.model, batch, run.gen, cfg.traj_weight, cof_mask, cfg.t_logit_std, cfg.draws, cfg.vis_draws, cfg.cof_poses
+    )
+    run.opt.zero_grad(set_to_none=True)
+    losses["loss"].backward()
+    if cfg.grad_clip > 0:
+        torch.nn.utils.clip_grad_norm_(run.params, cfg.grad_clip)
+    run.opt.step()
+    if run.ema is not None:
+        run.ema.update(run.model, run.step)
+    run.step += 1
+    run.step_times.append(time.perf_counter() - t0)
+    return lr, {k: float(v.detach()) for k, v in losses.items()}, cof_mask
+
+
+def _log_step(run: _Run, lr: float, lv: dict[str, float], cof_mask: torch.Tensor | None, bar) -> None:
+    """The bookkeeping after a step: the running loss, the logged means, the validation and the bar."""
+    cfg, step, acc = run.cfg, run.step, run.acc
+    run.running = lv["loss"] if run.running is None else 0.98 * run.running + 0.02 * lv["loss"]
+    for k in ("loss", "vis", "traj"):
+        acc[k] += lv[k]
+    acc["n"] += 1
+    acc["cof"] += int(cof_mask.sum()) if cof_mask is not None else 0
+    if step % cfg.log_every == 0 or step == cfg.steps:
+        n = acc["n"]
+        run.history.append(
             {
-                "model": {n: getattr(model, n).state_dict() for n in nets},
-                "ema": {n: getattr(ema.model, n).state_dict() for n in nets} if ema is not None else None,
-                "opt": opt.state_dict(),
-                "rng": rng.bit_generator.state,
-                "gen": gen.get_state(),
-                "torch_rng": torch.get_rng_state(),
                 "step": step,
-                "used_s": loop_s(),
-                "history": history,
-                "val_history": val_history,
-                "segments": segments,
-                "config": cfg.to_dict(),
-            },
-            tmp,
+                "loss": acc["loss"] / n,
+                "vis": acc["vis"] / n,
+                "traj": acc["traj"] / n,
+                "lr": lr,
+                "cof_frac": acc["cof"] / (n * cfg.batch_size),
+                "time_s": round(run.loop_s(), 2),
+            }
         )
-        os.replace(tmp, state_path)
+        run.acc = _new_accumulator()
+    if cfg.val_every and step % cfg.val_every == 0:
+        v = run.validate(step)
+        run.log(
+            f"step {step}: validation {json.dumps({k: round(x, 5) for k, x in v.items()})} "
+            f"({run.loop_s() / 60:.1f} min)"
+        )
+    if bar is not None:
+        bar.update(1)
+        bar.set_postfix(
+            loss=f"{run.running:.4f}",
+            vis=f"{lv['vis']:.4f}",
+            traj=f"{lv['traj']:.4f}",
+            lr=f"{lr:.1e}",
+            refresh=False,
+        )
 
-    def progress() -> float:
-        p = step / max(1, cfg.steps)
-        if budget_s:
-            p = max(p, loop_s() / budget_s)
-        return p
 
-    bar = None
-    if cfg.progress:
-        from tqdm import tqdm
+def _maybe_checkpoint(run: _Run) -> None:
+    """Every ``checkpoint_every`` steps or ``checkpoint_minutes``: the outputs and the resumable state."""
+    cfg = run.cfg
+    now = time.perf_counter()
+    if (cfg.checkpoint_every and run.step % cfg.checkpoint_every == 0) or (
+        cfg.checkpoint_minutes and now - run.last_ckpt > 60.0 * cfg.checkpoint_minutes
+    ):
+        write_outputs(run.out, run.save_model(), run.record(False))
+        _save_state(run)
+        run.last_ckpt = now
 
-        bar = tqdm(
-            total=cfg.steps if budget_s is None else None,
-            initial=step,
-            desc="train",
-            file=sys.stderr,
-            disable=None,
-            unit="step",
-            dynamic_ncols=True,
-            mininterval=10.0,
-        )  # off when not a terminal
-    if not val_history:
-        v0 = fixed_batch_loss(save_model(), val_batch, traj_weight=cfg.traj_weight)
-        val_history.append({"step": 0, **v0})
+
+def _loop(run: _Run) -> None:
+    """The training loop, up to ``steps`` (or this segment's end) or the time budget."""
+    cfg = run.cfg
+    bar = _progress_bar(run)
+    if not run.val_history:
+        run.validate(0)
     try:
-        stop_at = cfg.steps if cfg.segment_steps is None else min(cfg.steps, step + cfg.segment_steps)
-        while step < stop_at and (budget_s is None or loop_s() < budget_s):
-            t0 = time.perf_counter()
-            p = progress()
-            lr = lr_at(cfg, step, p)
-            for g in opt.param_groups:
-                g["lr"] = lr
-            batch = bank.sample(rng, cfg.batch_size)
-            cof_mask = None
-            if cfg.cof_prob > 0 and p >= cfg.cof_start:
-                cof_mask = torch.from_numpy(rng.random(cfg.batch_size) < cfg.cof_prob)
-            losses = compute_loss(
-                model, batch, gen, cfg.traj_weight, cof_mask, cfg.t_logit_std, cfg.draws, cfg.vis_draws, cfg.cof_poses
-            )
-            opt.zero_grad(set_to_none=True)
-            losses["loss"].backward()
-            if cfg.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-            opt.step()
-            if ema is not None:
-                ema.update(model, step)
-            step += 1
-            step_times.append(time.perf_counter() - t0)
-
-            lv = {k: float(v.detach()) for k, v in losses.items()}
-            running = lv["loss"] if running is None else 0.98 * running + 0.02 * lv["loss"]
-            for k in ("loss", "vis", "traj"):
-                acc[k] += lv[k]
-            acc["n"] += 1
-            acc["cof"] += int(cof_mask.sum()) if cof_mask is not None else 0
-            if step % cfg.log_every == 0 or step == cfg.steps:
-                n = acc["n"]
-                history.append(
-                    {
-                        "step": step,
-                        "loss": acc["loss"] / n,
-                        "vis": acc["vis"] / n,
-                        "traj": acc["traj"] / n,
-                        "lr": lr,
-                        "cof_frac": acc["cof"] / (n * cfg.batch_size),
-                        "time_s": round(loop_s(), 2),
-                    }
-                )
-                acc = {"loss": 0.0, "vis": 0.0, "traj": 0.0, "n": 0, "cof": 0}
-            if cfg.val_every and step % cfg.val_every == 0:
-                v = fixed_batch_loss(save_model(), val_batch, traj_weight=cfg.traj_weight)
-                val_history.append({"step": step, **v})
-                log(
-                    f"step {step}: validation {json.dumps({k: round(x, 5) for k, x in v.items()})} "
-                    f"({loop_s() / 60:.1f} min)"
-                )
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(
-                    loss=f"{running:.4f}",
-                    vis=f"{lv['vis']:.4f}",
-                    traj=f"{lv['traj']:.4f}",
-                    lr=f"{lr:.1e}",
-                    refresh=False,
-                )
-            now = time.perf_counter()
-            if (cfg.checkpoint_every and step % cfg.checkpoint_every == 0) or (
-                cfg.checkpoint_minutes and now - last_ckpt > 60.0 * cfg.checkpoint_minutes
-            ):
-                write_outputs(out, save_model(), record(False))
-                save_state()
-                last_ckpt = now
+        stop_at = cfg.steps if cfg.segment_steps is None else min(cfg.steps, run.step + cfg.segment_steps)
+        while run.step < stop_at and (run.budget_s is None or run.loop_s() < run.budget_s):
+            lr, lv, cof_mask = _train_step(run)
+            _log_step(run, lr, lv, cof_mask, bar)
+            _maybe_checkpoint(run)
     finally:
         if bar is not None:
             bar.close()
 
-    save_state()
-    if not val_history or val_history[-1]["step"] != step:
-        v = fixed_batch_loss(save_model(), val_batch, traj_weight=cfg.traj_weight)
-        val_history.append({"step": step, **v})
-    evaluation = None
-    finished = step >= cfg.steps or bool(budget_s and loop_s() >= budget_s)
-    write_outputs(out, save_model(), record(finished))
+
+def _finish(run: _Run) -> None:
+    """The last state, validation and outputs; for a finished run, the one-step sampled evaluation."""
+    cfg = run.cfg
+    _save_state(run)
+    if not run.val_history or run.val_history[-1]["step"] != run.step:
+        run.validate(run.step)
+    finished = run.step >= cfg.steps or bool(run.budget_s and run.loop_s() >= run.budget_s)
+    write_outputs(run.out, run.save_model(), run.record(finished))
     if finished and cfg.eval_at_end and cfg.eval_scenes > 0:
         from .evaluate import evaluate_one_step
 
         t0 = time.perf_counter()
         seeds = training_seeds("val", cfg.eval_scenes, offset=cfg.val_scenes)
         evaluation = evaluate_one_step(
-            save_model(), seeds, indices=(30, 60), diffusion_steps=cfg.eval_steps, seed=cfg.seed
+            run.save_model(), seeds, indices=(30, 60), diffusion_steps=cfg.eval_steps, seed=cfg.seed
         )
         evaluation["eval_s"] = round(time.perf_counter() - t0, 2)
-        log("evaluation: " + json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in evaluation.items()}))
-        write_outputs(out, save_model(), record(True, evaluation))
-    log(f"saved {out} after {step} steps ({time.perf_counter() - t_start:.0f} s)")
+        run.log(
+            "evaluation: " + json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in evaluation.items()})
+        )
+        write_outputs(run.out, run.save_model(), run.record(True, evaluation))
+
+
+def train(config: TrainConfig, bank: SceneBank | None = None, val_bank: SceneBank | None = None) -> Path:
+    """Train and save; returns the checkpoint path (EMA weights if ``ema_decay`` > 0)."""
+    cfg = config
+    t_start = time.perf_counter()
+    torch.set_num_threads(max(1, int(cfg.threads)))
+    out = Path(cfg.out)
+    log = (lambda *a: print(*a, flush=True)) if cfg.progress else (lambda *a: None)
+
+    model = _model(cfg, log)
+    bank, val_bank = _banks(cfg, out, bank, val_bank, log)
+    _encode_banks(cfg, out, model, bank, val_bank, log)
+    render_s = time.perf_counter() - t_start
+    log(f"data: {bank.memory_report()} (ready in {render_s:.1f} s)")
+    val_batch = (val_bank or bank).fixed_windows(cfg.val_windows, seed=cfg.seed + 99)
+    params, opt, ema = _optimizer(cfg, model)
+
+    torch.manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    run = _Run(cfg, out, log, t_start, model, bank, render_s, val_batch, params, opt, ema, gen, rng)
+    _resume(run)
+    run.t_loop = run.last_ckpt = time.perf_counter()
+    run.segments.append(
+        {
+            "start_step": run.step,
+            "threads": int(cfg.threads),
+            "minutes": cfg.minutes,
+            "start_loop_s": round(run.used_s, 1),
+        }
+    )
+    _loop(run)
+    _finish(run)
+    log(f"saved {out} after {run.step} steps ({time.perf_counter() - t_start:.0f} s)")
     return out
 
 

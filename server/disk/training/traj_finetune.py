@@ -33,9 +33,10 @@ import hashlib
 import json
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -47,6 +48,7 @@ from ..models.checkpoint import load_checkpoint, save_checkpoint
 from ..models.neural import NeuralWorldModel, build_neural_model, motion_cond
 from ..models.poses import denormalize_poses, normalize_poses
 from ..models.schedule import time_grid
+from ..models.trajdit import TrajDiT
 from ..orchestration.sampler import euler_sample
 from .data import SceneBank, training_seeds
 from .objective import ema_update, encode_frames, flow_pair, sample_t, traj_loss
@@ -268,21 +270,19 @@ def _load_features(model: NeuralWorldModel, cfg: TrajFinetuneConfig, state_dir: 
     return train, select
 
 
-def finetune(cfg: TrajFinetuneConfig) -> Path:
-    """Run (or resume) the fine-tune; returns the written checkpoint."""
-    if not cfg.init or not cfg.out:
-        raise ValueError("--init and --out are required")
-    torch.set_num_threads(max(1, cfg.threads))
-    log = (lambda *a: print(*a, flush=True)) if cfg.progress else (lambda *a: None)
-    out = Path(cfg.out)
-    state_dir = Path(cfg.state_dir) if cfg.state_dir else out.parent
-    state_path = state_dir / f"{out.stem}.traj-state.pt"
+def _model_to_finetune(cfg: TrajFinetuneConfig) -> NeuralWorldModel:
+    """The checkpoint of ``init`` (a ``cv_residual`` TrajDiT), extended to read ``traj_motion`` motions."""
     model = load_checkpoint(cfg.init)
     if model.config.traj_target != "cv_residual":
         raise ValueError(f"train-traj needs a cv_residual TrajDiT, {cfg.init!r} has {model.config.traj_target!r}")
-    model = with_motion(model, cfg.traj_motion)
-    train, select = _load_features(model, cfg, state_dir, log)
+    return with_motion(model, cfg.traj_motion)
 
+
+def _motion_noise(
+    cfg: TrajFinetuneConfig, model: NeuralWorldModel, select: dict, log
+) -> tuple[torch.Tensor | None, dict[str, dict]]:
+    """The std of the motion noise (``None`` without ``motion_noise``), from init's TrajDiT, and the
+    selections the score is the mean over (by the prefix of their ratios' names)."""
     noise_std = None  # from init's TrajDiT (before a resumed state is loaded)
     selections = {"": select}  # scored by the mean of their scores
     if cfg.noise_uniform and cfg.motion_noise <= 0:
@@ -295,111 +295,179 @@ def finetune(cfg: TrajFinetuneConfig) -> Path:
         sel_gen = torch.Generator().manual_seed(cfg.seed + 7)
         noisy = {**select, **noisy_motion_cond(model, select["motions"], noise_std, sel_gen)}
         selections = {"clean ": select, "noisy ": noisy} if cfg.noise_uniform else {"": noisy}
-    traj = model.traj
-    ema = copy.deepcopy(traj)
-    traj.requires_grad_(True)
-    traj.train()
-    opt = torch.optim.AdamW(traj.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    gen = torch.Generator().manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
-    step, used_s, history = 0, 0.0, []
-    best: dict = {}
-    if cfg.resume and state_path.exists():
-        st = torch.load(state_path, weights_only=False)
-        traj.load_state_dict(st["traj"])
-        ema.load_state_dict(st["ema"])
-        opt.load_state_dict(st["opt"])
-        gen.set_state(st["gen"])
-        rng.bit_generator.state = st["rng"]
-        step, used_s, history, best = st["step"], st["used_s"], st["history"], st["best"]
-        log(f"resumed at step {step} ({used_s / 60:.1f} min used)")
+    return noise_std, selections
 
-    def evaluate() -> dict:
-        keep = model.traj
-        model.traj = ema
-        ema.eval()
-        try:
-            parts = {
-                name: open_loop_ratios(model, sel, cfg.diffusion_steps, cfg.select_draws)
-                for name, sel in selections.items()
-            }
-        finally:
-            model.traj = keep
-        if len(parts) == 1:
-            return parts[""]
-        r = {f"{name}{k}": v for name, p in parts.items() for k, v in p.items()}
-        r["score"] = float(np.mean([p["score"] for p in parts.values()]))
-        return r
 
-    if not best:
-        r = evaluate()
-        best = {"step": 0, "ratios": r, "weights": copy.deepcopy(ema.state_dict())}
-        history.append({"step": 0, "ratios": r})
-        log(f"step 0 (the initial weights): {_fmt(r)}")
+@dataclass
+class _FinetuneRun:
+    """What the sections of one :func:`finetune` run share (the resumable state among it)."""
 
-    def save_state() -> None:
-        st = {"traj": traj.state_dict(), "ema": ema.state_dict(), "opt": opt.state_dict(), "gen": gen.get_state()}
-        st.update(rng=rng.bit_generator.state, step=step, used_s=loop_s(), history=history, best=best)
-        tmp = state_path.with_name(state_path.name + ".tmp")
-        torch.save(st, tmp)
-        os.replace(tmp, state_path)
+    cfg: TrajFinetuneConfig
+    model: NeuralWorldModel
+    train: dict[str, torch.Tensor]
+    selections: dict[str, dict]
+    noise_std: torch.Tensor | None
+    state_path: Path
+    log: Callable[..., None]
+    traj: TrajDiT = field(init=False)
+    ema: TrajDiT = field(init=False)
+    opt: torch.optim.Optimizer = field(init=False)
+    gen: torch.Generator = field(init=False)
+    rng: np.random.Generator = field(init=False)
+    step: int = 0
+    used_s: float = 0.0
+    history: list[dict] = field(default_factory=list)
+    best: dict = field(default_factory=dict)
+    t_loop: float = 0.0
 
+    def __post_init__(self) -> None:
+        cfg = self.cfg
+        self.traj = self.model.traj
+        self.ema = copy.deepcopy(self.traj)
+        self.traj.requires_grad_(True)
+        self.traj.train()
+        self.opt = torch.optim.AdamW(self.traj.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+        self.rng = np.random.default_rng(cfg.seed)
+
+    def loop_s(self) -> float:
+        return self.used_s + time.perf_counter() - self.t_loop
+
+
+def _resume_finetune(run: _FinetuneRun) -> None:
+    """With ``resume``, loads the saved state (weights, EMA, optimizer, RNGs, log, best)."""
+    if run.cfg.resume and run.state_path.exists():
+        st = torch.load(run.state_path, weights_only=False)
+        run.traj.load_state_dict(st["traj"])
+        run.ema.load_state_dict(st["ema"])
+        run.opt.load_state_dict(st["opt"])
+        run.gen.set_state(st["gen"])
+        run.rng.bit_generator.state = st["rng"]
+        run.step, run.used_s, run.history, run.best = st["step"], st["used_s"], st["history"], st["best"]
+        run.log(f"resumed at step {run.step} ({run.used_s / 60:.1f} min used)")
+
+
+def _save_finetune_state(run: _FinetuneRun) -> None:
+    """Writes the resumable state into the state directory."""
+    st: dict[str, Any] = {"traj": run.traj.state_dict(), "ema": run.ema.state_dict(), "opt": run.opt.state_dict()}
+    st.update(gen=run.gen.get_state(), rng=run.rng.bit_generator.state, step=run.step, used_s=run.loop_s())
+    st.update(history=run.history, best=run.best)
+    tmp = run.state_path.with_name(run.state_path.name + ".tmp")
+    torch.save(st, tmp)
+    os.replace(tmp, run.state_path)
+
+
+def _evaluate_ema(run: _FinetuneRun) -> dict:
+    """The EMA's open-loop ratios on the selections (with several, each prefixed, and their mean score)."""
+    cfg, model = run.cfg, run.model
+    keep = model.traj
+    model.traj = run.ema
+    run.ema.eval()
+    try:
+        parts = {
+            name: open_loop_ratios(model, sel, cfg.diffusion_steps, cfg.select_draws)
+            for name, sel in run.selections.items()
+        }
+    finally:
+        model.traj = keep
+    if len(parts) == 1:
+        return parts[""]
+    r = {f"{name}{k}": v for name, p in parts.items() for k, v in p.items()}
+    r["score"] = float(np.mean([p["score"] for p in parts.values()]))
+    return r
+
+
+def _finetune_step(run: _FinetuneRun) -> float:
+    """One optimizer step of TrajDiT on a batch of cached windows (motions noised with the motion
+    noise) and the EMA's update; returns the loss."""
+    cfg, model, train = run.cfg, run.model, run.train
     n, h = len(train["ctx"]), model.traj_len
-    t_loop = last_save = time.perf_counter()
+    j = torch.from_numpy(run.rng.integers(0, n, cfg.batch_size))
+    data = train["data"][j]
+    t = sample_t(cfg.batch_size, h, run.gen)
+    x, _ = flow_pair(data, t, run.gen)
+    if run.noise_std is not None:
+        moved = noisy_motion_cond(model, train["motions"][j], run.noise_std, run.gen, cfg.noise_uniform)
+        prior, motion = moved["prior"], moved.get("motion")
+    else:
+        prior, motion = train["prior"][j], (train["motion"][j] if "motion" in train else None)
+    loss = traj_loss(model.config, run.traj(x, t, train["ctx"][j], prior, motion), data)
+    for group in run.opt.param_groups:
+        group["lr"] = cfg.lr * min(1.0, (run.step + 1) / max(1, cfg.warmup_steps))
+    run.opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(run.traj.parameters(), cfg.grad_clip)
+    run.opt.step()
+    run.step += 1
+    ema_update(list(run.ema.parameters()), list(run.traj.parameters()), cfg.ema_decay, run.step)
+    return float(loss.detach())
 
-    def loop_s() -> float:
-        return used_s + time.perf_counter() - t_loop
 
-    while step < cfg.steps and loop_s() < cfg.minutes * 60:
-        j = torch.from_numpy(rng.integers(0, n, cfg.batch_size))
-        data = train["data"][j]
-        t = sample_t(cfg.batch_size, h, gen)
-        x, _ = flow_pair(data, t, gen)
-        if noise_std is not None:
-            moved = noisy_motion_cond(model, train["motions"][j], noise_std, gen, cfg.noise_uniform)
-            prior, motion = moved["prior"], moved.get("motion")
-        else:
-            prior, motion = train["prior"][j], (train["motion"][j] if "motion" in train else None)
-        loss = traj_loss(model.config, traj(x, t, train["ctx"][j], prior, motion), data)
-        for group in opt.param_groups:
-            group["lr"] = cfg.lr * min(1.0, (step + 1) / max(1, cfg.warmup_steps))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(traj.parameters(), cfg.grad_clip)
-        opt.step()
-        step += 1
-        ema_update(list(ema.parameters()), list(traj.parameters()), cfg.ema_decay, step)
+def _finetune_loop(run: _FinetuneRun) -> None:
+    """The training loop, up to ``steps`` or the time budget, with the selection every ``eval_every``
+    steps (keeping the best EMA) and the saved states."""
+    cfg = run.cfg
+    run.t_loop = last_save = time.perf_counter()
+    while run.step < cfg.steps and run.loop_s() < cfg.minutes * 60:
+        loss = _finetune_step(run)
+        step = run.step
         if step % cfg.eval_every == 0:
-            r = evaluate()
-            history.append({"step": step, "loss": float(loss.detach()), "ratios": r, "minutes": loop_s() / 60})
+            r = _evaluate_ema(run)
+            run.history.append({"step": step, "loss": loss, "ratios": r, "minutes": run.loop_s() / 60})
             mark = ""
-            if r["score"] < best["ratios"]["score"]:
-                best = {"step": step, "ratios": r, "weights": copy.deepcopy(ema.state_dict())}
+            if r["score"] < run.best["ratios"]["score"]:
+                run.best = {"step": step, "ratios": r, "weights": copy.deepcopy(run.ema.state_dict())}
                 mark = " (best)"
-            log(f"step {step} loss {float(loss.detach()):.4f} {_fmt(r)} {loop_s() / 60:.1f} min{mark}")
+            run.log(f"step {step} loss {loss:.4f} {_fmt(r)} {run.loop_s() / 60:.1f} min{mark}")
         if time.perf_counter() - last_save > cfg.checkpoint_minutes * 60:
-            save_state()
+            _save_finetune_state(run)
             last_save = time.perf_counter()
-    save_state()
 
-    model.traj = ema
-    ema.load_state_dict(best["weights"])
+
+def _write_finetuned(run: _FinetuneRun, out: Path) -> None:
+    """Writes the checkpoint with the best EMA as its TrajDiT, and its record ``<out>.traj.json``."""
+    cfg, best = run.cfg, run.best
+    run.model.traj = run.ema
+    run.ema.load_state_dict(best["weights"])
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")
-    save_checkpoint(model, tmp)
+    save_checkpoint(run.model, tmp)
     os.replace(tmp, out)
     record = {
         "config": cfg.to_dict(),
         "best_step": best["step"],
         "best": best["ratios"],
-        "steps": step,
-        "minutes": round(loop_s() / 60, 2),
+        "steps": run.step,
+        "minutes": round(run.loop_s() / 60, 2),
         "threads": cfg.threads,
-        "motion_noise_std": None if noise_std is None else noise_std.tolist(),
-        "history": history,
+        "motion_noise_std": None if run.noise_std is None else run.noise_std.tolist(),
+        "history": run.history,
     }
     out.with_suffix(".traj.json").write_text(json.dumps(record, indent=1))
-    log(f"wrote {out} (EMA of step {best['step']}: {_fmt(best['ratios'])})")
+    run.log(f"wrote {out} (EMA of step {best['step']}: {_fmt(best['ratios'])})")
+
+
+def finetune(cfg: TrajFinetuneConfig) -> Path:
+    """Run (or resume) the fine-tune; returns the written checkpoint."""
+    if not cfg.init or not cfg.out:
+        raise ValueError("--init and --out are required")
+    torch.set_num_threads(max(1, cfg.threads))
+    log = (lambda *a: print(*a, flush=True)) if cfg.progress else (lambda *a: None)
+    out = Path(cfg.out)
+    state_dir = Path(cfg.state_dir) if cfg.state_dir else out.parent
+    model = _model_to_finetune(cfg)
+    train, select = _load_features(model, cfg, state_dir, log)
+    noise_std, selections = _motion_noise(cfg, model, select, log)
+    run = _FinetuneRun(cfg, model, train, selections, noise_std, state_dir / f"{out.stem}.traj-state.pt", log)
+    _resume_finetune(run)
+    if not run.best:
+        r = _evaluate_ema(run)
+        run.best = {"step": 0, "ratios": r, "weights": copy.deepcopy(run.ema.state_dict())}
+        run.history.append({"step": 0, "ratios": r})
+        log(f"step 0 (the initial weights): {_fmt(r)}")
+    _finetune_loop(run)
+    _save_finetune_state(run)
+    _write_finetuned(run, out)
     return out
 
 
