@@ -1,5 +1,5 @@
-"""Bad rollout requests, shared by the HTTP battery (tests/test_hostile.py) and the gRPC battery
-(tests/test_triton.py): each with the field path its error must name and, where there is one, the
+"""Bad rollout requests, shared by the HTTP battery (tests/gateway/test_hostile.py) and the gRPC battery
+(tests/triton_serving/test_triton.py): each with the field path its error must name and, where there is one, the
 limit it must state.
 
 A case is written in the gateway's JSON spelling (DISK settings under ``disk``); :func:`flat` turns

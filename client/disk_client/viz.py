@@ -230,6 +230,27 @@ def plot_skip_pattern(
     trajectory's safety flags); decisions are ``"compute"``/``"skip"`` (or booleans, True = compute).
     Warm-up: ``warmup`` if given, else ``step_record["warmup"]`` if present, else the leading run
     of steps whose safety flags are true in both branches (warm-up steps always are)."""
+    dec, gate, gated, warmup = _skip_record(step_record, warmup)
+    k = dec["trajectory"].size
+    width = float(np.clip(2.5 + 0.11 * k, 6.0, 16.0))
+    fig = _figure(width, 2.5)
+    ax = fig.add_subplot(1, 1, 1)
+    _draw_skip_grid(ax, dec, gated, warmup)
+    _skip_axes(ax, k)
+    step = step_record.get("step")
+    if title is None:
+        title = f"Skip pattern, rollout step {step}" if step is not None else "Skip pattern"
+        title += f" (K={k}, gate: {gate})"
+    ax.set_title(title, fontsize=10)
+    _skip_legend(ax)
+    return _save_figure(fig, path)
+
+
+def _skip_record(
+    step_record: Mapping[str, Any], warmup: int | None
+) -> tuple[dict[str, np.ndarray], str, np.ndarray, int]:
+    """A step record's decisions per branch (bool [K], True = compute), gate, gated steps and
+    warm-up (see :func:`plot_skip_pattern`), checked."""
     branches = step_record.get("branches")
     if not isinstance(branches, Mapping) or "trajectory" not in branches or "vision" not in branches:
         raise ValueError("step_record['branches'] must hold 'trajectory' and 'vision'")
@@ -252,13 +273,18 @@ def plot_skip_pattern(
         warmup = step_record.get("warmup")
     if warmup is None:
         warmup = _leading_true(safety["trajectory"] & safety["vision"])
-    warmup = int(min(max(int(warmup), 0), k))
+    return dec, gate, gated, int(min(max(int(warmup), 0), k))
 
-    width = float(np.clip(2.5 + 0.11 * k, 6.0, 16.0))
-    fig = _figure(width, 2.5)
-    ax = fig.add_subplot(1, 1, 1)
+
+_SKIP_ROWS = {"trajectory": 1.0, "vision": 0.0}  # each branch's row (y) in the skip-pattern figure
+
+
+def _draw_skip_grid(ax: Any, dec: Mapping[str, np.ndarray], gated: np.ndarray, warmup: int) -> None:
+    """The decision grid: the warm-up span, the gate's lines, a dot (compute) or an ``x`` (skip) per
+    step and branch, and each row's "Compute: c, Skip: u"."""
+    k = dec["trajectory"].size
     ms = float(np.clip(260.0 / k, 2.2, 8.0))
-    rows = {"trajectory": 1.0, "vision": 0.0}
+    rows = _SKIP_ROWS
     steps = np.arange(k)
     if warmup:
         ax.axvspan(-0.5, warmup - 0.5, color="#f2c14e", alpha=0.25, lw=0, label=f"warm-up ({warmup})")
@@ -289,11 +315,15 @@ def plot_skip_pattern(
             fontsize=9,
             color=col,
         )
-    ax.set_yticks([rows["vision"], rows["trajectory"]], ["Vision", "Trajectory"])
+
+
+def _skip_axes(ax: Any, k: int) -> None:
+    """The skip-pattern axes over K diffusion steps: the branch rows, the step ticks, the grid."""
+    ax.set_yticks([_SKIP_ROWS["vision"], _SKIP_ROWS["trajectory"]], ["Vision", "Trajectory"])
     ax.set_ylim(-0.6, 1.6)
     ax.set_xlim(-0.5 - 0.01 * k, k - 0.5 + 0.01 * k)
     if k <= 20:
-        ax.set_xticks(steps)
+        ax.set_xticks(np.arange(k))
     else:
         from matplotlib.ticker import MaxNLocator
 
@@ -302,11 +332,10 @@ def plot_skip_pattern(
     for side in ("top", "right"):
         ax.spines[side].set_visible(False)
     ax.grid(axis="x", color="#eeeeee", lw=0.5, zorder=0)
-    step = step_record.get("step")
-    if title is None:
-        title = f"Skip pattern, rollout step {step}" if step is not None else "Skip pattern"
-        title += f" (K={k}, gate: {gate})"
-    ax.set_title(title, fontsize=10)
+
+
+def _skip_legend(ax: Any) -> None:
+    """The legend below the axes: the warm-up and gate entries (where drawn), compute and skip."""
     from matplotlib.lines import Line2D
 
     handles, _ = ax.get_legend_handles_labels()
@@ -315,7 +344,6 @@ def plot_skip_pattern(
         Line2D([], [], ls="", marker="x", ms=6, mew=1.5, color=SKIP_COLOR, label="skip"),
     ]
     ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.32), ncol=4, fontsize=8, frameon=False)
-    return _save_figure(fig, path)
 
 
 def _path_from_deltas(deltas: np.ndarray) -> np.ndarray:

@@ -38,6 +38,7 @@ from .sampler import Partial, sample_branch
 
 T = TypeVar("T")
 BRANCH_ID = {"trajectory": 0, "vision": 1}
+_Cancel = Callable[[], bool] | None  # a rollout's cancellation check (None: never cancelled)
 
 
 def run_sync(coro: Coroutine[object, object, T]) -> T:
@@ -377,6 +378,12 @@ def seeded_tolerance(config: DiskConfig, seeded: dict[str, torch.Tensor], batch:
     return out
 
 
+def _network_calls(outs: dict[str, Sampled]) -> dict[str, int]:
+    """Network calls per branch, then the partial calls (``<branch>_probe``) of each branch that probed."""
+    probes = {f"{b}_probe": o.probe_calls for b, o in outs.items() if o.probe_calls}
+    return {b: o.calls for b, o in outs.items()} | probes
+
+
 class RolloutEngine:
     """Runs DISK rollouts of one world model. Transport-free; see the module docstring."""
 
@@ -475,90 +482,54 @@ class RolloutEngine:
             raise ValueError("predict_trajectory: off needs a plan (the pose that conditions the vision)")
         if plan is not None and tuple(plan.shape) != (state.batch, *self.model.trajectory_shape):
             raise ValueError(f"plan: expected shape [{state.batch}, {self.model.traj_len}, 3], got {list(plan.shape)}")
-        run_traj = predict_trajectory
-        net = self.networks
-        dev = self.device
         k = config.diffusion_steps
         warmup, theta = seed_parameters(config, state.beta)
         # error_control's tolerance stands where DISK's theta_s stands, seeded per branch
         tol = seeded_tolerance(config, state.tolerance, state.batch)
         timings: dict[str, float] = {}
         t_start = time.perf_counter()
-
-        _sync(dev)
-        t0 = time.perf_counter()
-        cond = await net.condition(state.latents, state.poses)
-        _sync(dev)
-        timings["mst_s"] = time.perf_counter() - t0
+        grids = {"trajectory": self.grid(k, self.model.traj_len), "vision": self.grid(k, self.model.codec.tokens)}
+        cond, timings["mst_s"] = await self._condition(state)
 
         # -- trajectory branch
         traj_out: Sampled | None = None
-        if run_traj:
-            x_traj = torch.stack(
-                [initial_noise(s, state.step, "trajectory", self.model.trajectory_shape) for s in state.seeds]
-            ).to(dev)
-            sampling = BranchSampling(
-                "trajectory", config, warmup, tol.get("trajectory", theta), self.grid(k, self.model.traj_len)
-            )
-            t0 = time.perf_counter()
-            traj_out = await net.sample(sampling, x_traj, cond, cancelled=cancelled)
-            _sync(dev)
-            timings["trajectory_s"] = time.perf_counter() - t0
+        if predict_trajectory:
+            sampling = BranchSampling("trajectory", config, warmup, tol.get("trajectory", theta), grids["trajectory"])
+            traj_out, timings["trajectory_s"] = await self._sample(sampling, state, cond, None, cancelled)
 
         # -- vision branch, conditioned on the first pose (predicted, or the plan's), gated by the
         # trajectory where it ran
-        lead = self.model.normalize_trajectory(plan.to(dev, torch.float32)) if plan is not None else None
-        if lead is None:
-            assert traj_out is not None
-            lead = traj_out.x
-        pose = lead[:, 0, :].contiguous()
-        x_vis = torch.stack([initial_noise(s, state.step, "vision", self.model.vision_shape) for s in state.seeds]).to(
-            dev
-        )
+        pose = self._lead_pose(plan, traj_out)
         gated = config.policy == "disk" and traj_out is not None
         force = gate_force(config.gate, traj_out.record) if gated and traj_out is not None else None
-        sampling = BranchSampling(
-            "vision", config, warmup, tol.get("vision", theta), self.grid(k, self.model.codec.tokens), force
-        )
-        t0 = time.perf_counter()
-        vis_out = await net.sample(sampling, x_vis, cond, pose, cancelled=cancelled)
-        _sync(dev)
-        timings["vision_s"] = time.perf_counter() - t0
-        vis, vis_rec = vis_out.x, vis_out.record
+        sampling = BranchSampling("vision", config, warmup, tol.get("vision", theta), grids["vision"], force)
+        vis_out, timings["vision_s"] = await self._sample(sampling, state, cond, pose, cancelled)
 
         # -- decode the frame
-        t0 = time.perf_counter()
-        img = await net.decode(vis)
-        frames = (img.clamp(0, 1) * 255.0).round().to(torch.uint8).permute(0, 2, 3, 1).contiguous().cpu()
-        timings["decode_s"] = time.perf_counter() - t0
+        frames, timings["decode_s"] = await self._decode(vis_out.x)
         timings["controller_s"] = vis_out.controller_s + (0.0 if traj_out is None else traj_out.controller_s)
 
         # -- summaries, seeding and the sliding window
         outs = {"vision": vis_out} if traj_out is None else {"trajectory": traj_out, "vision": vis_out}
         records = {b: o.record for b, o in outs.items()}
-        beta = vis_rec.safety_ratio() if traj_out is None else cross_modal_beta(traj_out.record, vis_rec)
+        beta = vis_out.record.safety_ratio() if traj_out is None else cross_modal_beta(traj_out.record, vis_out.record)
         physical = None if traj_out is None else self.model.denormalize_trajectory(traj_out.x)
-        motion = plan[:, 0, :].to(dev) if plan is not None else cast(torch.Tensor, physical)[:, 0, :]
-        state.latents = torch.cat((state.latents[:, 1:], vis.unsqueeze(1)), dim=1)
+        motion = plan[:, 0, :].to(self.device) if plan is not None else cast(torch.Tensor, physical)[:, 0, :]
+        state.latents = torch.cat((state.latents[:, 1:], vis_out.x.unsqueeze(1)), dim=1)
         state.poses = torch.cat((state.poses[:, 1:], motion.unsqueeze(1).to(state.poses.dtype)), dim=1)
         state.beta = beta
         state.tolerance = {b: r.tolerance for b, r in records.items() if r.tolerance is not None}
-        calls = {b: o.calls for b, o in outs.items()}
-        for b, o in outs.items():
-            if o.probe_calls:
-                calls[f"{b}_probe"] = o.probe_calls
-        grids = {"trajectory": self.grid(k, self.model.traj_len), "vision": self.grid(k, self.model.codec.tokens)}
         result = StepResult(
             step=state.step,
             frames=frames,
-            latents=vis.detach().cpu(),
+            latents=vis_out.x.detach().cpu(),
             trajectory=torch.zeros(state.batch, 0, 3) if physical is None else physical.detach().cpu(),
             warmup=warmup,
             theta=theta,
             beta=beta,
             records=records,
             gate=config.gate if gated else "none",
-            network_calls=calls,
+            network_calls=_network_calls(outs),
             tolerance={b: v for b, v in tol.items() if b in records},
             grids={b: g for b, g in grids.items() if b in records},
             plan=None if plan is None else plan.detach().cpu().to(torch.float32),
@@ -567,6 +538,40 @@ class RolloutEngine:
         timings["total_s"] = time.perf_counter() - t_start
         result.timings = timings
         return result
+
+    async def _condition(self, state: RolloutState) -> tuple[Cond, float]:
+        """The MST over the context window, and its time."""
+        _sync(self.device)
+        t0 = time.perf_counter()
+        cond = await self.networks.condition(state.latents, state.poses)
+        _sync(self.device)
+        return cond, time.perf_counter() - t0
+
+    async def _sample(
+        self, sampling: BranchSampling, state: RolloutState, cond: Cond, pose: torch.Tensor | None, cancelled: _Cancel
+    ) -> tuple[Sampled, float]:
+        """One branch sampled from the batch's seeded initial noise of this step, and its time."""
+        branch = sampling.branch
+        shape = self.model.trajectory_shape if branch == "trajectory" else self.model.vision_shape
+        x = torch.stack([initial_noise(s, state.step, branch, shape) for s in state.seeds]).to(self.device)
+        t0 = time.perf_counter()
+        out = await self.networks.sample(sampling, x, cond, pose, cancelled=cancelled)
+        _sync(self.device)
+        return out, time.perf_counter() - t0
+
+    def _lead_pose(self, plan: torch.Tensor | None, traj_out: Sampled | None) -> torch.Tensor:
+        """The first pose [B, 3] (normalized) that conditions the vision: the plan's, else TrajDiT's."""
+        if plan is not None:
+            return self.model.normalize_trajectory(plan.to(self.device, torch.float32))[:, 0, :].contiguous()
+        assert traj_out is not None
+        return traj_out.x[:, 0, :].contiguous()
+
+    async def _decode(self, latents: torch.Tensor) -> tuple[torch.Tensor, float]:
+        """The frames [B, H, W, 3] uint8 (on the CPU) of the vision's latents, and their time."""
+        t0 = time.perf_counter()
+        img = await self.networks.decode(latents)
+        frames = (img.clamp(0, 1) * 255.0).round().to(torch.uint8).permute(0, 2, 3, 1).contiguous().cpu()
+        return frames, time.perf_counter() - t0
 
     def step(self, state: RolloutState, config: DiskConfig) -> StepResult:
         return run_sync(self.astep(state, config))
