@@ -61,7 +61,8 @@ def machine() -> str:
 
 
 def git_commit(cwd: Path | None = None) -> str:
-    """The short hash of the checkout's HEAD, ``" (dirty)"`` after it where tracked files differ from it;
+    """The short hash of the checkout's HEAD, ``" (dirty)"`` after it where tracked files differ from it
+    (BENCHMARKS.md aside: the commands themselves write it, one section after another in one run);
     ``"unknown"`` where there is no git or no repository. ``cwd``: default, this package's directory
     (the code that ran, wherever the command was started)."""
     where = cwd if cwd is not None else Path(__file__).resolve().parent
@@ -72,7 +73,7 @@ def git_commit(cwd: Path | None = None) -> str:
 
     try:
         sha = git("rev-parse", "--short", "HEAD")
-        dirty = git("status", "--porcelain", "--untracked-files=no")
+        dirty = git("status", "--porcelain", "--untracked-files=no", "--", ":(top)", ":(top,exclude)BENCHMARKS.md")
     except (OSError, subprocess.SubprocessError):
         return "unknown"
     if not _HEX.fullmatch(sha):

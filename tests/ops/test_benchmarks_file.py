@@ -111,6 +111,25 @@ def test_git_commit_is_a_hash_of_this_checkout_or_unknown(tmp_path):
     assert reporting.git_commit(tmp_path) == "unknown"  # not a repository
 
 
+def test_a_checkout_is_dirty_by_its_code_not_by_benchmarks_md(tmp_path):
+    def git(*args):
+        subprocess.run(["git", *args], cwd=tmp_path, capture_output=True, text=True, check=True)
+
+    try:
+        git("init", "-q")
+    except (OSError, subprocess.SubprocessError):
+        pytest.skip("no git")
+    (tmp_path / "BENCHMARKS.md").write_text("# Benchmarks\n")
+    (tmp_path / "code.py").write_text("x = 1\n")
+    git("add", "BENCHMARKS.md", "code.py")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-m", "one")
+    assert not reporting.git_commit(tmp_path).endswith("(dirty)")
+    (tmp_path / "BENCHMARKS.md").write_text("# Benchmarks\n\na section\n")  # what the commands write
+    assert not reporting.git_commit(tmp_path).endswith("(dirty)")
+    (tmp_path / "code.py").write_text("x = 2\n")  # the code that ran is not the commit's
+    assert reporting.git_commit(tmp_path).endswith(" (dirty)")
+
+
 def test_write_section_replaces_in_place_appends_and_adds_the_provenance(tmp_path):
     path = tmp_path / "B.md"
     first = "<!-- bench:one:start -->\n## One (`make one`)\n\nold body\n\n<!-- bench:one:end -->\n"
