@@ -54,7 +54,7 @@ def test_every_command_writes_a_section_the_file_holds_or_appends():
 
     names = {core.SECTION, triton.SECTION, gpu.SECTION, gpu.SECTION + "-smoke", plan.SECTION, policy_plan.SECTION}
     names |= {triton_batching.SECTION, drive.SECTION}
-    names |= {"loadtest", "loadtest-batching"}  # loadtest/run.py's
+    names |= {"loadtest", "loadtest-batching"}  # loadtest/run.py's and loadtest/batching.py's
     assert names == set(sections(BENCHMARKS.read_text()))
 
 

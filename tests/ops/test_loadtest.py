@@ -47,14 +47,15 @@ def test_loadtest_passes_and_writes_reports(tmp_path):
 
 def test_stream_stats_are_exact_and_count_failures():
     sys.path.insert(0, str(ROOT / "loadtest"))
-    import run as loadtest
+    import batching
+    import stack
 
     ok = [{"total_s": 10.0 + i / 10, "first_s": 1.0, "frames": 3, "error": None} for i in range(20)]
     bad = [{"total_s": 0.1, "first_s": None, "frames": 0, "error": "HTTP 503"}]
-    r = loadtest.stream_stats(ok + bad, steps=3, seconds=60)
+    r = stack.stream_stats(ok + bad, steps=3, seconds=60)
     assert (r["streams"], r["failures"], r["steps_per_s"]) == (21, 1, 1.0)
     assert r["p95_s"] == pytest.approx(11.805)  # locust's histogram would give 12
-    ci = loadtest.p95_ratio_ci([0.5 * t for t in r["stream_s"]], r["stream_s"])
+    ci = batching.p95_ratio_ci([0.5 * t for t in r["stream_s"]], r["stream_s"])
     assert ci.value == pytest.approx(0.5) and ci.lo < ci.value < ci.hi
 
 

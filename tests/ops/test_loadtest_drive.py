@@ -74,12 +74,12 @@ def test_a_full_gateway_fails_the_sessions_it_refuses_with_429(tmp_path):
 
 def test_session_stats_count_steps_and_errors_by_status():
     sys.path.insert(0, str(ROOT / "loadtest"))
-    import run as loadtest
+    import stack
 
     ok = {"open_s": 0.5, "steps_s": [1.0, 2.0, 3.0], "close_s": 0.1, "error": None, "status": None}
     busy = {"open_s": None, "steps_s": [], "close_s": None, "error": "status 429 (busy)", "status": 429}
     lost = {"open_s": 0.5, "steps_s": [1.0], "close_s": None, "error": "ConnectionClosedError", "status": "transport"}
-    r = loadtest.session_stats([ok, ok, busy, lost], seconds=7)
+    r = stack.session_stats([ok, ok, busy, lost], seconds=7)
     assert (r["sessions"], r["failures"], r["steps"], r["steps_per_s"]) == (4, 2, 7, 1.0)
     assert r["errors"] == {"429": 1, "transport": 1} and r["failure_ratio"] == 0.5
     assert r["step_p50_s"] == 2.0 and r["open_p50_s"] == 0.5

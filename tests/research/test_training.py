@@ -12,7 +12,8 @@ from disk.models.neural import build_neural_model
 from disk.training.data import SceneBank, training_seeds
 from disk.training.evaluate import constant_velocity, evaluate_one_step
 from disk.training.objective import chain_of_forward, compute_loss, encode_frames, sample_t, zero_init_outputs
-from disk.training.train import TrainConfig, lr_at, side_paths, train
+from disk.training.run import lr_at, side_paths
+from disk.training.train import TrainConfig, train
 from disk.world import Scene
 
 pytestmark = [pytest.mark.slow]

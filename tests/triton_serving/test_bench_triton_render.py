@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from disk.bench import triton as bench
+from disk.bench import triton_render
 from disk.bench.triton_sizing import (
     NETWORK_MODELS,
     SHIPPED_VARIANT,
@@ -112,7 +113,7 @@ def test_overheads_are_taken_against_the_embedded_row_of_the_threads_triton_comp
     assert threads_alone(DEFAULT_MODEL_REPOSITORY) == 2
     res = _measurement(threads=2)  # the CPU configuration's threads_alone, whatever the suite's own count
     n = res["threads_alone"] = 2
-    text = bench.render(res, k=K)
+    text = triton_render.render(res, k=K)
     lat = res["latency"]["none"]
     per_eval = (
         statistics.median(t for t, _ in lat[bench.PER_EVALUATION])
@@ -126,7 +127,7 @@ def test_overheads_are_taken_against_the_embedded_row_of_the_threads_triton_comp
 @pytest.mark.slow
 def test_the_triton_section_renders_from_a_measurement():
     res = _measurement()
-    text = bench.render(res, k=K)
+    text = triton_render.render(res, k=K)
     lines = text.splitlines()
     assert lines[0] == f"<!-- bench:{bench.SECTION}:start -->"
     assert lines[-1] == f"<!-- bench:{bench.SECTION}:end -->"

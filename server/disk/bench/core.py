@@ -27,6 +27,7 @@ from ..orchestration.rollout import initial_noise
 from ..reporting import machine, write_section
 from ..world import scene_contexts
 from . import triton as triton_bench
+from . import triton_render
 
 SECTION = "core"
 COMPONENTS = ("mst", "trajectory", "vision", "decode", "controller", "total")
@@ -170,7 +171,7 @@ def main(argv=None) -> int:
     if not args.only_triton:
         bench_core(args)
     if not args.skip_triton:
-        text = triton_bench.render(triton_bench.run())
+        text = triton_render.render(triton_bench.run())
         write_section(Path(args.out), text, triton_bench.SECTION, command=command(args))
         print(text)
     return 0
