@@ -78,6 +78,12 @@ POLICY_REUSE: dict[str, str] = {
     "magcache": "linear",
     "error_control": "taylor2",
 }
+# the policies whose skipped steps are the reuse rule's forecast, which the corrector can correct
+# (none never skips; first_block's skipped steps are the network's cheap path)
+CORRECTED_POLICIES = ("disk", "uniform", "fixed", "teacache", "magcache", "error_control")
+# the corrector of a policy whose request leaves it out (the others: off): on where it measured
+# better at about DISK's cost on the tiny model (docs/notes/2026-12-24-corrector.md)
+POLICY_CORRECTOR: dict[str, bool] = {"fixed": True, "error_control": True}
 # the settings only some policies read (any other policy refuses them), and which
 POLICY_SETTINGS: dict[str, tuple[str, ...]] = {
     "uniform_steps": ("uniform",),
@@ -165,6 +171,15 @@ class DiskConfig(WireModel):
         "uniform and first_block, the policy's own for the others (error_control taylor2; fixed, teacache and "
         "magcache linear)",
     )
+    corrector: bool = Field(
+        False,
+        description="after a skip run, integrate the skipped steps again with the polynomial through the "
+        "fresh velocity and the reuse rule's nodes (a predictor-corrector: no extra evaluation); policies "
+        + ", ".join(CORRECTED_POLICIES)
+        + "; default: on for "
+        + " and ".join(p for p, on in POLICY_CORRECTOR.items() if on)
+        + ", off for the others (disk: the paper's)",
+    )
     diffusion_steps: int = Field(100, ge=1, le=MAX_DIFFUSION_STEPS, description="K, diffusion steps per branch")
     theta: float = Field(
         0.01, ge=0.0, le=10.0, allow_inf_nan=False, description="relative tolerance of the smoothness test"
@@ -239,6 +254,13 @@ class DiskConfig(WireModel):
         policy = data.get("policy") if isinstance(data, dict) else None
         if isinstance(data, dict) and "reuse" not in data and isinstance(policy, str) and policy in POLICY_REUSE:
             data = {**data, "reuse": POLICY_REUSE[data["policy"]]}
+        if (
+            isinstance(data, dict)
+            and "corrector" not in data
+            and isinstance(policy, str)
+            and policy in POLICY_CORRECTOR
+        ):
+            data = {**data, "corrector": POLICY_CORRECTOR[policy]}
         return data
 
     @field_validator("warmup", "uniform_steps", "budget", "keep_first", "keep_last")
@@ -255,6 +277,10 @@ class DiskConfig(WireModel):
         for name, policies in POLICY_SETTINGS.items():
             if getattr(self, name) is not None and self.policy not in policies:
                 raise located(name, f"policy {self.policy} does not take it (policies: {', '.join(policies)})")
+        if self.corrector and self.policy not in CORRECTED_POLICIES:
+            raise located(
+                "corrector", f"policy {self.policy} does not take it (policies: {', '.join(CORRECTED_POLICIES)})"
+            )
         first, last = self.keep_first or 0, self.keep_last or 0
         if first + last > self.diffusion_steps:
             raise located("keep_last", f"keep_first + keep_last must be <= diffusion_steps ({self.diffusion_steps})")
@@ -291,6 +317,8 @@ class DiskConfig(WireModel):
         for name in ("budget", "threshold", "max_run", "keep_first", "keep_last"):
             if getattr(self, name) is not None:
                 out[name] = getattr(self, name)
+        if self.corrector or POLICY_CORRECTOR.get(self.policy):  # where it is on or not the default
+            out["corrector"] = self.corrector
         return out
 
     @classmethod

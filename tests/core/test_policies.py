@@ -72,6 +72,62 @@ def test_a_reuse_rule_of_order_q_is_exact_on_a_velocity_polynomial_of_degree_q(r
         assert float((worse - full).abs().max()) > 1e-3
 
 
+@pytest.mark.parametrize("policy", ["fixed", "error_control"])
+@pytest.mark.parametrize("reuse", ["hold", "linear"])
+def test_the_corrector_integrates_each_skip_run_on_the_interpolant_through_the_fresh_velocity(policy, reuse):
+    # per sample u(t) = a_b sin(w_b t) + c_b, independent of x: with the corrector, a skipped step's
+    # velocity is, in the end, the interpolant of the computed ones (linear: the straight line between
+    # the computed steps around it; hold: the next computed one), and x_K is their Euler sum;
+    # error_control's runs differ from sample to sample (the rows of a partial batch)
+    a = torch.tensor([1.0, -2.0], dtype=torch.float64)
+    c = torch.tensor([0.3, 0.5], dtype=torch.float64)
+    w = torch.tensor([3.0, 7.0], dtype=torch.float64)
+
+    def field(t, rows=None):
+        aa, cc, ww = (a, c, w) if rows is None else (a[rows], c[rows], w[rows])
+        return aa * torch.sin(ww * t) + cc
+
+    async def evaluate(x, t, idx):
+        u = field(t.to(torch.float64), idx)
+        return u.reshape(-1, 1, 1).to(x.dtype).expand_as(x).contiguous()
+
+    k = 30
+    grid = time_grid(k, 64)
+    g = grid.to(torch.float64).numpy()
+    x0 = torch.zeros(2, 4, 3)
+    tol = 0.2
+    extra = {"budget": 10} if policy == "fixed" else {"threshold": tol}
+
+    def config(corrector: bool) -> DiskConfig:
+        return DiskConfig(
+            policy=policy, keep_first=3, keep_last=1, reuse=reuse, diffusion_steps=k, corrector=corrector, **extra
+        )
+
+    ctrl = _ctrl(config(True), 2, grid, calibration=_flat_calibration(k), theta=tol)
+    got = run_sync(sample_branch(ctrl, evaluate, x0, grid))
+    d = ctrl.decisions
+    assert (~d).sum() >= 10  # it skipped
+    if policy == "error_control":
+        assert (d[:, 0] != d[:, 1]).any()  # rows computed apart
+    for b in range(2):
+        tc = g[:-1][d[:, b]]
+        vc = field(torch.from_numpy(tc), torch.tensor([b] * len(tc))).numpy()
+        if reuse == "linear":
+            u = np.interp(g[:-1], tc, vc)
+        else:
+            u = vc[np.searchsorted(tc, g[:-1], side="left")]
+        want = float(np.sum(np.diff(g) * u))
+        assert abs(float(got[b, 0, 0]) - want) < 1e-5, (b, float(got[b, 0, 0]), want)
+    plain = run_sync(
+        sample_branch(_ctrl(config(False), 2, grid, calibration=_flat_calibration(k), theta=tol), evaluate, x0, grid)
+    )
+    assert float((plain - got).abs().max()) > 1e-3  # the corrector changed the result: the test can fail
+    # the trace says whether it was on (a DISK trace keeps the contract's keys unless it is on)
+    assert config(True).trace_config()["corrector"] is True and config(False).trace_config()["corrector"] is False
+    assert "corrector" not in DiskConfig().trace_config() and DiskConfig(corrector=True).trace_config()["corrector"]
+    assert DiskConfig(policy=policy).corrector  # on by default for fixed and error_control
+
+
 # -- fixed ---------------------------------------------------------------------------------------
 def test_place_steps_spends_exactly_the_budget_and_keeps_the_ends():
     times = time_grid(100, 64).numpy()[:-1]
@@ -92,7 +148,8 @@ def test_fixed_computes_its_budget_on_every_sample_and_the_default_needs_no_sett
     x = torch.zeros(3, 2)
     for i in range(k):
         m = ctrl.decide(i)
-        ctrl.velocity(0.0, m, torch.from_numpy(np.flatnonzero(m)), torch.ones(int(m.sum()), 2) if m.any() else None)
+        t = float(ctrl.times[i])
+        ctrl.velocity(t, m, torch.from_numpy(np.flatnonzero(m)), torch.ones(int(m.sum()), 2) if m.any() else None)
         ctrl.observe(i, x, x)
     assert ctrl.decisions.sum(0).tolist() == [12, 12, 12]
     # policy fixed alone: its default budget (30 of K = 100, scaled) and keeps

@@ -113,6 +113,8 @@ def test_client_context(gw):
         ({"disk": {"policy": "first_block"}}, 422, "disk.policy: first_block needs probes"),
         ({"disk": {"policy": "error_control", "threshold": -1}}, 422, "disk.threshold"),
         ({"disk": {"reuse": "taylor3"}}, 422, "disk.reuse"),
+        ({"disk": {"policy": "first_block", "corrector": True}}, 422, "disk.corrector: policy first_block does not"),
+        ({"disk": {"policy": "fixed", "corrector": "yes"}}, 422, "disk.corrector"),
     ],
 )
 def test_bad_input_is_answered_4xx_naming_the_field(gw, body, status, needle):

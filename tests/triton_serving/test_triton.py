@@ -64,6 +64,8 @@ def test_stream_equals_the_embedded_engine_and_its_trace_replays(analytic_server
         {"policy": "fixed", "budget": 9, "diffusion_steps": 30},
         {"policy": "magcache", "diffusion_steps": 30, "reuse": "taylor2"},
         {"policy": "error_control", "budget": 8, "diffusion_steps": 30, "threshold": 0.001},
+        {"policy": "fixed", "budget": 9, "diffusion_steps": 30, "corrector": True},
+        {"reuse": "linear", "theta": 0.05, "corrector": True},
     ],
 )
 def test_settings_reach_the_orchestrator(analytic_server, settings):
@@ -148,6 +150,7 @@ def test_a_sessions_second_request_is_seeded_from_the_first(analytic_server):
         ({"policy": "error_control", "threshold": "nan"}, "threshold"),
         ({"policy": "teacache"}, "disk.policy: teacache needs probes"),
         ({"reuse": "taylor3"}, "reuse"),
+        ({"policy": "none", "corrector": True}, "corrector: policy none does not take it"),
     ],
 )
 def test_bad_settings_get_invalid_arg_naming_the_field(analytic_server, settings, needle):

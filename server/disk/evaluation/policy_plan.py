@@ -9,7 +9,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, get_args
 
-from disk_client.protocol import ADAPTIVE_POLICIES, BUDGET_POLICIES, DiskConfig, Policy
+from disk_client.protocol import ADAPTIVE_POLICIES, BUDGET_POLICIES, POLICY_CORRECTOR, DiskConfig, Policy
 
 from . import stats
 from .plan import Plan, disk_label, expected_evals
@@ -61,6 +61,9 @@ class PolicyEvalConfig:
             "error_control": (0.01, 0.1),
         }
     )
+    # beside each policy's defaults and its budgets at DISK's cost and a third of it, the same without
+    # the corrector where the policy's default turns it on (what the corrector itself is worth)
+    without_corrector: bool = True
     scaling_ks: tuple = (50, 100, 200, 400)
     scaling_scenes: int = 8
     scaling_steps: int = 1
@@ -122,6 +125,8 @@ def policy_specs(cfg: PolicyEvalConfig) -> list[PolicySpec]:
         specs.append(PolicySpec(f"uniform N={n}", "uniform", dict(policy="uniform", uniform_steps=n)))
     for p in OTHER_POLICIES:
         specs.append(PolicySpec(f"{p} (defaults)", p, {"policy": p}))
+        if cfg.without_corrector and POLICY_CORRECTOR.get(p):
+            specs.append(uncorrected(specs[-1]))
         if p in BUDGET_POLICIES:
             for n in cfg.of_k(cfg.budget_fractions):
                 for reuse in cfg.budget_reuses:
@@ -132,6 +137,11 @@ def policy_specs(cfg: PolicyEvalConfig) -> list[PolicySpec]:
             for v in cfg.thresholds.get(p, ()):
                 specs.append(PolicySpec(f"{p} threshold={v:g}", p, dict(policy=p, threshold=float(v))))
     return specs
+
+
+def uncorrected(spec: PolicySpec) -> PolicySpec:
+    """The same setting with the corrector off."""
+    return PolicySpec(f"{spec.label}, no corrector", spec.family, {**spec.settings, "corrector": False})
 
 
 def budget_spec(policy: str, n: int, reuse: str, note: str = "") -> PolicySpec:
@@ -165,7 +175,7 @@ def third_budget_specs(cfg: PolicyEvalConfig, disk_evals: dict) -> list[PolicySp
     (target a, the reuse rules of ``disk_cost_reuses``), each unless the grid has it."""
     grid = cfg.of_k(cfg.budget_fractions)
     n = third_budget(disk_evals)
-    out = []
+    out: list[PolicySpec] = []
     if n not in grid:
         out += [
             budget_spec(p, n, r, " (DISK / 3)")
@@ -181,6 +191,8 @@ def third_budget_specs(cfg: PolicyEvalConfig, disk_evals: dict) -> list[PolicySp
             if p in BUDGET_POLICIES
             for r in cfg.disk_cost_reuses
         ]
+    if cfg.without_corrector:
+        out += [uncorrected(sp) for sp in out if POLICY_CORRECTOR.get(sp.family)]
     return out
 
 

@@ -239,6 +239,10 @@ class BranchController:
         if grid_np is not None and len(grid_np) != self.k + 1:
             raise ValueError(f"grid: expected {self.k + 1} times, got {len(grid_np)}")
         self.times = None if grid_np is None else grid_np[:-1]
+        self._grid = grid_np
+        self.corrector = bool(config.corrector)
+        if self.corrector and grid_np is None:
+            raise ValueError("corrector: the controller needs the time grid")
         self.policy = make_policy(
             config, self.times, 1.0 if grid_np is None else float(grid_np[-1]), calibration=calibration
         )
@@ -249,6 +253,7 @@ class BranchController:
         self._t = np.zeros((max(1, self.order + 1), batch), dtype=np.float64)
         self.evaluations = np.zeros(batch, dtype=np.int64)
         self.last_span = np.zeros(batch, dtype=np.float64)  # t_i - t of the computed step before
+        self._last_i = np.full(batch, -1, dtype=np.int64)  # the sample's last computed step
         self._scale = np.ones(batch, dtype=np.float64)  # error_control: mean |u| of the first computed velocity
         # probes: the previous step's (teacache) or the last computed step's (first_block) indicator,
         # and the cached residual of the blocks after the first (first_block)
@@ -370,6 +375,7 @@ class BranchController:
         self._t[1:, rows] = self._t[:-1, rows]
         self.last_span[rows] = np.where(self.evaluations[rows] > 0, t_i - self._t[0, rows], 0.0)
         self._t[0, rows] = t_i
+        self._last_i[rows] = self._step
         self.evaluations[rows] += 1
 
     def velocity(
@@ -397,12 +403,18 @@ class BranchController:
                 j = np.flatnonzero(had)
                 fresh = computed.index_select(0, torch.from_numpy(j).to(computed.device))
                 err[j] = _l1(self.forecast(t_i, rows[j]), fresh) / self._scale[rows[j]]
-        if n == self.batch:
+        applied = computed
+        if n and self.corrector and skipped is None:
             assert computed is not None
+            delta = self._correction(t_i, rows, computed)
+            if delta is not None:
+                applied = computed + delta
+        if n == self.batch:
+            assert computed is not None and applied is not None
             self._push(t_i, rows, computed)
             self._computed(rows, err)
             self.overhead_s += time.perf_counter() - t0
-            return computed
+            return applied
         if not self._hist:
             raise RuntimeError("a skip before any computed step: step 0 must compute")
         if skipped is not None:
@@ -414,13 +426,63 @@ class BranchController:
         else:
             u = self.forecast(t_i)
         if n:
-            assert computed is not None
+            assert computed is not None and applied is not None
             u = u.clone() if u is self._hist[0] else u
-            u.index_copy_(0, idx.to(u.device), computed)
+            u.index_copy_(0, idx.to(u.device), applied)
             self._push(t_i, rows, computed)
             self._computed(rows, err)
         self.overhead_s += time.perf_counter() - t0
         return u
+
+    def _correction(self, t_i: float, rows: np.ndarray, computed: torch.Tensor) -> torch.Tensor | None:
+        """The corrector (``corrector`` on): for each sample of ``rows`` whose computed step ``i`` ends
+        a skip run, the run is integrated again with the polynomial of the reuse rule's degree q
+        through the fresh velocity and the q newest computed ones (linear: the straight line from
+        the last computed velocity to the fresh one; hold: the fresh one) in place of the forecast
+        it was integrated with: ``x_i += sum_m h_m (P_corr(t_m) - P_pred(t_m))`` over the skipped
+        steps m. The pair is Adams-Bashforth's predictor and Adams-Moulton's corrector of the same
+        order (linear: the trapezoidal rule) in PEC mode: no extra evaluation, and ``v_i`` stays the
+        one evaluated at the predicted ``x_i``. Returned as the velocity to add at step i
+        ([len(rows), ...]: the shift over ``h_i``, which the sampler's ``x + h_i u`` carries), or
+        ``None`` where no row ends a run."""
+        i, g = self._step, self._grid
+        assert g is not None
+        ev = self.evaluations[rows]
+        run = i - self._last_i[rows] - 1
+        sel = np.flatnonzero((ev > 0) & (run > 0))
+        if not len(sel):
+            return None
+        order = np.minimum(self.order, ev - 1)
+        depth = self._t.shape[0]
+        c_new = np.zeros(len(rows))
+        c_hist = np.zeros((len(rows), depth))
+        for op in np.unique(order[sel]).tolist():
+            grp = sel[order[sel] == op]
+            r = rows[grp]
+            m = self._last_i[r][:, None] + 1 + np.arange(int(run[grp].max()))[None, :]  # [R, L]
+            valid = m < i
+            m = np.minimum(m, i - 1)
+            tm, hm = g[m], np.where(valid, g[m + 1] - g[m], 0.0)
+            pred = self._t[: op + 1, r].T  # [R, op + 1]: the forecast's nodes, newest first
+            corr = np.concatenate([np.full((len(r), 1), t_i), pred[:, :op]], axis=1)  # the fresh one for the oldest
+            lp, lc = _lagrange(pred, tm), _lagrange(corr, tm)
+            c_new[grp] = (hm * lc[..., 0]).sum(axis=1)
+            c_hist[grp, : op + 1] = -(hm[..., None] * lp).sum(axis=1)
+            c_hist[grp, :op] += (hm[..., None] * lc[..., 1:]).sum(axis=1)
+        h_i = float(g[i + 1] - g[i])
+        shape = (-1, *([1] * (computed.dim() - 1)))
+
+        def coef(a: np.ndarray) -> torch.Tensor:
+            return torch.from_numpy(a / h_i).to(device=computed.device, dtype=computed.dtype).reshape(shape)
+
+        whole = len(rows) == self.batch
+        ridx = None if whole else torch.from_numpy(rows).to(computed.device)
+        delta = coef(c_new) * computed
+        for k in range(min(depth, len(self._hist))):
+            if c_hist[:, k].any():
+                h = self._hist[k]
+                delta = delta + coef(c_hist[:, k]) * (h if ridx is None else h.index_select(0, ridx))
+        return delta
 
     def _computed(self, rows: np.ndarray, err: np.ndarray | None) -> None:
         i = self._step
@@ -459,6 +521,7 @@ class BranchController:
             self.last_span[0] = t_i - self._t[0, 0] if self.evaluations[0] > 0 else 0.0
             self._t[1:, 0] = self._t[:-1, 0]
             self._t[0, 0] = t_i
+            self._last_i[0] = i
             self.evaluations[0] += 1
             err = None
             if self.policy.wants_error:
@@ -507,6 +570,17 @@ class BranchController:
             # rounded to float32, so that every transport carries the same value (see PACKED)
             tolerance=None if tol is None else torch.from_numpy(np.asarray(tol, dtype=np.float32).astype(np.float64)),
         )
+
+
+def _lagrange(nodes: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """The Lagrange basis of ``nodes`` [R, N] at the points ``x`` [R, L]: [R, L, N]."""
+    n = nodes.shape[1]
+    out = np.ones((*x.shape, n))
+    for a in range(n):
+        for b in range(n):
+            if a != b:
+                out[..., a] *= (x - nodes[:, None, b]) / (nodes[:, None, a] - nodes[:, None, b])
+    return out
 
 
 def _with_rows(old: torch.Tensor | None, rows: np.ndarray, sub: torch.Tensor, batch: int) -> torch.Tensor:
