@@ -42,3 +42,4 @@ nav:
       - "2026-12-24: continuous batching in Triton": notes/2026-12-24-triton-batching.md
       - "2026-12-24: fixed's searched masks": notes/2026-12-24-searched-masks.md
       - "2026-12-24: the worst scenes decide the PSNR": notes/2026-12-24-pooled-psnr-outliers.md
+      - "2026-12-24: a corrector after each skip run": notes/2026-12-24-corrector.md
