@@ -31,7 +31,8 @@ def _decisions(config: DiskConfig, cal: BranchCalibration) -> list[int]:
     x = torch.zeros(2, 3)
     for i in range(k):
         m = ctrl.decide(i)
-        ctrl.velocity(0.0, m, torch.from_numpy(np.flatnonzero(m)), torch.ones(int(m.sum()), 3) if m.any() else None)
+        t = float(ctrl.times[i])
+        ctrl.velocity(t, m, torch.from_numpy(np.flatnonzero(m)), torch.ones(int(m.sum()), 3) if m.any() else None)
         ctrl.observe(i, x, x)
     assert (ctrl.decisions[:, 0] == ctrl.decisions[:, 1]).all()
     return np.flatnonzero(ctrl.decisions[:, 0]).tolist()
