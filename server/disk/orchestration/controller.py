@@ -44,6 +44,7 @@ import torch
 from disk_client.protocol import BranchSummary, DiskConfig, Gate, SeedState
 
 from .calibration import BranchCalibration
+from .corrector import run_coefficients
 from .policies import make_policy, uniform_compute_steps
 
 __all__ = [
@@ -435,50 +436,26 @@ class BranchController:
         return u
 
     def _correction(self, t_i: float, rows: np.ndarray, computed: torch.Tensor) -> torch.Tensor | None:
-        """The corrector (``corrector`` on): for each sample of ``rows`` whose computed step ``i`` ends
-        a skip run, the run is integrated again with the polynomial of the reuse rule's degree q
-        through the fresh velocity and the q newest computed ones (linear: the straight line from
-        the last computed velocity to the fresh one; hold: the fresh one) in place of the forecast
-        it was integrated with: ``x_i += sum_m h_m (P_corr(t_m) - P_pred(t_m))`` over the skipped
-        steps m. The pair is Adams-Bashforth's predictor and Adams-Moulton's corrector of the same
-        order (linear: the trapezoidal rule) in PEC mode: no extra evaluation, and ``v_i`` stays the
-        one evaluated at the predicted ``x_i``. Returned as the velocity to add at step i
-        ([len(rows), ...]: the shift over ``h_i``, which the sampler's ``x + h_i u`` carries), or
-        ``None`` where no row ends a run."""
+        """The corrector (``corrector`` on, :mod:`.corrector`): the shift of each sample of ``rows``
+        whose computed step ends a skip run, as the velocity to add at this step ([len(rows), ...]:
+        the shift over ``h_i``, which the sampler's ``x + h_i u`` carries), or ``None`` where no row
+        ends a run."""
         i, g = self._step, self._grid
         assert g is not None
-        ev = self.evaluations[rows]
-        run = i - self._last_i[rows] - 1
-        sel = np.flatnonzero((ev > 0) & (run > 0))
-        if not len(sel):
+        order = np.minimum(self.order, self.evaluations[rows] - 1)
+        got = run_coefficients(g, i, t_i, self._last_i[rows], self._t[:, rows].T, order)
+        if got is None:
             return None
-        order = np.minimum(self.order, ev - 1)
-        depth = self._t.shape[0]
-        c_new = np.zeros(len(rows))
-        c_hist = np.zeros((len(rows), depth))
-        for op in np.unique(order[sel]).tolist():
-            grp = sel[order[sel] == op]
-            r = rows[grp]
-            m = self._last_i[r][:, None] + 1 + np.arange(int(run[grp].max()))[None, :]  # [R, L]
-            valid = m < i
-            m = np.minimum(m, i - 1)
-            tm, hm = g[m], np.where(valid, g[m + 1] - g[m], 0.0)
-            pred = self._t[: op + 1, r].T  # [R, op + 1]: the forecast's nodes, newest first
-            corr = np.concatenate([np.full((len(r), 1), t_i), pred[:, :op]], axis=1)  # the fresh one for the oldest
-            lp, lc = _lagrange(pred, tm), _lagrange(corr, tm)
-            c_new[grp] = (hm * lc[..., 0]).sum(axis=1)
-            c_hist[grp, : op + 1] = -(hm[..., None] * lp).sum(axis=1)
-            c_hist[grp, :op] += (hm[..., None] * lc[..., 1:]).sum(axis=1)
+        c_new, c_hist = got
         h_i = float(g[i + 1] - g[i])
         shape = (-1, *([1] * (computed.dim() - 1)))
 
         def coef(a: np.ndarray) -> torch.Tensor:
             return torch.from_numpy(a / h_i).to(device=computed.device, dtype=computed.dtype).reshape(shape)
 
-        whole = len(rows) == self.batch
-        ridx = None if whole else torch.from_numpy(rows).to(computed.device)
+        ridx = None if len(rows) == self.batch else torch.from_numpy(rows).to(computed.device)
         delta = coef(c_new) * computed
-        for k in range(min(depth, len(self._hist))):
+        for k in range(min(c_hist.shape[1], len(self._hist))):
             if c_hist[:, k].any():
                 h = self._hist[k]
                 delta = delta + coef(c_hist[:, k]) * (h if ridx is None else h.index_select(0, ridx))
@@ -570,17 +547,6 @@ class BranchController:
             # rounded to float32, so that every transport carries the same value (see PACKED)
             tolerance=None if tol is None else torch.from_numpy(np.asarray(tol, dtype=np.float32).astype(np.float64)),
         )
-
-
-def _lagrange(nodes: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """The Lagrange basis of ``nodes`` [R, N] at the points ``x`` [R, L]: [R, L, N]."""
-    n = nodes.shape[1]
-    out = np.ones((*x.shape, n))
-    for a in range(n):
-        for b in range(n):
-            if a != b:
-                out[..., a] *= (x - nodes[:, None, b]) / (nodes[:, None, a] - nodes[:, None, b])
-    return out
 
 
 def _with_rows(old: torch.Tensor | None, rows: np.ndarray, sub: torch.Tensor, batch: int) -> torch.Tensor:
